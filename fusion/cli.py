@@ -1,0 +1,129 @@
+"""The ``fusion`` command. Thin: each command parses options, calls a library function, prints the result.
+
+Errors in the input (:class:`fusion.errors.FusionError`) are printed as ``path:line: field 'x': message``
+lines on stderr with exit code 1, never as a traceback. Heavy imports happen inside the commands.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="IMU + GNSS + camera trajectory estimation: convert, validate and inspect datasets.")
+
+
+def _fail(message: str, code: int = 1) -> None:
+    from rich.console import Console
+
+    Console(stderr=True, highlight=False, soft_wrap=True).print(f"[red]error:[/red] {message}", markup=True)
+    raise typer.Exit(code)
+
+
+def _handle_errors(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from fusion.errors import FusionError
+
+        try:
+            return fn(*args, **kwargs)
+        except FusionError as exc:
+            _fail(str(exc).replace("[", r"\["))
+        except FileExistsError as exc:
+            _fail(str(exc))
+        except KeyboardInterrupt:
+            _fail("interrupted; no partial output was left", 130)
+
+    return wrapper
+
+
+class SourceFormat(StrEnum):
+    KITTI_GTSAM = "kitti-gtsam"
+    COMMA2K19 = "comma2k19"
+    EUROC = "euroc"
+    KITTI_ODOMETRY = "kitti-odometry"
+    PLANETARY_ROVER = "planetary-rover"
+    NMEA = "nmea"
+
+
+@app.command()
+@_handle_errors
+def convert(
+    fmt: Annotated[SourceFormat, typer.Argument(metavar="FORMAT", help="source format")],
+    src: Annotated[str, typer.Argument(help="source file/folder ('default' for kitti-gtsam: the gtsam wheel's files)")],
+    out_dir: Annotated[Path, typer.Argument(help="dataset folder to create")],
+    ground_truth: Annotated[Optional[Path], typer.Option(help="ground-truth folder/file (kitti-gtsam, euroc)")] = None,
+    gnss_file: Annotated[str, typer.Option(help="planetary-rover: GNSS .mat file to use")] = "gnss_planetary.mat",
+    strict: Annotated[bool, typer.Option(help="nmea: fail on the first malformed sentence instead of skipping it")] = False,
+    force: Annotated[bool, typer.Option(help="replace OUT_DIR if it exists")] = False,
+) -> None:
+    """Convert a recorded dataset into the project's dataset format (written atomically)."""
+    from fusion.tools import convert as conv
+    from fusion.tools.dataset import write_dataset
+
+    dataset, messages = conv.convert(fmt.value, src, ground_truth=ground_truth, gnss_file=gnss_file, strict=strict)
+    write_dataset(dataset, out_dir, overwrite=force)
+    for m in messages:
+        typer.echo(f"note: {m}")
+    counts = ", ".join(f"{k} {len(s)}" for k, s in dataset.recording.streams.items())
+    gt = dataset.recording.ground_truth
+    typer.echo(f"wrote {out_dir}: {counts}" + (f", ground truth {len(gt)}" if gt is not None else ""))
+
+
+@app.command()
+@_handle_errors
+def validate(
+    dataset: Annotated[Path, typer.Argument(help="dataset folder")],
+    config: Annotated[Optional[Path], typer.Option(help="YAML config (validation bounds)")] = None,
+) -> None:
+    """Check a dataset: exit 0 when valid, 1 with every problem listed (file, line, field)."""
+    from fusion.config import load_config
+    from fusion.tools.dataset import read_dataset
+
+    cfg = load_config(config)
+    ds = read_dataset(dataset, cfg.validation)
+    n = sum(len(s) for s in ds.recording.streams.values())
+    typer.echo(f"{dataset}: valid ({len(ds.recording.streams)} streams, {n} samples"
+               + (", ground truth" if ds.recording.ground_truth is not None else "") + ")")
+
+
+@app.command()
+@_handle_errors
+def info(
+    dataset: Annotated[Path, typer.Argument(help="dataset folder")],
+    config: Annotated[Optional[Path], typer.Option(help="YAML config")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="also write the summary as JSON")] = None,
+    estimate_clock_offset: Annotated[bool, typer.Option(help="estimate the IMU-to-GNSS clock offset (yaw-rate correlation)")] = False,
+) -> None:
+    """Summarise a dataset: streams, rates, duration, gaps, datum, ground truth, pre-processing."""
+    from fusion.config import load_config
+    from fusion.tools.dataset import read_dataset
+    from fusion.tools.summary import render_summary, summarise
+
+    cfg = load_config(config)
+    ds = read_dataset(dataset, cfg.validation)
+    summary = summarise(ds, cfg, estimate_offsets=estimate_clock_offset or cfg.sync.estimate_offsets)
+    render_summary(summary)
+    if json_out is not None:
+        from fusion.tools.atomic import write_text_atomic
+
+        write_text_atomic(json_out, json.dumps(summary, indent=2) + "\n")
+
+
+@app.command("config")
+@_handle_errors
+def show_config(config: Annotated[Optional[Path], typer.Argument(help="YAML config to resolve")] = None) -> None:
+    """Print the resolved configuration (defaults filled in) as YAML."""
+    from fusion.config import dump_config, load_config
+
+    sys.stdout.write(dump_config(load_config(config)))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

@@ -1,0 +1,320 @@
+"""Typed measurements: immutable records, and a columnar stream per sensor for speed.
+
+Units are SI, times are float seconds on the master clock (after :mod:`fusion.core.sync` applied the
+clock offsets), vectors are in the sensor's own frame unless the name says otherwise (``body_``, ``ned_``).
+"Not available" is NaN in float fields (an empty cell in the files).
+
+Each stream is a frozen dataclass of read-only numpy arrays with ``stamp_s`` as its first field; iterating
+a stream yields its records. Streams are what the readers return and what the estimators consume; records
+are for code that handles one measurement at a time (the live/online path, the time-sync merger).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field, fields, replace
+from enum import IntEnum
+from typing import Any, ClassVar, Self
+
+import numpy as np
+
+
+class FixQuality(IntEnum):
+    """GNSS fix quality, numbered as NMEA GGA field 6 so that NMEA logs map one to one."""
+
+    INVALID = 0
+    GPS = 1
+    DGPS = 2
+    PPS = 3
+    RTK_FIXED = 4
+    RTK_FLOAT = 5
+    DEAD_RECKONING = 6
+    MANUAL = 7
+    SIMULATION = 8
+
+
+# ----------------------------------------------------------------------------------------------- records
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    stamp_s: float
+    accel_mps2: tuple[float, float, float]  # specific force in the IMU frame [m/s^2]
+    gyro_radps: tuple[float, float, float]  # angular rate in the IMU frame [rad/s]
+    temperature_c: float = float("nan")  # [deg C]
+    sensor_id: str = "imu0"
+
+
+@dataclass(frozen=True, slots=True)
+class GnssFix:
+    stamp_s: float
+    lat_deg: float
+    lon_deg: float
+    alt_m: float  # WGS-84 ellipsoidal height [m]
+    fix_quality: FixQuality = FixQuality.GPS
+    num_sats: float = float("nan")
+    hdop: float = float("nan")
+    sigma_ned_m: tuple[float, float, float] = (float("nan"),) * 3  # 1-sigma north/east/down [m]
+    speed_mps: float = float("nan")  # ground speed [m/s]
+    course_rad: float = float("nan")  # course over ground, from north towards east [rad]
+    sensor_id: str = "gnss0"
+
+
+@dataclass(frozen=True, slots=True)
+class CameraFrame:
+    stamp_s: float
+    image_path: str  # relative to the dataset folder
+    camera_id: str = "cam0"
+
+
+@dataclass(frozen=True, slots=True)
+class WheelSpeed:
+    stamp_s: float
+    speed_mps: float  # vehicle longitudinal speed [m/s], negative when reversing
+    wheels_mps: tuple[float, float, float, float] = (float("nan"),) * 4  # FL, FR, RL, RR [m/s]
+    sensor_id: str = "wheel0"
+
+
+@dataclass(frozen=True, slots=True)
+class VoMeasurement:
+    """Relative camera motion between two frames, from monocular VO.
+
+    ``c0_q_c1`` rotates camera-1 coordinates into camera-0 coordinates; ``c0_t_c1`` is the camera-1 origin in
+    camera 0, at the VO's arbitrary scale (``unit_direction`` True when it is only a direction).
+    ``covariance`` is 6x6, rotation [rad] first then translation, in camera-0 axes.
+    """
+
+    stamp_from_s: float
+    stamp_s: float
+    c0_q_c1: tuple[float, float, float, float]
+    c0_t_c1: tuple[float, float, float]
+    unit_direction: bool = True
+    covariance: tuple[float, ...] = ()
+    num_tracked: int = 0
+    inlier_ratio: float = float("nan")
+    parallax_px: float = float("nan")
+    status: str = "ok"
+    camera_id: str = "cam0"
+
+
+@dataclass(frozen=True, slots=True)
+class VoPosition:
+    """An absolute position produced by an external visual odometry (as in the planetary-rover data)."""
+
+    stamp_s: float
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    sigma_ned_m: tuple[float, float, float] = (float("nan"),) * 3
+    ned_velocity_mps: tuple[float, float, float] = (float("nan"),) * 3
+    sensor_id: str = "vo0"
+
+
+# ----------------------------------------------------------------------------------------------- streams
+def _freeze(a: Any) -> Any:
+    if isinstance(a, np.ndarray):
+        a = np.ascontiguousarray(a)
+        a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True)
+class Stream:
+    """Base of the columnar streams: equal-length arrays, ``stamp_s`` strictly increasing."""
+
+    stamp_s: np.ndarray
+    record: ClassVar[type]
+    kind: ClassVar[str]
+
+    def __post_init__(self) -> None:
+        n = len(self.stamp_s)
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray):
+                if len(v) != n:
+                    raise ValueError(f"{type(self).__name__}.{f.name} has {len(v)} rows, stamp_s has {n}")
+                object.__setattr__(self, f.name, _freeze(v))
+
+    def __len__(self) -> int:
+        return len(self.stamp_s)
+
+    def _row(self, i: int) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, np.ndarray):
+                x = v[i]
+                out[f.name] = tuple(float(e) for e in x) if np.ndim(x) else (x.item() if hasattr(x, "item") else x)
+            else:
+                out[f.name] = v
+        return out
+
+    def __iter__(self) -> Iterator[Any]:
+        for i in range(len(self)):
+            yield self.at(i)
+
+    def at(self, i: int) -> Any:
+        return self.record(**self._row(i))
+
+    def select(self, mask_or_index: np.ndarray) -> Self:
+        """A new stream with the selected rows (boolean mask or integer index)."""
+        kw = {f.name: (getattr(self, f.name)[mask_or_index] if isinstance(getattr(self, f.name), np.ndarray)
+                       else getattr(self, f.name)) for f in fields(self)}
+        return type(self)(**kw)
+
+    def between(self, t0: float, t1: float) -> Self:
+        return self.select((self.stamp_s >= t0) & (self.stamp_s <= t1))
+
+    def shifted(self, offset_s: float) -> Self:
+        """Times moved by ``offset_s`` (``t_master = t_sensor + offset``)."""
+        return replace(self, stamp_s=self.stamp_s + offset_s)
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.stamp_s[-1] - self.stamp_s[0]) if len(self) > 1 else 0.0
+
+    @property
+    def rate_hz(self) -> float:
+        """Median sample rate [Hz] (robust to gaps)."""
+        if len(self) < 2:
+            return float("nan")
+        return float(1.0 / np.median(np.diff(self.stamp_s)))
+
+
+@dataclass(frozen=True)
+class ImuStream(Stream):
+    accel_mps2: np.ndarray  # (N, 3)
+    gyro_radps: np.ndarray  # (N, 3)
+    temperature_c: np.ndarray = None  # (N,) NaN when absent
+    sensor_id: str = "imu0"
+    record: ClassVar[type] = ImuSample
+    kind: ClassVar[str] = "imu"
+
+    def __post_init__(self) -> None:
+        if self.temperature_c is None:
+            object.__setattr__(self, "temperature_c", np.full(len(self.stamp_s), np.nan))
+        super().__post_init__()
+
+
+@dataclass(frozen=True)
+class GnssStream(Stream):
+    lat_deg: np.ndarray
+    lon_deg: np.ndarray
+    alt_m: np.ndarray
+    fix_quality: np.ndarray = None  # (N,) int, FixQuality values
+    num_sats: np.ndarray = None
+    hdop: np.ndarray = None
+    sigma_ned_m: np.ndarray = None  # (N, 3)
+    speed_mps: np.ndarray = None
+    course_rad: np.ndarray = None
+    sensor_id: str = "gnss0"
+    record: ClassVar[type] = GnssFix
+    kind: ClassVar[str] = "gnss"
+
+    def __post_init__(self) -> None:
+        n = len(self.stamp_s)
+        defaults = {"fix_quality": np.full(n, int(FixQuality.GPS), dtype=np.int64), "num_sats": np.full(n, np.nan),
+                    "hdop": np.full(n, np.nan), "sigma_ned_m": np.full((n, 3), np.nan),
+                    "speed_mps": np.full(n, np.nan), "course_rad": np.full(n, np.nan)}
+        for name, value in defaults.items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
+        object.__setattr__(self, "fix_quality", np.asarray(self.fix_quality).astype(np.int64))
+        super().__post_init__()
+
+    def at(self, i: int) -> GnssFix:
+        row = self._row(i)
+        row["fix_quality"] = FixQuality(int(row["fix_quality"]))
+        return GnssFix(**row)
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Rows with a usable fix (quality not INVALID)."""
+        return self.fix_quality != FixQuality.INVALID
+
+
+@dataclass(frozen=True)
+class CameraStream(Stream):
+    image_path: np.ndarray  # (N,) str, relative to the dataset folder
+    camera_id: str = "cam0"
+    record: ClassVar[type] = CameraFrame
+    kind: ClassVar[str] = "camera"
+
+    def at(self, i: int) -> CameraFrame:
+        return CameraFrame(float(self.stamp_s[i]), str(self.image_path[i]), self.camera_id)
+
+
+@dataclass(frozen=True)
+class WheelSpeedStream(Stream):
+    speed_mps: np.ndarray
+    wheels_mps: np.ndarray = None  # (N, 4) FL, FR, RL, RR; NaN when absent
+    sensor_id: str = "wheel0"
+    record: ClassVar[type] = WheelSpeed
+    kind: ClassVar[str] = "wheel_speed"
+
+    def __post_init__(self) -> None:
+        if self.wheels_mps is None:
+            object.__setattr__(self, "wheels_mps", np.full((len(self.stamp_s), 4), np.nan))
+        super().__post_init__()
+
+
+@dataclass(frozen=True)
+class VoPositionStream(Stream):
+    lat_deg: np.ndarray
+    lon_deg: np.ndarray
+    alt_m: np.ndarray
+    sigma_ned_m: np.ndarray = None
+    ned_velocity_mps: np.ndarray = None
+    sensor_id: str = "vo0"
+    record: ClassVar[type] = VoPosition
+    kind: ClassVar[str] = "vo_position"
+
+    def __post_init__(self) -> None:
+        n = len(self.stamp_s)
+        for name in ("sigma_ned_m", "ned_velocity_mps"):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.full((n, 3), np.nan))
+        super().__post_init__()
+
+
+@dataclass(frozen=True)
+class GroundTruth(Stream):
+    """Reference trajectory of the body origin in NED: ``ned_p_body`` [m], ``ned_q_body`` (w, x, y, z)."""
+
+    ned_p_body: np.ndarray  # (N, 3)
+    ned_q_body: np.ndarray  # (N, 4) wxyz, rotates body to NED
+    ned_v_body: np.ndarray = None  # (N, 3) [m/s], NaN when absent
+    record: ClassVar[type] = dict
+    kind: ClassVar[str] = "ground_truth"
+
+    def __post_init__(self) -> None:
+        if self.ned_v_body is None:
+            object.__setattr__(self, "ned_v_body", np.full((len(self.stamp_s), 3), np.nan))
+        super().__post_init__()
+
+    def at(self, i: int) -> dict[str, Any]:
+        return self._row(i)
+
+
+STREAM_TYPES: dict[str, type[Stream]] = {
+    cls.kind: cls for cls in (ImuStream, GnssStream, CameraStream, WheelSpeedStream, VoPositionStream)
+}
+
+
+@dataclass(frozen=True)
+class Recording:
+    """All streams of one dataset on the master clock, keyed by sensor id, plus optional ground truth."""
+
+    streams: dict[str, Stream] = field(default_factory=dict)
+    ground_truth: GroundTruth | None = None
+
+    def of_kind(self, kind: str) -> list[Stream]:
+        return [s for s in self.streams.values() if s.kind == kind]
+
+    def first(self, kind: str) -> Stream | None:
+        found = self.of_kind(kind)
+        return found[0] if found else None
+
+    @property
+    def time_span_s(self) -> tuple[float, float]:
+        starts = [float(s.stamp_s[0]) for s in self.streams.values() if len(s)]
+        ends = [float(s.stamp_s[-1]) for s in self.streams.values() if len(s)]
+        return (min(starts), max(ends)) if starts else (float("nan"), float("nan"))

@@ -1,0 +1,160 @@
+"""Time synchronisation (seed, "Time-synchronization").
+
+Each sensor stamps its data with its own clock; one sensor is the time master (GNSS, which carries a global
+time) and every other stream is shifted onto its clock: ``t_master = t_sensor + clock_offset_s``. Offsets come
+from the dataset metadata (applied by the reader) or are estimated here by correlating the yaw rate seen by
+the gyroscope with the yaw rate of the GNSS course (:func:`estimate_clock_offset`).
+
+After the shift all streams merge into one time-ordered iterator (:func:`merge`). For live input, where
+messages arrive late and out of order, :class:`ReorderBuffer` holds them for a bounded window and releases
+them in time order; what arrives later than the window, and exact duplicates, are reported as
+:class:`SyncEvent` records, never dropped silently.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+
+from fusion.core.frames import wrap_angle
+from fusion.core.measurements import Recording
+
+
+def _sensor_of(record: Any) -> str:
+    return getattr(record, "sensor_id", None) or getattr(record, "camera_id", "?")
+
+
+def merge(recording: Recording) -> Iterator[Any]:
+    """All records of all streams in non-decreasing time; ties keep the order of ``recording.streams``."""
+    iters = [((float(t), k, j, stream) for j, t in enumerate(stream.stamp_s))
+             for k, stream in enumerate(recording.streams.values())]
+    for _, _, j, stream in heapq.merge(*iters, key=lambda x: (x[0], x[1], x[2])):
+        yield stream.at(j)
+
+
+class SyncEventKind(StrEnum):
+    LATE = "late"  # arrived after later-stamped data had already been released
+    DUPLICATE = "duplicate"  # same sensor and timestamp as a record already seen
+
+
+@dataclass(frozen=True, slots=True)
+class SyncEvent:
+    kind: SyncEventKind
+    sensor_id: str
+    stamp_s: float
+    lateness_s: float
+    record: Any = None
+
+
+@dataclass
+class ReorderBuffer:
+    """Release records in time order once no earlier record can still arrive within ``window_s``.
+
+    ``push`` takes records in *arrival* order and returns those now safe to release, in stamp order. A record
+    stamped earlier than the last released one is late: it is returned through ``late`` (so an estimator
+    that can insert at the true time, such as the factor graph, still can) and recorded as an event.
+    """
+
+    window_s: float
+    events: list[SyncEvent] = field(default_factory=list)
+    late: list[Any] = field(default_factory=list)
+    _heap: list = field(default_factory=list)
+    _seen: set = field(default_factory=set)
+    _released_until: float = -np.inf
+    _newest: float = -np.inf
+    _seq: Iterator[int] = field(default_factory=itertools.count)
+
+    def push(self, record: Any) -> list[Any]:
+        t = float(record.stamp_s)
+        key = (_sensor_of(record), t)
+        if key in self._seen:
+            self.events.append(SyncEvent(SyncEventKind.DUPLICATE, key[0], t, 0.0, record))
+            return []
+        self._seen.add(key)
+        if t < self._released_until:
+            self.events.append(SyncEvent(SyncEventKind.LATE, key[0], t, self._released_until - t, record))
+            self.late.append(record)
+            return []
+        heapq.heappush(self._heap, (t, next(self._seq), record))
+        self._newest = max(self._newest, t)
+        return self._release(self._newest - self.window_s)
+
+    def flush(self) -> list[Any]:
+        """Release everything still held (end of stream)."""
+        return self._release(np.inf)
+
+    def _release(self, until: float) -> list[Any]:
+        out = []
+        while self._heap and self._heap[0][0] <= until:
+            t, _, rec = heapq.heappop(self._heap)
+            out.append(rec)
+            self._released_until = t
+        return out
+
+
+def reorder(records: Iterable[Any], window_s: float) -> tuple[list[Any], ReorderBuffer]:
+    """Run a whole arrival-ordered sequence through a :class:`ReorderBuffer`."""
+    buf = ReorderBuffer(window_s)
+    out: list[Any] = []
+    for r in records:
+        out.extend(buf.push(r))
+    out.extend(buf.flush())
+    return out, buf
+
+
+# ------------------------------------------------------------------------------ clock-offset estimation
+@dataclass(frozen=True, slots=True)
+class OffsetEstimate:
+    offset_s: float  # add to the sensor's times to put them on the reference clock
+    correlation: float  # normalised correlation at the optimum [-1, 1]
+    samples: int
+
+
+def estimate_clock_offset(t_ref: np.ndarray, x_ref: np.ndarray, t: np.ndarray, x: np.ndarray, *,
+                          max_offset_s: float = 1.0, grid_dt_s: float = 0.01) -> OffsetEstimate:
+    """Offset ``d`` that best aligns ``x(t + d)`` with ``x_ref`` (normalised cross-correlation).
+
+    Both signals are resampled on a common grid of ``grid_dt_s``; the correlation is evaluated for every
+    integer lag within ``+-max_offset_s`` and the peak refined by a parabola through its neighbours, so the
+    resolution is much finer than the grid.
+    """
+    lo = max(t_ref[0], t[0] + max_offset_s)
+    hi = min(t_ref[-1], t[-1] - max_offset_s)
+    if hi - lo < 10 * max_offset_s:
+        raise ValueError("the two signals overlap too little to estimate an offset")
+    grid = np.arange(lo, hi, grid_dt_s)
+    a = np.interp(grid, t_ref, x_ref)
+    a = (a - a.mean()) / (a.std() + 1e-12)
+    n_lag = int(round(max_offset_s / grid_dt_s))
+    lags = np.arange(-n_lag, n_lag + 1)
+    corr = np.empty(len(lags))
+    for k, lag in enumerate(lags):
+        b = np.interp(grid - lag * grid_dt_s, t, x)  # signal at sensor time (t_ref - offset)
+        b = (b - b.mean()) / (b.std() + 1e-12)
+        corr[k] = float(np.mean(a * b))
+    k = int(np.argmax(corr))
+    frac = 0.0
+    if 0 < k < len(lags) - 1:
+        c0, c1, c2 = corr[k - 1], corr[k], corr[k + 1]
+        denom = c0 - 2 * c1 + c2
+        frac = 0.5 * (c0 - c2) / denom if denom != 0 else 0.0
+    return OffsetEstimate(float((lags[k] + frac) * grid_dt_s), float(corr[k]), len(grid))
+
+
+def course_rate(stamp_s: np.ndarray, course_rad: np.ndarray, speed_mps: np.ndarray,
+                min_speed_mps: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """Yaw rate [rad/s] from a GNSS course series (central differences, unwrapped), at moving fixes only."""
+    ok = np.isfinite(course_rad) & (np.nan_to_num(speed_mps) >= min_speed_mps)
+    t, c = stamp_s[ok], np.unwrap(course_rad[ok])
+    if len(t) < 3:
+        return np.array([]), np.array([])
+    rate = np.gradient(c, t)
+    dt = np.gradient(t)
+    good = dt < 3 * np.median(dt)  # drop derivatives across gaps
+    return t[good], np.asarray(wrap_angle(rate[good] * dt[good]) / dt[good])

@@ -1,0 +1,47 @@
+"""Dispatch ``fusion convert FORMAT`` to the reader of that format."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fusion.errors import DataError
+from fusion.tools.dataset import Dataset
+
+
+def convert(fmt: str, src: str | Path, *, ground_truth: str | Path | None = None,
+            gnss_file: str = "gnss_planetary.mat", strict: bool = False) -> tuple[Dataset, list[str]]:
+    """Return the dataset and notes worth showing the user (skipped lines, estimated offsets, ...)."""
+    if fmt != "kitti-gtsam" or str(src) != "default":
+        if not Path(src).exists():
+            raise DataError.at(src, None, None, "source not found")
+    if fmt == "kitti-gtsam":
+        from fusion.tools.readers import kitti_gtsam
+
+        ds = kitti_gtsam.convert(src, ground_truth)
+        notes = [f"{k}: {v}" for k, v in ds.meta.notes.items() if k.startswith("ground_truth_")]
+        return ds, notes
+    if fmt == "comma2k19":
+        from fusion.tools.readers import comma2k19
+
+        return comma2k19.convert(src), []
+    if fmt == "euroc":
+        from fusion.tools.readers import euroc
+
+        return euroc.convert(src, ground_truth), []
+    if fmt == "kitti-odometry":
+        from fusion.tools.readers import kitti_odometry
+
+        return kitti_odometry.convert(src), []
+    if fmt == "planetary-rover":
+        from fusion.tools.readers import planetary_rover
+
+        return planetary_rover.convert(src, gnss_file=gnss_file), []
+    if fmt == "nmea":
+        from fusion.tools.readers import nmea
+
+        ds, report = nmea.convert(src, strict=strict)
+        notes = [f"skipped line {line}: {reason}" for line, reason in report.skipped[:10]]
+        if len(report.skipped) > 10:
+            notes.append(f"... and {len(report.skipped) - 10} more malformed lines")
+        return ds, notes
+    raise ValueError(f"unknown format {fmt}")

@@ -1,0 +1,412 @@
+"""The dataset folder format: reader, writer and validation. Specification: ``docs/dataset-format.md``.
+
+A dataset is a folder with ``dataset.yaml`` (metadata) and one CSV file per sensor stream, plus optional
+ground truth (``ground_truth.csv`` and the same poses as ``ground_truth.tum``). Files hold times on each
+sensor's own clock; the reader applies ``clock_offset_s`` so that every stream it returns is on the master
+clock (``t_master = t_sensor + clock_offset_s``).
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from fusion.config import ValidationConfig
+from fusion.core.measurements import (CameraStream, GnssStream, GroundTruth, ImuStream, Recording, Stream,
+                                      VoPositionStream, WheelSpeedStream)
+from fusion.errors import DataError, Issue
+from fusion.tools.atomic import atomic_directory, write_text_atomic
+from fusion.tools.table import Column, format_table, read_table
+from fusion.tools.tum import format_tum
+
+FORMAT_ID = "fusion-dataset/1"
+META_FILE = "dataset.yaml"
+
+
+# ------------------------------------------------------------------------------------------ metadata model
+class _Meta(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Transform(_Meta):
+    """``body_T_sensor``: the sensor frame's pose in the body frame (FRD)."""
+
+    translation_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    quat_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+
+    @model_validator(mode="after")
+    def _unit(self):
+        n = float(np.linalg.norm(self.quat_wxyz))
+        if abs(n - 1.0) > 1e-6:
+            raise ValueError(f"quat_wxyz must have norm 1, has {n:.9f}")
+        return self
+
+
+class SensorKind(StrEnum):
+    IMU = "imu"
+    GNSS = "gnss"
+    CAMERA = "camera"
+    WHEEL_SPEED = "wheel_speed"
+    VO_POSITION = "vo_position"
+
+
+class AccelUnit(StrEnum):
+    MPS2 = "m/s^2"
+    G = "g"
+
+
+class GyroUnit(StrEnum):
+    RADPS = "rad/s"
+    DEGPS = "deg/s"
+
+
+class ImuNoise(_Meta):
+    """Kalibr ``imu.yaml`` names and units (continuous-time densities)."""
+
+    accelerometer_noise_density: float = Field(gt=0, description="[m/s^2/sqrt(Hz)]")
+    accelerometer_random_walk: float = Field(gt=0, description="[m/s^3/sqrt(Hz)]")
+    gyroscope_noise_density: float = Field(gt=0, description="[rad/s/sqrt(Hz)]")
+    gyroscope_random_walk: float = Field(gt=0, description="[rad/s^2/sqrt(Hz)]")
+
+
+class Sensor(_Meta):
+    id: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
+    kind: SensorKind
+    file: str
+    clock_offset_s: float = 0.0
+    body_T_sensor: Transform = Transform()
+    description: str = ""
+    # imu
+    accel_unit: AccelUnit = AccelUnit.MPS2
+    gyro_unit: GyroUnit = GyroUnit.RADPS
+    noise: ImuNoise | None = None
+    # gnss: antenna phase centre in the body frame [m]
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # camera
+    calibration: str | None = None
+    image_dir: str | None = None
+
+    @model_validator(mode="after")
+    def _kind_fields(self):
+        if self.kind == SensorKind.CAMERA and not self.calibration:
+            raise ValueError("a camera needs 'calibration' (an OpenCV FileStorage YAML, see docs)")
+        return self
+
+
+class DatumMeta(_Meta):
+    lat_deg: float = Field(ge=-90, le=90)
+    lon_deg: float = Field(ge=-180, le=360)
+    alt_m: float = 0.0
+
+
+class GroundTruthMeta(_Meta):
+    file: str = "ground_truth.csv"
+    tum: str = "ground_truth.tum"
+    description: str = ""
+
+
+class Label(_Meta):
+    """A labelled time interval (GNSS outage, fault, ...) on the master clock."""
+
+    kind: str
+    t0_s: float
+    t1_s: float
+    note: str = ""
+
+
+class DatasetMeta(_Meta):
+    format: str = FORMAT_ID
+    name: str
+    description: str = ""
+    source: str = ""
+    licence: str = ""
+    master_clock: str = "gnss"
+    datum: DatumMeta | None = None
+    sensors: list[Sensor]
+    ground_truth: GroundTruthMeta | None = None
+    labels: list[Label] = []
+    notes: dict[str, str] = {}
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.format != FORMAT_ID:
+            raise ValueError(f"format must be '{FORMAT_ID}', found '{self.format}'")
+        ids = [s.id for s in self.sensors]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"sensor ids must be unique: {ids}")
+        files = [s.file for s in self.sensors]
+        if len(set(files)) != len(files):
+            raise ValueError(f"sensor files must be distinct: {files}")
+        return self
+
+
+# --------------------------------------------------------------------------------------------- schemas
+def schema(kind: SensorKind | str, limits: ValidationConfig, sensor: Sensor | None = None) -> list[Column]:
+    """Column declarations of a stream file; bounds come from ``limits`` (in the file's units)."""
+    kind = SensorKind(kind) if kind != "ground_truth" else kind
+    t = Column("t", unit="s", doc="time on the sensor's clock")
+    if kind == SensorKind.IMU:
+        a_scale = 9.80665 if sensor and sensor.accel_unit == AccelUnit.G else 1.0
+        g_scale = np.pi / 180 if sensor and sensor.gyro_unit == GyroUnit.DEGPS else 1.0
+        amax, gmax = limits.max_abs_accel_mps2 / a_scale, limits.max_abs_gyro_radps / g_scale
+        return [t, *[Column(f"a{ax}", lo=-amax, hi=amax, unit=sensor.accel_unit if sensor else "m/s^2",
+                            doc=f"specific force along IMU {ax}") for ax in "xyz"],
+                *[Column(f"g{ax}", lo=-gmax, hi=gmax, unit=sensor.gyro_unit if sensor else "rad/s",
+                         doc=f"angular rate about IMU {ax}") for ax in "xyz"],
+                Column("temp_c", present=False, nullable=True, lo=-80, hi=150, unit="deg C", doc="IMU temperature")]
+    if kind in (SensorKind.GNSS, SensorKind.VO_POSITION):
+        cols = [t, Column("lat_deg", lo=-90, hi=90, unit="deg"), Column("lon_deg", lo=-180, hi=360, unit="deg"),
+                Column("alt_m", lo=limits.min_alt_m, hi=limits.max_alt_m, unit="m", doc="ellipsoidal height"),
+                *[Column(f"sigma_{ax}_m", present=False, nullable=True, lo=0, unit="m", doc=f"1-sigma {ax} error")
+                  for ax in "ned"]]
+        if kind == SensorKind.GNSS:
+            cols += [Column("fix_quality", kind="int", present=False, lo=0, hi=8, doc="NMEA GGA quality (1 if absent)"),
+                     Column("num_sats", kind="int", present=False, nullable=True, lo=0, hi=255),
+                     Column("hdop", present=False, nullable=True, lo=0, hi=99.99),
+                     Column("speed_mps", present=False, nullable=True, lo=0, hi=limits.max_abs_speed_mps, unit="m/s"),
+                     Column("course_deg", present=False, nullable=True, lo=0, hi=360, unit="deg")]
+        else:
+            vmax = limits.max_abs_speed_mps
+            cols += [Column(f"v{ax}_mps", present=False, nullable=True, lo=-vmax, hi=vmax, unit="m/s") for ax in "ned"]
+        return cols
+    if kind == SensorKind.CAMERA:
+        return [t, Column("image", kind="str", doc="image path relative to the dataset folder")]
+    if kind == SensorKind.WHEEL_SPEED:
+        vmax = limits.max_abs_speed_mps
+        return [t, Column("speed_mps", lo=-vmax, hi=vmax, unit="m/s"),
+                *[Column(f"{w}_mps", present=False, nullable=True, lo=-vmax, hi=vmax, unit="m/s")
+                  for w in ("fl", "fr", "rl", "rr")]]
+    if kind == "ground_truth":
+        vmax = limits.max_abs_speed_mps
+        return [t, *[Column(f"{ax}_m", unit="m") for ax in ("north", "east", "down")],
+                *[Column(f"q{c}", lo=-1.000001, hi=1.000001) for c in "wxyz"],
+                *[Column(f"v{ax}_mps", present=False, nullable=True, lo=-vmax, hi=vmax, unit="m/s") for ax in "ned"]]
+    raise ValueError(kind)
+
+
+# ---------------------------------------------------------------------------------------------- dataset
+@dataclass
+class Dataset:
+    """A dataset in memory: metadata, streams on the master clock, optional ground truth."""
+
+    meta: DatasetMeta
+    recording: Recording
+    root: Path | None = None
+    files: dict[str, Path] = field(default_factory=dict)  # extra files to copy on write (dest rel -> src)
+    texts: dict[str, str] = field(default_factory=dict)  # extra text files to write (dest rel -> content)
+
+    def sensor(self, sensor_id: str) -> Sensor:
+        return next(s for s in self.meta.sensors if s.id == sensor_id)
+
+
+def _load_meta(root: Path) -> DatasetMeta:
+    path = root / META_FILE
+    if not root.is_dir():
+        raise DataError.at(root, None, None, "dataset folder not found")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError.at(path, None, None, "metadata file not found (is this a dataset folder?)") from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        raise DataError.at(path, mark.line + 1 if mark else None, None, f"not valid YAML: {exc}") from None
+    if not isinstance(raw, dict):
+        raise DataError.at(path, None, None, "expected a mapping at the top level")
+    try:
+        return DatasetMeta.model_validate(raw)
+    except ValidationError as exc:
+        issues = [Issue(str(path), _yaml_line(text, e["loc"]), ".".join(map(str, e["loc"])) or None,
+                        "unknown key" if e["type"] == "extra_forbidden" else e["msg"]) for e in exc.errors()]
+        raise DataError(issues) from None
+
+
+def _yaml_line(text: str, loc: tuple) -> int | None:
+    """Best-effort line of a key path in the YAML text (first line naming the last string key)."""
+    keys = [k for k in loc if isinstance(k, str)]
+    if not keys:
+        return None
+    for i, line in enumerate(text.splitlines(), start=1):
+        if line.strip().lstrip("- ").startswith(f"{keys[-1]}:"):
+            return i
+    return None
+
+
+def read_dataset(root: str | Path, limits: ValidationConfig | None = None) -> Dataset:
+    """Read and validate a dataset folder; raises :class:`DataError` with every problem found."""
+    root = Path(root)
+    limits = limits or ValidationConfig()
+    meta = _load_meta(root)
+    issues: list[Issue] = []
+    streams: dict[str, Stream] = {}
+    for sensor in meta.sensors:
+        try:
+            streams[sensor.id] = _read_stream(root, sensor, limits)
+        except DataError as exc:
+            issues.extend(exc.issues)
+    gt = None
+    if meta.ground_truth is not None:
+        try:
+            gt = _read_ground_truth(root / meta.ground_truth.file, limits)
+        except DataError as exc:
+            issues.extend(exc.issues)
+    if issues:
+        raise DataError(issues)
+    return Dataset(meta, Recording(streams, gt), root)
+
+
+def _read_stream(root: Path, sensor: Sensor, limits: ValidationConfig) -> Stream:
+    path = root / sensor.file
+    tab = read_table(path, schema(sensor.kind, limits, sensor), max_issues=limits.max_issues)
+    t = tab["t"] + sensor.clock_offset_s
+    if sensor.kind == SensorKind.IMU:
+        a = np.column_stack([tab[f"a{c}"] for c in "xyz"])
+        g = np.column_stack([tab[f"g{c}"] for c in "xyz"])
+        if sensor.accel_unit == AccelUnit.G:
+            a = a * 9.80665
+        if sensor.gyro_unit == GyroUnit.DEGPS:
+            g = np.radians(g)
+        return ImuStream(t, a, g, tab["temp_c"], sensor_id=sensor.id)
+    if sensor.kind == SensorKind.GNSS:
+        fq = np.where(np.isfinite(tab["fix_quality"]), tab["fix_quality"], 1).astype(np.int64)
+        return GnssStream(t, tab["lat_deg"], tab["lon_deg"], tab["alt_m"], fq, tab["num_sats"], tab["hdop"],
+                          np.column_stack([tab[f"sigma_{c}_m"] for c in "ned"]), tab["speed_mps"],
+                          np.radians(tab["course_deg"]), sensor_id=sensor.id)
+    if sensor.kind == SensorKind.VO_POSITION:
+        return VoPositionStream(t, tab["lat_deg"], tab["lon_deg"], tab["alt_m"],
+                                np.column_stack([tab[f"sigma_{c}_m"] for c in "ned"]),
+                                np.column_stack([tab[f"v{c}_mps"] for c in "ned"]), sensor_id=sensor.id)
+    if sensor.kind == SensorKind.WHEEL_SPEED:
+        return WheelSpeedStream(t, tab["speed_mps"], np.column_stack([tab[f"{w}_mps"] for w in ("fl", "fr", "rl", "rr")]),
+                                sensor_id=sensor.id)
+    if sensor.kind == SensorKind.CAMERA:
+        issues = []
+        calib = root / sensor.calibration
+        if not calib.is_file():
+            issues.append(Issue(str(root / META_FILE), None, f"sensors.{sensor.id}.calibration",
+                                f"calibration file {sensor.calibration} not found"))
+        for i, rel in enumerate(tab["image"]):
+            if not (root / rel).is_file():
+                issues.append(Issue(str(path), i + 2, "image", f"image file not found: {rel}"))
+                if len(issues) >= limits.max_issues:
+                    break
+        if issues:
+            raise DataError(issues)
+        return CameraStream(t, np.asarray(tab["image"], dtype=object), camera_id=sensor.id)
+    raise AssertionError(sensor.kind)
+
+
+def _read_ground_truth(path: Path, limits: ValidationConfig) -> GroundTruth:
+    tab = read_table(path, schema("ground_truth", limits), max_issues=limits.max_issues)
+    q = np.column_stack([tab[f"q{c}"] for c in "wxyz"])
+    norm = np.linalg.norm(q, axis=1)
+    bad = np.flatnonzero(np.abs(norm - 1.0) > 1e-3)
+    if len(bad):
+        raise DataError([Issue(str(path), i + 2, "qw", f"quaternion norm {norm[i]:.6f} is not 1") for i in bad[:5]])
+    return GroundTruth(tab["t"], np.column_stack([tab[f"{c}_m"] for c in ("north", "east", "down")]),
+                       q / norm[:, None], np.column_stack([tab[f"v{c}_mps"] for c in "ned"]))
+
+
+# ----------------------------------------------------------------------------------------------- writer
+def stream_table(stream: Stream, sensor: Sensor) -> str:
+    """CSV text of a stream in the dataset format (times back on the sensor's clock)."""
+    t = stream.stamp_s - sensor.clock_offset_s
+    if isinstance(stream, ImuStream):
+        a = stream.accel_mps2 / (9.80665 if sensor.accel_unit == AccelUnit.G else 1.0)
+        g = np.degrees(stream.gyro_radps) if sensor.gyro_unit == GyroUnit.DEGPS else stream.gyro_radps
+        cols = {"t": t, "ax": a[:, 0], "ay": a[:, 1], "az": a[:, 2], "gx": g[:, 0], "gy": g[:, 1], "gz": g[:, 2]}
+        if np.isfinite(stream.temperature_c).any():
+            cols["temp_c"] = stream.temperature_c
+        return format_table(cols, list(cols), {"t": ".9f"})
+    if isinstance(stream, GnssStream):
+        cols = {"t": t, "lat_deg": stream.lat_deg, "lon_deg": stream.lon_deg, "alt_m": stream.alt_m,
+                "fix_quality": stream.fix_quality.astype(float), "num_sats": stream.num_sats, "hdop": stream.hdop,
+                "sigma_n_m": stream.sigma_ned_m[:, 0], "sigma_e_m": stream.sigma_ned_m[:, 1],
+                "sigma_d_m": stream.sigma_ned_m[:, 2], "speed_mps": stream.speed_mps,
+                "course_deg": np.degrees(stream.course_rad) % 360.0}
+        order = [k for k, v in cols.items() if k in ("t", "lat_deg", "lon_deg", "alt_m", "fix_quality")
+                 or np.isfinite(v).any()]
+        return format_table(cols, order, {"t": ".9f", "lat_deg": ".10f", "lon_deg": ".10f", "alt_m": ".4f",
+                                          "fix_quality": ".0f", "num_sats": ".0f"})
+    if isinstance(stream, VoPositionStream):
+        cols = {"t": t, "lat_deg": stream.lat_deg, "lon_deg": stream.lon_deg, "alt_m": stream.alt_m,
+                **{f"sigma_{c}_m": stream.sigma_ned_m[:, i] for i, c in enumerate("ned")},
+                **{f"v{c}_mps": stream.ned_velocity_mps[:, i] for i, c in enumerate("ned")}}
+        order = [k for k, v in cols.items() if k in ("t", "lat_deg", "lon_deg", "alt_m") or np.isfinite(v).any()]
+        return format_table(cols, order, {"t": ".9f", "lat_deg": ".10f", "lon_deg": ".10f", "alt_m": ".4f"})
+    if isinstance(stream, WheelSpeedStream):
+        cols = {"t": t, "speed_mps": stream.speed_mps,
+                **{f"{w}_mps": stream.wheels_mps[:, i] for i, w in enumerate(("fl", "fr", "rl", "rr"))}}
+        order = [k for k, v in cols.items() if k in ("t", "speed_mps") or np.isfinite(v).any()]
+        return format_table(cols, order, {"t": ".9f"})
+    if isinstance(stream, CameraStream):
+        return format_table({"t": t, "image": stream.image_path}, ["t", "image"], {"t": ".9f", "image": "s"})
+    raise TypeError(type(stream))
+
+
+def ground_truth_table(gt: GroundTruth) -> str:
+    cols = {"t": gt.stamp_s, "north_m": gt.ned_p_body[:, 0], "east_m": gt.ned_p_body[:, 1],
+            "down_m": gt.ned_p_body[:, 2], **{f"q{c}": gt.ned_q_body[:, i] for i, c in enumerate("wxyz")},
+            **{f"v{c}_mps": gt.ned_v_body[:, i] for i, c in enumerate("ned")}}
+    order = [k for k, v in cols.items() if not k.startswith("v") or np.isfinite(v).any()]
+    return format_table(cols, order, {"t": ".9f", **{f"q{c}": ".9f" for c in "wxyz"}})
+
+
+def write_dataset(dataset: Dataset, out_dir: str | Path, *, overwrite: bool = False) -> Path:
+    """Write atomically: the folder appears complete or not at all."""
+    out_dir = Path(out_dir)
+    meta = dataset.meta
+    rec = dataset.recording
+    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
+        for sensor in meta.sensors:
+            write_text_atomic(tmp / sensor.file, stream_table(rec.streams[sensor.id], sensor))
+        if rec.ground_truth is not None:
+            if meta.ground_truth is None:
+                meta = meta.model_copy(update={"ground_truth": GroundTruthMeta()})
+            gt = rec.ground_truth
+            write_text_atomic(tmp / meta.ground_truth.file, ground_truth_table(gt))
+            write_text_atomic(tmp / meta.ground_truth.tum, format_tum(gt.stamp_s, gt.ned_p_body, gt.ned_q_body))
+        for rel, text in dataset.texts.items():
+            write_text_atomic(tmp / rel, text)
+        for rel, src in dataset.files.items():
+            dest = tmp / rel
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, dest)
+        write_text_atomic(tmp / META_FILE, dump_meta(meta))
+    return out_dir
+
+
+def dump_meta(meta: DatasetMeta) -> str:
+    data = meta.model_dump(mode="json", exclude_defaults=False)
+    for s in data["sensors"]:  # keep each sensor entry short: drop fields that do not apply to its kind
+        kind = s["kind"]
+        if kind != "imu":
+            for k in ("accel_unit", "gyro_unit", "noise"):
+                s.pop(k, None)
+        elif s.get("noise") is None:
+            s.pop("noise", None)
+        if kind != "gnss":
+            s.pop("lever_arm_m", None)
+        if kind != "camera":
+            s.pop("calibration", None)
+            s.pop("image_dir", None)
+    return yaml.dump(data, Dumper=_FlowListDumper, sort_keys=False, width=110)
+
+
+class _FlowListDumper(yaml.SafeDumper):
+    """Short lists of numbers on one line (``[0.0, 0.0, 1.0]``), everything else in block style."""
+
+
+def _represent_list(dumper: yaml.SafeDumper, data: list):
+    flow = all(isinstance(v, (int, float)) for v in data)
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=flow)
+
+
+_FlowListDumper.add_representer(list, _represent_list)

@@ -1,0 +1,116 @@
+"""``fusion info``: what a dataset holds, and what pre-processing makes of it."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from fusion.config import Config
+from fusion.core.geodesy import Datum
+from fusion.core.measurements import GnssStream, ImuStream, Stream
+from fusion.core.preprocess import gnss_to_ned, lowpass_group_delay_s
+from fusion.core.sync import course_rate, estimate_clock_offset
+from fusion.tools.dataset import Dataset
+
+
+def _gaps(stream: Stream, factor: float = 3.0) -> dict[str, Any]:
+    if len(stream) < 3:
+        return {"count": 0, "longest_s": 0.0}
+    d = np.diff(stream.stamp_s)
+    med = float(np.median(d))
+    big = np.flatnonzero(d > factor * med)
+    return {"count": int(len(big)), "longest_s": float(d.max()),
+            "longest_at_s": float(stream.stamp_s[int(np.argmax(d))]) if len(big) else None}
+
+
+def summarise(ds: Dataset, cfg: Config, *, estimate_offsets: bool = False) -> dict[str, Any]:
+    rec = ds.recording
+    t0, t1 = rec.time_span_s
+    out: dict[str, Any] = {
+        "name": ds.meta.name, "root": str(ds.root), "master_clock": ds.meta.master_clock,
+        "start_s": t0, "end_s": t1, "duration_s": t1 - t0,
+        "datum": ds.meta.datum.model_dump() if ds.meta.datum else None, "streams": [],
+        "ground_truth": None, "labels": [lab.model_dump() for lab in ds.meta.labels],
+    }
+    for sensor in ds.meta.sensors:
+        s = rec.streams[sensor.id]
+        entry: dict[str, Any] = {
+            "id": sensor.id, "kind": sensor.kind.value, "file": sensor.file, "samples": len(s),
+            "rate_hz": s.rate_hz, "start_s": float(s.stamp_s[0]), "end_s": float(s.stamp_s[-1]),
+            "duration_s": s.duration_s, "gaps": _gaps(s), "clock_offset_s": sensor.clock_offset_s,
+        }
+        if isinstance(s, ImuStream):
+            entry["mean_accel_norm_mps2"] = float(np.linalg.norm(s.accel_mps2, axis=1).mean())
+            entry["mean_gyro_radps"] = [float(x) for x in s.gyro_radps.mean(0)]
+            lp = cfg.preprocess.imu.lowpass
+            entry["lowpass_delay_s"] = lowpass_group_delay_s(lp.alpha, 1.0 / s.rate_hz) if lp.enabled else 0.0
+        if isinstance(s, GnssStream):
+            q, c = np.unique(s.fix_quality, return_counts=True)
+            entry["fix_quality_counts"] = {int(k): int(v) for k, v in zip(q, c)}
+            datum = Datum(**ds.meta.datum.model_dump()) if ds.meta.datum and cfg.preprocess.gnss.datum_lat_deg is None else None
+            ned = gnss_to_ned(s, cfg.preprocess.gnss, datum)
+            if len(ned.ned_p):
+                ext = ned.ned_p[:, :2]
+                entry["ned_extent_m"] = {"north": [float(ext[:, 0].min()), float(ext[:, 0].max())],
+                                         "east": [float(ext[:, 1].min()), float(ext[:, 1].max())]}
+                entry["path_length_m"] = float(np.sum(np.linalg.norm(np.diff(ext, axis=0), axis=1)))
+            entry["used_fixes"] = int(len(ned.index))
+            entry["datum_used"] = [ned.datum.lat_deg, ned.datum.lon_deg, ned.datum.alt_m]
+        out["streams"].append(entry)
+    gt = rec.ground_truth
+    if gt is not None:
+        out["ground_truth"] = {"poses": len(gt), "rate_hz": gt.rate_hz, "start_s": float(gt.stamp_s[0]),
+                               "end_s": float(gt.stamp_s[-1]),
+                               "path_length_m": float(np.sum(np.linalg.norm(np.diff(gt.ned_p_body, axis=0), axis=1)))}
+    if estimate_offsets:
+        out["clock_offset_estimate"] = _offset(ds, cfg)
+    return out
+
+
+def _offset(ds: Dataset, cfg: Config) -> dict[str, Any]:
+    imu, gnss = ds.recording.first("imu"), ds.recording.first("gnss")
+    if imu is None or gnss is None:
+        return {"status": "needs an IMU and a GNSS stream"}
+    tc, rc = course_rate(gnss.stamp_s, gnss.course_rad, gnss.speed_mps)
+    if len(tc) < 20:
+        return {"status": "GNSS has no course/speed (or the vehicle hardly moves)"}
+    try:
+        est = estimate_clock_offset(tc, rc, imu.stamp_s, imu.gyro_radps[:, 2], max_offset_s=cfg.sync.max_offset_s)
+    except ValueError as exc:
+        return {"status": str(exc)}
+    reliable = est.correlation >= 0.5
+    return {"status": "ok" if reliable else "unreliable (too little turning: correlation below 0.5)",
+            "imu_to_gnss_offset_s": est.offset_s, "correlation": est.correlation}
+
+
+def render_summary(summary: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console(highlight=False)
+    con.print(f"[bold]{summary['name']}[/bold]  {summary['root']}")
+    con.print(f"master clock {summary['master_clock']}, {summary['start_s']:.3f} .. {summary['end_s']:.3f} s "
+              f"({summary['duration_s']:.1f} s)")
+    d = summary["datum"]
+    con.print(f"datum: {d['lat_deg']:.7f} deg, {d['lon_deg']:.7f} deg, {d['alt_m']:.2f} m" if d else "datum: none (no GNSS)")
+    tab = Table("id", "kind", "samples", "rate Hz", "start s", "duration s", "gaps (>3x)", "longest gap s", "offset s")
+    for s in summary["streams"]:
+        tab.add_row(s["id"], s["kind"], str(s["samples"]), f"{s['rate_hz']:.2f}", f"{s['start_s']:.3f}",
+                    f"{s['duration_s']:.2f}", str(s["gaps"]["count"]), f"{s['gaps']['longest_s']:.3f}",
+                    f"{s['clock_offset_s']:.4f}")
+    con.print(tab)
+    for s in summary["streams"]:
+        if s["kind"] == "imu":
+            con.print(f"{s['id']}: mean |accel| {s['mean_accel_norm_mps2']:.4f} m/s^2, low-pass delay {s['lowpass_delay_s'] * 1e3:.1f} ms")
+        if s["kind"] == "gnss":
+            ext = s.get("ned_extent_m")
+            con.print(f"{s['id']}: fix quality counts {s['fix_quality_counts']}, {s['used_fixes']} used"
+                      + (f", NED extent N {ext['north'][0]:.1f}..{ext['north'][1]:.1f} m, E {ext['east'][0]:.1f}.."
+                         f"{ext['east'][1]:.1f} m, path {s['path_length_m']:.1f} m" if ext else ""))
+    gt = summary["ground_truth"]
+    con.print(f"ground truth: {gt['poses']} poses at {gt['rate_hz']:.2f} Hz, path {gt['path_length_m']:.1f} m"
+              if gt else "ground truth: none")
+    if "clock_offset_estimate" in summary:
+        e = summary["clock_offset_estimate"]
+        con.print(f"clock offset estimate: {e}")
