@@ -32,8 +32,10 @@ def _sensor_of(record: Any) -> str:
 
 def merge(recording: Recording) -> Iterator[Any]:
     """All records of all streams in non-decreasing time; ties keep the order of ``recording.streams``."""
-    iters = [((float(t), k, j, stream) for j, t in enumerate(stream.stamp_s))
-             for k, stream in enumerate(recording.streams.values())]
+    def keyed(k: int, stream):
+        return ((float(t), k, j, stream) for j, t in enumerate(stream.stamp_s))
+
+    iters = [keyed(k, s) for k, s in enumerate(recording.streams.values())]
     for _, _, j, stream in heapq.merge(*iters, key=lambda x: (x[0], x[1], x[2])):
         yield stream.at(j)
 

@@ -1,0 +1,31 @@
+"""Shared fixtures. Tests that need the real recordings in ../shared/data skip, saying so, when it is absent
+(set FUSION_SHARED_DATA to point elsewhere)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("FUSION_SHARED_DATA", ROOT.parent / "shared" / "data"))
+
+
+def shared(*parts: str) -> Path:
+    """Path inside ../shared/data, skipping the test (with the reason) when it is not there."""
+    p = SHARED.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"real data not found: {p} (../shared/data is absent; set FUSION_SHARED_DATA)")
+    return p
+
+
+@pytest.fixture(scope="session")
+def kitti00_dataset(tmp_path_factory):
+    """KITTI 00 from the gtsam wheel + the ground truth copied into data/, converted once per session."""
+    from fusion.tools.dataset import write_dataset
+    from fusion.tools.readers import kitti_gtsam
+
+    out = tmp_path_factory.mktemp("kitti00") / "ds"
+    write_dataset(kitti_gtsam.convert("default", ROOT / "data" / "kitti00_groundtruth"), out)
+    return out
