@@ -7,7 +7,6 @@ a result can be reproduced from it. ``docs/configuration.md`` lists the fields.
 
 from __future__ import annotations
 
-from enum import StrEnum
 from pathlib import Path
 
 import yaml
@@ -23,24 +22,17 @@ class _Model(BaseModel):
 class ValidationConfig(_Model):
     """Bounds of physically possible values; a sample outside them is rejected as an impossible value."""
 
-    max_abs_accel_mps2: float = Field(160.0, gt=0, description="per-axis |specific force| bound [m/s^2] (16 g)")
-    max_abs_gyro_radps: float = Field(35.0, gt=0, description="per-axis |angular rate| bound [rad/s] (~2000 deg/s)")
-    max_abs_speed_mps: float = Field(120.0, gt=0, description="|vehicle speed| bound [m/s]")
+    max_abs_accel_mps2: float = Field(160.0, gt=0, description="per-axis absolute specific force bound [m/s^2] (16 g)")
+    max_abs_gyro_radps: float = Field(35.0, gt=0, description="per-axis absolute angular rate bound [rad/s] (~2000 deg/s)")
+    max_abs_speed_mps: float = Field(120.0, gt=0, description="absolute vehicle speed bound [m/s]")
     min_alt_m: float = Field(-1000.0, description="lowest plausible ellipsoidal height [m]")
     max_alt_m: float = Field(20000.0, description="highest plausible ellipsoidal height [m]")
     max_issues: int = Field(20, ge=1, description="stop listing problems in one file after this many [count]")
 
 
-class MasterClock(StrEnum):
-    GNSS = "gnss"
-    IMU = "imu"
-
-
 class SyncConfig(_Model):
-    """Time synchronisation (seed: "Time-synchronization"): one master clock and a reorder buffer."""
+    """Time synchronisation (seed: "Time-synchronization"). The master clock is declared by each dataset."""
 
-    master: MasterClock = Field(MasterClock.GNSS, description="time master; falls back to imu without GNSS")
-    reorder_window_s: float = Field(0.5, ge=0, description="how late a message may arrive and still be merged in order [s]")
     estimate_offsets: bool = Field(False, description="estimate IMU-to-GNSS clock offset by yaw-rate correlation")
     max_offset_s: float = Field(1.0, gt=0, description="search range of the offset estimate [s]")
 

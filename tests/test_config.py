@@ -22,5 +22,5 @@ def test_out_of_range_and_values(tmp_path):
     p.write_text("preprocess:\n  imu:\n    lowpass: {enabled: true, alpha: 1.5}\n")
     with pytest.raises(ConfigError, match="alpha"):
         load_config(p)
-    p.write_text("sync:\n  reorder_window_s: 0.3\n")
-    assert load_config(p).sync.reorder_window_s == 0.3
+    p.write_text("sync:\n  max_offset_s: 0.3\n")
+    assert load_config(p).sync.max_offset_s == 0.3

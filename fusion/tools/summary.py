@@ -8,8 +8,10 @@ import numpy as np
 
 from fusion.config import Config
 from fusion.core.geodesy import Datum
-from fusion.core.measurements import GnssStream, ImuStream, Stream
-from fusion.core.preprocess import gnss_to_ned, lowpass_group_delay_s
+from calibration.imu_model import load_imu_calibration
+from fusion.core.measurements import CameraStream, GnssStream, ImuStream, Stream
+from fusion.core.preprocess import gnss_to_ned, preprocess_imu
+from fusion.errors import DataError
 from fusion.core.sync import course_rate, estimate_clock_offset
 from fusion.tools.dataset import Dataset
 
@@ -43,8 +45,16 @@ def summarise(ds: Dataset, cfg: Config, *, estimate_offsets: bool = False) -> di
         if isinstance(s, ImuStream):
             entry["mean_accel_norm_mps2"] = float(np.linalg.norm(s.accel_mps2, axis=1).mean())
             entry["mean_gyro_radps"] = [float(x) for x in s.gyro_radps.mean(0)]
-            lp = cfg.preprocess.imu.lowpass
-            entry["lowpass_delay_s"] = lowpass_group_delay_s(lp.alpha, 1.0 / s.rate_hz) if lp.enabled else 0.0
+            icfg = cfg.preprocess.imu
+            calib = load_imu_calibration(icfg.calibration_file) if icfg.calibration_file else None
+            pre, rep = preprocess_imu(s, icfg.lowpass, calib)
+            entry["lowpass_delay_s"] = rep.lowpass_delay_s
+            entry["calibration_applied"] = rep.calibration_applied
+            entry["mean_accel_correction_mps2"] = list(rep.mean_accel_correction_mps2)
+            entry["mean_gyro_correction_radps"] = list(rep.mean_gyro_correction_radps)
+            entry["preprocessed_mean_accel_norm_mps2"] = float(np.linalg.norm(pre.accel_mps2, axis=1).mean())
+        if isinstance(s, CameraStream):
+            entry["image"] = _camera_summary(ds, sensor, s, cfg)
         if isinstance(s, GnssStream):
             q, c = np.unique(s.fix_quality, return_counts=True)
             entry["fix_quality_counts"] = {int(k): int(v) for k, v in zip(q, c)}
@@ -66,6 +76,25 @@ def summarise(ds: Dataset, cfg: Config, *, estimate_offsets: bool = False) -> di
     if estimate_offsets:
         out["clock_offset_estimate"] = _offset(ds, cfg)
     return out
+
+
+def _camera_summary(ds: Dataset, sensor, stream: CameraStream, cfg: Config) -> dict[str, Any]:
+    """Pre-process the first image as the VO will (grey, downsampling) and report the matching camera."""
+    import cv2
+
+    from calibration.camera_model import read_camera_yaml
+    from vo.image import preprocess_image
+
+    cam = read_camera_yaml(ds.root / sensor.calibration)
+    img = cv2.imread(str(ds.root / stream.image_path[0]), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DataError.at(ds.root / stream.image_path[0], None, None, "cannot decode image")
+    try:
+        out, cam2 = preprocess_image(img, cam, grey=cfg.preprocess.camera.grey, factor=cfg.preprocess.camera.downsample)
+    except ValueError as exc:
+        raise DataError.at(ds.root / stream.image_path[0], None, None, str(exc)) from None
+    return {"input_size": [int(img.shape[1]), int(img.shape[0])], "channels": int(1 if img.ndim == 2 else img.shape[2]),
+            "output_size": [int(out.shape[1]), int(out.shape[0])], "fx_fy_cx_cy": [cam2.fx, cam2.fy, cam2.cx, cam2.cy]}
 
 
 def _offset(ds: Dataset, cfg: Config) -> dict[str, Any]:
@@ -102,7 +131,14 @@ def render_summary(summary: dict[str, Any]) -> None:
     con.print(tab)
     for s in summary["streams"]:
         if s["kind"] == "imu":
-            con.print(f"{s['id']}: mean |accel| {s['mean_accel_norm_mps2']:.4f} m/s^2, low-pass delay {s['lowpass_delay_s'] * 1e3:.1f} ms")
+            con.print(f"{s['id']}: mean |accel| {s['mean_accel_norm_mps2']:.4f} m/s^2 raw, "
+                      f"{s['preprocessed_mean_accel_norm_mps2']:.4f} pre-processed; low-pass delay "
+                      f"{s['lowpass_delay_s'] * 1e3:.1f} ms; calibration {'applied' if s['calibration_applied'] else 'none'}")
+        if s["kind"] == "camera":
+            im = s["image"]
+            con.print(f"{s['id']}: images {im['input_size'][0]}x{im['input_size'][1]}x{im['channels']} -> "
+                      f"{im['output_size'][0]}x{im['output_size'][1]}, fx fy cx cy "
+                      + " ".join(f"{v:.2f}" for v in im["fx_fy_cx_cy"]))
         if s["kind"] == "gnss":
             ext = s.get("ned_extent_m")
             con.print(f"{s['id']}: fix quality counts {s['fix_quality_counts']}, {s['used_fixes']} used"

@@ -1,0 +1,205 @@
+"""Each reader on its real recording: counts, rates, first/last times, spot values against the raw files."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, shared
+from fusion.core.frames import quat_wxyz_to_rot, rot_to_euler_zyx
+from fusion.errors import DataError
+from fusion.tools.dataset import read_dataset, write_dataset
+
+
+def test_kitti_gtsam(kitti00_dataset):
+    import gtsam
+
+    ds = read_dataset(kitti00_dataset)
+    imu, gnss, gt = ds.recording.streams["imu0"], ds.recording.streams["gnss0"], ds.recording.ground_truth
+    assert len(imu) == 46968 and len(gnss) == 470 and len(gt) == 4541
+    assert imu.rate_hz == pytest.approx(100.0, rel=0.01) and gnss.rate_hz == pytest.approx(1.0, rel=0.01)
+    raw = np.loadtxt(gtsam.findExampleDataFile("KittiEquivBiasedImu.txt"), skiprows=1)
+    assert imu.stamp_s[0] == pytest.approx(raw[0, 0]) and imu.stamp_s[-1] == pytest.approx(raw[-1, 0])
+    # FLU -> FRD: y and z flip sign
+    assert np.allclose(imu.accel_mps2[1], raw[1, 2:5] * [1, -1, -1], atol=1e-9)
+    assert np.allclose(imu.gyro_radps[1], raw[1, 5:8] * [1, -1, -1], atol=1e-9)
+    # the ground-truth fit: GNSS within 0.5 m RMS of the truth (0.67 m without the lever arm, see docs)
+    fit = ds.meta.notes["ground_truth_fit_rms_m"]
+    assert float(fit.split()[0]) < 0.5
+    assert float(ds.meta.notes["ground_truth_time_offset_s"].split()[0]) == pytest.approx(46535.0, abs=0.2)
+    # a car: gravity down in FRD, ground-truth roll/pitch within a few degrees
+    assert imu.accel_mps2[:, 2].mean() == pytest.approx(-9.8, abs=0.3)
+    e = rot_to_euler_zyx(quat_wxyz_to_rot(gt.ned_q_body))
+    assert np.all(np.abs(np.degrees(e[:, 1:])) < 8)
+
+
+def test_comma2k19(tmp_path):
+    src = shared("comma2k19_example1")
+    from fusion.tools.readers import comma2k19
+
+    ds = read_dataset(write_dataset(comma2k19.convert(src), tmp_path / "c"))
+    imu, gnss, wheel = (ds.recording.streams[k] for k in ("imu0", "gnss0", "wheel0"))
+    gt = ds.recording.ground_truth
+    assert (len(imu), len(gnss), len(wheel), len(gt)) == (6256, 579, 4974, 1200)
+    assert imu.rate_hz == pytest.approx(104, abs=3) and gnss.rate_hz == pytest.approx(10, abs=0.5)
+    raw = np.load(src / "processed_log/GNSS/live_gnss_ublox/value")
+    assert gnss.lat_deg[0] == pytest.approx(raw[0, 0], abs=1e-9) and gnss.speed_mps[7] == pytest.approx(raw[7, 2], abs=1e-6)
+    t_raw = np.load(src / "processed_log/IMU/accelerometer/t")
+    assert imu.stamp_s[0] == pytest.approx(t_raw[0], abs=1e-9) and imu.stamp_s[-1] == pytest.approx(t_raw[-1], abs=1e-9)
+    # frames: ground-truth yaw agrees with the GNSS bearing (deg) and gyro z with the truth's yaw rate
+    e = rot_to_euler_zyx(quat_wxyz_to_rot(gt.ned_q_body))
+    bearing = np.interp(gt.stamp_s, gnss.stamp_s, np.unwrap(gnss.course_rad))
+    assert np.degrees(np.median(np.abs(np.angle(np.exp(1j * (e[:, 0] - bearing)))))) < 3
+    yaw_rate = np.gradient(np.unwrap(e[:, 0]), gt.stamp_s)
+    assert np.corrcoef(yaw_rate, np.interp(gt.stamp_s, imu.stamp_s, imu.gyro_radps[:, 2]))[0, 1] > 0.7
+    # ground truth starts at the first GNSS fix datum: within 5 m of the origin
+    assert np.linalg.norm(gt.ned_p_body[0, :2]) < 5
+
+
+def test_euroc(tmp_path):
+    src = shared("euroc_v1_01_micro")
+    from fusion.tools.readers import euroc
+
+    ds = read_dataset(write_dataset(euroc.convert(src), tmp_path / "e"))
+    imu, cam, gt = ds.recording.streams["imu0"], ds.recording.streams["cam0"], ds.recording.ground_truth
+    assert (len(imu), len(cam), len(gt)) == (29120, 95, 2895)
+    assert imu.rate_hz == pytest.approx(200, rel=0.01) and cam.rate_hz == pytest.approx(20, rel=0.01)
+    assert imu.stamp_s[0] == pytest.approx(1403715273.262142976, abs=1e-6)
+    assert np.allclose(imu.gyro_radps[0], [-0.0020943951023931952, 0.017453292519943295, 0.07749261878854824])
+    from calibration.camera_model import read_camera_yaml
+
+    cam_model = read_camera_yaml(ds.root / "cam0_calibration.yaml")
+    assert (cam_model.fx, cam_model.cy, cam_model.width) == (pytest.approx(458.654), pytest.approx(248.375), 752)
+    assert cam_model.dist[0] == pytest.approx(-0.28340811)
+    assert (ds.root / cam.image_path[0]).is_file()
+    # world turned z-down: first GT position (0.878895, 2.1834, 0.948427) -> (x, -y, -z)
+    assert np.allclose(gt.ned_p_body[0], [0.878895, -2.1834, -0.948427])
+
+
+def test_kitti_odometry(tmp_path):
+    src = shared("kitti06_clip")
+    from fusion.tools.readers import kitti_odometry
+
+    ds = read_dataset(write_dataset(kitti_odometry.convert(src), tmp_path / "k"))
+    cam, gt = ds.recording.streams["cam0"], ds.recording.ground_truth
+    assert len(cam) == 51 and len(gt) == 51 and cam.rate_hz == pytest.approx(10, rel=0.05)
+    assert cam.stamp_s[1] == pytest.approx(1.044989e-01)
+    # last pose: KITTI camera z (forward) 59.8 m -> body/world x (north)
+    raw = np.loadtxt(src / "poses.txt")[-1].reshape(3, 4)
+    assert np.allclose(gt.ned_p_body[-1], [raw[2, 3], raw[0, 3], raw[1, 3]], atol=1e-6)
+    assert np.linalg.norm(gt.ned_p_body[-1]) == pytest.approx(59.85, abs=0.1)
+
+
+def test_planetary_rover(tmp_path):
+    src = shared("planetary_rover")
+    from fusion.tools.readers import planetary_rover
+
+    ds = read_dataset(write_dataset(planetary_rover.convert(src), tmp_path / "p"))
+    imu, gnss, vo = (ds.recording.streams[k] for k in ("imu0", "gnss0", "vo0"))
+    gt = ds.recording.ground_truth
+    assert (len(imu), len(gnss), len(vo), len(gt)) == (73453, 7238, 1774, 800)
+    assert imu.rate_hz == pytest.approx(200, rel=0.01) and gnss.rate_hz == pytest.approx(20, rel=0.01)
+    assert ds.sensor("gnss0").lever_arm_m == pytest.approx((-0.156, 0.511, 0.004))
+    # clock relation: the first VO position coincides with the first ground-truth pose (2 cm)
+    from fusion.core.geodesy import Datum, geodetic_to_ned
+
+    d = Datum(ds.meta.datum.lat_deg, ds.meta.datum.lon_deg, ds.meta.datum.alt_m)
+    vo_ned = geodetic_to_ned(vo.lat_deg, vo.lon_deg, vo.alt_m, d)
+    assert np.linalg.norm(vo_ned[0] - gt.ned_p_body[0]) < 0.05
+    # orientation: truth yaw follows the course of its own track (UTM convergence handled)
+    e = rot_to_euler_zyx(quat_wxyz_to_rot(gt.ned_q_body))
+    v = gt.ned_v_body
+    moving = np.hypot(v[:, 0], v[:, 1]) > 0.2
+    diff = np.angle(np.exp(1j * (e[moving, 0] - np.arctan2(v[moving, 1], v[moving, 0]))))
+    assert abs(np.degrees(np.median(diff))) < 0.5
+
+
+def test_nmea_reports_the_truncated_first_line(tmp_path):
+    src = shared("4seasons_nmea", "septentrio.nmea")
+    from fusion.tools.readers import nmea
+
+    ds, report = nmea.convert(src)
+    g = ds.recording.streams["gnss0"]
+    assert len(g) == 3414 and g.rate_hz == pytest.approx(10, rel=1e-3)
+    assert report.skipped[0][0] == 1 and len(report.skipped) == 1  # ",D*1C": the log starts mid-sentence
+    # spot values of the first full epoch: GGA 124637.60 4811.7614623 N, 01137.1671785 E, quality 5, 5 sats
+    assert g.lat_deg[0] == pytest.approx(48 + 11.7614623 / 60, abs=1e-9)
+    assert g.lon_deg[0] == pytest.approx(11 + 37.1671785 / 60, abs=1e-9)
+    assert (g.fix_quality[0], g.num_sats[0], g.hdop[0]) == (5, 5, 2.6)
+    assert g.alt_m[0] == pytest.approx(494.6573 + 47.5367)  # MSL + geoid separation = ellipsoidal
+    assert np.allclose(g.sigma_ned_m[0], [0.192, 0.124, 0.320])
+    assert int(g.stamp_s[0]) == 1602074797  # 2020-10-07 12:46:37 UTC
+    with pytest.raises(DataError, match=r"septentrio.nmea:1: malformed NMEA sentence"):
+        nmea.convert(src, strict=True)
+
+
+def test_corrupted_source_files_name_line_and_field(tmp_path):
+    import gtsam
+
+    from fusion.tools.readers import kitti_gtsam
+
+    src = tmp_path / "gtsam"
+    src.mkdir()
+    for n in ("KittiEquivBiasedImu.txt", "KittiGps_converted.txt", "KittiEquivBiasedImu_metadata.txt"):
+        (src / n).write_text(open(gtsam.findExampleDataFile(n)).read())
+    lines = (src / "KittiGps_converted.txt").read_text().splitlines()
+    lines[3] = lines[3].replace(lines[3].split(",")[2], "nan")
+    (src / "KittiGps_converted.txt").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"KittiGps_converted.txt:4: field 'Y': non-finite"):
+        kitti_gtsam.convert(src)
+
+
+def test_cli_convert_validate_info_end_to_end(tmp_path):
+    out = tmp_path / "ds"
+    run = lambda *a: subprocess.run([sys.executable, "-m", "fusion.cli", *a], capture_output=True, text=True, cwd=ROOT)
+    r = run("convert", "kitti-gtsam", "default", str(out), "--ground-truth", str(ROOT / "data" / "kitti00_groundtruth"))
+    assert r.returncode == 0, r.stderr
+    assert "imu0 46968, gnss0 470, ground truth 4541" in r.stdout
+    r = run("validate", str(out))
+    assert r.returncode == 0 and "valid (2 streams, 47438 samples, ground truth)" in r.stdout
+    r = run("info", str(out), "--json", str(tmp_path / "s.json"))
+    assert r.returncode == 0
+    import json
+
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["streams"][1]["used_fixes"] == 470 and s["ground_truth"]["path_length_m"] == pytest.approx(3720, abs=20)
+    r = run("convert", "kitti-gtsam", "default", str(out))  # exists: refused, nothing changed
+    assert r.returncode == 1 and "exists" in r.stderr
+    r = run("validate", str(tmp_path / "nope"))
+    assert r.returncode == 1 and "dataset folder not found" in r.stderr
+
+
+def test_info_applies_preprocessing_config(kitti00_dataset, tmp_path):
+    """`info` runs the configured pre-processing: calibration subtracts beta_0, the filter reports its delay."""
+    import json
+
+    calib = tmp_path / "imu_cal.yaml"
+    calib.write_text("accelerometer: {static_bias: [0.0, 0.0, -0.2]}\n")
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text(f"preprocess:\n  imu:\n    calibration_file: {calib}\n    lowpass: {{enabled: true, alpha: 0.75}}\n")
+    r = subprocess.run([sys.executable, "-m", "fusion.cli", "info", str(kitti00_dataset), "--config", str(cfg),
+                        "--json", str(tmp_path / "s.json")], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    imu = json.loads((tmp_path / "s.json").read_text())["streams"][0]
+    assert imu["calibration_applied"] and imu["mean_accel_correction_mps2"] == pytest.approx([0.0, 0.0, -0.2], abs=1e-12)
+    assert imu["lowpass_delay_s"] == pytest.approx(0.75 / 0.25 / 100.02, rel=1e-3)  # a/(1-a) samples at 100 Hz
+    # z is about -9.8 in FRD: removing a -0.2 bias makes |a| about 0.2 smaller (low-pass keeps the mean)
+    assert imu["mean_accel_norm_mps2"] - imu["preprocessed_mean_accel_norm_mps2"] == pytest.approx(0.2, abs=0.02)
+
+
+def test_info_preprocesses_first_camera_image(tmp_path):
+    src = shared("kitti06_clip")
+    import json
+
+    out = tmp_path / "k"
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("preprocess:\n  camera: {downsample: 2}\n")
+    run = lambda *a: subprocess.run([sys.executable, "-m", "fusion.cli", *a], capture_output=True, text=True, cwd=ROOT)
+    assert run("convert", "kitti-odometry", str(src), str(out)).returncode == 0
+    r = run("info", str(out), "--config", str(cfg), "--json", str(tmp_path / "s.json"))
+    assert r.returncode == 0, r.stderr
+    im = json.loads((tmp_path / "s.json").read_text())["streams"][0]["image"]
+    assert im["input_size"] == [1226, 370] and im["output_size"] == [613, 185]
+    fx, fy, cx, cy = im["fx_fy_cx_cy"]
+    assert fx == pytest.approx(707.0912 / 2) and cx == pytest.approx((601.8873 + 0.5) / 2 - 0.5)
