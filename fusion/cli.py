@@ -50,6 +50,7 @@ class SourceFormat(StrEnum):
     KITTI_ODOMETRY = "kitti-odometry"
     PLANETARY_ROVER = "planetary-rover"
     NMEA = "nmea"
+    IMU_RDA = "imu-rda"
 
 
 @app.command()
@@ -61,13 +62,17 @@ def convert(
     ground_truth: Annotated[Optional[Path], typer.Option(help="ground-truth folder/file (kitti-gtsam, euroc)")] = None,
     gnss_file: Annotated[str, typer.Option(help="planetary-rover: GNSS .mat file to use")] = "gnss_planetary.mat",
     strict: Annotated[bool, typer.Option(help="nmea: fail on the first malformed sentence instead of skipping it")] = False,
+    rate: Annotated[float, typer.Option(help="imu-rda: sample rate [Hz] (the file has no times)")] = 100.0,
+    gyro_unit: Annotated[str, typer.Option(help="imu-rda: rad/s or deg/s")] = "deg/s",
+    accel_unit: Annotated[str, typer.Option(help="imu-rda: m/s^2 or g")] = "g",
     force: Annotated[bool, typer.Option(help="replace OUT_DIR if it exists")] = False,
 ) -> None:
     """Convert a recorded dataset into the project's dataset format (written atomically)."""
     from fusion.tools import convert as conv
     from fusion.tools.dataset import write_dataset
 
-    dataset, messages = conv.convert(fmt.value, src, ground_truth=ground_truth, gnss_file=gnss_file, strict=strict)
+    dataset, messages = conv.convert(fmt.value, src, ground_truth=ground_truth, gnss_file=gnss_file, strict=strict,
+                                    rate_hz=rate, gyro_unit=gyro_unit, accel_unit=accel_unit)
     write_dataset(dataset, out_dir, overwrite=force)
     for m in messages:
         typer.echo(f"note: {m}")

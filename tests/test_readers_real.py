@@ -203,3 +203,18 @@ def test_info_preprocesses_first_camera_image(tmp_path):
     assert im["input_size"] == [1226, 370] and im["output_size"] == [613, 185]
     fx, fy, cx, cy = im["fx_fy_cx_cy"]
     assert fx == pytest.approx(707.0912 / 2) and cx == pytest.approx((601.8873 + 0.5) / 2 - 0.5)
+
+
+def test_imu_rda_static_adis16405(tmp_path):
+    src = shared("imu_static_adis16405", "adis_16405_imu1.rda")
+    from fusion.tools.readers import imu_rda
+
+    ds = read_dataset(write_dataset(imu_rda.convert(src), tmp_path / "a"))
+    imu = ds.recording.streams["imu0"]
+    assert len(imu) == 1_000_000 and imu.rate_hz == pytest.approx(100.0)
+    assert imu.duration_s == pytest.approx(9999.99)
+    # first row of the raw frame: gyro -0.05, -0.30, 0.70 deg/s; accel -0.00666, 0, -1.01565 g (kept in file units)
+    assert np.allclose(imu.gyro_radps[0], np.radians([-0.05, -0.30, 0.70]), atol=1e-12)
+    assert np.allclose(imu.accel_mps2[0], np.array([-0.00666, 0.0, -1.01565]) * 9.80665, atol=1e-9)
+    assert (ds.root / "imu.csv").read_text().splitlines()[1].split(",")[3] == "-1.01565"  # t,ax,ay,az: az in g
+    assert np.linalg.norm(imu.accel_mps2.mean(0)) == pytest.approx(9.97, abs=0.05)  # static: |a| ~ 1.016 g

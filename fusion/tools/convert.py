@@ -9,7 +9,8 @@ from fusion.tools.dataset import Dataset
 
 
 def convert(fmt: str, src: str | Path, *, ground_truth: str | Path | None = None,
-            gnss_file: str = "gnss_planetary.mat", strict: bool = False) -> tuple[Dataset, list[str]]:
+            gnss_file: str = "gnss_planetary.mat", strict: bool = False, rate_hz: float = 100.0,
+            gyro_unit: str = "deg/s", accel_unit: str = "g") -> tuple[Dataset, list[str]]:
     """Return the dataset and notes worth showing the user (skipped lines, estimated offsets, ...)."""
     if fmt != "kitti-gtsam" or str(src) != "default":
         if not Path(src).exists():
@@ -36,6 +37,10 @@ def convert(fmt: str, src: str | Path, *, ground_truth: str | Path | None = None
         from fusion.tools.readers import planetary_rover
 
         return planetary_rover.convert(src, gnss_file=gnss_file), []
+    if fmt == "imu-rda":
+        from fusion.tools.readers import imu_rda
+
+        return imu_rda.convert(src, rate_hz=rate_hz, gyro_unit=gyro_unit, accel_unit=accel_unit), []
     if fmt == "nmea":
         from fusion.tools.readers import nmea
 

@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from fusion.core.alignment import Similarity, umeyama
-from fusion.core.frames import FRD_R_CAMOPT, FRD_R_FLU, NED_R_ENU, rot_to_quat_wxyz, slerp_wxyz
+from fusion.core.alignment import umeyama
+from fusion.core.frames import FRD_R_CAMOPT, FRD_R_FLU, NED_R_ENU, quat_wxyz_to_rot, rot_to_quat_wxyz, slerp_wxyz
 from fusion.core.geodesy import Datum, ned_to_geodetic
 from fusion.core.measurements import FixQuality, GnssStream, GroundTruth, ImuStream, Recording
 from fusion.errors import DataError
@@ -81,8 +81,6 @@ def read_kitti_poses(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _interp_poses(t: np.ndarray, t_ref: np.ndarray, R_ref: np.ndarray, p_ref: np.ndarray):
-    from fusion.core.frames import quat_wxyz_to_rot
-
     p = np.column_stack([np.interp(t, t_ref, p_ref[:, k]) for k in range(3)])
     q = slerp_wxyz(t, t_ref, rot_to_quat_wxyz(R_ref))
     return quat_wxyz_to_rot(q), p
@@ -167,5 +165,3 @@ def _ground_truth(folder: Path, t_gps: np.ndarray, ned_gps: np.ndarray) -> tuple
     }
     return gt, notes
 
-
-__all__ = ["convert", "fit_gt_to_gnss", "Similarity"]
