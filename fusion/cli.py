@@ -121,6 +121,45 @@ def info(
         write_text_atomic(json_out, json.dumps(summary, indent=2) + "\n")
 
 
+@app.command()
+@_handle_errors
+def simulate(
+    scenario: Annotated[str, typer.Argument(help="built-in scenario (urban-loop, highway, tunnel, urban-canyon, "
+                                                 "standstill) or a scenario YAML file")],
+    out_dir: Annotated[Path, typer.Argument(help="dataset folder to create")],
+    seed: Annotated[int, typer.Option(help="random seed; the same seed gives the same bytes")] = 0,
+    duration: Annotated[Optional[float], typer.Option(help="override the scenario duration [s]")] = None,
+    config: Annotated[Optional[Path], typer.Option(help="YAML merged into the scenario (any scenario key)")] = None,
+    noiseless: Annotated[bool, typer.Option(help="zero every random error")] = False,
+    force: Annotated[bool, typer.Option(help="replace OUT_DIR if it exists")] = False,
+) -> None:
+    """Simulate a drive with exact ground truth and write it as a dataset (docs/simulation.md)."""
+    from rich.console import Console
+
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate as run_simulation
+    from fusion.tools.dataset import write_dataset
+
+    overrides = {}
+    if duration is not None:
+        overrides["duration_s"] = duration
+    if noiseless:
+        overrides["noiseless"] = True
+    scen = load_scenario(scenario, overrides, config)
+    console = Console(stderr=True)
+    with console.status("simulating") as status:
+        try:
+            dataset, _ = run_simulation(scen, seed, progress=lambda msg: status.update(f"simulating: {msg}"))
+        except ValueError as exc:
+            from fusion.errors import ConfigError
+
+            raise ConfigError(f"scenario {scen.name}: {exc}") from None
+        status.update("writing")
+        write_dataset(dataset, out_dir, overwrite=force)
+    counts = ", ".join(f"{k} {len(s)}" for k, s in dataset.recording.streams.items())
+    typer.echo(f"wrote {out_dir}: {scen.name}, {scen.duration_s:g} s, seed {seed}: {counts}")
+
+
 @app.command("config")
 @_handle_errors
 def show_config(config: Annotated[Optional[Path], typer.Argument(help="YAML config to resolve")] = None) -> None:

@@ -14,6 +14,9 @@ from __future__ import annotations
 
 import numpy as np
 
+# Standard gravity, pointing down (+z in NED). The estimators and the simulator share it.
+GRAVITY_MPS2 = 9.80665
+
 # FLU (x forward, y left, z up; ROS base_link, KITTI OXTS) to FRD: flip y and z.
 FRD_R_FLU = np.diag([1.0, -1.0, -1.0])
 # ENU to NED: swap x/y, flip z.

@@ -1,0 +1,125 @@
+"""Assemble a simulated dataset (in memory) from a scenario and a seed.
+
+Determinism: every random draw comes from ``numpy.random.Generator(PCG64)`` children of one
+``SeedSequence(seed)``, one child per sensor, so the same seed gives the same bytes and adding a sensor does
+not change the noise of the others.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import yaml
+
+from fusion.core.frames import rot_to_quat_wxyz
+from fusion.core.geodesy import Datum
+from fusion.core.measurements import GnssStream, GroundTruth, ImuStream, Recording, WheelSpeedStream
+from fusion.sim.config import FaultKind, ScenarioConfig
+from fusion.sim.motion import Motion, simulate_motion
+from fusion.sim.sensors import ImuOutput, simulate_gnss, simulate_imu, simulate_wheel
+from fusion.tools.dataset import Dataset, DatasetMeta, DatumMeta, GroundTruthMeta, ImuNoise, Label, Sensor
+from fusion.tools.table import format_table
+
+Progress = Callable[[str], None]
+
+
+def _bias_table(t: np.ndarray, imu: ImuOutput) -> str:
+    cols = {"t": t, **{f"ba{c}": imu.accel_bias[:, i] for i, c in enumerate("xyz")},
+            **{f"bg{c}": imu.gyro_bias[:, i] for i, c in enumerate("xyz")}, "temp_c": imu.temperature_c}
+    return format_table(cols, list(cols), {"t": ".9f"})
+
+
+def _labels(scen: ScenarioConfig, t0: float) -> list[Label]:
+    out = [Label(kind="gnss_outage", t0_s=t0 + o.t0_s, t1_s=t0 + o.t1_s, note="no GNSS fixes")
+           for o in scen.gnss.outages]
+    out += [Label(kind="multipath", t0_s=t0 + m.t0_s, t1_s=t0 + m.t1_s,
+                  note=f"bias sigma {m.bias_sigma_m} m, outliers p={m.outlier_probability}") for m in scen.gnss.multipath]
+    for f in scen.faults:
+        note = {FaultKind.GNSS_JUMP: f"offset {list(f.offset_ned_m)} m", FaultKind.GNSS_FREEZE: "repeated fix",
+                FaultKind.IMU_SPIKE: f"{f.magnitude} m/s^2 on x", FaultKind.CLOCK_JUMP: f"{f.sensor} +{f.clock_s} s",
+                FaultKind.CLOCK_OFFSET: f"{f.sensor} {f.clock_s} s"}[f.kind]
+        out.append(Label(kind=f"fault:{f.kind.value}", t0_s=t0 + f.t0_s, t1_s=t0 + f.t1_s, note=note))
+    return out
+
+
+def _clock_error(scen: ScenarioConfig, sensor_id: str, t: np.ndarray) -> np.ndarray:
+    """Timestamp error of one sensor's clock (clock_offset / clock_jump faults)."""
+    err = np.zeros_like(t)
+    for f in scen.faults:
+        if f.sensor != sensor_id:
+            continue
+        if f.kind == FaultKind.CLOCK_OFFSET:
+            err += f.clock_s
+        elif f.kind == FaultKind.CLOCK_JUMP:
+            if f.clock_s <= 0:
+                raise ValueError("clock_jump.clock_s must be > 0 (a backward jump makes the log invalid)")
+            err += np.where(t >= f.t0_s, f.clock_s, 0.0)
+    return err
+
+
+def simulate(scen: ScenarioConfig, seed: int = 0, progress: Progress | None = None) -> tuple[Dataset, Motion]:
+    """The dataset (streams on the master clock, ground truth at IMU rate) and the true motion."""
+    say = progress or (lambda _msg: None)
+    ss = np.random.SeedSequence(seed)
+    rng_imu, rng_gnss, rng_wheel, rng_imu1 = (np.random.Generator(np.random.PCG64(s)) for s in ss.spawn(4))
+    t0 = scen.start_time_s
+    say("motion")
+    motion = simulate_motion(scen.motion, scen.duration_s, scen.imu.rate_hz)
+    datum = Datum(scen.datum_lat_deg, scen.datum_lon_deg, scen.datum_alt_m)
+
+    say("imu")
+    imu = simulate_imu(motion, scen.imu, rng_imu, noiseless=scen.noiseless)
+    for f in scen.faults:
+        if f.kind == FaultKind.IMU_SPIKE:
+            m = (imu.t >= f.t0_s) & (imu.t < f.t1_s)
+            imu.accel[m, 0] += f.magnitude
+    ic = scen.imu
+    noise = None
+    if min(ic.accelerometer_noise_density, ic.accelerometer_random_walk, ic.gyroscope_noise_density,
+           ic.gyroscope_random_walk) > 0:
+        noise = ImuNoise(accelerometer_noise_density=ic.accelerometer_noise_density,
+                         accelerometer_random_walk=ic.accelerometer_random_walk,
+                         gyroscope_noise_density=ic.gyroscope_noise_density,
+                         gyroscope_random_walk=ic.gyroscope_random_walk)
+    streams = {}
+    sensors = []
+
+    def add(sensor: Sensor, stream):
+        sensors.append(sensor)
+        streams[sensor.id] = stream
+
+    def imu_stream(out: ImuOutput, sid: str) -> ImuStream:
+        t = t0 + out.t
+        return ImuStream(t + _clock_error(scen, sid, out.t), out.accel, out.gyro, out.temperature_c, sensor_id=sid)
+
+    add(Sensor(id="imu0", kind="imu", file="imu0.csv", noise=noise, description="simulated IMU at the body origin"),
+        imu_stream(imu, "imu0"))
+    if ic.second_imu:
+        imu1 = simulate_imu(motion, ic, rng_imu1, noiseless=scen.noiseless, bias_scale=1.5)
+        add(Sensor(id="imu1", kind="imu", file="imu1.csv", noise=noise, description="second IMU, biases x1.5"),
+            imu_stream(imu1, "imu1"))
+
+    say("gnss")
+    g = simulate_gnss(motion, scen, datum, rng_gnss)
+    add(Sensor(id="gnss0", kind="gnss", file="gnss0.csv", lever_arm_m=scen.gnss.lever_arm_m,
+               description="simulated single-antenna receiver"),
+        GnssStream(t0 + g.t + _clock_error(scen, "gnss0", g.t), g.lat_deg, g.lon_deg, g.alt_m, g.fix_quality,
+                   g.num_sats, g.hdop, g.sigma_ned_m, g.speed_mps, g.course_rad))
+    if scen.wheel.enabled:
+        say("wheel speed")
+        w = simulate_wheel(motion, scen.wheel, rng_wheel, noiseless=scen.noiseless)
+        add(Sensor(id="wheel0", kind="wheel_speed", file="wheel0.csv", description="CAN vehicle speed"),
+            WheelSpeedStream(t0 + w.t + _clock_error(scen, "wheel0", w.t), w.speed_mps, w.wheels_mps))
+
+    gt = GroundTruth(t0 + motion.t, motion.position, rot_to_quat_wxyz(motion.ned_R_body), motion.velocity)
+    meta = DatasetMeta(
+        name=f"sim-{scen.name}", description=scen.description or f"simulated scenario {scen.name}",
+        source=f"fusion simulate {scen.name} --seed {seed} --duration {scen.duration_s:g}", licence="CC0-1.0",
+        master_clock="gnss0", datum=DatumMeta(lat_deg=datum.lat_deg, lon_deg=datum.lon_deg, alt_m=datum.alt_m),
+        sensors=sensors, ground_truth=GroundTruthMeta(description="exact simulated body pose and velocity at IMU rate"),
+        labels=_labels(scen, t0),
+        notes={"seed": str(seed), "imu_bias_truth": "ground_truth_imu_bias.csv", "scenario": "scenario.yaml"})
+    texts = {"ground_truth_imu_bias.csv": _bias_table(t0 + imu.t, imu),
+             "scenario.yaml": yaml.safe_dump(scen.model_dump(mode="json"), sort_keys=False)}
+    return Dataset(meta, Recording(streams, gt), texts=texts), motion
