@@ -69,12 +69,117 @@ class PreprocessConfig(_Model):
     camera: CameraPreprocessConfig = CameraPreprocessConfig()
 
 
+# --------------------------------------------------------------------------- sensor models (shared)
+class ImuModelConfig(_Model):
+    """IMU noise (Kalibr ``imu.yaml`` names, continuous-time densities). ``None`` = the dataset's value,
+    else the default given here."""
+
+    accelerometer_noise_density: float | None = Field(None, gt=0, description="[m/s^2/sqrt(Hz)]; fallback 2e-3")
+    accelerometer_random_walk: float | None = Field(None, gt=0, description="[m/s^3/sqrt(Hz)]; fallback 3e-4")
+    gyroscope_noise_density: float | None = Field(None, gt=0, description="[rad/s/sqrt(Hz)]; fallback 1.7e-4")
+    gyroscope_random_walk: float | None = Field(None, gt=0, description="[rad/s^2/sqrt(Hz)]; fallback 2e-6")
+    noise_scale: float = Field(1.0, gt=0, description="multiplies every density (tuning for real IMUs) [-]")
+
+
+class GnssModelConfig(_Model):
+    """GNSS position measurement on north/east and its condition evaluator (seed, "Error handling")."""
+
+    sigma_horizontal_m: float | None = Field(None, gt=0, description="1-sigma per horizontal axis [m]; none = the "
+                                             "fix's reported sigma, else by fix quality (1.5 m GPS, 0.7 DGPS, 0.3 float, 0.02 fixed RTK)")
+    sigma_floor_m: float = Field(0.05, gt=0, description="lower bound on the sigma used [m]")
+    sigma_scale: float = Field(1.0, gt=0, description="multiplies the sigma (receivers are often optimistic) [-]")
+    lever_arm_m: tuple[float, float, float] | None = Field(None, description="antenna in the body frame (FRD) [m]; none = dataset")
+    min_fix_quality: int = Field(1, ge=0, le=8, description="reject fixes of lower NMEA quality [0-8]")
+    max_hdop: float = Field(5.0, gt=0, description="reject fixes with a larger HDOP (when reported) [-]")
+    min_satellites: int = Field(4, ge=0, description="reject fixes with fewer satellites (when reported) [count]")
+    gate_probability: float = Field(0.9999, gt=0, lt=1, description="chi-square NIS gate, 2 dof [-]; 0.9999 = 18.4")
+    robust: str = Field("huber", pattern="^(none|huber|cauchy)$", description="graph: robust kernel on GNSS factors")
+    robust_k: float = Field(2.0, gt=0, description="graph: kernel width in sigmas [-]")
+    use_altitude: bool = Field(False, description="also use the down component (sigma x2) [-]")
+
+
+class VoModelConfig(_Model):
+    """Monocular VO between keyframes, used scale-free: relative rotation and translation direction."""
+
+    enabled: bool = True
+    sigma_rotation_deg: float = Field(0.2, gt=0, description="relative rotation 1-sigma per axis [deg]")
+    sigma_direction_deg: float = Field(3.0, gt=0, description="translation direction 1-sigma [deg]")
+    min_tracked: int = Field(30, ge=0, description="reject VO with fewer tracked features [count]")
+    min_inlier_ratio: float = Field(0.3, ge=0, le=1, description="reject VO with a lower RANSAC inlier ratio [-]")
+    min_baseline_m: float = Field(0.5, ge=0, description="skip the direction term when the vehicle moved less [m]")
+    gate_probability: float = Field(0.9999, gt=0, lt=1, description="chi-square NIS gate [-]")
+    robust: str = Field("huber", pattern="^(none|huber|cauchy)$", description="graph: robust kernel on VO factors")
+    robust_k: float = Field(2.0, gt=0, description="graph: kernel width in sigmas [-]")
+
+
+class VoPositionModelConfig(_Model):
+    """Absolute VO positions (metric, geodetic), as in the planetary-rover data."""
+
+    enabled: bool = True
+    sigma_floor_m: float = Field(0.05, gt=0, description="lower bound on the sigma used [m]")
+    sigma_default_m: float = Field(1.0, gt=0, description="sigma when the file has none [m]")
+    gate_probability: float = Field(0.9999, gt=0, lt=1)
+
+
+class WheelModelConfig(_Model):
+    """Vehicle speed (CAN) along body x, and the non-holonomic constraint (no lateral/vertical body velocity)."""
+
+    enabled: bool = True
+    sigma_mps: float = Field(0.1, gt=0, description="speed 1-sigma [m/s]")
+    scale: float = Field(1.0, gt=0, description="true speed = scale * reported speed [-]")
+    gate_probability: float = Field(0.9999, gt=0, lt=1)
+    nonholonomic: bool = Field(True, description="apply the non-holonomic constraint with each speed update")
+    sigma_lateral_mps: float = Field(0.2, gt=0, description="non-holonomic lateral/vertical 1-sigma [m/s]")
+
+
+class InitConfig(_Model):
+    """Initial state: roll/pitch from gravity, yaw from config or the GNSS course (wait for motion)."""
+
+    heading_deg: float | None = Field(None, description="known initial heading [deg from north]; none = GNSS course")
+    min_speed_mps: float = Field(3.0, gt=0, description="start once GNSS speed exceeds this (course is then reliable) [m/s]")
+    gravity_window_s: float = Field(1.0, gt=0, description="IMU averaging window for roll/pitch [s]")
+    max_course_change_deg: float = Field(5.0, gt=0, description="start only when the gyro shows less heading change "
+                                         "over the interval the course describes (driving straight) [deg]")
+    sigma_position_m: float = Field(2.0, gt=0, description="initial position 1-sigma per axis [m]")
+    sigma_velocity_mps: float = Field(0.5, gt=0, description="initial velocity 1-sigma per axis [m/s]")
+    sigma_yaw_deg: float = Field(5.0, gt=0, description="initial yaw 1-sigma [deg]")
+    sigma_tilt_deg: float = Field(1.0, gt=0, description="initial roll/pitch 1-sigma [deg]")
+    sigma_accel_bias_mps2: float = Field(0.1, gt=0, description="graph: prior on the accelerometer bias [m/s^2]")
+    sigma_gyro_bias_radps: float = Field(5e-3, gt=0, description="graph: prior on the gyroscope bias [rad/s]")
+
+
+class SensorsConfig(_Model):
+    """The one sensor-model definition shared by the EKF and the factor graph."""
+
+    imu: ImuModelConfig = ImuModelConfig()
+    gnss: GnssModelConfig = GnssModelConfig()
+    vo: VoModelConfig = VoModelConfig()
+    vo_position: VoPositionModelConfig = VoPositionModelConfig()
+    wheel: WheelModelConfig = WheelModelConfig()
+    init: InitConfig = InitConfig()
+
+
+class EkfConfig(_Model):
+    """The document's EKF baseline (``docs/ekf-baseline.md``)."""
+
+    output_rate_hz: float | None = Field(None, gt=0, description="record the state at this rate; none = every IMU step")
+    max_dt_s: float = Field(0.1, gt=0, description="an IMU gap longer than this is bridged in steps of this size [s]")
+    residual_gyro_bias_radps: float = Field(1e-3, ge=0, description="1-sigma of the gyro bias left after pre-processing "
+                                            "(no bias state: modelled as Gauss-Markov-equivalent white noise) [rad/s]")
+    residual_accel_bias_mps2: float = Field(0.05, ge=0, description="same for the accelerometer [m/s^2]")
+    residual_bias_tau_s: float = Field(100.0, gt=0, description="correlation time of the residual biases [s]")
+    max_consecutive_rejections: int = Field(10, ge=1, description="after this many GNSS fixes refused in a row by "
+                                            "the NIS gate, inflate the covariance and accept the next one [count]")
+
+
 class Config(_Model):
     """Root of the configuration. Each subsystem has its own section."""
 
     validation: ValidationConfig = ValidationConfig()
     sync: SyncConfig = SyncConfig()
     preprocess: PreprocessConfig = PreprocessConfig()
+    sensors: SensorsConfig = SensorsConfig()
+    ekf: EkfConfig = EkfConfig()
 
     @field_validator("*", mode="before")
     @classmethod

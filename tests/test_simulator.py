@@ -35,16 +35,15 @@ def _strapdown(t, gyro, accel, p0, v0, R0):
 
 def test_strapdown_reproduces_truth():
     """Noiseless IMU from the true initial state: 60 s of urban-loop (turns, stops, grade) at 100 Hz.
-    Trapezoidal integration error is O(dt^2); the bound 0.05 m / 0.01 deg is the measured 0.004 m / 0.0003 deg
-    with a margin."""
+    Trapezoidal integration error is O(dt^2); measured 0.26 mm / 2.3e-5 deg, bound 2 mm / 2e-4 deg."""
     scen = load_scenario("urban-loop", {"duration_s": 60.0, "noiseless": True})
     m = simulate_motion(scen.motion, scen.duration_s, 100.0)
     P, Rs = _strapdown(m.t, m.gyro, m.specific_force, m.position[0], m.velocity[0], m.ned_R_body[0])
     assert m.distance[-1] > 300  # it really drove
     err = np.linalg.norm(P - m.position, axis=1).max()
     ang = max(Rotation.from_matrix(a.T @ b).magnitude() for a, b in zip(Rs[::50], m.ned_R_body[::50]))
-    assert err < 0.05, err
-    assert np.degrees(ang) < 0.01
+    assert err < 0.002, err
+    assert np.degrees(ang) < 2e-4
 
 
 def test_noiseless_gnss_is_antenna_through_lever_arm():

@@ -1,0 +1,146 @@
+"""Trajectory error metrics (no IO): association, alignment, ATE, RPE, consistency.
+
+- Association: each estimate time is matched to the reference interpolated at that time (linear position,
+  slerp attitude); estimates farther than ``max_gap_s`` from a reference sample on either side are dropped.
+- Alignment: ``none``, ``se3``, ``posyaw`` (translation + yaw, 4-DOF) or ``sim3``, by Umeyama
+  (:mod:`fusion.core.alignment`) on the associated positions.
+- ATE: statistics of ``|p_ref - align(p_est)|``; also horizontal and vertical parts and the attitude error.
+- RPE: over pairs ``delta`` apart (in time or distance travelled), the translation error of the relative
+  motion (evo's definition, ``|trans((P_i^-1 P_j)^-1 (Q_i^-1 Q_j))|``) and its rotation angle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from fusion.core.alignment import Similarity, umeyama
+from fusion.core.frames import quat_wxyz_to_rot, rotation_angle, slerp_wxyz
+
+
+class Align(StrEnum):
+    NONE = "none"
+    SE3 = "se3"
+    POSYAW = "posyaw"
+    SIM3 = "sim3"
+
+
+@dataclass(frozen=True)
+class Associated:
+    t: np.ndarray
+    est_p: np.ndarray
+    est_R: np.ndarray
+    ref_p: np.ndarray
+    ref_R: np.ndarray
+    index: np.ndarray  # rows of the estimate kept
+
+
+def associate(t_est, p_est, q_est, t_ref, p_ref, q_ref, max_gap_s: float = 0.1) -> Associated:
+    """Reference interpolated at the estimate times inside the reference span and within ``max_gap_s``."""
+    t_est, t_ref = np.asarray(t_est, float), np.asarray(t_ref, float)
+    j = np.searchsorted(t_ref, t_est)
+    inside = (j > 0) & (j < len(t_ref)) | (np.isin(t_est, t_ref))
+    jj = np.clip(j, 1, len(t_ref) - 1)
+    gap = np.maximum(np.abs(t_est - t_ref[jj - 1]), np.abs(t_ref[jj] - t_est))
+    exact = np.abs(t_ref[np.clip(j, 0, len(t_ref) - 1)] - t_est) < 1e-9
+    keep = np.flatnonzero((inside & (gap <= max_gap_s)) | exact)
+    te = t_est[keep]
+    rp = np.column_stack([np.interp(te, t_ref, p_ref[:, k]) for k in range(3)])
+    rq = slerp_wxyz(te, t_ref, np.asarray(q_ref, float))
+    return Associated(te, np.asarray(p_est, float)[keep], quat_wxyz_to_rot(np.asarray(q_est, float)[keep]),
+                      rp, quat_wxyz_to_rot(rq), keep)
+
+
+def alignment(a: Associated, mode: Align | str) -> Similarity:
+    mode = Align(mode)
+    if mode == Align.NONE or len(a.t) < 3:
+        return Similarity(np.eye(3), np.zeros(3), 1.0)
+    return umeyama(a.est_p, a.ref_p, with_scale=mode == Align.SIM3, yaw_only=mode == Align.POSYAW)
+
+
+def _stats(e: np.ndarray) -> dict[str, float]:
+    if not len(e):
+        return {k: float("nan") for k in ("rmse", "mean", "median", "max", "std")}
+    return {"rmse": float(np.sqrt(np.mean(e**2))), "mean": float(np.mean(e)), "median": float(np.median(e)),
+            "max": float(np.max(e)), "std": float(np.std(e))}
+
+
+def ate(a: Associated, S: Similarity) -> dict:
+    p = S.apply(a.est_p)
+    d = a.ref_p - p
+    R = S.R @ a.est_R
+    ang = np.degrees(rotation_angle(np.einsum("nji,njk->nik", a.ref_R, R)))
+    return {**_stats(np.linalg.norm(d, axis=1)), "horizontal": _stats(np.linalg.norm(d[:, :2], axis=1)),
+            "vertical": _stats(np.abs(d[:, 2])), "rotation_deg": _stats(ang), "n": int(len(d))}
+
+
+def _poses(p: np.ndarray, R: np.ndarray) -> np.ndarray:
+    T = np.tile(np.eye(4), (len(p), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = p
+    return T
+
+
+def rpe_pairs(a: Associated, delta: float, unit: str) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j): j the first sample at least ``delta`` after i, in seconds or metres travelled."""
+    if unit == "s":
+        key = a.t
+    elif unit == "m":
+        key = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(a.ref_p, axis=0), axis=1))])
+    else:
+        raise ValueError(f"unit must be 's' or 'm', not {unit}")
+    j = np.searchsorted(key, key + delta - 1e-12)
+    i = np.flatnonzero(j < len(key))
+    return i, j[i]
+
+
+def rpe(a: Associated, S: Similarity, delta: float, unit: str = "m") -> dict:
+    i, j = rpe_pairs(a, delta, unit)
+    if not len(i):
+        return {"delta": delta, "unit": unit, "translation": _stats(np.zeros(0)), "rotation_deg": _stats(np.zeros(0)),
+                "n": 0}
+    E = _poses(S.apply(a.est_p), S.R @ a.est_R)
+    Q = _poses(a.ref_p, a.ref_R)
+    rel_e = np.linalg.inv(E[i]) @ E[j]
+    rel_q = np.linalg.inv(Q[i]) @ Q[j]
+    err = np.linalg.inv(rel_q) @ rel_e
+    return {"delta": delta, "unit": unit, "translation": _stats(np.linalg.norm(err[:, :3, 3], axis=1)),
+            "rotation_deg": _stats(np.degrees(rotation_angle(err[:, :3, :3]))), "n": int(len(i))}
+
+
+def kitti_drift(a: Associated, S: Similarity, lengths=(100, 200, 300, 400, 500, 600, 700, 800)) -> dict:
+    """KITTI odometry style: mean translation error in % of the segment length and rotation in deg/100 m."""
+    t_rel, r_rel = [], []
+    for L in lengths:
+        i, j = rpe_pairs(a, float(L), "m")
+        if not len(i):
+            continue
+        E = _poses(S.apply(a.est_p), S.R @ a.est_R)
+        Q = _poses(a.ref_p, a.ref_R)
+        err = np.linalg.inv(np.linalg.inv(Q[i]) @ Q[j]) @ (np.linalg.inv(E[i]) @ E[j])
+        t_rel.append(np.linalg.norm(err[:, :3, 3], axis=1) / L * 100)
+        r_rel.append(np.degrees(rotation_angle(err[:, :3, :3])) / L * 100)
+    if not t_rel:
+        return {"t_rel_percent": float("nan"), "r_rel_deg_per_100m": float("nan")}
+    return {"t_rel_percent": float(np.mean(np.concatenate(t_rel))),
+            "r_rel_deg_per_100m": float(np.mean(np.concatenate(r_rel)))}
+
+
+def evaluate(t_est, p_est, q_est, t_ref, p_ref, q_ref, *, align: Align | str = Align.SE3, max_gap_s: float = 0.1,
+             rpe_delta_m: float = 100.0, rpe_delta_s: float = 1.0) -> dict:
+    """The metrics dictionary written to ``metrics.json`` (metres, degrees)."""
+    a = associate(t_est, p_est, q_est, t_ref, p_ref, q_ref, max_gap_s)
+    if len(a.t) < 3:
+        raise ValueError(f"only {len(a.t)} estimate times overlap the reference (max gap {max_gap_s} s)")
+    S = alignment(a, align)
+    return {"align": str(Align(align)), "ate": ate(a, S), "rpe": rpe(a, S, rpe_delta_m, "m"),
+            "rpe_time": rpe(a, S, rpe_delta_s, "s"), **kitti_drift(a, S),
+            "alignment": {"R": S.R.tolist(), "t": S.t.tolist(), "scale": S.scale},
+            "duration_s": float(a.t[-1] - a.t[0])}
+
+
+def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """``e^T P^-1 e`` per sample: err (N, k), cov (N, k, k)."""
+    return np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[..., None])[..., 0])

@@ -1,0 +1,150 @@
+"""Run the EKF baseline over prepared inputs: multi-rate, each sensor updated at its own time (no IO)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from fusion.config import EkfConfig
+from fusion.estimation.ekf import N_STATE, EkfSensorFusion, UpdateRecord
+from fusion.estimation.init import initial_state
+from fusion.estimation.inputs import Inputs
+from fusion.estimation.models import chi2_gate
+from fusion.estimation.result import RunResult, Trajectory
+
+# event kinds in processing order at equal times: measurements first, then a new VO clone
+_GNSS, _WHEEL, _VOPOS, _VO, _CLONE = range(5)
+
+
+def _events(inputs: Inputs, t_init: float) -> list[tuple[float, int, int]]:
+    ev = []
+    if inputs.gnss is not None:
+        ev += [(float(t), _GNSS, i) for i, t in enumerate(inputs.gnss.t) if t > t_init]
+    if inputs.wheel is not None:
+        ev += [(float(t), _WHEEL, i) for i, t in enumerate(inputs.wheel.stamp_s) if t > t_init]
+    if inputs.vo_position is not None:
+        ev += [(float(t), _VOPOS, i) for i, t in enumerate(inputs.vo_position.t) if t > t_init]
+    for i, m in enumerate(inputs.vo):
+        if m.t0 >= t_init:
+            ev.append((m.t0, _CLONE, i))
+            ev.append((m.t1, _VO, i))
+    ev.sort()
+    return ev
+
+
+def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | None = None) -> RunResult:
+    wall0 = time.perf_counter()
+    models = inputs.models
+    sc = models.cfg
+    init = initial_state(inputs)
+    # white noise plus the residual bias as Gauss-Markov-equivalent white noise (density^2 = 2 sigma^2 tau)
+    gyro_nd = float(np.hypot(models.imu.gyro_noise_density,
+                             cfg.residual_gyro_bias_radps * np.sqrt(2 * cfg.residual_bias_tau_s)))
+    accel_nd = float(np.hypot(models.imu.accel_noise_density,
+                              cfg.residual_accel_bias_mps2 * np.sqrt(2 * cfg.residual_bias_tau_s)))
+    ekf = EkfSensorFusion(gyro_nd, accel_nd)
+    yaw, pitch, roll = init.euler
+    x0 = np.array([init.p_ned[1], init.p_ned[0], yaw, pitch, roll, init.v_ned[1], init.v_ned[0]])
+    sp, sv, sa = init.sigma_p, init.sigma_v, init.sigma_att
+    ekf.initialization(x0, np.array([sp[1], sp[0], sa[2], sa[1], sa[0], sv[1], sv[0]]) ** 2)
+    down = float(init.p_ned[2])
+
+    imu = inputs.imu
+    ts, gyr, acc = imu.stamp_s, imu.gyro_radps, imu.accel_mps2
+    k0 = int(np.searchsorted(ts, init.t, side="right")) - 1
+    events = _events(inputs, init.t)
+    gates = {"gnss": chi2_gate(sc.gnss.gate_probability, 2), "wheel": chi2_gate(sc.wheel.gate_probability, 1),
+             "vo_position": chi2_gate(sc.vo_position.gate_probability, 2)}
+    updates: list[UpdateRecord] = []
+    notes = list(inputs.notes)
+    out_dt = 1.0 / cfg.output_rate_hz if cfg.output_rate_hz else 0.0
+    rec_t, rec_x, rec_P = [], [], []
+    t_now = init.t
+    last_out = -np.inf
+    clone_t = None
+    e = 0
+    n_ev = len(events)
+    sigma_rot, sigma_dir = np.radians(sc.vo.sigma_rotation_deg), np.radians(sc.vo.sigma_direction_deg)
+
+    def advance(t_to: float, k: int) -> None:
+        nonlocal t_now
+        while t_now < t_to - 1e-12:
+            dt = min(t_to - t_now, cfg.max_dt_s)
+            ekf.predict(gyr[k], acc[k], dt)
+            t_now += dt
+
+    rejected_in_row = 0
+    last_accepted = init.t
+
+    def apply(kind: int, i: int, t: float) -> None:
+        nonlocal clone_t, rejected_in_row, last_accepted
+        if kind == _GNSS:
+            g = inputs.gnss
+            if g.reason[i]:
+                updates.append(UpdateRecord(t, "gnss", (), float("nan"), 2, False, str(g.reason[i])))
+                return
+            z = np.array([g.ned[i, 1], g.ned[i, 0]])
+            gate = gates["gnss"]
+            if rejected_in_row >= cfg.max_consecutive_rejections:
+                # gate lock-out: the filter has drifted away from every fix; re-open position and velocity
+                y = z - ekf.state()[:2]
+                ekf.inflate(slice(0, 2), y**2 + g.sigma_h[i] ** 2)
+                ekf.inflate(slice(5, 7), (y / max(t - last_accepted, 1.0)) ** 2 + 4.0)
+                gate = np.inf
+                notes.append(f"t={t:.2f}: {rejected_in_row} GNSS fixes refused in a row, covariance re-opened")
+            rec = ekf.update_gnss(z, float(g.sigma_h[i]), models.lever_arm_m, gate, t)
+            rejected_in_row = 0 if rec.accepted else rejected_in_row + 1
+            if rec.accepted:
+                last_accepted = t
+            updates.append(rec)
+        elif kind == _WHEEL:
+            w = inputs.wheel
+            updates.append(ekf.update_speed(float(w.speed_mps[i]), sc.wheel.sigma_mps, gates["wheel"], t))
+            if sc.wheel.nonholonomic:
+                updates.append(ekf.update_lateral(sc.wheel.sigma_lateral_mps, gates["wheel"], t))
+        elif kind == _VOPOS:
+            v = inputs.vo_position
+            updates.append(ekf.update_position(np.array([v.ned[i, 1], v.ned[i, 0]]), v.sigma[i, [1, 0]],
+                                               gates["vo_position"], t))
+        elif kind == _CLONE:
+            ekf.clone()
+            clone_t = t
+        elif kind == _VO:
+            m = inputs.vo[i]
+            if m.reason:
+                updates.append(UpdateRecord(t, "vo", (), float("nan"), 0, False, m.reason))
+            elif clone_t is None or abs(clone_t - m.t0) > 1e-6:
+                updates.append(UpdateRecord(t, "vo", (), float("nan"), 0, False, "no_clone"))
+            else:
+                dof = 4 if m.direction is not None else 3
+                updates.append(ekf.update_vo(m.dR, m.direction, sigma_rot, sigma_dir, sc.vo.min_baseline_m,
+                                             chi2_gate(sc.vo.gate_probability, dof), t))
+
+    n_imu = len(ts)
+    report_every = max(1, (n_imu - k0) // 200)
+    for k in range(max(k0, 0), n_imu - 1):
+        t_next = ts[k + 1]
+        while e < n_ev and events[e][0] <= t_next:
+            t_ev, kind, i = events[e]
+            advance(t_ev, k)
+            apply(kind, i, t_ev)
+            e += 1
+        advance(t_next, k)
+        if t_now - last_out >= out_dt - 1e-9:
+            rec_t.append(t_now)
+            rec_x.append(ekf.state())
+            rec_P.append(ekf.covariance())
+            last_out = t_now
+        if progress is not None and (k - k0) % report_every == 0:
+            progress((k - k0) / max(n_imu - 1 - k0, 1))
+    t_arr = np.asarray(rec_t)
+    X = np.asarray(rec_x).reshape(-1, N_STATE)
+    traj = Trajectory.from_doc_state("ekf", t_arr, X, np.full(len(t_arr), down), np.asarray(rec_P), causal=True)
+    wall = time.perf_counter() - wall0
+    span = float(ts[-1] - init.t)
+    return RunResult("ekf", {"ekf": traj}, updates,
+                     {"wall_s": wall, "data_s": span, "realtime_factor": span / wall if wall > 0 else float("inf"),
+                      "imu_steps": n_imu - 1 - max(k0, 0)},
+                     notes, init.how)

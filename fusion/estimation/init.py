@@ -1,0 +1,149 @@
+"""Initial state shared by every estimator (no IO): roll/pitch from gravity, yaw from the GNSS course.
+
+Wait-for-motion (the single-antenna heading bootstrap): a single antenna gives no heading at standstill, so
+unless ``sensors.init.heading_deg`` is set the estimators start at the first usable GNSS fix whose speed
+exceeds ``sensors.init.min_speed_mps``. Before that there is no estimate.
+
+- Tilt: the mean specific force over the first ``gravity_window_s`` gives roll and pitch
+  (``f = -R^T g``, so ``roll = atan2(-f_y, -f_z)``, ``pitch = atan2(f_x, sqrt(f_y^2 + f_z^2))``). The attitude is
+  then propagated with the gyro to the start time, where the yaw is replaced by the GNSS course (the
+  vehicle moves along its heading; side-slip is ignored).
+- Position: the fix minus the rotated lever arm. Velocity: GNSS speed along the course, zero down.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from fusion.core.frames import GRAVITY_MPS2, euler_zyx_to_rot, rot_to_euler_zyx, wrap_angle
+from fusion.errors import EstimatorError
+from fusion.estimation.inputs import Inputs
+
+
+@dataclass(frozen=True)
+class InitialState:
+    t: float
+    p_ned: np.ndarray
+    v_ned: np.ndarray
+    ned_R_body: np.ndarray
+    sigma_p: np.ndarray  # (3,) [m]
+    sigma_v: np.ndarray  # (3,) [m/s]
+    sigma_att: np.ndarray  # (3,) roll, pitch, yaw [rad]
+    how: str
+
+    @property
+    def euler(self) -> np.ndarray:
+        return rot_to_euler_zyx(self.ned_R_body)
+
+
+def tilt_from_accel(f_mean: np.ndarray) -> tuple[float, float]:
+    """Roll, pitch [rad] of a body at rest measuring specific force ``f_mean`` (FRD)."""
+    fx, fy, fz = f_mean
+    return float(np.arctan2(-fy, -fz)), float(np.arctan2(fx, np.hypot(fy, fz)))
+
+
+def initial_state(inputs: Inputs) -> InitialState:
+    c = inputs.models.cfg.init
+    imu = inputs.imu
+    t0 = float(imu.stamp_s[0])
+    gnss = inputs.gnss
+    lever = inputs.models.lever_arm_m
+
+    if gnss is None or not len(gnss):
+        if c.heading_deg is None:
+            raise EstimatorError("no GNSS: set sensors.init.heading_deg to start without a course")
+        w = imu.stamp_s <= t0 + c.gravity_window_s
+        roll, pitch = tilt_from_accel(imu.accel_mps2[w].mean(0))
+        R = euler_zyx_to_rot(np.radians(c.heading_deg), pitch, roll)
+        return InitialState(t0, np.zeros(3), np.zeros(3), R, np.full(3, c.sigma_position_m),
+                            np.full(3, c.sigma_velocity_mps),
+                            np.radians([c.sigma_tilt_deg, c.sigma_tilt_deg, c.sigma_yaw_deg]), "configured heading, origin")
+    usable = (gnss.reason == "") & (gnss.t >= t0 + c.gravity_window_s)
+    if c.heading_deg is None:
+        usable &= np.isfinite(gnss.course_rad) & (gnss.speed_mps >= c.min_speed_mps)
+        # driving straight: no heading change (gyro) over the interval the course describes
+        for j in np.flatnonzero(usable):
+            t_from = gnss.t[j - 1] if (gnss.course_is_chord and j > 0) else gnss.t[j] - c.gravity_window_s
+            w = (imu.stamp_s >= min(t_from, gnss.t[j] - c.gravity_window_s)) & (imu.stamp_s <= gnss.t[j])
+            turn = np.degrees(abs(np.sum(imu.gyro_radps[w, 2][:-1] * np.diff(imu.stamp_s[w])))) if w.sum() > 1 else np.inf
+            if turn > c.max_course_change_deg:
+                usable[j] = False
+            else:
+                break  # only the first usable fix matters
+    idx = np.flatnonzero(usable)
+    if not len(idx):
+        raise EstimatorError(f"never drove straight faster than {c.min_speed_mps} m/s with two usable GNSS fixes: "
+                             "the heading cannot be initialised (set sensors.init.heading_deg)")
+    i = int(idx[0])
+    t_init = float(gnss.t[i])
+    if c.heading_deg is not None:
+        yaw, how = np.radians(c.heading_deg), "configured heading"
+        speed, course = 0.0, yaw
+        if np.isfinite(gnss.course_rad[i]) and np.isfinite(gnss.speed_mps[i]):
+            speed, course = float(gnss.speed_mps[i]), float(gnss.course_rad[i])
+    else:
+        yaw = course = float(gnss.course_rad[i])
+        speed = float(gnss.speed_mps[i])
+        how = f"GNSS course at {speed:.1f} m/s"
+    roll, pitch, tilt_how = _tilt(inputs, i, t_init, yaw)
+    R = euler_zyx_to_rot(yaw, pitch, roll)
+    p = gnss.ned[i].copy()
+    if not np.isfinite(p[2]):
+        p[2] = 0.0
+    p = p - R @ lever
+    v = np.array([speed * np.cos(course), speed * np.sin(course), 0.0])
+    sp = max(float(gnss.sigma_h[i]), c.sigma_position_m)
+    return InitialState(t_init, p, v, R, np.array([sp, sp, max(sp, float(gnss.sigma_v[i]))]),
+                        np.full(3, c.sigma_velocity_mps),
+                        np.radians([c.sigma_tilt_deg, c.sigma_tilt_deg, c.sigma_yaw_deg]),
+                        f"{how}; {tilt_how}; start t={t_init:.3f}")
+
+
+def _tilt(inputs: Inputs, i: int, t_init: float, yaw: float) -> tuple[float, float, str]:
+    """Roll and pitch at ``t_init`` from the specific force over the window before it, corrected by the
+    kinematic acceleration the GNSS velocity shows over the same window (the vehicle may be accelerating).
+
+    Over ``[t_a, t_init]`` the mean kinematic acceleration is ``(v(t_init) - v(t_a)) / (t_init - t_a)``; the
+    specific forces are rotated into the body axes at ``t_init`` with the gyro. Then ``R(yaw, pitch, roll)
+    f = a - g`` is solved for pitch and roll by least squares.
+    """
+    c = inputs.models.cfg.init
+    imu, gnss = inputs.imu, inputs.gnss
+    vel = np.column_stack([gnss.speed_mps * np.cos(gnss.course_rad), gnss.speed_mps * np.sin(gnss.course_rad)])
+    ok = np.isfinite(vel).all(axis=1)
+    prev = np.flatnonzero(ok[:i] & (gnss.t[:i] <= t_init - 0.5 * c.gravity_window_s)
+                          & (gnss.t[:i] >= t_init - 3.0))  # longer intervals do not resolve the acceleration
+    if len(prev):
+        j = int(prev[-1])
+        t_a = float(gnss.t[j])
+        a_kin = np.append((vel[i] - vel[j]) / (t_init - t_a), 0.0)
+        how = f"tilt from gravity minus the GNSS acceleration over {t_init - t_a:.1f} s"
+    else:
+        t_a = max(t_init - c.gravity_window_s, float(imu.stamp_s[0]))
+        a_kin = np.zeros(3)
+        how = f"tilt from gravity over {t_init - t_a:.1f} s"
+    k = np.flatnonzero((imu.stamp_s >= t_a) & (imu.stamp_s <= t_init))
+    if len(k) < 2:
+        k = np.arange(min(len(imu.stamp_s), 10))
+    # rotate each specific force into the body axes at the window's end: f_end = R_end^T R_k f_k
+    R = np.eye(3)
+    fs = np.zeros((len(k), 3))
+    fs[-1] = imu.accel_mps2[k[-1]]
+    for n in range(len(k) - 2, -1, -1):
+        a, b = k[n], k[n + 1]
+        dt = imu.stamp_s[b] - imu.stamp_s[a]
+        R = Rotation.from_rotvec(0.5 * (imu.gyro_radps[a] + imu.gyro_radps[b]) * dt).as_matrix() @ R
+        fs[n] = R.T @ imu.accel_mps2[a]
+    f = fs.mean(0)
+    roll0, pitch0 = tilt_from_accel(f)
+    target = a_kin - np.array([0.0, 0.0, GRAVITY_MPS2])
+
+    def resid(x):
+        return euler_zyx_to_rot(yaw, x[0], x[1]) @ f - target
+
+    sol = least_squares(resid, [pitch0, roll0])
+    return float(sol.x[1]), float(sol.x[0]), how

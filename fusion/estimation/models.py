@@ -1,0 +1,99 @@
+"""The one sensor-model definition shared by the EKF and the factor graph (no IO).
+
+It resolves the typed config (``Config.sensors``) against a dataset's metadata into plain numbers, and holds
+the decisions both estimators must make the same way: the GNSS sigma of each fix, the GNSS condition
+evaluator (seed, "Error handling"), the VO quality check and the chi-square gate thresholds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.stats import chi2
+
+from fusion.config import SensorsConfig
+from fusion.core.measurements import VoMeasurement
+
+DEFAULT_IMU_NOISE = {"accelerometer_noise_density": 2e-3, "accelerometer_random_walk": 3e-4,
+                     "gyroscope_noise_density": 1.7e-4, "gyroscope_random_walk": 2e-6}
+# 1-sigma horizontal per axis by NMEA quality when the receiver reports none: GPS, DGPS, PPS, RTK, float RTK
+SIGMA_BY_QUALITY_M = {1: 1.5, 2: 0.7, 3: 1.5, 4: 0.02, 5: 0.3, 6: 5.0}
+
+
+@dataclass(frozen=True)
+class ImuNoiseModel:
+    accel_noise_density: float  # [m/s^2/sqrt(Hz)]
+    gyro_noise_density: float  # [rad/s/sqrt(Hz)]
+    accel_random_walk: float  # [m/s^3/sqrt(Hz)]
+    gyro_random_walk: float  # [rad/s^2/sqrt(Hz)]
+    source: str  # "config", "dataset" or "default"
+
+
+@dataclass(frozen=True)
+class SensorModels:
+    cfg: SensorsConfig
+    imu: ImuNoiseModel
+    lever_arm_m: np.ndarray  # GNSS antenna in the body frame [m]
+
+    @classmethod
+    def resolve(cls, cfg: SensorsConfig, imu_noise_meta=None, lever_arm_meta=None) -> "SensorModels":
+        """Config values win; then the dataset's (``imu_noise_meta``: Kalibr fields, ``lever_arm_meta``)."""
+        vals, sources = {}, set()
+        for k, fallback in DEFAULT_IMU_NOISE.items():
+            v = getattr(cfg.imu, k)
+            if v is not None:
+                sources.add("config")
+            elif imu_noise_meta is not None:
+                v = getattr(imu_noise_meta, k)
+                sources.add("dataset")
+            else:
+                v = fallback
+                sources.add("default")
+            vals[k] = v * cfg.imu.noise_scale
+        imu = ImuNoiseModel(vals["accelerometer_noise_density"], vals["gyroscope_noise_density"],
+                            vals["accelerometer_random_walk"], vals["gyroscope_random_walk"], "+".join(sorted(sources)))
+        arm = cfg.gnss.lever_arm_m if cfg.gnss.lever_arm_m is not None else (lever_arm_meta or (0.0, 0.0, 0.0))
+        return cls(cfg, imu, np.asarray(arm, float))
+
+    # ------------------------------------------------------------------------------------------- GNSS
+    def gnss_sigma_h(self, reported_sigma_ne: np.ndarray, quality: np.ndarray) -> np.ndarray:
+        """Horizontal 1-sigma per axis of each fix [m]: config, else reported, else by fix quality."""
+        g = self.cfg.gnss
+        q = np.asarray(quality)
+        if g.sigma_horizontal_m is not None:
+            s = np.full(len(q), g.sigma_horizontal_m)
+        else:
+            rep = np.asarray(reported_sigma_ne, float)
+            rep = np.nanmax(rep, axis=1) if rep.ndim == 2 and np.isfinite(rep).any() else np.full(len(q), np.nan)
+            table = np.array([SIGMA_BY_QUALITY_M.get(int(v), 5.0) for v in q]) if len(q) else np.zeros(0)
+            s = np.where(np.isfinite(rep) & (rep > 0), rep, table)
+        return np.maximum(s * g.sigma_scale, g.sigma_floor_m)
+
+    def gnss_condition(self, quality: np.ndarray, hdop: np.ndarray, num_sats: np.ndarray) -> np.ndarray:
+        """The document's condition evaluator: reason a fix is refused (``""`` = accepted)."""
+        g = self.cfg.gnss
+        q, h, n = np.asarray(quality), np.asarray(hdop, float), np.asarray(num_sats, float)
+        reason = np.full(len(q), "", dtype=object)
+        reason[np.isfinite(n) & (n < g.min_satellites)] = "satellites"
+        reason[np.isfinite(h) & (h > g.max_hdop)] = "hdop"
+        reason[(q < max(g.min_fix_quality, 1))] = "fix_quality"
+        return reason
+
+    # --------------------------------------------------------------------------------------------- VO
+    def vo_condition(self, m: VoMeasurement) -> str:
+        v = self.cfg.vo
+        if m.status != "ok":
+            return f"status:{m.status}"
+        if m.num_tracked < v.min_tracked:
+            return "tracked"
+        if np.isfinite(m.inlier_ratio) and m.inlier_ratio < v.min_inlier_ratio:
+            return "inlier_ratio"
+        return ""
+
+
+@lru_cache(maxsize=64)
+def chi2_gate(probability: float, dof: int) -> float:
+    """NIS threshold: the ``probability`` quantile of chi-square with ``dof`` degrees of freedom."""
+    return float(chi2.ppf(probability, dof))
