@@ -160,6 +160,80 @@ def simulate(
     typer.echo(f"wrote {out_dir}: {scen.name}, {scen.duration_s:g} s, seed {seed}: {counts}")
 
 
+def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
+    from fusion.errors import ConfigError
+
+    out = []
+    for v in values:
+        try:
+            a, b = (float(x) for x in v.split(":"))
+        except ValueError:
+            raise ConfigError(f"--gnss-outage '{v}': expected T0:T1 in seconds from the start") from None
+        if not b > a:
+            raise ConfigError(f"--gnss-outage '{v}': T1 must be after T0")
+        out.append((a, b))
+    return tuple(out)
+
+
+class EstimatorName(StrEnum):
+    EKF = "ekf"
+    ISAM2 = "isam2"
+    FIXED_LAG = "fixed-lag"
+    BATCH = "batch"
+
+
+@app.command()
+@_handle_errors
+def run(
+    dataset: Annotated[Path, typer.Argument(help="dataset folder")],
+    out: Annotated[Path, typer.Option(help="output folder (created; files in it are replaced atomically)")],
+    estimator: Annotated[EstimatorName, typer.Option(help="estimator")] = EstimatorName.ISAM2,
+    config: Annotated[Optional[Path], typer.Option(help="YAML config")] = None,
+    gnss_decimate: Annotated[int, typer.Option(min=1, help="keep 1 GNSS fix in N")] = 1,
+    gnss_outage: Annotated[Optional[list[str]], typer.Option(help="drop GNSS in T0:T1 [s from start]; repeatable")] = None,
+    no_vo: Annotated[bool, typer.Option(help="do not use VO (relative or absolute)")] = False,
+    no_wheel: Annotated[bool, typer.Option(help="do not use wheel speed")] = False,
+    align: Annotated[str, typer.Option(help="metrics alignment: none, se3, posyaw, sim3")] = "se3",
+) -> None:
+    """Estimate the trajectory of a dataset and write trajectory.tum/.csv, updates, config and metrics."""
+    from rich.progress import Progress
+
+    from fusion.config import dump_config, load_config
+    from fusion.estimation.api import run_estimator
+    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.tools.atomic import write_text_atomic
+    from fusion.tools.dataset import read_dataset
+    from fusion.tools.outputs import evaluate_result, updates_table, write_json, write_trajectory
+
+    cfg = load_config(config)
+    ds = read_dataset(dataset, cfg.validation)
+    ablation = Ablation(gnss_decimate, _parse_outages(gnss_outage or []), no_vo, no_wheel)
+    inputs = prepare_inputs(ds, cfg, ablation)
+    with Progress(transient=True) as bar:
+        task = bar.add_task(f"{estimator.value}", total=1.0)
+        result = run_estimator(estimator.value, inputs, cfg, progress=lambda f: bar.update(task, completed=f))
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for key, tr in result.trajectories.items():
+        stem = "filtered" if key == "filtered" else "trajectory"
+        written += write_trajectory(out, stem, tr)
+    written.append(write_text_atomic(out / "updates.csv", updates_table(result)))
+    written.append(write_text_atomic(out / "config.yaml", dump_config(cfg)))
+    summary = {"estimator": estimator.value, "init": result.init_how, "timing": result.timing, "notes": result.notes}
+    if ds.recording.ground_truth is not None:
+        metrics = evaluate_result(result, ds.recording.ground_truth, align)
+        written.append(write_json(out / "metrics.json", metrics))
+        for name, m in metrics.items():
+            typer.echo(f"{name}: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f} m, "
+                       f"{m['align']}-aligned), rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
+    written.append(write_json(out / "run.json", summary))
+    for n in result.notes:
+        typer.echo(f"note: {n}")
+    rt = result.timing
+    typer.echo(f"{estimator.value}: {rt['data_s']:.1f} s of data in {rt['wall_s']:.2f} s "
+               f"({rt['realtime_factor']:.0f}x real time); wrote {len(written)} files to {out}")
+
+
 @app.command("config")
 @_handle_errors
 def show_config(config: Annotated[Optional[Path], typer.Argument(help="YAML config to resolve")] = None) -> None:

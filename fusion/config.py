@@ -122,14 +122,21 @@ class VoPositionModelConfig(_Model):
 
 
 class WheelModelConfig(_Model):
-    """Vehicle speed (CAN) along body x, and the non-holonomic constraint (no lateral/vertical body velocity)."""
+    """Vehicle speed (CAN) along body x."""
 
     enabled: bool = True
     sigma_mps: float = Field(0.1, gt=0, description="speed 1-sigma [m/s]")
     scale: float = Field(1.0, gt=0, description="true speed = scale * reported speed [-]")
     gate_probability: float = Field(0.9999, gt=0, lt=1)
-    nonholonomic: bool = Field(True, description="apply the non-holonomic constraint with each speed update")
-    sigma_lateral_mps: float = Field(0.2, gt=0, description="non-holonomic lateral/vertical 1-sigma [m/s]")
+
+
+class NonholonomicConfig(_Model):
+    """A car does not slide sideways or jump: body lateral and vertical velocity are ~0 (a pseudo-measurement)."""
+
+    enabled: bool = Field(True, description="apply the constraint (ground vehicles)")
+    sigma_lateral_mps: float = Field(0.3, gt=0, description="lateral body velocity 1-sigma (side-slip, lever arm) [m/s]")
+    sigma_vertical_mps: float = Field(0.3, gt=0, description="vertical body velocity 1-sigma [m/s]")
+    rate_hz: float = Field(10.0, gt=0, description="EKF: rate of the pseudo-measurement (the graph: every keyframe) [Hz]")
 
 
 class InitConfig(_Model):
@@ -145,7 +152,7 @@ class InitConfig(_Model):
     sigma_yaw_deg: float = Field(5.0, gt=0, description="initial yaw 1-sigma [deg]")
     sigma_tilt_deg: float = Field(1.0, gt=0, description="initial roll/pitch 1-sigma [deg]")
     sigma_accel_bias_mps2: float = Field(0.1, gt=0, description="graph: prior on the accelerometer bias [m/s^2]")
-    sigma_gyro_bias_radps: float = Field(5e-3, gt=0, description="graph: prior on the gyroscope bias [rad/s]")
+    sigma_gyro_bias_radps: float = Field(1e-3, gt=0, description="graph: prior on the gyroscope bias [rad/s]")
 
 
 class SensorsConfig(_Model):
@@ -156,6 +163,7 @@ class SensorsConfig(_Model):
     vo: VoModelConfig = VoModelConfig()
     vo_position: VoPositionModelConfig = VoPositionModelConfig()
     wheel: WheelModelConfig = WheelModelConfig()
+    nonholonomic: NonholonomicConfig = NonholonomicConfig()
     init: InitConfig = InitConfig()
 
 
@@ -172,6 +180,33 @@ class EkfConfig(_Model):
                                             "the NIS gate, inflate the covariance and accept the next one [count]")
 
 
+class GraphConfig(_Model):
+    """The factor-graph smoother (``docs/graph.md``): keyframes, iSAM2, fixed-lag, batch."""
+
+    keyframe_rate_hz: float = Field(10.0, ge=0, description="keyframes on a fixed grid (0 = only at measurements) [Hz]")
+    keyframe_at_gnss: bool = Field(True, description="a keyframe at each GNSS fix (else attached by preintegration)")
+    keyframe_merge_s: float = Field(0.02, ge=0, description="drop a grid keyframe this close to a measurement keyframe [s]")
+    lag_s: float = Field(5.0, gt=0, description="fixed-lag: window length [s]")
+    relinearize_rotation_rad: float = Field(0.1, gt=0, description="iSAM2: relinearise a pose whose rotation moved more [rad]")
+    relinearize_position_m: float = Field(3.0, gt=0, description="... or whose position moved more [m]")
+    relinearize_velocity_mps: float = Field(1.0, gt=0, description="... a velocity that moved more [m/s]")
+    relinearize_accel_bias_mps2: float = Field(0.1, gt=0, description="... an accelerometer bias [m/s^2]")
+    relinearize_gyro_bias_radps: float = Field(0.01, gt=0, description="... a gyroscope bias [rad/s]")
+    wildfire_threshold: float = Field(0.01, gt=0, description="iSAM2: back-substitution stops where the update is "
+                                      "smaller than this (larger = faster, less exact) [-]")
+    relinearize_skip: int = Field(10, ge=1, description="iSAM2: check relinearisation every N updates [count]")
+    factorization: str = Field("CHOLESKY", pattern="^(CHOLESKY|QR)$", description="iSAM2 factorisation")
+    integration_sigma: float = Field(1e-2, gt=0, description="preintegration integration noise (decorrelates position "
+                                     "from velocity; < 3e-3 makes Cholesky fail) [m/s/sqrt(Hz)]")
+    filtered_covariance: bool = Field(True, description="marginal covariance of each filtered estimate")
+    smoothed_covariance: bool = Field(True, description="marginal covariance of every smoothed keyframe")
+    imu_history_s: float = Field(3.0, gt=0, description="IMU kept to attach late measurements by preintegration [s]")
+    batch_max_iterations: int = Field(100, ge=1, description="batch: Levenberg-Marquardt iterations")
+    output: str = Field("keyframes", pattern="^(keyframes|imu)$", description="export at keyframes or at IMU rate")
+    online_speed: float = Field(0.0, ge=0, description="online: replay speed x real time (0 = as fast as possible)")
+    reorder_window_s: float = Field(0.5, ge=0, description="online: hold measurements this long to reorder them [s]")
+
+
 class Config(_Model):
     """Root of the configuration. Each subsystem has its own section."""
 
@@ -180,6 +215,7 @@ class Config(_Model):
     preprocess: PreprocessConfig = PreprocessConfig()
     sensors: SensorsConfig = SensorsConfig()
     ekf: EkfConfig = EkfConfig()
+    graph: GraphConfig = GraphConfig()
 
     @field_validator("*", mode="before")
     @classmethod

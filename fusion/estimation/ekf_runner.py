@@ -15,7 +15,7 @@ from fusion.estimation.models import chi2_gate
 from fusion.estimation.result import RunResult, Trajectory
 
 # event kinds in processing order at equal times: measurements first, then a new VO clone
-_GNSS, _WHEEL, _VOPOS, _VO, _CLONE = range(5)
+_GNSS, _WHEEL, _NHC, _VOPOS, _VO, _CLONE = range(6)
 
 
 def _events(inputs: Inputs, t_init: float) -> list[tuple[float, int, int]]:
@@ -24,6 +24,10 @@ def _events(inputs: Inputs, t_init: float) -> list[tuple[float, int, int]]:
         ev += [(float(t), _GNSS, i) for i, t in enumerate(inputs.gnss.t) if t > t_init]
     if inputs.wheel is not None:
         ev += [(float(t), _WHEEL, i) for i, t in enumerate(inputs.wheel.stamp_s) if t > t_init]
+    nhc = inputs.models.cfg.nonholonomic
+    if nhc.enabled:
+        t_end = float(inputs.imu.stamp_s[-1])
+        ev += [(float(t), _NHC, 0) for t in np.arange(t_init + 1.0 / nhc.rate_hz, t_end, 1.0 / nhc.rate_hz)]
     if inputs.vo_position is not None:
         ev += [(float(t), _VOPOS, i) for i, t in enumerate(inputs.vo_position.t) if t > t_init]
     for i, m in enumerate(inputs.vo):
@@ -56,6 +60,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     k0 = int(np.searchsorted(ts, init.t, side="right")) - 1
     events = _events(inputs, init.t)
     gates = {"gnss": chi2_gate(sc.gnss.gate_probability, 2), "wheel": chi2_gate(sc.wheel.gate_probability, 1),
+             "nhc": chi2_gate(0.9999, 1),
              "vo_position": chi2_gate(sc.vo_position.gate_probability, 2)}
     updates: list[UpdateRecord] = []
     notes = list(inputs.notes)
@@ -102,8 +107,8 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
         elif kind == _WHEEL:
             w = inputs.wheel
             updates.append(ekf.update_speed(float(w.speed_mps[i]), sc.wheel.sigma_mps, gates["wheel"], t))
-            if sc.wheel.nonholonomic:
-                updates.append(ekf.update_lateral(sc.wheel.sigma_lateral_mps, gates["wheel"], t))
+        elif kind == _NHC:
+            updates.append(ekf.update_lateral(sc.nonholonomic.sigma_lateral_mps, gates["nhc"], t))
         elif kind == _VOPOS:
             v = inputs.vo_position
             updates.append(ekf.update_position(np.array([v.ned[i, 1], v.ned[i, 0]]), v.sigma[i, [1, 0]],

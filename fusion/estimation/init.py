@@ -65,6 +65,14 @@ def initial_state(inputs: Inputs) -> InitialState:
     usable = (gnss.reason == "") & (gnss.t >= t0 + c.gravity_window_s)
     if c.heading_deg is None:
         usable &= np.isfinite(gnss.course_rad) & (gnss.speed_mps >= c.min_speed_mps)
+        # a velocity 0.5-3 s earlier exists, to separate the acceleration from gravity in the tilt
+        has_prev = np.zeros(len(gnss), bool)
+        fin = np.isfinite(gnss.course_rad) & np.isfinite(gnss.speed_mps)
+        for j in np.flatnonzero(usable):
+            back = (gnss.t[j] - gnss.t[:j] >= 0.5 * c.gravity_window_s) & (gnss.t[j] - gnss.t[:j] <= 3.0) & fin[:j]
+            has_prev[j] = back.any()
+        if len(gnss) > 1 and np.median(np.diff(gnss.t)) <= 3.0:  # sparse fixes cannot resolve it anyway
+            usable &= has_prev
         # driving straight: no heading change (gyro) over the interval the course describes
         for j in np.flatnonzero(usable):
             t_from = gnss.t[j - 1] if (gnss.course_is_chord and j > 0) else gnss.t[j] - c.gravity_window_s
@@ -114,22 +122,26 @@ def _tilt(inputs: Inputs, i: int, t_init: float, yaw: float) -> tuple[float, flo
     c = inputs.models.cfg.init
     imu, gnss = inputs.imu, inputs.gnss
     vel = np.column_stack([gnss.speed_mps * np.cos(gnss.course_rad), gnss.speed_mps * np.sin(gnss.course_rad)])
+    # a chord velocity (from the previous fix) is the mean over its interval: it belongs to the midpoint
+    t_v = gnss.t.copy()
+    if gnss.course_is_chord:
+        t_v[1:] = 0.5 * (gnss.t[1:] + gnss.t[:-1])
     ok = np.isfinite(vel).all(axis=1)
-    prev = np.flatnonzero(ok[:i] & (gnss.t[:i] <= t_init - 0.5 * c.gravity_window_s)
-                          & (gnss.t[:i] >= t_init - 3.0))  # longer intervals do not resolve the acceleration
-    if len(prev):
+    prev = np.flatnonzero(ok[:i] & (t_v[:i] <= t_v[i] - 0.5 * c.gravity_window_s) & (t_v[:i] >= t_v[i] - 3.0))
+    if len(prev):  # longer intervals do not resolve the acceleration
         j = int(prev[-1])
-        t_a = float(gnss.t[j])
-        a_kin = np.append((vel[i] - vel[j]) / (t_init - t_a), 0.0)
-        how = f"tilt from gravity minus the GNSS acceleration over {t_init - t_a:.1f} s"
+        t_a, t_b = float(t_v[j]), float(t_v[i])
+        a_kin = np.append((vel[i] - vel[j]) / (t_b - t_a), 0.0)
+        how = f"tilt from gravity minus the GNSS acceleration over {t_b - t_a:.1f} s"
     else:
-        t_a = max(t_init - c.gravity_window_s, float(imu.stamp_s[0]))
+        t_a, t_b = max(t_init - c.gravity_window_s, float(imu.stamp_s[0])), t_init
         a_kin = np.zeros(3)
-        how = f"tilt from gravity over {t_init - t_a:.1f} s"
-    k = np.flatnonzero((imu.stamp_s >= t_a) & (imu.stamp_s <= t_init))
+        how = f"tilt from gravity over {t_b - t_a:.1f} s"
+    k = np.flatnonzero((imu.stamp_s >= t_a) & (imu.stamp_s <= t_b))
     if len(k) < 2:
         k = np.arange(min(len(imu.stamp_s), 10))
-    # rotate each specific force into the body axes at the window's end: f_end = R_end^T R_k f_k
+    # rotate each specific force into the body axes at the window's end: f_end = R_end^T R_k f_k (the window
+    # ends at most half a fix interval before t_init; the attitude change over that gap is neglected)
     R = np.eye(3)
     fs = np.zeros((len(k), 3))
     fs[-1] = imu.accel_mps2[k[-1]]
