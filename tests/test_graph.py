@@ -1,0 +1,163 @@
+"""Factor-graph smoother: filtered = Kalman in the linear case, simulation accuracy, modes, late input."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from fusion.config import Config, load_config
+from fusion.core.metrics import evaluate
+from fusion.estimation import graph as G
+from fusion.estimation.ekf_runner import run_ekf
+from fusion.estimation.inputs import Ablation, prepare_inputs
+from fusion.sim.config import load_scenario
+from fusion.sim.simulate import simulate
+
+from conftest import ROOT
+
+NO_WHEEL = {"wheel": {"enabled": False}}
+
+
+@pytest.fixture(scope="module")
+def urban60():
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0, **NO_WHEEL}), 2)
+    return ds
+
+
+def _ate_h(tr, gt, align="se3"):
+    return evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align=align)["ate"]["horizontal"]["rmse"]
+
+
+def test_filtered_estimate_equals_kalman_filter_in_the_linear_gaussian_case():
+    """A constant-velocity chain with position measurements in iSAM2 (the smoother's factorisation): the
+    newest state after each update (what GraphSmoother reports as filtered) and its marginal covariance
+    equal a Kalman filter's to 1e-9."""
+    rng = np.random.default_rng(0)
+    dt, q, r = 0.1, 0.3, 0.5
+    F = np.array([[1.0, dt], [0.0, 1.0]])
+    Qd = q**2 * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+    H = np.array([[1.0, 0.0]])
+    x, P = np.array([0.0, 1.0]), np.diag([4.0, 1.0])
+    params = gtsam.ISAM2Params()
+    params.setFactorization(Config().graph.factorization)
+    gn = gtsam.ISAM2GaussNewtonParams()
+    gn.setWildfireThreshold(0.0)  # exact back-substitution for a 1e-9 comparison
+    params.setOptimizationParams(gn)
+    isam = gtsam.ISAM2(params)
+    lin_point = lambda key, val: (lambda v: (v.insert(key, val), v)[1])(gtsam.Values())  # noqa: E731
+    g = gtsam.NonlinearFactorGraph()
+    g.add(gtsam.PriorFactorVector(0, x, gtsam.noiseModel.Gaussian.Covariance(P)))
+    isam.update(g, lin_point(0, x))
+    truth = np.array([0.0, 1.0])
+    for k in range(1, 60):
+        truth = F @ truth + rng.multivariate_normal(np.zeros(2), Qd)
+        x, P = F @ x, F @ P @ F.T + Qd
+        g = gtsam.NonlinearFactorGraph()
+        point = gtsam.Values()
+        point.insert(k - 1, isam.calculateEstimateVector(k - 1))
+        point.insert(k, x)
+        # a linear factor linearised at its own point stays exact: J (x - x0) - b with b = -J x0 + 0
+        b = -(F @ point.atVector(k - 1) - point.atVector(k))
+        W = np.linalg.inv(np.linalg.cholesky(Qd))  # whiten: the factor wants a diagonal (unit) model
+        motion = gtsam.JacobianFactor(k - 1, W @ F, k, -W, W @ b, gtsam.noiseModel.Unit.Create(2))
+        g.add(gtsam.LinearContainerFactor(motion, point))
+        values = gtsam.Values()
+        values.insert(k, x)
+        if k % 2 == 0:
+            z = H @ truth + rng.normal(0, r, 1)
+            S = H @ P @ H.T + r**2
+            K = P @ H.T / S
+            x = x + (K @ (z - H @ x)).ravel()
+            P = (np.eye(2) - K @ H) @ P
+            meas = gtsam.JacobianFactor(k, H, z - H @ point.atVector(k), gtsam.noiseModel.Isotropic.Sigma(1, r))
+            g.add(gtsam.LinearContainerFactor(meas, point))
+        isam.update(g, values)
+        est = isam.calculateEstimateVector(k)
+        assert np.abs(est - x).max() < 1e-9, (k, est, x)
+        assert np.abs(isam.marginalCovariance(k) - P).max() < 1e-9
+
+
+def test_noiseless_simulation_error_is_small():
+    """Noiseless sensors: smoothed horizontal ATE below 0.05 m (no alignment)."""
+    over = {"duration_s": 60.0, "noiseless": True, **NO_WHEEL,
+            "imu": {"accel_static_bias": [0, 0, 0], "gyro_static_bias": [0, 0, 0]}}
+    ds, _ = simulate(load_scenario("urban-loop", over), 0)
+    r = G.run_graph(prepare_inputs(ds, Config()), Config(), "isam2")
+    gt = ds.recording.ground_truth
+    assert _ate_h(r.trajectories["smoothed"], gt, "none") < 0.05
+    assert _ate_h(r.trajectories["filtered"], gt, "none") < 0.10
+
+
+def test_isam2_matches_batch_and_filtered_beats_ekf(urban60):
+    cfg = Config()
+    inp = prepare_inputs(urban60, cfg)
+    gt = urban60.recording.ground_truth
+    isam = G.run_graph(inp, cfg, "isam2")
+    batch = G.run_graph(inp, cfg, "batch")
+    ekf = run_ekf(inp, cfg.ekf)
+    a_i, a_b = _ate_h(isam.trajectories["smoothed"], gt), _ate_h(batch.trajectories["smoothed"], gt)
+    a_f, a_e = _ate_h(isam.trajectories["filtered"], gt), _ate_h(ekf.trajectories["ekf"], gt)
+    print(f"urban-loop 60 s horizontal ATE: isam2 {a_i:.3f}, batch {a_b:.3f}, filtered {a_f:.3f}, EKF {a_e:.3f} m")
+    assert abs(a_i - a_b) <= 0.03 * a_b
+    assert a_i < 0.35 and a_f <= a_e
+
+
+def test_late_gnss_is_inserted_at_its_true_time(urban60):
+    """Every third fix arrives 300 ms late: the smoothed trajectory equals the in-order one within 3 cm."""
+    cfg = Config()
+    inp = prepare_inputs(urban60, cfg)
+    ref = G.run_graph(inp, cfg, "isam2")
+    late = {i: 0.3 for i in range(0, len(inp.gnss), 3)}
+    r = G.run_graph(inp, cfg, "isam2", late=late)
+    assert r.timing["late_measurements"] >= 150  # the fixes after the start (t > 9.5 s)
+    a, b = ref.trajectories["smoothed"], r.trajectories["smoothed"]
+    assert len(a) == len(b)
+    assert np.abs(a.p_ned[:, :2] - b.p_ned[:, :2]).max() < 0.03
+
+
+def test_fixed_lag_takes_out_of_order_input_and_stays_bounded(urban60):
+    cfg = Config()
+    inp = prepare_inputs(urban60, cfg)
+    late = {i: 0.3 for i in range(0, len(inp.gnss), 2)}
+    r = G.run_graph(inp, cfg, "fixed-lag", late=late)
+    gt = urban60.recording.ground_truth
+    assert r.timing["recoveries"] == 0
+    assert _ate_h(r.trajectories["smoothed"], gt) < 0.5 and _ate_h(r.trajectories["filtered"], gt) < 1.0
+
+
+def test_a_gtsam_failure_is_recovered_and_reported(urban60, monkeypatch):
+    cfg = Config()
+    inp = prepare_inputs(urban60, cfg)
+    calls = {"n": 0}
+    real = G.GraphSmoother._solve
+
+    def flaky(self):
+        calls["n"] += 1
+        if calls["n"] == 100:
+            self.new_factors = gtsam.NonlinearFactorGraph()
+            raise RuntimeError("Indeterminant linear system detected while working near variable x99")
+        return real(self)
+
+    monkeypatch.setattr(G.GraphSmoother, "_solve", flaky)
+    r = G.run_graph(inp, cfg, "isam2")
+    assert r.timing["recoveries"] == 1 and any("re-anchored" in n for n in r.notes)
+    assert _ate_h(r.trajectories["smoothed"], urban60.recording.ground_truth) < 1.0
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_kitti00_full_length_with_decimated_gnss(kitti00_dataset):
+    from fusion.tools.dataset import read_dataset
+
+    cfg = load_config(ROOT / "data" / "configs" / "kitti00.yaml")
+    ds = read_dataset(kitti00_dataset)
+    inp = prepare_inputs(ds, cfg, Ablation(gnss_decimate=10))
+    r = G.run_graph(inp, cfg, "isam2")
+    gt = ds.recording.ground_truth
+    sm = evaluate(*(getattr(r.trajectories["smoothed"], k) for k in ("t", "p_ned", "q_wxyz")),
+                  gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align="se3")
+    print(f"KITTI 00 --gnss-decimate 10 isam2: smoothed ATE {sm['ate']['rmse']:.3f} m "
+          f"(horizontal {sm['ate']['horizontal']['rmse']:.3f}), {sm['duration_s']:.0f} s")
+    assert sm["duration_s"] > 370
+    assert sm["ate"]["horizontal"]["rmse"] < 3.0
