@@ -180,6 +180,7 @@ class EstimatorName(StrEnum):
     ISAM2 = "isam2"
     FIXED_LAG = "fixed-lag"
     BATCH = "batch"
+    ONLINE = "online"
 
 
 @app.command()

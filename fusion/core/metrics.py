@@ -5,8 +5,9 @@
 - Alignment: ``none``, ``se3``, ``posyaw`` (translation + yaw, 4-DOF) or ``sim3``, by Umeyama
   (:mod:`fusion.core.alignment`) on the associated positions.
 - ATE: statistics of ``|p_ref - align(p_est)|``; also horizontal and vertical parts and the attitude error.
-- RPE: over pairs ``delta`` apart (in time or distance travelled), the translation error of the relative
-  motion (evo's definition, ``|trans((P_i^-1 P_j)^-1 (Q_i^-1 Q_j))|``) and its rotation angle.
+- RPE: over consecutive segments ``delta`` long (distance travelled or time; evo's default pairing), the
+  translation error of the relative motion (evo's definition, ``|trans((Q_i^-1 Q_j)^-1 (P_i^-1 P_j))|``)
+  and its rotation angle. KITTI drift uses every start instead (the devkit's pairing).
 """
 
 from __future__ import annotations
@@ -84,7 +85,8 @@ def _poses(p: np.ndarray, R: np.ndarray) -> np.ndarray:
 
 
 def rpe_pairs(a: Associated, delta: float, unit: str) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (i, j): j the first sample at least ``delta`` after i, in seconds or metres travelled."""
+    """Index pairs (i, j) from every start i: j the first sample at least ``delta`` after i, in seconds or
+    metres travelled (the KITTI devkit's pairing, used by :func:`kitti_drift`)."""
     if unit == "s":
         key = a.t
     elif unit == "m":
@@ -96,8 +98,28 @@ def rpe_pairs(a: Associated, delta: float, unit: str) -> tuple[np.ndarray, np.nd
     return i, j[i]
 
 
+def consecutive_pairs(a: Associated, delta: float, unit: str) -> tuple[np.ndarray, np.ndarray]:
+    """evo's default pairs: walk the reference, start a new segment each time ``delta`` (path length in
+    metres, or time in seconds) has accumulated since the last one; pairs are consecutive segment ends."""
+    if unit == "m":
+        step = np.concatenate([[0.0], np.linalg.norm(np.diff(a.ref_p, axis=0), axis=1)])
+    elif unit == "s":
+        step = np.concatenate([[0.0], np.diff(a.t)])
+    else:
+        raise ValueError(f"unit must be 's' or 'm', not {unit}")
+    ids, acc = [0], 0.0
+    for k in range(1, len(step)):
+        acc += step[k]
+        if acc >= delta:
+            ids.append(k)
+            acc = 0.0
+    ids = np.asarray(ids)
+    return ids[:-1], ids[1:]
+
+
 def rpe(a: Associated, S: Similarity, delta: float, unit: str = "m") -> dict:
-    i, j = rpe_pairs(a, delta, unit)
+    """Relative pose error over consecutive segments of ``delta`` (evo's default pairing)."""
+    i, j = consecutive_pairs(a, delta, unit)
     if not len(i):
         return {"delta": delta, "unit": unit, "translation": _stats(np.zeros(0)), "rotation_deg": _stats(np.zeros(0)),
                 "n": 0}
@@ -128,9 +150,12 @@ def kitti_drift(a: Associated, S: Similarity, lengths=(100, 200, 300, 400, 500, 
             "r_rel_deg_per_100m": float(np.mean(np.concatenate(r_rel)))}
 
 
-def evaluate(t_est, p_est, q_est, t_ref, p_ref, q_ref, *, align: Align | str = Align.SE3, max_gap_s: float = 0.1,
+def evaluate(t_est, p_est, q_est, t_ref, p_ref, q_ref, *, align: Align | str = Align.SE3, max_gap_s: float | None = None,
              rpe_delta_m: float = 100.0, rpe_delta_s: float = 1.0) -> dict:
-    """The metrics dictionary written to ``metrics.json`` (metres, degrees)."""
+    """The metrics dictionary written to ``metrics.json`` (metres, degrees). ``max_gap_s`` defaults to 1.5
+    reference intervals (at least 0.1 s), so a sparse reference is interpolated between neighbours only."""
+    if max_gap_s is None:
+        max_gap_s = max(0.1, 1.5 * float(np.median(np.diff(t_ref)))) if len(t_ref) > 1 else 0.1
     a = associate(t_est, p_est, q_est, t_ref, p_ref, q_ref, max_gap_s)
     if len(a.t) < 3:
         raise ValueError(f"only {len(a.t)} estimate times overlap the reference (max gap {max_gap_s} s)")

@@ -15,6 +15,7 @@ class Estimator(StrEnum):
     ISAM2 = "isam2"
     FIXED_LAG = "fixed-lag"
     BATCH = "batch"
+    ONLINE = "online"
 
 
 def run_estimator(name: Estimator | str, inputs: Inputs, cfg: Config,

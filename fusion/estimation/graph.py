@@ -161,23 +161,29 @@ class VoFactor:
         return gtsam.CustomFactor(model, [ki, kj], error)
 
 
-def late_position_factor(kx: int, kv: int, kb: int, pim: gtsam.PreintegratedCombinedMeasurements, bias,
-                         z: np.ndarray, lever: np.ndarray, model) -> gtsam.CustomFactor:
+def late_position_factor(kx: int, kv: int, pim: gtsam.PreintegratedCombinedMeasurements, bias,
+                         z: np.ndarray, lever: np.ndarray, sigmas: np.ndarray, pose: gtsam.Pose3,
+                         vel: np.ndarray) -> gtsam.LinearContainerFactor:
     """A position measured between keyframes: the state at its time is the keyframe's propagated by the IMU
-    preintegrated up to that time (bias fixed at its estimate when the measurement came)."""
+    preintegrated up to that time (bias held at its estimate when the measurement came).
+
+    Linearised once at the keyframe's current estimate (``LinearContainerFactor``, evaluated in C++; a Python
+    factor would be re-evaluated at every iSAM2 update). No robust kernel: the measurement is weighted as a
+    Gaussian at the linearisation point."""
 
     def residual(values: gtsam.Values) -> np.ndarray:
         nav = pim.predict(gtsam.NavState(values.atPose3(kx), values.atVector(kv)), bias)
-        pose = nav.pose()
-        return pose.translation() + pose.rotation().rotate(lever) - z
+        p = nav.pose()
+        return p.translation() + p.rotation().rotate(lever) - z
 
-    def error(this, values, H):
-        if H is not None:
-            J = _numeric_jacobians(residual, values, [kx, kv])
-            H[0], H[1] = J[0], J[1]
-        return residual(values)
-
-    return gtsam.CustomFactor(model, [kx, kv], error)
+    point = gtsam.Values()
+    point.insert(kx, pose)
+    point.insert(kv, np.asarray(vel, float))
+    r0 = residual(point)
+    Jx, Jv = _numeric_jacobians(residual, point, [kx, kv])
+    w = 1.0 / np.asarray(sigmas, float)
+    lin = gtsam.JacobianFactor(kx, w[:, None] * Jx, kv, w[:, None] * Jv, -w * r0, gtsam.noiseModel.Unit.Create(3))
+    return gtsam.LinearContainerFactor(lin, point)
 
 
 # --------------------------------------------------------------------------------------- smoother
@@ -529,7 +535,9 @@ class GraphSmoother:
         from the keyframe to the fix's time (exact up to the bias held at its current estimate)."""
         base = self.kf_est.get(i)
         bias = base.bias if base is not None else self.new_values.atConstantBias(B(i))
-        z_down = (base.pose if base is not None else self.new_values.atPose3(X(i))).translation()[2]
+        pose = base.pose if base is not None else self.new_values.atPose3(X(i))
+        vel = base.velocity if base is not None else self.new_values.atVector(V(i))
+        z_down = pose.translation()[2]
         pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias)
         self._integrate_range(pim, self.kf_t[i], p.t)
         z, sh, sv = p.data
@@ -538,8 +546,7 @@ class GraphSmoother:
         zz = np.array(z, float)
         if not g.use_altitude or not np.isfinite(zz[2]):
             zz[2] = z_down
-        model = _robust(g.robust, g.robust_k, gtsam.noiseModel.Diagonal.Sigmas(np.array([sh, sh, sd])))
-        self._add(late_position_factor(X(i), V(i), B(i), pim, bias, zz, self.m.lever_arm_m, model))
+        self._add(late_position_factor(X(i), V(i), pim, bias, zz, self.m.lever_arm_m, np.array([sh, sh, sd]), pose, vel))
         self.stats.gnss_used += 1
 
     def _integrate_range(self, pim, t0: float, t1: float) -> None:
@@ -682,9 +689,10 @@ def _trajectory(name: str, ests: list[Estimate], causal: bool, covs: dict | None
 
 
 def feed(smoother: GraphSmoother, inputs: Inputs, t_init: float, progress: Callable[[float], None] | None,
-         late: dict[int, float] | None = None) -> list:
-    """Replay the inputs into the smoother in time order. ``late`` maps a GNSS row to a delivery delay [s]
-    (tests of out-of-order input). Returns the condition-evaluator refusals as update records."""
+         late: dict[int, float] | None = None, speed: float = 0.0) -> list:
+    """Replay the inputs into the smoother in arrival order. ``late`` maps a GNSS row to a delivery delay [s]
+    (out-of-order input). ``speed`` > 0 paces the replay at that multiple of real time (online mode), else
+    as fast as possible. Returns the condition-evaluator refusals as update records."""
     from fusion.estimation.ekf import UpdateRecord
 
     events: list[tuple[float, int, int]] = []
@@ -715,9 +723,15 @@ def feed(smoother: GraphSmoother, inputs: Inputs, t_init: float, progress: Calla
     events.sort()
     n = len(events)
     every = max(n // 200, 1)
+    wall0 = time.perf_counter()
+    t0 = events[0][0] if events else 0.0
     for c, (t, kind, i) in enumerate(events):
+        if speed > 0:  # real-time replay: wait until this record's arrival time
+            wait = wall0 + (t - t0) / speed - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
         if kind == 4:
-            smoother.add_imu(t, imu.accel_mps2[i], imu.gyro_radps[i])
+            smoother.add_imu(t, imu.accel_mps2[i], imu.gyro_radps[i], time.perf_counter())
         elif kind == 0:
             smoother.add_wheel(t, float(inputs.wheel.speed_mps[i]))
         elif kind == 1:
@@ -739,7 +753,7 @@ def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callab
     filtered: list[Estimate] = []
     smoother = GraphSmoother(inputs.models, cfg, init, "isam2" if mode == "batch" else mode, filtered.append,
                              keep_graph=mode == "batch")
-    refused = feed(smoother, inputs, init.t, progress, late)
+    refused = feed(smoother, inputs, init.t, progress, late, cfg.graph.online_speed if mode == "online" else 0.0)
     wall_filter = time.perf_counter() - wall0
     notes = list(inputs.notes) + smoother.stats.notes + smoother.stats.recoveries
     trajectories: dict[str, Trajectory] = {}
@@ -782,6 +796,9 @@ def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callab
                    "update_ms_p50": float(np.percentile(upd, 50)) if len(upd) else float("nan"),
                    "update_ms_p99": float(np.percentile(upd, 99)) if len(upd) else float("nan"),
                    "late_measurements": smoother.stats.late, "recoveries": len(smoother.stats.recoveries)})
+    lat = np.array([e.latency_s for e in filtered if np.isfinite(e.latency_s)]) * 1e3
+    if len(lat):  # from the IMU sample that closed a keyframe to its estimate
+        timing.update({"latency_ms_p50": float(np.percentile(lat, 50)), "latency_ms_p99": float(np.percentile(lat, 99))})
     return RunResult(mode, trajectories, refused, timing, notes, init.how)
 
 

@@ -152,6 +152,11 @@ def prepare_inputs(dataset, cfg: Config, ablation: Ablation = Ablation(),
         chord = not np.isfinite(course).any()
         if chord:
             speed, course = course_from_positions(g.stamp_s, ned)
+            # a chord shorter than 3 sigma of the difference of two fixes is noise, not motion
+            moved = speed * np.concatenate([[np.nan], np.diff(g.stamp_s)])
+            with np.errstate(invalid="ignore"):
+                noise = ~(moved > 3.0 * np.sqrt(2.0) * sig_h)
+            speed, course = np.where(noise, np.nan, speed), np.where(noise, np.nan, course)
             notes.append("GNSS has no course: speed and course taken from position differences")
         gnss = GnssObs(g.stamp_s, ned, sig_h, np.maximum(sig_v, models.cfg.gnss.sigma_floor_m), reason,
                        speed, course, chord)

@@ -59,8 +59,13 @@ def evaluate_result(result: RunResult, gt, align: str = "se3") -> dict:
     """Metrics of each trajectory of a run against ground truth, keyed ``estimator`` / ``estimator-filtered``."""
     from fusion.core.metrics import evaluate
 
+    from fusion.errors import EstimatorError
+
     out = {}
     for key, tr in result.trajectories.items():
         name = result.estimator if key in ("ekf", "smoothed", "batch") else f"{result.estimator}-{key}"
-        out[name] = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align=align)
+        try:
+            out[name] = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align=align)
+        except ValueError as exc:
+            raise EstimatorError(f"{name}: cannot evaluate against the ground truth: {exc}") from None
     return out

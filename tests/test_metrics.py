@@ -1,0 +1,78 @@
+"""Metrics: closed forms and a cross-check against evo (the reference implementation users know)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusion.core import metrics as M
+from fusion.core.frames import euler_zyx_to_rot, rot_to_quat_wxyz
+
+
+def _traj(n=400, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * 0.1
+    yaw = np.cumsum(rng.normal(0, 0.02, n))
+    p = np.column_stack([np.cumsum(np.cos(yaw)), np.cumsum(np.sin(yaw)), 0.1 * np.sin(t / 5)])
+    q = rot_to_quat_wxyz(euler_zyx_to_rot(yaw, 0.01 * np.sin(t), 0.01 * np.cos(t)))
+    return t, p, q
+
+
+def _perturb(t, p, q, seed=1, scale=1.0):
+    rng = np.random.default_rng(seed)
+    R = euler_zyx_to_rot(0.3, 0.02, -0.01)
+    pe = scale * (p @ R.T) + np.array([5.0, -3.0, 1.0]) + rng.normal(0, 0.2, p.shape)
+    qe = rot_to_quat_wxyz(R @ M.quat_wxyz_to_rot(q) @ euler_zyx_to_rot(*rng.normal(0, 0.01, (3, len(t)))))
+    return pe, qe
+
+
+def test_alignment_removes_a_rigid_transform_exactly():
+    t, p, q = _traj()
+    R = euler_zyx_to_rot(0.7, 0.0, 0.0)
+    pe = (p - np.array([1.0, 2.0, 0.0])) @ R.T
+    qe = rot_to_quat_wxyz(R @ M.quat_wxyz_to_rot(q))
+    for mode in ("se3", "posyaw"):
+        out = M.evaluate(t, pe, qe, t, p, q, align=mode)
+        assert out["ate"]["rmse"] < 1e-9 and out["ate"]["rotation_deg"]["max"] < 1e-5
+    assert M.evaluate(t, pe, qe, t, p, q, align="none")["ate"]["rmse"] > 1.0
+
+
+def test_association_interpolates_the_reference():
+    t, p, q = _traj()
+    te = t[:-1] + 0.05  # halfway between reference samples
+    pe = 0.5 * (p[:-1] + p[1:])
+    out = M.associate(te, pe, q[:-1], t, p, q, 0.1)
+    assert len(out.t) == len(te) and np.abs(out.ref_p - pe).max() < 1e-12
+    assert len(M.associate(te + 100.0, pe, q[:-1], t, p, q, 0.1).t) == 0
+
+
+@pytest.mark.parametrize("mode,evo_flags", [("none", (False, False)), ("se3", (True, False)), ("sim3", (True, True))])
+def test_ate_and_rpe_equal_evo(mode, evo_flags):
+    from evo.core import metrics as em
+    from evo.core.trajectory import PoseTrajectory3D
+
+    t, p, q = _traj()
+    pe, qe = _perturb(t, p, q, scale=1.05 if mode == "sim3" else 1.0)
+    ours = M.evaluate(t, pe, qe, t, p, q, align=mode, rpe_delta_m=10.0)
+    ref = PoseTrajectory3D(positions_xyz=p, orientations_quat_wxyz=q, timestamps=t)
+    est = PoseTrajectory3D(positions_xyz=pe, orientations_quat_wxyz=qe, timestamps=t)
+    align, scale = evo_flags
+    if align:
+        est.align(ref, correct_scale=scale)
+    ape = em.APE(em.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    st = ape.get_all_statistics()
+    for k in ("rmse", "mean", "median", "max"):
+        assert ours["ate"][k] == pytest.approx(st[k], abs=1e-6)
+    rpe = em.RPE(em.PoseRelation.translation_part, delta=10.0, delta_unit=em.Unit.meters, all_pairs=False,
+                 pairs_from_reference=True)
+    rpe.process_data((ref, est))
+    # pairs by the path length of the reference (evo_rpe --pairs_from_reference), on the same samples
+    assert ours["rpe"]["translation"]["rmse"] == pytest.approx(rpe.get_statistic(em.StatisticsType.rmse), abs=1e-6)
+
+
+def test_nees_of_a_consistent_error_is_its_dimension():
+    rng = np.random.default_rng(0)
+    P = np.array([[4.0, 1.0], [1.0, 2.0]])
+    e = rng.multivariate_normal(np.zeros(2), P, 20000)
+    assert M.nees(e, np.broadcast_to(P, (len(e), 2, 2))).mean() == pytest.approx(2.0, rel=0.03)
