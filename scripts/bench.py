@@ -71,6 +71,205 @@ def io_kitti00() -> None:
             print("  pandas not installed: peer skipped")
 
 
+def _kitti(tmp: str):
+    from fusion.config import load_config
+    from fusion.tools.dataset import read_dataset, write_dataset
+    from fusion.tools.readers import kitti_gtsam
+
+    out = Path(tmp) / "k00"
+    write_dataset(kitti_gtsam.convert("default", ROOT / "data" / "kitti00_groundtruth"), out)
+    return read_dataset(out), load_config(ROOT / "data" / "configs" / "kitti00.yaml")
+
+
+class _NumpyEkf:
+    """The same 7-state equations written the straightforward way: the analytic model of
+    :func:`fusion.estimation.ekf.process`, ``np.linalg.inv`` for the gain, the short covariance update (no
+    Joseph form, no symmetrisation, no gate). The peer of the EKF step cost."""
+
+    def __init__(self, gyro_nd, accel_nd):
+        self.x, self.P, self.g, self.a = np.zeros(7), np.eye(7), gyro_nd, accel_nd
+
+    def predict(self, w, f, dt):
+        from fusion.estimation.ekf import process, process_noise
+
+        xn, A = process(self.x, w, f, dt)
+        F = np.eye(7) + A * dt
+        self.P = F @ self.P @ F.T + process_noise(self.x, dt, self.g, self.a)
+        self.x = xn
+
+    def update(self, z, sigma):
+        H = np.zeros((2, 7))
+        H[0, 0] = H[1, 1] = 1
+        S = H @ self.P @ H.T + np.eye(2) * sigma**2
+        K = self.P @ H.T @ np.linalg.inv(S)
+        self.x = self.x + K @ (z - H @ self.x)
+        self.P = (np.eye(7) - K @ H) @ self.P
+
+
+@case
+def ekf_step() -> None:
+    """EKF predict/update cost (us) and steps/s; peers: straightforward numpy EKF, filterpy (if installed)."""
+    from fusion.estimation.ekf import EkfSensorFusion
+
+    rng = np.random.default_rng(0)
+    n = 5000
+    w, f = rng.normal(0, 0.1, (n, 3)), rng.normal(0, 1, (n, 3)) + np.array([0, 0, -9.81])
+    ekf = EkfSensorFusion(1e-3, 1e-2)
+    ekf.initialization(np.array([0, 0, 0.3, 0.01, 0.02, 5, 3.0]), np.ones(7))
+    peer = _NumpyEkf(1e-3, 1e-2)
+    peer.x = ekf.x.copy()
+
+    def ours_predict():
+        for k in range(n):
+            ekf.predict(w[k], f[k], 0.01)
+
+    def peer_predict():
+        for k in range(n):
+            peer.predict(w[k], f[k], 0.01)
+
+    z = rng.normal(0, 1, (n, 2))
+
+    def ours_update():
+        for k in range(n):
+            ekf.update_gnss(z[k], 1.0, np.zeros(3), np.inf)
+
+    def peer_update():
+        for k in range(n):
+            peer.update(z[k], 1.0)
+
+    tp, tq = best_of(ours_predict, 3) / n, best_of(peer_predict, 3) / n
+    tu, tv = best_of(ours_update, 3) / n, best_of(peer_update, 3) / n
+    print(f"  predict: ours {tp * 1e6:7.1f} us ({1 / tp:9,.0f}/s)   numpy peer {tq * 1e6:7.1f} us   ratio ours/peer {tp / tq:5.2f}")
+    print(f"  update : ours {tu * 1e6:7.1f} us ({1 / tu:9,.0f}/s)   numpy peer {tv * 1e6:7.1f} us   ratio ours/peer {tu / tv:5.2f}"
+          "  (ours: Joseph form + NIS gate)")
+    try:
+        from filterpy.kalman import ExtendedKalmanFilter  # noqa: F401
+
+        print("  filterpy: installed but not wired (its EKF takes a user Jacobian per call)")
+    except ImportError:
+        print("  filterpy not installed: peer skipped (pip install filterpy to add it)")
+
+
+@case
+def estimators_kitti00() -> None:
+    """Real-time factor and update latency on KITTI 00 (10 Hz keyframes): EKF, isam2, fixed-lag, online, batch;
+    peer: a straightforward iSAM2 loop (default params, full calculateEstimate() every keyframe)."""
+    from fusion.core.metrics import evaluate
+    from fusion.estimation.api import run_estimator
+    from fusion.estimation.inputs import Ablation, prepare_inputs
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ds, cfg = _kitti(tmp)
+        gt = ds.recording.ground_truth
+        for dec in (1, 10):
+            inp = prepare_inputs(ds, cfg, Ablation(gnss_decimate=dec))
+            print(f"  --gnss-decimate {dec}")
+            for name in ("ekf", "isam2", "fixed-lag", "online", "batch"):
+                r = run_estimator(name, inp, cfg)
+                t = r.timing
+                figs = []
+                for key, tr in r.trajectories.items():
+                    m = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align="se3")
+                    figs.append(f"{key} ATE {m['ate']['rmse']:.2f} m (h {m['ate']['horizontal']['rmse']:.2f})")
+                lat = (f", update p50 {t['update_ms_p50']:.2f} / p99 {t['update_ms_p99']:.2f} ms"
+                       if "update_ms_p50" in t else "")
+                print(f"    {name:9s}: {t['wall_s']:6.2f} s wall, {t['realtime_factor']:6.0f}x real time{lat}; " + "; ".join(figs))
+        _naive_isam2(ds, cfg)
+
+
+def _naive_isam2(ds, cfg) -> None:
+    """The loop of GTSAM's own IMUKittiExampleGPS style: CombinedImuFactor + GPSFactor, default ISAM2Params,
+    keyframes at 10 Hz, full calculateEstimate() after every update; same inputs and initial state."""
+    import gtsam
+    from gtsam.symbol_shorthand import B, V, X
+
+    from fusion.estimation.graph import imu_params
+    from fusion.estimation.init import initial_state
+    from fusion.estimation.inputs import prepare_inputs
+
+    inp = prepare_inputs(ds, cfg)
+    init = initial_state(inp)
+    params = imu_params(inp.models, cfg.graph.integration_sigma)
+    isam = gtsam.ISAM2(gtsam.ISAM2Params())
+    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    pose = gtsam.Pose3(gtsam.Rot3(init.ned_R_body), init.p_ned)
+    g.add(gtsam.PriorFactorPose3(X(0), pose, gtsam.noiseModel.Isotropic.Sigma(6, 0.5)))
+    g.add(gtsam.PriorFactorVector(V(0), init.v_ned, gtsam.noiseModel.Isotropic.Sigma(3, 0.5)))
+    g.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Isotropic.Sigma(6, 0.1)))
+    v.insert(X(0), pose), v.insert(V(0), init.v_ned), v.insert(B(0), gtsam.imuBias.ConstantBias())
+    isam.update(g, v)
+    imu, gnss = inp.imu, inp.gnss
+    ks = np.flatnonzero(imu.stamp_s > init.t)
+    k_gps = 0
+    nav, bias = gtsam.NavState(pose, init.v_ned), gtsam.imuBias.ConstantBias()
+    pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+    kf, t_kf, times = 0, init.t, []
+    wall0 = time.perf_counter()
+    for j in ks:
+        dt = imu.stamp_s[j] - imu.stamp_s[j - 1]
+        pim.integrateMeasurement(imu.accel_mps2[j - 1], imu.gyro_radps[j - 1], dt)
+        if imu.stamp_s[j] - t_kf < 0.1 - 1e-9:
+            continue
+        t0 = time.perf_counter()
+        kf += 1
+        g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        g.add(gtsam.CombinedImuFactor(X(kf - 1), V(kf - 1), X(kf), V(kf), B(kf - 1), B(kf), pim))
+        pred = pim.predict(nav, bias)
+        v.insert(X(kf), pred.pose()), v.insert(V(kf), pred.velocity()), v.insert(B(kf), bias)
+        while k_gps < len(gnss) and gnss.t[k_gps] <= imu.stamp_s[j]:
+            if gnss.t[k_gps] > t_kf:
+                g.add(gtsam.GPSFactor(X(kf), gnss.ned[k_gps], gtsam.noiseModel.Isotropic.Sigma(3, 1.5)))
+            k_gps += 1
+        try:
+            isam.update(g, v)
+            est = isam.calculateEstimate()
+        except RuntimeError as exc:
+            print(f"    naive iSAM2 loop: stopped at keyframe {kf} ({str(exc).split()[0]} ...), like GTSAM's example")
+            break
+        nav = gtsam.NavState(est.atPose3(X(kf)), est.atVector(V(kf)))
+        bias = est.atConstantBias(B(kf))
+        pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+        t_kf = imu.stamp_s[j]
+        times.append(time.perf_counter() - t0)
+    wall = time.perf_counter() - wall0
+    span = t_kf - init.t
+    ms = np.array(times) * 1e3
+    print(f"    naive loop: {kf} keyframes, {span:.0f} s of data in {wall:.2f} s ({span / wall:.0f}x real time), "
+          f"update p50 {np.percentile(ms, 50):.2f} / p99 {np.percentile(ms, 99):.2f} ms")
+
+
+@case
+def fixed_lag_latency() -> None:
+    """fixed-lag update latency against drive length (simulated urban-loop, 1 / 5 / 20 min): flat is the goal."""
+    from fusion.config import Config
+    from fusion.estimation.graph import run_graph
+    from fusion.estimation.inputs import prepare_inputs
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+
+    cfg = Config()
+    for minutes in (1, 5, 20):
+        ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0 * minutes}), 0)
+        for mode in ("fixed-lag", "isam2"):
+            r = run_graph(prepare_inputs(ds, cfg), cfg, mode)
+            t = r.timing
+            print(f"  {minutes:3d} min {mode:9s}: update p50 {t['update_ms_p50']:6.2f} ms, p99 {t['update_ms_p99']:7.2f} ms, "
+                  f"{t['realtime_factor']:5.0f}x real time")
+
+
+@case
+def simulate_urban_loop() -> None:
+    """Simulator: 60 s urban-loop at IMU 100 Hz, GNSS 10 Hz, wheel 50 Hz (no camera images yet); goal <= 60 s."""
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.dataset import write_dataset
+
+    scen = load_scenario("urban-loop", {"duration_s": 60.0})
+    with tempfile.TemporaryDirectory() as tmp:
+        t = best_of(lambda: write_dataset(simulate(scen, 0)[0], Path(tmp) / "s", overwrite=True), 3)
+    print(f"  generate + write: {t:.2f} s for 60 s of data ({60 / t:.0f}x real time)")
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "

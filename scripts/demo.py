@@ -1,12 +1,13 @@
 """The main job on embedded data: KITTI 00 (IMU + GPS from the gtsam wheel, ground truth from data/).
 
-Runs the most complete pipeline that exists today: convert -> validate -> summary (with GNSS in NED and the
-pre-processing report). Each step is the `fusion` command a user would type; the commands are printed.
-Later issues extend this script with the estimators and the comparison report.
+Runs the pipeline: convert -> validate -> summary -> the EKF baseline and the iSAM2 smoother (filtered and
+smoothed) on the same inputs and sensor models -> a table of their accuracy against the ground truth. Each
+step is the `fusion` command a user would type; the commands are printed.
 """
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -27,7 +28,19 @@ def main() -> int:
         "--force")
     run("validate", str(dataset))
     run("info", str(dataset), "--json", str(OUT / "kitti00_summary.json"))
-    print(f"\ndataset: {dataset}\nsummary: {OUT / 'kitti00_summary.json'}")
+    config = ROOT / "data" / "configs" / "kitti00.yaml"
+    rows = []
+    for est in ("ekf", "isam2"):
+        out = OUT / est
+        run("run", str(dataset), "--estimator", est, "--config", str(config), "--out", str(out))
+        for name, m in json.loads((out / "metrics.json").read_text()).items():
+            rows.append((name, m["ate"]["horizontal"]["rmse"], m["ate"]["rmse"], m["ate"]["rotation_deg"]["rmse"],
+                         m["t_rel_percent"]))
+    print("\nKITTI 00, every GNSS fix, SE(3)-aligned against the ground truth:")
+    print(f"  {'estimator':16s} {'ATE horiz m':>12s} {'ATE 3-D m':>10s} {'rot deg':>8s} {'t_rel %':>8s}")
+    for r in rows:
+        print(f"  {r[0]:16s} {r[1]:12.3f} {r[2]:10.3f} {r[3]:8.2f} {r[4]:8.2f}")
+    print(f"\ndataset: {dataset}\nresults: {OUT}/ekf, {OUT}/isam2 (trajectory.tum, *.csv, metrics.json)")
     return 0
 
 

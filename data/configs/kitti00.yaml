@@ -8,3 +8,7 @@
 sensors:
   imu:
     noise_scale: 30
+  # The graph also uses the GNSS altitude (sigma from the fix): without it the unobserved vertical channel
+  # drifts ~6 m over the drive. The document's EKF has no vertical state and holds down at its start value.
+  gnss:
+    use_altitude: true

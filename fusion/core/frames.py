@@ -28,6 +28,8 @@ FRD_R_CAMOPT = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 def wrap_angle(angle_rad: np.ndarray | float) -> np.ndarray | float:
     """Wrap to [-pi, pi). The one place in the package where angles are wrapped."""
+    if isinstance(angle_rad, float):  # scalar fast path (the EKF's inner loop); same result as below
+        return (angle_rad + np.pi) % (2.0 * np.pi) - np.pi
     wrapped = (np.asarray(angle_rad) + np.pi) % (2.0 * np.pi) - np.pi
     return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 

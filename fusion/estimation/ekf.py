@@ -49,8 +49,9 @@ def _rot_and_derivatives(psi: float, theta: float, phi: float):
 
 
 # ------------------------------------------------------------------------------------- process model
-def process(x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """``x_k = f(x_{k-1}, u)`` (Euler integration) and ``A = df/dx`` of the continuous model (F = I + A dt)."""
+def process(x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt: float, with_rotation: bool = False):
+    """``x_k = f(x_{k-1}, u)`` (Euler integration) and ``A = df/dx`` of the continuous model (F = I + A dt);
+    also ``R(psi, theta, phi)`` when ``with_rotation``."""
     psi, theta, phi = x[2], x[3], x[4]
     p, q, r = gyro
     ct, st, cp, sp = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
@@ -73,16 +74,17 @@ def process(x: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt: float) -> tu
     da = np.column_stack([dRpsi @ accel, dRth @ accel, dRph @ accel])  # d a_NED / d (psi, theta, phi)
     A[5, 2:5] = da[1]
     A[6, 2:5] = da[0]
-    return xn, A
+    return (xn, A, R) if with_rotation else (xn, A)
 
 
-def process_noise(x: np.ndarray, dt: float, gyro_nd: float, accel_nd: float) -> np.ndarray:
+def process_noise(x: np.ndarray, dt: float, gyro_nd: float, accel_nd: float, R: np.ndarray | None = None) -> np.ndarray:
     """``Q_d = G Qc G^T dt``: gyro white noise through the Euler-rate map E, accel noise through R."""
     psi, theta, phi = x[2], x[3], x[4]
     ct, st, cp, sp = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
     E = np.array([[0.0, sp / ct, cp / ct], [0.0, cp, -sp], [1.0, sp * st / ct, cp * st / ct]])
-    R = euler_zyx_to_rot(psi, theta, phi)
-    Rh = np.array([R[1], R[0]])  # rows E, N in the state order
+    if R is None:
+        R = _rot_and_derivatives(psi, theta, phi)[0]
+    Rh = R[[1, 0]]  # rows E, N in the state order
     Q = np.zeros((7, 7))
     Q[2:5, 2:5] = (gyro_nd * gyro_nd * dt) * (E @ E.T)
     Q[5:7, 5:7] = (accel_nd * accel_nd * dt) * (Rh @ Rh.T)
@@ -169,6 +171,7 @@ class EkfSensorFusion:
         self.x = np.zeros(N_STATE)
         self.P = np.eye(N_STATE)
         self.has_clone = False
+        self._eye = {N_STATE: np.eye(N_STATE), N_STATE + N_CLONE: np.eye(N_STATE + N_CLONE)}
 
     # The document passes p0, q0, r0 diagonals; here Q and R come from the shared sensor models (densities
     # and per-measurement sigmas), so only the initial state and its covariance remain.
@@ -189,9 +192,9 @@ class EkfSensorFusion:
         """Propagate by ``dt`` seconds (a float) with body rates [rad/s] and specific force [m/s^2]."""
         if not dt > 0:
             return
-        xs, A = process(self.x[:N_STATE], gyro, accel, dt)
+        xs, A, R = process(self.x[:N_STATE], gyro, accel, dt, with_rotation=True)
         F = np.eye(N_STATE) + A * dt
-        Q = process_noise(self.x, dt, self.gyro_nd, self.accel_nd)
+        Q = process_noise(self.x, dt, self.gyro_nd, self.accel_nd, R)
         xs[IDX_PSI] = wrap_angle(xs[IDX_PSI])
         if self.has_clone:  # the clone is static: F = blockdiag(F, I), Q = blockdiag(Q, 0)
             P = self.P
@@ -211,22 +214,23 @@ class EkfSensorFusion:
             H = np.hstack([H, np.zeros((H.shape[0], n - H.shape[1]))])
         y = np.asarray(z, float) - h
         for i in angle_rows:
-            y[i] = wrap_angle(y[i])
+            y[i] = wrap_angle(float(y[i]))
         PHt = self.P @ H.T
         S = H @ PHt + R
         S = 0.5 * (S + S.T)
-        nis = float(y @ np.linalg.solve(S, y))
+        sol = np.linalg.solve(S, np.column_stack([y, PHt.T]))  # S^-1 [y, H P] in one factorisation
+        nis = float(y @ sol[:, 0])
         if not np.isfinite(nis) or nis > gate:
-            return UpdateRecord(t, sensor, tuple(map(float, y)), nis, len(y), False, "nis")
-        K = np.linalg.solve(S, PHt.T).T  # K = P H^T S^-1, S symmetric
+            return UpdateRecord(t, sensor, tuple(y.tolist()), nis, len(y), False, "nis")
+        K = sol[:, 1:].T  # K = P H^T S^-1 (S symmetric)
         self.x = self.x + K @ y
         self.x[IDX_PSI] = wrap_angle(self.x[IDX_PSI])
         if self.has_clone:
             self.x[9] = wrap_angle(self.x[9])
-        IKH = np.eye(n) - K @ H
+        IKH = self._eye[n] - K @ H
         self.P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form
         self.P = 0.5 * (self.P + self.P.T)
-        return UpdateRecord(t, sensor, tuple(map(float, y)), nis, len(y), True, "")
+        return UpdateRecord(t, sensor, tuple(y.tolist()), nis, len(y), True, "")
 
     def inflate(self, rows: slice, variance: np.ndarray) -> None:
         """Reset the covariance of some states to ``variance`` (decorrelated): recovery after gate lock-out."""

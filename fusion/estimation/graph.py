@@ -36,6 +36,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from fusion.config import Config
 from fusion.core.frames import GRAVITY_MPS2, euler_zyx_to_rot, rot_to_euler_zyx, rot_to_quat_wxyz
+from fusion.errors import EstimatorError
 from fusion.estimation.init import InitialState, initial_state
 from fusion.estimation.inputs import BodyVo, Inputs
 from fusion.estimation.models import SensorModels
@@ -277,7 +278,9 @@ class GraphSmoother:
 
     def _start(self, init: InitialState, bias: gtsam.imuBias.ConstantBias | None = None,
                cov_pose: np.ndarray | None = None, cov_vel: np.ndarray | None = None,
-               cov_bias: np.ndarray | None = None) -> None:
+               cov_bias: np.ndarray | None = None, anchor: bool = False) -> None:
+        """The first state's priors; ``anchor``: a re-anchoring after a failure (the kept full graph for
+        batch mode already links this keyframe to the earlier ones, so the anchor priors stay out of it)."""
         c = self.sc.init
         k = len(self.kf_t)
         pose = gtsam.Pose3(gtsam.Rot3(init.ned_R_body), init.p_ned)
@@ -292,9 +295,10 @@ class GraphSmoother:
             cov_vel = np.diag(init.sigma_v**2)
         if cov_bias is None:
             cov_bias = np.diag([c.sigma_accel_bias_mps2**2] * 3 + [c.sigma_gyro_bias_radps**2] * 3)
-        self._add(gtsam.PriorFactorPose3(X(k), pose, gtsam.noiseModel.Gaussian.Covariance(cov_pose)))
-        self._add(gtsam.PriorFactorVector(V(k), init.v_ned, gtsam.noiseModel.Gaussian.Covariance(cov_vel)))
-        self._add(gtsam.PriorFactorConstantBias(B(k), bias, gtsam.noiseModel.Gaussian.Covariance(cov_bias)))
+        keep = not anchor
+        self._add(gtsam.PriorFactorPose3(X(k), pose, gtsam.noiseModel.Gaussian.Covariance(cov_pose)), keep)
+        self._add(gtsam.PriorFactorVector(V(k), init.v_ned, gtsam.noiseModel.Gaussian.Covariance(cov_vel)), keep)
+        self._add(gtsam.PriorFactorConstantBias(B(k), bias, gtsam.noiseModel.Gaussian.Covariance(cov_bias)), keep)
         self._insert_values(k, init.t, pose, init.v_ned, bias)
         self.kf_t.append(init.t)
         self.t_last = init.t
@@ -302,9 +306,9 @@ class GraphSmoother:
         self.next_grid = init.t + (1.0 / self.gc.keyframe_rate_hz if self.gc.keyframe_rate_hz > 0 else np.inf)
         self._update(k, init.t, time.perf_counter())
 
-    def _add(self, f) -> None:
+    def _add(self, f, keep: bool = True) -> None:
         self.new_factors.add(f)
-        if self.keep_graph:
+        if self.keep_graph and keep:
             self.full_graph.add(f)
 
     def _insert_values(self, k: int, t: float, pose, vel, bias) -> None:
@@ -313,7 +317,7 @@ class GraphSmoother:
         self.new_values.insert(B(k), bias)
         for key in (X(k), V(k), B(k)):
             self.new_stamps[key] = t
-        if self.keep_graph:
+        if self.keep_graph and not self.full_values.exists(X(k)):
             self.full_values.insert(X(k), pose)
             self.full_values.insert(V(k), np.asarray(vel, float))
             self.full_values.insert(B(k), bias)
@@ -380,21 +384,23 @@ class GraphSmoother:
                                                    old.atConstantBias(B(j)))
         except RuntimeError:
             self.left_window.update({j: e for j, e in self.kf_est.items() if j not in self.left_window})
+        if last is None:
+            raise EstimatorError(f"the smoother failed at its first state: {reason}")
+        e = self.kf_est[last]
+        pose, vel = e.pose, e.velocity
+        if last != k and self.new_values.exists(X(k)):  # the failed keyframe's prediction from the last good one
+            pose, vel = self.new_values.atPose3(X(k)), self.new_values.atVector(V(k))
         self.gc = self.gc.model_copy(update={"factorization": "QR"})
         self._make_solver()
-        if last is None:
-            raise RuntimeError(f"the smoother failed at its first state: {reason}")
-        e = self.kf_est[last]
-        cp = e.cov_pose if e.cov_pose is not None else np.diag([1e-2] * 3 + [1.0] * 3)
-        cv = e.cov_vel if e.cov_vel is not None else np.eye(3) * 0.25
-        cp = cp + np.eye(6) * 1e-6
-        cv = cv + np.eye(3) * 1e-4
-        init = InitialState(t, e.pose.translation(), e.velocity, e.pose.rotation().matrix(), np.ones(3), np.ones(3),
+        # the last covariance, inflated for the prediction step and floored (a marginal can be near singular)
+        cp = (e.cov_pose if e.cov_pose is not None else np.diag([1e-2] * 3 + [1.0] * 3)) + np.diag([1e-6] * 3 + [1e-2] * 3)
+        cv = (e.cov_vel if e.cov_vel is not None else np.eye(3) * 0.25) + np.eye(3) * 1e-2
+        init = InitialState(t, pose.translation(), vel, pose.rotation().matrix(), np.ones(3), np.ones(3),
                             np.ones(3), "re-anchor")
         # the new anchor is keyframe k (its values predicted from the last good one)
         del self.kf_t[k:]
         self.pending = [p for p in self.pending if p.t > t]
-        self._start(init, e.bias, cp, cv, None)
+        self._start(init, e.bias, cp, cv, None, anchor=True)
 
     # --------------------------------------------------------------------------------- keyframes
     def _make_keyframe(self, t: float, wall_in: float) -> int:
