@@ -54,11 +54,19 @@ def associate(t_est, p_est, q_est, t_ref, p_ref, q_ref, max_gap_s: float = 0.1) 
                       rp, quat_wxyz_to_rot(rq), keep)
 
 
+def degenerate_for_3d(p: np.ndarray, ratio: float = 0.05) -> bool:
+    """True when the points are nearly on a line: a full 3-D rotation about that line is then undetermined
+    (a straight drive), and SE(3)/Sim(3) alignment would pick an arbitrary roll of the whole trajectory."""
+    s = np.linalg.svd(p - p.mean(0), compute_uv=False)
+    return bool(s[0] == 0 or s[1] / s[0] < ratio)
+
+
 def alignment(a: Associated, mode: Align | str) -> Similarity:
     mode = Align(mode)
     if mode == Align.NONE or len(a.t) < 3:
         return Similarity(np.eye(3), np.zeros(3), 1.0)
-    return umeyama(a.est_p, a.ref_p, with_scale=mode == Align.SIM3, yaw_only=mode == Align.POSYAW)
+    yaw_only = mode == Align.POSYAW or degenerate_for_3d(a.ref_p)
+    return umeyama(a.est_p, a.ref_p, with_scale=mode == Align.SIM3, yaw_only=yaw_only)
 
 
 def _stats(e: np.ndarray) -> dict[str, float]:
@@ -160,7 +168,10 @@ def evaluate(t_est, p_est, q_est, t_ref, p_ref, q_ref, *, align: Align | str = A
     if len(a.t) < 3:
         raise ValueError(f"only {len(a.t)} estimate times overlap the reference (max gap {max_gap_s} s)")
     S = alignment(a, align)
-    return {"align": str(Align(align)), "ate": ate(a, S), "rpe": rpe(a, S, rpe_delta_m, "m"),
+    used = Align(align)
+    if used in (Align.SE3, Align.SIM3) and degenerate_for_3d(a.ref_p):
+        used = Align.POSYAW if used == Align.SE3 else "sim3-yaw"  # a straight drive: rotation about it is free
+    return {"align": str(used), "align_requested": str(Align(align)), "ate": ate(a, S), "rpe": rpe(a, S, rpe_delta_m, "m"),
             "rpe_time": rpe(a, S, rpe_delta_s, "s"), **kitti_drift(a, S),
             "alignment": {"R": S.R.tolist(), "t": S.t.tolist(), "scale": S.scale},
             "duration_s": float(a.t[-1] - a.t[0])}
