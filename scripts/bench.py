@@ -143,11 +143,34 @@ def ekf_step() -> None:
     print(f"  update : ours {tu * 1e6:7.1f} us ({1 / tu:9,.0f}/s)   numpy peer {tv * 1e6:7.1f} us   ratio ours/peer {tu / tv:5.2f}"
           "  (ours: Joseph form + NIS gate)")
     try:
-        from filterpy.kalman import ExtendedKalmanFilter  # noqa: F401
-
-        print("  filterpy: installed but not wired (its EKF takes a user Jacobian per call)")
+        from filterpy.kalman import ExtendedKalmanFilter
     except ImportError:
         print("  filterpy not installed: peer skipped (pip install filterpy to add it)")
+        return
+    from fusion.estimation.ekf import process, process_noise
+
+    fp = ExtendedKalmanFilter(dim_x=7, dim_z=2)
+    fp.x = ekf.x[:7].copy()
+    fp.P = np.eye(7)
+    H = np.zeros((2, 7))
+    H[0, 0] = H[1, 1] = 1.0
+    R = np.eye(2)
+
+    def fp_predict():  # the same model: f and F from ours, filterpy propagates the covariance
+        for k in range(n):
+            xn, A = process(fp.x, w[k], f[k], 0.01)
+            fp.F = np.eye(7) + A * 0.01
+            fp.Q = process_noise(fp.x, 0.01, 1e-3, 1e-2)
+            fp.predict()
+            fp.x = xn
+
+    def fp_update():
+        for k in range(n):
+            fp.update(z[k], lambda x: H, lambda x: H @ x, R=R)
+
+    tf, tg = best_of(fp_predict, 3) / n, best_of(fp_update, 3) / n
+    print(f"  filterpy ExtendedKalmanFilter: predict {tf * 1e6:7.1f} us (ratio ours/filterpy {tp / tf:5.2f}), "
+          f"update {tg * 1e6:7.1f} us (ratio ours/filterpy {tu / tg:5.2f})")
 
 
 @case

@@ -204,3 +204,23 @@ def test_gnss_with_bad_status_is_refused_by_the_condition_evaluator():
     bad = [u for u in r.updates if u.sensor == "gnss" and 20 <= u.t < 25]
     assert len(bad) == 50 and all(not u.accepted and u.reason in ("hdop", "satellites") for u in bad)
     assert {u.reason for u in bad} == {"hdop"}  # hdop is checked after satellites and wins
+
+
+@pytest.mark.realdata
+def test_kitti00_full_length(kitti00_dataset):
+    """KITTI 00 (gtsam IMU + GPS) end to end; the ATE goes to the test log (-s) and docs/accuracy.md."""
+    from conftest import ROOT
+
+    from fusion.config import load_config
+    from fusion.core.metrics import evaluate
+    from fusion.tools.dataset import read_dataset
+
+    cfg = load_config(ROOT / "data" / "configs" / "kitti00.yaml")
+    ds = read_dataset(kitti00_dataset)
+    r = run_ekf(prepare_inputs(ds, cfg), cfg.ekf)
+    tr, gt = r.trajectories["ekf"], ds.recording.ground_truth
+    m = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align="se3")
+    print(f"KITTI 00 EKF: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f}) over "
+          f"{m['duration_s']:.0f} s, {sum(u.accepted for u in r.updates if u.sensor == 'gnss')} fixes used")
+    assert m["duration_s"] > 460
+    assert m["ate"]["horizontal"]["rmse"] < 1.0  # measured 0.55 m; the GPS itself is 0.67 m from the truth

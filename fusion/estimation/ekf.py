@@ -94,6 +94,8 @@ def process_noise(x: np.ndarray, dt: float, gyro_nd: float, accel_nd: float, R: 
 # -------------------------------------------------------------------------------- measurement models
 def h_gnss(x: np.ndarray, lever: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Antenna ``[P_E, P_N] + (R l)_{E,N}`` and its Jacobian (2 x 7)."""
+    if not lever.any():
+        return h_position(x)
     R, dRpsi, dRth, dRph = _rot_and_derivatives(x[2], x[3], x[4])
     arm = R @ lever
     H = np.zeros((2, 7))
