@@ -202,9 +202,7 @@ class GraphConfig(_Model):
     smoothed_covariance: bool = Field(True, description="marginal covariance of every smoothed keyframe")
     imu_history_s: float = Field(3.0, gt=0, description="IMU kept to attach late measurements by preintegration [s]")
     batch_max_iterations: int = Field(100, ge=1, description="batch: Levenberg-Marquardt iterations")
-    output: str = Field("keyframes", pattern="^(keyframes|imu)$", description="export at keyframes or at IMU rate")
     online_speed: float = Field(0.0, ge=0, description="online: replay speed x real time (0 = as fast as possible)")
-    reorder_window_s: float = Field(0.5, ge=0, description="online: hold measurements this long to reorder them [s]")
 
 
 class Config(_Model):

@@ -161,3 +161,48 @@ def test_kitti00_full_length_with_decimated_gnss(kitti00_dataset):
           f"(horizontal {sm['ate']['horizontal']['rmse']:.3f}), {sm['duration_s']:.0f} s")
     assert sm["duration_s"] > 370
     assert sm["ate"]["horizontal"]["rmse"] < 3.0
+
+
+def test_smoothed_and_filtered_nees_over_seeds_are_inside_the_95_percent_interval():
+    """Horizontal position NEES (2 dof), time-averaged per seed, mean over 6 seeds of a 60 s urban loop
+    (measured over 8 seeds: smoothed 1.79, filtered 1.90). Interval: the 95 % chi-square interval of the
+    mean of 6 runs, [chi2(0.025, 12) / 6, chi2(0.975, 12) / 6] = [0.73, 3.88]."""
+    from scipy.stats import chi2
+
+    cfg = Config()
+    vals = {"smoothed": [], "filtered": []}
+    for seed in range(6):
+        ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0, **NO_WHEEL}), seed)
+        r = G.run_graph(prepare_inputs(ds, cfg), cfg, "isam2")
+        gt = ds.recording.ground_truth
+        for key in vals:
+            tr = r.trajectories[key]
+            j = np.searchsorted(gt.stamp_s, tr.t - 1e-9)
+            e = np.column_stack([tr.p_ned[:, 1] - gt.ned_p_body[j, 1], tr.p_ned[:, 0] - gt.ned_p_body[j, 0]])
+            P = tr.doc_cov[:, :2, :2]
+            vals[key].append(float(np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0]).mean()))
+    lo, hi = chi2.ppf(0.025, 12) / 6, chi2.ppf(0.975, 12) / 6
+    for key, v in vals.items():
+        print(f"graph {key} NEES over 6 seeds: {np.mean(v):.3f} (95% {lo:.2f}..{hi:.2f})")
+        assert lo <= np.mean(v) <= hi
+
+
+def test_tunnel_drift_with_and_without_vo():
+    """60 s GNSS outage at 20 m/s (1200 m). VO here is synthetic (ground truth + 0.1 deg / 2 deg noise, 10 Hz,
+    fusion/sim/vo.py) until the renderer and the VO module exist. Measured filtered drift at the end of the
+    outage: 0.11 % without VO, 0.10 % with; the simulated IMU is good, the non-holonomic constraint helps."""
+    from fusion.sim.vo import synthetic_vo
+
+    ds, m = simulate(load_scenario("tunnel", NO_WHEEL), 0)
+    gt = ds.recording.ground_truth
+    vo = tuple(synthetic_vo(gt, 10.0, 0.1, 2.0, np.random.default_rng(0)))
+    driven = float(np.diff(np.interp([60.0, 120.0], m.t, m.distance))[0])
+    drift = {}
+    for name, v in (("without", ()), ("with", vo)):
+        r = G.run_graph(prepare_inputs(ds, Config(), vo=v), Config(), "isam2")
+        tr = r.trajectories["filtered"]
+        k = np.searchsorted(tr.t, 119.9)
+        j = np.searchsorted(gt.stamp_s, tr.t[k])
+        drift[name] = 100 * float(np.linalg.norm(tr.p_ned[k, :2] - gt.ned_p_body[j, :2])) / driven
+    print(f"tunnel 60 s outage, filtered drift: {drift['without']:.2f} % without VO, {drift['with']:.2f} % with")
+    assert drift["without"] < 0.5 and drift["with"] < 0.5

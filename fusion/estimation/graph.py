@@ -17,7 +17,8 @@ IMU preintegrated from that keyframe to the measurement time.
 
 Factors: ``CombinedImuFactor`` (NED, ``MakeSharedD``); GNSS as ``GPSFactorArm`` with the lever arm and a
 down sigma of 1 km unless altitude is used (the document's north/east-only measurement); VO scale-free
-(relative rotation + translation direction, :class:`VoFactor`); absolute VO positions as ``GPSFactor``;
+(relative rotation as a ``BetweenFactorPose3`` with a free translation, plus the translation direction,
+:func:`vo_factors`); absolute VO positions as ``GPSFactor``;
 wheel speed and the non-holonomic constraint on the body velocity ``R^T v``; priors on the first state.
 GNSS and VO carry a robust kernel (Huber or Cauchy). Numerical failures of GTSAM (indeterminant systems)
 are caught: the smoother re-anchors on the last good estimate with marginal priors and goes on.
@@ -122,44 +123,42 @@ def _numeric_jacobians(fn, values: gtsam.Values, keys, eps: float = 1e-6):
     return out
 
 
-class VoFactor:
-    """Scale-free monocular VO between two keyframe poses: relative rotation ``Log(dR^-1 R_i^T R_j)`` and,
-    when the baseline allows, the translation direction ``R_i^T (p_j - p_i) / |.|`` against the measured unit
-    vector, expressed in the 2-D tangent plane of the measurement."""
+def vo_factors(ki: int, kj: int, vo: BodyVo, pose_i: gtsam.Pose3, pose_j: gtsam.Pose3, sigma_rot: float,
+               sigma_dir: float, use_direction: bool, robust: tuple[str, float] = ("none", 1.0)) -> list:
+    """Scale-free monocular VO between two keyframe poses.
 
-    @staticmethod
-    def make(ki: int, kj: int, vo: BodyVo, sigma_rot: float, sigma_dir: float, use_direction: bool,
-             robust: tuple[str, float]) -> gtsam.CustomFactor:
-        dR = gtsam.Rot3(vo.dR)
-        u = vo.direction if (use_direction and vo.direction is not None) else None
-        if u is not None:
-            a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-            b1 = np.cross(u, a)
-            b1 /= np.linalg.norm(b1)
-            b2 = np.cross(u, b1)
-            sig = np.array([sigma_rot] * 3 + [sigma_dir] * 2)
-        else:
-            sig = np.full(3, sigma_rot)
-        model = _robust(robust[0], robust[1], gtsam.noiseModel.Diagonal.Sigmas(sig))
+    - Relative rotation: a ``BetweenFactorPose3`` whose translation sigma is 1 km, so only
+      ``Log(dR^-1 R_i^T R_j)`` counts (C++, exact).
+    - Translation direction (when the baseline allows): ``R_i^T (p_j - p_i) / |.|`` against the measured
+      unit vector, in the 2-D tangent plane of the measurement; linearised at the keyframes' predicted
+      poses (``LinearContainerFactor``, C++; a Python factor is re-evaluated at every iSAM2 update).
+    """
+    rel_t = pose_i.rotation().unrotate(pose_j.translation() - pose_i.translation())
+    model = _robust(robust[0], robust[1], gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rot] * 3 + [1e3] * 3)))
+    between = gtsam.BetweenFactorPose3(ki, kj, gtsam.Pose3(gtsam.Rot3(vo.dR), rel_t), model)
+    out = [between]
+    u = vo.direction
+    if not use_direction or u is None:
+        return out
+    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b1 = np.cross(u, a)
+    b1 /= np.linalg.norm(b1)
+    b2 = np.cross(u, b1)
 
-        def residual(values: gtsam.Values) -> np.ndarray:
-            pi, pj = values.atPose3(ki), values.atPose3(kj)
-            rel = pi.rotation().between(pj.rotation())
-            r = gtsam.Rot3.Logmap(dR.between(rel))
-            if u is None:
-                return r
-            d = pi.rotation().unrotate(pj.translation() - pi.translation())
-            n = np.linalg.norm(d)
-            dd = d / n if n > 1e-9 else u
-            return np.concatenate([r, [b1 @ dd, b2 @ dd]])
+    def residual(values: gtsam.Values) -> np.ndarray:
+        pi, pj = values.atPose3(ki), values.atPose3(kj)
+        d = pi.rotation().unrotate(pj.translation() - pi.translation())
+        dd = d / max(np.linalg.norm(d), 1e-9)
+        return np.array([b1 @ dd, b2 @ dd])
 
-        def error(this, values, H):
-            if H is not None:
-                J = _numeric_jacobians(residual, values, [ki, kj])
-                H[0], H[1] = J[0], J[1]
-            return residual(values)
-
-        return gtsam.CustomFactor(model, [ki, kj], error)
+    point = gtsam.Values()
+    point.insert(ki, pose_i)
+    point.insert(kj, pose_j)
+    Ji, Jj = _numeric_jacobians(residual, point, [ki, kj])
+    w = 1.0 / sigma_dir
+    lin = gtsam.JacobianFactor(ki, w * Ji, kj, w * Jj, -w * residual(point), gtsam.noiseModel.Unit.Create(2))
+    out.append(gtsam.LinearContainerFactor(lin, point))
+    return out
 
 
 def late_position_factor(kx: int, kv: int, pim: gtsam.PreintegratedCombinedMeasurements, bias,
@@ -483,15 +482,12 @@ class GraphSmoother:
             if i is None:
                 return
             c = self.sc.vo
-            pi, pj = self.kf_est[i].pose.translation(), self._predicted_position(k)
-            use_dir = np.linalg.norm(pj - pi) >= c.min_baseline_m
-            self._add(VoFactor.make(X(i), X(k), vo, np.radians(c.sigma_rotation_deg), np.radians(c.sigma_direction_deg),
-                                    use_dir, (c.robust, c.robust_k)))
-
-    def _predicted_position(self, k: int) -> np.ndarray:
-        if self.new_values.exists(X(k)):
-            return self.new_values.atPose3(X(k)).translation()
-        return self.kf_est[k].pose.translation()
+            pose_i = self.kf_est[i].pose if i in self.kf_est else self.new_values.atPose3(X(i))
+            pose_k = self.new_values.atPose3(X(k)) if self.new_values.exists(X(k)) else self.kf_est[k].pose
+            use_dir = np.linalg.norm(pose_k.translation() - pose_i.translation()) >= c.min_baseline_m
+            for f in vo_factors(X(i), X(k), vo, pose_i, pose_k, np.radians(c.sigma_rotation_deg),
+                                np.radians(c.sigma_direction_deg), use_dir, (c.robust, c.robust_k)):
+                self._add(f)
 
     def _keyframe_at(self, t: float, tol: float = 1e-6) -> int | None:
         i = bisect_right(self.kf_t, t + tol) - 1
