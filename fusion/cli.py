@@ -235,6 +235,46 @@ def run(
                f"({rt['realtime_factor']:.0f}x real time); wrote {len(written)} files to {out}")
 
 
+@app.command()
+@_handle_errors
+def evaluate(
+    estimate: Annotated[Path, typer.Argument(help="estimated trajectory, TUM (t x y z qx qy qz qw)")],
+    reference: Annotated[Path, typer.Argument(help="reference trajectory, TUM (e.g. a dataset's ground_truth.tum)")],
+    align: Annotated[str, typer.Option(help="none, se3, posyaw (translation + yaw) or sim3")] = "se3",
+    max_gap: Annotated[Optional[float], typer.Option(help="largest reference gap to interpolate over [s]")] = None,
+    rpe_delta: Annotated[float, typer.Option(help="RPE segment length [m]")] = 100.0,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="write the metrics as JSON")] = None,
+) -> None:
+    """ATE, RPE and KITTI drift of a trajectory against a reference (metres, degrees; evo-compatible)."""
+    from fusion.core.metrics import Align, evaluate as run_metrics
+    from fusion.errors import ConfigError, EstimatorError
+    from fusion.tools.tum import read_tum
+
+    try:
+        Align(align)
+    except ValueError:
+        raise ConfigError(f"--align '{align}': expected none, se3, posyaw or sim3") from None
+    te, pe, qe = read_tum(estimate)
+    tr, pr, qr = read_tum(reference)
+    try:
+        m = run_metrics(te, pe, qe, tr, pr, qr, align=align, max_gap_s=max_gap, rpe_delta_m=rpe_delta)
+    except ValueError as exc:
+        raise EstimatorError(f"{estimate} vs {reference}: {exc}") from None
+    a = m["ate"]
+    typer.echo(f"aligned: {m['align']}, {a['n']} poses over {m['duration_s']:.1f} s")
+    typer.echo(f"ATE  rmse {a['rmse']:.4f}  mean {a['mean']:.4f}  median {a['median']:.4f}  max {a['max']:.4f} m")
+    typer.echo(f"     horizontal rmse {a['horizontal']['rmse']:.4f} m, vertical rmse {a['vertical']['rmse']:.4f} m, "
+               f"rotation rmse {a['rotation_deg']['rmse']:.3f} deg")
+    r = m["rpe"]
+    typer.echo(f"RPE  per {r['delta']:g} {r['unit']}: translation rmse {r['translation']['rmse']:.4f} m, "
+               f"rotation rmse {r['rotation_deg']['rmse']:.3f} deg ({r['n']} pairs)")
+    typer.echo(f"KITTI drift: t_rel {m['t_rel_percent']:.3f} %, r_rel {m['r_rel_deg_per_100m']:.4f} deg/100 m")
+    if json_out is not None:
+        from fusion.tools.outputs import write_json
+
+        write_json(json_out, m)
+
+
 @app.command("config")
 @_handle_errors
 def show_config(config: Annotated[Optional[Path], typer.Argument(help="YAML config to resolve")] = None) -> None:

@@ -65,3 +65,21 @@ def test_no_heading_is_a_clear_error(tmp_path):
     assert CliRunner().invoke(app, ["simulate", "standstill", str(ds), "--duration", "20"]).exit_code == 0
     r = CliRunner().invoke(app, ["run", str(ds), "--estimator", "ekf", "--out", str(tmp_path / "o")])
     assert r.exit_code == 1 and "heading cannot be initialised" in r.output
+
+
+def test_evaluate_matches_run_metrics_and_rejects_bad_input(sim_dataset, tmp_path):
+    out = tmp_path / "e"
+    assert CliRunner().invoke(app, ["run", str(sim_dataset), "--estimator", "ekf", "--out", str(out)]).exit_code == 0
+    js = tmp_path / "m.json"
+    r = CliRunner().invoke(app, ["evaluate", str(out / "trajectory.tum"), str(sim_dataset / "ground_truth.tum"),
+                                 "--align", "se3", "--json", str(js)])
+    assert r.exit_code == 0, r.output
+    ours = json.loads(js.read_text())["ate"]["rmse"]
+    assert ours == pytest.approx(json.loads((out / "metrics.json").read_text())["ekf"]["ate"]["rmse"], abs=1e-4)
+    r = CliRunner().invoke(app, ["evaluate", str(out / "trajectory.tum"), str(sim_dataset / "ground_truth.tum"),
+                                 "--align", "affine"])
+    assert r.exit_code == 1 and "--align 'affine'" in r.output
+    bad = tmp_path / "bad.tum"
+    bad.write_text("0 1 2 3 0 0 0 1\n0.1 1 2 nan 0 0 0 1\n")
+    r = CliRunner().invoke(app, ["evaluate", str(bad), str(sim_dataset / "ground_truth.tum")])
+    assert r.exit_code == 1 and "bad.tum:2" in r.output
