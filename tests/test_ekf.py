@@ -223,4 +223,4 @@ def test_kitti00_full_length(kitti00_dataset):
     print(f"KITTI 00 EKF: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f}) over "
           f"{m['duration_s']:.0f} s, {sum(u.accepted for u in r.updates if u.sensor == 'gnss')} fixes used")
     assert m["duration_s"] > 460
-    assert m["ate"]["horizontal"]["rmse"] < 1.0  # measured 0.55 m; the GPS itself is 0.67 m from the truth
+    assert m["ate"]["horizontal"]["rmse"] < 1.0  # measured 0.39 m; the GPS itself is 0.67 m from the truth

@@ -160,7 +160,7 @@ def test_kitti00_full_length_with_decimated_gnss(kitti00_dataset):
     print(f"KITTI 00 --gnss-decimate 10 isam2: smoothed ATE {sm['ate']['rmse']:.3f} m "
           f"(horizontal {sm['ate']['horizontal']['rmse']:.3f}), {sm['duration_s']:.0f} s")
     assert sm["duration_s"] > 370
-    assert sm["ate"]["horizontal"]["rmse"] < 3.0
+    assert sm["ate"]["rmse"] < 1.5  # measured 0.97 m
 
 
 def test_smoothed_and_filtered_nees_over_seeds_are_inside_the_95_percent_interval():

@@ -1,14 +1,16 @@
 # Config for KITTI 00 as shipped in the gtsam wheel (`fusion convert kitti-gtsam default DIR`).
-#
-# The dataset's own IMU noise (KittiEquivBiasedImu_metadata.txt: accel 0.01 m/s^2/sqrt(Hz), gyro
-# 1.75e-4 rad/s/sqrt(Hz)) is far too optimistic for this data: the smoother trusts the IMU, its GNSS
-# residuals grow, and it ends 7 m (horizontal ATE) from the ground truth with every fix. Scaling every
-# density by 30 gives 0.64 m. Measured with: fusion run DIR --estimator isam2 --config data/configs/kitti00.yaml
-# (docs/accuracy.md). Both estimators read the same numbers.
+# Both estimators read these numbers (docs/accuracy.md has the figures and commands).
 sensors:
   imu:
-    noise_scale: 30
-  # The graph also uses the GNSS altitude (sigma from the fix): without it the unobserved vertical channel
-  # drifts ~6 m over the drive. The document's EKF has no vertical state and holds down at its start value.
+    # The dataset's metadata IMU noise (accel 0.01 m/s^2/sqrt(Hz), gyro 1.75e-4 rad/s/sqrt(Hz)) is far too
+    # optimistic for this data: the gyro-integrated heading differs from the ground truth by 2.8 deg RMS per
+    # 10 s (gyro scale 1.0013, so not a scale error). With it the smoother ends 7 m from the truth. Scaling
+    # every density by 60 was the best of 1-500 for the smoother (measured with --gnss-decimate 1 and 10).
+    noise_scale: 60
   gnss:
+    # The fixes carry no sigma; they lie 0.35 m RMS from the ground truth (fit in `fusion convert`), so
+    # 0.5 m per horizontal axis instead of the 1.5 m default for an NMEA quality-1 fix.
+    sigma_horizontal_m: 0.5
+    # The graph also uses the GNSS altitude: without it the unobserved vertical channel drifts ~6 m over
+    # the drive. The document's EKF has no vertical state and holds down at its start value.
     use_altitude: true
