@@ -202,6 +202,8 @@ class GraphConfig(_Model):
     smoothed_covariance: bool = Field(True, description="marginal covariance of every smoothed keyframe")
     imu_history_s: float = Field(3.0, gt=0, description="IMU kept to attach late measurements by preintegration [s]")
     batch_max_iterations: int = Field(100, ge=1, description="batch: Levenberg-Marquardt iterations")
+    export_imu_rate: bool = Field(False, description="export both estimates at every IMU sample (each keyframe's "
+                                  "state propagated with the IMU and its bias) instead of at keyframes")
     online_speed: float = Field(0.0, ge=0, description="online: replay speed x real time (0 = as fast as possible)")
 
 

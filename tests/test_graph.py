@@ -206,3 +206,33 @@ def test_tunnel_drift_with_and_without_vo():
         drift[name] = 100 * float(np.linalg.norm(tr.p_ned[k, :2] - gt.ned_p_body[j, :2])) / driven
     print(f"tunnel 60 s outage, filtered drift: {drift['without']:.2f} % without VO, {drift['with']:.2f} % with")
     assert drift["without"] < 0.5 and drift["with"] < 0.5
+
+
+def test_gnss_between_grid_keyframes_attached_by_preintegration(urban60):
+    """keyframe_at_gnss false, 2 Hz grid: every fix lies between keyframes and is attached through the
+    preintegrated IMU at its exact time; the smoothed error stays close to the keyframe-per-fix graph."""
+    base = Config()
+    cfg = base.model_copy(update={"graph": base.graph.model_copy(update={"keyframe_at_gnss": False,
+                                                                          "keyframe_rate_hz": 2.0})})
+    gt = urban60.recording.ground_truth
+    ref = G.run_graph(prepare_inputs(urban60, base), base, "isam2")
+    r = G.run_graph(prepare_inputs(urban60, cfg), cfg, "isam2")
+    assert r.timing["keyframes"] < 0.25 * ref.timing["keyframes"]
+    a, b = _ate_h(ref.trajectories["smoothed"], gt), _ate_h(r.trajectories["smoothed"], gt)
+    print(f"keyframe per fix {a:.3f} m, 2 Hz keyframes + preintegrated fixes {b:.3f} m")
+    assert b < 1.5 * a + 0.05
+
+
+def test_export_at_imu_rate(urban60):
+    """graph.export_imu_rate: every IMU sample after the start, propagated from its keyframe; as accurate."""
+    base = Config()
+    cfg = base.model_copy(update={"graph": base.graph.model_copy(update={"export_imu_rate": True})})
+    inp = prepare_inputs(urban60, cfg)
+    r = G.run_graph(inp, cfg, "isam2")
+    ref = G.run_graph(inp, base, "isam2")
+    sm = r.trajectories["smoothed"]
+    n_imu = int((inp.imu.stamp_s >= sm.t[0]).sum())
+    assert abs(len(sm) - n_imu) <= 2 and np.all(np.diff(sm.t) > 0)
+    gt = urban60.recording.ground_truth
+    a, b = _ate_h(ref.trajectories["smoothed"], gt), _ate_h(sm, gt)
+    assert b < 1.1 * a + 0.01

@@ -243,6 +243,7 @@ class GraphSmoother:
         self.imu_a: list[np.ndarray] = []
         self.imu_w: list[np.ndarray] = []
         self.pending: list[_Pending] = []
+        self.deferred: list[_Pending] = []  # GNSS without keyframes of its own (graph.keyframe_at_gnss false)
         self.wheel_t: list[float] = []
         self.wheel_v: list[float] = []
         self.next_grid = init.t
@@ -510,6 +511,9 @@ class GraphSmoother:
         self._add_measurement(_Pending(vo.t1, "vo", vo), None)
 
     def _add_measurement(self, p: _Pending, wall_in: float | None) -> None:
+        if p.kind == "gnss" and not self.gc.keyframe_at_gnss and p.t > self.t_last + 1e-9:
+            self.deferred.append(p)  # attached by preintegration once the IMU has reached its time
+            return
         if p.t > self.t_last + 1e-9:
             self.pending.append(p)
             self.pending.sort(key=lambda q: q.t)
@@ -592,6 +596,15 @@ class GraphSmoother:
         cut = bisect_right(self.imu_t, t - self.gc.imu_history_s)
         if cut > 1000:
             del self.imu_t[:cut], self.imu_a[:cut], self.imu_w[:cut]
+        if self.deferred and self.deferred[0].t <= t:
+            self.deferred.sort(key=lambda q: q.t)
+            while self.deferred and self.deferred[0].t <= t:
+                p = self.deferred.pop(0)
+                i = bisect_right(self.kf_t, p.t) - 1
+                if i >= 0 and i in self.kf_est:
+                    self._attach_preintegrated(i, p)
+            newest = max(self.kf_est)
+            self._update(newest, self.kf_t[newest], wall_in or time.perf_counter())
 
     def _next_keyframe_time(self, t: float) -> tuple[float | None, list[_Pending]]:
         """The next keyframe time in (t_last, t] and the pending measurements due at it."""
@@ -787,8 +800,11 @@ def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callab
         sm = smoother.smoothed()
         ests = list(sm.values())
         covs = smoother.smoothed_covariances(sm.keys()) if (cfg.graph.smoothed_covariance and mode == "isam2") else None
+        filt = sorted(_unique(filtered), key=lambda e: e.t)
+        if cfg.graph.export_imu_rate:  # covariances stay at keyframes: the propagated rows carry none
+            ests, filt, covs = at_imu_rate(ests, inputs.imu, smoother.params), at_imu_rate(filt, inputs.imu, smoother.params), None
         trajectories["smoothed"] = _trajectory(f"{mode}-smoothed", ests, False, covs)
-        trajectories["filtered"] = _trajectory(f"{mode}-filtered", sorted(_unique(filtered), key=lambda e: e.t), True)
+        trajectories["filtered"] = _trajectory(f"{mode}-filtered", filt, True)
     wall = time.perf_counter() - wall0
     span = float(inputs.imu.stamp_s[-1] - init.t)
     upd = np.array(smoother.stats.update_s) * 1e3
@@ -802,6 +818,27 @@ def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callab
     if len(lat):  # from the IMU sample that closed a keyframe to its estimate
         timing.update({"latency_ms_p50": float(np.percentile(lat, 50)), "latency_ms_p99": float(np.percentile(lat, 99))})
     return RunResult(mode, trajectories, refused, timing, notes, init.how)
+
+
+def at_imu_rate(ests: list[Estimate], imu, params: gtsam.PreintegrationCombinedParams) -> list[Estimate]:
+    """Estimates at every IMU sample: each keyframe's state propagated by the IMU preintegrated from it with
+    its own bias, up to the next keyframe (so the export is continuous at keyframes up to the correction)."""
+    ts, acc, gyr = imu.stamp_s, imu.accel_mps2, imu.gyro_radps
+    out: list[Estimate] = []
+    for n, e in enumerate(ests):
+        t_end = ests[n + 1].t if n + 1 < len(ests) else float(ts[-1]) + 1e-9
+        out.append(e)
+        pim = gtsam.PreintegratedCombinedMeasurements(params, e.bias)
+        nav0 = gtsam.NavState(e.pose, e.velocity)
+        j = int(np.searchsorted(ts, e.t, side="right"))
+        t_prev = e.t
+        while j < len(ts) and ts[j] < t_end - 1e-9:
+            pim.integrateMeasurement(acc[j - 1], gyr[j - 1], ts[j] - t_prev)
+            nav = pim.predict(nav0, e.bias)
+            out.append(Estimate(float(ts[j]), e.key, nav.pose(), np.asarray(nav.velocity()), e.bias))
+            t_prev = ts[j]
+            j += 1
+    return out
 
 
 def _unique(ests: list[Estimate]) -> list[Estimate]:
