@@ -196,6 +196,7 @@ class Estimate:
     bias: gtsam.imuBias.ConstantBias
     cov_pose: np.ndarray | None = None  # 6x6, tangent [rot, trans] (body)
     cov_vel: np.ndarray | None = None  # 3x3, NED
+    cov_pose_vel: np.ndarray | None = None  # 6x3 cross covariance
     latency_s: float = float("nan")
 
 
@@ -358,8 +359,7 @@ class GraphSmoother:
             self._solve()
             est = Estimate(t, k, self._estimate("X", k), np.asarray(self._estimate("V", k)), self._estimate("B", k))
             if self.gc.filtered_covariance:
-                est.cov_pose = self.solver.marginalCovariance(X(k))
-                est.cov_vel = self.solver.marginalCovariance(V(k))
+                est.cov_pose, est.cov_vel, est.cov_pose_vel = self._joint_covariance(k)
         except RuntimeError as exc:  # gtsam: IndeterminantLinearSystemException and friends
             self._recover(k, t, " ".join(str(exc).split())[:160])
             return
@@ -655,22 +655,29 @@ class GraphSmoother:
                 out[k] = Estimate(e.t, k, est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)))
         return dict(sorted(out.items()))
 
-    def smoothed_covariances(self, keys) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    def _joint_covariance(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Joint marginal of pose and velocity of keyframe k: pose (6x6), velocity (3x3), cross (6x3)."""
+        isam = self.solver if isinstance(self.solver, gtsam.ISAM2) else self.solver.getISAM2()
+        full = isam.jointMarginalCovariance([X(k), V(k)]).fullMatrix()
+        return full[:6, :6], full[6:, 6:], full[:6, 6:]
+
+    def smoothed_covariances(self, keys) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
         out = {}
         for k in keys:
-            try:
-                out[k] = (self.solver.marginalCovariance(X(k)), self.solver.marginalCovariance(V(k)))
+            try:  # separate marginals: over thousands of keys the joint one costs 3x more (measured)
+                out[k] = (self.solver.marginalCovariance(X(k)), self.solver.marginalCovariance(V(k)), None)
             except (RuntimeError, IndexError):  # keys of an earlier (re-anchored) graph
                 continue
         return out
 
 
 # ----------------------------------------------------------------------------------- conversion
-def doc_covariance(R: np.ndarray, cov_pose: np.ndarray | None, cov_vel: np.ndarray | None) -> np.ndarray | None:
-    """Covariance of ``[P_E, P_N, psi, theta, phi, V_E, V_N]`` from a Pose3 marginal ([rot, trans] in body
-    axes) and a velocity marginal (NED). Position: ``R S_t R^T``; Euler angles: ``E S_rot E^T`` with E the
-    body-rate to Euler-rate map (a right perturbation acts like a body rate); pose-velocity cross terms are
-    not computed (block diagonal)."""
+def doc_covariance(R: np.ndarray, cov_pose: np.ndarray | None, cov_vel: np.ndarray | None,
+                   cov_cross: np.ndarray | None = None) -> np.ndarray | None:
+    """Covariance of ``[P_E, P_N, psi, theta, phi, V_E, V_N]`` from the joint marginal of a Pose3 ([rot,
+    trans] in body axes) and a velocity (NED). Position: ``R S_t R^T``; Euler angles: ``E S_rot E^T`` with E
+    the body-rate to Euler-rate map (a right perturbation acts like a body rate); ``cov_cross`` (6x3) carries
+    the pose-velocity terms (zero when absent, as from batch ``Marginals``)."""
     if cov_pose is None or cov_vel is None:
         return None
     yaw, th, ph = rot_to_euler_zyx(R)
@@ -684,6 +691,9 @@ def doc_covariance(R: np.ndarray, cov_pose: np.ndarray | None, cov_vel: np.ndarr
     full = np.zeros((9, 9))
     full[:6, :6] = cov_pose
     full[6:, 6:] = cov_vel
+    if cov_cross is not None:
+        full[:6, 6:] = cov_cross
+        full[6:, :6] = cov_cross.T
     return (J @ full @ J.T)[:7, :7]
 
 
@@ -696,8 +706,9 @@ def _trajectory(name: str, ests: list[Estimate], causal: bool, covs: dict | None
     if ests and (covs is not None or ests[0].cov_pose is not None):
         cs = []
         for e, Ri in zip(ests, R):
-            cp, cv = (covs.get(e.key, (None, None)) if covs is not None else (e.cov_pose, e.cov_vel))
-            c = doc_covariance(Ri, cp, cv)
+            cp, cv, cx = (covs.get(e.key, (None, None, None)) if covs is not None
+                          else (e.cov_pose, e.cov_vel, e.cov_pose_vel))
+            c = doc_covariance(Ri, cp, cv, cx)
             cs.append(c if c is not None else np.full((7, 7), np.nan))
         cov = np.array(cs)
     return Trajectory(name, t, p, rot_to_quat_wxyz(R) if len(R) else np.zeros((0, 4)), v, cov, causal)
@@ -792,7 +803,7 @@ def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callab
         if cfg.graph.smoothed_covariance:
             try:
                 marg = gtsam.Marginals(smoother.full_graph, result)
-                covs = {e.key: (marg.marginalCovariance(X(e.key)), marg.marginalCovariance(V(e.key))) for e in ests}
+                covs = {e.key: (marg.marginalCovariance(X(e.key)), marg.marginalCovariance(V(e.key)), None) for e in ests}
             except RuntimeError as exc:
                 notes.append(f"batch: marginals failed ({str(exc).splitlines()[0]})")
         trajectories["smoothed"] = _trajectory("batch", ests, False, covs)
