@@ -236,3 +236,24 @@ def test_export_at_imu_rate(urban60):
     gt = urban60.recording.ground_truth
     a, b = _ate_h(ref.trajectories["smoothed"], gt), _ate_h(sm, gt)
     assert b < 1.1 * a + 0.01
+
+
+def test_late_fixes_inserted_beat_late_fixes_dropped(urban60):
+    """The exact advantage over a filter: an EKF cannot apply a fix older than its state and must drop it.
+    With every second fix 300 ms late, inserting them at their true time is measurably better than dropping
+    them (what the EKF does)."""
+    from dataclasses import replace
+
+    cfg = Config()
+    inp = prepare_inputs(urban60, cfg)
+    late = {i: 0.3 for i in range(0, len(inp.gnss), 2)}
+    keep = np.array([i not in late for i in range(len(inp.gnss))])
+    g = inp.gnss
+    dropped = replace(inp, gnss=replace(g, t=g.t[keep], ned=g.ned[keep], sigma_h=g.sigma_h[keep],
+                                        sigma_v=g.sigma_v[keep], reason=g.reason[keep],
+                                        speed_mps=g.speed_mps[keep], course_rad=g.course_rad[keep]))
+    gt = urban60.recording.ground_truth
+    a = _ate_h(G.run_graph(inp, cfg, "isam2", late=late).trajectories["smoothed"], gt)
+    b = _ate_h(G.run_graph(dropped, cfg, "isam2").trajectories["smoothed"], gt)
+    print(f"every 2nd fix 300 ms late: inserted {a:.3f} m, dropped {b:.3f} m")
+    assert a < b
