@@ -36,7 +36,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from fusion.config import Config
-from fusion.core.frames import GRAVITY_MPS2, euler_zyx_to_rot, rot_to_euler_zyx, rot_to_quat_wxyz
+from fusion.core.frames import GRAVITY_MPS2, rot_to_euler_zyx, rot_to_quat_wxyz
 from fusion.errors import EstimatorError
 from fusion.estimation.init import InitialState, initial_state
 from fusion.estimation.inputs import BodyVo, Inputs

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from fusion.core.frames import GRAVITY_MPS2, euler_zyx_to_rot, rot_to_euler_zyx, wrap_angle
+from fusion.core.frames import GRAVITY_MPS2, euler_zyx_to_rot, rot_to_euler_zyx
 from fusion.errors import EstimatorError
 from fusion.estimation.inputs import Inputs
 
