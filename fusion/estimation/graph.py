@@ -46,6 +46,22 @@ from fusion.estimation.result import RunResult, Trajectory
 DOWN_SIGMA_UNUSED_M = 1000.0  # "no altitude information" on the down axis of a 3-D position factor
 
 
+def position_measurement(z: np.ndarray, sigma_ne, sigma_down: float, use_altitude: bool,
+                         down_guess: float) -> tuple[np.ndarray, np.ndarray]:
+    """A north/east position as a 3-D factor measurement: the measured down and its sigma when altitude is
+    used (and finite), else the current down estimate with DOWN_SIGMA_UNUSED_M (no information)."""
+    zz = np.array(z, float)
+    if use_altitude and np.isfinite(zz[2]):
+        sd = sigma_down
+    else:
+        zz[2], sd = down_guess, DOWN_SIGMA_UNUSED_M
+    return zz, np.array([sigma_ne[0], sigma_ne[1], sd])
+
+
+def _estimate_in(values: gtsam.Values, k: int, t: float) -> "Estimate":
+    return Estimate(t, k, values.atPose3(X(k)), np.asarray(values.atVector(V(k))), values.atConstantBias(B(k)))
+
+
 def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
@@ -380,8 +396,7 @@ class GraphSmoother:
             old = self.solver.calculateEstimate()
             for j in self.kf_est:
                 if j not in self.left_window and old.exists(X(j)):
-                    self.left_window[j] = Estimate(self.kf_t[j], j, old.atPose3(X(j)), old.atVector(V(j)),
-                                                   old.atConstantBias(B(j)))
+                    self.left_window[j] = _estimate_in(old, j, self.kf_t[j])
         except RuntimeError:
             self.left_window.update({j: e for j, e in self.kf_est.items() if j not in self.left_window})
         if last is None:
@@ -455,13 +470,13 @@ class GraphSmoother:
             return self.wheel_v[i - 1]
         return None
 
+    def _down_before(self, k: int) -> float:
+        return self.kf_est[k - 1].pose.translation()[2] if (k - 1) in self.kf_est else 0.0
+
     def _gnss_factor(self, k: int, z: np.ndarray, sigma_h: float, sigma_v: float) -> None:
         g = self.sc.gnss
-        sd = sigma_v if g.use_altitude else DOWN_SIGMA_UNUSED_M
-        model = _robust(g.robust, g.robust_k, gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_h, sigma_h, sd])))
-        zz = np.array(z, float)
-        if not np.isfinite(zz[2]) or not g.use_altitude:
-            zz[2] = self.kf_est[k - 1].pose.translation()[2] if (k - 1) in self.kf_est else 0.0
+        zz, sig = position_measurement(z, (sigma_h, sigma_h), sigma_v, g.use_altitude, self._down_before(k))
+        model = _robust(g.robust, g.robust_k, gtsam.noiseModel.Diagonal.Sigmas(sig))
         self._add(gtsam.GPSFactorArm(X(k), zz, self.m.lever_arm_m, model))
         self.stats.gnss_used += 1
 
@@ -471,11 +486,8 @@ class GraphSmoother:
             self._gnss_factor(k, z, sh, sv)
         elif p.kind == "vo_position":
             z, sig = p.data
-            zz = np.array(z, float)
-            sd = DOWN_SIGMA_UNUSED_M
-            zz[2] = self.kf_est[k - 1].pose.translation()[2] if (k - 1) in self.kf_est else 0.0
-            model = _robust(self.sc.gnss.robust, self.sc.gnss.robust_k,
-                            gtsam.noiseModel.Diagonal.Sigmas(np.array([sig[0], sig[1], sd])))
+            zz, sigmas = position_measurement(z, sig, DOWN_SIGMA_UNUSED_M, False, self._down_before(k))
+            model = _robust(self.sc.gnss.robust, self.sc.gnss.robust_k, gtsam.noiseModel.Diagonal.Sigmas(sigmas))
             self._add(gtsam.GPSFactor(X(k), zz, model))
         elif p.kind == "vo":
             vo: BodyVo = p.data
@@ -543,16 +555,11 @@ class GraphSmoother:
         bias = base.bias if base is not None else self.new_values.atConstantBias(B(i))
         pose = base.pose if base is not None else self.new_values.atPose3(X(i))
         vel = base.velocity if base is not None else self.new_values.atVector(V(i))
-        z_down = pose.translation()[2]
         pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias)
         self._integrate_range(pim, self.kf_t[i], p.t)
         z, sh, sv = p.data
-        g = self.sc.gnss
-        sd = sv if g.use_altitude else DOWN_SIGMA_UNUSED_M
-        zz = np.array(z, float)
-        if not g.use_altitude or not np.isfinite(zz[2]):
-            zz[2] = z_down
-        self._add(late_position_factor(X(i), V(i), pim, bias, zz, self.m.lever_arm_m, np.array([sh, sh, sd]), pose, vel))
+        zz, sig = position_measurement(z, (sh, sh), sv, self.sc.gnss.use_altitude, pose.translation()[2])
+        self._add(late_position_factor(X(i), V(i), pim, bias, zz, self.m.lever_arm_m, sig, pose, vel))
         self.stats.gnss_used += 1
 
     def _integrate_range(self, pim, t0: float, t1: float) -> None:
@@ -652,7 +659,7 @@ class GraphSmoother:
         out = dict(self.left_window)
         for k, e in self.kf_est.items():
             if est.exists(X(k)):
-                out[k] = Estimate(e.t, k, est.atPose3(X(k)), est.atVector(V(k)), est.atConstantBias(B(k)))
+                out[k] = _estimate_in(est, k, e.t)
         return dict(sorted(out.items()))
 
     def _joint_covariance(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -797,8 +804,7 @@ def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callab
         except RuntimeError as exc:
             notes.append(f"batch: LM failed ({str(exc).splitlines()[0]}); the iSAM2 estimate is returned")
             result = values
-        ests = [Estimate(smoother.kf_t[k], k, result.atPose3(X(k)), result.atVector(V(k)), result.atConstantBias(B(k)))
-                for k in sorted(smoother.kf_est) if result.exists(X(k))]
+        ests = [_estimate_in(result, k, smoother.kf_t[k]) for k in sorted(smoother.kf_est) if result.exists(X(k))]
         covs = None
         if cfg.graph.smoothed_covariance:
             try:
