@@ -92,15 +92,21 @@ def _poses(p: np.ndarray, R: np.ndarray) -> np.ndarray:
     return T
 
 
+def _steps(a: Associated, unit: str) -> np.ndarray:
+    """Progress between consecutive samples: metres travelled on the reference, or seconds."""
+    if unit == "m":
+        d = np.linalg.norm(np.diff(a.ref_p, axis=0), axis=1)
+    elif unit == "s":
+        d = np.diff(a.t)
+    else:
+        raise ValueError(f"unit must be 's' or 'm', not {unit}")
+    return np.concatenate([[0.0], d])
+
+
 def rpe_pairs(a: Associated, delta: float, unit: str) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (i, j) from every start i: j the first sample at least ``delta`` after i, in seconds or
     metres travelled (the KITTI devkit's pairing, used by :func:`kitti_drift`)."""
-    if unit == "s":
-        key = a.t
-    elif unit == "m":
-        key = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(a.ref_p, axis=0), axis=1))])
-    else:
-        raise ValueError(f"unit must be 's' or 'm', not {unit}")
+    key = np.cumsum(_steps(a, unit))
     j = np.searchsorted(key, key + delta - 1e-12)
     i = np.flatnonzero(j < len(key))
     return i, j[i]
@@ -109,12 +115,7 @@ def rpe_pairs(a: Associated, delta: float, unit: str) -> tuple[np.ndarray, np.nd
 def consecutive_pairs(a: Associated, delta: float, unit: str) -> tuple[np.ndarray, np.ndarray]:
     """evo's default pairs: walk the reference, start a new segment each time ``delta`` (path length in
     metres, or time in seconds) has accumulated since the last one; pairs are consecutive segment ends."""
-    if unit == "m":
-        step = np.concatenate([[0.0], np.linalg.norm(np.diff(a.ref_p, axis=0), axis=1)])
-    elif unit == "s":
-        step = np.concatenate([[0.0], np.diff(a.t)])
-    else:
-        raise ValueError(f"unit must be 's' or 'm', not {unit}")
+    step = _steps(a, unit)
     ids, acc = [0], 0.0
     for k in range(1, len(step)):
         acc += step[k]
@@ -125,37 +126,37 @@ def consecutive_pairs(a: Associated, delta: float, unit: str) -> tuple[np.ndarra
     return ids[:-1], ids[1:]
 
 
+def _relative_errors(a: Associated, S: Similarity, pairs: list[tuple[np.ndarray, np.ndarray]]):
+    """For each (i, j) index set: translation [m] and rotation [deg] of ``(Q_i^-1 Q_j)^-1 (P_i^-1 P_j)``."""
+    E = _poses(S.apply(a.est_p), S.R @ a.est_R)
+    Q = _poses(a.ref_p, a.ref_R)
+    out = []
+    for i, j in pairs:
+        err = np.linalg.inv(np.linalg.inv(Q[i]) @ Q[j]) @ (np.linalg.inv(E[i]) @ E[j])
+        out.append((np.linalg.norm(err[:, :3, 3], axis=1), np.degrees(rotation_angle(err[:, :3, :3]))))
+    return out
+
+
 def rpe(a: Associated, S: Similarity, delta: float, unit: str = "m") -> dict:
     """Relative pose error over consecutive segments of ``delta`` (evo's default pairing)."""
     i, j = consecutive_pairs(a, delta, unit)
     if not len(i):
         return {"delta": delta, "unit": unit, "translation": _stats(np.zeros(0)), "rotation_deg": _stats(np.zeros(0)),
                 "n": 0}
-    E = _poses(S.apply(a.est_p), S.R @ a.est_R)
-    Q = _poses(a.ref_p, a.ref_R)
-    rel_e = np.linalg.inv(E[i]) @ E[j]
-    rel_q = np.linalg.inv(Q[i]) @ Q[j]
-    err = np.linalg.inv(rel_q) @ rel_e
-    return {"delta": delta, "unit": unit, "translation": _stats(np.linalg.norm(err[:, :3, 3], axis=1)),
-            "rotation_deg": _stats(np.degrees(rotation_angle(err[:, :3, :3]))), "n": int(len(i))}
+    (trans, rot), = _relative_errors(a, S, [(i, j)])
+    return {"delta": delta, "unit": unit, "translation": _stats(trans), "rotation_deg": _stats(rot), "n": int(len(i))}
 
 
 def kitti_drift(a: Associated, S: Similarity, lengths=(100, 200, 300, 400, 500, 600, 700, 800)) -> dict:
     """KITTI odometry style: mean translation error in % of the segment length and rotation in deg/100 m."""
-    t_rel, r_rel = [], []
-    for L in lengths:
-        i, j = rpe_pairs(a, float(L), "m")
-        if not len(i):
-            continue
-        E = _poses(S.apply(a.est_p), S.R @ a.est_R)
-        Q = _poses(a.ref_p, a.ref_R)
-        err = np.linalg.inv(np.linalg.inv(Q[i]) @ Q[j]) @ (np.linalg.inv(E[i]) @ E[j])
-        t_rel.append(np.linalg.norm(err[:, :3, 3], axis=1) / L * 100)
-        r_rel.append(np.degrees(rotation_angle(err[:, :3, :3])) / L * 100)
-    if not t_rel:
+    pairs = [(float(L), rpe_pairs(a, float(L), "m")) for L in lengths]
+    pairs = [(L, p) for L, p in pairs if len(p[0])]
+    if not pairs:
         return {"t_rel_percent": float("nan"), "r_rel_deg_per_100m": float("nan")}
-    return {"t_rel_percent": float(np.mean(np.concatenate(t_rel))),
-            "r_rel_deg_per_100m": float(np.mean(np.concatenate(r_rel)))}
+    errs = _relative_errors(a, S, [p for _, p in pairs])
+    t_rel = np.concatenate([t / L * 100 for (L, _), (t, _) in zip(pairs, errs)])
+    r_rel = np.concatenate([r / L * 100 for (L, _), (_, r) in zip(pairs, errs)])
+    return {"t_rel_percent": float(np.mean(t_rel)), "r_rel_deg_per_100m": float(np.mean(r_rel))}
 
 
 def evaluate(t_est, p_est, q_est, t_ref, p_ref, q_ref, *, align: Align | str = Align.SE3, max_gap_s: float | None = None,
