@@ -7,6 +7,7 @@ import pytest
 from scipy.stats import chi2
 
 from fusion.config import Config, EkfConfig
+from fusion.core.metrics import nees
 from fusion.estimation import ekf as E
 from fusion.estimation.ekf import EkfSensorFusion
 from fusion.estimation.ekf_runner import run_ekf
@@ -180,7 +181,7 @@ def test_nees_over_20_seeds_is_inside_the_95_percent_interval():
     for seed in range(20):
         _, tr, gt, j = _run(CLEAN, seed)
         e = np.column_stack([tr.p_ned[:, 1] - gt.ned_p_body[j, 1], tr.p_ned[:, 0] - gt.ned_p_body[j, 0]])
-        n = np.einsum("ni,ni->n", e, np.linalg.solve(tr.doc_cov[:, :2, :2], e[..., None])[..., 0])
+        n = nees(e, tr.doc_cov[:, :2, :2])
         vals.append(n[::100])
     m = min(map(len, vals))
     mean = float(np.mean([v[:m] for v in vals]))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fusion.config import Config, load_config
-from fusion.core.metrics import evaluate
+from fusion.core.metrics import evaluate, nees
 from fusion.estimation import graph as G
 from fusion.estimation.ekf_runner import run_ekf
 from fusion.estimation.inputs import Ablation, prepare_inputs
@@ -180,7 +180,7 @@ def test_smoothed_and_filtered_nees_over_seeds_are_inside_the_95_percent_interva
             j = np.searchsorted(gt.stamp_s, tr.t - 1e-9)
             e = np.column_stack([tr.p_ned[:, 1] - gt.ned_p_body[j, 1], tr.p_ned[:, 0] - gt.ned_p_body[j, 0]])
             P = tr.doc_cov[:, :2, :2]
-            vals[key].append(float(np.einsum("ni,ni->n", e, np.linalg.solve(P, e[..., None])[..., 0]).mean()))
+            vals[key].append(float(nees(e, P).mean()))
     lo, hi = chi2.ppf(0.025, 12) / 6, chi2.ppf(0.975, 12) / 6
     for key, v in vals.items():
         print(f"graph {key} NEES over 6 seeds: {np.mean(v):.3f} (95% {lo:.2f}..{hi:.2f})")
