@@ -32,25 +32,23 @@ def walk(model, prefix, out):
                 walk(m, prefix + name + "[].", out)
 
 
+def table(model) -> str:
+    rows = []
+    walk(model, "", rows)
+    return "| key | default | meaning [unit] |\n|---|---|---|\n" + "\n".join(rows)
+
+
 if len(sys.argv) > 1 and sys.argv[1] == "sim":
     from fusion.sim import config as sc
 
-    rows = []
-    walk(ScenarioConfig, "", rows)
     print("# Simulation parameters\n\nEvery key of a scenario file (`fusion simulate SCENARIO|FILE`), with its default. Generated from")
     print("`fusion/sim/config.py` by `scripts/gen_config_doc.py sim`. Units: SI unless the name says (`_deg`, `_c`).\n")
-    print("| key | default | meaning [unit] |\n|---|---|---|")
-    print("\n".join(rows))
+    print(table(ScenarioConfig))
     for kind in (sc.Accelerate, sc.Cruise, sc.Turn, sc.Stop, sc.Multipath, sc.Fault, sc.GnssQualityNoise):
-        r = []
-        walk(kind, "", r)
         print(f"\n## `{kind.__name__}` — {(kind.__doc__ or '').strip().splitlines()[0] if kind.__doc__ else ''}\n")
-        print("| key | default | meaning [unit] |\n|---|---|---|")
-        print("\n".join(r))
+        print(table(kind))
 else:
-    rows = []
-    walk(Config, "", rows)
     print("# Configuration\n\nYAML, one section per subsystem; unknown keys are errors naming the dotted key; every field")
     print("below has the default shown. `fusion config` prints the resolved config. Generated from `fusion/config.py`")
-    print("by `scripts/gen_config_doc.py`.\n\n| key | default | meaning [unit] |\n|---|---|---|")
-    print("\n".join(rows))
+    print("by `scripts/gen_config_doc.py`.\n")
+    print(table(Config))
