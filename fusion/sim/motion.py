@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.integrate import cumulative_trapezoid
 
 from fusion.core.frames import GRAVITY_MPS2, euler_zyx_to_rot
 from fusion.sim.config import Accelerate, Cruise, MotionConfig, Stop, Turn
@@ -126,10 +127,7 @@ def _controls(segs: list[Segment], t: np.ndarray):
 
 
 def _cumtrapz(y: np.ndarray, t: np.ndarray) -> np.ndarray:
-    out = np.zeros_like(y)
-    out[1:] = np.cumsum(0.5 * (y[1:] + y[:-1]) * np.diff(t)[:, None] if y.ndim > 1 else
-                        0.5 * (y[1:] + y[:-1]) * np.diff(t), axis=0)
-    return out
+    return cumulative_trapezoid(y, t, axis=0, initial=0.0)
 
 
 def simulate_motion(cfg: MotionConfig, duration_s: float, rate_hz: float, *, oversample: int = 20) -> Motion:
