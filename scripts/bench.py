@@ -7,6 +7,7 @@ ratio measured side by side in the same run. Record results in docs/benchmarks.m
 
 from __future__ import annotations
 
+import os
 import platform
 import sys
 import tempfile
@@ -291,6 +292,66 @@ def simulate_urban_loop() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         t = best_of(lambda: write_dataset(simulate(scen, 0)[0], Path(tmp) / "s", overwrite=True), 3)
     print(f"  generate + write: {t:.2f} s for 60 s of data ({60 / t:.0f}x real time)")
+
+
+def _ate_line(name, result, gt, align="se3") -> str:
+    from fusion.core.metrics import evaluate
+
+    parts = []
+    for key, tr in result.trajectories.items():
+        m = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align=align)
+        parts.append(f"{key} {m['ate']['rmse']:.3f} m (h {m['ate']['horizontal']['rmse']:.3f}, {m['align']})")
+    return f"    {name:9s}: " + "; ".join(parts) + f"; {result.timing['wall_s']:.1f} s wall"
+
+
+@case
+def accuracy() -> None:
+    """Accuracy figures of docs/accuracy.md not in estimators_kitti00: simulated 10-min urban loop, tunnel
+    drift with/without (synthetic) VO, comma2k19 and the planetary rover (when ../shared/data is present)."""
+    from fusion.config import Config, load_config
+    from fusion.estimation.api import run_estimator
+    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.sim.vo import synthetic_vo
+
+    cfg = Config()
+    ds, _ = simulate(load_scenario("urban-loop"), 1)
+    inp = prepare_inputs(ds, cfg, Ablation(no_wheel=True))
+    print("  simulated urban-loop, 600 s, seed 1, no wheel speed")
+    for name in ("ekf", "isam2", "batch"):
+        print(_ate_line(name, run_estimator(name, inp, cfg), ds.recording.ground_truth))
+
+    ds, m = simulate(load_scenario("tunnel", {"wheel": {"enabled": False}}), 0)
+    gt = ds.recording.ground_truth
+    vo = tuple(synthetic_vo(gt, 10.0, 0.1, 2.0, np.random.default_rng(0)))
+    driven = float(np.diff(np.interp([60.0, 120.0], m.t, m.distance))[0])
+    for label, v in (("without VO", ()), ("with VO", vo)):
+        inp = prepare_inputs(ds, cfg, vo=v)
+        for name in ("ekf", "isam2"):
+            r = run_estimator(name, inp, cfg)
+            tr = r.trajectories["ekf" if name == "ekf" else "filtered"]
+            k = np.searchsorted(tr.t, 119.9)
+            e = np.linalg.norm(tr.p_ned[k, :2] - gt.ned_p_body[np.searchsorted(gt.stamp_s, tr.t[k]), :2])
+            print(f"  tunnel 60 s outage ({driven:.0f} m), {label:10s} {name:5s} filtered drift {e:6.2f} m = "
+                  f"{100 * e / driven:.2f} %")
+
+    shared = Path(os.environ.get("FUSION_SHARED_DATA", ROOT.parent / "shared" / "data"))
+    from fusion.tools import convert as conv
+    from fusion.tools.dataset import read_dataset, write_dataset
+
+    for fmt, src, config in (("comma2k19", "comma2k19_example1", None),
+                             ("planetary-rover", "planetary_rover", ROOT / "data" / "configs" / "planetary-rover.yaml")):
+        if not (shared / src).exists():
+            print(f"  {fmt}: {shared / src} absent, skipped")
+            continue
+        with tempfile.TemporaryDirectory() as tmp:  # through the files, as `fusion convert` + `fusion run`
+            ds = read_dataset(write_dataset(conv.convert(fmt, str(shared / src))[0], Path(tmp) / "ds"))
+        c = load_config(config)
+        inp = prepare_inputs(ds, c)
+        print(f"  {fmt}")
+        for name in ("ekf", "isam2"):
+            print(_ate_line(name, run_estimator(name, inp, c), ds.recording.ground_truth))
 
 
 def main(argv: list[str]) -> int:
