@@ -172,6 +172,63 @@ class WheelSimConfig(_Model):
     track_width_m: float = Field(1.6, gt=0)
 
 
+class CameraSimConfig(_Model):
+    """A front camera rendered from a textured world (ground plane and building facades along the road).
+
+    Intrinsics at the written image size; distortion is OpenCV's (k1, k2, p1, p2). The mount is the camera's
+    position in the body frame and its attitude relative to a camera looking straight ahead."""
+
+    enabled: bool = Field(False, description="render images (cost: about 15-25 ms a frame)")
+    rate_hz: float = Field(30.0, gt=0, le=120)
+    width: int = Field(640, ge=64, le=4096)
+    height: int = Field(480, ge=48, le=4096)
+    fx: float = Field(500.0, gt=0, description="[px]")
+    fy: float = Field(500.0, gt=0, description="[px]")
+    cx: float = Field(319.5, description="[px]")
+    cy: float = Field(239.5, description="[px]")
+    distortion: tuple[float, float, float, float] = Field((-0.12, 0.03, 0.0, 0.0), description="k1, k2, p1, p2 [-]")
+    position_m: Vec3 = Field((1.5, 0.0, -1.2), description="camera centre in the body frame (FRD) [m]")
+    mount_ypr_deg: Vec3 = Field((0.0, -4.0, 0.0), description="yaw, pitch (negative = down), roll of the "
+                                "optical axis relative to the body x axis [deg]")
+    noise_sigma: float = Field(2.0, ge=0, description="additive Gaussian image noise [grey levels]")
+    color: bool = Field(False, description="write RGB (surfaces get a tint) instead of grey")
+    ground_below_m: float = Field(1.5, gt=0, description="ground plane below the lowest body position [m]")
+    facade_spacing_m: float = Field(14.0, gt=1, description="distance along the road between facades [m]")
+    facade_offset_m: tuple[float, float] = Field((7.0, 14.0), description="lateral distance range of facades [m]")
+    facade_height_m: tuple[float, float] = Field((5.0, 18.0), description="facade height range [m]")
+    min_clearance_m: float = Field(4.0, gt=0, description="no facade point closer to the road than this [m]")
+    texel_m: float = Field(0.04, gt=0, description="size of a texture texel on surfaces [m]")
+    fog_m: float = Field(150.0, ge=0, description="distance fading towards the sky grey (0 = none) [m]")
+
+
+class ChessboardCaptureConfig(_Model):
+    """Calibration images of a chessboard, seen by the scenario camera from random poses."""
+
+    views: int = Field(20, ge=3, le=200)
+    inner_corners: tuple[int, int] = Field((9, 6), description="inner corners (columns, rows)")
+    square_m: float = Field(0.025, gt=0)
+    distance_m: tuple[float, float] = Field((0.35, 0.7), description="board distance range [m]")
+    max_tilt_deg: float = Field(40.0, ge=0, le=70, description="board tilt range [deg]")
+
+
+class StaticImuCaptureConfig(_Model):
+    """Static IMU logs for ``fusion calibrate imu-bias``: the document's 4 headings on a slightly tilted floor,
+    a temperature sweep, and repeated calibrations (aging)."""
+
+    log_s: float = Field(60.0, gt=1, description="length of each static log [s]")
+    floor_tilt_deg: tuple[float, float] = Field((0.4, -0.25), description="floor slope about north, east [deg]")
+    temperatures_c: list[float] = Field([-10.0, 5.0, 20.0, 35.0, 50.0], description="temperature sweep points [deg C]")
+    calibration_temperature_c: float = Field(20.0, description="temperature of the 4-heading sessions [deg C]")
+    session_days: list[float] = Field([0.0, 30.0, 60.0, 90.0], description="repeated calibrations (aging) [days]")
+    gyro_log_s: float = Field(600.0, gt=1, description="stationary gyro log [s]")
+    # the error terms the captures exist to measure (they replace the scenario's imu values, which are zero
+    # in the driving scenarios)
+    accel_aging_rate: Vec3 = Field((2.0e-9, -1.5e-9, 1.0e-9), description="lambda_a [m/s^2/s]")
+    gyro_aging_rate: Vec3 = Field((1.0e-11, -8.0e-12, 5.0e-12), description="lambda_w [rad/s/s]")
+    accel_per_c: Vec3 = Field((3.0e-4, -2.0e-4, 4.0e-4), description="accelerometer temperature coefficient [m/s^2/degC]")
+    gyro_per_c: Vec3 = Field((2.0e-6, -1.0e-6, 1.5e-6), description="gyroscope temperature coefficient [rad/s/degC]")
+
+
 # ------------------------------------------------------------------------------------------------- faults
 class FaultKind(StrEnum):
     GNSS_JUMP = "gnss_jump"
@@ -179,6 +236,8 @@ class FaultKind(StrEnum):
     IMU_SPIKE = "imu_spike"
     CLOCK_JUMP = "clock_jump"
     CLOCK_OFFSET = "clock_offset"
+    CAMERA_BLANK = "camera_blank"
+    CAMERA_BLUR = "camera_blur"
 
 
 class Fault(Interval):
@@ -189,6 +248,7 @@ class Fault(Interval):
     offset_ned_m: Vec3 = Field((15.0, -10.0, 0.0), description="gnss_jump: position offset [m]")
     magnitude: float = Field(50.0, description="imu_spike: specific force spike [m/s^2]")
     clock_s: float = Field(0.05, description="clock_jump (forward, > 0) / clock_offset: time error [s]")
+    blur_sigma_px: float = Field(6.0, gt=0, description="camera_blur: Gaussian blur sigma [px]")
 
 
 class ScenarioConfig(_Model):
@@ -203,6 +263,9 @@ class ScenarioConfig(_Model):
     imu: ImuSimConfig = ImuSimConfig()
     gnss: GnssSimConfig = GnssSimConfig()
     wheel: WheelSimConfig = WheelSimConfig()
+    camera: CameraSimConfig = CameraSimConfig()
+    chessboard: ChessboardCaptureConfig = ChessboardCaptureConfig()
+    static_imu: StaticImuCaptureConfig = StaticImuCaptureConfig()
     faults: list[Fault] = Field(default_factory=list)
     noiseless: bool = Field(False, description="all random errors zero (deterministic errors stay)")
 

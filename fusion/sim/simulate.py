@@ -8,20 +8,28 @@ not change the noise of the others.
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
+import cv2
 import numpy as np
 import yaml
 
 from fusion.core.frames import rot_to_quat_wxyz
 from fusion.core.geodesy import Datum
-from fusion.core.measurements import GnssStream, GroundTruth, ImuStream, Recording, WheelSpeedStream
+from calibration.camera_model import format_camera_yaml
+from fusion.core.measurements import CameraStream, GnssStream, GroundTruth, ImuStream, Recording, WheelSpeedStream
 from fusion.sim.config import FaultKind, ScenarioConfig
+from fusion.sim.camera import body_T_cam, camera_model, camera_poses, render_frames
 from fusion.sim.motion import Motion, simulate_motion
 from fusion.sim.sensors import ImuOutput, simulate_gnss, simulate_imu, simulate_wheel
-from fusion.tools.dataset import Dataset, DatasetMeta, DatumMeta, GroundTruthMeta, ImuNoise, Label, Sensor
+from fusion.tools.dataset import (Dataset, DatasetMeta, DatumMeta, GroundTruthMeta, ImuNoise, Label, Sensor,
+                                  Transform)
 from fusion.tools.table import format_table
+from fusion.tools.tum import format_tum
 
 Progress = Callable[[str], None]
+# fast lossless PNG: the image noise makes deflate's match search useless, Huffman coding alone is as small
+_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
 
 
 def _bias_table(t: np.ndarray, imu: ImuOutput) -> str:
@@ -38,7 +46,8 @@ def _labels(scen: ScenarioConfig, t0: float) -> list[Label]:
     for f in scen.faults:
         note = {FaultKind.GNSS_JUMP: f"offset {list(f.offset_ned_m)} m", FaultKind.GNSS_FREEZE: "repeated fix",
                 FaultKind.IMU_SPIKE: f"{f.magnitude} m/s^2 on x", FaultKind.CLOCK_JUMP: f"{f.sensor} +{f.clock_s} s",
-                FaultKind.CLOCK_OFFSET: f"{f.sensor} {f.clock_s} s"}[f.kind]
+                FaultKind.CLOCK_OFFSET: f"{f.sensor} {f.clock_s} s", FaultKind.CAMERA_BLANK: "black frames",
+                FaultKind.CAMERA_BLUR: f"Gaussian blur sigma {f.blur_sigma_px} px"}[f.kind]
         out.append(Label(kind=f"fault:{f.kind.value}", t0_s=t0 + f.t0_s, t1_s=t0 + f.t1_s, note=note))
     return out
 
@@ -112,6 +121,13 @@ def simulate(scen: ScenarioConfig, seed: int = 0, progress: Progress | None = No
         add(Sensor(id="wheel0", kind="wheel_speed", file="wheel0.csv", description="CAN vehicle speed"),
             WheelSpeedStream(t0 + w.t + _clock_error(scen, "wheel0", w.t), w.speed_mps, w.wheels_mps))
 
+    texts = {"ground_truth_imu_bias.csv": _bias_table(t0 + imu.t, imu),
+             "scenario.yaml": yaml.safe_dump(scen.model_dump(mode="json"), sort_keys=False)}
+    producers = []
+    if scen.camera.enabled:
+        rng_cam = np.random.Generator(np.random.PCG64(ss.spawn(1)[0]))
+        producers.append(_add_camera(scen, motion, t0, rng_cam, add, texts, say))
+
     gt = GroundTruth(t0 + motion.t, motion.position, rot_to_quat_wxyz(motion.ned_R_body), motion.velocity)
     meta = DatasetMeta(
         name=f"sim-{scen.name}", description=scen.description or f"simulated scenario {scen.name}",
@@ -119,7 +135,33 @@ def simulate(scen: ScenarioConfig, seed: int = 0, progress: Progress | None = No
         master_clock="gnss0", datum=DatumMeta(lat_deg=datum.lat_deg, lon_deg=datum.lon_deg, alt_m=datum.alt_m),
         sensors=sensors, ground_truth=GroundTruthMeta(description="exact simulated body pose and velocity at IMU rate"),
         labels=_labels(scen, t0),
-        notes={"seed": str(seed), "imu_bias_truth": "ground_truth_imu_bias.csv", "scenario": "scenario.yaml"})
-    texts = {"ground_truth_imu_bias.csv": _bias_table(t0 + imu.t, imu),
-             "scenario.yaml": yaml.safe_dump(scen.model_dump(mode="json"), sort_keys=False)}
-    return Dataset(meta, Recording(streams, gt), texts=texts), motion
+        notes={"seed": str(seed), "imu_bias_truth": "ground_truth_imu_bias.csv", "scenario": "scenario.yaml",
+               **({"camera_truth": "ground_truth_cam0.tum (camera optical frame in NED)"}
+                  if scen.camera.enabled else {})})
+    return Dataset(meta, Recording(streams, gt), texts=texts, producers=producers), motion
+
+
+def _add_camera(scen: ScenarioConfig, motion: Motion, t0: float, rng: np.random.Generator, add,
+                texts: dict[str, str], say: Progress) -> Callable[[Path], None]:
+    """Register the camera stream, its calibration and true poses; return the image writer."""
+    cfg = scen.camera
+    poses = camera_poses(motion, cfg)
+    b_R_c, b_p_c = body_T_cam(cfg)
+    names = np.array([f"cam0/{i:06d}.png" for i in range(len(poses.t))], dtype=object)
+    add(Sensor(id="cam0", kind="camera", file="cam0.csv", calibration="cam0_calibration.yaml", image_dir="cam0",
+               body_T_sensor=Transform(translation_m=tuple(b_p_c), quat_wxyz=tuple(rot_to_quat_wxyz(b_R_c))),
+               description=f"rendered front camera, {cfg.width}x{cfg.height} at {cfg.rate_hz:g} Hz"),
+        CameraStream(t0 + poses.t + _clock_error(scen, "cam0", poses.t), names, camera_id="cam0"))
+    texts["cam0_calibration.yaml"] = format_camera_yaml(camera_model(cfg))
+    texts["ground_truth_cam0.tum"] = format_tum(t0 + poses.t, poses.world_p_cam, rot_to_quat_wxyz(poses.world_R_cam))
+
+    def write_images(root: Path) -> None:
+        (root / "cam0").mkdir(parents=True, exist_ok=True)
+        n = len(names)
+        for i, img in enumerate(render_frames(motion, scen, poses, rng)):
+            if not cv2.imwrite(str(root / names[i]), img, _PNG):
+                raise OSError(f"{root / names[i]}: could not write the image")
+            if i % 30 == 0:
+                say(f"camera frame {i + 1}/{n}")
+
+    return write_images

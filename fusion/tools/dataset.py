@@ -8,6 +8,8 @@ clock (``t_master = t_sensor + clock_offset_s``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import shutil
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -200,6 +202,8 @@ class Dataset:
     root: Path | None = None
     files: dict[str, Path] = field(default_factory=dict)  # extra files to copy on write (dest rel -> src)
     texts: dict[str, str] = field(default_factory=dict)  # extra text files to write (dest rel -> content)
+    # files produced while writing (rendered images): each is called with the folder being written
+    producers: list[Callable[[Path], None]] = field(default_factory=list)
 
     def sensor(self, sensor_id: str) -> Sensor:
         return next(s for s in self.meta.sensors if s.id == sensor_id)
@@ -379,6 +383,8 @@ def write_dataset(dataset: Dataset, out_dir: str | Path, *, overwrite: bool = Fa
             dest = tmp / rel
             dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(src, dest)
+        for produce in dataset.producers:
+            produce(tmp)
         write_text_atomic(tmp / META_FILE, dump_meta(meta))
     return out_dir
 
