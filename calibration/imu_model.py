@@ -49,6 +49,8 @@ class SensorErrorModel(BaseModel):
     static_bias: Vec3 = Field((0.0, 0.0, 0.0), description="beta_0 [m/s^2 or rad/s]")
     aging_rate: Vec3 = Field((0.0, 0.0, 0.0), description="lambda [m/s^2/s or rad/s/s]")
     temperature_table: TemperatureTable | None = None
+    static_bias_sd: Vec3 | None = Field(None, description="1-sigma of beta_0 from the calibration data")
+    aging_rate_sd: Vec3 | None = Field(None, description="1-sigma of lambda")
 
     def bias(self, stamp_s: np.ndarray, calibration_time_s: float, temperature_c: np.ndarray | None) -> np.ndarray:
         """``beta_0 + lambda * (t - t_cal) + L(T)`` at each sample, (N, 3)."""
@@ -64,6 +66,7 @@ class ImuCalibration(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     calibration_time_s: float = Field(0.0, description="master-clock time of the calibration, origin of the aging term [s]")
+    calibration_temperature_c: float | None = Field(None, description="temperature of the calibration logs; L(T) is 0 there")
     accelerometer: SensorErrorModel = SensorErrorModel()
     gyroscope: SensorErrorModel = SensorErrorModel()
 

@@ -13,6 +13,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Optional
 
+import numpy as np
 import typer
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -282,6 +283,122 @@ def show_config(config: Annotated[Optional[Path], typer.Argument(help="YAML conf
     from fusion.config import dump_config, load_config
 
     sys.stdout.write(dump_config(load_config(config)))
+
+
+# ------------------------------------------------------------------------------------------ calibrate
+calibrate_app = typer.Typer(no_args_is_help=True, help="IMU biases, IMU noise (Allan deviation), camera intrinsics.")
+app.add_typer(calibrate_app, name="calibrate")
+
+
+class AccelUnitOpt(StrEnum):
+    MPS2 = "m/s^2"
+    G = "g"
+
+
+class GyroUnitOpt(StrEnum):
+    RADPS = "rad/s"
+    DEGPS = "deg/s"
+
+
+_ACCEL_UNIT = Annotated[AccelUnitOpt, typer.Option("--accel-unit", help="unit of ax, ay, az in a plain CSV")]
+_GYRO_UNIT = Annotated[GyroUnitOpt, typer.Option("--gyro-unit", help="unit of gx, gy, gz in a plain CSV")]
+
+
+@calibrate_app.command("imu-bias")
+@_handle_errors
+def calibrate_imu_bias(
+    logs: Annotated[list[Path], typer.Argument(help="static logs, one per heading (the document's 4 directions); "
+                                                    "dataset folders or plain CSV (t, gx, gy, gz, ax, ay, az[, temp_c])")],
+    out: Annotated[Path, typer.Option(help="IMU calibration YAML to write (pre-processing reads it)")],
+    temperature_logs: Annotated[Optional[list[Path]], typer.Option("--temperature-log", help="static log at another "
+                                                                   "temperature (repeat): fits L(T)")] = None,
+    history: Annotated[Optional[list[Path]], typer.Option(help="an earlier calibration YAML (repeat): fits the aging rate")] = None,
+    gravity: Annotated[float, typer.Option(help="local gravity [m/s^2]")] = 9.80665,
+    latitude: Annotated[Optional[float], typer.Option(help="latitude [deg]: remove the vertical Earth rate from the gyro bias")] = None,
+    accel_unit: _ACCEL_UNIT = AccelUnitOpt.MPS2,
+    gyro_unit: _GYRO_UNIT = GyroUnitOpt.RADPS,
+) -> None:
+    """Accelerometer and gyro biases from standstill logs (docs/calibration.md), with L(T) and aging."""
+    from fusion.tools.calibrate import calibrate_imu_bias as run
+
+    r = run(logs, out, temperature_logs=temperature_logs or [], history=history or [], gravity_mps2=gravity,
+            latitude_deg=latitude, accel_unit=accel_unit.value, gyro_unit=gyro_unit.value)
+    b = r.bias
+    for w in b.warnings:
+        typer.echo(f"warning: {w}", err=True)
+    typer.echo("accel bias [m/s^2]: " + "  ".join(f"{v:+.5f} +- {s:.5f}" for v, s in zip(b.accel, b.accel_se)))
+    typer.echo("gyro bias [rad/s]:  " + "  ".join(f"{v:+.3e} +- {s:.1e}" for v, s in zip(b.gyro, b.gyro_se)))
+    typer.echo(f"wrote {r.out} and {r.report}")
+
+
+@calibrate_app.command("imu-noise")
+@_handle_errors
+def calibrate_imu_noise(
+    log: Annotated[Path, typer.Argument(help="a long static log: dataset folder or plain CSV")],
+    out: Annotated[Path, typer.Option(help="Kalibr imu.yaml to write")],
+    rate: Annotated[Optional[float], typer.Option(help="sample rate [Hz]; default: from t")] = None,
+    sensor: Annotated[Optional[str], typer.Option(help="IMU id in a dataset with several")] = None,
+    accel_unit: _ACCEL_UNIT = AccelUnitOpt.MPS2,
+    gyro_unit: _GYRO_UNIT = GyroUnitOpt.RADPS,
+) -> None:
+    """Overlapping Allan deviation, noise read-offs per axis, Kalibr imu.yaml (docs/calibration.md)."""
+    from fusion.tools.calibrate import calibrate_imu_noise as run
+
+    r = run(log, out, rate_hz=rate, accel_unit=accel_unit.value, gyro_unit=gyro_unit.value, sensor_id=sensor)
+    typer.echo(f"{'axis':5} {'white N':>11} {'bias instab.':>12} {'random walk K':>13}")
+    for k, f in r.fits.items():
+        bound = " (upper bound: no +1/2 slope in the log)" if f.random_walk_is_bound else ""
+        typer.echo(f"{k:5} {f.white:11.3e} {f.bias_instability:12.3e} {f.random_walk:13.3e}{bound}")
+    typer.echo(f"wrote {r.out} and {r.report}")
+
+
+@calibrate_app.command("camera")
+@_handle_errors
+def calibrate_camera(
+    images: Annotated[str, typer.Argument(help="image glob, quoted (e.g. 'calib/*.png')")],
+    pattern: Annotated[str, typer.Option(help="inner corners COLSxROWS, e.g. 9x6")],
+    square: Annotated[float, typer.Option(help="square size [m]")],
+    out: Annotated[Path, typer.Option(help="OpenCV FileStorage YAML to write")],
+    model: Annotated[str, typer.Option(help="distortion model: k1k2, k1k2p1p2, full (k1 k2 p1 p2 k3), or auto "
+                                            "(smallest leave-one-view-out error)")] = "full",
+    subpix_window: Annotated[Optional[int], typer.Option(min=1, help="corner refinement half-window [px]; default: "
+                                                         "0.4 x corner spacing, at most 11 (11 = OpenCV's sample)")] = None,
+) -> None:
+    """Chessboard calibration: intrinsics, distortion, per-view errors (docs/calibration.md)."""
+    from fusion.errors import ConfigError
+    from fusion.tools.calibrate import calibrate_camera as run
+
+    try:
+        cols, rows = (int(v) for v in pattern.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--pattern {pattern!r}: expected COLSxROWS, e.g. 9x6") from None
+    if square <= 0:
+        raise ConfigError("--square must be positive")
+    res = run(images, (cols, rows), square, out, model, subpix_window)
+    c = res.camera
+    typer.echo(f"{len(res.views)} views ({len(res.rejected)} rejected), model {res.model}: fx {c.fx:.3f} fy {c.fy:.3f} "
+               f"cx {c.cx:.3f} cy {c.cy:.3f} dist {np.array2string(c.dist, precision=5)} RMS {res.rms_px:.4f} px")
+    for name, reason in res.rejected:
+        typer.echo(f"rejected {name}: {reason}", err=True)
+    typer.echo(f"wrote {out} and {out.with_suffix('.report.html')}")
+
+
+@app.command("simulate-calibration")
+@_handle_errors
+def simulate_calibration(
+    out_dir: Annotated[Path, typer.Argument(help="folder to create")],
+    scenario: Annotated[str, typer.Option(help="scenario whose camera, chessboard and static_imu keys are used")] = "urban-loop",
+    seed: Annotated[int, typer.Option(help="random seed")] = 0,
+    config: Annotated[Optional[Path], typer.Option(help="YAML merged into the scenario")] = None,
+    force: Annotated[bool, typer.Option(help="replace OUT_DIR if it exists")] = False,
+) -> None:
+    """Simulated calibration captures with known truth: chessboard images and static IMU logs."""
+    from fusion.sim.config import load_scenario
+    from fusion.tools.calibrate import write_calibration_captures
+
+    scen = load_scenario(scenario, None, config)
+    write_calibration_captures(scen, seed, out_dir, overwrite=force)
+    typer.echo(f"wrote {out_dir}: {scen.chessboard.views} chessboard views, static IMU logs, truth files")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -79,6 +79,8 @@ class ImuModelConfig(_Model):
     gyroscope_noise_density: float | None = Field(None, gt=0, description="[rad/s/sqrt(Hz)]; fallback 1.7e-4")
     gyroscope_random_walk: float | None = Field(None, gt=0, description="[rad/s^2/sqrt(Hz)]; fallback 2e-6")
     noise_scale: float = Field(1.0, gt=0, description="multiplies every density (tuning for real IMUs) [-]")
+    noise_file: Path | None = Field(None, description="Kalibr imu.yaml (from `fusion calibrate imu-noise`); fills "
+                                    "the densities not set here; a relative path is relative to the config file")
 
 
 class GnssModelConfig(_Model):
@@ -239,9 +241,24 @@ def load_config(path: str | Path | None) -> Config:
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     try:
-        return Config.model_validate(raw)
+        cfg = Config.model_validate(raw)
     except ValidationError as exc:
         raise ConfigError(_format_validation(path, exc)) from None
+    return _with_noise_file(cfg, path.parent)
+
+
+def _with_noise_file(cfg: Config, base: Path) -> Config:
+    """Fill the IMU densities that the config leaves unset from ``sensors.imu.noise_file`` (Kalibr)."""
+    imu = cfg.sensors.imu
+    if imu.noise_file is None:
+        return cfg
+    from calibration.imu_noise_file import read_kalibr_imu
+
+    path = imu.noise_file if imu.noise_file.is_absolute() else base / imu.noise_file
+    noise = read_kalibr_imu(path)
+    update = {k: v for k, v in noise.items() if getattr(imu, k) is None}
+    new_imu = imu.model_copy(update={**update, "noise_file": path})
+    return cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={"imu": new_imu})})
 
 
 def _format_validation(path: Path, exc: ValidationError) -> str:
