@@ -45,22 +45,24 @@ def overlapping_adev(x: np.ndarray, rate_hz: float, m: np.ndarray | None = None)
     if n < 3 or not len(m):
         raise ValueError("need at least 3 samples for an Allan deviation")
     dt = 1.0 / rate_hz
-    # integrate after removing the mean (the mean does not change the result, and keeps theta small)
-    theta = np.empty((n + 1, x2.shape[1]))
-    theta[0] = 0.0
-    np.cumsum(x2 - x2.mean(0), axis=0, out=theta[1:])
-    theta *= dt
-    # two preallocated work buffers: fresh 50 MB temporaries per cluster size cost as much as the arithmetic
-    buf_d, buf_e = np.empty_like(theta), np.empty_like(theta)
     out = np.empty((len(m), x2.shape[1]))
-    for i, mi in enumerate(m):
-        length = n + 1 - 2 * mi
-        d, e = buf_d[:length], buf_e[:length]
-        np.add(theta[2 * mi:], theta[:length], out=d)
-        np.multiply(theta[mi:mi + length], 2.0, out=e)
-        d -= e  # theta_{k+2m} - 2 theta_{k+m} + theta_k
-        tau = mi * dt
-        out[i] = np.sqrt(np.einsum("ij,ij->j", d, d) / (2.0 * tau * tau * length))
+    # one axis at a time on contiguous arrays, two preallocated work buffers: fresh temporaries per cluster
+    # size cost as much as the arithmetic
+    theta = np.empty(n + 1)
+    buf_d, buf_e = np.empty(n + 1), np.empty(n + 1)
+    for j in range(x2.shape[1]):
+        col = np.ascontiguousarray(x2[:, j])
+        theta[0] = 0.0
+        np.cumsum(col - col.mean(), out=theta[1:])  # the mean does not change the result, keeps theta small
+        theta *= dt
+        for i, mi in enumerate(m):
+            length = n + 1 - 2 * mi
+            d, e = buf_d[:length], buf_e[:length]
+            np.add(theta[2 * mi:], theta[:length], out=d)
+            np.multiply(theta[mi:mi + length], 2.0, out=e)
+            d -= e  # theta_{k+2m} - 2 theta_{k+m} + theta_k
+            tau = mi * dt
+            out[i, j] = np.sqrt(np.dot(d, d) / (2.0 * tau * tau * length))
     tau = m * dt
     return tau, (out[:, 0] if one else out)
 

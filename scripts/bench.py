@@ -283,15 +283,76 @@ def fixed_lag_latency() -> None:
 
 @case
 def simulate_urban_loop() -> None:
-    """Simulator: 60 s urban-loop at IMU 100 Hz, GNSS 10 Hz, wheel 50 Hz (no camera images yet); goal <= 60 s."""
+    """Simulator: 60 s urban-loop at IMU 100 Hz, GNSS 10 Hz, wheel 50 Hz, camera 30 fps 640x480; goal <= 60 s, one core."""
+    import cv2
+
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate
     from fusion.tools.dataset import write_dataset
 
+    cv2.setNumThreads(1)
     scen = load_scenario("urban-loop", {"duration_s": 60.0})
     with tempfile.TemporaryDirectory() as tmp:
         t = best_of(lambda: write_dataset(simulate(scen, 0)[0], Path(tmp) / "s", overwrite=True), 3)
-    print(f"  generate + write: {t:.2f} s for 60 s of data ({60 / t:.0f}x real time)")
+        print(f"  without images: {t:.2f} s for 60 s of data ({60 / t:.0f}x real time)")
+        cam = load_scenario("urban-loop", {"duration_s": 60.0, "camera": {"enabled": True}})
+        t0 = time.perf_counter()
+        write_dataset(simulate(cam, 0)[0], Path(tmp) / "c", overwrite=True)
+        t = time.perf_counter() - t0
+        n = len(list((Path(tmp) / "c" / "cam0").glob("*.png")))
+    print(f"  with images: {t:.1f} s for 60 s of data, {n} frames, {1000 * t / n:.1f} ms/frame "
+          f"(goal <= 60 s: {'met' if t <= 60 else 'missed'})")
+
+
+@case
+def calibration() -> None:
+    """Camera calibration on OpenCV's 13 views vs plain OpenCV (goal within 2x, report included); Allan deviation
+    of 1e6 x 6 samples vs a plain numpy OADEV (goal <= 1 s)."""
+    import glob
+
+    import cv2
+
+    from calibration.allan import cluster_sizes, overlapping_adev
+    from calibration.camera_calibration import board_object_points
+    from fusion.tools.calibrate import calibrate_camera
+
+    cv2.setNumThreads(1)
+    files = sorted(glob.glob(str(ROOT.parent / "shared" / "data" / "opencv_chessboard" / "left*.jpg")))
+    if files:
+        def plain():
+            obj, img = [], []
+            for f in files:
+                g = cv2.imread(f, 0)
+                ok, c = cv2.findChessboardCorners(g, (9, 6))
+                if ok:
+                    img.append(cv2.cornerSubPix(g, c, (11, 11), (-1, -1), (3, 30, 1e-3)))
+                    obj.append(board_object_points((9, 6), 0.025))
+            return cv2.calibrateCamera(obj, img, (640, 480), None, None)
+
+        with tempfile.TemporaryDirectory() as tmp:
+            t_ours = best_of(lambda: calibrate_camera(str(Path(files[0]).parent / "left*.jpg"), (9, 6), 0.025,
+                                                      Path(tmp) / "c.yml"), 3)
+        t_cv = best_of(plain, 3)
+        print(f"  camera: ours {t_ours:.3f} s (with YAML + HTML report), plain OpenCV {t_cv:.3f} s, "
+              f"ratio {t_ours / t_cv:.2f}x (goal <= 2x)")
+    else:
+        print("  camera: ../shared/data/opencv_chessboard not present, skipped")
+    rng = np.random.default_rng(0)
+    x = rng.standard_normal((1_000_000, 6))
+
+    def numpy_oadev():  # the textbook version: per tau, theta differences on fresh arrays, one axis at a time
+        out = []
+        for k in range(6):
+            theta = np.concatenate([[0.0], np.cumsum(x[:, k])]) * 0.01
+            for m in cluster_sizes(len(x)):
+                d = theta[2 * m:] - 2 * theta[m:-m] + theta[:-2 * m]
+                out.append(np.sqrt(np.mean(d**2) / (2 * (m * 0.01) ** 2)))
+        return out
+
+    t_ours = best_of(lambda: overlapping_adev(x, 100.0), 3)
+    t_np = best_of(numpy_oadev, 3)
+    print(f"  Allan deviation 1e6 x 6: ours {t_ours:.2f} s, plain numpy {t_np:.2f} s, ratio {t_ours / t_np:.2f}x "
+          f"(goal <= 1 s: {'met' if t_ours <= 1 else 'missed'})")
 
 
 def _ate_line(name, result, gt, align="se3") -> str:

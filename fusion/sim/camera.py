@@ -23,7 +23,7 @@ from fusion.sim.motion import Motion
 from fusion.sim.render import Quad, Renderer, checker_texture, noise_texture
 
 GROUND_HALF_M = 250.0  # half size of the ground quad around the camera
-CULL_M = 160.0  # facades farther than this from the camera are not considered
+CULL_M = 130.0  # facades farther than this from the camera are not drawn (fog leaves them 40 % contrast)
 
 
 def camera_model(cfg: CameraSimConfig) -> CameraModel:

@@ -127,15 +127,18 @@ def _imu_bias_report(path: Path, stats, bias, cal: ImuCalibration, tstats) -> Ht
     subplots = figure()
     fig, axes = subplots(1, 2, figsize=(11, 3.8))
     x = np.arange(len(stats))
+    g = bias.accel[2] - np.mean([s.accel_mean[2] for s in stats]) if stats else 0.0  # ~ g cos(tilt)
     for k, c in enumerate("xyz"):
-        m = np.array([s.accel_mean[k] - (bias.accel[k] if k == 2 else 0.0) for s in stats])
+        # x, y: the raw means (floor tilt included: it cancels between opposite headings);
+        # z: mean + g cos(tilt), each log's own z-bias estimate
+        m = np.array([s.accel_mean[k] + (g if k == 2 else 0.0) for s in stats])
         se = np.array([s.accel_se[k] for s in stats])
-        axes[0].errorbar(x + 0.1 * (k - 1), m if k < 2 else m, yerr=2 * se, fmt="o", label=f"a{c}" + (" - b_z" if k == 2 else ""))
-        axes[0].axhline(bias.accel[k] if k < 2 else 0.0, ls=":", color=f"C{k}")
+        axes[0].errorbar(x + 0.1 * (k - 1), m, yerr=2 * se, fmt="o", label=f"a{c}" + (" + g cos(tilt)" if k == 2 else ""))
+        axes[0].axhline(bias.accel[k], ls=":", color=f"C{k}")
         axes[1].errorbar(x + 0.1 * (k - 1), [s.gyro_mean[k] for s in stats], yerr=[2 * s.gyro_se[k] for s in stats],
                          fmt="o", label=f"g{c}")
         axes[1].axhline(bias.gyro[k], ls=":", color=f"C{k}")
-    axes[0].set(title="accelerometer mean per log (2-sigma), dotted: bias", ylabel="m/s^2 (z: minus g cos tilt)")
+    axes[0].set(title="accelerometer mean per log (2-sigma), dotted: bias", ylabel="m/s^2")
     axes[1].set(title="gyroscope mean per log (2-sigma), dotted: bias", ylabel="rad/s")
     for ax in axes:
         ax.set_xticks(x, [Path(s.name).stem for s in stats], rotation=30, fontsize=7)
@@ -274,17 +277,16 @@ def _camera_report(res: camcal.CalibrationResult, size, path: Path) -> None:
     if res.rejected:
         rep.heading("Rejected views")
         rep.table(["view", "reason"], [[Path(n).name, r] for n, r in res.rejected])
-    subplots = figure()
-    fig, axes = subplots(1, 2, figsize=(12, 4))
-    axes[0].bar(range(len(res.views)), res.per_view_rms_px)
-    axes[0].axhline(res.rms_px, color="k", ls=":", label="overall RMS")
-    axes[0].set_xticks(range(len(res.views)), [Path(v).name for v in res.views], rotation=45, fontsize=7)
-    axes[0].set(ylabel="RMS reprojection error [px]", title="per view")
-    axes[0].legend()
-    for c in res.corners:
-        axes[1].plot(c[:, 0], c[:, 1], ".", ms=2)
-    axes[1].set(xlim=(0, size[0]), ylim=(size[1], 0), aspect="equal", title="corner coverage")
-    rep.figure(fig, "per-view error and corner coverage")
+    rep.heading("RMS reprojection error per view")
+    rep.bars([Path(v).name for v in res.views], list(map(float, res.per_view_rms_px)), "px", res.rms_px)
+    canvas = np.full((size[1], size[0], 3), 255, np.uint8)  # corner coverage, drawn at image scale
+    for i, c in enumerate(res.corners):
+        colour = tuple(int(v) for v in cv2.applyColorMap(np.array([[int(255 * i / max(len(res.corners) - 1, 1))]],
+                                                                  np.uint8), cv2.COLORMAP_VIRIDIS)[0, 0])
+        for u, v in c:
+            cv2.circle(canvas, (int(round(u)), int(round(v))), 2, colour, -1, cv2.LINE_AA)
+    cv2.rectangle(canvas, (0, 0), (size[0] - 1, size[1] - 1), (0, 0, 0), 1)
+    rep.image(cv2.imencode(".png", canvas)[1].tobytes(), "corner coverage over the image (one colour per view)")
     rep.write(path)
 
 

@@ -20,6 +20,7 @@ th, td { border: 1px solid #ccc; padding: 3px 8px; text-align: right; }
 th { background: #f2f2f2; } td:first-child, th:first-child { text-align: left; }
 figure { margin: 1em 0; } img { max-width: 100%; } .warn { color: #a40; }
 code { background: #f4f4f4; padding: 0 3px; }
+.bar { background: #4a7fb5; height: 0.9em; }
 """
 
 
@@ -54,15 +55,31 @@ class HtmlReport:
         self.parts.append(f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>")
 
     def figure(self, fig, caption: str = "") -> None:
+        """A matplotlib figure, embedded as PNG."""
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
         import matplotlib.pyplot as plt
 
         plt.close(fig)
-        data = base64.b64encode(buf.getvalue()).decode("ascii")
+        self.image(buf.getvalue(), caption)
+
+    def image(self, png: bytes, caption: str = "") -> None:
+        """PNG bytes, embedded."""
+        data = base64.b64encode(png).decode("ascii")
         cap = f"<figcaption>{html.escape(caption)}</figcaption>" if caption else ""
         self.parts.append(f'<figure><img alt="{html.escape(caption or "plot")}" '
                           f'src="data:image/png;base64,{data}">{cap}</figure>')
+
+    def bars(self, labels: Sequence[str], values: Sequence[float], unit: str, reference: float | None = None) -> None:
+        """A horizontal bar chart as an HTML table (no plotting library: instant, and searchable text)."""
+        top = max([*values, reference or 0.0, 1e-12])
+        rows = []
+        for lab, v in zip(labels, values):
+            w = 100.0 * v / top
+            rows.append(f"<tr><td>{html.escape(str(lab))}</td><td>{v:.4g}</td><td style=\"width:420px;text-align:left\">"
+                        f"<div class=\"bar\" style=\"width:{w:.1f}%\"></div></td></tr>")
+        ref = f"<caption>{html.escape(unit)}; overall {reference:.4g}</caption>" if reference is not None else ""
+        self.parts.append(f"<table>{ref}{''.join(rows)}</table>")
 
     def html(self) -> str:
         return (f"<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>{html.escape(self.title)}"

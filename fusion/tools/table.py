@@ -172,7 +172,7 @@ def _parse_column(raw: np.ndarray, col: Column, issues: _Collector) -> np.ndarra
                     return values
     nonfinite = ~np.isfinite(values) & ~empty
     for i in np.flatnonzero(nonfinite)[:5]:
-        issues.add(i + 2, col.name, f"non-finite value {raw[i]!r} (leave the cell empty for 'not available')")
+        issues.add(i + 2, col.name, f"non-finite value {str(raw[i])!r} (leave the cell empty for 'not available')")
     ok = np.isfinite(values)
     if col.kind == "int":
         for i in np.flatnonzero(ok & (values != np.round(values)))[:5]:
