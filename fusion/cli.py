@@ -132,6 +132,7 @@ def simulate(
     duration: Annotated[Optional[float], typer.Option(help="override the scenario duration [s]")] = None,
     config: Annotated[Optional[Path], typer.Option(help="YAML merged into the scenario (any scenario key)")] = None,
     noiseless: Annotated[bool, typer.Option(help="zero every random error")] = False,
+    camera: Annotated[bool, typer.Option(help="also render camera images (camera.enabled; ~32 ms a frame)")] = False,
     force: Annotated[bool, typer.Option(help="replace OUT_DIR if it exists")] = False,
 ) -> None:
     """Simulate a drive with exact ground truth and write it as a dataset (docs/simulation.md)."""
@@ -146,6 +147,8 @@ def simulate(
         overrides["duration_s"] = duration
     if noiseless:
         overrides["noiseless"] = True
+    if camera:
+        overrides["camera"] = {"enabled": True}
     scen = load_scenario(scenario, overrides, config)
     console = Console(stderr=True)
     with console.status("simulating") as status:
