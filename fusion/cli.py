@@ -164,6 +164,26 @@ def simulate(
     typer.echo(f"wrote {out_dir}: {scen.name}, {scen.duration_s:g} s, seed {seed}: {counts}")
 
 
+def _vo_for_run(ds, cfg, vo_path: Path | None, no_vo: bool):
+    """VO measurements for ``fusion run``: from a file, else computed when the dataset has a camera."""
+    from fusion.tools.dataset import SensorKind
+
+    cams = [s for s in ds.meta.sensors if s.kind == SensorKind.CAMERA]
+    if no_vo or (vo_path is None and not cams):
+        return (), None
+    from fusion.tools.vo_run import body_R_cam, read_vo_measurements, run_vo
+
+    b_R_c = body_R_cam(cams[0]) if cams else None
+    if vo_path is not None:
+        return tuple(read_vo_measurements(vo_path)), b_R_c
+    from rich.progress import Progress
+
+    with Progress(transient=True) as bar:
+        task = bar.add_task("vo", total=1.0)
+        res, _ = run_vo(ds, cfg.vo, progress=lambda f: bar.update(task, completed=f))
+    return tuple(res.measurements), b_R_c
+
+
 def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
     from fusion.errors import ConfigError
 
@@ -197,6 +217,8 @@ def run(
     gnss_decimate: Annotated[int, typer.Option(min=1, help="keep 1 GNSS fix in N")] = 1,
     gnss_outage: Annotated[Optional[list[str]], typer.Option(help="drop GNSS in T0:T1 [s from start]; repeatable")] = None,
     no_vo: Annotated[bool, typer.Option(help="do not use VO (relative or absolute)")] = False,
+    vo: Annotated[Optional[Path], typer.Option(help="vo_measurements.csv (or the folder of `fusion vo`) to use; "
+                                               "default: run the VO when the dataset has a camera")] = None,
     no_wheel: Annotated[bool, typer.Option(help="do not use wheel speed")] = False,
     align: Annotated[str, typer.Option(help="metrics alignment: none, se3, posyaw, sim3")] = "se3",
 ) -> None:
@@ -213,7 +235,8 @@ def run(
     cfg = load_config(config)
     ds = read_dataset(dataset, cfg.validation)
     ablation = Ablation(gnss_decimate, _parse_outages(gnss_outage or []), no_vo, no_wheel)
-    inputs = prepare_inputs(ds, cfg, ablation)
+    vo_meas, b_R_c = _vo_for_run(ds, cfg, vo, no_vo)
+    inputs = prepare_inputs(ds, cfg, ablation, vo=vo_meas, body_R_cam=b_R_c)
     with Progress(transient=True) as bar:
         task = bar.add_task(f"{estimator.value}", total=1.0)
         result = run_estimator(estimator.value, inputs, cfg, progress=lambda f: bar.update(task, completed=f))
@@ -237,6 +260,45 @@ def run(
     rt = result.timing
     typer.echo(f"{estimator.value}: {rt['data_s']:.1f} s of data in {rt['wall_s']:.2f} s "
                f"({rt['realtime_factor']:.0f}x real time); wrote {len(written)} files to {out}")
+
+
+@app.command("vo")
+@_handle_errors
+def visual_odometry(
+    dataset: Annotated[Path, typer.Argument(help="dataset folder with a camera stream")],
+    out: Annotated[Path, typer.Option(help="output folder")],
+    config: Annotated[Optional[Path], typer.Option(help="YAML config (its vo section)")] = None,
+    camera: Annotated[Optional[str], typer.Option(help="camera id when there are several")] = None,
+    backend: Annotated[Optional[str], typer.Option(help="relative pose: opencv or pycolmap (overrides the config)")] = None,
+    matcher: Annotated[Optional[str], typer.Option(help="klt or orb (overrides the config)")] = None,
+) -> None:
+    """Monocular VO: vo_trajectory.tum/.csv, vo_measurements.csv, vo_quality.csv (docs/vo.md)."""
+    from collections import Counter
+
+    from rich.progress import Progress
+
+    from fusion.config import load_config
+    from fusion.errors import ConfigError
+    from fusion.tools.dataset import read_dataset
+    from fusion.tools.vo_run import body_R_cam, run_vo, write_vo_outputs
+
+    cfg = load_config(config)
+    vo_cfg = cfg.vo
+    try:
+        vo_cfg = vo_cfg.model_copy(update={k: type(getattr(vo_cfg, k))(v) for k, v in
+                                           (("backend", backend), ("matcher", matcher)) if v is not None})
+    except ValueError as exc:
+        raise ConfigError(f"--backend/--matcher: {exc}") from None
+    ds = read_dataset(dataset, cfg.validation)
+    with Progress(transient=True) as bar:
+        task = bar.add_task("vo", total=1.0)
+        res, sensor = run_vo(ds, vo_cfg, camera, progress=lambda f: bar.update(task, completed=f))
+    files = write_vo_outputs(out, res, body_R_cam(sensor))
+    n = len(res.quality)
+    ms = sum(q.ms_track + q.ms_geometry + q.ms_detect for q in res.quality) / max(n, 1)
+    counts = ", ".join(f"{k} {v}" for k, v in Counter(q.status for q in res.quality).most_common())
+    typer.echo(f"{n} frames ({counts}); {len(res.measurements)} measurements; {ms:.1f} ms/frame in the VO; "
+               f"wrote {len(files)} files to {out}")
 
 
 @app.command()

@@ -13,6 +13,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from fusion.errors import ConfigError
+from vo.config import VoConfig
 
 
 class _Model(BaseModel):
@@ -218,6 +219,7 @@ class Config(_Model):
     sensors: SensorsConfig = SensorsConfig()
     ekf: EkfConfig = EkfConfig()
     graph: GraphConfig = GraphConfig()
+    vo: VoConfig = VoConfig()
 
     @field_validator("*", mode="before")
     @classmethod

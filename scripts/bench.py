@@ -355,6 +355,88 @@ def calibration() -> None:
           f"(goal <= 1 s: {'met' if t_ours <= 1 else 'missed'})")
 
 
+def _textbook_vo(images, K, gt_p):
+    """The textbook recipe: FAST + KLT frame to frame, findEssentialMat (RANSAC 0.999, 1 px) + recoverPose,
+    re-detect under 2000 tracks, each step's length taken from the ground truth."""
+    import cv2
+
+    fast = cv2.FastFeatureDetector_create(threshold=25, nonmaxSuppression=True)
+    R, p = np.eye(3), np.zeros(3)
+    poses = [p.copy()]
+    prev = images[0]
+    pts = np.array([k.pt for k in fast.detect(prev)], np.float32).reshape(-1, 1, 2)
+    for i in range(1, len(images)):
+        img = images[i]
+        nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, pts, None, winSize=(21, 21), maxLevel=3,
+                                              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+        good = st.ravel() == 1
+        a, b = pts[good].reshape(-1, 2), nxt[good].reshape(-1, 2)
+        E, mask = cv2.findEssentialMat(b, a, K, cv2.RANSAC, 0.999, 1.0)
+        _, Rr, tr, _ = cv2.recoverPose(E, b, a, K, mask=mask)
+        scale = np.linalg.norm(gt_p[i] - gt_p[i - 1])
+        p = p + scale * (R @ tr.ravel())
+        R = R @ Rr
+        poses.append(p.copy())
+        if len(b) < 2000:
+            b = np.array([k.pt for k in fast.detect(img)], np.float32)
+        pts, prev = b.reshape(-1, 1, 2), img
+    return np.array(poses)
+
+
+@case
+def vo_kitti06() -> None:
+    """Mono VO on the real KITTI 06 clip (51 frames, 1226x370), one core: ms/frame per stage and Sim(3) ATE, both
+    backends and the ORB matcher, side by side with the textbook recipe (which takes its scale from the truth)."""
+    import cv2
+
+    from fusion.core.frames import rot_to_quat_wxyz
+    from fusion.core.metrics import Align, evaluate
+    from fusion.tools.dataset import read_dataset
+    from fusion.tools.readers import kitti_odometry
+    from fusion.tools.vo_run import body_R_cam, run_vo
+    from fusion.tools.dataset import write_dataset
+    from vo.config import VoConfig
+
+    cv2.setNumThreads(1)
+    src = ROOT.parent / "shared" / "data" / "kitti06_clip"
+    if not src.is_dir():
+        print("  ../shared/data/kitti06_clip not present, skipped")
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        write_dataset(kitti_odometry.convert(src), Path(tmp) / "k")
+        ds = read_dataset(Path(tmp) / "k")
+        gt = ds.recording.ground_truth
+        cam = ds.recording.streams["cam0"]
+        images = [cv2.imread(str(ds.root / r), cv2.IMREAD_GRAYSCALE) for r in cam.image_path]
+        from calibration.camera_model import read_camera_yaml
+
+        K = read_camera_yaml(ds.root / "cam0_calibration.yaml").K
+        idx = np.searchsorted(gt.stamp_s, cam.stamp_s)
+        t0 = time.perf_counter()
+        P = _textbook_vo(images, K, gt.ned_p_body[idx] @ np.eye(3))
+        t_tb = (time.perf_counter() - t0) / len(images)
+        from fusion.core.frames import FRD_R_CAMOPT
+
+        Pb = P @ FRD_R_CAMOPT.T
+        m = evaluate(cam.stamp_s, Pb, np.tile([1.0, 0, 0, 0], (len(Pb), 1)), gt.stamp_s, gt.ned_p_body, gt.ned_q_body,
+                     align=Align.SIM3)
+        print(f"  textbook (truth scale): {1000 * t_tb:.1f} ms/frame (images in memory), ATE {m['ate']['rmse']:.3f} m")
+        for name, kw in (("ours klt + opencv", {}), ("ours klt + pycolmap", {"backend": "pycolmap"}),
+                         ("ours orb + opencv", {"matcher": "orb"})):
+            t0 = time.perf_counter()
+            res, sensor = run_vo(ds, VoConfig(**kw))
+            el = (time.perf_counter() - t0) / len(images)
+            bRc = body_R_cam(sensor)
+            R = bRc @ np.array(res.poses_R) @ bRc.T
+            m = evaluate(np.array(res.poses_t), np.array(res.poses_p) @ bRc.T, rot_to_quat_wxyz(R), gt.stamp_s,
+                         gt.ned_p_body, gt.ned_q_body, align=Align.SIM3)
+            q = res.quality
+            st = {k: np.mean([getattr(x, k) for x in q]) for k in ("ms_track", "ms_geometry", "ms_detect")}
+            print(f"  {name}: {1000 * el:.1f} ms/frame incl. image read ({1 / el:.0f} fps; track {st['ms_track']:.1f}, "
+                  f"geometry {st['ms_geometry']:.1f}, detect {st['ms_detect']:.1f}), ratio {el / t_tb:.2f}x textbook; "
+                  f"ATE {m['ate']['rmse']:.3f} m (own scale), rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
+
+
 def _ate_line(name, result, gt, align="se3") -> str:
     from fusion.core.metrics import evaluate
 

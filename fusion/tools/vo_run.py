@@ -1,0 +1,144 @@
+"""``fusion vo``: run the monocular VO over a dataset's camera stream; read and write its outputs.
+
+Outputs (in ``--out``):
+
+- ``vo_trajectory.tum``: camera poses at the keyframes, world = the first camera frame, arbitrary scale;
+- ``vo_trajectory.csv``: the document's absolute form ``[P_CAM,E, P_CAM,N, psi_CAM, theta_CAM, phi_CAM]`` of the
+  body (through the camera-to-body extrinsic), in the first body frame taken as level NED, VO scale;
+- ``vo_measurements.csv``: relative motions between keyframes (what the estimators consume);
+- ``vo_quality.csv``: one row per frame (status, tracks, inliers, parallax, scale ratio, timings).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calibration.camera_model import read_camera_yaml
+from fusion.core.frames import FRD_R_CAMOPT, quat_wxyz_to_rot, rot_to_euler_zyx, rot_to_quat_wxyz
+from fusion.core.measurements import CameraStream, VoMeasurement
+from fusion.errors import DataError
+from fusion.tools.atomic import write_text_atomic
+from fusion.tools.dataset import Dataset, SensorKind
+from fusion.tools.table import Column, format_table, read_table
+from fusion.tools.tum import format_tum
+from vo.config import VoConfig
+from vo.odometry import MonoVO, VoResult
+
+
+def camera_of(ds: Dataset, camera_id: str | None = None):
+    cams = [s for s in ds.meta.sensors if s.kind == SensorKind.CAMERA and (camera_id is None or s.id == camera_id)]
+    if not cams:
+        raise DataError.at(ds.root or Path("."), None, "sensors", "the dataset has no camera stream"
+                           + (f" {camera_id}" if camera_id else ""))
+    return cams[0]
+
+
+def body_R_cam(sensor) -> np.ndarray:
+    q = sensor.body_T_sensor.quat_wxyz
+    return quat_wxyz_to_rot(np.asarray(q, float)) if q != (1.0, 0.0, 0.0, 0.0) else FRD_R_CAMOPT
+
+
+def run_vo(ds: Dataset, cfg: VoConfig, camera_id: str | None = None,
+           progress: Callable[[float], None] | None = None, on_frame=None) -> tuple[VoResult, object]:
+    """Run the VO over every frame of the camera stream; ``on_frame(i, image, quality, vo)`` for viewers."""
+    sensor = camera_of(ds, camera_id)
+    cam = read_camera_yaml(ds.root / sensor.calibration)
+    stream: CameraStream = ds.recording.streams[sensor.id]
+    vo = MonoVO(cam, cfg, sensor.id)
+    n = len(stream)
+    for i in range(n):
+        img = cv2.imread(str(ds.root / stream.image_path[i]), cv2.IMREAD_GRAYSCALE)
+        q = vo.process(float(stream.stamp_s[i]), img)
+        if on_frame is not None:
+            on_frame(i, img, q, vo)
+        if progress is not None and (i % 10 == 0 or i == n - 1):
+            progress((i + 1) / n)
+    return vo.out, sensor
+
+
+# ------------------------------------------------------------------------------------------------- files
+MEAS_COLUMNS = ["t0", "t1", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "unit_direction", "sigma_rot_rad",
+                "sigma_dir_rad", "tracked", "inlier_ratio", "parallax_px", "status"]
+
+
+def measurements_table(ms: list[VoMeasurement]) -> str:
+    def col(f):
+        return np.array([f(m) for m in ms]) if ms else np.zeros(0)
+
+    cov = [np.asarray(m.covariance).reshape(6, 6) if m.covariance else np.full((6, 6), np.nan) for m in ms]
+    length = [max(float(np.linalg.norm(m.c0_t_c1)), 1e-12) for m in ms]
+    cols = {"t0": col(lambda m: m.stamp_from_s), "t1": col(lambda m: m.stamp_s),
+            **{f"q{c}": col(lambda m, k=k: m.c0_q_c1[k]) for k, c in enumerate("wxyz")},
+            **{f"t{c}": col(lambda m, k=k: m.c0_t_c1[k]) for k, c in enumerate("xyz")},
+            "unit_direction": col(lambda m: int(m.unit_direction)),
+            "sigma_rot_rad": np.array([np.sqrt(c[0, 0]) for c in cov]),
+            "sigma_dir_rad": np.array([np.sqrt(c[3, 3]) / n for c, n in zip(cov, length)]),
+            "tracked": col(lambda m: m.num_tracked), "inlier_ratio": col(lambda m: m.inlier_ratio),
+            "parallax_px": col(lambda m: m.parallax_px), "status": np.array([m.status for m in ms], dtype=object)}
+    fmt = {"t0": ".9f", "t1": ".9f", **{f"q{c}": ".12f" for c in "wxyz"}, **{f"t{c}": ".9g" for c in "xyz"},
+           "unit_direction": ".0f", "tracked": ".0f", "status": "s"}
+    return format_table(cols, MEAS_COLUMNS, fmt)
+
+
+def read_vo_measurements(path: str | Path, camera_id: str = "cam0") -> list[VoMeasurement]:
+    path = Path(path)
+    if path.is_dir():
+        path = path / "vo_measurements.csv"
+    cols = [Column(c) for c in MEAS_COLUMNS[:-1]]
+    cols = [Column("t0"), Column("t1", lo=None), *[Column(f"q{c}", lo=-1.000001, hi=1.000001) for c in "wxyz"],
+            *[Column(f"t{c}") for c in "xyz"], Column("unit_direction", kind="int", lo=0, hi=1),
+            Column("sigma_rot_rad", lo=0, nullable=True), Column("sigma_dir_rad", lo=0, nullable=True),
+            Column("tracked", kind="int", lo=0), Column("inlier_ratio", lo=0, hi=1, nullable=True),
+            Column("parallax_px", lo=0, nullable=True), Column("status", kind="str")]
+    tab = read_table(path, cols, time_column="t1")
+    out = []
+    for i in range(len(tab)):
+        t = np.array([tab["tx"][i], tab["ty"][i], tab["tz"][i]])
+        sr, sd = tab["sigma_rot_rad"][i], tab["sigma_dir_rad"][i]
+        cov = np.diag([sr**2] * 3 + [(sd * np.linalg.norm(t)) ** 2] * 3) if np.isfinite(sr) else None
+        out.append(VoMeasurement(float(tab["t0"][i]), float(tab["t1"][i]),
+                                 tuple(float(tab[f"q{c}"][i]) for c in "wxyz"), tuple(map(float, t)),
+                                 bool(tab["unit_direction"][i]), tuple(map(float, cov.ravel())) if cov is not None else (),
+                                 int(tab["tracked"][i]), float(tab["inlier_ratio"][i]), float(tab["parallax_px"][i]),
+                                 str(tab["status"][i]), camera_id))
+    return out
+
+
+def quality_table(res: VoResult) -> str:
+    fields = ["t", "status", "keyframe", "tracked", "new_features", "flow_px", "inliers", "inlier_ratio",
+              "parallax_px", "scale_ratio", "scale_points", "exposure_change", "ms_track", "ms_geometry", "ms_detect"]
+    cols = {f: np.array([getattr(q, f) for q in res.quality], dtype=object if f == "status" else float) for f in fields}
+    for f in ("keyframe", "tracked", "new_features", "inliers", "scale_points", "exposure_change"):
+        cols[f] = cols[f].astype(int)
+    fmt = {"t": ".9f", "status": "s", **{f: ".0f" for f in ("keyframe", "tracked", "new_features", "inliers",
+                                                         "scale_points", "exposure_change")},
+           **{f: ".3f" for f in ("ms_track", "ms_geometry", "ms_detect")}}
+    return format_table(cols, fields, fmt)
+
+
+def document_form(res: VoResult, b_R_c: np.ndarray) -> str:
+    """``[P_E, P_N, psi, theta, phi]`` of the body in the first body frame (taken as level NED), VO scale."""
+    if not res.poses_t:
+        return "t,p_e,p_n,psi_deg,theta_deg,phi_deg\n"
+    Rw = np.array(res.poses_R)  # c0_R_ck
+    pw = np.array(res.poses_p)
+    R_body = b_R_c @ Rw @ b_R_c.T  # b0_R_bk (the camera centre taken as the body origin)
+    p_body = pw @ b_R_c.T
+    e = np.degrees(rot_to_euler_zyx(R_body))
+    cols = {"t": np.array(res.poses_t), "p_e": p_body[:, 1], "p_n": p_body[:, 0], "psi_deg": e[:, 0],
+            "theta_deg": e[:, 1], "phi_deg": e[:, 2]}
+    return format_table(cols, list(cols), {"t": ".9f"})
+
+
+def write_vo_outputs(out: Path, res: VoResult, b_R_c: np.ndarray) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    q = rot_to_quat_wxyz(np.array(res.poses_R)) if res.poses_R else np.zeros((0, 4))
+    p = np.array(res.poses_p) if res.poses_p else np.zeros((0, 3))
+    return [write_text_atomic(out / "vo_trajectory.tum", format_tum(np.array(res.poses_t), p, q)),
+            write_text_atomic(out / "vo_trajectory.csv", document_form(res, b_R_c)),
+            write_text_atomic(out / "vo_measurements.csv", measurements_table(res.measurements)),
+            write_text_atomic(out / "vo_quality.csv", quality_table(res))]
