@@ -30,7 +30,7 @@ class VoConfig(BaseModel):
     backend: Backend = Field(Backend.OPENCV, description="relative pose: OpenCV findEssentialMat + recoverPose, "
                              "or pycolmap estimate_essential_matrix (LO-RANSAC)")
     detector: Detector = Field(Detector.GFTT, description="corner detector for KLT")
-    max_features: int = Field(600, ge=20, le=20000, description="bound on tracked features (speed depends on it)")
+    max_features: int = Field(300, ge=20, le=20000, description="bound on tracked features (speed depends on it)")
     grid: tuple[int, int] = Field((8, 4), description="detection buckets (columns, rows); each gets max_features / cells")
     min_distance_px: float = Field(10.0, gt=0, description="minimum spacing of detected corners [px]")
     gftt_quality: float = Field(0.005, gt=0, lt=1, description="GFTT quality level (fraction of the best corner)")
