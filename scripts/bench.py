@@ -497,6 +497,38 @@ def accuracy() -> None:
             print(_ate_line(name, run_estimator(name, inp, c), ds.recording.ground_truth))
 
 
+@case
+def tunnel_rendered_vo() -> None:
+    """Tunnel (60 s GNSS outage) with rendered 10 fps images and the real VO: filtered drift at the end of the
+    outage, EKF and isam2, with and without VO (wheel speed off). About 2 minutes."""
+    from fusion.config import Config
+    from fusion.estimation.api import run_estimator
+    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.dataset import read_dataset, write_dataset
+    from fusion.tools.vo_run import body_R_cam, run_vo
+
+    cfg = Config()
+    scen = load_scenario("tunnel", {"camera": {"enabled": True, "rate_hz": 10.0}})
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = read_dataset(write_dataset(simulate(scen, 1)[0], Path(tmp) / "t"))
+        t0 = time.perf_counter()
+        res, cam = run_vo(ds, cfg.vo)
+        print(f"  VO: {len(res.quality)} frames in {time.perf_counter() - t0:.1f} s, {len(res.measurements)} measurements")
+        gt = ds.recording.ground_truth
+        d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt.ned_p_body, axis=0), axis=1))])
+        driven = float(np.interp(120.0, gt.stamp_s, d) - np.interp(60.0, gt.stamp_s, d))
+        for label, v in (("without VO", ()), ("with VO", tuple(res.measurements))):
+            inp = prepare_inputs(ds, cfg, Ablation(no_wheel=True), vo=v, body_R_cam=body_R_cam(cam))
+            for name in ("ekf", "isam2"):
+                tr = run_estimator(name, inp, cfg).trajectories["ekf" if name == "ekf" else "filtered"]
+                k = np.searchsorted(tr.t, 119.9)
+                e = np.linalg.norm(tr.p_ned[k, :2] - gt.ned_p_body[np.searchsorted(gt.stamp_s, tr.t[k]), :2])
+                print(f"  tunnel ({driven:.0f} m in the outage), {label:10s} {name:5s} filtered drift {e:6.2f} m = "
+                      f"{100 * e / driven:.2f} %")
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "
