@@ -164,24 +164,48 @@ def simulate(
     typer.echo(f"wrote {out_dir}: {scen.name}, {scen.duration_s:g} s, seed {seed}: {counts}")
 
 
+_RERUN = Annotated[Optional[Path], typer.Option("--rerun", help="also write a Rerun recording (.rrd)")]
+_RERUN_SPAWN = Annotated[bool, typer.Option("--rerun-spawn", help="stream to a Rerun viewer started here")]
+
+
+def _log_rerun(path, spawn, ds, inputs, comp, vo_quality) -> None:
+    from fusion.tools.compare import error_series
+    from fusion.tools.rerun_log import RerunLogger
+
+    gt = ds.recording.ground_truth
+    with RerunLogger(path, spawn) as log:
+        if gt is not None:
+            log.ground_truth(gt)
+        for k, (name, tr) in enumerate(comp.trajectories().items()):
+            log.trajectory(name, tr, k)
+            s = error_series(tr, gt) if gt is not None else None
+            if s is not None:
+                log.errors(name, s)
+        if inputs is not None and inputs.gnss is not None and len(inputs.gnss):
+            log.gnss(inputs.gnss)
+        if vo_quality:
+            log.vo_quality(vo_quality)
+
+
 def _vo_for_run(ds, cfg, vo_path: Path | None, no_vo: bool):
-    """VO measurements for ``fusion run``: from a file, else computed when the dataset has a camera."""
+    """``(measurements, body_R_cam, quality)`` for ``run`` and ``compare``: from a file, else computed when the
+    dataset has a camera (quality only then)."""
     from fusion.tools.dataset import SensorKind
 
     cams = [s for s in ds.meta.sensors if s.kind == SensorKind.CAMERA]
     if no_vo or (vo_path is None and not cams):
-        return (), None
+        return (), None, None
     from fusion.tools.vo_run import body_R_cam, read_vo_measurements, run_vo
 
     b_R_c = body_R_cam(cams[0]) if cams else None
     if vo_path is not None:
-        return tuple(read_vo_measurements(vo_path)), b_R_c
+        return tuple(read_vo_measurements(vo_path)), b_R_c, None
     from rich.progress import Progress
 
     with Progress(transient=True) as bar:
         task = bar.add_task("vo", total=1.0)
         res, _ = run_vo(ds, cfg.vo, progress=lambda f: bar.update(task, completed=f))
-    return tuple(res.measurements), b_R_c
+    return tuple(res.measurements), b_R_c, res.quality
 
 
 def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
@@ -221,6 +245,8 @@ def run(
                                                "default: run the VO when the dataset has a camera")] = None,
     no_wheel: Annotated[bool, typer.Option(help="do not use wheel speed")] = False,
     align: Annotated[str, typer.Option(help="metrics alignment: none, se3, posyaw, sim3")] = "se3",
+    rerun: _RERUN = None,
+    rerun_spawn: _RERUN_SPAWN = False,
 ) -> None:
     """Estimate the trajectory of a dataset and write trajectory.tum/.csv, updates, config and metrics."""
     from rich.progress import Progress
@@ -235,7 +261,7 @@ def run(
     cfg = load_config(config)
     ds = read_dataset(dataset, cfg.validation)
     ablation = Ablation(gnss_decimate, _parse_outages(gnss_outage or []), no_vo, no_wheel)
-    vo_meas, b_R_c = _vo_for_run(ds, cfg, vo, no_vo)
+    vo_meas, b_R_c, vo_quality = _vo_for_run(ds, cfg, vo, no_vo)
     inputs = prepare_inputs(ds, cfg, ablation, vo=vo_meas, body_R_cam=b_R_c)
     with Progress(transient=True) as bar:
         task = bar.add_task(f"{estimator.value}", total=1.0)
@@ -255,11 +281,76 @@ def run(
             typer.echo(f"{name}: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f} m, "
                        f"{m['align']}-aligned), rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
     written.append(write_json(out / "run.json", summary))
+    if rerun is not None or rerun_spawn:
+        from fusion.tools.compare import Comparison
+
+        comp = Comparison(runs={estimator.value: result})
+        _log_rerun(rerun, rerun_spawn, ds, inputs, comp, vo_quality)
+        if rerun is not None:
+            typer.echo(f"wrote {rerun}")
     for n in result.notes:
         typer.echo(f"note: {n}")
     rt = result.timing
     typer.echo(f"{estimator.value}: {rt['data_s']:.1f} s of data in {rt['wall_s']:.2f} s "
                f"({rt['realtime_factor']:.0f}x real time); wrote {len(written)} files to {out}")
+
+
+@app.command()
+@_handle_errors
+def compare(
+    dataset: Annotated[Path, typer.Argument(help="dataset folder")],
+    out: Annotated[Path, typer.Option(help="output folder: report.html, metrics.json, each estimate")],
+    estimators: Annotated[str, typer.Option(help="comma-separated: ekf, isam2, fixed-lag, batch, online")] = "ekf,isam2,fixed-lag,batch",
+    config: Annotated[Optional[Path], typer.Option(help="YAML config")] = None,
+    gnss_decimate: Annotated[int, typer.Option(min=1, help="keep 1 GNSS fix in N")] = 1,
+    gnss_outage: Annotated[Optional[list[str]], typer.Option(help="drop GNSS in T0:T1 [s from start]; repeatable")] = None,
+    no_vo: Annotated[bool, typer.Option(help="do not use VO")] = False,
+    vo: Annotated[Optional[Path], typer.Option(help="vo_measurements.csv or a `fusion vo` folder")] = None,
+    no_wheel: Annotated[bool, typer.Option(help="do not use wheel speed")] = False,
+    align: Annotated[str, typer.Option(help="ATE/RPE alignment: none, se3, posyaw, sim3")] = "se3",
+    rerun: _RERUN = None,
+    rerun_spawn: _RERUN_SPAWN = False,
+) -> None:
+    """Every estimator on the same inputs: report.html, metrics.json, each estimate (docs/compare.md)."""
+    from rich.progress import Progress
+
+    from fusion.config import load_config
+    from fusion.errors import ConfigError
+    from fusion.estimation.api import Estimator
+    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.tools.compare import run_comparison, write_comparison
+    from fusion.tools.dataset import read_dataset
+
+    names = [e.strip() for e in estimators.split(",") if e.strip()]
+    bad = [e for e in names if e not in {x.value for x in Estimator}]
+    if bad or not names:
+        raise ConfigError(f"--estimators: unknown {', '.join(bad) or '(empty)'} (choose from "
+                          f"{', '.join(x.value for x in Estimator)})")
+    cfg = load_config(config)
+    ds = read_dataset(dataset, cfg.validation)
+    outages = _parse_outages(gnss_outage or [])
+    ablation = Ablation(gnss_decimate, outages, no_vo, no_wheel)
+    vo_meas, b_R_c, vo_quality = _vo_for_run(ds, cfg, vo, no_vo)
+    inputs = prepare_inputs(ds, cfg, ablation, vo=vo_meas, body_R_cam=b_R_c)
+    labelled = [(lab.t0_s, lab.t1_s) for lab in ds.meta.labels if lab.kind == "gnss_outage"]
+    windows = labelled + [(inputs.t_start + a, inputs.t_start + b) for a, b in outages]
+    with Progress(transient=True) as bar:
+        tasks = {e: bar.add_task(e, total=1.0) for e in names}
+        comp = run_comparison(inputs, cfg, names, ds.recording.ground_truth, windows, align,
+                              progress=lambda e, f: bar.update(tasks[e], completed=f))
+    command = "fusion compare " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else ""
+    files = write_comparison(out, comp, inputs, cfg, ds.recording.ground_truth, f"fusion compare: {ds.meta.name}",
+                             vo_quality, command)
+    if rerun is not None or rerun_spawn:
+        _log_rerun(rerun, rerun_spawn, ds, inputs, comp, vo_quality)
+    if comp.metrics:
+        typer.echo(f"{'trajectory':22s} {'ATE m':>8s} {'horiz m':>8s} {'rot deg':>8s} {'NEES':>7s} {'wall s':>7s}")
+        for name, m in comp.metrics.items():
+            c = m.get("consistency", {}).get("position_horizontal", {})
+            typer.echo(f"{name:22s} {m['ate']['rmse']:8.3f} {m['ate']['horizontal']['rmse']:8.3f} "
+                       f"{m['ate']['rotation_deg']['rmse']:8.2f} {c.get('mean', float('nan')):7.2f} "
+                       f"{m['timing']['wall_s']:7.2f}")
+    typer.echo(f"report: {out / 'report.html'} ({len(files)} files in {out})")
 
 
 @app.command("vo")
@@ -271,6 +362,8 @@ def visual_odometry(
     camera: Annotated[Optional[str], typer.Option(help="camera id when there are several")] = None,
     backend: Annotated[Optional[str], typer.Option(help="relative pose: opencv or pycolmap (overrides the config)")] = None,
     matcher: Annotated[Optional[str], typer.Option(help="klt or orb (overrides the config)")] = None,
+    rerun: _RERUN = None,
+    rerun_spawn: _RERUN_SPAWN = False,
 ) -> None:
     """Monocular VO: vo_trajectory.tum/.csv, vo_measurements.csv, vo_quality.csv (docs/vo.md)."""
     from collections import Counter
@@ -290,9 +383,18 @@ def visual_odometry(
     except ValueError as exc:
         raise ConfigError(f"--backend/--matcher: {exc}") from None
     ds = read_dataset(dataset, cfg.validation)
-    with Progress(transient=True) as bar:
-        task = bar.add_task("vo", total=1.0)
-        res, sensor = run_vo(ds, vo_cfg, camera, progress=lambda f: bar.update(task, completed=f))
+    import contextlib
+
+    from fusion.tools.rerun_log import RerunLogger, vo_frame_logger
+
+    with contextlib.ExitStack() as stack:
+        log = stack.enter_context(RerunLogger(rerun, rerun_spawn)) if rerun is not None or rerun_spawn else None
+        with Progress(transient=True) as bar:
+            task = bar.add_task("vo", total=1.0)
+            res, sensor = run_vo(ds, vo_cfg, camera, progress=lambda f: bar.update(task, completed=f),
+                                 on_frame=vo_frame_logger(log) if log else None)
+        if log is not None:
+            log.vo_quality(res.quality)
     files = write_vo_outputs(out, res, body_R_cam(sensor))
     n = len(res.quality)
     ms = sum(q.ms_track + q.ms_geometry + q.ms_detect for q in res.quality) / max(n, 1)

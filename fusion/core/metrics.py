@@ -181,3 +181,46 @@ def evaluate(t_est, p_est, q_est, t_ref, p_ref, q_ref, *, align: Align | str = A
 def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """``e^T P^-1 e`` per sample: err (N, k), cov (N, k, k)."""
     return np.einsum("ni,ni->n", err, np.linalg.solve(cov, err[..., None])[..., 0])
+
+
+def nees_interval(n: int, dof: int, probability: float = 0.95) -> tuple[float, float]:
+    """Two-sided ``probability`` interval of the mean of ``n`` independent chi-square(``dof``) NEES values:
+    ``chi2.ppf((1 -+ p) / 2, n dof) / n`` (Bar-Shalom, Li, Kirubarajan 2001, sec. 5.4.2)."""
+    from scipy.stats import chi2
+
+    lo, hi = chi2.ppf([(1 - probability) / 2, (1 + probability) / 2], n * dof)
+    return float(lo / n), float(hi / n)
+
+
+def consistency(err: np.ndarray, cov: np.ndarray, probability: float = 0.95) -> dict:
+    """Per-sample NEES of ``err`` (N, k) under ``cov`` (N, k, k): mean, the interval of the mean, and the share
+    of samples above the single-sample ``probability`` quantile (ideally ``1 - probability``).
+
+    Samples of a smoother or a filter are correlated in time, so the interval of the mean is optimistic as a
+    test; the share above the per-sample bound is the more robust reading."""
+    from scipy.stats import chi2
+
+    e = nees(err, cov)
+    k = err.shape[1]
+    lo, hi = nees_interval(len(e), k, probability)
+    bound = float(chi2.ppf(probability, k))
+    return {"dof": k, "n": int(len(e)), "mean": float(np.mean(e)), "interval_of_mean": [lo, hi],
+            "sample_bound": bound, "share_above_bound": float(np.mean(e > bound)),
+            "expected_share_above": 1 - probability}
+
+
+def outage_drift(t_est: np.ndarray, p_est: np.ndarray, t_ref: np.ndarray, p_ref: np.ndarray,
+                 intervals: list[tuple[float, float]]) -> list[dict]:
+    """Horizontal error inside each labelled interval (GNSS outage), unaligned: error at the end, maximum, and
+    as % of the distance driven inside it."""
+    out = []
+    for t0, t1 in intervals:
+        m = (t_est >= t0) & (t_est <= t1)
+        if m.sum() < 2:
+            continue
+        ref = np.column_stack([np.interp(t_est[m], t_ref, p_ref[:, k]) for k in range(2)])
+        e = np.linalg.norm(p_est[m, :2] - ref, axis=1)
+        driven = float(np.linalg.norm(np.diff(ref, axis=0), axis=1).sum())
+        out.append({"t0_s": float(t0), "t1_s": float(t1), "distance_m": driven, "end_m": float(e[-1]),
+                    "max_m": float(e.max()), "end_percent": float(100 * e[-1] / driven) if driven > 0 else float("nan")})
+    return out

@@ -1,0 +1,302 @@
+"""``fusion compare``: every estimator on the same inputs and sensor models; metrics, consistency and a
+self-contained HTML report.
+
+Errors in the plots and in the consistency figures are *unaligned* (the estimate against the truth in the
+dataset's NED frame: that is what a user's covariance claims to bound); the ATE/RPE tables use the
+``--align`` mode like ``fusion run``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fusion.config import Config, dump_config
+from fusion.core.measurements import GroundTruth
+from fusion.core.metrics import consistency, outage_drift
+from fusion.estimation.inputs import Inputs
+from fusion.estimation.result import RunResult, Trajectory
+from fusion.tools.outputs import evaluate_result, updates_table, write_json, write_trajectory
+from fusion.tools.report import HtmlReport, figure
+
+DEFAULT_ESTIMATORS = ("ekf", "isam2", "fixed-lag", "batch")
+
+
+@dataclass
+class Comparison:
+    runs: dict[str, RunResult] = field(default_factory=dict)  # estimator -> result
+    wall_s: dict[str, float] = field(default_factory=dict)
+    metrics: dict[str, dict] = field(default_factory=dict)  # trajectory name -> metrics
+    outages: list[tuple[float, float]] = field(default_factory=list)  # absolute times
+
+    def trajectories(self) -> dict[str, Trajectory]:
+        out = {}
+        for est, r in self.runs.items():
+            for key, tr in r.trajectories.items():
+                out[est if key in ("ekf", "smoothed", "batch") else f"{est}-{key}"] = tr
+        return out
+
+
+def run_comparison(inputs: Inputs, cfg: Config, estimators: list[str], gt: GroundTruth | None,
+                   outages: list[tuple[float, float]], align: str = "se3",
+                   progress: Callable[[str, float], None] | None = None) -> Comparison:
+    from fusion.estimation.api import run_estimator
+
+    comp = Comparison(outages=outages)
+    for est in estimators:
+        t0 = time.perf_counter()
+        comp.runs[est] = run_estimator(est, inputs, cfg, progress=(lambda f, e=est: progress(e, f)) if progress else None)
+        comp.wall_s[est] = time.perf_counter() - t0
+    if gt is not None:
+        for est, r in comp.runs.items():
+            comp.metrics.update(evaluate_result(r, gt, align))
+        for name, tr in comp.trajectories().items():
+            m = comp.metrics[name]
+            s = error_series(tr, gt)
+            if s is not None and s["cov"] is not None:
+                m["consistency"] = {"position_horizontal": consistency(s["err"], s["cov"])}
+            m["outages"] = outage_drift(tr.t, tr.p_ned, gt.stamp_s, gt.ned_p_body, outages)
+    for est, r in comp.runs.items():
+        for name in list(comp.metrics):
+            if name == est or name.startswith(est + "-"):
+                comp.metrics[name]["timing"] = {**r.timing, "wall_s": comp.wall_s[est]}
+        ekf_nis = nis_summary(r)
+        if ekf_nis:
+            for name in comp.metrics:
+                if name == est:
+                    comp.metrics[name]["nis"] = ekf_nis
+    return comp
+
+
+def error_series(tr: Trajectory, gt: GroundTruth) -> dict | None:
+    """Unaligned north/east error at the estimate times inside the truth's span, and the north/east
+    position covariance (from the document state's P_E, P_N block) when the estimator gives one."""
+    m = (tr.t >= gt.stamp_s[0]) & (tr.t <= gt.stamp_s[-1])
+    if m.sum() < 2:
+        return None
+    ref = np.column_stack([np.interp(tr.t[m], gt.stamp_s, gt.ned_p_body[:, k]) for k in range(3)])
+    err = tr.p_ned[m, :2] - ref[:, :2]  # north, east
+    cov = None
+    if tr.doc_cov is not None:
+        c = tr.doc_cov[m][:, :2, :2]  # (E, N) order in the document state
+        cov = c[:, ::-1, ::-1].copy()  # -> (N, E)
+        ok = np.all(np.isfinite(cov.reshape(len(cov), -1)), 1) & (np.linalg.det(cov) > 0)
+        if ok.sum() < 2:
+            cov = None
+        else:
+            err, cov, tt = err[ok], cov[ok], tr.t[m][ok]
+            return {"t": tt, "err": err, "cov": cov, "ref": ref[ok]}
+    return {"t": tr.t[m], "err": err, "cov": cov, "ref": ref}
+
+
+def nis_summary(r: RunResult) -> dict:
+    """Per sensor: number of updates, accepted share, mean NIS of the accepted ones and its chi-square bound."""
+    from scipy.stats import chi2
+
+    out = {}
+    sensors = sorted({u.sensor for u in r.updates})
+    for s in sensors:
+        ups = [u for u in r.updates if u.sensor == s]
+        acc = [u for u in ups if u.accepted and np.isfinite(u.nis) and u.dof > 0]
+        if not ups:
+            continue
+        entry = {"updates": len(ups), "accepted_share": float(np.mean([u.accepted for u in ups]))}
+        if acc:
+            dof = int(np.median([u.dof for u in acc]))
+            entry.update({"dof": dof, "mean_nis": float(np.mean([u.nis for u in acc])),
+                          "share_above_95": float(np.mean([u.nis > chi2.ppf(0.95, u.dof) for u in acc]))})
+        out[s] = entry
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ writing
+def write_comparison(out: Path, comp: Comparison, inputs: Inputs, cfg: Config, gt: GroundTruth | None,
+                     title: str, vo_quality=None, command: str = "") -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    files = []
+    for name, tr in comp.trajectories().items():
+        files += write_trajectory(out, name, tr)
+    for est, r in comp.runs.items():
+        if r.updates:
+            from fusion.tools.atomic import write_text_atomic
+
+            files.append(write_text_atomic(out / f"{est}-updates.csv", updates_table(r)))
+    if comp.metrics:
+        files.append(write_json(out / "metrics.json", comp.metrics))
+    files.append(_report(comp, inputs, cfg, gt, title, vo_quality, command).write(out / "report.html"))
+    return files
+
+
+_PLOT_SCRIPT = """<script>
+window.addEventListener('load', function () {
+  var imgs = document.querySelectorAll('figure img'), ok = 0;
+  imgs.forEach(function (im) { if (im.complete && im.naturalWidth > 0) { ok++; }
+                               else { console.error('plot failed to load: ' + im.alt); } });
+  document.body.setAttribute('data-plots', imgs.length);
+  document.body.setAttribute('data-plots-loaded', ok);
+});
+</script>"""
+
+
+def _bands(ax, outages):
+    for k, (a, b) in enumerate(outages):
+        ax.axvspan(a, b, color="0.85", zorder=0, label="GNSS outage" if k == 0 else None)
+
+
+def _report(comp: Comparison, inputs: Inputs, cfg: Config, gt: GroundTruth | None, title: str, vo_quality,
+            command: str) -> HtmlReport:
+    subplots = figure()
+    rep = HtmlReport(title)
+    if command:
+        rep.code(command)
+    trajs = comp.trajectories()
+    t0 = inputs.t_start
+    rel = lambda t: np.asarray(t) - t0  # noqa: E731  (plots in seconds from the start)
+    outages = [(a - t0, b - t0) for a, b in comp.outages]
+
+    # 1 trajectories on the NED plane
+    fig, ax = subplots(figsize=(9, 7))
+    if gt is not None:
+        ax.plot(gt.ned_p_body[:, 1], gt.ned_p_body[:, 0], "k-", lw=2.5, alpha=0.35, label="ground truth")
+    for k, (name, tr) in enumerate(trajs.items()):
+        ax.plot(tr.p_ned[:, 1], tr.p_ned[:, 0], "-", lw=1, color=f"C{k}", label=name)
+    if inputs.gnss is not None and len(inputs.gnss):
+        g = inputs.gnss
+        ok = g.reason == ""
+        ax.plot(g.ned[ok, 1], g.ned[ok, 0], ".", ms=3, color="0.4", label="GNSS fixes used")
+        rejected = _gated_fixes(comp, inputs)
+        if (~ok).any():
+            ax.plot(g.ned[~ok, 1], g.ned[~ok, 0], "x", ms=5, color="r", label="GNSS refused (status)")
+        if len(rejected):
+            ax.plot(rejected[:, 1], rejected[:, 0], "x", ms=5, color="m", label="GNSS refused by the EKF gate")
+    ax.set(xlabel="east [m]", ylabel="north [m]", aspect="equal", title="trajectories (NED plane)")
+    ax.legend(fontsize=7)
+    rep.heading("Trajectories")
+    rep.figure(fig, "trajectory overlay on the NED plane")
+
+    if gt is not None:
+        # 2 metric tables
+        rep.heading("Accuracy against the ground truth")
+        rows = []
+        for name, m in comp.metrics.items():
+            a = m["ate"]
+            rows.append([name, m["align"], a["rmse"], a["mean"], a["median"], a["max"], a["horizontal"]["rmse"],
+                         a["vertical"]["rmse"], a["rotation_deg"]["rmse"], m["rpe"]["translation"]["rmse"], m["t_rel_percent"], m["r_rel_deg_per_100m"]])
+        rep.table(["trajectory", "align", "ATE rmse m", "mean", "median", "max", "horizontal", "vertical",
+                   "rotation deg", "RPE 100 m", "t_rel %", "r_rel deg/100m"], rows)
+        series = {name: error_series(tr, gt) for name, tr in trajs.items()}
+        # 3 error against time
+        fig, ax = subplots(figsize=(11, 4))
+        _bands(ax, outages)
+        for k, (name, s) in enumerate(series.items()):
+            if s is not None:
+                ax.plot(rel(s["t"]), np.linalg.norm(s["err"], axis=1), lw=0.8, color=f"C{k}", label=name)
+        ax.set(xlabel="time [s]", ylabel="horizontal error [m] (unaligned)", yscale="log", title="error against time")
+        ax.legend(fontsize=7)
+        rep.heading("Where each estimator fails")
+        rep.figure(fig, "horizontal error against time, GNSS outages shaded")
+        if comp.outages:
+            rows = [[name, f"{o['t0_s'] - t0:.1f}-{o['t1_s'] - t0:.1f}", o["distance_m"], o["end_m"], o["max_m"],
+                     o["end_percent"]] for name, m in comp.metrics.items() for o in m.get("outages", [])]
+            rep.table(["trajectory", "outage s", "driven m", "error at end m", "max m", "end % of distance"], rows)
+        # 4 3-sigma bounds and NEES
+        with_cov = {n: s for n, s in series.items() if s is not None and s["cov"] is not None}
+        if with_cov:
+            fig, axes = subplots(len(with_cov), 1, figsize=(11, 2.2 * len(with_cov)), sharex=True, squeeze=False)
+            for ax, (name, s) in zip(axes[:, 0], with_cov.items()):
+                _bands(ax, outages)
+                sd = np.sqrt(s["cov"][:, 0, 0])
+                ax.fill_between(rel(s["t"]), -3 * sd, 3 * sd, color="C0", alpha=0.25, label="north +-3 sigma")
+                ax.plot(rel(s["t"]), s["err"][:, 0], "k-", lw=0.6, label="north error")
+                ax.set_ylabel(f"{name} [m]", fontsize=8)
+                ax.legend(fontsize=6, loc="upper right")
+            axes[-1, 0].set_xlabel("time [s]")
+            rep.heading("Can the covariances be trusted?")
+            rep.figure(fig, "north error against the estimator's own 3-sigma bound (unaligned)")
+            fig, ax = subplots(figsize=(11, 3.8))
+            _bands(ax, outages)
+            from fusion.core.metrics import nees
+
+            for k, (name, s) in enumerate(with_cov.items()):
+                ax.plot(rel(s["t"]), nees(s["err"], s["cov"]), lw=0.6, color=f"C{k}", label=name)
+            from scipy.stats import chi2
+
+            ax.axhline(chi2.ppf(0.95, 2), color="k", ls="--", label="chi-square(2) 95 %")
+            ax.set(xlabel="time [s]", ylabel="horizontal position NEES", yscale="log")
+            ax.legend(fontsize=7)
+            rep.figure(fig, "NEES over time (2-D horizontal position), the 95 % single-sample bound dashed")
+            rows = []
+            for name, m in comp.metrics.items():
+                c = m.get("consistency", {}).get("position_horizontal")
+                if c:
+                    rows.append([name, c["n"], c["mean"], "%.2f-%.2f" % tuple(c["interval_of_mean"]),
+                                 c["share_above_bound"], c["expected_share_above"]])
+            rep.table(["trajectory", "samples", "mean NEES (2 ideal)", "95 % interval of the mean", "share above "
+                       "the 95 % bound", "expected"], rows)
+            rep.paragraph("Samples are correlated in time, so the interval of the mean is optimistic as a test; the "
+                          "share above the per-sample bound is the more robust reading.")
+        nis = [(est, s, v) for est in comp.runs for s, v in comp.metrics.get(est, {}).get("nis", {}).items()]
+        if nis:
+            rep.table(["estimator", "sensor", "updates", "accepted", "dof", "mean NIS of accepted", "share above 95 %"],
+                      [[e, s, v["updates"], v["accepted_share"], v.get("dof", ""), v.get("mean_nis", float("nan")),
+                        v.get("share_above_95", float("nan"))] for e, s, v in nis])
+
+    # 5 sensor timelines
+    fig, axes = subplots(2, 1, figsize=(11, 4.5), sharex=True)
+    if inputs.gnss is not None and len(inputs.gnss):
+        g = inputs.gnss
+        ok = g.reason == ""
+        axes[0].plot(rel(g.t[ok]), g.sigma_h[ok], ".", ms=2, label="fix used (model sigma)")
+        if (~ok).any():
+            axes[0].plot(rel(g.t[~ok]), g.sigma_h[~ok], "rx", ms=4, label="refused by status")
+        _bands(axes[0], outages)
+        axes[0].set(ylabel="GNSS sigma_h [m]", title="GNSS status")
+        axes[0].legend(fontsize=7)
+    else:
+        axes[0].text(0.5, 0.5, "no GNSS", ha="center", transform=axes[0].transAxes)
+    if vo_quality:
+        tq = rel([q.t for q in vo_quality])
+        axes[1].plot(tq, [q.tracked for q in vo_quality], "-", lw=0.7, label="tracked features")
+        kf = [q for q in vo_quality if q.keyframe and q.inliers]
+        axes[1].plot(rel([q.t for q in kf]), [q.inliers for q in kf], ".", ms=2, label="inliers at keyframes")
+        bad = [q for q in vo_quality if q.status not in ("ok", "tracking", "first")]
+        if bad:
+            axes[1].plot(rel([q.t for q in bad]), [0] * len(bad), "rx", ms=5, label="degenerate / failed")
+        axes[1].set(ylabel="VO", title="VO quality")
+        axes[1].legend(fontsize=7)
+    else:
+        axes[1].text(0.5, 0.5, "no VO in this run", ha="center", transform=axes[1].transAxes)
+    axes[1].set_xlabel("time [s]")
+    rep.heading("Sensor status")
+    rep.figure(fig, "GNSS and VO status timelines")
+
+    rep.heading("Run times")
+    rep.table(["estimator", "wall s", "data s", "x real time", "update p50 ms", "update p99 ms"],
+              [[e, comp.wall_s[e], r.timing.get("data_s", float("nan")), r.timing.get("realtime_factor", float("nan")),
+                r.timing.get("update_ms_p50", float("nan")), r.timing.get("update_ms_p99", float("nan"))]
+               for e, r in comp.runs.items()])
+    notes = [f"{e}: {n}" for e, r in comp.runs.items() for n in r.notes] + list(inputs.notes)
+    if notes:
+        rep.heading("Notes")
+        for n in notes:
+            rep.paragraph(n)
+    rep.heading("Resolved configuration")
+    rep.code(dump_config(cfg))
+    rep.parts.append(_PLOT_SCRIPT)
+    return rep
+
+
+def _gated_fixes(comp: Comparison, inputs: Inputs) -> np.ndarray:
+    """North/east of the usable fixes that an estimator's NIS gate refused (the EKF records its updates)."""
+    g = inputs.gnss
+    times = sorted({u.t for r in comp.runs.values() for u in r.updates
+                    if u.sensor == "gnss" and not u.accepted and u.reason == "nis"})
+    if not times or g is None:
+        return np.zeros((0, 2))
+    idx = np.clip(np.searchsorted(g.t, times), 0, len(g.t) - 1)
+    idx = idx[np.isclose(g.t[idx], times, atol=1e-6)]
+    return g.ned[idx, :2]
