@@ -1,51 +1,70 @@
-"""The main job on embedded data: KITTI 00 (IMU + GPS from the gtsam wheel, ground truth from data/).
+"""The main job on embedded data: accuracy comparison reports.
 
-Runs the pipeline: convert -> validate -> summary -> the EKF baseline and the iSAM2 smoother (filtered and
-smoothed) on the same inputs and sensor models -> a table of their accuracy against the ground truth. Each
-step is the `fusion` command a user would type; the commands are printed.
+1. KITTI 00 (real IMU + GPS from the gtsam wheel, ground truth in data/): converted, validated, then every
+   estimator compared with 1 GNSS fix in 10 kept, so that they differ.
+2. A simulated urban drive with rendered camera images (urban-loop + data/scenarios/demo-drive.yaml): the whole chain,
+   images -> monocular VO -> fusion, compared against exact ground truth, with a GNSS outage.
+
+Each step is the `fusion` command a user would type; the commands are printed. `--quick` runs reduced
+settings (two estimators, a 25 s drive) for the test suite.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-OUT = ROOT / "out" / "demo"
 
 
 def run(*args: str) -> None:
-    cmd = [sys.executable, "-m", "fusion.cli", *args]
-    print("$ fusion " + " ".join(args), flush=True)
-    subprocess.run(cmd, check=True, cwd=ROOT)
+    print("\n$ fusion " + " ".join(args), flush=True)
+    subprocess.run([sys.executable, "-m", "fusion.cli", *args], check=True, cwd=ROOT)
 
 
-def main() -> int:
-    dataset = OUT / "kitti00"
-    run("convert", "kitti-gtsam", "default", str(dataset), "--ground-truth", str(ROOT / "data" / "kitti00_groundtruth"),
+def table(title: str, metrics: Path) -> None:
+    print(f"\n{title}")
+    print(f"  {'trajectory':20s} {'ATE horiz m':>12s} {'ATE 3-D m':>10s} {'rot deg':>8s} {'NEES':>7s}")
+    for name, m in json.loads(metrics.read_text()).items():
+        c = m.get("consistency", {}).get("position_horizontal", {})
+        print(f"  {name:20s} {m['ate']['horizontal']['rmse']:12.3f} {m['ate']['rmse']:10.3f} "
+              f"{m['ate']['rotation_deg']['rmse']:8.2f} {c.get('mean', float('nan')):7.2f}")
+
+
+def main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="reduced settings (for the tests)")
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "demo")
+    a = ap.parse_args(argv)
+    out = a.out
+    estimators = "ekf,isam2" if a.quick else "ekf,isam2,fixed-lag,batch"
+
+    kitti = out / "kitti00"
+    run("convert", "kitti-gtsam", "default", str(kitti), "--ground-truth", str(ROOT / "data" / "kitti00_groundtruth"),
         "--force")
-    run("validate", str(dataset))
-    run("info", str(dataset), "--json", str(OUT / "kitti00_summary.json"))
-    config = ROOT / "data" / "configs" / "kitti00.yaml"
-    rows = []
-    for est in ("ekf", "isam2"):
-        out = OUT / est
-        run("run", str(dataset), "--estimator", est, "--config", str(config), "--out", str(out))
-        for name, m in json.loads((out / "metrics.json").read_text()).items():
-            rows.append((name, m["ate"]["horizontal"]["rmse"], m["ate"]["rmse"], m["ate"]["rotation_deg"]["rmse"],
-                         m["t_rel_percent"]))
-    print("\nKITTI 00, every GNSS fix, SE(3)-aligned against the ground truth:")
-    print(f"  {'estimator':16s} {'ATE horiz m':>12s} {'ATE 3-D m':>10s} {'rot deg':>8s} {'t_rel %':>8s}")
-    for r in rows:
-        print(f"  {r[0]:16s} {r[1]:12.3f} {r[2]:10.3f} {r[3]:8.2f} {r[4]:8.2f}")
-    print(f"\ndataset: {dataset}\nresults: {OUT}/ekf, {OUT}/isam2 (trajectory.tum, *.csv, metrics.json)")
+    run("validate", str(kitti))
+    run("compare", str(kitti), "--config", str(ROOT / "data" / "configs" / "kitti00.yaml"), "--gnss-decimate", "10",
+        "--estimators", estimators, "--out", str(out / "kitti00-compare"), "--rerun", str(out / "kitti00.rrd"))
+
+    sim = out / "sim-drive"
+    run("simulate", "urban-loop", str(sim), "--seed", "1", "--force",
+        "--duration", "25" if a.quick else "90", "--config", str(ROOT / "data" / "scenarios" / "demo-drive.yaml"))
+    run("vo", str(sim), "--out", str(out / "sim-drive-vo"))
+    run("compare", str(sim), "--vo", str(out / "sim-drive-vo"), "--estimators", estimators,
+        "--out", str(out / "sim-drive-compare"), "--rerun", str(out / "sim-drive.rrd"))
+
+    table("KITTI 00, 1 GNSS fix in 10, SE(3)-aligned against the ground truth:", out / "kitti00-compare" / "metrics.json")
+    table("Simulated drive with camera (VO in the fusion), 15 s GNSS outage:", out / "sim-drive-compare" / "metrics.json")
+    print(f"\nreports:\n  {out / 'kitti00-compare' / 'report.html'}\n  {out / 'sim-drive-compare' / 'report.html'}")
+    print(f"Rerun recordings: {out / 'kitti00.rrd'}, {out / 'sim-drive.rrd'} (open with `rerun FILE.rrd`)")
     return 0
 
 
 if __name__ == "__main__":
     try:
-        sys.exit(main())
+        sys.exit(main(sys.argv[1:]))
     except subprocess.CalledProcessError as exc:
         sys.exit(exc.returncode)

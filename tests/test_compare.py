@@ -125,3 +125,17 @@ def test_consistency_helpers_against_analytic_values():
     d = outage_drift(t, est, t, ref, [(5.0, 10.0)])[0]
     assert d["distance_m"] == pytest.approx(50.0) and d["end_m"] == pytest.approx(1.0)
     assert d["end_percent"] == pytest.approx(2.0)
+
+
+def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
+    """The README's first command, reduced (`--quick`: two estimators, a 25 s drive): both reports exist and
+    the graph beats the EKF on KITTI 00 with 1 fix in 10."""
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, str(root / "scripts" / "demo.py"), "--quick", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    for sub in ("kitti00-compare", "sim-drive-compare"):
+        assert (tmp_path / sub / "report.html").is_file()
+    m = json.loads((tmp_path / "kitti00-compare" / "metrics.json").read_text())
+    assert m["isam2"]["ate"]["rmse"] < 0.3 * m["ekf"]["ate"]["rmse"]
+    assert "reports:" in r.stdout and (tmp_path / "sim-drive.rrd").is_file()
