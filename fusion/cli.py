@@ -178,7 +178,8 @@ def _log_rerun(path, spawn, ds, inputs, comp, vo_quality) -> None:
             log.ground_truth(gt)
         for k, (name, tr) in enumerate(comp.trajectories().items()):
             log.trajectory(name, tr, k)
-            s = error_series(tr, gt) if gt is not None else None
+            m = comp.metrics.get(name)
+            s = error_series(tr, gt, m["alignment"] if m else None) if gt is not None else None
             if s is not None:
                 log.errors(name, s)
         if inputs is not None and inputs.gnss is not None and len(inputs.gnss):
@@ -274,6 +275,7 @@ def run(
     written.append(write_text_atomic(out / "updates.csv", updates_table(result)))
     written.append(write_text_atomic(out / "config.yaml", dump_config(cfg)))
     summary = {"estimator": estimator.value, "init": result.init_how, "timing": result.timing, "notes": result.notes}
+    metrics = {}
     if ds.recording.ground_truth is not None:
         metrics = evaluate_result(result, ds.recording.ground_truth, align)
         written.append(write_json(out / "metrics.json", metrics))
@@ -284,7 +286,7 @@ def run(
     if rerun is not None or rerun_spawn:
         from fusion.tools.compare import Comparison
 
-        comp = Comparison(runs={estimator.value: result})
+        comp = Comparison(runs={estimator.value: result}, metrics=metrics)
         _log_rerun(rerun, rerun_spawn, ds, inputs, comp, vo_quality)
         if rerun is not None:
             typer.echo(f"wrote {rerun}")

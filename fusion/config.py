@@ -130,6 +130,9 @@ class WheelModelConfig(_Model):
     enabled: bool = True
     sigma_mps: float = Field(0.1, gt=0, description="speed 1-sigma [m/s]")
     scale: float = Field(1.0, gt=0, description="true speed = scale * reported speed [-]")
+    scale_sigma: float = Field(0.02, ge=0, le=0.5, description="1-sigma of the unknown remaining speed scale (tyre "
+                               "radius): the graph estimates it (prior 1 +- this), the EKF adds scale_sigma x speed "
+                               "to its speed sigma; 0 = trust `scale` [-]")
     gate_probability: float = Field(0.9999, gt=0, lt=1)
 
 

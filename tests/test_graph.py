@@ -257,3 +257,33 @@ def test_late_fixes_inserted_beat_late_fixes_dropped(urban60):
     b = _ate_h(G.run_graph(dropped, cfg, "isam2").trajectories["smoothed"], gt)
     print(f"every 2nd fix 300 ms late: inserted {a:.3f} m, dropped {b:.3f} m")
     assert a < b
+
+
+@pytest.mark.parametrize("mode", ["isam2", "fixed-lag", "batch"])
+def test_wheel_speed_scale_is_estimated(mode):
+    """CAN speed with a 3 % scale error (180 s urban loop): the graph's scale variable recovers 1/1.03 to 0.2 %,
+    the estimate is better with the wheel than without it, and the position NEES stays below 2 (with the
+    scale fixed at 1 it is above 10: the bias, averaged as if it were white noise, makes it overconfident)."""
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 180.0, "wheel": {"scale_error": 0.03}}), 5)
+    gt = ds.recording.ground_truth
+    cfg = Config()
+    r = G.run_graph(prepare_inputs(ds, cfg), cfg, mode)
+    note = next(n for n in r.notes if n.startswith("wheel-speed scale estimated"))
+    s = float(note.split()[3])
+    assert s == pytest.approx(1 / 1.03, abs=0.002)
+    key = "smoothed" if mode != "fixed-lag" else "filtered"
+    tr = r.trajectories[key]
+    a_wheel = _ate_h(tr, gt)
+    cfg_nw = Config()
+    r_nw = G.run_graph(prepare_inputs(ds, cfg_nw, Ablation(no_wheel=True)), cfg_nw, mode)
+    assert a_wheel < _ate_h(r_nw.trajectories[key], gt)
+    if mode == "isam2":
+        j = np.searchsorted(gt.stamp_s, r.trajectories["filtered"].t)
+        f = r.trajectories["filtered"]
+        e = np.column_stack([f.p_ned[:, 1] - gt.ned_p_body[j, 1], f.p_ned[:, 0] - gt.ned_p_body[j, 0]])
+        assert float(nees(e, f.doc_cov[:, :2, :2]).mean()) < 2.0
+        fixed = cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={
+            "wheel": cfg.sensors.wheel.model_copy(update={"scale_sigma": 0.0})})})
+        g = G.run_graph(prepare_inputs(ds, fixed), fixed, "isam2").trajectories["filtered"]
+        e = np.column_stack([g.p_ned[:, 1] - gt.ned_p_body[j, 1], g.p_ned[:, 0] - gt.ned_p_body[j, 0]])
+        assert float(nees(e, g.doc_cov[:, :2, :2]).mean()) > 10.0

@@ -106,7 +106,8 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
             updates.append(rec)
         elif kind == _WHEEL:
             w = inputs.wheel
-            updates.append(ekf.update_speed(float(w.speed_mps[i]), sc.wheel.sigma_mps, gates["wheel"], t))
+            v = float(w.speed_mps[i])
+            updates.append(ekf.update_speed(v, models.wheel_sigma(v), gates["wheel"], t))
         elif kind == _NHC:
             updates.append(ekf.update_lateral(sc.nonholonomic.sigma_lateral_mps, gates["nhc"], t))
         elif kind == _VOPOS:

@@ -35,6 +35,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
+SCALE_KEY = gtsam.symbol("s", 0)  # the wheel-speed scale (one for the drive)
+
 from fusion.config import Config
 from fusion.core.frames import GRAVITY_MPS2, rot_to_euler_zyx, rot_to_quat_wxyz
 from fusion.errors import EstimatorError
@@ -91,8 +93,10 @@ def imu_params(models: SensorModels, integration_sigma: float) -> gtsam.Preinteg
 
 # ----------------------------------------------------------------------------------- custom factors
 def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, speed: float | None,
-                         sig_speed: float, sig_lat: float, sig_vert: float) -> gtsam.LinearContainerFactor:
-    """``R^T v = [speed, 0, 0]`` (wheel speed + non-holonomic), or rows y, z only without a speed.
+                         sig_speed: float, sig_lat: float, sig_vert: float, ks: int | None = None,
+                         scale: float = 1.0) -> gtsam.LinearContainerFactor:
+    """``R^T v = [s * speed, 0, 0]`` (wheel speed + non-holonomic), or rows y, z only without a speed. With
+    ``ks`` the speed scale ``s`` is a variable (a 1-vector, linearised at ``scale``), else ``s = 1``.
 
     Linearised once, at the keyframe's predicted state (``LinearContainerFactor``, evaluated in C++): a
     Python ``CustomFactor`` here is re-evaluated by iSAM2 at every update and makes each update O(n).
@@ -100,16 +104,24 @@ def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, s
     """
     rows = [0, 1, 2] if speed is not None else [1, 2]
     sig = np.array([sig_speed, sig_lat, sig_vert])[rows]
-    target = np.array([speed if speed is not None else 0.0, 0.0, 0.0])[rows]
+    use_scale = ks is not None and speed is not None
+    s0 = scale if use_scale else 1.0
+    target = np.array([s0 * speed if speed is not None else 0.0, 0.0, 0.0])[rows]
     R = pose.rotation().matrix()
     vb = R.T @ np.asarray(vel, float)
     Hp = np.zeros((3, 6))
     Hp[:, :3] = _skew(vb)  # right perturbation: d(R Exp(w))^T v / dw = [R^T v]x
     r0 = vb[rows] - target
-    lin = gtsam.JacobianFactor(kx, Hp[rows], kv, R.T[rows], -r0, gtsam.noiseModel.Diagonal.Sigmas(sig))
+    noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
     point = gtsam.Values()
     point.insert(kx, pose)
     point.insert(kv, np.asarray(vel, float))
+    if use_scale:
+        Hs = np.array([[-speed], [0.0], [0.0]])[rows]
+        lin = gtsam.JacobianFactor(kx, Hp[rows], kv, R.T[rows], ks, Hs, -r0, noise)
+        point.insert(ks, np.array([s0]))
+    else:
+        lin = gtsam.JacobianFactor(kx, Hp[rows], kv, R.T[rows], -r0, noise)
     return gtsam.LinearContainerFactor(lin, point)
 
 
@@ -263,6 +275,8 @@ class GraphSmoother:
         self.deferred: list[_Pending] = []  # GNSS without keyframes of its own (graph.keyframe_at_gnss false)
         self.wheel_t: list[float] = []
         self.wheel_v: list[float] = []
+        self.scale_est = 1.0  # wheel-speed scale, while estimated
+        self._scale_in_solver = False
         self.next_grid = init.t
         self.pim = gtsam.PreintegratedCombinedMeasurements(self.params, gtsam.imuBias.ConstantBias())
         self.t_last = init.t
@@ -276,6 +290,7 @@ class GraphSmoother:
         th.insert(("x", np.array([g.relinearize_rotation_rad] * 3 + [g.relinearize_position_m] * 3)))
         th.insert(("v", np.full(3, g.relinearize_velocity_mps)))
         th.insert(("b", np.array([g.relinearize_accel_bias_mps2] * 3 + [g.relinearize_gyro_bias_radps] * 3)))
+        th.insert(("s", np.array([1e-4])))  # wheel-speed scale [-]
         p.setRelinearizeThreshold(th)
         gn = gtsam.ISAM2GaussNewtonParams()
         gn.setWildfireThreshold(g.wildfire_threshold)
@@ -334,6 +349,8 @@ class GraphSmoother:
         self.new_values.insert(B(k), bias)
         for key in (X(k), V(k), B(k)):
             self.new_stamps[key] = t
+        if self._scale_in_solver:  # one variable for the whole drive: never leaves the fixed-lag window
+            self.new_stamps[SCALE_KEY] = t
         if self.keep_graph and not self.full_values.exists(X(k)):
             self.full_values.insert(X(k), pose)
             self.full_values.insert(V(k), np.asarray(vel, float))
@@ -374,6 +391,8 @@ class GraphSmoother:
         try:
             self._solve()
             est = Estimate(t, k, self._estimate("X", k), np.asarray(self._estimate("V", k)), self._estimate("B", k))
+            if self._scale_in_solver:
+                self.scale_est = float(self.solver.calculateEstimateVector(SCALE_KEY)[0])
             if self.gc.filtered_covariance:
                 est.cov_pose, est.cov_vel, est.cov_pose_vel = self._joint_covariance(k)
         except RuntimeError as exc:  # gtsam: IndeterminantLinearSystemException and friends
@@ -407,6 +426,7 @@ class GraphSmoother:
             pose, vel = self.new_values.atPose3(X(k)), self.new_values.atVector(V(k))
         self.gc = self.gc.model_copy(update={"factorization": "QR"})
         self._make_solver()
+        self._scale_in_solver = False  # re-created at the next wheel factor, around its last estimate
         # the last covariance, inflated for the prediction step and floored (a marginal can be near singular)
         cp = (e.cov_pose if e.cov_pose is not None else np.diag([1e-2] * 3 + [1.0] * 3)) + np.diag([1e-6] * 3 + [1e-2] * 3)
         cv = (e.cov_vel if e.cov_vel is not None else np.eye(3) * 0.25) + np.eye(3) * 1e-2
@@ -457,7 +477,26 @@ class GraphSmoother:
             return
         pose, vel = self.new_values.atPose3(X(k)), self.new_values.atVector(V(k))
         lat, vert = (nh.sigma_lateral_mps, nh.sigma_vertical_mps) if nh.enabled else (1e3, 1e3)
-        self._add(body_velocity_factor(X(k), V(k), pose, vel, speed, self.sc.wheel.sigma_mps, lat, vert))
+        ks = None
+        if speed is not None and self.sc.wheel.scale_sigma > 0:
+            ks = SCALE_KEY
+            self._ensure_scale(t)
+        self._add(body_velocity_factor(X(k), V(k), pose, vel, speed, self.sc.wheel.sigma_mps, lat, vert, ks,
+                                       self.scale_est))
+
+    def _ensure_scale(self, t: float) -> None:
+        """The wheel-speed scale variable: created with its prior at the first wheel factor (and again in a
+        re-anchored solver, from its last estimate), then kept alive in the fixed-lag window."""
+        if self._scale_in_solver:
+            return
+        first = not (self.keep_graph and self.full_values.exists(SCALE_KEY))  # batch: one prior in the full graph
+        noise = gtsam.noiseModel.Isotropic.Sigma(1, self.sc.wheel.scale_sigma)
+        self._add(gtsam.PriorFactorVector(SCALE_KEY, np.array([self.scale_est]), noise), keep=first)
+        self.new_values.insert(SCALE_KEY, np.array([self.scale_est]))
+        self.new_stamps[SCALE_KEY] = t
+        if self.keep_graph and not self.full_values.exists(SCALE_KEY):
+            self.full_values.insert(SCALE_KEY, np.array([self.scale_est]))
+        self._scale_in_solver = True
 
     def _wheel_at(self, t: float) -> float | None:
         """Wheel speed at ``t`` interpolated between the two samples around it (None if none within 0.1 s)."""
@@ -789,6 +828,9 @@ def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callab
     refused = feed(smoother, inputs, init.t, progress, late, cfg.graph.online_speed if mode == "online" else 0.0)
     wall_filter = time.perf_counter() - wall0
     notes = list(inputs.notes) + smoother.stats.notes + smoother.stats.recoveries
+    if smoother._scale_in_solver:
+        notes.append(f"wheel-speed scale estimated {smoother.scale_est:.4f} (prior 1 +- {cfg.sensors.wheel.scale_sigma:g}"
+                     " on top of sensors.wheel.scale)")
     trajectories: dict[str, Trajectory] = {}
     timing: dict[str, float] = {}
     t_sm = time.perf_counter()

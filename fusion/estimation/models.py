@@ -82,6 +82,12 @@ class SensorModels:
         return reason
 
     # --------------------------------------------------------------------------------------------- VO
+    def wheel_sigma(self, speed_mps: float) -> float:
+        """Speed 1-sigma for a filter without a scale state: the white noise and the unknown scale
+        (``scale_sigma x speed``) in quadrature (a consider-style inflation; the graph estimates the scale)."""
+        w = self.cfg.wheel
+        return float(np.hypot(w.sigma_mps, w.scale_sigma * speed_mps))
+
     def vo_condition(self, m: VoMeasurement) -> str:
         v = self.cfg.vo
         if m.status != "ok":

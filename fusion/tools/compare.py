@@ -1,9 +1,9 @@
 """``fusion compare``: every estimator on the same inputs and sensor models; metrics, consistency and a
 self-contained HTML report.
 
-Errors in the plots and in the consistency figures are *unaligned* (the estimate against the truth in the
-dataset's NED frame: that is what a user's covariance claims to bound); the ATE/RPE tables use the
-``--align`` mode like ``fusion run``.
+The plots and the consistency figures use the same alignment as the ATE/RPE tables (``--align``, default
+``se3``); ``--align none`` compares in the dataset's frame as is (what a covariance strictly claims to bound,
+when the truth is in that frame).
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ def run_comparison(inputs: Inputs, cfg: Config, estimators: list[str], gt: Groun
             comp.metrics.update(evaluate_result(r, gt, align))
         for name, tr in comp.trajectories().items():
             m = comp.metrics[name]
-            s = error_series(tr, gt)
+            s = error_series(tr, gt, m["alignment"])
             if s is not None and s["cov"] is not None:
                 m["consistency"] = {"position_horizontal": consistency(s["err"], s["cov"])}
             m["outages"] = outage_drift(tr.t, tr.p_ned, gt.stamp_s, gt.ned_p_body, outages)
@@ -72,25 +72,34 @@ def run_comparison(inputs: Inputs, cfg: Config, estimators: list[str], gt: Groun
     return comp
 
 
-def error_series(tr: Trajectory, gt: GroundTruth) -> dict | None:
-    """Unaligned north/east error at the estimate times inside the truth's span, and the north/east
-    position covariance (from the document state's P_E, P_N block) when the estimator gives one."""
+def error_series(tr: Trajectory, gt: GroundTruth, alignment: dict | None = None) -> dict | None:
+    """North/east error at the estimate times inside the truth's span, and the north/east position
+    covariance (the document state's P_E, P_N block) when the estimator gives one.
+
+    ``alignment`` (``metrics["alignment"]``: R, t, scale) is applied to the estimate first, and its rotation
+    to the covariance, so a truth given in a slightly different frame (comma2k19, the rover's UTM) does not
+    count as estimator error; ``None`` or ``--align none`` compares in the dataset's frame as is."""
     m = (tr.t >= gt.stamp_s[0]) & (tr.t <= gt.stamp_s[-1])
     if m.sum() < 2:
         return None
+    p = tr.p_ned[m]
+    R2 = np.eye(2)
+    if alignment is not None:
+        R, t, c = np.asarray(alignment["R"]), np.asarray(alignment["t"]), float(alignment["scale"])
+        p = c * p @ R.T + t
+        R2 = c * R[:2, :2]
     ref = np.column_stack([np.interp(tr.t[m], gt.stamp_s, gt.ned_p_body[:, k]) for k in range(3)])
-    err = tr.p_ned[m, :2] - ref[:, :2]  # north, east
+    err = p[:, :2] - ref[:, :2]  # north, east
+    t = tr.t[m]
     cov = None
     if tr.doc_cov is not None:
-        c = tr.doc_cov[m][:, :2, :2]  # (E, N) order in the document state
-        cov = c[:, ::-1, ::-1].copy()  # -> (N, E)
-        ok = np.all(np.isfinite(cov.reshape(len(cov), -1)), 1) & (np.linalg.det(cov) > 0)
-        if ok.sum() < 2:
-            cov = None
-        else:
-            err, cov, tt = err[ok], cov[ok], tr.t[m][ok]
-            return {"t": tt, "err": err, "cov": cov, "ref": ref[ok]}
-    return {"t": tr.t[m], "err": err, "cov": cov, "ref": ref}
+        c = tr.doc_cov[m][:, :2, :2][:, ::-1, ::-1]  # document order (E, N) -> (N, E)
+        c = np.einsum("ij,njk,lk->nil", R2, c, R2)
+        ok = np.all(np.isfinite(c.reshape(len(c), -1)), 1)
+        ok[ok] &= np.linalg.det(c[ok]) > 0
+        if ok.sum() >= 2:
+            err, cov, t, ref = err[ok], c[ok], t[ok], ref[ok]
+    return {"t": t, "err": err, "cov": cov, "ref": ref}
 
 
 def nis_summary(r: RunResult) -> dict:
@@ -157,6 +166,8 @@ def _report(comp: Comparison, inputs: Inputs, cfg: Config, gt: GroundTruth | Non
     t0 = inputs.t_start
     rel = lambda t: np.asarray(t) - t0  # noqa: E731  (plots in seconds from the start)
     outages = [(a - t0, b - t0) for a, b in comp.outages]
+    aligns = {m["align"] for m in comp.metrics.values()}
+    align_word = "unaligned" if aligns <= {"none"} else f"after the {'/'.join(sorted(aligns))} alignment of the tables"
 
     # 1 trajectories on the NED plane
     fig, ax = subplots(figsize=(9, 7))
@@ -188,14 +199,14 @@ def _report(comp: Comparison, inputs: Inputs, cfg: Config, gt: GroundTruth | Non
                          a["vertical"]["rmse"], a["rotation_deg"]["rmse"], m["rpe"]["translation"]["rmse"], m["t_rel_percent"], m["r_rel_deg_per_100m"]])
         rep.table(["trajectory", "align", "ATE rmse m", "mean", "median", "max", "horizontal", "vertical",
                    "rotation deg", "RPE 100 m", "t_rel %", "r_rel deg/100m"], rows)
-        series = {name: error_series(tr, gt) for name, tr in trajs.items()}
+        series = {name: error_series(tr, gt, comp.metrics[name]["alignment"]) for name, tr in trajs.items()}
         # 3 error against time
         fig, ax = subplots(figsize=(11, 4))
         _bands(ax, outages)
         for k, (name, s) in enumerate(series.items()):
             if s is not None:
                 ax.plot(rel(s["t"]), np.linalg.norm(s["err"], axis=1), lw=0.8, color=f"C{k}", label=name)
-        ax.set(xlabel="time [s]", ylabel="horizontal error [m] (unaligned)", yscale="log", title="error against time")
+        ax.set(xlabel="time [s]", ylabel=f"horizontal error [m] ({align_word})", yscale="log", title="error against time")
         ax.legend(fontsize=7)
         rep.heading("Where each estimator fails")
         rep.figure(fig, "horizontal error against time, GNSS outages shaded")
@@ -216,7 +227,7 @@ def _report(comp: Comparison, inputs: Inputs, cfg: Config, gt: GroundTruth | Non
                 ax.legend(fontsize=6, loc="upper right")
             axes[-1, 0].set_xlabel("time [s]")
             rep.heading("Can the covariances be trusted?")
-            rep.figure(fig, "north error against the estimator's own 3-sigma bound (unaligned)")
+            rep.figure(fig, f"north error against the estimator's own 3-sigma bound ({align_word})")
             fig, ax = subplots(figsize=(11, 3.8))
             _bands(ax, outages)
             from fusion.core.metrics import nees
