@@ -46,7 +46,7 @@ def test_metrics_json_is_keyed_by_estimator(compared):
     out, stdout = compared
     m = json.loads((out / "metrics.json").read_text())
     assert set(m) == {"ekf", "isam2", "isam2-filtered", "batch"}
-    for name, v in m.items():
+    for v in m.values():
         assert set(v["ate"]) >= {"rmse", "mean", "median", "max", "horizontal", "vertical", "rotation_deg"}
         assert {"t_rel_percent", "r_rel_deg_per_100m", "rpe", "timing"} <= set(v)
         assert len(v["outages"]) == 1 and v["outages"][0]["distance_m"] > 50

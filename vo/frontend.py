@@ -129,7 +129,7 @@ class OrbMatcher:
 
     def match(self, a, b) -> tuple[np.ndarray, np.ndarray]:
         """Indices ``(ia, ib)`` of the matched features of ``a`` and ``b`` (each ``(points, descriptors)``)."""
-        (pa, da), (pb, db) = a, b
+        (_, da), (_, db) = a, b
         if da is None or db is None or len(da) < 2 or len(db) < 2:
             return np.zeros(0, int), np.zeros(0, int)
         knn = self.bf.knnMatch(da, db, k=2)

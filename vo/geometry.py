@@ -102,21 +102,3 @@ def rotation_compensated_parallax(pa: np.ndarray, pb: np.ndarray, K: np.ndarray,
     H = K @ R.T @ np.linalg.inv(K)
     hb = np.column_stack([pb, np.ones(len(pb))]) @ H.T
     return np.linalg.norm(hb[:, :2] / hb[:, 2:] - pa, axis=1)
-
-
-def triangulate(pa: np.ndarray, pb: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-                min_angle_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Points in camera-A coordinates (N, 3), a mask of the usable ones (in front of both cameras, ray
-    angle above ``min_angle_deg``) and the ray angles [deg]."""
-    if not len(pa):
-        return np.zeros((0, 3)), np.zeros(0, bool), np.zeros(0)
-    P0 = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
-    P1 = K @ np.hstack([R, t.reshape(3, 1)])
-    Xh = cv2.triangulatePoints(P0, P1, pa.T.astype(float), pb.T.astype(float))
-    X = (Xh[:3] / Xh[3]).T
-    Xb = X @ R.T + t
-    ca = -0.0 - X  # vectors from the point to camera A (origin) and B (-R^T t)
-    cb = (-R.T @ t) - X
-    cosang = np.sum(ca * cb, 1) / (np.linalg.norm(ca, axis=1) * np.linalg.norm(cb, axis=1) + 1e-12)
-    ok = (X[:, 2] > 0) & (Xb[:, 2] > 0) & (cosang < np.cos(np.radians(min_angle_deg))) & np.all(np.isfinite(X), 1)
-    return X, ok, np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))

@@ -9,11 +9,13 @@ direction. Then:
 - **degenerate** when the rotation-compensated parallax is under ``min_parallax_px``: ``standstill``
   (the raw flow is tiny too) or ``pure_rotation`` (rotation from the homography); the direction is not
   reported;
-- **scale.** The inliers are triangulated with a unit baseline; points that already have a landmark from
-  the previous keyframe pair give the ratio of their depths (map / new), whose median is the scale of this
-  step. So successive translations share one unknown scale, which drifts slowly instead of resetting at
-  every keyframe. With too few common points the previous step's length is carried (``scale_carried``).
-  The landmarks are then replaced by this pair's triangulation, at the map scale.
+- **scale.** Each track keeps the ray of the keyframe where it was born. After a step, a track's landmark
+  is the midpoint of that first ray and its current one (the longest baseline it has), kept when the rays
+  meet at ``min_triangulation_deg`` or more. The next step's length ``s`` puts the new camera centre
+  ``p_A + s d`` on the rays towards those landmarks (1-D least squares per landmark, median over them), so
+  successive translations share one unknown scale, which drifts slowly instead of resetting at every
+  keyframe. With fewer than ``min_scale_points`` landmarks the last step's length is carried
+  (``scale_carried``).
 
 Covariance (a heuristic, stated): rotation ``sigma = 1.5 s_px / (f sqrt(n))`` per axis; direction
 ``sigma = 1.5 s_px / (sqrt(n) parallax_px)``, with ``n`` inliers and ``s_px = pixel_sigma_px``.
@@ -32,7 +34,7 @@ from fusion.core.frames import rot_to_quat_wxyz
 from fusion.core.measurements import VoMeasurement
 from vo.config import Matcher, VoConfig
 from vo.frontend import KltTracker, OrbMatcher, normalize
-from vo.geometry import relative_pose, rotation_compensated_parallax, triangulate, undistort_px
+from vo.geometry import relative_pose, rotation_compensated_parallax, undistort_px
 
 STATUSES = {
     "ok": "keyframe with a relative motion (rotation + direction at VO scale)",
@@ -122,7 +124,7 @@ class MonoVO:
             tuple(map(float, cov.ravel())), int(q.tracked), float(q.inlier_ratio), float(parallax), status,
             self.camera_id))
 
-    def _current_features(self, img) -> tuple[np.ndarray, np.ndarray, tuple | None]:
+    def _current_features(self) -> tuple[np.ndarray, np.ndarray, tuple | None]:
         """(ids, raw pixels, orb features) of the current frame, to become a keyframe."""
         if self.klt is not None:
             return self.klt.tracks.ids.copy(), self.klt.tracks.pts.copy(), None
@@ -130,12 +132,12 @@ class MonoVO:
         ids = self._orb_ids
         return ids, feats[0], feats
 
-    def _new_keyframe(self, t, img, R, p, q: FrameQuality):
+    def _new_keyframe(self, t, R, p, q: FrameQuality):
         t0 = time.perf_counter()
         if self.klt is not None:
             q.new_features = self.klt.replenish()
         q.ms_detect += 1000 * (time.perf_counter() - t0)
-        ids, raw, orb = self._current_features(img)
+        ids, raw, orb = self._current_features()
         self.kf = _Keyframe(float(t), ids, raw, R.copy(), p.copy(), orb)
         alive = set(ids.tolist())
         self.landmarks = {k: v for k, v in self.landmarks.items() if k in alive}
@@ -185,7 +187,7 @@ class MonoVO:
             if self.orb is not None:
                 self._orb_ids = np.arange(self._next_orb_id, self._next_orb_id + q.tracked)
                 self._next_orb_id += q.tracked
-            self._new_keyframe(t, work, R, p, q)
+            self._new_keyframe(t, R, p, q)
             self._add_pose(t, R, p)
             q.status, q.keyframe = "first", True
             return q
@@ -210,22 +212,22 @@ class MonoVO:
         q.flow_px = float(np.median(np.linalg.norm(pb_raw - pa_raw, axis=1))) if len(common) else float("nan")
         n_kf = max(len(kf.ids), 1)
         if len(common) < cfg.min_tracked:
-            return self._reset(t, work, q, "too_few_tracks")
+            return self._reset(t, q, "too_few_tracks")
         due = (q.flow_px > cfg.keyframe_parallax_px or len(common) < cfg.keyframe_min_tracked_ratio * n_kf
                or t - kf.t >= cfg.max_keyframe_interval_s)
         if not due:
             q.ms_geometry = 1000 * (time.perf_counter() - t0)
             return q
         if q.flow_px < cfg.standstill_flow_px:
-            return self._standstill(t, work, q, t0, len(common))
+            return self._standstill(t, q, t0, len(common))
         pa, pb = undistort_px(pa_raw, self.cam), undistort_px(pb_raw, self.cam)
         rel = relative_pose(pa, pb, self.K, cfg.backend, cfg.ransac_threshold_px, cfg.ransac_confidence,
                             refine_pose=cfg.refine_pose)
         if (rel is None or rel.inliers.sum() < cfg.min_inliers) and q.flow_px < cfg.min_parallax_px:
-            return self._standstill(t, work, q, t0, len(common))  # sub-pixel jitter: no geometry to find
+            return self._standstill(t, q, t0, len(common))  # sub-pixel jitter: no geometry to find
         if rel is None or rel.inliers.sum() < cfg.min_inliers:
             q.inliers = 0 if rel is None else int(rel.inliers.sum())
-            return self._reset(t, work, q, "too_few_inliers")
+            return self._reset(t, q, "too_few_inliers")
         inl = rel.inliers
         q.inliers, q.inlier_ratio = int(inl.sum()), float(inl.mean())
         par = rotation_compensated_parallax(pa[inl], pb[inl], self.K, rel.R)
@@ -241,7 +243,7 @@ class MonoVO:
             q.status, q.keyframe = status, True
             self._measure(kf.t, t, c0_R_c1, np.zeros(3), status, q, True, q.inliers, q.parallax_px)
             q.ms_geometry = 1000 * (time.perf_counter() - t0)
-            self._new_keyframe(t, work, R_new, kf.p, q)
+            self._new_keyframe(t, R_new, kf.p, q)
             self._add_pose(t, R_new, kf.p)
             return q
 
@@ -280,11 +282,11 @@ class MonoVO:
         q.status, q.keyframe = ("ok" if how == "ok" else "scale_carried"), True
         self._measure(kf.t, t, c0_R_c1, c0_t_c1, "ok", q, False, q.inliers, q.parallax_px)
         q.ms_geometry = 1000 * (time.perf_counter() - t0)
-        self._new_keyframe(t, work, R_new, p_new, q)
+        self._new_keyframe(t, R_new, p_new, q)
         self._add_pose(t, R_new, p_new)
         return q
 
-    def _standstill(self, t, work, q: FrameQuality, t0: float, n: int) -> FrameQuality:
+    def _standstill(self, t, q: FrameQuality, t0: float, n: int) -> FrameQuality:
         """No flow: the camera is at rest (a keyframe once ``max_keyframe_interval_s`` has passed)."""
         if t - self.kf.t < self.cfg.max_keyframe_interval_s:
             return q
@@ -292,7 +294,7 @@ class MonoVO:
         q.status, q.keyframe = "standstill", True
         self._measure(kf.t, t, np.eye(3), np.zeros(3), "standstill", q, True, n, float("nan"))
         q.ms_geometry = 1000 * (time.perf_counter() - t0)
-        self._new_keyframe(t, work, kf.R, kf.p, q)
+        self._new_keyframe(t, kf.R, kf.p, q)
         self._add_pose(t, kf.R, kf.p)
         return q
 
@@ -336,7 +338,7 @@ class MonoVO:
         R = U @ Vt
         return R * np.sign(np.linalg.det(R))
 
-    def _reset(self, t, work, q: FrameQuality, status: str) -> FrameQuality:
+    def _reset(self, t, q: FrameQuality, status: str) -> FrameQuality:
         """Tracking or geometry failed: start again from this frame; the pose is carried (unknown motion)."""
         kf = self.kf
         q.status, q.keyframe = status, True
@@ -346,6 +348,6 @@ class MonoVO:
         if self.orb is not None:
             self._orb_ids = np.arange(self._next_orb_id, self._next_orb_id + len(self._orb_cur[0]))
             self._next_orb_id += len(self._orb_cur[0])
-        self._new_keyframe(t, work, kf.R, kf.p, q)
+        self._new_keyframe(t, kf.R, kf.p, q)
         self._add_pose(t, kf.R, kf.p)
         return q

@@ -52,7 +52,7 @@ def run_comparison(inputs: Inputs, cfg: Config, estimators: list[str], gt: Groun
         comp.runs[est] = run_estimator(est, inputs, cfg, progress=(lambda f, e=est: progress(e, f)) if progress else None)
         comp.wall_s[est] = time.perf_counter() - t0
     if gt is not None:
-        for est, r in comp.runs.items():
+        for r in comp.runs.values():
             comp.metrics.update(evaluate_result(r, gt, align))
         for name, tr in comp.trajectories().items():
             m = comp.metrics[name]
