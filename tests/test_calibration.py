@@ -20,7 +20,7 @@ from fusion.sim.captures import capture_imu, static_imu_logs
 from fusion.sim.config import load_scenario
 from fusion.sim.sensors import error_models
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+from conftest import SHARED as DATA  # noqa: E402  (../shared/data, or $FUSION_SHARED_DATA)
 CHESS = DATA / "opencv_chessboard"
 ADIS = DATA / "imu_static_adis16405" / "adis_16405_imu1.rda"
 

@@ -23,7 +23,7 @@ from fusion.tools.vo_run import body_R_cam, read_vo_measurements, run_vo
 from vo.config import VoConfig
 from vo.odometry import STATUSES, MonoVO
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+from conftest import SHARED as DATA  # noqa: E402  (../shared/data, or $FUSION_SHARED_DATA)
 KITTI = DATA / "kitti06_clip"
 EUROC = DATA / "euroc_v1_01_micro"
 
