@@ -421,20 +421,31 @@ def vo_kitti06() -> None:
         m = evaluate(cam.stamp_s, Pb, np.tile([1.0, 0, 0, 0], (len(Pb), 1)), gt.stamp_s, gt.ned_p_body, gt.ned_q_body,
                      align=Align.SIM3)
         print(f"  textbook (truth scale): {1000 * t_tb:.1f} ms/frame (images in memory), ATE {m['ate']['rmse']:.3f} m")
+        from vo.odometry import MonoVO
+
+        cam_model = read_camera_yaml(ds.root / "cam0_calibration.yaml")
         for name, kw in (("ours klt + opencv", {}), ("ours klt + pycolmap", {"backend": "pycolmap"}),
                          ("ours orb + opencv", {"matcher": "orb"})):
+            def once():
+                vo = MonoVO(cam_model, VoConfig(**kw))
+                for i, im in enumerate(images):
+                    vo.process(float(cam.stamp_s[i]), im)
+                return vo
+
+            el = best_of(once, 3) / len(images)  # images in memory, like the textbook's figure
             t0 = time.perf_counter()
-            res, sensor = run_vo(ds, VoConfig(**kw))
-            el = (time.perf_counter() - t0) / len(images)
+            res, sensor = run_vo(ds, VoConfig(**kw))  # through the files: PNG decoding included
+            el_read = (time.perf_counter() - t0) / len(images)
             bRc = body_R_cam(sensor)
             R = bRc @ np.array(res.poses_R) @ bRc.T
             m = evaluate(np.array(res.poses_t), np.array(res.poses_p) @ bRc.T, rot_to_quat_wxyz(R), gt.stamp_s,
                          gt.ned_p_body, gt.ned_q_body, align=Align.SIM3)
             q = res.quality
             st = {k: np.mean([getattr(x, k) for x in q]) for k in ("ms_track", "ms_geometry", "ms_detect")}
-            print(f"  {name}: {1000 * el:.1f} ms/frame incl. image read ({1 / el:.0f} fps; track {st['ms_track']:.1f}, "
+            print(f"  {name}: {1000 * el:.1f} ms/frame, images in memory ({1 / el:.0f} fps; track {st['ms_track']:.1f}, "
                   f"geometry {st['ms_geometry']:.1f}, detect {st['ms_detect']:.1f}), ratio {el / t_tb:.2f}x textbook; "
-                  f"ATE {m['ate']['rmse']:.3f} m (own scale), rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
+                  f"{1000 * el_read:.1f} ms/frame reading the PNGs; ATE {m['ate']['rmse']:.3f} m (own scale), "
+                  f"rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
 
 
 def _ate_line(name, result, gt, align="se3") -> str:

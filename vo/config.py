@@ -39,6 +39,8 @@ class VoConfig(BaseModel):
     klt_window: int = Field(21, ge=5, le=61, description="KLT window size [px]")
     klt_levels: int = Field(3, ge=0, le=6, description="KLT pyramid levels above the image")
     fb_threshold_px: float = Field(1.0, gt=0, description="forward-backward KLT check [px]")
+    klt_iterations: int = Field(20, ge=1, le=100, description="KLT iterations per pyramid level")
+    klt_epsilon: float = Field(0.03, gt=0, description="KLT convergence threshold [px]")
     orb_features: int = Field(2000, ge=100, description="ORB features per image (matcher orb)")
     ransac_threshold_px: float = Field(1.0, gt=0, description="epipolar RANSAC threshold [px]")
     ransac_confidence: float = Field(0.999, gt=0, lt=1)

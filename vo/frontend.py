@@ -44,7 +44,7 @@ class KltTracker:
         self.tracks = Tracks.empty()
         w = cfg.klt_window
         self._lk = dict(winSize=(w, w), maxLevel=cfg.klt_levels,
-                        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03))
+                        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, self.cfg.klt_iterations, self.cfg.klt_epsilon))
         if cfg.detector == Detector.FAST:
             self._fast = cv2.FastFeatureDetector_create(cfg.fast_threshold, nonmaxSuppression=True)
 
