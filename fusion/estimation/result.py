@@ -53,3 +53,9 @@ class RunResult:
     timing: dict[str, float] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     init_how: str = ""
+
+    def named_trajectories(self) -> dict[str, "Trajectory"]:
+        """Trajectories under their report names: the main one as the estimator (``isam2``), the others as
+        ``estimator-key`` (``isam2-filtered``)."""
+        return {self.estimator if key in ("ekf", "smoothed", "batch") else f"{self.estimator}-{key}": tr
+                for key, tr in self.trajectories.items()}

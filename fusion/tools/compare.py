@@ -23,9 +23,6 @@ from fusion.estimation.result import RunResult, Trajectory
 from fusion.tools.outputs import evaluate_result, updates_table, write_json, write_trajectory
 from fusion.tools.report import HtmlReport, figure
 
-DEFAULT_ESTIMATORS = ("ekf", "isam2", "fixed-lag", "batch")
-
-
 @dataclass
 class Comparison:
     runs: dict[str, RunResult] = field(default_factory=dict)  # estimator -> result
@@ -34,11 +31,7 @@ class Comparison:
     outages: list[tuple[float, float]] = field(default_factory=list)  # absolute times
 
     def trajectories(self) -> dict[str, Trajectory]:
-        out = {}
-        for est, r in self.runs.items():
-            for key, tr in r.trajectories.items():
-                out[est if key in ("ekf", "smoothed", "batch") else f"{est}-{key}"] = tr
-        return out
+        return {name: tr for r in self.runs.values() for name, tr in r.named_trajectories().items()}
 
 
 def run_comparison(inputs: Inputs, cfg: Config, estimators: list[str], gt: GroundTruth | None,
@@ -61,14 +54,12 @@ def run_comparison(inputs: Inputs, cfg: Config, estimators: list[str], gt: Groun
                 m["consistency"] = {"position_horizontal": consistency(s["err"], s["cov"])}
             m["outages"] = outage_drift(tr.t, tr.p_ned, gt.stamp_s, gt.ned_p_body, outages)
     for est, r in comp.runs.items():
-        for name in list(comp.metrics):
-            if name == est or name.startswith(est + "-"):
+        for name in r.named_trajectories():
+            if name in comp.metrics:
                 comp.metrics[name]["timing"] = {**r.timing, "wall_s": comp.wall_s[est]}
-        ekf_nis = nis_summary(r)
-        if ekf_nis:
-            for name in comp.metrics:
-                if name == est:
-                    comp.metrics[name]["nis"] = ekf_nis
+        nis = nis_summary(r)  # only estimators that record their updates (the EKF)
+        if nis and est in comp.metrics:
+            comp.metrics[est]["nis"] = nis
     return comp
 
 

@@ -62,8 +62,7 @@ def evaluate_result(result: RunResult, gt, align: str = "se3") -> dict:
     from fusion.errors import EstimatorError
 
     out = {}
-    for key, tr in result.trajectories.items():
-        name = result.estimator if key in ("ekf", "smoothed", "batch") else f"{result.estimator}-{key}"
+    for name, tr in result.named_trajectories().items():
         try:
             out[name] = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align=align)
         except ValueError as exc:
