@@ -355,11 +355,14 @@ def calibration() -> None:
           f"(goal <= 1 s: {'met' if t_ours <= 1 else 'missed'})")
 
 
-def _textbook_vo(images, K, gt_p):
+def _textbook_vo(images, K, gt_p, method=None, fb_px=None, criteria=(30, 0.01)):
     """The textbook recipe: FAST + KLT frame to frame, findEssentialMat (RANSAC 0.999, 1 px) + recoverPose,
-    re-detect under 2000 tracks, each step's length taken from the ground truth."""
+    re-detect under 2000 tracks, each step's length taken from the ground truth. ``method``, ``fb_px`` (a
+    forward-backward check) and ``criteria`` (KLT iterations, epsilon) give its variants."""
     import cv2
 
+    method = cv2.RANSAC if method is None else method
+    lk = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, *criteria))
     fast = cv2.FastFeatureDetector_create(threshold=25, nonmaxSuppression=True)
     R, p = np.eye(3), np.zeros(3)
     poses = [p.copy()]
@@ -367,11 +370,13 @@ def _textbook_vo(images, K, gt_p):
     pts = np.array([k.pt for k in fast.detect(prev)], np.float32).reshape(-1, 1, 2)
     for i in range(1, len(images)):
         img = images[i]
-        nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, pts, None, winSize=(21, 21), maxLevel=3,
-                                              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+        nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev, img, pts, None, **lk)
         good = st.ravel() == 1
+        if fb_px is not None:
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(img, prev, nxt, None, **lk)
+            good &= (st2.ravel() == 1) & (np.linalg.norm((back - pts).reshape(-1, 2), axis=1) < fb_px)
         a, b = pts[good].reshape(-1, 2), nxt[good].reshape(-1, 2)
-        E, mask = cv2.findEssentialMat(b, a, K, cv2.RANSAC, 0.999, 1.0)
+        E, mask = cv2.findEssentialMat(b, a, K, method, 0.999, 1.0)
         _, Rr, tr, _ = cv2.recoverPose(E, b, a, K, mask=mask)
         scale = np.linalg.norm(gt_p[i] - gt_p[i - 1])
         p = p + scale * (R @ tr.ravel())
@@ -421,6 +426,12 @@ def vo_kitti06() -> None:
         m = evaluate(cam.stamp_s, Pb, np.tile([1.0, 0, 0, 0], (len(Pb), 1)), gt.stamp_s, gt.ned_p_body, gt.ned_q_body,
                      align=Align.SIM3)
         print(f"  textbook (truth scale): {1000 * t_tb:.1f} ms/frame (images in memory), ATE {m['ate']['rmse']:.3f} m")
+        for label, kw in (("+ forward-backward check 1 px", {"fb_px": 1.0}), ("MAGSAC instead of RANSAC",
+                          {"method": cv2.USAC_MAGSAC}), ("KLT criteria (20, 0.03)", {"criteria": (20, 0.03)})):
+            Pv = _textbook_vo(images, K, gt.ned_p_body[idx], **kw) @ FRD_R_CAMOPT.T
+            mv = evaluate(cam.stamp_s, Pv, np.tile([1.0, 0, 0, 0], (len(Pv), 1)), gt.stamp_s, gt.ned_p_body,
+                          gt.ned_q_body, align=Align.SIM3)
+            print(f"    textbook variant, {label}: ATE {mv['ate']['rmse']:.3f} m (truth scale)")
         from vo.odometry import MonoVO
 
         cam_model = read_camera_yaml(ds.root / "cam0_calibration.yaml")
