@@ -140,3 +140,14 @@ def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
     m = json.loads((tmp_path / "kitti00-compare" / "metrics.json").read_text())
     assert m["isam2"]["ate"]["rmse"] < 0.3 * m["ekf"]["ate"]["rmse"]
     assert "reports:" in r.stdout and (tmp_path / "sim-drive.rrd").is_file()
+
+
+def test_rerun_spawn_without_a_display_is_a_clear_error(tmp_path):
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    scen = load_scenario("urban-loop", {"duration_s": 20.0, "wheel": {"enabled": False}})
+    write_dataset(simulate(scen, seed=1)[0], tmp_path / "ds")
+    r = subprocess.run([sys.executable, "-m", "fusion.cli", "run", str(tmp_path / "ds"), "--out", str(tmp_path / "o"),
+                        "--estimator", "ekf", "--rerun-spawn"], capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 1 and "no display" in r.stderr and "Traceback" not in r.stderr

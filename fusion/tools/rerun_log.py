@@ -17,6 +17,7 @@ logged one by one (one image each).
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,9 @@ class RerunLogger:
             self._tmp = self.path_out.with_name(f".{self.path_out.name}.{os.getpid()}.tmp")
             self.rec.save(str(self._tmp))
         if spawn:
+            if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+                raise FusionError("--rerun-spawn: no display for the Rerun viewer here (DISPLAY is not set); "
+                                  "write a recording with --rerun FILE.rrd and open it where a display is")
             try:
                 self.rec.spawn()
             except Exception as exc:  # no viewer binary or no display
