@@ -42,6 +42,8 @@ class VoConfig(BaseModel):
     klt_iterations: int = Field(20, ge=1, le=100, description="KLT iterations per pyramid level")
     klt_epsilon: float = Field(0.03, gt=0, description="KLT convergence threshold [px]")
     orb_features: int = Field(2000, ge=100, description="ORB features per image (matcher orb)")
+    orb_max_flow_ratio: float = Field(0.15, gt=0, le=1, description="ORB matches moving more than this fraction of "
+                                      "the image width are refused (repeated texture)")
     ransac_threshold_px: float = Field(1.0, gt=0, description="epipolar RANSAC threshold [px]")
     ransac_confidence: float = Field(0.999, gt=0, lt=1)
     refine_pose: bool = Field(False, description="least-squares refinement of the pose on the RANSAC inliers "

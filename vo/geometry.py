@@ -58,20 +58,22 @@ def refine(rel: "RelativePose", pa: np.ndarray, pb: np.ndarray, K: np.ndarray) -
 
 
 def relative_pose(pa: np.ndarray, pb: np.ndarray, K: np.ndarray, backend: Backend, threshold_px: float,
-                  confidence: float, seed: int = 0, refine_pose: bool = True) -> RelativePose | None:
+                  confidence: float, seed: int = 0, refine_pose: bool = True,
+                  method: str = "magsac") -> RelativePose | None:
     """Essential matrix with robust estimation, decomposed with the cheirality check, then refined on the
-    inliers; None when it fails."""
-    rel = _robust_pose(pa, pb, K, backend, threshold_px, confidence, seed)
+    inliers; None when it fails. ``method`` (OpenCV backend): ``magsac`` (USAC MAGSAC) or ``ransac``."""
+    rel = _robust_pose(pa, pb, K, backend, threshold_px, confidence, seed, method)
     if rel is None or not refine_pose:
         return rel
     return refine(rel, pa, pb, K)
 
 
-def _robust_pose(pa, pb, K, backend, threshold_px, confidence, seed) -> RelativePose | None:
+def _robust_pose(pa, pb, K, backend, threshold_px, confidence, seed, method="magsac") -> RelativePose | None:
     if len(pa) < 8:
         return None
     if backend == Backend.OPENCV:
-        E, mask = cv2.findEssentialMat(pa, pb, K, cv2.USAC_MAGSAC, confidence, threshold_px)
+        flag = cv2.USAC_MAGSAC if method == "magsac" else cv2.RANSAC
+        E, mask = cv2.findEssentialMat(pa, pb, K, flag, confidence, threshold_px)
         if E is None or E.shape != (3, 3):
             return None
         mask = mask.ravel().astype(bool)

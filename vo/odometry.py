@@ -44,6 +44,8 @@ STATUSES = {
     "pure_rotation": "no parallax but flow: rotation only (from the homography), no direction",
     "too_few_tracks": "tracking lost (fewer than min_tracked): re-initialised at this frame",
     "too_few_inliers": "essential matrix failed or has fewer than min_inliers: re-initialised at this frame",
+    "implausible_motion": "the estimated rotation explains the flow worse than no rotation (a degenerate essential "
+                          "matrix, also after a RANSAC retry): re-initialised at this frame",
     "blank": "image without texture (std < 2 grey levels): skipped",
     "repeated_frame": "identical to the previous image: skipped",
     "wrong_size": "image size differs from the calibration: skipped",
@@ -230,8 +232,18 @@ class MonoVO:
             return self._reset(t, q, "too_few_inliers")
         inl = rel.inliers
         q.inliers, q.inlier_ratio = int(inl.sum()), float(inl.mean())
-        par = rotation_compensated_parallax(pa[inl], pb[inl], self.K, rel.R)
-        q.parallax_px = float(np.median(par))
+        q.parallax_px = float(np.median(rotation_compensated_parallax(pa[inl], pb[inl], self.K, rel.R)))
+        if q.parallax_px > 2.0 * q.flow_px + 5.0:
+            # removing the estimated rotation made the motion much larger than the flow itself: the rotation is
+            # wrong (a degenerate essential matrix from a bad sample). Try plain RANSAC once, else refuse.
+            alt = relative_pose(pa, pb, self.K, cfg.backend, cfg.ransac_threshold_px, cfg.ransac_confidence,
+                                refine_pose=cfg.refine_pose, method="ransac")
+            alt_par = (float(np.median(rotation_compensated_parallax(pa[alt.inliers], pb[alt.inliers], self.K, alt.R)))
+                       if alt is not None and alt.inliers.sum() >= cfg.min_inliers else np.inf)
+            if alt_par > 2.0 * q.flow_px + 5.0:
+                return self._reset(t, q, "implausible_motion")
+            rel, inl = alt, alt.inliers
+            q.inliers, q.inlier_ratio, q.parallax_px = int(inl.sum()), float(inl.mean()), alt_par
         if q.parallax_px < cfg.min_parallax_px:
             if t - kf.t < cfg.max_keyframe_interval_s:  # wait for more baseline
                 q.ms_geometry = 1000 * (time.perf_counter() - t0)
@@ -327,6 +339,10 @@ class MonoVO:
 
     def _orb_match(self, a, b):
         ia, ib = self.orb.match(a, b)
+        # descriptor matches across the image are repeated texture, not motion: bound the displacement
+        d = np.linalg.norm(b[0][ib] - a[0][ia], axis=1) if len(ia) else np.zeros(0)
+        keep = d < self.cfg.orb_max_flow_ratio * self.cam.width
+        ia, ib = ia[keep], ib[keep]
         return a[0][ia], b[0][ib], ia, ib
 
     def _homography_rotation(self, pa, pb, fallback: np.ndarray) -> np.ndarray:
