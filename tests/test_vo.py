@@ -160,3 +160,27 @@ def test_fusion_vo_cli_and_run_consume_it(kitti, tmp_path):
     r = subprocess.run([sys.executable, "-m", "fusion.cli", "vo", str(kitti.root), "--out", str(out), "--backend", "x"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 1 and "Traceback" not in r.stderr and "backend" in r.stderr
+
+
+def test_a_wrong_rotation_is_refused_as_implausible(kitti, monkeypatch):
+    """An essential-matrix solution whose rotation is 15 deg off (what a degenerate sample gives) makes the
+    rotation-compensated parallax far larger than the flow: retried, then refused with its status."""
+    import vo.odometry as odo
+    from fusion.core.frames import rot_z
+    from vo.geometry import RelativePose
+
+    cam = read_camera_yaml(kitti.root / "cam0_calibration.yaml")
+    imgs = [cv2.imread(str(kitti.root / r), cv2.IMREAD_GRAYSCALE) for r in kitti.recording.streams["cam0"].image_path[:3]]
+    real = odo.relative_pose
+
+    def wrong(pa, pb, K, *a, **k):
+        rel = real(pa, pb, K, *a, **k)
+        return RelativePose(rot_z(np.radians(15.0)) @ rel.R, rel.t, rel.inliers)
+
+    vo = MonoVO(cam, VoConfig())
+    assert vo.process(0.0, imgs[0]).status == "first"
+    assert vo.process(0.1, imgs[1]).status == "ok"
+    monkeypatch.setattr(odo, "relative_pose", wrong)
+    q = vo.process(0.2, imgs[2])
+    assert q.status == "implausible_motion" and q.parallax_px > 2 * q.flow_px + 5
+    assert vo.out.measurements[-1].status == "implausible_motion"
