@@ -184,6 +184,9 @@ class EkfConfig(_Model):
     residual_bias_tau_s: float = Field(100.0, gt=0, description="correlation time of the residual biases [s]")
     max_consecutive_rejections: int = Field(10, ge=1, description="after this many GNSS fixes refused in a row by "
                                             "the NIS gate, inflate the covariance and accept the next one [count]")
+    wheel_rate_hz: float = Field(2.0, gt=0, description="use wheel speed at most this often: its errors (scale, "
+                                 "slip) are correlated, and at the CAN rate the EKF would count them as independent "
+                                 "[Hz]")
 
 
 class GraphConfig(_Model):

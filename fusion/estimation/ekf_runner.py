@@ -18,12 +18,23 @@ from fusion.estimation.result import RunResult, Trajectory
 _GNSS, _WHEEL, _NHC, _VOPOS, _VO, _CLONE = range(6)
 
 
-def _events(inputs: Inputs, t_init: float) -> list[tuple[float, int, int]]:
+def _every(t: np.ndarray, rate_hz: float) -> list[int]:
+    """Indices of samples at least ``1 / rate_hz`` apart (the first one kept)."""
+    keep, last = [], -np.inf
+    for i, ti in enumerate(t):
+        if ti - last >= 1.0 / rate_hz - 1e-9:
+            keep.append(i)
+            last = ti
+    return keep
+
+
+def _events(inputs: Inputs, t_init: float, wheel_rate_hz: float) -> list[tuple[float, int, int]]:
     ev = []
     if inputs.gnss is not None:
         ev += [(float(t), _GNSS, i) for i, t in enumerate(inputs.gnss.t) if t > t_init]
     if inputs.wheel is not None:
-        ev += [(float(t), _WHEEL, i) for i, t in enumerate(inputs.wheel.stamp_s) if t > t_init]
+        tw = inputs.wheel.stamp_s
+        ev += [(float(tw[i]), _WHEEL, i) for i in _every(tw, wheel_rate_hz) if tw[i] > t_init]
     nhc = inputs.models.cfg.nonholonomic
     if nhc.enabled:
         t_end = float(inputs.imu.stamp_s[-1])
@@ -58,7 +69,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     imu = inputs.imu
     ts, gyr, acc = imu.stamp_s, imu.gyro_radps, imu.accel_mps2
     k0 = int(np.searchsorted(ts, init.t, side="right")) - 1
-    events = _events(inputs, init.t)
+    events = _events(inputs, init.t, cfg.wheel_rate_hz)
     gates = {"gnss": chi2_gate(sc.gnss.gate_probability, 2), "wheel": chi2_gate(sc.wheel.gate_probability, 1),
              "nhc": chi2_gate(0.9999, 1),
              "vo_position": chi2_gate(sc.vo_position.gate_probability, 2)}
