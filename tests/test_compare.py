@@ -29,8 +29,7 @@ def _cli(*args, timeout=600):
 @pytest.fixture(scope="module")
 def compared(tmp_path_factory):
     """A 45 s simulated drive with a 10 s GNSS outage and camera images at 5 fps, compared by 3 estimators.
-    No wheel speed: the EKF has no scale state for its 1 % scale error and stays overconfident with it
-    (NEES ~11 with the consider inflation; the graph estimates the scale: tests/test_graph.py)."""
+    No wheel speed here (its scale handling is tested in tests/test_graph.py and tests/test_ekf.py)."""
     root = tmp_path_factory.mktemp("cmp")
     scen = load_scenario("urban-loop", {"duration_s": 45.0, "camera": {"enabled": True, "rate_hz": 5.0},
                                         "gnss": {"outages": [{"t0_s": 25.0, "t1_s": 35.0}]},

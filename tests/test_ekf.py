@@ -225,3 +225,31 @@ def test_kitti00_full_length(kitti00_dataset):
           f"{m['duration_s']:.0f} s, {sum(u.accepted for u in r.updates if u.sensor == 'gnss')} fixes used")
     assert m["duration_s"] > 460
     assert m["ate"]["horizontal"]["rmse"] < 1.0  # measured 0.39 m; the GPS itself is 0.67 m from the truth
+
+
+def test_wheel_speed_with_a_scale_error_keeps_the_ekf_consistent():
+    """CAN speed 1 % too fast, 180 s urban loop: used at 2 Hz with the scale in its sigma, the EKF stays
+    consistent (mean NEES < 3) and no worse than without the wheel speed; at the CAN rate with no inflation it
+    is overconfident (NEES > 8)."""
+    from fusion.config import Config
+    from fusion.estimation.inputs import Ablation, prepare_inputs
+
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 180.0, "wheel": {"scale_error": 0.01}}), 2)
+    gt = ds.recording.ground_truth
+
+    def run(cfg, ablation=Ablation()):
+        tr = run_ekf(prepare_inputs(ds, cfg, ablation), cfg.ekf).trajectories["ekf"]
+        j = np.searchsorted(gt.stamp_s, tr.t)
+        e = np.column_stack([tr.p_ned[:, 1] - gt.ned_p_body[j, 1], tr.p_ned[:, 0] - gt.ned_p_body[j, 0]])
+        return float(np.sqrt(np.mean(np.sum(e**2, 1)))), float(nees(e, tr.doc_cov[:, :2, :2]).mean())
+
+    cfg = Config()
+    err, n = run(cfg)
+    err_nw, _ = run(cfg, Ablation(no_wheel=True))
+    naive = cfg.model_copy(update={
+        "ekf": cfg.ekf.model_copy(update={"wheel_rate_hz": 1000.0}),
+        "sensors": cfg.sensors.model_copy(update={"wheel": cfg.sensors.wheel.model_copy(update={"scale_sigma": 0.0})})})
+    _, n_naive = run(naive)
+    print(f"\nEKF with a 1 % wheel scale error: error {err:.3f} m (no wheel {err_nw:.3f}), NEES {n:.2f} (naive {n_naive:.2f})")
+    assert n < 3.0 and err <= 1.1 * err_nw
+    assert n_naive > 8.0
