@@ -12,10 +12,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from fusion.errors import ConfigError
+from fusion.tools.yamlfile import read_mapping
 
 Vec3 = tuple[float, float, float]
 
@@ -73,10 +73,8 @@ class ImuCalibration(BaseModel):
 
 def load_imu_calibration(path: str | Path) -> ImuCalibration:
     path = Path(path)
+    raw = read_mapping(path, "IMU calibration file")
     try:
-        raw = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
         return ImuCalibration.model_validate(raw)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: IMU calibration file not found") from None
-    except (yaml.YAMLError, ValidationError) as exc:
+    except ValidationError as exc:
         raise ConfigError(f"{path}: invalid IMU calibration: {exc}") from None

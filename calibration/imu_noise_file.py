@@ -10,9 +10,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import yaml
-
 from fusion.errors import ConfigError
+from fusion.tools.yamlfile import read_mapping
 
 KEYS = ("accelerometer_noise_density", "accelerometer_random_walk", "gyroscope_noise_density",
         "gyroscope_random_walk")
@@ -20,14 +19,7 @@ KEYS = ("accelerometer_noise_density", "accelerometer_random_walk", "gyroscope_n
 
 def read_kalibr_imu(path: str | Path) -> dict[str, float]:
     path = Path(path)
-    try:
-        raw = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: IMU noise file not found") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: expected a mapping (Kalibr imu.yaml)")
+    raw = read_mapping(path, "IMU noise file", " (Kalibr imu.yaml)")
     out = {}
     for k in KEYS:
         v = raw.get(k)

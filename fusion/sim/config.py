@@ -13,10 +13,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Annotated, Literal, Union
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from fusion.errors import ConfigError
+from fusion.tools.yamlfile import parse_mapping, read_mapping
 
 Vec3 = tuple[float, float, float]
 
@@ -285,18 +285,6 @@ def _deep_merge(base: dict, over: dict) -> dict:
     return out
 
 
-def _read_yaml(path: Path) -> dict:
-    try:
-        raw = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: file not found") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: expected a mapping at the top level")
-    return raw
-
-
 def load_scenario(name_or_path: str | Path, overrides: dict | None = None,
                   override_file: Path | None = None) -> ScenarioConfig:
     """A built-in scenario by name, or a YAML file. ``override_file`` (YAML) and then ``overrides`` are
@@ -308,14 +296,9 @@ def load_scenario(name_or_path: str | Path, overrides: dict | None = None,
         text, where = path.read_text(encoding="utf-8"), str(path)
     else:
         raise ConfigError(f"{name_or_path}: not a built-in scenario ({', '.join(BUILTIN)}) nor a YAML file")
-    try:
-        raw = yaml.safe_load(text) or {}
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{where}: not valid YAML ({exc})") from None
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{where}: expected a mapping at the top level")
+    raw = parse_mapping(text, where)
     if override_file is not None:
-        raw = _deep_merge(raw, _read_yaml(Path(override_file)))
+        raw = _deep_merge(raw, read_mapping(override_file))
     raw = _deep_merge(raw, overrides or {})
     try:
         return ScenarioConfig.model_validate(raw)
