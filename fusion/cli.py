@@ -13,8 +13,9 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Optional
 
-import numpy as np
 import typer
+
+from fusion.units import AccelUnit, GyroUnit
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="IMU + GNSS + camera trajectory estimation: convert, validate and inspect datasets.")
@@ -459,18 +460,8 @@ calibrate_app = typer.Typer(no_args_is_help=True, help="IMU biases, IMU noise (A
 app.add_typer(calibrate_app, name="calibrate")
 
 
-class AccelUnitOpt(StrEnum):
-    MPS2 = "m/s^2"
-    G = "g"
-
-
-class GyroUnitOpt(StrEnum):
-    RADPS = "rad/s"
-    DEGPS = "deg/s"
-
-
-_ACCEL_UNIT = Annotated[AccelUnitOpt, typer.Option("--accel-unit", help="unit of ax, ay, az in a plain CSV")]
-_GYRO_UNIT = Annotated[GyroUnitOpt, typer.Option("--gyro-unit", help="unit of gx, gy, gz in a plain CSV")]
+_ACCEL_UNIT = Annotated[AccelUnit, typer.Option("--accel-unit", help="unit of ax, ay, az in a plain CSV")]
+_GYRO_UNIT = Annotated[GyroUnit, typer.Option("--gyro-unit", help="unit of gx, gy, gz in a plain CSV")]
 
 
 @calibrate_app.command("imu-bias")
@@ -484,8 +475,8 @@ def calibrate_imu_bias(
     history: Annotated[Optional[list[Path]], typer.Option(help="an earlier calibration YAML (repeat): fits the aging rate")] = None,
     gravity: Annotated[float, typer.Option(help="local gravity [m/s^2]")] = 9.80665,
     latitude: Annotated[Optional[float], typer.Option(help="latitude [deg]: remove the vertical Earth rate from the gyro bias")] = None,
-    accel_unit: _ACCEL_UNIT = AccelUnitOpt.MPS2,
-    gyro_unit: _GYRO_UNIT = GyroUnitOpt.RADPS,
+    accel_unit: _ACCEL_UNIT = AccelUnit.MPS2,
+    gyro_unit: _GYRO_UNIT = GyroUnit.RADPS,
 ) -> None:
     """Accelerometer and gyro biases from standstill logs (docs/calibration.md), with L(T) and aging."""
     from fusion.tools.calibrate import calibrate_imu_bias as run
@@ -507,8 +498,8 @@ def calibrate_imu_noise(
     out: Annotated[Path, typer.Option(help="Kalibr imu.yaml to write")],
     rate: Annotated[Optional[float], typer.Option(help="sample rate [Hz]; default: from t")] = None,
     sensor: Annotated[Optional[str], typer.Option(help="IMU id in a dataset with several")] = None,
-    accel_unit: _ACCEL_UNIT = AccelUnitOpt.MPS2,
-    gyro_unit: _GYRO_UNIT = GyroUnitOpt.RADPS,
+    accel_unit: _ACCEL_UNIT = AccelUnit.MPS2,
+    gyro_unit: _GYRO_UNIT = GyroUnit.RADPS,
 ) -> None:
     """Overlapping Allan deviation, noise read-offs per axis, Kalibr imu.yaml (docs/calibration.md)."""
     from fusion.tools.calibrate import calibrate_imu_noise as run
@@ -546,7 +537,7 @@ def calibrate_camera(
     res = run(images, (cols, rows), square, out, model, subpix_window)
     c = res.camera
     typer.echo(f"{len(res.views)} views ({len(res.rejected)} rejected), model {res.model}: fx {c.fx:.3f} fy {c.fy:.3f} "
-               f"cx {c.cx:.3f} cy {c.cy:.3f} dist {np.array2string(c.dist, precision=5)} RMS {res.rms_px:.4f} px")
+               f"cx {c.cx:.3f} cy {c.cy:.3f} dist [{' '.join(f'{v:.5g}' for v in c.dist)}] RMS {res.rms_px:.4f} px")
     for name, reason in res.rejected:
         typer.echo(f"rejected {name}: {reason}", err=True)
     typer.echo(f"wrote {out} and {out.with_suffix('.report.html')}")

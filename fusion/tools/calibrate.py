@@ -14,7 +14,8 @@ import cv2
 import numpy as np
 import yaml
 
-from calibration import allan, camera_calibration as camcal, imu_bias
+from calibration import allan, imu_bias
+from calibration import camera_calibration as camcal
 from calibration.camera_model import write_camera_yaml
 from calibration.imu_model import ImuCalibration, load_imu_calibration
 from calibration.imu_noise_file import format_kalibr_imu
@@ -22,9 +23,10 @@ from fusion.config import ValidationConfig
 from fusion.core.measurements import ImuStream
 from fusion.errors import DataError
 from fusion.tools.atomic import write_text_atomic
-from fusion.tools.dataset import AccelUnit, GyroUnit, Sensor, SensorKind, read_dataset, schema
+from fusion.tools.dataset import Sensor, SensorKind, imu_stream, read_dataset, schema
 from fusion.tools.report import HtmlReport, figure
 from fusion.tools.table import read_table
+from fusion.units import AccelUnit, GyroUnit
 
 
 def read_imu_log(path: str | Path, *, accel_unit: str = "m/s^2", gyro_unit: str = "rad/s",
@@ -38,13 +40,9 @@ def read_imu_log(path: str | Path, *, accel_unit: str = "m/s^2", gyro_unit: str 
         return ds.recording.streams[imus[0].id]
     sensor = Sensor(id="imu", kind="imu", file=path.name, accel_unit=AccelUnit(accel_unit), gyro_unit=GyroUnit(gyro_unit))
     tab = read_table(path, schema(SensorKind.IMU, ValidationConfig(), sensor))
-    a = np.column_stack([tab[f"a{c}"] for c in "xyz"]) * (9.80665 if sensor.accel_unit == AccelUnit.G else 1.0)
-    g = np.column_stack([tab[f"g{c}"] for c in "xyz"])
-    if sensor.gyro_unit == GyroUnit.DEGPS:
-        g = np.radians(g)
     if len(tab) < 10:
         raise DataError.at(path, None, "t", f"a static log needs at least 10 samples, has {len(tab)}")
-    return ImuStream(tab["t"], a, g, tab["temp_c"], sensor_id=path.stem)
+    return imu_stream(tab, sensor, tab["t"])
 
 
 def format_imu_csv(t: np.ndarray, accel: np.ndarray, gyro: np.ndarray, temp: np.ndarray | None = None) -> str:

@@ -8,9 +8,8 @@ clock (``t_master = t_sensor + clock_offset_s``).
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -20,12 +19,21 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from fusion.config import ValidationConfig
-from fusion.core.measurements import (CameraStream, GnssStream, GroundTruth, ImuStream, Recording, Stream,
-                                      VoPositionStream, WheelSpeedStream)
+from fusion.core.measurements import (
+    CameraStream,
+    GnssStream,
+    GroundTruth,
+    ImuStream,
+    Recording,
+    Stream,
+    VoPositionStream,
+    WheelSpeedStream,
+)
 from fusion.errors import DataError, Issue
 from fusion.tools.atomic import atomic_directory, write_text_atomic
 from fusion.tools.table import Column, format_table, read_table
 from fusion.tools.tum import format_tum
+from fusion.units import AccelUnit, GyroUnit  # noqa: F401  (re-exported: dataset.AccelUnit)
 
 FORMAT_ID = "fusion-dataset/1"
 META_FILE = "dataset.yaml"
@@ -56,16 +64,6 @@ class SensorKind(StrEnum):
     CAMERA = "camera"
     WHEEL_SPEED = "wheel_speed"
     VO_POSITION = "vo_position"
-
-
-class AccelUnit(StrEnum):
-    MPS2 = "m/s^2"
-    G = "g"
-
-
-class GyroUnit(StrEnum):
-    RADPS = "rad/s"
-    DEGPS = "deg/s"
 
 
 class ImuNoise(_Meta):
@@ -154,8 +152,8 @@ def schema(kind: SensorKind | str, limits: ValidationConfig, sensor: Sensor | No
     kind = SensorKind(kind) if kind != "ground_truth" else kind
     t = Column("t", unit="s", doc="time on the sensor's clock")
     if kind == SensorKind.IMU:
-        a_scale = 9.80665 if sensor and sensor.accel_unit == AccelUnit.G else 1.0
-        g_scale = np.pi / 180 if sensor and sensor.gyro_unit == GyroUnit.DEGPS else 1.0
+        a_scale = sensor.accel_unit.si if sensor else 1.0
+        g_scale = sensor.gyro_unit.si if sensor else 1.0
         amax, gmax = limits.max_abs_accel_mps2 / a_scale, limits.max_abs_gyro_radps / g_scale
         return [t, *[Column(f"a{ax}", lo=-amax, hi=amax, unit=sensor.accel_unit if sensor else "m/s^2",
                             doc=f"specific force along IMU {ax}") for ax in "xyz"],
@@ -266,18 +264,19 @@ def read_dataset(root: str | Path, limits: ValidationConfig | None = None) -> Da
     return Dataset(meta, Recording(streams, gt), root)
 
 
+def imu_stream(tab, sensor: Sensor, t: np.ndarray) -> ImuStream:
+    """The IMU stream of a parsed IMU table (columns of :func:`schema`), converted to SI."""
+    a = np.column_stack([tab[f"a{c}"] for c in "xyz"]) * sensor.accel_unit.si
+    g = np.column_stack([tab[f"g{c}"] for c in "xyz"]) * sensor.gyro_unit.si
+    return ImuStream(t, a, g, tab["temp_c"], sensor_id=sensor.id)
+
+
 def _read_stream(root: Path, sensor: Sensor, limits: ValidationConfig) -> Stream:
     path = root / sensor.file
     tab = read_table(path, schema(sensor.kind, limits, sensor), max_issues=limits.max_issues)
     t = tab["t"] + sensor.clock_offset_s
     if sensor.kind == SensorKind.IMU:
-        a = np.column_stack([tab[f"a{c}"] for c in "xyz"])
-        g = np.column_stack([tab[f"g{c}"] for c in "xyz"])
-        if sensor.accel_unit == AccelUnit.G:
-            a = a * 9.80665
-        if sensor.gyro_unit == GyroUnit.DEGPS:
-            g = np.radians(g)
-        return ImuStream(t, a, g, tab["temp_c"], sensor_id=sensor.id)
+        return imu_stream(tab, sensor, t)
     if sensor.kind == SensorKind.GNSS:
         fq = np.where(np.isfinite(tab["fix_quality"]), tab["fix_quality"], 1).astype(np.int64)
         return GnssStream(t, tab["lat_deg"], tab["lon_deg"], tab["alt_m"], fq, tab["num_sats"], tab["hdop"],
@@ -323,8 +322,8 @@ def stream_table(stream: Stream, sensor: Sensor) -> str:
     """CSV text of a stream in the dataset format (times back on the sensor's clock)."""
     t = stream.stamp_s - sensor.clock_offset_s
     if isinstance(stream, ImuStream):
-        a = stream.accel_mps2 / (9.80665 if sensor.accel_unit == AccelUnit.G else 1.0)
-        g = np.degrees(stream.gyro_radps) if sensor.gyro_unit == GyroUnit.DEGPS else stream.gyro_radps
+        a = stream.accel_mps2 / sensor.accel_unit.si
+        g = stream.gyro_radps / sensor.gyro_unit.si
         cols = {"t": t, "ax": a[:, 0], "ay": a[:, 1], "az": a[:, 2], "gx": g[:, 0], "gy": g[:, 1], "gz": g[:, 2]}
         if np.isfinite(stream.temperature_c).any():
             cols["temp_c"] = stream.temperature_c

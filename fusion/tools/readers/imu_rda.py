@@ -41,8 +41,7 @@ def convert(src: str | Path, *, rate_hz: float = 100.0, gyro_unit: str = "deg/s"
         col = (GYRO_COLS + ACCEL_COLS)[int(np.flatnonzero(~np.isfinite(np.hstack([g, a])[bad[0]]))[0])]
         raise DataError.at(src, int(bad[0]) + 1, col, f"non-finite value in row {bad[0] + 1}")
     gu, au = GyroUnit(gyro_unit), AccelUnit(accel_unit)
-    gyro = np.radians(g) if gu == GyroUnit.DEGPS else g
-    accel = a * 9.80665 if au == AccelUnit.G else a
+    gyro, accel = g * gu.si, a * au.si
     t = np.arange(len(df)) / rate_hz
     imu = ImuStream(t, accel, gyro, sensor_id="imu0")
     meta = DatasetMeta(
