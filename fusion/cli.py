@@ -165,6 +165,14 @@ def simulate(
     typer.echo(f"wrote {out_dir}: {scen.name}, {scen.duration_s:g} s, seed {seed}: {counts}")
 
 
+_CONFIG = Annotated[Optional[Path], typer.Option(help="YAML config")]
+_GNSS_DECIMATE = Annotated[int, typer.Option(min=1, help="keep 1 GNSS fix in N")]
+_GNSS_OUTAGE = Annotated[Optional[list[str]], typer.Option(help="drop GNSS in T0:T1 [s from start]; repeatable")]
+_NO_VO = Annotated[bool, typer.Option(help="do not use VO (relative or absolute)")]
+_VO = Annotated[Optional[Path], typer.Option(help="vo_measurements.csv (or the folder of `fusion vo`) to use; "
+                                            "default: run the VO when the dataset has a camera")]
+_NO_WHEEL = Annotated[bool, typer.Option(help="do not use wheel speed")]
+_ALIGN = Annotated[str, typer.Option(help="metrics (ATE/RPE) alignment: none, se3, posyaw, sim3")]
 _RERUN = Annotated[Optional[Path], typer.Option("--rerun", help="also write a Rerun recording (.rrd)")]
 _RERUN_SPAWN = Annotated[bool, typer.Option("--rerun-spawn", help="stream to a Rerun viewer started here")]
 
@@ -187,6 +195,22 @@ def _log_rerun(path, spawn, ds, inputs, comp, vo_quality) -> None:
             log.gnss(inputs.gnss)
         if vo_quality:
             log.vo_quality(vo_quality)
+
+
+def _prepare(dataset: Path, config: Path | None, gnss_decimate: int, gnss_outage: list[str] | None, no_vo: bool,
+             vo: Path | None, no_wheel: bool):
+    """What ``run`` and ``compare`` share: the config, the dataset, the VO and the pre-processed inputs.
+    Returns ``(cfg, dataset, inputs, vo_quality, outages)``."""
+    from fusion.config import load_config
+    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.tools.dataset import read_dataset
+
+    cfg = load_config(config)
+    ds = read_dataset(dataset, cfg.validation)
+    outages = _parse_outages(gnss_outage or [])
+    vo_meas, b_R_c, vo_quality = _vo_for_run(ds, cfg, vo, no_vo)
+    inputs = prepare_inputs(ds, cfg, Ablation(gnss_decimate, outages, no_vo, no_wheel), vo=vo_meas, body_R_cam=b_R_c)
+    return cfg, ds, inputs, vo_quality, outages
 
 
 def _vo_for_run(ds, cfg, vo_path: Path | None, no_vo: bool):
@@ -239,32 +263,25 @@ def run(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
     out: Annotated[Path, typer.Option(help="output folder (created; files in it are replaced atomically)")],
     estimator: Annotated[EstimatorName, typer.Option(help="estimator")] = EstimatorName.ISAM2,
-    config: Annotated[Optional[Path], typer.Option(help="YAML config")] = None,
-    gnss_decimate: Annotated[int, typer.Option(min=1, help="keep 1 GNSS fix in N")] = 1,
-    gnss_outage: Annotated[Optional[list[str]], typer.Option(help="drop GNSS in T0:T1 [s from start]; repeatable")] = None,
-    no_vo: Annotated[bool, typer.Option(help="do not use VO (relative or absolute)")] = False,
-    vo: Annotated[Optional[Path], typer.Option(help="vo_measurements.csv (or the folder of `fusion vo`) to use; "
-                                               "default: run the VO when the dataset has a camera")] = None,
-    no_wheel: Annotated[bool, typer.Option(help="do not use wheel speed")] = False,
-    align: Annotated[str, typer.Option(help="metrics alignment: none, se3, posyaw, sim3")] = "se3",
+    config: _CONFIG = None,
+    gnss_decimate: _GNSS_DECIMATE = 1,
+    gnss_outage: _GNSS_OUTAGE = None,
+    no_vo: _NO_VO = False,
+    vo: _VO = None,
+    no_wheel: _NO_WHEEL = False,
+    align: _ALIGN = "se3",
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
 ) -> None:
     """Estimate the trajectory of a dataset and write trajectory.tum/.csv, updates, config and metrics."""
     from rich.progress import Progress
 
-    from fusion.config import dump_config, load_config
+    from fusion.config import dump_config
     from fusion.estimation.api import run_estimator
-    from fusion.estimation.inputs import Ablation, prepare_inputs
     from fusion.tools.atomic import write_text_atomic
-    from fusion.tools.dataset import read_dataset
     from fusion.tools.outputs import evaluate_result, updates_table, write_json, write_trajectory
 
-    cfg = load_config(config)
-    ds = read_dataset(dataset, cfg.validation)
-    ablation = Ablation(gnss_decimate, _parse_outages(gnss_outage or []), no_vo, no_wheel)
-    vo_meas, b_R_c, vo_quality = _vo_for_run(ds, cfg, vo, no_vo)
-    inputs = prepare_inputs(ds, cfg, ablation, vo=vo_meas, body_R_cam=b_R_c)
+    cfg, ds, inputs, vo_quality, _ = _prepare(dataset, config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel)
     with Progress(transient=True) as bar:
         task = bar.add_task(f"{estimator.value}", total=1.0)
         result = run_estimator(estimator.value, inputs, cfg, progress=lambda f: bar.update(task, completed=f))
@@ -304,37 +321,29 @@ def compare(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
     out: Annotated[Path, typer.Option(help="output folder: report.html, metrics.json, each estimate")],
     estimators: Annotated[str, typer.Option(help="comma-separated: ekf, isam2, fixed-lag, batch, online")] = "ekf,isam2,fixed-lag,batch",
-    config: Annotated[Optional[Path], typer.Option(help="YAML config")] = None,
-    gnss_decimate: Annotated[int, typer.Option(min=1, help="keep 1 GNSS fix in N")] = 1,
-    gnss_outage: Annotated[Optional[list[str]], typer.Option(help="drop GNSS in T0:T1 [s from start]; repeatable")] = None,
-    no_vo: Annotated[bool, typer.Option(help="do not use VO")] = False,
-    vo: Annotated[Optional[Path], typer.Option(help="vo_measurements.csv or a `fusion vo` folder")] = None,
-    no_wheel: Annotated[bool, typer.Option(help="do not use wheel speed")] = False,
-    align: Annotated[str, typer.Option(help="ATE/RPE alignment: none, se3, posyaw, sim3")] = "se3",
+    config: _CONFIG = None,
+    gnss_decimate: _GNSS_DECIMATE = 1,
+    gnss_outage: _GNSS_OUTAGE = None,
+    no_vo: _NO_VO = False,
+    vo: _VO = None,
+    no_wheel: _NO_WHEEL = False,
+    align: _ALIGN = "se3",
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
 ) -> None:
     """Every estimator on the same inputs: report.html, metrics.json, each estimate (docs/compare.md)."""
     from rich.progress import Progress
 
-    from fusion.config import load_config
     from fusion.errors import ConfigError
     from fusion.estimation.api import Estimator
-    from fusion.estimation.inputs import Ablation, prepare_inputs
     from fusion.tools.compare import run_comparison, write_comparison
-    from fusion.tools.dataset import read_dataset
 
     names = [e.strip() for e in estimators.split(",") if e.strip()]
     bad = [e for e in names if e not in {x.value for x in Estimator}]
     if bad or not names:
         raise ConfigError(f"--estimators: unknown {', '.join(bad) or '(empty)'} (choose from "
                           f"{', '.join(x.value for x in Estimator)})")
-    cfg = load_config(config)
-    ds = read_dataset(dataset, cfg.validation)
-    outages = _parse_outages(gnss_outage or [])
-    ablation = Ablation(gnss_decimate, outages, no_vo, no_wheel)
-    vo_meas, b_R_c, vo_quality = _vo_for_run(ds, cfg, vo, no_vo)
-    inputs = prepare_inputs(ds, cfg, ablation, vo=vo_meas, body_R_cam=b_R_c)
+    cfg, ds, inputs, vo_quality, outages = _prepare(dataset, config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel)
     labelled = [(lab.t0_s, lab.t1_s) for lab in ds.meta.labels if lab.kind == "gnss_outage"]
     windows = labelled + [(inputs.t_start + a, inputs.t_start + b) for a, b in outages]
     with Progress(transient=True) as bar:
