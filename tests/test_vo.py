@@ -74,7 +74,7 @@ def test_sim_sim3_ate_and_standstill(sim):
     assert ate < 0.5
     early = [q.status for q in res.quality if q.keyframe and 0.5 < q.t < 4.5]
     assert early and all(s == "standstill" for s in early)
-    assert all(q.status in STATUSES or q.status == "scale_carried" for q in res.quality)
+    assert all(q.status in STATUSES for q in res.quality)
 
 
 def _ate(ds, res, sensor):

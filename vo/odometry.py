@@ -46,6 +46,8 @@ STATUSES = {
     "too_few_inliers": "essential matrix failed or has fewer than min_inliers: re-initialised at this frame",
     "implausible_motion": "the estimated rotation explains the flow worse than no rotation (a degenerate essential "
                           "matrix, also after a RANSAC retry): re-initialised at this frame",
+    "scale_carried": "keyframe with a relative motion whose length is carried from the last step (fewer than "
+                     "min_scale_points landmarks); vo_quality.csv only, the measurement's status is ok",
     "blank": "image without texture (std < 2 grey levels): skipped",
     "repeated_frame": "identical to the previous image: skipped",
     "wrong_size": "image size differs from the calibration: skipped",

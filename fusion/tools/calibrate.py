@@ -106,11 +106,11 @@ def calibrate_imu_bias(logs: list[Path], out: Path, *, temperature_logs: list[Pa
               f"# logs: {', '.join(map(str, logs))}\n")
     write_text_atomic(out, header + yaml.safe_dump(cal.model_dump(mode="json", exclude_none=True), sort_keys=False))
     report = out.with_suffix(".report.html")
-    _imu_bias_report(report, stats, bias, cal, tstats).write(report)
+    _imu_bias_report(stats, bias, cal, tstats).write(report)
     return ImuBiasOutcome(cal, bias, out, report)
 
 
-def _imu_bias_report(path: Path, stats, bias, cal: ImuCalibration, tstats) -> HtmlReport:
+def _imu_bias_report(stats, bias, cal: ImuCalibration, tstats) -> HtmlReport:
     rep = HtmlReport("IMU static calibration")
     for w in bias.warnings:
         rep.paragraph(f"warning: {w}", "warn")

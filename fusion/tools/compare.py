@@ -20,6 +20,7 @@ from fusion.core.measurements import GroundTruth
 from fusion.core.metrics import consistency, outage_drift
 from fusion.estimation.inputs import Inputs
 from fusion.estimation.result import RunResult, Trajectory
+from fusion.tools.atomic import write_text_atomic
 from fusion.tools.outputs import evaluate_result, updates_table, write_json, write_trajectory
 from fusion.tools.report import HtmlReport, figure
 
@@ -122,8 +123,6 @@ def write_comparison(out: Path, comp: Comparison, inputs: Inputs, cfg: Config, g
         files += write_trajectory(out, name, tr)
     for est, r in comp.runs.items():
         if r.updates:
-            from fusion.tools.atomic import write_text_atomic
-
             files.append(write_text_atomic(out / f"{est}-updates.csv", updates_table(r)))
     if comp.metrics:
         files.append(write_json(out / "metrics.json", comp.metrics))

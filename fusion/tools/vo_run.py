@@ -88,8 +88,7 @@ def read_vo_measurements(path: str | Path, camera_id: str = "cam0") -> list[VoMe
     path = Path(path)
     if path.is_dir():
         path = path / "vo_measurements.csv"
-    cols = [Column(c) for c in MEAS_COLUMNS[:-1]]
-    cols = [Column("t0"), Column("t1", lo=None), *[Column(f"q{c}", lo=-1.000001, hi=1.000001) for c in "wxyz"],
+    cols = [Column("t0"), Column("t1"), *[Column(f"q{c}", lo=-1.000001, hi=1.000001) for c in "wxyz"],
             *[Column(f"t{c}") for c in "xyz"], Column("unit_direction", kind="int", lo=0, hi=1),
             Column("sigma_rot_rad", lo=0, nullable=True), Column("sigma_dir_rad", lo=0, nullable=True),
             Column("tracked", kind="int", lo=0), Column("inlier_ratio", lo=0, hi=1, nullable=True),
