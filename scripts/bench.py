@@ -551,6 +551,208 @@ def tunnel_rendered_vo() -> None:
                       f"{100 * e / driven:.2f} %")
 
 
+def _shared() -> Path:
+    return Path(os.environ.get("FUSION_SHARED_DATA", ROOT.parent / "shared" / "data"))
+
+
+@case
+def render_checks() -> None:
+    """Renderer geometry: chessboard views rendered through the distorted camera, corners found by OpenCV
+    against the true projections, and OpenCV's calibrateCamera on them against the true intrinsics."""
+    import cv2
+
+    from fusion.sim.camera import board_points, camera_model, render_chessboards
+    from fusion.sim.config import CameraSimConfig, ChessboardCaptureConfig
+
+    cfg, board = CameraSimConfig(), ChessboardCaptureConfig()
+    views = render_chessboards(cfg, board, np.random.default_rng(1))
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+    img = [cv2.cornerSubPix(v.image, cv2.findChessboardCorners(v.image, board.inner_corners)[1], (5, 5), (-1, -1), crit)
+           for v in views]
+    err = np.concatenate([np.linalg.norm(c.reshape(-1, 2) - v.corners_px, axis=1) for c, v in zip(img, views)])
+    rms, K, _, _, _ = cv2.calibrateCamera([board_points(board).astype(np.float32)] * len(views), img,
+                                          (cfg.width, cfg.height), None, None)
+    true = camera_model(cfg).K
+    worst = max(abs(K[i, j] / true[i, j] - 1) for i, j in ((0, 0), (1, 1), (0, 2), (1, 2)))
+    print(f"  corners vs true projection over {len(views)} views: max {err.max():.3f} px, mean {err.mean():.3f} px; "
+          f"OpenCV calibrateCamera: worst intrinsic error {100 * worst:.3f} %, RMS {rms:.3f} px")
+
+
+@case
+def calibration_accuracy() -> None:
+    """Calibration against truth: simulated 4-heading biases and floor tilt, Allan read-offs on synthetic noise
+    (1e6 samples, 3 seeds x 3 axes), the ADIS16405 gyro, OpenCV's chessboard sample with both refinement windows."""
+    import glob
+
+    import cv2
+
+    from calibration.allan import fit_noise, overlapping_adev
+    from calibration.camera_calibration import calibrate, detect_corners
+    from calibration.imu_bias import log_stats, static_bias
+    from fusion.sim.captures import static_imu_logs
+    from fusion.sim.config import load_scenario
+
+    scen = load_scenario("urban-loop")
+    logs = {x.name: x for x in static_imu_logs(scen, np.random.default_rng(0))}
+    names = [f"heading_{h:03d}" for h in (0, 90, 180, 270)]
+    est = static_bias([log_stats(n, logs[n].t, logs[n].accel, logs[n].gyro, logs[n].temperature_c) for n in names])
+    true_a = np.mean([logs[n].accel_bias.mean(0) for n in names], axis=0)
+    print(f"  4-heading accel bias error {np.abs(est.accel - true_a).max():.2e} m/s^2 (sd {est.accel_se.max():.1e}), "
+          f"floor tilt {est.tilt_deg.mean():.3f} deg (true {np.hypot(*scen.static_imu.floor_tilt_deg):.3f})")
+    N, K = np.array([1e-3, 2e-3, 1.7e-4]), np.array([1.5e-3, 3e-3, 2e-4])
+    wn = wk = 0.0
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        x = rng.standard_normal((1_000_000, 3)) * N * 10 + np.cumsum(rng.standard_normal((1_000_000, 3)) * K / 10, 0)
+        tau, adev = overlapping_adev(x, 100.0)
+        for k in range(3):
+            f = fit_noise(tau, adev[:, k])
+            wn, wk = max(wn, abs(f.white / N[k] - 1)), max(wk, abs(f.random_walk / K[k] - 1))
+    print(f"  Allan on synthetic white noise + random walk: worst error N {100 * wn:.1f} %, K {100 * wk:.1f} %")
+    rda = _shared() / "imu_static_adis16405" / "adis_16405_imu1.rda"
+    if rda.is_file():
+        from fusion.tools.readers.imu_rda import convert
+
+        imu = convert(rda).recording.streams["imu0"]
+        tau, adev = overlapping_adev(imu.gyro_radps, 100.0)
+        fits = [fit_noise(tau, adev[:, k]) for k in range(3)]
+        print("  ADIS16405 gyro: N " + ", ".join(f"{np.degrees(f.white):.4f}" for f in fits) + " deg/s/sqrt(Hz); "
+              "bias instability " + ", ".join(f"{np.degrees(f.bias_instability):.4f}" for f in fits) + " deg/s")
+    files = sorted(glob.glob(str(_shared() / "opencv_chessboard" / "left*.jpg")))
+    if files:
+        for label, win in (("OpenCV's 11 px window", 11), ("adaptive window (default)", None)):
+            dets = [detect_corners(f, cv2.imread(f, 0), (9, 6), win) for f in files]
+            r = calibrate(dets, (9, 6), 0.025, (640, 480))
+            c = r.camera
+            print(f"  OpenCV sample, {label}: fx {c.fx:.2f} fy {c.fy:.2f} cx {c.cx:.2f} cy {c.cy:.2f} RMS {r.rms_px:.3f} px "
+                  f"(reference file fx 535.92: {100 * (c.fx / 535.92 - 1):+.2f} %)")
+
+
+@case
+def vo_accuracy() -> None:
+    """VO against exact truth on a rendered 20 s urban drive (15 fps): rotation and direction error per
+    keyframe, Sim(3) ATE, standstill detection; and EuRoC V1_01 micro (a drone at rest)."""
+    from fusion.core.alignment import umeyama
+    from fusion.core.frames import quat_wxyz_to_rot, rotation_angle
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.dataset import read_dataset, write_dataset
+    from fusion.tools.tum import read_tum
+    from fusion.tools.vo_run import body_R_cam, run_vo
+    from vo.config import VoConfig
+
+    scen = load_scenario("urban-loop", {"duration_s": 20.0, "camera": {"enabled": True, "rate_hz": 15.0}})
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = read_dataset(write_dataset(simulate(scen, seed=11)[0], Path(tmp) / "s"))
+        res, _ = run_vo(ds, VoConfig())
+        t, p, q = read_tum(Path(tmp) / "s" / "ground_truth_cam0.tum")
+    R = quat_wxyz_to_rot(q)
+    rot, dirs = [], []
+    for m in res.measurements:
+        if m.status != "ok":
+            continue
+        i, j = np.searchsorted(t, [m.stamp_from_s, m.stamp_s])
+        rot.append(np.degrees(rotation_angle((R[i].T @ R[j]).T @ quat_wxyz_to_rot(np.asarray(m.c0_q_c1)))))
+        tt = R[i].T @ (p[j] - p[i])
+        u = np.asarray(m.c0_t_c1)
+        dirs.append(np.degrees(np.arccos(np.clip(u @ tt / np.linalg.norm(u) / np.linalg.norm(tt), -1, 1))))
+    P = np.array(res.poses_p)
+    G = p[np.searchsorted(t, res.poses_t)]
+    ate = np.sqrt(np.mean(np.sum((umeyama(P, G, with_scale=True).apply(P) - G) ** 2, 1)))
+    still = [x.status for x in res.quality if x.keyframe and 0.5 < x.t < 4.5]
+    print(f"  rendered drive: {len(rot)} keyframes, rotation error p95 {np.percentile(rot, 95):.3f} deg, direction "
+          f"error p95 {np.percentile(dirs, 95):.2f} deg, Sim(3) ATE {ate:.3f} m over "
+          f"{np.linalg.norm(np.diff(G, axis=0), axis=1).sum():.0f} m; first 5 s: {still.count('standstill')} of "
+          f"{len(still)} keyframes standstill")
+    src = _shared() / "euroc_v1_01_micro"
+    if src.is_dir():
+        from fusion.tools.readers import euroc
+
+        with tempfile.TemporaryDirectory() as tmp:
+            ds = read_dataset(write_dataset(euroc.convert(src), Path(tmp) / "e"))
+            res, sensor = run_vo(ds, VoConfig())
+        gt = ds.recording.ground_truth
+        i0, i1 = np.searchsorted(gt.stamp_s, [res.poses_t[0], res.poses_t[-1]])
+        Rg = quat_wxyz_to_rot(gt.ned_q_body[[i0, i1]])
+        b = body_R_cam(sensor)
+        err = np.degrees(rotation_angle((Rg[0].T @ Rg[1]).T @ (b @ res.poses_R[0].T @ res.poses_R[-1] @ b.T)))
+        kf = [x.status for x in res.quality if x.keyframe and x.status != "first"]
+        print(f"  EuRoC micro: {kf.count('standstill')} of {len(kf)} keyframes standstill, net rotation error {err:.3f} deg")
+
+
+@case
+def wheel_scale() -> None:
+    """Wheel speed with a scale error: the graph's estimated scale (3 % error) and accuracy with/without wheel;
+    the EKF's position NEES with a 1 % error, naive (50 Hz, no scale in the sigma) and as configured (2 Hz)."""
+    from fusion.config import Config
+    from fusion.core.metrics import nees
+    from fusion.estimation import graph as G
+    from fusion.estimation.ekf_runner import run_ekf
+    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+
+    cfg = Config()
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 180.0, "wheel": {"scale_error": 0.03}}), 5)
+    gt = ds.recording.ground_truth
+
+    def h_err(tr):
+        j = np.searchsorted(gt.stamp_s, tr.t)
+        e = np.column_stack([tr.p_ned[:, 1] - gt.ned_p_body[j, 1], tr.p_ned[:, 0] - gt.ned_p_body[j, 0]])
+        return e, float(np.sqrt(np.mean(np.sum(e**2, 1))))
+
+    r = G.run_graph(prepare_inputs(ds, cfg), cfg, "isam2")
+    note = next(n for n in r.notes if n.startswith("wheel-speed scale estimated"))
+    r_nw = G.run_graph(prepare_inputs(ds, cfg, Ablation(no_wheel=True)), cfg, "isam2")
+    print(f"  graph, 3 % scale error: {note.split(' (')[0]} (true {1 / 1.03:.4f}); smoothed horizontal error "
+          f"{h_err(r.trajectories['smoothed'])[1]:.3f} m with wheel, {h_err(r_nw.trajectories['smoothed'])[1]:.3f} m without")
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 180.0, "wheel": {"scale_error": 0.01}}), 2)
+    gt = ds.recording.ground_truth
+    naive = cfg.model_copy(update={
+        "ekf": cfg.ekf.model_copy(update={"wheel_rate_hz": 1000.0}),
+        "sensors": cfg.sensors.model_copy(update={"wheel": cfg.sensors.wheel.model_copy(update={"scale_sigma": 0.0})})})
+    for label, c, ab in (("naive", naive, Ablation()), ("as configured", cfg, Ablation()),
+                         ("without wheel", cfg, Ablation(no_wheel=True))):
+        tr = run_ekf(prepare_inputs(ds, c, ab), c.ekf).trajectories["ekf"]
+        e, rmse = h_err(tr)
+        print(f"  EKF, 1 % scale error, {label:13s}: horizontal error {rmse:.3f} m, mean NEES "
+              f"{float(nees(e, tr.doc_cov[:, :2, :2]).mean()):.2f}")
+
+
+@case
+def compare_real() -> None:
+    """`fusion compare` on every real dataset with ground truth (KITTI 00 every fix and 1 in 10, comma2k19, the
+    rover): the tables of docs/accuracy.md. About 4 minutes (the rover's graph runs with QR)."""
+    import json
+    import subprocess
+
+    def fusion(*args):
+        subprocess.run([sys.executable, "-m", "fusion.cli", *map(str, args)], check=True, cwd=ROOT,
+                       stdout=subprocess.DEVNULL)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        runs = [("KITTI 00, every fix", "k00", ["--config", ROOT / "data" / "configs" / "kitti00.yaml"]),
+                ("KITTI 00, 1 fix in 10", "k00", ["--config", ROOT / "data" / "configs" / "kitti00.yaml",
+                                                  "--gnss-decimate", "10"])]
+        fusion("convert", "kitti-gtsam", "default", tmp / "k00", "--ground-truth", ROOT / "data" / "kitti00_groundtruth")
+        for fmt, src, name, extra in (("comma2k19", "comma2k19_example1", "comma", ["--align", "posyaw"]),
+                                      ("planetary-rover", "planetary_rover", "rover",
+                                       ["--config", ROOT / "data" / "configs" / "planetary-rover.yaml"])):
+            if (_shared() / src).exists():
+                fusion("convert", fmt, _shared() / src, tmp / name)
+                runs.append((name, name, extra))
+        for k, (title, ds, extra) in enumerate(runs):
+            out = tmp / f"c{k}"
+            fusion("compare", tmp / ds, "--out", out, *extra)
+            print(f"  {title}:")
+            for name, m in json.loads((out / "metrics.json").read_text()).items():
+                c = m.get("consistency", {}).get("position_horizontal", {})
+                print(f"    {name:20s} ATE {m['ate']['rmse']:6.2f} ({m['ate']['horizontal']['rmse']:.2f}) m, rotation "
+                      f"{m['ate']['rotation_deg']['rmse']:5.2f} deg, t_rel {m['t_rel_percent']:.2f} %, NEES "
+                      f"{c.get('mean', float('nan')):.2f}, above bound {c.get('share_above_bound', float('nan')):.2f}")
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "
