@@ -423,9 +423,15 @@ def evaluate(
     align: Annotated[str, typer.Option(help="none, se3, posyaw (translation + yaw) or sim3")] = "se3",
     max_gap: Annotated[Optional[float], typer.Option(help="largest reference gap to interpolate over [s]")] = None,
     rpe_delta: Annotated[float, typer.Option(help="RPE segment length [m]")] = 100.0,
+    free_frame: Annotated[bool, typer.Option(
+        "--free-frame", help="the estimate's world frame is not level (e.g. a VO trajectory, in its first camera's "
+        "frame): fit the full rotation even on a straight path, as evo does")] = False,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write the metrics as JSON")] = None,
 ) -> None:
-    """ATE, RPE and KITTI drift of a trajectory against a reference (metres, degrees; evo-compatible)."""
+    """ATE, RPE and KITTI drift of a trajectory against a reference (metres, degrees; evo-compatible).
+
+    On a nearly straight path the roll about the path is undetermined; se3 and sim3 then fit the yaw only
+    (reported as posyaw / sim3-yaw), which is right for a level (NED) estimate. --free-frame turns that off."""
     from fusion.core.metrics import Align, evaluate as run_metrics
     from fusion.errors import ConfigError, EstimatorError
     from fusion.tools.tum import read_tum
@@ -437,7 +443,8 @@ def evaluate(
     te, pe, qe = read_tum(estimate)
     tr, pr, qr = read_tum(reference)
     try:
-        m = run_metrics(te, pe, qe, tr, pr, qr, align=align, max_gap_s=max_gap, rpe_delta_m=rpe_delta)
+        m = run_metrics(te, pe, qe, tr, pr, qr, align=align, max_gap_s=max_gap, rpe_delta_m=rpe_delta,
+                        level=not free_frame)
     except ValueError as exc:
         raise EstimatorError(f"{estimate} vs {reference}: {exc}") from None
     a = m["ate"]
@@ -445,6 +452,7 @@ def evaluate(
     typer.echo(f"ATE  rmse {a['rmse']:.4f}  mean {a['mean']:.4f}  median {a['median']:.4f}  max {a['max']:.4f} m")
     typer.echo(f"     horizontal rmse {a['horizontal']['rmse']:.4f} m, vertical rmse {a['vertical']['rmse']:.4f} m, "
                f"rotation rmse {a['rotation_deg']['rmse']:.3f} deg")
+    typer.echo(f"     rotation from the start (no alignment) rmse {m['rotation_from_start_deg']['rmse']:.3f} deg")
     r = m["rpe"]
     typer.echo(f"RPE  per {r['delta']:g} {r['unit']}: translation rmse {r['translation']['rmse']:.4f} m, "
                f"rotation rmse {r['rotation_deg']['rmse']:.3f} deg ({r['n']} pairs)")

@@ -76,3 +76,31 @@ def test_nees_of_a_consistent_error_is_its_dimension():
     P = np.array([[4.0, 1.0], [1.0, 2.0]])
     e = rng.multivariate_normal(np.zeros(2), P, 20000)
     assert M.nees(e, np.broadcast_to(P, (len(e), 2, 2))).mean() == pytest.approx(2.0, rel=0.03)
+
+
+def test_a_tilted_frame_on_a_straight_path_needs_level_false():
+    """A straight 60 m path whose estimate lives in a frame tilted by 0.3 deg (a VO's first camera): the
+    yaw-only fallback for level estimates cannot remove the tilt; ``level=False`` fits it away and equals
+    evo's Sim(3). The rotation from the start ignores the frames altogether."""
+    from evo.core import metrics as em
+    from evo.core.trajectory import PoseTrajectory3D
+
+    rng = np.random.default_rng(3)
+    t = np.arange(51) * 0.1
+    p = np.column_stack([1.2 * np.arange(51), 0.02 * np.sin(t), np.zeros(51)])
+    q = rot_to_quat_wxyz(euler_zyx_to_rot(0.01 * np.sin(t), np.zeros(51), np.zeros(51)))
+    tilt = euler_zyx_to_rot(0.2, np.radians(0.3), 0.0)
+    pe = 0.8 * p @ tilt.T + rng.normal(0, 0.005, p.shape)
+    qe = rot_to_quat_wxyz(tilt @ M.quat_wxyz_to_rot(q))
+    level = M.evaluate(t, pe, qe, t, p, q, align="sim3")
+    free = M.evaluate(t, pe, qe, t, p, q, align="sim3", level=False)
+    assert level["align"] == "sim3-yaw" and free["align"] == "sim3"
+    assert level["ate"]["vertical"]["rmse"] > 0.05  # 0.3 deg over +-30 m, about 0.09 m RMS
+    assert free["ate"]["rmse"] < 0.012
+    ref = PoseTrajectory3D(positions_xyz=p, orientations_quat_wxyz=q, timestamps=t)
+    est = PoseTrajectory3D(positions_xyz=pe, orientations_quat_wxyz=qe, timestamps=t)
+    est.align(ref, correct_scale=True)
+    ape = em.APE(em.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    assert free["ate"]["rmse"] == pytest.approx(ape.get_statistic(em.StatisticsType.rmse), abs=1e-9)
+    assert free["rotation_from_start_deg"]["max"] < 1e-4 and level["rotation_from_start_deg"]["max"] < 1e-4

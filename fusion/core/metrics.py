@@ -61,11 +61,15 @@ def degenerate_for_3d(p: np.ndarray, ratio: float = 0.05) -> bool:
     return bool(s[0] == 0 or s[1] / s[0] < ratio)
 
 
-def alignment(a: Associated, mode: Align | str) -> Similarity:
+def alignment(a: Associated, mode: Align | str, level: bool = True) -> Similarity:
+    """The alignment of the estimate onto the reference. ``level``: the estimate's world frame is level (NED,
+    like every fused estimate), so on a straight path, where the roll about the path is undetermined, only
+    the yaw is fitted. With ``level=False`` (a frame of its own, e.g. a VO trajectory in its first camera's
+    frame, tilted by the camera's mounting and calibration) the full rotation is always fitted, as evo does."""
     mode = Align(mode)
     if mode == Align.NONE or len(a.t) < 3:
         return Similarity(np.eye(3), np.zeros(3), 1.0)
-    yaw_only = mode == Align.POSYAW or degenerate_for_3d(a.ref_p)
+    yaw_only = mode == Align.POSYAW or (level and degenerate_for_3d(a.ref_p))
     return umeyama(a.est_p, a.ref_p, with_scale=mode == Align.SIM3, yaw_only=yaw_only)
 
 
@@ -83,6 +87,14 @@ def ate(a: Associated, S: Similarity) -> dict:
     ang = np.degrees(rotation_angle(np.einsum("nji,njk->nik", a.ref_R, R)))
     return {**_stats(np.linalg.norm(d, axis=1)), "horizontal": _stats(np.linalg.norm(d[:, :2], axis=1)),
             "vertical": _stats(np.abs(d[:, 2])), "rotation_deg": _stats(ang), "n": int(len(d))}
+
+
+def rotation_from_start(a: Associated) -> dict:
+    """Orientation error relative to the first pose (``(R_ref0^T R_refk)^T R_est0^T R_estk``) [deg]: free of any
+    alignment, so meaningful also where the alignment's rotation is loosely determined (a straight path)."""
+    rel_ref = np.einsum("ji,njk->nik", a.ref_R[0], a.ref_R)
+    rel_est = np.einsum("ji,njk->nik", a.est_R[0], a.est_R)
+    return _stats(np.degrees(rotation_angle(np.einsum("nji,njk->nik", rel_ref, rel_est))))
 
 
 def _poses(p: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -160,20 +172,22 @@ def kitti_drift(a: Associated, S: Similarity, lengths=(100, 200, 300, 400, 500, 
 
 
 def evaluate(t_est, p_est, q_est, t_ref, p_ref, q_ref, *, align: Align | str = Align.SE3, max_gap_s: float | None = None,
-             rpe_delta_m: float = 100.0, rpe_delta_s: float = 1.0) -> dict:
+             rpe_delta_m: float = 100.0, rpe_delta_s: float = 1.0, level: bool = True) -> dict:
     """The metrics dictionary written to ``metrics.json`` (metres, degrees). ``max_gap_s`` defaults to 1.5
-    reference intervals (at least 0.1 s), so a sparse reference is interpolated between neighbours only."""
+    reference intervals (at least 0.1 s), so a sparse reference is interpolated between neighbours only.
+    ``level``: see :func:`alignment` (False for an estimate whose world frame is not level, e.g. VO)."""
     if max_gap_s is None:
         max_gap_s = max(0.1, 1.5 * float(np.median(np.diff(t_ref)))) if len(t_ref) > 1 else 0.1
     a = associate(t_est, p_est, q_est, t_ref, p_ref, q_ref, max_gap_s)
     if len(a.t) < 3:
         raise ValueError(f"only {len(a.t)} estimate times overlap the reference (max gap {max_gap_s} s)")
-    S = alignment(a, align)
+    S = alignment(a, align, level)
     used = Align(align)
-    if used in (Align.SE3, Align.SIM3) and degenerate_for_3d(a.ref_p):
+    if level and used in (Align.SE3, Align.SIM3) and degenerate_for_3d(a.ref_p):
         used = Align.POSYAW if used == Align.SE3 else "sim3-yaw"  # a straight drive: rotation about it is free
     return {"align": str(used), "align_requested": str(Align(align)), "ate": ate(a, S), "rpe": rpe(a, S, rpe_delta_m, "m"),
-            "rpe_time": rpe(a, S, rpe_delta_s, "s"), **kitti_drift(a, S),
+            "rpe_time": rpe(a, S, rpe_delta_s, "s"), "rotation_from_start_deg": rotation_from_start(a),
+            **kitti_drift(a, S),
             "alignment": {"R": S.R.tolist(), "t": S.t.tolist(), "scale": S.scale},
             "duration_s": float(a.t[-1] - a.t[0])}
 
