@@ -101,7 +101,7 @@ class MonoVO:
         self.klt = KltTracker(cfg, (camera.height, camera.width)) if cfg.matcher == Matcher.KLT else None
         self.orb = OrbMatcher(cfg) if cfg.matcher == Matcher.ORB else None
         self.kf: _Keyframe | None = None
-        self.landmarks: dict[int, np.ndarray] = {}  # id -> world point, VO scale
+        self.landmarks: dict[int, tuple[np.ndarray, float]] = {}  # id -> (world point at VO scale, its rays' angle)
         self.first_obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id -> (camera centre, unit ray) at its first keyframe
         self.last_step = 1.0
         self.scaled_once = False
@@ -269,22 +269,26 @@ class MonoVO:
         rays = self._rays(pb[inl], R_new)
         # scale: the step length s that puts the camera centre p_A + s d on the rays towards the landmarks
         # (triangulated over the longest baseline each has), least squares per point, median over points
-        ratios = []
+        ratios, weights = np.zeros(0), np.zeros(0)
         have = [k for k, i in enumerate(ids_in) if int(i) in self.landmarks]
         if have:
-            Xl = np.array([self.landmarks[int(ids_in[k])] for k in have])
+            Xl = np.array([self.landmarks[int(ids_in[k])][0] for k in have])
+            gamma = np.array([self.landmarks[int(ids_in[k])][1] for k in have])
             b = rays[have]
             cross_db = np.cross(d, b)
             denom = np.einsum("ij,ij->i", cross_db, cross_db)
             well = denom > np.sin(np.radians(cfg.min_triangulation_deg)) ** 2  # not along the motion
             num = np.einsum("ij,ij->i", np.cross(Xl - kf.p, b), cross_db)
             s_i = num[well] / denom[well]
-            ratios = s_i[s_i > 0]
+            pos = s_i > 0
+            ratios, Xl, gamma = s_i[pos], Xl[well][pos], gamma[well][pos]
+            if len(ratios):
+                weights = _scale_weights(Xl, gamma, kf.p, kf.p + float(np.median(ratios)) * d)
         q.scale_points = len(ratios)
         if not self.scaled_once:
             s, how = 1.0, "ok"
         elif len(ratios) >= cfg.min_scale_points:
-            s, how = float(np.median(ratios)), "ok"
+            s, how = _weighted_median(ratios, weights), "ok"
         else:
             s, how = self.last_step, "scale_carried"
         q.scale_ratio = s / self.last_step if self.scaled_once else 1.0
@@ -335,9 +339,10 @@ class MonoVO:
                 a2 = (b12 * d1 - b11 * d2) / det
             X = 0.5 * (c1 + a1[:, None] * r1 + centre + a2[:, None] * r2)
             good = (a1 > 0) & (a2 > 0) & (b12 < np.cos(np.radians(self.cfg.min_triangulation_deg))) & np.isfinite(det)
-            for k, g, x in zip(first, good, X):
+            gamma = np.arccos(np.clip(b12, -1.0, 1.0))
+            for k, g, x, a in zip(first, good, X, gamma):
                 if g:
-                    self.landmarks[int(ids[k])] = x
+                    self.landmarks[int(ids[k])] = (x, float(a))
 
     def _orb_match(self, a, b):
         ia, ib = self.orb.match(a, b)
@@ -369,3 +374,19 @@ class MonoVO:
         self._new_keyframe(t, kf.R, kf.p, q)
         self._add_pose(t, kf.R, kf.p)
         return q
+
+
+def _scale_weights(X: np.ndarray, gamma: np.ndarray, c_a: np.ndarray, c_b: np.ndarray) -> np.ndarray:
+    """Inverse relative variance of each landmark's step length. A landmark triangulated under the angle
+    ``gamma`` has a relative depth error ~ sigma / gamma; the new step subtends ``beta`` at it (from ``c_a`` to
+    ``c_b``), which adds ~ sigma / beta. Weight = 1 / (1/gamma^2 + 1/beta^2) (the ray noise sigma cancels)."""
+    u, v = X - c_a, X - c_b
+    cosb = np.einsum("ij,ij->i", u, v) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+    beta = np.arccos(np.clip(cosb, -1.0, 1.0))
+    return 1.0 / (1.0 / np.maximum(gamma, 1e-6) ** 2 + 1.0 / np.maximum(beta, 1e-6) ** 2)
+
+
+def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
+    order = np.argsort(x)
+    c = np.cumsum(w[order])
+    return float(x[order][np.searchsorted(c, 0.5 * c[-1])])
