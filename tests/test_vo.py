@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from collections import Counter
@@ -18,7 +19,7 @@ from fusion.sim.config import load_scenario
 from fusion.sim.simulate import simulate
 from fusion.tools.dataset import read_dataset, write_dataset
 from fusion.tools.tum import read_tum
-from fusion.tools.vo_run import body_R_cam, read_vo_measurements, run_vo
+from fusion.tools.vo_run import body_R_cam, body_trajectory, read_vo_measurements, run_vo
 from vo.config import VoConfig
 from vo.odometry import STATUSES, MonoVO
 
@@ -81,10 +82,9 @@ def _ate(ds, res, sensor):
     from fusion.core.frames import rot_to_quat_wxyz
 
     gt = ds.recording.ground_truth
-    b = body_R_cam(sensor)
-    R = b @ np.array(res.poses_R) @ b.T
-    return evaluate(np.array(res.poses_t), np.array(res.poses_p) @ b.T, rot_to_quat_wxyz(R), gt.stamp_s,
-                    gt.ned_p_body, gt.ned_q_body, align=Align.SIM3)
+    t, p, R = body_trajectory(res, body_R_cam(sensor))
+    return evaluate(t, p, rot_to_quat_wxyz(R), gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align=Align.SIM3,
+                    level=False)
 
 
 @pytest.fixture(scope="module")
@@ -98,16 +98,33 @@ def kitti(tmp_path_factory):
     return read_dataset(out)
 
 
-@pytest.mark.parametrize("backend", ["opencv", "pycolmap"])
-def test_real_kitti06_clip(kitti, backend):
-    """51 frames, ~60 m, own scale propagation (no ground-truth scale): Sim(3) ATE < 0.15 m, rotation < 1 deg
-    (the textbook recipe reaches 0.058 m only with the truth's scale at each frame)."""
+@pytest.mark.parametrize("backend,ate_bound", [("opencv", 0.04), ("pycolmap", 0.07)])
+def test_real_kitti06_clip(kitti, backend, ate_bound):
+    """51 frames, ~60 m, own scale propagation (no ground-truth scale). Sim(3) ATE with the full rotation (the
+    VO's world is its first camera frame; evo's figure, checked here) under ``ate_bound``: the textbook recipe
+    reaches 0.043 m only with the truth's scale at each frame (``scripts/bench.py vo_kitti06``). Rotation from
+    the start < 1.2 deg (no alignment: on this straight path the alignment's roll is loosely determined)."""
+    from evo.core import metrics as em
+    from evo.core.trajectory import PoseTrajectory3D
+
+    from fusion.core.frames import rot_to_quat_wxyz
+
     res, sensor = run_vo(kitti, VoConfig(backend=backend))
     m = _ate(kitti, res, sensor)
-    print(f"\nKITTI 06 clip ({backend}): ATE {m['ate']['rmse']:.3f} m, rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
+    rot = m["rotation_from_start_deg"]["rmse"]
+    print(f"\nKITTI 06 clip ({backend}): ATE {m['ate']['rmse']:.3f} m, rotation from the start {rot:.2f} deg")
     assert Counter(q.status for q in res.quality)["ok"] >= 48
-    assert m["ate"]["rmse"] < 0.15
-    assert m["ate"]["rotation_deg"]["rmse"] < 1.0
+    assert m["ate"]["rmse"] < ate_bound
+    assert rot < 1.2
+    gt = kitti.recording.ground_truth
+    t, p, R = body_trajectory(res, body_R_cam(sensor))
+    j = np.searchsorted(gt.stamp_s, t)
+    ref = PoseTrajectory3D(positions_xyz=gt.ned_p_body[j], orientations_quat_wxyz=gt.ned_q_body[j], timestamps=t)
+    est = PoseTrajectory3D(positions_xyz=p, orientations_quat_wxyz=rot_to_quat_wxyz(R), timestamps=t)
+    est.align(ref, correct_scale=True)
+    ape = em.APE(em.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    assert m["ate"]["rmse"] == pytest.approx(ape.get_statistic(em.StatisticsType.rmse), abs=1e-6)
 
 
 @pytest.mark.skipif(not EUROC.is_dir(), reason="../shared/data/euroc_v1_01_micro not present")
@@ -151,8 +168,15 @@ def test_fusion_vo_cli_and_run_consume_it(kitti, tmp_path):
     r = subprocess.run([sys.executable, "-m", "fusion.cli", "vo", str(kitti.root), "--out", str(out)],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    for f in ("vo_trajectory.tum", "vo_trajectory.csv", "vo_measurements.csv", "vo_quality.csv"):
+    for f in ("vo_trajectory.tum", "vo_body.tum", "vo_trajectory.csv", "vo_measurements.csv", "vo_quality.csv"):
         assert (out / f).is_file()
+    # the body trajectory against the dataset's truth, with the full rotation fitted (the VO's frame is not level)
+    r = subprocess.run([sys.executable, "-m", "fusion.cli", "evaluate", str(out / "vo_body.tum"),
+                        str(kitti.root / "ground_truth.tum"), "--align", "sim3", "--free-frame", "--json",
+                        str(tmp_path / "m.json")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert m["align"] == "sim3" and m["ate"]["rmse"] < 0.04 and m["rotation_from_start_deg"]["rmse"] < 1.2
     ms = read_vo_measurements(out)
     assert len(ms) == 50 and all(m.status == "ok" for m in ms)
     t, p, _ = read_tum(out / "vo_trajectory.tum")

@@ -3,6 +3,8 @@
 Outputs (in ``--out``):
 
 - ``vo_trajectory.tum``: camera poses at the keyframes, world = the first camera frame, arbitrary scale;
+- ``vo_body.tum``: the body poses through the camera extrinsic, in the first body frame, VO scale (what
+  ``fusion evaluate --align sim3 --free-frame`` compares with a dataset's ``ground_truth.tum``);
 - ``vo_trajectory.csv``: the document's absolute form ``[P_CAM,E, P_CAM,N, psi_CAM, theta_CAM, phi_CAM]`` of the
   body (through the camera-to-body extrinsic), in the first body frame taken as level NED, VO scale;
 - ``vo_measurements.csv``: relative motions between keyframes (what the estimators consume);
@@ -119,17 +121,20 @@ def quality_table(res: VoResult) -> str:
     return format_table(cols, fields, fmt)
 
 
+def body_trajectory(res: VoResult, b_R_c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keyframe times, body positions and ``b0_R_bk`` in the first body frame, through the camera extrinsic
+    (the camera centre taken as the body origin), VO scale."""
+    if not res.poses_t:
+        return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3, 3))
+    return np.array(res.poses_t), np.array(res.poses_p) @ b_R_c.T, b_R_c @ np.array(res.poses_R) @ b_R_c.T
+
+
 def document_form(res: VoResult, b_R_c: np.ndarray) -> str:
     """``[P_E, P_N, psi, theta, phi]`` of the body in the first body frame (taken as level NED), VO scale."""
-    if not res.poses_t:
-        return "t,p_e,p_n,psi_deg,theta_deg,phi_deg\n"
-    Rw = np.array(res.poses_R)  # c0_R_ck
-    pw = np.array(res.poses_p)
-    R_body = b_R_c @ Rw @ b_R_c.T  # b0_R_bk (the camera centre taken as the body origin)
-    p_body = pw @ b_R_c.T
-    e = np.degrees(rot_to_euler_zyx(R_body))
-    cols = {"t": np.array(res.poses_t), "p_e": p_body[:, 1], "p_n": p_body[:, 0], "psi_deg": e[:, 0],
-            "theta_deg": e[:, 1], "phi_deg": e[:, 2]}
+    t, p_body, R_body = body_trajectory(res, b_R_c)
+    e = np.degrees(rot_to_euler_zyx(R_body)) if len(t) else np.zeros((0, 3))
+    cols = {"t": t, "p_e": p_body[:, 1], "p_n": p_body[:, 0], "psi_deg": e[:, 0], "theta_deg": e[:, 1],
+            "phi_deg": e[:, 2]}
     return format_table(cols, list(cols), {"t": ".9f"})
 
 
@@ -137,7 +142,10 @@ def write_vo_outputs(out: Path, res: VoResult, b_R_c: np.ndarray) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     q = rot_to_quat_wxyz(np.array(res.poses_R)) if res.poses_R else np.zeros((0, 4))
     p = np.array(res.poses_p) if res.poses_p else np.zeros((0, 3))
+    tb, pb, Rb = body_trajectory(res, b_R_c)
+    qb = rot_to_quat_wxyz(Rb) if len(tb) else np.zeros((0, 4))
     return [write_text_atomic(out / "vo_trajectory.tum", format_tum(np.array(res.poses_t), p, q)),
+            write_text_atomic(out / "vo_body.tum", format_tum(tb, pb, qb)),
             write_text_atomic(out / "vo_trajectory.csv", document_form(res, b_R_c)),
             write_text_atomic(out / "vo_measurements.csv", measurements_table(res.measurements)),
             write_text_atomic(out / "vo_quality.csv", quality_table(res))]
