@@ -358,14 +358,15 @@ def calibration() -> None:
 def _textbook_vo(images, K, gt_p, method=None, fb_px=None, criteria=(30, 0.01)):
     """The textbook recipe: FAST + KLT frame to frame, findEssentialMat (RANSAC 0.999, 1 px) + recoverPose,
     re-detect under 2000 tracks, each step's length taken from the ground truth. ``method``, ``fb_px`` (a
-    forward-backward check) and ``criteria`` (KLT iterations, epsilon) give its variants."""
+    forward-backward check) and ``criteria`` (KLT iterations, epsilon) give its variants. Returns the camera
+    positions and orientations (world = the first camera frame)."""
     import cv2
 
     method = cv2.RANSAC if method is None else method
     lk = dict(winSize=(21, 21), maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, *criteria))
     fast = cv2.FastFeatureDetector_create(threshold=25, nonmaxSuppression=True)
     R, p = np.eye(3), np.zeros(3)
-    poses = [p.copy()]
+    poses, rots = [p.copy()], [R.copy()]
     prev = images[0]
     pts = np.array([k.pt for k in fast.detect(prev)], np.float32).reshape(-1, 1, 2)
     for i in range(1, len(images)):
@@ -382,10 +383,45 @@ def _textbook_vo(images, K, gt_p, method=None, fb_px=None, criteria=(30, 0.01)):
         p = p + scale * (R @ tr.ravel())
         R = R @ Rr
         poses.append(p.copy())
+        rots.append(R.copy())
         if len(b) < 2000:
             b = np.array([k.pt for k in fast.detect(img)], np.float32)
         pts, prev = b.reshape(-1, 1, 2), img
-    return np.array(poses)
+    return np.array(poses), np.array(rots)
+
+
+def _vo_figures(t, p_body, q_body, gt) -> str:
+    """A VO trajectory against the truth. Its world is its first camera frame, which the camera's mounting and
+    calibration tilt against the truth's frame, so the Sim(3) alignment fits the full rotation (as evo does,
+    whose figure is computed alongside as a check). On a straight path that rotation's roll about the path is
+    loosely determined, so also: the step-to-step error of the step lengths' ratio and the net scale drift
+    (first 10 steps against the last 10), the RMS error of the step directions after the alignment (the precision of
+    the direction estimates), and the yaw-only Sim(3) that a level estimate on this straight path would get
+    (it cannot remove a constant tilt of the VO's frame against the truth's)."""
+    from evo.core import metrics as em
+    from evo.core.trajectory import PoseTrajectory3D
+
+    from fusion.core.metrics import Align, evaluate
+
+    full = evaluate(t, p_body, q_body, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align=Align.SIM3, level=False)
+    yaw = evaluate(t, p_body, q_body, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align=Align.SIM3)
+    j = np.searchsorted(gt.stamp_s, t)
+    ref = PoseTrajectory3D(positions_xyz=gt.ned_p_body[j], orientations_quat_wxyz=gt.ned_q_body[j], timestamps=t)
+    est = PoseTrajectory3D(positions_xyz=p_body, orientations_quat_wxyz=q_body, timestamps=t)
+    est.align(ref, correct_scale=True)
+    ape = em.APE(em.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    Rs = np.array(full["alignment"]["R"])
+    steps = np.diff(full["alignment"]["scale"] * p_body @ Rs.T, axis=0)
+    truth = np.diff(gt.ned_p_body[j], axis=0)
+    cosang = np.einsum("ij,ij->i", steps, truth) / np.linalg.norm(steps, axis=1) / np.linalg.norm(truth, axis=1)
+    step_dir = np.degrees(np.sqrt(np.mean(np.arccos(np.clip(cosang, -1, 1)) ** 2)))
+    lr = np.log(np.linalg.norm(np.diff(p_body, axis=0), axis=1) / np.linalg.norm(truth, axis=1))
+    return (f"Sim(3) ATE {full['ate']['rmse']:.3f} m (evo {ape.get_statistic(em.StatisticsType.rmse):.3f}), "
+            f"step-length ratio error {100 * np.std(np.diff(lr)):.2f} % (sd), net scale drift "
+            f"{100 * (np.median(lr[-10:]) - np.median(lr[:10])):+.1f} %, "
+            f"step direction {step_dir:.2f} deg RMS, rotation from the start "
+            f"{full['rotation_from_start_deg']['rmse']:.2f} deg RMS; yaw-only Sim(3) {yaw['ate']['rmse']:.3f} m")
 
 
 @case
@@ -394,16 +430,16 @@ def vo_kitti06() -> None:
     backends and the ORB matcher, side by side with the textbook recipe (which takes its scale from the truth)."""
     import cv2
 
-    from fusion.core.frames import rot_to_quat_wxyz
-    from fusion.core.metrics import Align, evaluate
-    from fusion.tools.dataset import read_dataset
+    from calibration.camera_model import read_camera_yaml
+    from fusion.core.frames import FRD_R_CAMOPT, rot_to_quat_wxyz
+    from fusion.tools.dataset import read_dataset, write_dataset
     from fusion.tools.readers import kitti_odometry
-    from fusion.tools.vo_run import body_R_cam, run_vo
-    from fusion.tools.dataset import write_dataset
+    from fusion.tools.vo_run import body_R_cam, body_trajectory, run_vo
     from vo.config import VoConfig
+    from vo.odometry import MonoVO
 
     cv2.setNumThreads(1)
-    src = ROOT.parent / "shared" / "data" / "kitti06_clip"
+    src = _shared() / "kitti06_clip"
     if not src.is_dir():
         print("  ../shared/data/kitti06_clip not present, skipped")
         return
@@ -413,28 +449,22 @@ def vo_kitti06() -> None:
         gt = ds.recording.ground_truth
         cam = ds.recording.streams["cam0"]
         images = [cv2.imread(str(ds.root / r), cv2.IMREAD_GRAYSCALE) for r in cam.image_path]
-        from calibration.camera_model import read_camera_yaml
-
-        K = read_camera_yaml(ds.root / "cam0_calibration.yaml").K
+        cam_model = read_camera_yaml(ds.root / "cam0_calibration.yaml")
+        K = cam_model.K
         idx = np.searchsorted(gt.stamp_s, cam.stamp_s)
-        t0 = time.perf_counter()
-        P = _textbook_vo(images, K, gt.ned_p_body[idx] @ np.eye(3))
-        t_tb = (time.perf_counter() - t0) / len(images)
-        from fusion.core.frames import FRD_R_CAMOPT
 
-        Pb = P @ FRD_R_CAMOPT.T
-        m = evaluate(cam.stamp_s, Pb, np.tile([1.0, 0, 0, 0], (len(Pb), 1)), gt.stamp_s, gt.ned_p_body, gt.ned_q_body,
-                     align=Align.SIM3)
-        print(f"  textbook (truth scale): {1000 * t_tb:.1f} ms/frame (images in memory), ATE {m['ate']['rmse']:.3f} m")
+        def body(P, R):  # camera poses in the first camera's frame -> body poses in the first body frame
+            return P @ FRD_R_CAMOPT.T, rot_to_quat_wxyz(FRD_R_CAMOPT @ R @ FRD_R_CAMOPT.T)
+
+        t0 = time.perf_counter()
+        tb = _textbook_vo(images, K, gt.ned_p_body[idx])
+        t_tb = (time.perf_counter() - t0) / len(images)
+        print(f"  textbook (truth scale): {1000 * t_tb:.1f} ms/frame (images in memory); "
+              + _vo_figures(cam.stamp_s, *body(*tb), gt))
         for label, kw in (("+ forward-backward check 1 px", {"fb_px": 1.0}), ("MAGSAC instead of RANSAC",
                           {"method": cv2.USAC_MAGSAC}), ("KLT criteria (20, 0.03)", {"criteria": (20, 0.03)})):
-            Pv = _textbook_vo(images, K, gt.ned_p_body[idx], **kw) @ FRD_R_CAMOPT.T
-            mv = evaluate(cam.stamp_s, Pv, np.tile([1.0, 0, 0, 0], (len(Pv), 1)), gt.stamp_s, gt.ned_p_body,
-                          gt.ned_q_body, align=Align.SIM3)
-            print(f"    textbook variant, {label}: ATE {mv['ate']['rmse']:.3f} m (truth scale)")
-        from vo.odometry import MonoVO
-
-        cam_model = read_camera_yaml(ds.root / "cam0_calibration.yaml")
+            tv = _textbook_vo(images, K, gt.ned_p_body[idx], **kw)
+            print(f"    textbook variant, {label} (truth scale): " + _vo_figures(cam.stamp_s, *body(*tv), gt))
         for name, kw in (("ours klt + opencv", {}), ("ours klt + pycolmap", {"backend": "pycolmap"}),
                          ("ours orb + opencv", {"matcher": "orb"})):
             def once():
@@ -447,16 +477,29 @@ def vo_kitti06() -> None:
             t0 = time.perf_counter()
             res, sensor = run_vo(ds, VoConfig(**kw))  # through the files: PNG decoding included
             el_read = (time.perf_counter() - t0) / len(images)
-            bRc = body_R_cam(sensor)
-            R = bRc @ np.array(res.poses_R) @ bRc.T
-            m = evaluate(np.array(res.poses_t), np.array(res.poses_p) @ bRc.T, rot_to_quat_wxyz(R), gt.stamp_s,
-                         gt.ned_p_body, gt.ned_q_body, align=Align.SIM3)
+            tb, pb, Rb = body_trajectory(res, body_R_cam(sensor))
             q = res.quality
             st = {k: np.mean([getattr(x, k) for x in q]) for k in ("ms_track", "ms_geometry", "ms_detect")}
             print(f"  {name}: {1000 * el:.1f} ms/frame, images in memory ({1 / el:.0f} fps; track {st['ms_track']:.1f}, "
                   f"geometry {st['ms_geometry']:.1f}, detect {st['ms_detect']:.1f}), ratio {el / t_tb:.2f}x textbook; "
-                  f"{1000 * el_read:.1f} ms/frame reading the PNGs; ATE {m['ate']['rmse']:.3f} m (own scale), "
-                  f"rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
+                  f"{1000 * el_read:.1f} ms/frame reading the PNGs")
+            print("    own scale: " + _vo_figures(tb, pb, rot_to_quat_wxyz(Rb), gt))
+        # one figure is one draw of the scale's random walk: the spread over neighbouring settings
+        from fusion.core.metrics import Align, evaluate
+
+        ates = []
+        for kw in ({"max_features": 200}, {"max_features": 500}, {"max_features": 1000}, {"detector": "fast"},
+                   {"klt_window": 15}, {"fb_threshold_px": 0.5}, {"ransac_threshold_px": 0.5},
+                   {"ransac_threshold_px": 2.0}, {"min_triangulation_deg": 1.0}, {"min_triangulation_deg": 4.0},
+                   {"grid": (12, 4)}, {"refine_pose": True}, {"keyframe_parallax_px": 20.0}):
+            res, sensor = run_vo(ds, VoConfig(**kw))
+            tb, pb, Rb = body_trajectory(res, body_R_cam(sensor))
+            m = evaluate(tb, pb, rot_to_quat_wxyz(Rb), gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align=Align.SIM3,
+                         level=False)
+            ates.append(m["ate"]["rmse"])
+        print(f"  ours klt + opencv, 13 neighbouring settings (features 200-1000, FAST, KLT window 15, fb 0.5 px, "
+              f"RANSAC 0.5/2 px, triangulation 1/4 deg, grid 12x4, refinement, keyframe flow 20 px): Sim(3) ATE "
+              f"min {min(ates):.3f}, median {np.median(ates):.3f}, max {max(ates):.3f} m (own scale)")
 
 
 def _ate_line(name, result, gt, align="se3") -> str:
@@ -664,6 +707,19 @@ def vo_accuracy() -> None:
           f"error p95 {np.percentile(dirs, 95):.2f} deg, Sim(3) ATE {ate:.3f} m over "
           f"{np.linalg.norm(np.diff(G, axis=0), axis=1).sum():.0f} m; first 5 s: {still.count('standstill')} of "
           f"{len(still)} keyframes standstill")
+    # the scale through turns: a 40 s loop with three of them
+    scen = load_scenario("urban-loop", {"duration_s": 40.0, "camera": {"enabled": True, "rate_hz": 15.0}})
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = read_dataset(write_dataset(simulate(scen, seed=11)[0], Path(tmp) / "s"))
+        res, _ = run_vo(ds, VoConfig())
+        t, p, q = read_tum(Path(tmp) / "s" / "ground_truth_cam0.tum")
+    P = np.array(res.poses_p)
+    G = p[np.searchsorted(t, res.poses_t)]
+    half = len(P) // 2
+    s1, s2 = (umeyama(P[sl], G[sl], with_scale=True).scale for sl in (slice(0, half), slice(half, None)))
+    print(f"  rendered 40 s loop: Sim(3) ATE {np.sqrt(np.mean(np.sum((umeyama(P, G, with_scale=True).apply(P) - G) ** 2, 1))):.2f} m "
+          f"over {np.linalg.norm(np.diff(G, axis=0), axis=1).sum():.0f} m; fitted scale, second half / first half "
+          f"{s2 / s1:.3f}")
     src = _shared() / "euroc_v1_01_micro"
     if src.is_dir():
         from fusion.tools.readers import euroc
