@@ -208,3 +208,27 @@ def test_a_wrong_rotation_is_refused_as_implausible(kitti, monkeypatch):
     q = vo.process(0.2, imgs[2])
     assert q.status == "implausible_motion" and q.parallax_px > 2 * q.flow_px + 5
     assert vo.out.measurements[-1].status == "implausible_motion"
+
+
+def test_geometry_on_ideal_tracks():
+    """The VO's geometry alone, on ideal tracks of the 40 s rendered loop's drive (random points, true poses,
+    the calibrated lens): exact without noise; with 0.3 px the Sim(3) ATE stays under 0.6 m over ~400 m
+    and the scale of the second half within 3 % of the first half's (noise makes it shrink: 1 % here)."""
+    from fusion.core.alignment import umeyama
+    from fusion.sim.config import load_scenario
+    from fusion.sim.tracks import ideal_vo
+
+    scen = load_scenario("urban-loop", {"duration_s": 40.0, "camera": {"enabled": True, "rate_hz": 15.0}})
+    for noise, ate_bound, scale_bound in ((0.0, 0.1, 0.005), (0.3, 0.6, 0.03)):
+        res, poses = ideal_vo(scen, VoConfig(), noise, seed=0)
+        P = np.array(res.poses_p)
+        j = np.searchsorted(poses.t, np.array(res.poses_t) - 1e-9)
+        G = poses.world_p_cam[j]
+        ate = np.sqrt(np.mean(np.sum((umeyama(P, G, with_scale=True).apply(P) - G) ** 2, 1)))
+        half = len(P) // 2
+        s1, s2 = (umeyama(P[sl], G[sl], with_scale=True).scale for sl in (slice(0, half), slice(half, None)))
+        print(f"\nideal tracks, {noise} px: ATE {ate:.3f} m over {np.linalg.norm(np.diff(G, axis=0), axis=1).sum():.0f} m,"
+              f" scale second/first half {s2 / s1:.4f}")
+        assert np.allclose(poses.t[j], res.poses_t)
+        assert Counter(q.status for q in res.quality if q.keyframe)["ok"] > 150
+        assert ate < ate_bound and abs(s2 / s1 - 1) < scale_bound

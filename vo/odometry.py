@@ -94,12 +94,17 @@ class VoResult:
 
 
 class MonoVO:
-    def __init__(self, camera: CameraModel, cfg: VoConfig = VoConfig(), camera_id: str = "cam0"):
+    def __init__(self, camera: CameraModel, cfg: VoConfig = VoConfig(), camera_id: str = "cam0",
+                 tracker: KltTracker | None = None):
+        """``tracker``: another source of tracks with the KLT tracker's interface (the simulator's ideal
+        tracks, :class:`fusion.sim.tracks.IdealTracker`); default: KLT on the images (matcher ``klt``)."""
         self.cam, self.cfg, self.camera_id = camera, cfg, camera_id
         self.K = camera.K
         self.f = 0.5 * (camera.fx + camera.fy)
-        self.klt = KltTracker(cfg, (camera.height, camera.width)) if cfg.matcher == Matcher.KLT else None
-        self.orb = OrbMatcher(cfg) if cfg.matcher == Matcher.ORB else None
+        if tracker is None and cfg.matcher == Matcher.KLT:
+            tracker = KltTracker(cfg, (camera.height, camera.width))
+        self.klt = tracker
+        self.orb = OrbMatcher(cfg) if cfg.matcher == Matcher.ORB and self.klt is None else None
         self.kf: _Keyframe | None = None
         self.landmarks: dict[int, tuple[np.ndarray, float]] = {}  # id -> (world point at VO scale, its rays' angle)
         self.first_obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id -> (camera centre, unit ray) at its first keyframe
