@@ -707,19 +707,56 @@ def vo_accuracy() -> None:
           f"error p95 {np.percentile(dirs, 95):.2f} deg, Sim(3) ATE {ate:.3f} m over "
           f"{np.linalg.norm(np.diff(G, axis=0), axis=1).sum():.0f} m; first 5 s: {still.count('standstill')} of "
           f"{len(still)} keyframes standstill")
-    # the scale through turns: a 40 s loop with three of them
+    # the scale over a 40 s loop with three turns: rendered images (KLT), then ideal tracks of the same drive
+    from fusion.sim.tracks import ideal_vo
+
+    def scale_figures(P, G):
+        half = len(P) // 2
+        s1, s2 = (umeyama(P[sl], G[sl], with_scale=True).scale for sl in (slice(0, half), slice(half, None)))
+        ate = np.sqrt(np.mean(np.sum((umeyama(P, G, with_scale=True).apply(P) - G) ** 2, 1)))
+        return (f"Sim(3) ATE {ate:.2f} m over {np.linalg.norm(np.diff(G, axis=0), axis=1).sum():.0f} m; fitted scale, "
+                f"second half / first half {s2 / s1:.3f}")
+
     scen = load_scenario("urban-loop", {"duration_s": 40.0, "camera": {"enabled": True, "rate_hz": 15.0}})
+    tracks: dict[int, list] = {}
+
+    def keep_tracks(i, img, q, vo):
+        for k, uv in zip(vo.klt.tracks.ids, vo.klt.tracks.pts):
+            tracks.setdefault(int(k), []).append((i, uv.astype(float)))
+
     with tempfile.TemporaryDirectory() as tmp:
         ds = read_dataset(write_dataset(simulate(scen, seed=11)[0], Path(tmp) / "s"))
-        res, _ = run_vo(ds, VoConfig())
+        res, _ = run_vo(ds, VoConfig(), on_frame=keep_tracks)
         t, p, q = read_tum(Path(tmp) / "s" / "ground_truth_cam0.tum")
-    P = np.array(res.poses_p)
-    G = p[np.searchsorted(t, res.poses_t)]
-    half = len(P) // 2
-    s1, s2 = (umeyama(P[sl], G[sl], with_scale=True).scale for sl in (slice(0, half), slice(half, None)))
-    print(f"  rendered 40 s loop: Sim(3) ATE {np.sqrt(np.mean(np.sum((umeyama(P, G, with_scale=True).apply(P) - G) ** 2, 1))):.2f} m "
-          f"over {np.linalg.norm(np.diff(G, axis=0), axis=1).sum():.0f} m; fitted scale, second half / first half "
-          f"{s2 / s1:.3f}")
+        from calibration.camera_model import read_camera_yaml
+
+        cam = read_camera_yaml(Path(tmp) / "s" / "cam0_calibration.yaml")
+    print("  rendered 40 s loop, KLT on the images: " + scale_figures(np.array(res.poses_p), p[np.searchsorted(t, res.poses_t)]))
+    # how noisy the KLT tracks are: each track of 12+ frames triangulated with the true poses (linear, all its
+    # frames), the RMS reprojection residual of its observations
+    from vo.geometry import undistort_px
+
+    j = np.searchsorted(t, ds.recording.streams["cam0"].stamp_s)
+    Rw = quat_wxyz_to_rot(q[j])
+    proj = [cam.K @ np.hstack([R.T, (-R.T @ c)[:, None]]) for R, c in zip(Rw, p[j])]
+    resid = []
+    for ob in tracks.values():
+        if len(ob) < 12:
+            continue
+        ks = [o[0] for o in ob]
+        uv = undistort_px(np.array([o[1] for o in ob]), cam)
+        A = np.vstack([np.vstack([u[0] * proj[k][2] - proj[k][0], u[1] * proj[k][2] - proj[k][1]]) for k, u in zip(ks, uv)])
+        X = np.linalg.svd(A)[2][-1]
+        X = np.append(X[:3] / X[3], 1.0)
+        h = np.array([proj[k] @ X for k in ks])
+        resid.append(np.sqrt(np.mean(np.sum((h[:, :2] / h[:, 2:] - uv) ** 2, 1))))
+    print(f"    its KLT tracks (12+ frames, {len(resid)}) against the true poses: RMS reprojection residual, median "
+          f"{np.median(resid):.2f} px, mean {np.mean(resid):.2f} px")
+    for noise in (0.0, 0.3, 1.0):
+        res, poses = ideal_vo(scen, VoConfig(), noise, seed=0)
+        P = np.array(res.poses_p)
+        G = poses.world_p_cam[np.searchsorted(poses.t, np.array(res.poses_t) - 1e-9)]
+        print(f"  same drive, ideal tracks with {noise} px noise: " + scale_figures(P, G))
     src = _shared() / "euroc_v1_01_micro"
     if src.is_dir():
         from fusion.tools.readers import euroc
