@@ -106,7 +106,9 @@ def info(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
     config: Annotated[Optional[Path], typer.Option(help="YAML config")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="also write the summary as JSON")] = None,
-    estimate_clock_offset: Annotated[bool, typer.Option(help="estimate the IMU-to-GNSS clock offset (yaw-rate correlation)")] = False,
+    estimate_clock_offset: Annotated[bool, typer.Option(help="estimate the IMU's and the position tracks' clock "
+                                                        "offsets onto the GNSS clock (yaw-rate correlation; "
+                                                        "config sync.*)")] = False,
 ) -> None:
     """Summarise a dataset: streams, rates, duration, gaps, datum, ground truth, pre-processing."""
     from fusion.config import load_config

@@ -35,8 +35,14 @@ class ValidationConfig(_Model):
 class SyncConfig(_Model):
     """Time synchronisation (seed: "Time-synchronization"). The master clock is declared by each dataset."""
 
-    estimate_offsets: bool = Field(False, description="estimate IMU-to-GNSS clock offset by yaw-rate correlation")
+    estimate_offsets: bool = Field(False, description="fusion info: estimate the IMU's and the position tracks' "
+                                   "clock offsets onto the GNSS clock by yaw-rate correlation")
     max_offset_s: float = Field(1.0, gt=0, description="search range of the offset estimate [s]")
+    min_speed_mps: float = Field(3.0, ge=0, description="course samples below this speed are not used [m/s]")
+    course_smooth_s: float = Field(0.0, ge=0, description="average velocity and gyro over this window before "
+                                   "the course rate (slow vehicles: a noisy course) [s]")
+    min_correlation: float = Field(0.5, gt=0, le=1, description="an estimate below this correlation is reported "
+                                   "as unreliable [-]")
 
 
 class LowPassConfig(_Model):
@@ -117,12 +123,21 @@ class VoModelConfig(_Model):
 
 
 class VoPositionModelConfig(_Model):
-    """Absolute VO positions (metric, geodetic), as in the planetary-rover data."""
+    """Metric VO positions (geodetic), as in the planetary-rover data. VO drifts: its positions are
+    odometry, so by default only their displacements are used (``relative``: north/east displacement between
+    samples ``interval_s`` apart, sigma the two samples' sigmas combined). ``absolute`` uses each position as
+    a fix, which is right only for a VO that does not drift."""
 
     enabled: bool = True
+    mode: str = Field("relative", pattern="^(relative|absolute)$", description="relative (displacements) or "
+                      "absolute (positions as fixes)")
+    interval_s: float = Field(1.0, gt=0, description="relative: least time between the two samples of a "
+                              "displacement [s]")
     sigma_floor_m: float = Field(0.05, gt=0, description="lower bound on the sigma used [m]")
     sigma_default_m: float = Field(1.0, gt=0, description="sigma when the file has none [m]")
     gate_probability: float = Field(0.9999, gt=0, lt=1)
+    robust: str = Field("huber", pattern="^(none|huber|cauchy)$", description="graph: robust kernel")
+    robust_k: float = Field(2.0, gt=0, description="graph: kernel width in sigmas [-]")
 
 
 class WheelModelConfig(_Model):

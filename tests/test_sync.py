@@ -59,3 +59,31 @@ def test_clock_offset_estimate_recovers_known_offset():
     est = estimate_clock_offset(t_ref, signal(t_ref), t_imu, x_imu, max_offset_s=0.5)
     assert est.offset_s == pytest.approx(true_offset, abs=0.002)
     assert est.correlation > 0.95
+
+
+def test_stream_offsets_of_a_slow_vehicle():
+    """A rover at 0.4 m/s: GNSS velocity with 0.1 m/s noise at 20 Hz, a gyro at 200 Hz whose clock is 4 s
+    ahead, a position track (6 Hz, 4 cm noise) whose clock is 8 s behind. With 4 s averaging both offsets
+    come back within 0.15 s; without it (the car settings) the GNSS course is too noisy to be used."""
+    from fusion.core.sync import estimate_stream_offsets
+
+    rng = np.random.default_rng(4)
+    yaw = lambda t: 0.6 * np.sin(0.05 * t) + 0.4 * np.sin(0.13 * t + 1.0) + 0.2 * np.sin(0.31 * t)
+    rate = lambda t: 0.03 * np.cos(0.05 * t) + 0.052 * np.cos(0.13 * t + 1.0) + 0.062 * np.cos(0.31 * t)
+    speed = 0.4
+    t_g = np.arange(0, 400, 0.05)
+    vn = speed * np.cos(yaw(t_g)) + rng.normal(0, 0.1, len(t_g))
+    ve = speed * np.sin(yaw(t_g)) + rng.normal(0, 0.1, len(t_g))
+    t_i = np.arange(-10, 410, 0.005)  # gyro stamps: t_master = t_imu - 4
+    gz = rate(t_i - 4.0) + rng.normal(0, 0.01, len(t_i))
+    t_fine = np.arange(-20, 420, 0.01)
+    path = np.cumsum(np.column_stack([np.cos(yaw(t_fine)), np.sin(yaw(t_fine))]) * speed * 0.01, axis=0)
+    t_v = np.arange(0, 390, 1 / 6)  # track stamps: t_master = t_track + 8
+    track = np.column_stack([np.interp(t_v + 8.0, t_fine, path[:, k]) for k in range(2)]) + rng.normal(0, 0.04, (len(t_v), 2))
+    ned = np.column_stack([track, np.zeros(len(t_v))])
+    est = estimate_stream_offsets(t_i, gz, t_g, np.arctan2(ve, vn), np.hypot(vn, ve), {"vo0": (t_v, ned)},
+                                  max_offset_s=20.0, min_speed_mps=0.2, smooth_s=4.0)
+    assert est["imu"].offset_s == pytest.approx(-4.0, abs=0.15) and est["imu"].correlation > 0.5
+    assert est["vo0"].offset_s == pytest.approx(8.0, abs=0.15) and est["vo0"].correlation > 0.5
+    car = estimate_stream_offsets(t_i, gz, t_g, np.arctan2(ve, vn), np.hypot(vn, ve), max_offset_s=20.0)
+    assert isinstance(car["imu"], str)  # no course above the car's 3 m/s

@@ -149,10 +149,31 @@ def estimate_clock_offset(t_ref: np.ndarray, x_ref: np.ndarray, t: np.ndarray, x
     return OffsetEstimate(float((lags[k] + frac) * grid_dt_s), float(corr[k]), len(grid))
 
 
+def moving_average(stamp_s: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:
+    """Centred moving average over ``window_s`` (in samples of the median interval; no delay)."""
+    x = np.asarray(x, float)
+    if window_s <= 0 or len(x) < 3:
+        return x
+    n = max(1, int(round(window_s / float(np.median(np.diff(stamp_s))))))
+    if n < 2:
+        return x
+    k = np.ones(n) / n
+    pad = (n // 2, n - 1 - n // 2)
+    return np.convolve(np.pad(x, pad, mode="edge"), k, mode="valid")
+
+
 def course_rate(stamp_s: np.ndarray, course_rad: np.ndarray, speed_mps: np.ndarray,
-                min_speed_mps: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
-    """Yaw rate [rad/s] from a GNSS course series (central differences, unwrapped), at moving fixes only."""
-    ok = np.isfinite(course_rad) & (np.nan_to_num(speed_mps) >= min_speed_mps)
+                min_speed_mps: float = 3.0, smooth_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Yaw rate [rad/s] from a course series (central differences, unwrapped), at moving samples only.
+    ``smooth_s`` > 0 first averages the velocity components over that window (a slow vehicle, whose course
+    from a noisy velocity is too noisy to differentiate)."""
+    course_rad, speed_mps = np.asarray(course_rad, float), np.nan_to_num(np.asarray(speed_mps, float))
+    if smooth_s > 0:
+        ok = np.isfinite(course_rad)
+        vn = moving_average(stamp_s[ok], speed_mps[ok] * np.cos(course_rad[ok]), smooth_s)
+        ve = moving_average(stamp_s[ok], speed_mps[ok] * np.sin(course_rad[ok]), smooth_s)
+        stamp_s, course_rad, speed_mps = stamp_s[ok], np.arctan2(ve, vn), np.hypot(vn, ve)
+    ok = np.isfinite(course_rad) & (speed_mps >= min_speed_mps)
     t, c = stamp_s[ok], np.unwrap(course_rad[ok])
     if len(t) < 3:
         return np.array([]), np.array([])
@@ -160,3 +181,43 @@ def course_rate(stamp_s: np.ndarray, course_rad: np.ndarray, speed_mps: np.ndarr
     dt = np.gradient(t)
     good = dt < 3 * np.median(dt)  # drop derivatives across gaps
     return t[good], np.asarray(wrap_angle(rate[good] * dt[good]) / dt[good])
+
+
+def track_course(stamp_s: np.ndarray, ned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Speed [m/s] and course [rad] of a position track (north, east; central differences)."""
+    v = np.gradient(np.asarray(ned, float)[:, :2], stamp_s, axis=0)
+    return np.hypot(v[:, 0], v[:, 1]), np.arctan2(v[:, 1], v[:, 0])
+
+
+def estimate_stream_offsets(imu_t: np.ndarray, gyro_z: np.ndarray, gnss_t: np.ndarray, gnss_course: np.ndarray,
+                            gnss_speed: np.ndarray, tracks: dict[str, tuple[np.ndarray, np.ndarray]] | None = None, *,
+                            max_offset_s: float = 1.0, min_speed_mps: float = 3.0,
+                            smooth_s: float = 0.0) -> dict[str, OffsetEstimate | str]:
+    """Clock offsets onto the GNSS clock by yaw-rate correlation: the IMU's (gyro z against the GNSS course
+    rate, key ``"imu"``), then each position track's (its course rate against the gyro, already moved onto
+    the GNSS clock: the better-sampled reference). Both sides are smoothed over the same ``smooth_s``, so no
+    delay enters. A value is the reason instead when a signal is missing or too short."""
+    out: dict[str, OffsetEstimate | str] = {}
+    grid = max(0.01, max_offset_s / 400)  # at most ~800 lags (the peak is refined below the grid anyway)
+    gz = moving_average(imu_t, gyro_z, smooth_s)
+    tc, rc = course_rate(gnss_t, gnss_course, gnss_speed, min_speed_mps, smooth_s)
+    if len(tc) < 20:
+        out["imu"] = "GNSS has no course/speed above the minimum speed"
+        return out
+    try:
+        imu = estimate_clock_offset(tc, rc, imu_t, gz, max_offset_s=max_offset_s, grid_dt_s=grid)
+    except ValueError as exc:
+        out["imu"] = str(exc)
+        return out
+    out["imu"] = imu
+    for sid, (t, ned) in (tracks or {}).items():
+        speed, course = track_course(t, ned)
+        tv, rv = course_rate(t, course, speed, min_speed_mps, smooth_s)
+        if len(tv) < 20:
+            out[sid] = "the track hardly moves above the minimum speed"
+            continue
+        try:
+            out[sid] = estimate_clock_offset(imu_t + imu.offset_s, gz, tv, rv, max_offset_s=max_offset_s, grid_dt_s=grid)
+        except ValueError as exc:
+            out[sid] = str(exc)
+    return out

@@ -12,7 +12,7 @@ from calibration.imu_model import load_imu_calibration
 from fusion.core.measurements import CameraStream, GnssStream, ImuStream, Stream
 from fusion.core.preprocess import gnss_to_ned, preprocess_imu
 from fusion.errors import DataError
-from fusion.core.sync import course_rate, estimate_clock_offset
+from fusion.core.sync import estimate_stream_offsets
 from fusion.tools.dataset import Dataset
 
 
@@ -98,19 +98,31 @@ def _camera_summary(ds: Dataset, sensor, stream: CameraStream, cfg: Config) -> d
 
 
 def _offset(ds: Dataset, cfg: Config) -> dict[str, Any]:
+    """Residual clock offsets (to add to each sensor's ``clock_offset_s``) of the IMU and of the position
+    tracks (``vo_position``) onto the GNSS clock."""
+    from fusion.core.geodesy import geodetic_to_ned
+
     imu, gnss = ds.recording.first("imu"), ds.recording.first("gnss")
     if imu is None or gnss is None:
         return {"status": "needs an IMU and a GNSS stream"}
-    tc, rc = course_rate(gnss.stamp_s, gnss.course_rad, gnss.speed_mps)
-    if len(tc) < 20:
-        return {"status": "GNSS has no course/speed (or the vehicle hardly moves)"}
-    try:
-        est = estimate_clock_offset(tc, rc, imu.stamp_s, imu.gyro_radps[:, 2], max_offset_s=cfg.sync.max_offset_s)
-    except ValueError as exc:
-        return {"status": str(exc)}
-    reliable = est.correlation >= 0.5
-    return {"status": "ok" if reliable else "unreliable (too little turning: correlation below 0.5)",
-            "imu_to_gnss_offset_s": est.offset_s, "correlation": est.correlation}
+    datum = ds.meta.datum
+    tracks = {sid: (s.stamp_s, geodetic_to_ned(s.lat_deg, s.lon_deg, s.alt_m, datum))
+              for sid, s in ds.recording.streams.items() if s.kind == "vo_position" and datum is not None}
+    sc = cfg.sync
+    est = estimate_stream_offsets(imu.stamp_s, imu.gyro_radps[:, 2], gnss.stamp_s, gnss.course_rad, gnss.speed_mps,
+                                  tracks, max_offset_s=sc.max_offset_s, min_speed_mps=sc.min_speed_mps,
+                                  smooth_s=sc.course_smooth_s)
+    out: dict[str, Any] = {}
+    for key, e in est.items():
+        sid = imu.sensor_id if key == "imu" else key
+        if isinstance(e, str):
+            out[sid] = {"status": e}
+            continue
+        reliable = e.correlation >= sc.min_correlation
+        out[sid] = {"status": "ok" if reliable else f"unreliable (correlation below {sc.min_correlation}: too "
+                    "little turning, or the offset is outside the search range)",
+                    "offset_s": e.offset_s, "correlation": e.correlation}
+    return out
 
 
 def render_summary(summary: dict[str, Any]) -> None:
@@ -148,5 +160,9 @@ def render_summary(summary: dict[str, Any]) -> None:
     con.print(f"ground truth: {gt['poses']} poses at {gt['rate_hz']:.2f} Hz, path {gt['path_length_m']:.1f} m"
               if gt else "ground truth: none")
     if "clock_offset_estimate" in summary:
-        e = summary["clock_offset_estimate"]
-        con.print(f"clock offset estimate: {e}")
+        for sid, e in summary["clock_offset_estimate"].items():
+            if sid == "status" or "offset_s" not in e:
+                con.print(f"clock offset estimate {sid}: {e if sid == 'status' else e['status']}")
+            else:
+                con.print(f"clock offset estimate {sid}: add {e['offset_s']:+.3f} s to its clock_offset_s "
+                          f"(correlation {e['correlation']:.2f}, {e['status']})")
