@@ -101,12 +101,34 @@ def test_planetary_rover(tmp_path):
     assert (len(imu), len(gnss), len(vo), len(gt)) == (73453, 7238, 1774, 800)
     assert imu.rate_hz == pytest.approx(200, rel=0.01) and gnss.rate_hz == pytest.approx(20, rel=0.01)
     assert ds.sensor("gnss0").lever_arm_m == pytest.approx((-0.156, 0.511, 0.004))
-    # clock relation: the first VO position coincides with the first ground-truth pose (2 cm)
+    # the first VO position coincides with the first ground-truth pose (2 cm)
     from fusion.core.geodesy import Datum, geodetic_to_ned
 
     d = Datum(ds.meta.datum.lat_deg, ds.meta.datum.lon_deg, ds.meta.datum.alt_m)
     vo_ned = geodetic_to_ned(vo.lat_deg, vo.lon_deg, vo.alt_m, d)
     assert np.linalg.norm(vo_ned[0] - gt.ned_p_body[0]) < 0.05
+    # clocks: the converter estimates the IMU's and the VO's offsets from the data alone (yaw-rate
+    # correlation against the GNSS course); the truth, used only here, confirms both
+    imu_off, vo_off = ds.sensor("imu0").clock_offset_s, ds.sensor("vo0").clock_offset_s
+    assert imu_off == pytest.approx(-4.25, abs=0.3) and vo_off == pytest.approx(8.0, abs=0.5)
+    yaw = np.unwrap(rot_to_euler_zyx(quat_wxyz_to_rot(gt.ned_q_body))[:, 0])
+    truth_rate = np.diff(yaw) / np.diff(gt.stamp_s)
+    cs = np.concatenate([[0.0], np.cumsum(imu.gyro_radps[:, 2])])
+
+    def gyro_corr(shift):  # gyro z averaged over each truth interval, the IMU moved by `shift` more
+        i = np.searchsorted(imu.stamp_s + shift, gt.stamp_s)
+        ok = (i[:-1] > 0) & (i[1:] < len(imu)) & (i[1:] > i[:-1])
+        gz = (cs[i[1:]] - cs[i[:-1]])[ok] / (i[1:] - i[:-1])[ok]
+        return np.corrcoef(gz, truth_rate[ok])[0, 1]
+
+    assert gyro_corr(0.0) > 0.8 and gyro_corr(0.0) > max(gyro_corr(-1.5), gyro_corr(1.5))
+
+    def vo_increment_error(shift):  # 5 s VO displacements against the truth's, the VO moved by `shift` more
+        ref = np.column_stack([np.interp(vo.stamp_s + shift, gt.stamp_s, gt.ned_p_body[:, k]) for k in range(2)])
+        return np.median(np.linalg.norm((vo_ned[30:, :2] - vo_ned[:-30, :2]) - (ref[30:] - ref[:-30]), axis=1))
+
+    assert vo_increment_error(0.0) < 0.45 and vo_increment_error(0.0) < min(vo_increment_error(-3), vo_increment_error(3))
+    assert vo_increment_error(-vo_off) > 2 * vo_increment_error(0.0)  # without the offset
     # orientation: truth yaw follows the course of its own track (UTM convergence handled)
     e = rot_to_euler_zyx(quat_wxyz_to_rot(gt.ned_q_body))
     v = gt.ned_v_body
@@ -218,3 +240,29 @@ def test_imu_rda_static_adis16405(tmp_path):
     assert np.allclose(imu.accel_mps2[0], np.array([-0.00666, 0.0, -1.01565]) * 9.80665, atol=1e-9)
     assert (ds.root / "imu.csv").read_text().splitlines()[1].split(",")[3] == "-1.01565"  # t,ax,ay,az: az in g
     assert np.linalg.norm(imu.accel_mps2.mean(0)) == pytest.approx(9.97, abs=0.05)  # static: |a| ~ 1.016 g
+
+
+def test_planetary_rover_accuracy(tmp_path):
+    """The rover with the estimated clock offsets and the VO positions as displacements (the defaults): the
+    EKF's horizontal ATE under 1.2 m and a mean position NEES under 10 (before: 3.7 m and NEES 1,950, with
+    the clocks seconds apart and the drifting VO positions used as 8 cm fixes)."""
+    src = shared("planetary_rover")
+    from fusion.config import load_config
+    from fusion.core.metrics import Align, consistency, evaluate
+    from fusion.estimation.ekf_runner import run_ekf
+    from fusion.estimation.inputs import prepare_inputs
+    from fusion.tools.compare import error_series
+    from fusion.tools.readers import planetary_rover
+
+    ds = read_dataset(write_dataset(planetary_rover.convert(src), tmp_path / "p"))
+    cfg = load_config(ROOT / "data" / "configs" / "planetary-rover.yaml")
+    inputs = prepare_inputs(ds, cfg)
+    assert inputs.vo_position is None and len(inputs.vo_displacement) > 300
+    tr = run_ekf(inputs, cfg.ekf).trajectories["ekf"]
+    gt = ds.recording.ground_truth
+    m = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align=Align.SE3)
+    s = error_series(tr, gt, m["alignment"])
+    c = consistency(s["err"], s["cov"])
+    print(f"\nrover EKF: horizontal ATE {m['ate']['horizontal']['rmse']:.2f} m, NEES {c['mean']:.1f}")
+    assert m["ate"]["horizontal"]["rmse"] < 1.2
+    assert c["mean"] < 10

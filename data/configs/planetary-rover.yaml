@@ -2,3 +2,10 @@
 sensors:
   init:
     min_speed_mps: 0.2
+# At that speed its GNSS course is noisy: average 4 s before differentiating, for the clock-offset estimate
+# of `fusion info --estimate-clock-offset` (the converter applies the same estimate; the NaveGo streams'
+# clocks are seconds apart).
+sync:
+  max_offset_s: 20.0
+  min_speed_mps: 0.2
+  course_smooth_s: 4.0

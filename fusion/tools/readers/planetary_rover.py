@@ -11,7 +11,11 @@
   (EPSG:32618), ROS ``base_link`` (FLU) in the UTM grid frame (ENU). Converted to geodetic with pyproj and
   to NED about the datum; orientations are corrected by the UTM meridian convergence (grid north is not
   true north) and turned FLU -> FRD. Clock: NaveGo's t = 0 is the first ground-truth pose (their first VO
-  position coincides with it to 2 cm), so ``t = sec + nsec 1e-9 - t_gt[0]``.
+  position coincides with it to 2 cm), so ``t = sec + nsec 1e-9 - t_gt[0]``; the GNSS (synthesised from
+  the ground truth, 5 m white noise) is on that clock.
+- The IMU's and the VO's clocks are seconds off the GNSS's: their offsets are estimated from the data
+  (yaw-rate correlation, :func:`fusion.core.sync.estimate_stream_offsets`) and written as each sensor's
+  ``clock_offset_s``; the note ``clock_offsets`` in ``dataset.yaml`` gives the values and correlations.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import numpy as np
 from fusion.core.frames import FRD_R_FLU, NED_R_ENU, quat_wxyz_to_rot, rot_to_quat_wxyz, rot_z
 from fusion.core.geodesy import Datum, geodetic_to_ned
 from fusion.core.measurements import FixQuality, GnssStream, GroundTruth, ImuStream, Recording, VoPositionStream
+from fusion.core.sync import estimate_stream_offsets
 from fusion.errors import DataError
 from fusion.tools.dataset import Dataset, DatasetMeta, DatumMeta, GroundTruthMeta, ImuNoise, Sensor
 from fusion.tools.readers.common import check_times
@@ -99,12 +104,16 @@ def convert(src: str | Path, gnss_file: str = "gnss_planetary.mat") -> Dataset:
                           _field(p_vo, sv, "vel", 3), sensor_id="vo0")
 
     datum = Datum(float(np.degrees(lat[0])), float(np.degrees(lon[0])), float(h[0]))
+    offsets, clock_note = _clock_offsets(imu, gnss, vo, datum)
+    imu, vo = imu.shifted(offsets["imu0"]), vo.shifted(offsets["vo0"])
     gt_path = root / "posecov_gt_data.csv"
     gt = _ground_truth(gt_path, datum) if gt_path.is_file() else None
     sensors = [
-        Sensor(id="imu0", kind="imu", file="imu.csv", noise=noise, description="rover IMU, 200 Hz (NaveGo imu_planetary)"),
+        Sensor(id="imu0", kind="imu", file="imu.csv", noise=noise, clock_offset_s=offsets["imu0"],
+               description="rover IMU, 200 Hz (NaveGo imu_planetary)"),
         Sensor(id="gnss0", kind="gnss", file="gnss.csv", lever_arm_m=larm, description=f"GNSS 20 Hz (NaveGo {gnss_file})"),
-        Sensor(id="vo0", kind="vo_position", file="vo_position.csv", description="visual odometry positions, 5 Hz"),
+        Sensor(id="vo0", kind="vo_position", file="vo_position.csv", clock_offset_s=offsets["vo0"],
+               description="visual odometry positions, 5 Hz"),
     ]
     meta = DatasetMeta(
         name="planetary-rover-run3", description="UTIAS planetary emulation terrain run 3 (NaveGo): IMU + GNSS + VO",
@@ -112,9 +121,27 @@ def convert(src: str | Path, gnss_file: str = "gnss_planetary.mat") -> Dataset:
         master_clock="gnss", datum=DatumMeta(lat_deg=datum.lat_deg, lon_deg=datum.lon_deg, alt_m=datum.alt_m),
         sensors=sensors,
         ground_truth=GroundTruthMeta(description="UTIAS ground truth (UTM 18N) converted to NED/FRD") if gt else None,
-        notes={"clock": "NaveGo time; ground truth shifted so that its first pose is t = 0",
+        notes={"clock": "NaveGo time; ground truth shifted so that its first pose is t = 0", "clock_offsets": clock_note,
                "vo_sigma": "VO position sigmas from the lower-right 3x3 block of covvm (assumed N, E, D)"})
     return Dataset(meta, Recording({"imu0": imu, "gnss0": gnss, "vo0": vo}, gt))
+
+
+def _clock_offsets(imu: ImuStream, gnss: GnssStream, vo: VoPositionStream, datum: Datum) -> tuple[dict[str, float], str]:
+    """NaveGo's three streams are on clocks seconds apart (the IMU's yaw rate leads the GNSS course's by ~4 s,
+    the VO track's lags by ~8 s). Estimated here from the data alone by yaw-rate correlation (the rover is
+    slow and its GNSS course noisy: 4 s averaging, courses above 0.2 m/s, a +-20 s search); an estimate under
+    correlation 0.5 is not applied."""
+    est = estimate_stream_offsets(imu.stamp_s, imu.gyro_radps[:, 2], gnss.stamp_s, gnss.course_rad, gnss.speed_mps,
+                                  {"vo0": (vo.stamp_s, geodetic_to_ned(vo.lat_deg, vo.lon_deg, vo.alt_m, datum))},
+                                  max_offset_s=20.0, min_speed_mps=0.2, smooth_s=4.0)
+    offsets, parts = {}, []
+    for key, sid in (("imu", "imu0"), ("vo0", "vo0")):
+        e = est.get(key, "not estimated")
+        ok = not isinstance(e, str) and e.correlation >= 0.5
+        offsets[sid] = float(e.offset_s) if ok else 0.0
+        parts.append(f"{sid} {e.offset_s:+.3f} s (correlation {e.correlation:.2f}{'' if ok else ', not applied'})"
+                     if not isinstance(e, str) else f"{sid}: {e}")
+    return offsets, "estimated by yaw-rate correlation onto the GNSS clock: " + "; ".join(parts)
 
 
 def _ground_truth(path: Path, datum: Datum) -> GroundTruth:
