@@ -253,3 +253,24 @@ def test_wheel_speed_with_a_scale_error_keeps_the_ekf_consistent():
     print(f"\nEKF with a 1 % wheel scale error: error {err:.3f} m (no wheel {err_nw:.3f}), NEES {n:.2f} (naive {n_naive:.2f})")
     assert n < 3.0 and err <= 1.1 * err_nw
     assert n_naive > 8.0
+
+
+def test_metric_odometry_constrains_the_displacement_not_the_position():
+    """A displacement since the clone (VO positions, relative mode): a consistent one leaves the state where
+    it is and shrinks the variance of ``P - P_clone`` below its own sigma squared; the absolute position
+    returns to the clone's uncertainty, not below (odometry has no anchor)."""
+    f = _ekf([0, 0, 0.0, 0, 0, 0.0, 1.0], 4.0)  # moving north at 1 m/s, 2 m position sigma
+    f.clone()
+    for _ in range(100):
+        f.predict(np.zeros(3), LEVEL_REST, 0.01)
+    d_en = f.x[:2] - f.x[7:9]
+    x_before, var_before = f.x.copy(), np.diag(f.P)[:2].copy()
+    rec = f.update_displacement(d_en, np.array([0.05, 0.05]), np.inf)
+    assert rec.accepted and rec.dof == 2 and rec.nis == pytest.approx(0.0, abs=1e-12)
+    assert np.allclose(f.x, x_before, atol=1e-12)
+    J = np.zeros(len(f.x))
+    J[[0, 7]] = 1.0, -1.0  # east: P_E - P_E,clone
+    assert J @ f.P @ J < 0.05**2
+    # the position comes back to the clone's uncertainty (4 m^2), not below: odometry has no anchor
+    assert var_before[0] > 50 and 4.0 <= np.diag(f.P)[0] < 4.1
+    assert E.EkfSensorFusion(1e-4, 1e-3).update_displacement(d_en, np.ones(2), np.inf).reason == "no_clone"

@@ -287,3 +287,20 @@ def test_wheel_speed_scale_is_estimated(mode):
         g = G.run_graph(prepare_inputs(ds, fixed), fixed, "isam2").trajectories["filtered"]
         e = np.column_stack([g.p_ned[:, 1] - gt.ned_p_body[j, 1], g.p_ned[:, 0] - gt.ned_p_body[j, 0]])
         assert float(nees(e, g.doc_cov[:, :2, :2]).mean()) > 10.0
+
+
+def test_displacement_factor_jacobians_match_numeric_ones():
+    """The VO-position displacement factor (``p_j - p_i``, north/east): its analytic Jacobians equal central
+    differences through the Pose3 retraction, at rotated poses (where the body-frame perturbation matters)."""
+    import gtsam
+
+    from fusion.estimation.graph import _numeric_jacobians, displacement_factor
+
+    vals = gtsam.Values()
+    vals.insert(1, gtsam.Pose3(gtsam.Rot3.Ypr(0.7, 0.1, -0.2), np.array([1.0, 2.0, 0.3])))
+    vals.insert(2, gtsam.Pose3(gtsam.Rot3.Ypr(-1.2, 0.05, 0.3), np.array([1.5, 2.8, 0.2])))
+    f = displacement_factor(1, 2, np.array([0.4, 0.9]), gtsam.noiseModel.Unit.Create(2))
+    assert np.allclose(f.unwhitenedError(vals), [0.1, -0.1], atol=1e-12)
+    A = f.linearize(vals).jacobian()[0]
+    num = np.hstack(_numeric_jacobians(lambda v: f.unwhitenedError(v), vals, [1, 2]))
+    assert np.allclose(A, num, atol=1e-7)

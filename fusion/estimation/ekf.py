@@ -269,6 +269,16 @@ class EkfSensorFusion:
         self.P = np.block([[P, P @ J.T], [J @ P, J @ P @ J.T]])
         self.has_clone = True
 
+    def update_displacement(self, d_en: np.ndarray, sigma_en: np.ndarray, gate: float, t=0.0) -> UpdateRecord:
+        """Metric odometry: the east/north displacement since the clone (``P - P_clone``), e.g. between two
+        VO positions. Needs :meth:`clone` at the interval's start."""
+        if not self.has_clone:
+            return UpdateRecord(t, "vo_position", (), float("nan"), 0, False, "no_clone")
+        H = np.zeros((2, len(self.x)))
+        H[0, 0], H[0, N_STATE], H[1, 1], H[1, N_STATE + 1] = 1.0, -1.0, 1.0, -1.0
+        return self._update(np.asarray(d_en, float), H @ self.x, H, np.diag(np.asarray(sigma_en, float) ** 2), gate,
+                            t=t, sensor="vo_position")
+
     def update_vo(self, body_dR: np.ndarray, body_dir: np.ndarray | None, sigma_rot: float, sigma_dir: float,
                   min_baseline_m: float, gate: float, t=0.0) -> UpdateRecord:
         """Scale-free VO: the body rotation ``c_R_now`` between the clone and now, and the unit direction of

@@ -15,7 +15,7 @@ from fusion.estimation.models import chi2_gate
 from fusion.estimation.result import RunResult, Trajectory
 
 # event kinds in processing order at equal times: measurements first, then a new VO clone
-_GNSS, _WHEEL, _NHC, _VOPOS, _VO, _CLONE = range(6)
+_GNSS, _WHEEL, _NHC, _VOPOS, _VO, _CLONE, _DISP, _DCLONE = range(8)  # at one time: an update before a clone
 
 
 def _every(t: np.ndarray, rate_hz: float) -> list[int]:
@@ -45,6 +45,11 @@ def _events(inputs: Inputs, t_init: float, wheel_rate_hz: float) -> list[tuple[f
         if m.t0 >= t_init:
             ev.append((m.t0, _CLONE, i))
             ev.append((m.t1, _VO, i))
+    if not inputs.vo:  # the state has one clone: the camera VO's, when there is one
+        for i, d in enumerate(inputs.vo_displacement):
+            if d.t0 >= t_init:
+                ev.append((d.t0, _DCLONE, i))
+                ev.append((d.t1, _DISP, i))
     ev.sort()
     return ev
 
@@ -75,6 +80,8 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
              "vo_position": chi2_gate(sc.vo_position.gate_probability, 2)}
     updates: list[UpdateRecord] = []
     notes = list(inputs.notes)
+    if inputs.vo and inputs.vo_displacement:
+        notes.append("EKF: the VO-position displacements are not used (its one clone serves the camera VO)")
     out_dt = 1.0 / cfg.output_rate_hz if cfg.output_rate_hz else 0.0
     rec_t, rec_x, rec_P = [], [], []
     t_now = init.t
@@ -125,9 +132,16 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
             v = inputs.vo_position
             updates.append(ekf.update_position(np.array([v.ned[i, 1], v.ned[i, 0]]), v.sigma[i, [1, 0]],
                                                gates["vo_position"], t))
-        elif kind == _CLONE:
+        elif kind in (_CLONE, _DCLONE):
             ekf.clone()
             clone_t = t
+        elif kind == _DISP:
+            d = inputs.vo_displacement[i]
+            if clone_t is None or abs(clone_t - d.t0) > 1e-6:
+                updates.append(UpdateRecord(t, "vo_position", (), float("nan"), 0, False, "no_clone"))
+            else:
+                updates.append(ekf.update_displacement(np.array([d.d_ne[1], d.d_ne[0]]), d.sigma_ne[[1, 0]],
+                                                       gates["vo_position"], t))
         elif kind == _VO:
             m = inputs.vo[i]
             if m.reason:

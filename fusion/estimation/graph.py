@@ -41,7 +41,7 @@ from fusion.config import Config
 from fusion.core.frames import GRAVITY_MPS2, rot_to_euler_zyx, rot_to_quat_wxyz
 from fusion.errors import EstimatorError
 from fusion.estimation.init import InitialState, initial_state
-from fusion.estimation.inputs import BodyVo, Inputs
+from fusion.estimation.inputs import BodyVo, Inputs, VoDisplacement
 from fusion.estimation.models import SensorModels
 from fusion.estimation.result import RunResult, Trajectory
 
@@ -123,6 +123,24 @@ def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, s
     else:
         lin = gtsam.JacobianFactor(kx, Hp[rows], kv, R.T[rows], -r0, noise)
     return gtsam.LinearContainerFactor(lin, point)
+
+
+def displacement_factor(ki: int, kj: int, d_ne: np.ndarray, model) -> gtsam.CustomFactor:
+    """North/east displacement ``p_j - p_i`` (world frame) between two keyframe positions, with analytic
+    Jacobians (Pose3 perturbs its translation in body axes: ``d t / d v = R``). A Python factor, so iSAM2
+    re-evaluates it whenever it relinearises one of its poses; metric odometry comes at ~1 Hz, so that is cheap."""
+    d_ne = np.asarray(d_ne, float)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        pi, pj = values.atPose3(this.keys()[0]), values.atPose3(this.keys()[1])
+        if jacobians is not None:
+            Hi, Hj = np.zeros((2, 6)), np.zeros((2, 6))
+            Hi[:, 3:] = -pi.rotation().matrix()[:2]
+            Hj[:, 3:] = pj.rotation().matrix()[:2]
+            jacobians[0], jacobians[1] = Hi, Hj
+        return (pj.translation() - pi.translation())[:2] - d_ne
+
+    return gtsam.CustomFactor(model, [ki, kj], error)
 
 
 def _numeric_jacobians(fn, values: gtsam.Values, keys, eps: float = 1e-6):
@@ -231,7 +249,7 @@ class Estimate:
 @dataclass
 class _Pending:
     t: float
-    kind: str  # "gnss" | "vo_position" | "vo"
+    kind: str  # "gnss" | "vo_position" | "vo_displacement" | "vo"
     data: object
 
 
@@ -528,6 +546,17 @@ class GraphSmoother:
             zz, sigmas = position_measurement(z, sig, DOWN_SIGMA_UNUSED_M, False, self._down_before(k))
             model = _robust(self.sc.gnss.robust, self.sc.gnss.robust_k, gtsam.noiseModel.Diagonal.Sigmas(sigmas))
             self._add(gtsam.GPSFactor(X(k), zz, model))
+        elif p.kind == "vo_displacement":
+            d: VoDisplacement | None = p.data
+            if d is None:  # the start of the chain: the keyframe only
+                return
+            i = self._keyframe_at(d.t0)
+            if i is None:
+                self.stats.notes.append(f"t={d.t1:.2f}: VO displacement without a keyframe at its start, skipped")
+                return
+            c = self.sc.vo_position
+            model = _robust(c.robust, c.robust_k, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(d.sigma_ne, float)))
+            self._add(displacement_factor(X(i), X(k), d.d_ne, model))
         elif p.kind == "vo":
             vo: BodyVo = p.data
             i = self._keyframe_at(vo.t0)
@@ -557,6 +586,10 @@ class GraphSmoother:
 
     def add_vo_position(self, t: float, ned: np.ndarray, sigma_ne: np.ndarray) -> None:
         self._add_measurement(_Pending(t, "vo_position", (np.asarray(ned, float), np.asarray(sigma_ne, float))), None)
+
+    def add_vo_displacement(self, t: float, d: VoDisplacement | None) -> None:
+        """Metric odometry ending at ``t`` (``d.t1``); ``None`` marks the start of a chain (a keyframe only)."""
+        self._add_measurement(_Pending(t, "vo_displacement", d), None)
 
     def add_vo(self, vo: BodyVo) -> None:
         self._add_measurement(_Pending(vo.t1, "vo", vo), None)
@@ -780,6 +813,10 @@ def feed(smoother: GraphSmoother, inputs: Inputs, t_init: float, progress: Calla
             events.append((float(t) + (late or {}).get(i, 0.0), 1, i))
     if inputs.vo_position is not None:
         events += [(float(t), 2, i) for i, t in enumerate(inputs.vo_position.t) if t > t_init]
+    disp = [i for i, d in enumerate(inputs.vo_displacement) if d.t0 > t_init]
+    if disp:
+        events.append((inputs.vo_displacement[disp[0]].t0, 5, -1))  # the chain's start
+        events += [(inputs.vo_displacement[i].t1, 5, i) for i in disp]
     for i, m in enumerate(inputs.vo):
         if m.t0 < t_init:
             continue
@@ -791,7 +828,7 @@ def feed(smoother: GraphSmoother, inputs: Inputs, t_init: float, progress: Calla
         events += [(float(t), 0, i) for i, t in enumerate(inputs.wheel.stamp_s)]
     imu = inputs.imu
     k0 = max(int(np.searchsorted(imu.stamp_s, t_init, side="right")) - 1, 0)
-    events += [(float(imu.stamp_s[k]), 4, k) for k in range(k0, len(imu.stamp_s))]
+    events += [(float(imu.stamp_s[k]), 9, k) for k in range(k0, len(imu.stamp_s))]  # after the rest at one time
     events.sort()
     n = len(events)
     every = max(n // 200, 1)
@@ -802,7 +839,7 @@ def feed(smoother: GraphSmoother, inputs: Inputs, t_init: float, progress: Calla
             wait = wall0 + (t - t0) / speed - time.perf_counter()
             if wait > 0:
                 time.sleep(wait)
-        if kind == 4:
+        if kind == 9:
             smoother.add_imu(t, imu.accel_mps2[i], imu.gyro_radps[i], time.perf_counter())
         elif kind == 0:
             smoother.add_wheel(t, float(inputs.wheel.speed_mps[i]))
@@ -813,6 +850,8 @@ def feed(smoother: GraphSmoother, inputs: Inputs, t_init: float, progress: Calla
             smoother.add_vo_position(float(vp.t[i]), vp.ned[i], vp.sigma[i, :2])
         elif kind == 3:
             smoother.add_vo(inputs.vo[i])
+        elif kind == 5:
+            smoother.add_vo_displacement(t, inputs.vo_displacement[i] if i >= 0 else None)
         if progress is not None and c % every == 0:
             progress(c / n)
     return refused

@@ -53,6 +53,29 @@ class VoPositionObs:
 
 
 @dataclass(frozen=True)
+class VoDisplacement:
+    """North/east displacement of the body between ``t0`` and ``t1`` from metric VO positions [m], with its
+    1-sigma per axis (the two samples' sigmas combined, as for the difference of two independent fixes)."""
+
+    t0: float
+    t1: float
+    d_ne: np.ndarray
+    sigma_ne: np.ndarray
+
+
+def vo_displacements(obs: VoPositionObs, interval_s: float) -> tuple[VoDisplacement, ...]:
+    """Consecutive displacements between samples at least ``interval_s`` apart (each sample used once as an
+    end and once as a start, so the chain covers the track without overlap)."""
+    out, i = [], 0
+    for j in range(1, len(obs.t)):
+        if obs.t[j] - obs.t[i] >= interval_s - 1e-9:
+            out.append(VoDisplacement(float(obs.t[i]), float(obs.t[j]), obs.ned[j, :2] - obs.ned[i, :2],
+                                      np.hypot(obs.sigma[i, :2], obs.sigma[j, :2])))
+            i = j
+    return tuple(out)
+
+
+@dataclass(frozen=True)
 class BodyVo:
     """A VO measurement in body axes: ``dR`` = body(t0)_R_body(t1), ``direction`` the unit translation in
     body(t0) axes (``None`` when the VO flagged it degenerate), ``reason`` why it is refused (``""`` = usable)."""
@@ -81,7 +104,8 @@ class Inputs:
     gnss: GnssObs | None
     wheel: WheelSpeedStream | None
     vo: tuple[BodyVo, ...] = ()
-    vo_position: VoPositionObs | None = None
+    vo_position: VoPositionObs | None = None  # used as fixes (sensors.vo_position.mode absolute)
+    vo_displacement: tuple[VoDisplacement, ...] = ()  # mode relative (the default)
     t_start: float = 0.0
     notes: list[str] = field(default_factory=list)
 
@@ -166,17 +190,21 @@ def prepare_inputs(dataset, cfg: Config, ablation: Ablation = Ablation(),
     wheel = rec.first("wheel_speed") if (cfg.sensors.wheel.enabled and not ablation.no_wheel) else None
     if wheel is not None and cfg.sensors.wheel.scale != 1.0:
         wheel = replace(wheel, speed_mps=wheel.speed_mps * cfg.sensors.wheel.scale)
-    vop = None
+    vop, vod = None, ()
     vps: VoPositionStream | None = rec.first("vo_position")
     if vps is not None and cfg.sensors.vo_position.enabled and not ablation.no_vo:
         c = cfg.sensors.vo_position
         ned = geodetic_to_ned(vps.lat_deg, vps.lon_deg, vps.alt_m, datum)
         sig = np.where(np.isfinite(vps.sigma_ned_m), vps.sigma_ned_m, c.sigma_default_m)
         vop = VoPositionObs(vps.stamp_s, ned, np.maximum(sig, c.sigma_floor_m))
+        if c.mode == "relative":
+            vod = vo_displacements(vop, c.interval_s)
+            vop = None
+            notes.append(f"VO positions used as {len(vod)} displacements {c.interval_s:g} s or more apart")
     body_vo: tuple[BodyVo, ...] = ()
     if vo and not ablation.no_vo and cfg.sensors.vo.enabled:
         if body_R_cam is None:
             cam = next((s for s in dataset.meta.sensors if s.kind == "camera"), None)
             body_R_cam = quat_wxyz_to_rot(np.asarray(cam.body_T_sensor.quat_wxyz)) if cam else FRD_R_CAMOPT
         body_vo = tuple(vo_to_body(m, body_R_cam, models.vo_condition(m)) for m in vo)
-    return Inputs(imu, datum, models, gnss, wheel, body_vo, vop, t_start, notes)
+    return Inputs(imu, datum, models, gnss, wheel, body_vo, vop, vod, t_start, notes)
