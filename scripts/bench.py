@@ -560,6 +560,33 @@ def accuracy() -> None:
         print(f"  {fmt}")
         for name in ("ekf", "isam2"):
             print(_ate_line(name, run_estimator(name, inp, c), ds.recording.ground_truth))
+        if fmt == "planetary-rover":  # what the two corrections do, EKF: VO positions as fixes, no VO, raw clocks
+            _rover_ablation(ds, c)
+
+
+def _rover_ablation(ds, c) -> None:
+    from dataclasses import replace
+
+    from fusion.core.metrics import consistency, evaluate
+    from fusion.estimation.ekf_runner import run_ekf
+    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.tools.compare import error_series
+
+    gt = ds.recording.ground_truth
+    fixes = c.model_copy(update={"sensors": c.sensors.model_copy(update={
+        "vo_position": c.sensors.vo_position.model_copy(update={"mode": "absolute"})})})
+    offsets = {s.id: s.clock_offset_s for s in ds.meta.sensors}
+    raw = replace(ds, recording=replace(ds.recording, streams={
+        k: v.shifted(-offsets.get(k, 0.0)) for k, v in ds.recording.streams.items()}))
+    for label, d, cfg, abl in (("VO displacements (default)", ds, c, Ablation()),
+                               ("VO positions as fixes", ds, fixes, Ablation()),
+                               ("no VO", ds, c, Ablation(no_vo=True)),
+                               ("raw clocks, VO positions as fixes (before)", raw, fixes, Ablation())):
+        tr = run_ekf(prepare_inputs(d, cfg, abl), cfg.ekf).trajectories["ekf"]
+        m = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body)
+        e = error_series(tr, gt, m["alignment"])
+        print(f"    ekf, {label:42s}: horizontal {m['ate']['horizontal']['rmse']:.2f} m, rotation "
+              f"{m['ate']['rotation_deg']['rmse']:.1f} deg, NEES {consistency(e['err'], e['cov'])['mean']:.1f}")
 
 
 @case
