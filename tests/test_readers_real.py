@@ -129,6 +129,16 @@ def test_planetary_rover(tmp_path):
 
     assert vo_increment_error(0.0) < 0.45 and vo_increment_error(0.0) < min(vo_increment_error(-3), vo_increment_error(3))
     assert vo_increment_error(-vo_off) > 2 * vo_increment_error(0.0)  # without the offset
+    # `fusion info --estimate-clock-offset` on the converted dataset: what remains to add is ~0
+    r = subprocess.run([sys.executable, "-m", "fusion.cli", "info", str(tmp_path / "p"), "--estimate-clock-offset",
+                        "--config", str(ROOT / "data" / "configs" / "planetary-rover.yaml"), "--json",
+                        str(tmp_path / "info.json")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    import json
+
+    est = json.loads((tmp_path / "info.json").read_text())["clock_offset_estimate"]
+    for sid in ("imu0", "vo0"):
+        assert est[sid]["status"] == "ok" and abs(est[sid]["offset_s"]) < 0.1, est
     # orientation: truth yaw follows the course of its own track (UTM convergence handled)
     e = rot_to_euler_zyx(quat_wxyz_to_rot(gt.ned_q_body))
     v = gt.ned_v_body
