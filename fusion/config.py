@@ -149,6 +149,9 @@ class WheelModelConfig(_Model):
     scale_sigma: float = Field(0.02, ge=0, le=0.5, description="1-sigma of the unknown remaining speed scale (tyre "
                                "radius): the graph estimates it (prior 1 +- this), the EKF adds scale_sigma x speed "
                                "to its speed sigma; 0 = trust `scale` [-]")
+    scale_random_walk: float = Field(1e-4, gt=0, description="graph: the scale is a random walk, one value per "
+                                     "keyframe (tyre pressure and wear change it slowly; a variable for the whole "
+                                     "drive would make every iSAM2 update grow with the drive) [1/sqrt(s)]")
     gate_probability: float = Field(0.9999, gt=0, lt=1)
 
 

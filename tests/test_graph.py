@@ -165,18 +165,22 @@ def test_kitti00_full_length_with_decimated_gnss(kitti00_dataset):
 
 def test_smoothed_and_filtered_nees_over_seeds_are_inside_the_95_percent_interval():
     """Horizontal position NEES (2 dof), time-averaged per seed, mean over 6 seeds of a 60 s urban loop
-    (measured over 8 seeds: smoothed 1.79, filtered 1.90). Interval: the 95 % chi-square interval of the
-    mean of 6 runs, [chi2(0.025, 12) / 6, chi2(0.975, 12) / 6] = [0.73, 3.88]."""
+    (measured over 8 seeds: smoothed 1.79, filtered 1.90), for iSAM2 and for the fixed-lag smoothed estimate
+    (its covariance kept as each keyframe leaves the window). Interval: the 95 % chi-square interval of
+    the mean of 6 runs, [chi2(0.025, 12) / 6, chi2(0.975, 12) / 6] = [0.73, 3.88]."""
     from scipy.stats import chi2
 
     cfg = Config()
-    vals = {"smoothed": [], "filtered": []}
+    vals = {"smoothed": [], "filtered": [], "fixed-lag smoothed": []}
     for seed in range(6):
         ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0, **NO_WHEEL}), seed)
-        r = G.run_graph(prepare_inputs(ds, cfg), cfg, "isam2")
+        inp = prepare_inputs(ds, cfg)
+        r = G.run_graph(inp, cfg, "isam2")
+        fl = G.run_graph(inp, cfg, "fixed-lag")
         gt = ds.recording.ground_truth
         for key in vals:
-            tr = r.trajectories[key]
+            tr = fl.trajectories["smoothed"] if key.startswith("fixed-lag") else r.trajectories[key]
+            assert np.isfinite(tr.doc_cov[:, :2, :2]).all()
             j = np.searchsorted(gt.stamp_s, tr.t - 1e-9)
             e = np.column_stack([tr.p_ned[:, 1] - gt.ned_p_body[j, 1], tr.p_ned[:, 0] - gt.ned_p_body[j, 0]])
             P = tr.doc_cov[:, :2, :2]

@@ -35,7 +35,9 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-SCALE_KEY = gtsam.symbol("s", 0)  # the wheel-speed scale (one for the drive)
+def S(k: int) -> int:
+    """The wheel-speed scale at keyframe k (a random walk from keyframe to keyframe)."""
+    return gtsam.symbol("s", k)
 
 from fusion.config import Config
 from fusion.core.frames import GRAVITY_MPS2, rot_to_euler_zyx, rot_to_quat_wxyz
@@ -293,8 +295,9 @@ class GraphSmoother:
         self.deferred: list[_Pending] = []  # GNSS without keyframes of its own (graph.keyframe_at_gnss false)
         self.wheel_t: list[float] = []
         self.wheel_v: list[float] = []
-        self.scale_est = 1.0  # wheel-speed scale, while estimated
-        self._scale_in_solver = False
+        self.scale_est = 1.0  # wheel-speed scale, the newest estimate
+        self._scale_k: int | None = None  # keyframe of the newest scale variable in the solver
+        self._scale_t = -np.inf
         self.next_grid = init.t
         self.pim = gtsam.PreintegratedCombinedMeasurements(self.params, gtsam.imuBias.ConstantBias())
         self.t_last = init.t
@@ -308,7 +311,7 @@ class GraphSmoother:
         th.insert(("x", np.array([g.relinearize_rotation_rad] * 3 + [g.relinearize_position_m] * 3)))
         th.insert(("v", np.full(3, g.relinearize_velocity_mps)))
         th.insert(("b", np.array([g.relinearize_accel_bias_mps2] * 3 + [g.relinearize_gyro_bias_radps] * 3)))
-        th.insert(("s", np.array([1e-4])))  # wheel-speed scale [-]
+        th.insert(("s", np.array([1e-2])))  # wheel-speed scale [-]: its factors are linear in it
         p.setRelinearizeThreshold(th)
         gn = gtsam.ISAM2GaussNewtonParams()
         gn.setWildfireThreshold(g.wildfire_threshold)
@@ -367,8 +370,6 @@ class GraphSmoother:
         self.new_values.insert(B(k), bias)
         for key in (X(k), V(k), B(k)):
             self.new_stamps[key] = t
-        if self._scale_in_solver:  # one variable for the whole drive: never leaves the fixed-lag window
-            self.new_stamps[SCALE_KEY] = t
         if self.keep_graph and not self.full_values.exists(X(k)):
             self.full_values.insert(X(k), pose)
             self.full_values.insert(V(k), np.asarray(vel, float))
@@ -390,12 +391,19 @@ class GraphSmoother:
 
     def _record_leaving(self, threshold: float) -> None:
         """Fixed-lag: keep the smoothed estimate of each keyframe about to be marginalised (older than the
-        window), as it stands with all the data up to now."""
+        window), as it stands with all the data up to now, and (``graph.smoothed_covariance``) its marginal
+        covariance, which is gone once it has left."""
         for k in list(self.kf_est):
             if k in self.left_window or self.kf_t[k] >= threshold:
                 continue
-            self.left_window[k] = Estimate(self.kf_t[k], k, self._estimate("X", k),
-                                           np.asarray(self._estimate("V", k)), self._estimate("B", k))
+            e = Estimate(self.kf_t[k], k, self._estimate("X", k), np.asarray(self._estimate("V", k)),
+                         self._estimate("B", k))
+            if self.gc.smoothed_covariance and self.mode == "fixed-lag":  # (online: latency first, none)
+                try:
+                    e.cov_pose, e.cov_vel, e.cov_pose_vel = self._joint_covariance(k)
+                except (RuntimeError, IndexError):  # a near-singular marginal: the estimate without one
+                    pass
+            self.left_window[k] = e
 
     def _estimate(self, key: str, k: int):
         if key == "X":
@@ -409,8 +417,8 @@ class GraphSmoother:
         try:
             self._solve()
             est = Estimate(t, k, self._estimate("X", k), np.asarray(self._estimate("V", k)), self._estimate("B", k))
-            if self._scale_in_solver:
-                self.scale_est = float(self.solver.calculateEstimateVector(SCALE_KEY)[0])
+            if self._scale_k is not None:
+                self.scale_est = float(self.solver.calculateEstimateVector(S(self._scale_k))[0])
             if self.gc.filtered_covariance:
                 est.cov_pose, est.cov_vel, est.cov_pose_vel = self._joint_covariance(k)
         except RuntimeError as exc:  # gtsam: IndeterminantLinearSystemException and friends
@@ -444,7 +452,7 @@ class GraphSmoother:
             pose, vel = self.new_values.atPose3(X(k)), self.new_values.atVector(V(k))
         self.gc = self.gc.model_copy(update={"factorization": "QR"})
         self._make_solver()
-        self._scale_in_solver = False  # re-created at the next wheel factor, around its last estimate
+        self._scale_k = None  # a new chain at the next wheel factor, around its last estimate
         # the last covariance, inflated for the prediction step and floored (a marginal can be near singular)
         cp = (e.cov_pose if e.cov_pose is not None else np.diag([1e-2] * 3 + [1.0] * 3)) + np.diag([1e-6] * 3 + [1e-2] * 3)
         cv = (e.cov_vel if e.cov_vel is not None else np.eye(3) * 0.25) + np.eye(3) * 1e-2
@@ -497,24 +505,31 @@ class GraphSmoother:
         lat, vert = (nh.sigma_lateral_mps, nh.sigma_vertical_mps) if nh.enabled else (1e3, 1e3)
         ks = None
         if speed is not None and self.sc.wheel.scale_sigma > 0:
-            ks = SCALE_KEY
-            self._ensure_scale(t)
+            ks = self._scale_var(k, t)
         self._add(body_velocity_factor(X(k), V(k), pose, vel, speed, self.sc.wheel.sigma_mps, lat, vert, ks,
                                        self.scale_est))
 
-    def _ensure_scale(self, t: float) -> None:
-        """The wheel-speed scale variable: created with its prior at the first wheel factor (and again in a
-        re-anchored solver, from its last estimate), then kept alive in the fixed-lag window."""
-        if self._scale_in_solver:
-            return
-        first = not (self.keep_graph and self.full_values.exists(SCALE_KEY))  # batch: one prior in the full graph
-        noise = gtsam.noiseModel.Isotropic.Sigma(1, self.sc.wheel.scale_sigma)
-        self._add(gtsam.PriorFactorVector(SCALE_KEY, np.array([self.scale_est]), noise), keep=first)
-        self.new_values.insert(SCALE_KEY, np.array([self.scale_est]))
-        self.new_stamps[SCALE_KEY] = t
-        if self.keep_graph and not self.full_values.exists(SCALE_KEY):
-            self.full_values.insert(SCALE_KEY, np.array([self.scale_est]))
-        self._scale_in_solver = True
+    def _scale_var(self, k: int, t: float) -> int:
+        """The wheel-speed scale of keyframe k: tied to the previous one by a random walk
+        (``sensors.wheel.scale_random_walk``), or, at the first wheel factor, after a re-anchor or after a gap
+        the fixed-lag window has forgotten, a new chain with the prior ``1 +- scale_sigma`` around the newest
+        estimate. Every variable is local in time, so an iSAM2 update stays bounded and the fixed-lag window
+        marginalises the scale like any other state."""
+        w = self.sc.wheel
+        self.new_values.insert(S(k), np.array([self.scale_est]))
+        self.new_stamps[S(k)] = t
+        if self.keep_graph:
+            self.full_values.insert(S(k), np.array([self.scale_est]))
+        forgotten = self.mode in ("fixed-lag", "online") and t - self._scale_t > 0.5 * self.gc.lag_s
+        if self._scale_k is None or forgotten:
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, w.scale_sigma)
+            self._add(gtsam.PriorFactorVector(S(k), np.array([self.scale_est]), noise))
+        else:
+            sigma = max(w.scale_random_walk * np.sqrt(max(t - self._scale_t, 0.0)), 1e-9)
+            self._add(gtsam.BetweenFactorVector(S(self._scale_k), S(k), np.zeros(1),
+                                                gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
+        self._scale_k, self._scale_t = k, t
+        return S(k)
 
     def _wheel_at(self, t: float) -> float | None:
         """Wheel speed at ``t`` interpolated between the two samples around it (None if none within 0.1 s)."""
@@ -867,7 +882,7 @@ def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callab
     refused = feed(smoother, inputs, init.t, progress, late, cfg.graph.online_speed if mode == "online" else 0.0)
     wall_filter = time.perf_counter() - wall0
     notes = list(inputs.notes) + smoother.stats.notes + smoother.stats.recoveries
-    if smoother._scale_in_solver:
+    if smoother._scale_k is not None:
         notes.append(f"wheel-speed scale estimated {smoother.scale_est:.4f} (prior 1 +- {cfg.sensors.wheel.scale_sigma:g}"
                      " on top of sensors.wheel.scale)")
     trajectories: dict[str, Trajectory] = {}
@@ -897,7 +912,14 @@ def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callab
     else:
         sm = smoother.smoothed()
         ests = list(sm.values())
-        covs = smoother.smoothed_covariances(sm.keys()) if (cfg.graph.smoothed_covariance and mode == "isam2") else None
+        covs = None
+        if cfg.graph.smoothed_covariance:
+            if mode == "isam2":
+                covs = smoother.smoothed_covariances(sm.keys())
+            elif mode == "fixed-lag":  # kept as each keyframe left the window, from the solver for those in it
+                covs = {k: (e.cov_pose, e.cov_vel, e.cov_pose_vel) for k, e in smoother.left_window.items()
+                        if e.cov_pose is not None}
+                covs.update(smoother.smoothed_covariances([k for k in sm if k not in smoother.left_window]))
         filt = sorted(_unique(filtered), key=lambda e: e.t)
         if cfg.graph.export_imu_rate:  # covariances stay at keyframes: the propagated rows carry none
             ests, filt, covs = at_imu_rate(ests, inputs.imu, smoother.params), at_imu_rate(filt, inputs.imu, smoother.params), None
