@@ -133,6 +133,8 @@ class VoPositionModelConfig(_Model):
                       "absolute (positions as fixes)")
     interval_s: float = Field(1.0, gt=0, description="relative: least time between the two samples of a "
                               "displacement [s]")
+    max_interval_s: float = Field(3.0, gt=0, description="relative: a gap longer than this breaks the chain (the "
+                                  "VO may have lost track) [s]")
     sigma_floor_m: float = Field(0.05, gt=0, description="lower bound on the sigma used [m]")
     sigma_default_m: float = Field(1.0, gt=0, description="sigma when the file has none [m]")
     gate_probability: float = Field(0.9999, gt=0, lt=1)

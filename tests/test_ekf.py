@@ -274,3 +274,14 @@ def test_metric_odometry_constrains_the_displacement_not_the_position():
     # the position comes back to the clone's uncertainty (4 m^2), not below: odometry has no anchor
     assert var_before[0] > 50 and 4.0 <= np.diag(f.P)[0] < 4.1
     assert E.EkfSensorFusion(1e-4, 1e-3).update_displacement(d_en, np.ones(2), np.inf).reason == "no_clone"
+
+
+def test_vo_displacements_chain_and_break_at_gaps():
+    """Samples 0.2 s apart, a 5 s gap: displacements 1 s apart, end to start, none across the gap."""
+    from fusion.estimation.inputs import VoPositionObs, vo_displacements
+
+    t = np.concatenate([np.arange(0, 3.01, 0.2), np.arange(8.0, 10.01, 0.2)])
+    ned = np.column_stack([t, 2 * t, np.zeros(len(t))])
+    d = vo_displacements(VoPositionObs(t, ned, np.full((len(t), 3), 0.03)), 1.0, 3.0)
+    assert [(round(x.t0, 1), round(x.t1, 1)) for x in d] == [(0.0, 1.0), (1.0, 2.0), (2.0, 3.0), (8.0, 9.0), (9.0, 10.0)]
+    assert np.allclose(d[0].d_ne, [1.0, 2.0]) and np.allclose(d[0].sigma_ne, 0.03 * np.sqrt(2))

@@ -518,7 +518,7 @@ class GraphSmoother:
         w = self.sc.wheel
         self.new_values.insert(S(k), np.array([self.scale_est]))
         self.new_stamps[S(k)] = t
-        if self.keep_graph:
+        if self.keep_graph and not self.full_values.exists(S(k)):  # (a re-anchor re-makes keyframe k)
             self.full_values.insert(S(k), np.array([self.scale_est]))
         forgotten = self.mode in ("fixed-lag", "online") and t - self._scale_t > 0.5 * self.gc.lag_s
         if self._scale_k is None or forgotten:
@@ -828,10 +828,14 @@ def feed(smoother: GraphSmoother, inputs: Inputs, t_init: float, progress: Calla
             events.append((float(t) + (late or {}).get(i, 0.0), 1, i))
     if inputs.vo_position is not None:
         events += [(float(t), 2, i) for i, t in enumerate(inputs.vo_position.t) if t > t_init]
-    disp = [i for i, d in enumerate(inputs.vo_displacement) if d.t0 > t_init]
-    if disp:
-        events.append((inputs.vo_displacement[disp[0]].t0, 5, -1))  # the chain's start
-        events += [(inputs.vo_displacement[i].t1, 5, i) for i in disp]
+    prev_end = None
+    for i, d in enumerate(inputs.vo_displacement):
+        if d.t0 <= t_init:
+            continue
+        if prev_end is None or abs(d.t0 - prev_end) > 1e-9:
+            events.append((d.t0, 5, -1))  # the start of a chain: a keyframe there
+        events.append((d.t1, 5, i))
+        prev_end = d.t1
     for i, m in enumerate(inputs.vo):
         if m.t0 < t_init:
             continue

@@ -63,11 +63,15 @@ class VoDisplacement:
     sigma_ne: np.ndarray
 
 
-def vo_displacements(obs: VoPositionObs, interval_s: float) -> tuple[VoDisplacement, ...]:
+def vo_displacements(obs: VoPositionObs, interval_s: float, max_interval_s: float = np.inf) -> tuple[VoDisplacement, ...]:
     """Consecutive displacements between samples at least ``interval_s`` apart (each sample used once as an
-    end and once as a start, so the chain covers the track without overlap)."""
+    end and once as a start, so the chain covers the track without overlap). A gap between two samples
+    longer than ``max_interval_s`` breaks the chain: the next displacement starts after it."""
     out, i = [], 0
     for j in range(1, len(obs.t)):
+        if obs.t[j] - obs.t[j - 1] > max_interval_s:
+            i = j
+            continue
         if obs.t[j] - obs.t[i] >= interval_s - 1e-9:
             out.append(VoDisplacement(float(obs.t[i]), float(obs.t[j]), obs.ned[j, :2] - obs.ned[i, :2],
                                       np.hypot(obs.sigma[i, :2], obs.sigma[j, :2])))
@@ -198,7 +202,7 @@ def prepare_inputs(dataset, cfg: Config, ablation: Ablation = Ablation(),
         sig = np.where(np.isfinite(vps.sigma_ned_m), vps.sigma_ned_m, c.sigma_default_m)
         vop = VoPositionObs(vps.stamp_s, ned, np.maximum(sig, c.sigma_floor_m))
         if c.mode == "relative":
-            vod = vo_displacements(vop, c.interval_s)
+            vod = vo_displacements(vop, c.interval_s, c.max_interval_s)
             vop = None
             notes.append(f"VO positions used as {len(vod)} displacements {c.interval_s:g} s or more apart")
     body_vo: tuple[BodyVo, ...] = ()
