@@ -902,7 +902,7 @@ def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callab
             notes.append(f"batch: {optimizer.iterations()} LM iterations, error {smoother.full_graph.error(values):.1f}"
                          f" -> {smoother.full_graph.error(result):.1f}")
         except RuntimeError as exc:
-            notes.append(f"batch: LM failed ({str(exc).splitlines()[0]}); the iSAM2 estimate is returned")
+            notes.append(f"batch: LM failed ({' '.join(str(exc).split())[:160]}); the iSAM2 estimate is returned")
             result = values
         ests = [_estimate_in(result, k, smoother.kf_t[k]) for k in sorted(smoother.kf_est) if result.exists(X(k))]
         covs = None
@@ -911,7 +911,7 @@ def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callab
                 marg = gtsam.Marginals(smoother.full_graph, result)
                 covs = {e.key: (marg.marginalCovariance(X(e.key)), marg.marginalCovariance(V(e.key)), None) for e in ests}
             except RuntimeError as exc:
-                notes.append(f"batch: marginals failed ({str(exc).splitlines()[0]})")
+                notes.append(f"batch: marginals failed ({' '.join(str(exc).split())[:160]})")
         trajectories["smoothed"] = _trajectory("batch", ests, False, covs)
     else:
         sm = smoother.smoothed()
