@@ -230,6 +230,9 @@ class GraphConfig(_Model):
                                      "from velocity; < 3e-3 makes Cholesky fail) [m/s/sqrt(Hz)]")
     filtered_covariance: bool = Field(True, description="marginal covariance of each filtered estimate")
     smoothed_covariance: bool = Field(True, description="marginal covariance of every smoothed keyframe")
+    fixed_lag_covariance_interval_s: float = Field(1.0, ge=0, description="fixed-lag: the smoothed covariance "
+                                                   "of at most one keyframe per this interval, taken as it leaves "
+                                                   "the window (each costs a marginal; 0 = every keyframe) [s]")
     imu_history_s: float = Field(3.0, gt=0, description="IMU kept to attach late measurements by preintegration [s]")
     batch_max_iterations: int = Field(100, ge=1, description="batch: Levenberg-Marquardt iterations")
     export_imu_rate: bool = Field(False, description="export both estimates at every IMU sample (each keyframe's "

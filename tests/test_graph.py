@@ -166,7 +166,7 @@ def test_kitti00_full_length_with_decimated_gnss(kitti00_dataset):
 def test_smoothed_and_filtered_nees_over_seeds_are_inside_the_95_percent_interval():
     """Horizontal position NEES (2 dof), time-averaged per seed, mean over 6 seeds of a 60 s urban loop
     (measured over 8 seeds: smoothed 1.79, filtered 1.90), for iSAM2 and for the fixed-lag smoothed estimate
-    (its covariance kept as each keyframe leaves the window). Interval: the 95 % chi-square interval of
+    (its covariance kept as a keyframe leaves the window, one a second). Interval: the 95 % chi-square interval of
     the mean of 6 runs, [chi2(0.025, 12) / 6, chi2(0.975, 12) / 6] = [0.73, 3.88]."""
     from scipy.stats import chi2
 
@@ -180,10 +180,14 @@ def test_smoothed_and_filtered_nees_over_seeds_are_inside_the_95_percent_interva
         gt = ds.recording.ground_truth
         for key in vals:
             tr = fl.trajectories["smoothed"] if key.startswith("fixed-lag") else r.trajectories[key]
-            assert np.isfinite(tr.doc_cov[:, :2, :2]).all()
-            j = np.searchsorted(gt.stamp_s, tr.t - 1e-9)
-            e = np.column_stack([tr.p_ned[:, 1] - gt.ned_p_body[j, 1], tr.p_ned[:, 0] - gt.ned_p_body[j, 0]])
-            P = tr.doc_cov[:, :2, :2]
+            ok = np.isfinite(tr.doc_cov[:, :2, :2]).all(axis=(1, 2))
+            if key.startswith("fixed-lag"):  # one covariance per graph.fixed_lag_covariance_interval_s (1 s)
+                assert ok.sum() >= 0.9 * (tr.t[-1] - tr.t[0]) and (tr.t[-1] - tr.t[0]) > 50
+            else:
+                assert ok.all()
+            j = np.searchsorted(gt.stamp_s, tr.t[ok] - 1e-9)
+            e = np.column_stack([tr.p_ned[ok, 1] - gt.ned_p_body[j, 1], tr.p_ned[ok, 0] - gt.ned_p_body[j, 0]])
+            P = tr.doc_cov[ok, :2, :2]
             vals[key].append(float(nees(e, P).mean()))
     lo, hi = chi2.ppf(0.025, 12) / 6, chi2.ppf(0.975, 12) / 6
     for key, v in vals.items():

@@ -288,6 +288,7 @@ class GraphSmoother:
         self.kf_t: list[float] = []
         self.kf_est: dict[int, Estimate] = {}  # latest (filtered) estimate of each key at insertion time
         self.left_window: dict[int, Estimate] = {}
+        self._cov_t = -np.inf  # fixed-lag: time of the last leaving keyframe given a covariance
         self.imu_t: list[float] = []
         self.imu_a: list[np.ndarray] = []
         self.imu_w: list[np.ndarray] = []
@@ -336,6 +337,7 @@ class GraphSmoother:
         batch mode already links this keyframe to the earlier ones, so the anchor priors stay out of it)."""
         c = self.sc.init
         k = len(self.kf_t)
+        self.first_kf = k  # keyframes before it belong to an earlier solver (a re-anchor)
         pose = gtsam.Pose3(gtsam.Rot3(init.ned_R_body), init.p_ned)
         bias = bias or gtsam.imuBias.ConstantBias()
         if cov_pose is None:
@@ -398,9 +400,11 @@ class GraphSmoother:
                 continue
             e = Estimate(self.kf_t[k], k, self._estimate("X", k), np.asarray(self._estimate("V", k)),
                          self._estimate("B", k))
-            if self.gc.smoothed_covariance and self.mode == "fixed-lag":  # (online: latency first, none)
+            if self.gc.smoothed_covariance and self.mode == "fixed-lag" \
+                    and self.kf_t[k] - self._cov_t >= self.gc.fixed_lag_covariance_interval_s:  # (online: none)
                 try:
                     e.cov_pose, e.cov_vel, e.cov_pose_vel = self._joint_covariance(k)
+                    self._cov_t = self.kf_t[k]
                 except (RuntimeError, IndexError):  # a near-singular marginal: the estimate without one
                     pass
             self.left_window[k] = e
@@ -565,9 +569,10 @@ class GraphSmoother:
             d: VoDisplacement | None = p.data
             if d is None:  # the start of the chain: the keyframe only
                 return
-            i = self._keyframe_at(d.t0)
-            if i is None:
-                self.stats.notes.append(f"t={d.t1:.2f}: VO displacement without a keyframe at its start, skipped")
+            i = self._keyframe_at(d.t0, self.gc.keyframe_merge_s)  # (its start may have been merged, above)
+            if i is None or i < self.first_kf:
+                self.stats.notes.append(f"t={d.t1:.2f}: VO displacement without a keyframe at its start in this "
+                                        "solver, skipped")
                 return
             c = self.sc.vo_position
             model = _robust(c.robust, c.robust_k, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(d.sigma_ne, float)))
@@ -575,7 +580,7 @@ class GraphSmoother:
         elif p.kind == "vo":
             vo: BodyVo = p.data
             i = self._keyframe_at(vo.t0)
-            if i is None:
+            if i is None or i < self.first_kf:  # its start is not in this solver (before a re-anchor)
                 return
             c = self.sc.vo
             pose_i = self.kf_est[i].pose if i in self.kf_est else self.new_values.atPose3(X(i))
@@ -586,7 +591,10 @@ class GraphSmoother:
                 self._add(f)
 
     def _keyframe_at(self, t: float, tol: float = 1e-6) -> int | None:
+        """The keyframe nearest to ``t`` within ``tol``, or None."""
         i = bisect_right(self.kf_t, t + tol) - 1
+        if i > 0 and abs(self.kf_t[i - 1] - t) < abs(self.kf_t[i] - t):
+            i -= 1
         if i >= 0 and abs(self.kf_t[i] - t) <= tol:
             return i
         return None
@@ -716,6 +724,12 @@ class GraphSmoother:
         due = []
         while self.pending and self.pending[0].t <= cand + 1e-9:
             due.append(self.pending.pop(0))
+        if due and 0 <= cand - self.kf_t[-1] < self.gc.keyframe_merge_s and all(p.kind == "vo_displacement" for p in due):
+            # metric odometry a few ms after the newest keyframe: attached to it (a keyframe microseconds long
+            # makes a near-singular IMU factor; the displacement's time error is speed x < keyframe_merge_s)
+            for p in due:
+                self._attach(len(self.kf_t) - 1, p)
+            return self._next_keyframe_time(t)
         if due and due[0].kind == "gnss" and 1e-6 < cand - self.kf_t[-1] < self.gc.keyframe_merge_s \
                 and all(p.kind == "gnss" for p in due):
             # just after the newest keyframe: attach by preintegration instead of a keyframe a few ms long
