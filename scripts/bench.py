@@ -567,10 +567,8 @@ def accuracy() -> None:
 def _rover_ablation(ds, c) -> None:
     from dataclasses import replace
 
-    from fusion.core.metrics import consistency, evaluate
-    from fusion.estimation.ekf_runner import run_ekf
     from fusion.estimation.inputs import Ablation, prepare_inputs
-    from fusion.tools.compare import error_series
+    from fusion.tools.compare import run_comparison
 
     gt = ds.recording.ground_truth
     fixes = c.model_copy(update={"sensors": c.sensors.model_copy(update={
@@ -582,11 +580,9 @@ def _rover_ablation(ds, c) -> None:
                                ("VO positions as fixes", ds, fixes, Ablation()),
                                ("no VO", ds, c, Ablation(no_vo=True)),
                                ("raw clocks, VO positions as fixes (before)", raw, fixes, Ablation())):
-        tr = run_ekf(prepare_inputs(d, cfg, abl), cfg.ekf).trajectories["ekf"]
-        m = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body)
-        e = error_series(tr, gt, m["alignment"])
+        m = run_comparison(prepare_inputs(d, cfg, abl), cfg, ["ekf"], gt, []).metrics["ekf"]  # as fusion compare
         print(f"    ekf, {label:42s}: horizontal {m['ate']['horizontal']['rmse']:.2f} m, rotation "
-              f"{m['ate']['rotation_deg']['rmse']:.1f} deg, NEES {consistency(e['err'], e['cov'])['mean']:.1f}")
+              f"{m['ate']['rotation_deg']['rmse']:.1f} deg, NEES {m['consistency']['position_horizontal']['mean']:.1f}")
 
 
 @case

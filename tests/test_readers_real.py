@@ -258,21 +258,16 @@ def test_planetary_rover_accuracy(tmp_path):
     the clocks seconds apart and the drifting VO positions used as 8 cm fixes)."""
     src = shared("planetary_rover")
     from fusion.config import load_config
-    from fusion.core.metrics import Align, consistency, evaluate
-    from fusion.estimation.ekf_runner import run_ekf
     from fusion.estimation.inputs import prepare_inputs
-    from fusion.tools.compare import error_series
+    from fusion.tools.compare import run_comparison
     from fusion.tools.readers import planetary_rover
 
     ds = read_dataset(write_dataset(planetary_rover.convert(src), tmp_path / "p"))
     cfg = load_config(ROOT / "data" / "configs" / "planetary-rover.yaml")
     inputs = prepare_inputs(ds, cfg)
     assert inputs.vo_position is None and len(inputs.vo_displacement) > 300
-    tr = run_ekf(inputs, cfg.ekf).trajectories["ekf"]
-    gt = ds.recording.ground_truth
-    m = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align=Align.SE3)
-    s = error_series(tr, gt, m["alignment"])
-    c = consistency(s["err"], s["cov"])
+    m = run_comparison(inputs, cfg, ["ekf"], ds.recording.ground_truth, []).metrics["ekf"]  # as fusion compare
+    c = m["consistency"]["position_horizontal"]
     print(f"\nrover EKF: horizontal ATE {m['ate']['horizontal']['rmse']:.2f} m, NEES {c['mean']:.1f}")
     assert m["ate"]["horizontal"]["rmse"] < 1.2
     assert c["mean"] < 10
