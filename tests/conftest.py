@@ -29,3 +29,18 @@ def kitti00_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("kitti00") / "ds"
     write_dataset(kitti_gtsam.convert("default", ROOT / "data" / "kitti00_groundtruth"), out)
     return out
+
+
+def evo_ape(t, p_ref, q_ref, p_est, q_est, align: bool = True, correct_scale: bool = True):
+    """evo's translation APE statistics (the independent implementation users know), after its Umeyama
+    alignment when ``align``; returns (statistics, reference, aligned estimate) as evo trajectories."""
+    from evo.core import metrics as em
+    from evo.core.trajectory import PoseTrajectory3D
+
+    ref = PoseTrajectory3D(positions_xyz=p_ref, orientations_quat_wxyz=q_ref, timestamps=t)
+    est = PoseTrajectory3D(positions_xyz=p_est, orientations_quat_wxyz=q_est, timestamps=t)
+    if align:
+        est.align(ref, correct_scale=correct_scale)
+    ape = em.APE(em.PoseRelation.translation_part)
+    ape.process_data((ref, est))
+    return ape.get_all_statistics(), ref, est

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import evo_ape
 
 from fusion.core import metrics as M
 from fusion.core.frames import euler_zyx_to_rot, rot_to_quat_wxyz
@@ -49,19 +50,12 @@ def test_association_interpolates_the_reference():
 @pytest.mark.parametrize("mode,evo_flags", [("none", (False, False)), ("se3", (True, False)), ("sim3", (True, True))])
 def test_ate_and_rpe_equal_evo(mode, evo_flags):
     from evo.core import metrics as em
-    from evo.core.trajectory import PoseTrajectory3D
 
     t, p, q = _traj()
     pe, qe = _perturb(t, p, q, scale=1.05 if mode == "sim3" else 1.0)
     ours = M.evaluate(t, pe, qe, t, p, q, align=mode, rpe_delta_m=10.0)
-    ref = PoseTrajectory3D(positions_xyz=p, orientations_quat_wxyz=q, timestamps=t)
-    est = PoseTrajectory3D(positions_xyz=pe, orientations_quat_wxyz=qe, timestamps=t)
     align, scale = evo_flags
-    if align:
-        est.align(ref, correct_scale=scale)
-    ape = em.APE(em.PoseRelation.translation_part)
-    ape.process_data((ref, est))
-    st = ape.get_all_statistics()
+    st, ref, est = evo_ape(t, p, q, pe, qe, align, scale)
     for k in ("rmse", "mean", "median", "max"):
         assert ours["ate"][k] == pytest.approx(st[k], abs=1e-6)
     rpe = em.RPE(em.PoseRelation.translation_part, delta=10.0, delta_unit=em.Unit.meters, all_pairs=False,
@@ -82,9 +76,6 @@ def test_a_tilted_frame_on_a_straight_path_needs_level_false():
     """A straight 60 m path whose estimate lives in a frame tilted by 0.3 deg (a VO's first camera): the
     yaw-only fallback for level estimates cannot remove the tilt; ``level=False`` fits it away and equals
     evo's Sim(3). The rotation from the start ignores the frames altogether."""
-    from evo.core import metrics as em
-    from evo.core.trajectory import PoseTrajectory3D
-
     rng = np.random.default_rng(3)
     t = np.arange(51) * 0.1
     p = np.column_stack([1.2 * np.arange(51), 0.02 * np.sin(t), np.zeros(51)])
@@ -97,10 +88,5 @@ def test_a_tilted_frame_on_a_straight_path_needs_level_false():
     assert level["align"] == "sim3-yaw" and free["align"] == "sim3"
     assert level["ate"]["vertical"]["rmse"] > 0.05  # 0.3 deg over +-30 m, about 0.09 m RMS
     assert free["ate"]["rmse"] < 0.012
-    ref = PoseTrajectory3D(positions_xyz=p, orientations_quat_wxyz=q, timestamps=t)
-    est = PoseTrajectory3D(positions_xyz=pe, orientations_quat_wxyz=qe, timestamps=t)
-    est.align(ref, correct_scale=True)
-    ape = em.APE(em.PoseRelation.translation_part)
-    ape.process_data((ref, est))
-    assert free["ate"]["rmse"] == pytest.approx(ape.get_statistic(em.StatisticsType.rmse), abs=1e-9)
+    assert free["ate"]["rmse"] == pytest.approx(evo_ape(t, p, q, pe, qe)[0]["rmse"], abs=1e-9)
     assert free["rotation_from_start_deg"]["max"] < 1e-4 and level["rotation_from_start_deg"]["max"] < 1e-4

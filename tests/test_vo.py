@@ -24,6 +24,7 @@ from vo.config import VoConfig
 from vo.odometry import STATUSES, MonoVO
 
 from conftest import SHARED as DATA  # noqa: E402  (../shared/data, or $FUSION_SHARED_DATA)
+from conftest import evo_ape  # noqa: E402
 KITTI = DATA / "kitti06_clip"
 EUROC = DATA / "euroc_v1_01_micro"
 
@@ -104,9 +105,6 @@ def test_real_kitti06_clip(kitti, backend, ate_bound):
     VO's world is its first camera frame; evo's figure, checked here) under ``ate_bound``: the textbook recipe
     reaches 0.043 m only with the truth's scale at each frame (``scripts/bench.py vo_kitti06``). Rotation from
     the start < 1.2 deg (no alignment: on this straight path the alignment's roll is loosely determined)."""
-    from evo.core import metrics as em
-    from evo.core.trajectory import PoseTrajectory3D
-
     from fusion.core.frames import rot_to_quat_wxyz
 
     res, sensor = run_vo(kitti, VoConfig(backend=backend))
@@ -119,12 +117,8 @@ def test_real_kitti06_clip(kitti, backend, ate_bound):
     gt = kitti.recording.ground_truth
     t, p, R = body_trajectory(res, body_R_cam(sensor))
     j = np.searchsorted(gt.stamp_s, t)
-    ref = PoseTrajectory3D(positions_xyz=gt.ned_p_body[j], orientations_quat_wxyz=gt.ned_q_body[j], timestamps=t)
-    est = PoseTrajectory3D(positions_xyz=p, orientations_quat_wxyz=rot_to_quat_wxyz(R), timestamps=t)
-    est.align(ref, correct_scale=True)
-    ape = em.APE(em.PoseRelation.translation_part)
-    ape.process_data((ref, est))
-    assert m["ate"]["rmse"] == pytest.approx(ape.get_statistic(em.StatisticsType.rmse), abs=1e-6)
+    evo = evo_ape(t, gt.ned_p_body[j], gt.ned_q_body[j], p, rot_to_quat_wxyz(R))[0]
+    assert m["ate"]["rmse"] == pytest.approx(evo["rmse"], abs=1e-6)
 
 
 @pytest.mark.skipif(not EUROC.is_dir(), reason="../shared/data/euroc_v1_01_micro not present")
