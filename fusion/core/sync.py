@@ -154,12 +154,10 @@ def moving_average(stamp_s: np.ndarray, x: np.ndarray, window_s: float) -> np.nd
     x = np.asarray(x, float)
     if window_s <= 0 or len(x) < 3:
         return x
+    from scipy.ndimage import uniform_filter1d
+
     n = max(1, int(round(window_s / float(np.median(np.diff(stamp_s))))))
-    if n < 2:
-        return x
-    k = np.ones(n) / n
-    pad = (n // 2, n - 1 - n // 2)
-    return np.convolve(np.pad(x, pad, mode="edge"), k, mode="valid")
+    return uniform_filter1d(x, n, mode="nearest") if n >= 2 else x
 
 
 def course_rate(stamp_s: np.ndarray, course_rad: np.ndarray, speed_mps: np.ndarray,
