@@ -129,7 +129,11 @@ def test_planetary_rover(tmp_path):
 
     assert vo_increment_error(0.0) < 0.45 and vo_increment_error(0.0) < min(vo_increment_error(-3), vo_increment_error(3))
     assert vo_increment_error(-vo_off) > 2 * vo_increment_error(0.0)  # without the offset
-    # `fusion info --estimate-clock-offset` on the converted dataset: what remains to add is ~0
+    # `fusion info --estimate-clock-offset` on the converted dataset, with the converter's own settings (the
+    # config file's): what remains to add is ~0
+    from fusion.config import load_config
+
+    assert load_config(ROOT / "data" / "configs" / "planetary-rover.yaml").sync == planetary_rover.ROVER_SYNC
     r = subprocess.run([sys.executable, "-m", "fusion.cli", "info", str(tmp_path / "p"), "--estimate-clock-offset",
                         "--config", str(ROOT / "data" / "configs" / "planetary-rover.yaml"), "--json",
                         str(tmp_path / "info.json")], capture_output=True, text=True, timeout=300)

@@ -27,12 +27,16 @@ import numpy as np
 from fusion.core.frames import FRD_R_FLU, NED_R_ENU, quat_wxyz_to_rot, rot_to_quat_wxyz, rot_z
 from fusion.core.geodesy import Datum, geodetic_to_ned
 from fusion.core.measurements import FixQuality, GnssStream, GroundTruth, ImuStream, Recording, VoPositionStream
+from fusion.config import SyncConfig
 from fusion.core.sync import estimate_stream_offsets
 from fusion.errors import DataError
 from fusion.tools.dataset import Dataset, DatasetMeta, DatumMeta, GroundTruthMeta, ImuNoise, Sensor
 from fusion.tools.readers.common import check_times
 
 UTM_EPSG = "EPSG:32618"
+# the rover is slow and its GNSS course noisy: 4 s averaging, courses above 0.2 m/s, a +-20 s search
+# (the same settings as data/configs/planetary-rover.yaml gives `fusion info --estimate-clock-offset`)
+ROVER_SYNC = SyncConfig(max_offset_s=20.0, min_speed_mps=0.2, course_smooth_s=4.0)
 WGS84_A, WGS84_E2 = 6378137.0, 6.69437999014e-3
 
 
@@ -128,16 +132,17 @@ def convert(src: str | Path, gnss_file: str = "gnss_planetary.mat") -> Dataset:
 
 def _clock_offsets(imu: ImuStream, gnss: GnssStream, vo: VoPositionStream, datum: Datum) -> tuple[dict[str, float], str]:
     """NaveGo's three streams are on clocks seconds apart (the IMU's yaw rate leads the GNSS course's by ~4 s,
-    the VO track's lags by ~8 s). Estimated here from the data alone by yaw-rate correlation (the rover is
-    slow and its GNSS course noisy: 4 s averaging, courses above 0.2 m/s, a +-20 s search); an estimate under
-    correlation 0.5 is not applied."""
+    the VO track's lags by ~8 s). Estimated here from the data alone by yaw-rate correlation (``ROVER_SYNC``);
+    an estimate under its ``min_correlation`` is not applied."""
+    sc = ROVER_SYNC
     est = estimate_stream_offsets(imu.stamp_s, imu.gyro_radps[:, 2], gnss.stamp_s, gnss.course_rad, gnss.speed_mps,
                                   {"vo0": (vo.stamp_s, geodetic_to_ned(vo.lat_deg, vo.lon_deg, vo.alt_m, datum))},
-                                  max_offset_s=20.0, min_speed_mps=0.2, smooth_s=4.0)
+                                  max_offset_s=sc.max_offset_s, min_speed_mps=sc.min_speed_mps,
+                                  smooth_s=sc.course_smooth_s)
     offsets, parts = {}, []
     for key, sid in (("imu", "imu0"), ("vo0", "vo0")):
         e = est.get(key, "not estimated")
-        ok = not isinstance(e, str) and e.correlation >= 0.5
+        ok = not isinstance(e, str) and e.correlation >= sc.min_correlation
         offsets[sid] = float(e.offset_s) if ok else 0.0
         parts.append(f"{sid} {e.offset_s:+.3f} s (correlation {e.correlation:.2f}{'' if ok else ', not applied'})"
                      if not isinstance(e, str) else f"{sid}: {e}")
