@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from fusion.errors import DataError
-from fusion.tools.atomic import write_text_atomic
+from fusion.fileio.atomic import write_text_atomic
 
 
 @dataclass(frozen=True)

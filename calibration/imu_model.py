@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from fusion.errors import ConfigError
-from fusion.tools.yamlfile import read_mapping
+from fusion.fileio.yamlfile import read_mapping
 
 Vec3 = tuple[float, float, float]
 

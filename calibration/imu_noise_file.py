@@ -11,7 +11,7 @@ import math
 from pathlib import Path
 
 from fusion.errors import ConfigError
-from fusion.tools.yamlfile import read_mapping
+from fusion.fileio.yamlfile import read_mapping
 
 KEYS = ("accelerometer_noise_density", "accelerometer_random_walk", "gyroscope_noise_density",
         "gyroscope_random_walk")

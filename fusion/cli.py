@@ -120,7 +120,7 @@ def info(
     summary = summarise(ds, cfg, estimate_offsets=estimate_clock_offset or cfg.sync.estimate_offsets)
     render_summary(summary)
     if json_out is not None:
-        from fusion.tools.atomic import write_text_atomic
+        from fusion.fileio.atomic import write_text_atomic
 
         write_text_atomic(json_out, json.dumps(summary, indent=2) + "\n")
 
@@ -280,7 +280,7 @@ def run(
 
     from fusion.config import dump_config
     from fusion.estimation.api import run_estimator
-    from fusion.tools.atomic import write_text_atomic
+    from fusion.fileio.atomic import write_text_atomic
     from fusion.tools.outputs import evaluate_result, updates_table, write_json, write_trajectory
 
     cfg, ds, inputs, vo_quality, _ = _prepare(dataset, config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel)

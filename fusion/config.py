@@ -13,7 +13,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from fusion.errors import ConfigError
-from fusion.tools.yamlfile import read_mapping
+from fusion.fileio.yamlfile import read_mapping
 from vo.config import VoConfig
 
 

@@ -16,7 +16,7 @@ from typing import Annotated, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from fusion.errors import ConfigError
-from fusion.tools.yamlfile import parse_mapping, read_mapping
+from fusion.fileio.yamlfile import parse_mapping, read_mapping
 
 Vec3 = tuple[float, float, float]
 

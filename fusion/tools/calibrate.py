@@ -22,7 +22,7 @@ from calibration.imu_noise_file import format_kalibr_imu
 from fusion.config import ValidationConfig
 from fusion.core.measurements import ImuStream
 from fusion.errors import DataError
-from fusion.tools.atomic import write_text_atomic
+from fusion.fileio.atomic import write_text_atomic
 from fusion.tools.dataset import Sensor, SensorKind, imu_stream, read_dataset, schema
 from fusion.tools.report import HtmlReport, figure
 from fusion.tools.table import read_table
@@ -293,7 +293,7 @@ def write_calibration_captures(scen, seed: int, out_dir: Path, *, overwrite: boo
     (plain IMU CSV, SI units, with ``temp_c``) + ``imu_truth.yaml``."""
     from fusion.sim.camera import camera_model, render_chessboards
     from fusion.sim.captures import imu_truth, static_imu_logs
-    from fusion.tools.atomic import atomic_directory
+    from fusion.fileio.atomic import atomic_directory
 
     ss = np.random.SeedSequence(seed)
     rng_cam, rng_imu = (np.random.Generator(np.random.PCG64(s)) for s in ss.spawn(2))

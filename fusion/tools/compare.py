@@ -20,7 +20,7 @@ from fusion.core.measurements import GroundTruth
 from fusion.core.metrics import consistency, outage_drift
 from fusion.estimation.inputs import Inputs
 from fusion.estimation.result import RunResult, Trajectory
-from fusion.tools.atomic import write_text_atomic
+from fusion.fileio.atomic import write_text_atomic
 from fusion.tools.outputs import evaluate_result, updates_table, write_json, write_trajectory
 from fusion.tools.report import HtmlReport, figure
 

@@ -30,7 +30,7 @@ from fusion.core.measurements import (
     WheelSpeedStream,
 )
 from fusion.errors import DataError, Issue
-from fusion.tools.atomic import atomic_directory, write_text_atomic
+from fusion.fileio.atomic import atomic_directory, write_text_atomic
 from fusion.tools.table import Column, format_table, read_table
 from fusion.tools.tum import format_tum
 from fusion.units import AccelUnit, GyroUnit  # noqa: F401  (re-exported: dataset.AccelUnit)

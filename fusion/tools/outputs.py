@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion.estimation.result import DOC_STATE, RunResult, Trajectory
-from fusion.tools.atomic import write_text_atomic
+from fusion.fileio.atomic import write_text_atomic
 from fusion.tools.table import format_table
 from fusion.tools.tum import format_tum
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion.errors import DataError
-from fusion.tools.atomic import write_text_atomic
+from fusion.fileio.atomic import write_text_atomic
 
 
 def format_tum(stamp_s: np.ndarray, ned_p_body: np.ndarray, ned_q_body_wxyz: np.ndarray) -> str:

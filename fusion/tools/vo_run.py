@@ -23,7 +23,7 @@ from calibration.camera_model import read_camera_yaml
 from fusion.core.frames import FRD_R_CAMOPT, quat_wxyz_to_rot, rot_to_euler_zyx, rot_to_quat_wxyz
 from fusion.core.measurements import CameraStream, VoMeasurement
 from fusion.errors import DataError
-from fusion.tools.atomic import write_text_atomic
+from fusion.fileio.atomic import write_text_atomic
 from fusion.tools.dataset import Dataset, SensorKind
 from fusion.tools.table import Column, format_table, read_table
 from fusion.tools.tum import format_tum
