@@ -21,6 +21,60 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="IMU + GNSS + camera trajectory estimation: convert, validate and inspect datasets.")
 
 
+_DEBUG = False  # set by the global --debug option
+
+
+def _version(value: bool) -> None:
+    if value:
+        from fusion import __version__
+
+        typer.echo(f"fusion {__version__}")
+        raise typer.Exit()
+
+
+class _NoteHandler:
+    """Prints the library's warnings (``fusion.*`` loggers: leftovers removed, ...) as ``note:`` lines."""
+
+    @staticmethod
+    def install() -> None:
+        import logging
+
+        class Handler(logging.Handler):
+            def emit(self, record):
+                typer.echo(f"note: {record.getMessage()}", err=True)
+
+        root = logging.getLogger("fusion")
+        if not any(type(h).__name__ == "Handler" and getattr(h, "_fusion_cli", False) for h in root.handlers):
+            h = Handler(logging.WARNING)
+            h._fusion_cli = True
+            root.addHandler(h)
+        root.setLevel(logging.WARNING)
+        root.propagate = False
+
+
+@app.callback()
+def _main(
+    debug: Annotated[bool, typer.Option("--debug", help="print the traceback of an error")] = False,
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="print the version and exit")] = False,
+) -> None:
+    """IMU + GNSS + camera trajectory estimation: convert, validate and inspect datasets."""
+    global _DEBUG
+    _DEBUG = debug
+    _NoteHandler.install()
+
+
+def _os_message(exc: OSError) -> str:
+    """``path: reason`` of an OS error (permission, a folder where a file was expected, disk full, ...)."""
+    what = exc.strerror or type(exc).__name__
+    if isinstance(exc, IsADirectoryError):
+        what = "is a folder, expected a file"
+    elif isinstance(exc, PermissionError):
+        what = "permission denied"
+    where = f"{exc.filename}: " if exc.filename else ""
+    return f"{where}{what}" + (f" (and {exc.filename2})" if getattr(exc, "filename2", None) else "")
+
+
 def _fail(message: str, code: int = 1) -> None:
     from rich.console import Console
 
@@ -35,12 +89,26 @@ def _handle_errors(fn):
 
         try:
             return fn(*args, **kwargs)
-        except FusionError as exc:
-            _fail(str(exc).replace("[", r"\["))
-        except FileExistsError as exc:
-            _fail(str(exc))
-        except KeyboardInterrupt:
-            _fail("interrupted; no partial output was left", 130)
+        except typer.Exit:
+            raise
+        except BaseException as exc:
+            if _DEBUG and not isinstance(exc, SystemExit):
+                import traceback
+
+                traceback.print_exc()
+            if isinstance(exc, FusionError):
+                _fail(str(exc).replace("[", r"\["))
+            if isinstance(exc, FileExistsError):
+                _fail(str(exc).replace("[", r"\["))
+            if isinstance(exc, KeyboardInterrupt):
+                _fail("interrupted; no partial output was left", 130)
+            if isinstance(exc, OSError):
+                _fail(_os_message(exc).replace("[", r"\["))
+            if isinstance(exc, Exception):  # a bug: one line, the traceback with --debug
+                msg = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+                _fail(msg.replace("[", r"\[") + ("" if _DEBUG else " (internal error; `fusion --debug ...` "
+                                                  "shows the traceback)"))
+            raise
 
     return wrapper
 
@@ -71,11 +139,13 @@ def convert(
 ) -> None:
     """Convert a recorded dataset into the project's dataset format (written atomically)."""
     from fusion.tools import convert as conv
-    from fusion.tools.dataset import write_dataset
+    from fusion.tools.dataset import check_dataset_target, write_dataset
 
+    inputs = [p for p in (None if fmt == SourceFormat.KITTI_GTSAM and src == "default" else src, ground_truth) if p]
+    check_dataset_target(out_dir, overwrite=force, protect=inputs)  # before the conversion starts
     dataset, messages = conv.convert(fmt.value, src, ground_truth=ground_truth, gnss_file=gnss_file, strict=strict,
                                     rate_hz=rate, gyro_unit=gyro_unit, accel_unit=accel_unit)
-    write_dataset(dataset, out_dir, overwrite=force)
+    write_dataset(dataset, out_dir, overwrite=force, protect=inputs)
     for m in messages:
         typer.echo(f"note: {m}")
     counts = ", ".join(f"{k} {len(s)}" for k, s in dataset.recording.streams.items())
@@ -143,7 +213,10 @@ def simulate(
 
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate as run_simulation
-    from fusion.tools.dataset import write_dataset
+    from fusion.tools.dataset import check_dataset_target, write_dataset
+
+    inputs = [p for p in (scenario if Path(scenario).is_file() else None, config) if p]
+    check_dataset_target(out_dir, overwrite=force, protect=inputs)  # before the simulation starts
 
     overrides = {}
     if duration is not None:
@@ -162,7 +235,7 @@ def simulate(
 
             raise ConfigError(f"scenario {scen.name}: {exc}") from None
         status.update("writing")
-        write_dataset(dataset, out_dir, overwrite=force)
+        write_dataset(dataset, out_dir, overwrite=force, protect=inputs)
     counts = ", ".join(f"{k} {len(s)}" for k, s in dataset.recording.streams.items())
     typer.echo(f"wrote {out_dir}: {scen.name}, {scen.duration_s:g} s, seed {seed}: {counts}")
 
@@ -240,11 +313,17 @@ def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
     from fusion.errors import ConfigError
 
     out = []
+    import math
+
     for v in values:
         try:
             a, b = (float(x) for x in v.split(":"))
         except ValueError:
             raise ConfigError(f"--gnss-outage '{v}': expected T0:T1 in seconds from the start") from None
+        if not (math.isfinite(a) and math.isfinite(b)):
+            raise ConfigError(f"--gnss-outage '{v}': T0 and T1 must be finite numbers of seconds")
+        if a < 0:
+            raise ConfigError(f"--gnss-outage '{v}': T0 must be >= 0 (seconds from the start of the data)")
         if not b > a:
             raise ConfigError(f"--gnss-outage '{v}': T1 must be after T0")
         out.append((a, b))
@@ -442,6 +521,12 @@ def evaluate(
         Align(align)
     except ValueError:
         raise ConfigError(f"--align '{align}': expected none, se3, posyaw or sim3") from None
+    import math
+
+    if not (math.isfinite(rpe_delta) and rpe_delta > 0):
+        raise ConfigError(f"--rpe-delta {rpe_delta:g}: must be a positive length [m]")
+    if max_gap is not None and not (math.isfinite(max_gap) and max_gap > 0):
+        raise ConfigError(f"--max-gap {max_gap:g}: must be a positive time [s]")
     te, pe, qe = read_tum(estimate)
     tr, pr, qr = read_tum(reference)
     try:

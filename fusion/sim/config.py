@@ -16,7 +16,7 @@ from typing import Annotated, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from fusion.errors import ConfigError
-from fusion.fileio.yamlfile import parse_mapping, read_mapping
+from fusion.fileio.yamlfile import parse_mapping, read_mapping, read_text
 
 Vec3 = tuple[float, float, float]
 
@@ -293,7 +293,7 @@ def load_scenario(name_or_path: str | Path, overrides: dict | None = None,
     if str(name_or_path) in BUILTIN:
         text, where = scenario_text(str(name_or_path)), f"scenario {name_or_path}"
     elif path.is_file():
-        text, where = path.read_text(encoding="utf-8"), str(path)
+        text, where = read_text(path, "scenario file"), str(path)
     else:
         raise ConfigError(f"{name_or_path}: not a built-in scenario ({', '.join(BUILTIN)}) nor a YAML file")
     raw = parse_mapping(text, where)

@@ -299,7 +299,7 @@ def write_calibration_captures(scen, seed: int, out_dir: Path, *, overwrite: boo
     rng_cam, rng_imu = (np.random.Generator(np.random.PCG64(s)) for s in ss.spawn(2))
     views = render_chessboards(scen.camera, scen.chessboard, rng_cam)
     logs = static_imu_logs(scen, rng_imu)
-    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
+    with atomic_directory(out_dir, overwrite=overwrite, kind="calibration-captures") as tmp:
         (tmp / "camera").mkdir()
         for i, v in enumerate(views):
             if not cv2.imwrite(str(tmp / "camera" / f"board_{i:02d}.png"), v.image):

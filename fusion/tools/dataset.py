@@ -12,11 +12,12 @@ import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
-from pathlib import Path
+from pathlib import Path, PurePosixPath
+from typing import Annotated
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from fusion.config import ValidationConfig
 from fusion.core.measurements import (
@@ -31,7 +32,8 @@ from fusion.core.measurements import (
 )
 from fusion.errors import DataError, Issue
 from fusion.fileio.atomic import atomic_directory, write_text_atomic
-from fusion.tools.table import Column, format_table, read_table
+from fusion.fileio.yamlfile import safe_load, yaml_error_line
+from fusion.tools.table import Column, format_table, read_table, text_line_of
 from fusion.tools.tum import format_tum
 from fusion.units import AccelUnit, GyroUnit  # noqa: F401  (re-exported: dataset.AccelUnit)
 
@@ -75,10 +77,28 @@ class ImuNoise(_Meta):
     gyroscope_random_walk: float = Field(gt=0, description="[rad/s^2/sqrt(Hz)]")
 
 
+def _inside_dataset(rel: str | None) -> str | None:
+    """A path relative to the dataset folder that stays inside it (no absolute path, no ``..`` out of it)."""
+    if rel is None:
+        return rel
+    p = PurePosixPath(rel.replace("\\", "/"))
+    if p.is_absolute() or rel.startswith("~") or (len(rel) > 1 and rel[1] == ":"):
+        raise ValueError(f"'{rel}' must be a path relative to the dataset folder")
+    depth = 0
+    for part in p.parts:
+        depth += -1 if part == ".." else (0 if part == "." else 1)
+        if depth < 0:
+            raise ValueError(f"'{rel}' points outside the dataset folder (a dataset is one self-contained folder)")
+    return rel
+
+
+_InsidePath = Annotated[str, AfterValidator(_inside_dataset)]
+
+
 class Sensor(_Meta):
     id: str = Field(pattern=r"^[A-Za-z0-9_.-]+$")
     kind: SensorKind
-    file: str
+    file: _InsidePath
     clock_offset_s: float = 0.0
     body_T_sensor: Transform = Transform()
     description: str = ""
@@ -89,8 +109,8 @@ class Sensor(_Meta):
     # gnss: antenna phase centre in the body frame [m]
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # camera
-    calibration: str | None = None
-    image_dir: str | None = None
+    calibration: _InsidePath | None = None
+    image_dir: _InsidePath | None = None
 
     @model_validator(mode="after")
     def _kind_fields(self):
@@ -106,8 +126,8 @@ class DatumMeta(_Meta):
 
 
 class GroundTruthMeta(_Meta):
-    file: str = "ground_truth.csv"
-    tum: str = "ground_truth.tum"
+    file: _InsidePath = "ground_truth.csv"
+    tum: _InsidePath = "ground_truth.tum"
     description: str = ""
 
 
@@ -118,6 +138,12 @@ class Label(_Meta):
     t0_s: float
     t1_s: float
     note: str = ""
+
+    @model_validator(mode="after")
+    def _order(self):
+        if not self.t1_s >= self.t0_s:
+            raise ValueError(f"t1_s ({self.t1_s:g}) is before t0_s ({self.t0_s:g})")
+        return self
 
 
 class DatasetMeta(_Meta):
@@ -137,13 +163,23 @@ class DatasetMeta(_Meta):
     def _check(self):
         if self.format != FORMAT_ID:
             raise ValueError(f"format must be '{FORMAT_ID}', found '{self.format}'")
+        if not self.sensors:
+            raise ValueError("sensors is empty: a dataset needs at least one sensor stream")
         ids = [s.id for s in self.sensors]
         if len(set(ids)) != len(ids):
             raise ValueError(f"sensor ids must be unique: {ids}")
         files = [s.file for s in self.sensors]
         if len(set(files)) != len(files):
             raise ValueError(f"sensor files must be distinct: {files}")
+        if self.sensors and not any(self.master_clock in (s.id, s.kind.value) for s in self.sensors):
+            raise ValueError(f"master_clock '{self.master_clock}' names no sensor (give a sensor id: "
+                             f"{', '.join(ids)}, or a kind: {', '.join(sorted({s.kind.value for s in self.sensors}))})")
         return self
+
+    def master_sensor(self) -> Sensor:
+        """The sensor whose clock is the master: the one with that id, else the first of that kind."""
+        return next((s for s in self.sensors if s.id == self.master_clock), None) or next(
+            s for s in self.sensors if s.kind.value == self.master_clock)
 
 
 # --------------------------------------------------------------------------------------------- schemas
@@ -212,22 +248,37 @@ def _load_meta(root: Path) -> DatasetMeta:
     if not root.is_dir():
         raise DataError.at(root, None, None, "dataset folder not found")
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise DataError.at(path, None, None, "metadata file not found (is this a dataset folder?)") from None
+    except IsADirectoryError:
+        raise DataError.at(path, None, None, "is a folder, expected the YAML metadata file") from None
+    except UnicodeDecodeError as exc:
+        raise DataError.at(path, text_line_of(path, exc.start), None,
+                           f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x}); binary file or another encoding "
+                           "(save it as UTF-8)") from None
     try:
-        raw = yaml.safe_load(text)
+        raw = safe_load(text)
     except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        raise DataError.at(path, mark.line + 1 if mark else None, None, f"not valid YAML: {exc}") from None
+        what = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise DataError.at(path, yaml_error_line(exc), None, f"not valid YAML: {what}") from None
     if not isinstance(raw, dict):
         raise DataError.at(path, None, None, "expected a mapping at the top level")
     try:
         return DatasetMeta.model_validate(raw)
     except ValidationError as exc:
-        issues = [Issue(str(path), _yaml_line(text, e["loc"]), ".".join(map(str, e["loc"])) or None,
-                        "unknown key" if e["type"] == "extra_forbidden" else e["msg"]) for e in exc.errors()]
+        issues = []
+        for e in exc.errors():
+            loc = e["loc"] or _field_named_in(e["msg"])
+            issues.append(Issue(str(path), _yaml_line(text, loc), ".".join(map(str, loc)) or None,
+                                "unknown key" if e["type"] == "extra_forbidden" else e["msg"].removeprefix("Value error, ")))
         raise DataError(issues) from None
+
+
+def _field_named_in(msg: str) -> tuple:
+    """A model-level check names its top-level key first ("Value error, master_clock 'x' ..."): that key."""
+    word = msg.removeprefix("Value error, ").split(" ", 1)[0]
+    return (word,) if word in DatasetMeta.model_fields else ()
 
 
 def _yaml_line(text: str, loc: tuple) -> int | None:
@@ -259,9 +310,80 @@ def read_dataset(root: str | Path, limits: ValidationConfig | None = None) -> Da
             gt = _read_ground_truth(root / meta.ground_truth.file, limits)
         except DataError as exc:
             issues.extend(exc.issues)
+    if not issues:
+        issues = _check_clocks(root, meta, streams, gt)
     if issues:
         raise DataError(issues)
     return Dataset(meta, Recording(streams, gt), root)
+
+
+# Longest plausible median sample interval per kind [s]: beyond it the times are not seconds.
+_MAX_INTERVAL_S = {SensorKind.IMU: 0.5, SensorKind.GNSS: 120.0, SensorKind.CAMERA: 30.0,
+                   SensorKind.WHEEL_SPEED: 2.0, SensorKind.VO_POSITION: 120.0, "ground_truth": 120.0}
+_MAX_STAMP_S = 1e11  # seconds since 1970 reach 1e11 in the year 5138: larger times are ms or ns
+
+
+def _time_unit_issue(path: Path, t_file: np.ndarray, kind) -> Issue | None:
+    """Times that look like milliseconds or nanoseconds instead of seconds, named so."""
+    if not len(t_file):
+        return None
+    big = float(np.max(np.abs(t_file)))
+    if big > _MAX_STAMP_S:
+        unit = "nanoseconds" if big > 1e16 else "microseconds" if big > 1e14 else "milliseconds"
+        return Issue(str(path), 2, "t", f"time {big:.6g} is not seconds (it would be after the year 5000): it looks "
+                                        f"like {unit}; t must be in seconds")
+    if len(t_file) > 2:
+        dt = float(np.median(np.diff(t_file)))
+        if dt > _MAX_INTERVAL_S[kind]:
+            name = kind.value if isinstance(kind, SensorKind) else kind
+            return Issue(str(path), 3, "t", f"median sample interval {dt:.6g} s ({1 / dt:.3g} Hz) is implausible for "
+                                            f"{name}: are the times in milliseconds or nanoseconds? t must be in seconds")
+    return None
+
+
+def _check_clocks(root: Path, meta: DatasetMeta, streams: dict[str, Stream], gt: GroundTruth | None) -> list[Issue]:
+    """Times in seconds, and every stream overlapping the master clock's span once offsets are applied."""
+    issues = []
+    for s in meta.sensors:
+        st = streams[s.id]
+        bad = _time_unit_issue(root / s.file, st.stamp_s - s.clock_offset_s, s.kind)
+        if bad is not None:
+            issues.append(bad)
+    if gt is not None and meta.ground_truth is not None:
+        bad = _time_unit_issue(root / meta.ground_truth.file, gt.stamp_s, "ground_truth")
+        if bad is not None:
+            issues.append(bad)
+    if issues:
+        return issues
+    master = meta.master_sensor()
+    tm = streams[master.id].stamp_s
+    m0, m1 = float(tm[0]), float(tm[-1])
+    slack = max(60.0, 0.5 * (m1 - m0))
+    for k, s in enumerate(meta.sensors):
+        t = streams[s.id].stamp_s
+        if s.id == master.id or (t[-1] >= m0 - slack and t[0] <= m1 + slack):
+            continue
+        issues.append(Issue(str(root / META_FILE), _sensor_key_line(root, k, "clock_offset_s"),
+                            f"sensors.{s.id}.clock_offset_s",
+                            f"clock_offset_s {s.clock_offset_s:g} s puts {s.id} at {t[0]:.10g} .. {t[-1]:.10g} s on the "
+                            f"master clock, which does not overlap {master.id}'s {m0:.10g} .. {m1:.10g} s "
+                            "(t_master = t_file + clock_offset_s)"))
+    return issues
+
+
+def _sensor_key_line(root: Path, index: int, key: str) -> int | None:
+    """Line of ``key`` in the ``index``-th sensor entry of dataset.yaml (best effort)."""
+    try:
+        lines = (root / META_FILE).read_text(encoding="utf-8-sig").splitlines()
+    except (OSError, ValueError):
+        return None
+    k = -1
+    for i, line in enumerate(lines, start=1):
+        if line.startswith("- id:") or line.startswith("  - id:"):
+            k += 1
+        if k == index and line.strip().lstrip("- ").startswith(f"{key}:"):
+            return i
+    return None
 
 
 def imu_stream(tab, sensor: Sensor, t: np.ndarray) -> ImuStream:
@@ -274,6 +396,8 @@ def imu_stream(tab, sensor: Sensor, t: np.ndarray) -> ImuStream:
 def _read_stream(root: Path, sensor: Sensor, limits: ValidationConfig) -> Stream:
     path = root / sensor.file
     tab = read_table(path, schema(sensor.kind, limits, sensor), max_issues=limits.max_issues)
+    if not len(tab):
+        raise DataError.at(path, 2, None, f"no samples: the {sensor.kind.value} file has a header and no data rows")
     t = tab["t"] + sensor.clock_offset_s
     if sensor.kind == SensorKind.IMU:
         return imu_stream(tab, sensor, t)
@@ -296,10 +420,15 @@ def _read_stream(root: Path, sensor: Sensor, limits: ValidationConfig) -> Stream
             issues.append(Issue(str(root / META_FILE), None, f"sensors.{sensor.id}.calibration",
                                 f"calibration file {sensor.calibration} not found"))
         for i, rel in enumerate(tab["image"]):
-            if not (root / rel).is_file():
-                issues.append(Issue(str(path), i + 2, "image", f"image file not found: {rel}"))
-                if len(issues) >= limits.max_issues:
-                    break
+            try:
+                _inside_dataset(rel)
+            except ValueError as exc:
+                issues.append(Issue(str(path), i + 2, "image", str(exc)))
+            else:
+                if not (root / rel).is_file():
+                    issues.append(Issue(str(path), i + 2, "image", f"image file not found: {rel}"))
+            if len(issues) >= limits.max_issues:
+                break
         if issues:
             raise DataError(issues)
         return CameraStream(t, np.asarray(tab["image"], dtype=object), camera_id=sensor.id)
@@ -308,6 +437,8 @@ def _read_stream(root: Path, sensor: Sensor, limits: ValidationConfig) -> Stream
 
 def _read_ground_truth(path: Path, limits: ValidationConfig) -> GroundTruth:
     tab = read_table(path, schema("ground_truth", limits), max_issues=limits.max_issues)
+    if not len(tab):
+        raise DataError.at(path, 2, None, "no samples: the ground-truth file has a header and no data rows")
     q = np.column_stack([tab[f"q{c}"] for c in "wxyz"])
     norm = np.linalg.norm(q, axis=1)
     bad = np.flatnonzero(np.abs(norm - 1.0) > 1e-3)
@@ -362,12 +493,47 @@ def ground_truth_table(gt: GroundTruth) -> str:
     return format_table(cols, order, {"t": ".9f", **{f"q{c}": ".9f" for c in "wxyz"}})
 
 
-def write_dataset(dataset: Dataset, out_dir: str | Path, *, overwrite: bool = False) -> Path:
-    """Write atomically: the folder appears complete or not at all."""
+def is_legacy_dataset(path: Path) -> bool:
+    """A dataset folder written before output markers existed (:data:`fusion.fileio.atomic.MARKER`), which
+    ``--force`` may therefore replace: ``dataset.yaml`` declares this format and every entry is what the
+    writer makes (``.csv``/``.tum``/``.yaml`` files, a camera's image folder). Anything else (a README, a
+    source log) keeps the folder from being replaced."""
+    try:
+        raw = safe_load((path / META_FILE).read_text(encoding="utf-8-sig"))
+    except (OSError, ValueError, yaml.YAMLError):
+        return False
+    if not isinstance(raw, dict) or raw.get("format") != FORMAT_ID:
+        return False
+    sensors = [s for s in raw.get("sensors") or [] if isinstance(s, dict)]
+    dirs = {str(s.get(k)).split("/")[0] for s in sensors if s.get("kind") == "camera" for k in ("id", "image_dir")}
+    for entry in path.iterdir():
+        if entry.is_dir() and not entry.is_symlink():
+            if entry.name not in dirs:
+                return False
+        elif not entry.is_file() or entry.suffix not in (".csv", ".tum", ".yaml"):
+            return False
+    return True
+
+
+def check_dataset_target(out_dir: str | Path, *, overwrite: bool = False, protect=()) -> None:
+    """Raise :class:`FileExistsError` now (before a long conversion) if :func:`write_dataset` would refuse."""
+    from fusion.fileio.atomic import check_replaceable
+
+    check_replaceable(out_dir, overwrite=overwrite, protect=protect, legacy=is_legacy_dataset)
+
+
+def write_dataset(dataset: Dataset, out_dir: str | Path, *, overwrite: bool = False, protect=()) -> Path:
+    """Write atomically: the folder appears complete or not at all.
+
+    ``overwrite`` replaces an existing folder only when this tool wrote it and it holds none of the inputs
+    (``protect``, plus the dataset's own source folder and copied files): see
+    :func:`fusion.fileio.atomic.check_replaceable`."""
     out_dir = Path(out_dir)
     meta = dataset.meta
     rec = dataset.recording
-    with atomic_directory(out_dir, overwrite=overwrite) as tmp:
+    protect = [*protect, *dataset.files.values(), *([dataset.root] if dataset.root is not None else [])]
+    with atomic_directory(out_dir, overwrite=overwrite, kind="dataset", protect=protect,
+                          legacy=is_legacy_dataset) as tmp:
         for sensor in meta.sensors:
             write_text_atomic(tmp / sensor.file, stream_table(rec.streams[sensor.id], sensor))
         if rec.ground_truth is not None:

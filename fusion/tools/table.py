@@ -87,11 +87,15 @@ def read_table(
     path = Path(path)
     issues = _Collector(path, max_issues)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a leading UTF-8 BOM (spreadsheet exports) is dropped
     except FileNotFoundError:
         raise DataError.at(path, None, None, "file not found") from None
+    except IsADirectoryError:
+        raise DataError.at(path, None, None, "is a folder, expected a CSV file") from None
     except UnicodeDecodeError as exc:
-        raise DataError.at(path, None, None, f"not UTF-8 text ({exc.reason})") from None
+        line = text_line_of(path, exc.start)
+        raise DataError.at(path, line, None, f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x}: {exc.reason}); "
+                           "binary file or another encoding?") from None
     lines = text.splitlines()
     if not lines or not lines[0].strip():
         raise DataError.at(path, 1, None, "empty file: expected a header line")
@@ -146,6 +150,14 @@ def read_table(
     return Table(path, out, header)
 
 
+def text_line_of(path: Path, byte_offset: int) -> int | None:
+    """1-based line holding ``byte_offset`` of ``path`` (for an encoding error), or None."""
+    try:
+        return path.read_bytes()[:byte_offset].count(b"\n") + 1
+    except OSError:
+        return None
+
+
 def _parse_column(raw: np.ndarray, col: Column, issues: _Collector) -> np.ndarray:
     empty = raw == ""
     if col.kind == "str":
@@ -157,6 +169,7 @@ def _parse_column(raw: np.ndarray, col: Column, issues: _Collector) -> np.ndarra
         for i in np.flatnonzero(empty)[:5]:
             issues.add(i + 2, col.name, "empty value in a required column")
         return np.full(len(raw), np.nan)
+    unparsed = np.zeros(len(raw), dtype=bool)
     try:
         values = np.where(empty, "nan", raw).astype(np.float64)
     except ValueError:
@@ -167,16 +180,17 @@ def _parse_column(raw: np.ndarray, col: Column, issues: _Collector) -> np.ndarra
             try:
                 values[i] = float(s)
             except ValueError:
-                issues.add(i + 2, col.name, f"not a number: {s!r}")
+                unparsed[i] = True
+                issues.add(i + 2, col.name, f"not a number: {str(s)!r}")
                 if issues.full:
                     return values
-    nonfinite = ~np.isfinite(values) & ~empty
+    nonfinite = ~np.isfinite(values) & ~empty & ~unparsed
     for i in np.flatnonzero(nonfinite)[:5]:
         issues.add(i + 2, col.name, f"non-finite value {str(raw[i])!r} (leave the cell empty for 'not available')")
     ok = np.isfinite(values)
     if col.kind == "int":
         for i in np.flatnonzero(ok & (values != np.round(values)))[:5]:
-            issues.add(i + 2, col.name, f"expected an integer, found {raw[i]!r}")
+            issues.add(i + 2, col.name, f"expected an integer, found {str(raw[i])!r}")
     if col.lo is not None:
         for i in np.flatnonzero(ok & (values < col.lo))[:5]:
             issues.add(i + 2, col.name, f"impossible value {raw[i]} (must be >= {col.lo:g}{_u(col)})")
@@ -194,9 +208,9 @@ def _check_time(t: np.ndarray, name: str, issues: _Collector) -> None:
     """Strictly increasing: duplicates and reversals are different mistakes and are named so."""
     d = np.diff(t)
     for i in np.flatnonzero(d == 0)[:5]:
-        issues.add(i + 3, name, f"duplicate timestamp {t[i + 1]!r} (same as line {i + 2})")
+        issues.add(i + 3, name, f"duplicate timestamp {float(t[i + 1])!r} (same as line {i + 2})")
     for i in np.flatnonzero(d < 0)[:5]:
-        issues.add(i + 3, name, f"non-monotonic timestamp {t[i + 1]!r} < {t[i]!r} on line {i + 2}")
+        issues.add(i + 3, name, f"non-monotonic timestamp {float(t[i + 1])!r} < {float(t[i])!r} on line {i + 2}")
 
 
 def format_table(columns: dict[str, np.ndarray], order: list[str], formats: dict[str, str]) -> str:

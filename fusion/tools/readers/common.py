@@ -18,9 +18,14 @@ def read_numeric_rows(path: Path, names: tuple[str, ...], *, sep: str | None, he
     """
     path = Path(path)
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
     except FileNotFoundError:
         raise DataError.at(path, None, None, "file not found") from None
+    except IsADirectoryError:
+        raise DataError.at(path, None, None, "is a folder, expected a text file") from None
+    except UnicodeDecodeError as exc:
+        raise DataError.at(path, None, None, f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
+                           f"{exc.start}): binary file or another encoding?") from None
     rows: list[list[float]] = []
     line_no: list[int] = []
     start = 1 if header else 0

@@ -22,6 +22,7 @@ from calibration.camera_model import CameraModel, format_camera_yaml
 from fusion.core.frames import quat_wxyz_to_rot, rot_to_quat_wxyz
 from fusion.core.measurements import CameraStream, GroundTruth, ImuStream, Recording
 from fusion.errors import DataError
+from fusion.fileio.yamlfile import safe_load
 from fusion.tools.dataset import Dataset, DatasetMeta, GroundTruthMeta, ImuNoise, Sensor, Transform
 from fusion.tools.readers.common import read_numeric_rows
 from fusion.tools.tum import read_tum
@@ -36,7 +37,7 @@ def _sensor_yaml(path: Path) -> dict:
         raise DataError.at(path, None, None, "file not found") from None
     text = "\n".join(line for line in text.splitlines() if not line.startswith("%YAML"))
     try:
-        return yaml.safe_load(text)
+        return safe_load(text)
     except yaml.YAMLError as exc:
         raise DataError.at(path, None, None, f"not valid YAML: {exc}") from None
 

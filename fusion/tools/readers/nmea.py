@@ -43,6 +43,8 @@ def parse(path: str | Path, *, strict: bool = False) -> tuple[GnssStream, NmeaRe
         lines = path.read_text(encoding="ascii", errors="replace").splitlines()
     except FileNotFoundError:
         raise DataError.at(path, None, None, "file not found") from None
+    except IsADirectoryError:
+        raise DataError.at(path, None, None, "is a folder, expected an NMEA log file") from None
     report = NmeaReport()
     epochs: dict[dt.time, dict] = {}
     order: list[dt.time] = []
