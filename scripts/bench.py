@@ -869,6 +869,27 @@ def compare_real() -> None:
                       f"{c.get('mean', float('nan')):.2f}, above bound {c.get('share_above_bound', float('nan')):.2f}")
 
 
+@case
+def fuzz() -> None:
+    """Bad input (issue 21): the named cases + random corruptions of each real dataset through validate, info
+    and a short EKF run, as subprocesses: tracebacks, half-written outputs and changed inputs must all be 0."""
+    import fuzz as fz
+
+    n = int(os.environ.get("FUZZ_N", "25"))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        t0 = time.perf_counter()
+        datasets = [("sim", fz.simulated(tmp))] + fz.convert_real(_shared(), tmp)
+        counts = fz.run_all(datasets, tmp / "work", n_random=n, seed=0, subprocess_mode=True,
+                            run_on={"sim", "comma2k19", "euroc"})
+        print(f"  datasets: {', '.join(name for name, _ in datasets)}; {n} random corruptions each; "
+              f"{time.perf_counter() - t0:.0f} s")
+        print(f"  cases {counts['cases']}, commands {counts['commands']}, refused (exit 1, one line) "
+              f"{counts['refused']}, accepted bad named inputs {counts['accepted_bad']}")
+        print(f"  tracebacks {counts['tracebacks']}, half-written output folders {counts['half_written']}, "
+              f"inputs deleted/changed {counts['inputs_changed']}")
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "

@@ -109,9 +109,10 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     """Write ``text`` to ``path`` atomically (same-directory temporary file, fsync, ``os.replace``); the file
     gets the umask's permissions; leftovers of an interrupted earlier write are removed first."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    clean_stale(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
+    with _named(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        clean_stale(path)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as fh:
@@ -119,11 +120,30 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.filename in (None, tmp):
+            raise _renamed(exc, path) from None
         raise
     return path
+
+
+@contextlib.contextmanager
+def _named(path: Path) -> Iterator[None]:
+    """OS errors inside name ``path`` (what the user asked for), not a temporary sibling."""
+    try:
+        yield
+    except FileExistsError:
+        raise
+    except OSError as exc:
+        raise _renamed(exc, path) from None
+
+
+def _renamed(exc: OSError, path: Path) -> OSError:
+    if exc.errno is None:
+        return exc
+    return type(exc)(exc.errno, exc.strerror, str(path))
 
 
 # ------------------------------------------------------------------------------------------ folders
@@ -210,8 +230,9 @@ def atomic_directory(path: str | Path, *, overwrite: bool = False, kind: str = "
     protect = list(protect)
     clean_stale(path)
     check_replaceable(path, overwrite=overwrite, protect=protect, legacy=legacy)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent))
+    with _named(path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent))
     try:
         os.chmod(tmp, 0o777 & ~_umask())
         yield tmp
@@ -224,9 +245,15 @@ def atomic_directory(path: str | Path, *, overwrite: bool = False, kind: str = "
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     old = None
-    if path.exists():
-        old = path.with_name(f".{path.name}.old-{os.getpid()}")
-        os.replace(path, old)
-    os.replace(tmp, path)
+    try:
+        if path.exists():
+            old = path.with_name(f".{path.name}.old-{os.getpid()}")
+            os.replace(path, old)
+        os.replace(tmp, path)
+    except OSError as exc:  # e.g. the parent became read-only: put the old folder back, drop the new one
+        if old is not None and not path.exists():
+            os.replace(old, path)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise _renamed(exc, path) from None
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)

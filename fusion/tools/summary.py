@@ -86,9 +86,19 @@ def _camera_summary(ds: Dataset, sensor, stream: CameraStream, cfg: Config) -> d
     from vo.image import preprocess_image
 
     cam = read_camera_yaml(ds.root / sensor.calibration)
-    img = cv2.imread(str(ds.root / stream.image_path[0]), cv2.IMREAD_UNCHANGED)
+    img, tried = None, []
+    for rel in stream.image_path[:10]:  # the first decodable image; a corrupt one is skipped with a note
+        img = cv2.imread(str(ds.root / rel), cv2.IMREAD_UNCHANGED)
+        if img is not None:
+            break
+        tried.append(str(rel))
     if img is None:
-        raise DataError.at(ds.root / stream.image_path[0], None, None, "cannot decode image")
+        raise DataError.at(ds.root / stream.image_path[0], None, None,
+                           f"cannot decode image (nor the next {len(tried) - 1})")
+    if tried:
+        import logging
+
+        logging.getLogger("fusion.tools").warning(f"{sensor.id}: skipped undecodable image(s) {', '.join(tried)}")
     try:
         out, cam2 = preprocess_image(img, cam, grey=cfg.preprocess.camera.grey, factor=cfg.preprocess.camera.downsample)
     except ValueError as exc:

@@ -13,6 +13,7 @@ Outputs (in ``--out``):
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 
@@ -28,7 +29,9 @@ from fusion.tools.dataset import Dataset, SensorKind
 from fusion.tools.table import Column, format_table, read_table
 from fusion.tools.tum import format_tum
 from vo.config import VoConfig
-from vo.odometry import MonoVO, VoResult
+from vo.odometry import STATUSES, MonoVO, VoResult
+
+log = logging.getLogger("fusion.vo")
 
 
 def camera_of(ds: Dataset, camera_id: str | None = None):
@@ -59,7 +62,26 @@ def run_vo(ds: Dataset, cfg: VoConfig, camera_id: str | None = None,
             on_frame(i, img, q, vo)
         if progress is not None and (i % 10 == 0 or i == n - 1):
             progress((i + 1) / n)
+    for note in skipped_frame_notes(vo.out.quality, stream.image_path):
+        log.warning(note)
     return vo.out, sensor
+
+
+SKIPPED = ("unreadable", "wrong_size", "blank", "repeated_frame")
+"""Frame statuses the VO skips (the image is not used): counted in :func:`skipped_frame_notes`."""
+
+
+def skipped_frame_notes(quality, image_paths) -> list[str]:
+    """One line per kind of skipped frame: how many, which files (the first few). ``run_vo`` logs these on the
+    ``fusion.vo`` logger (the CLI prints them as notes); reports can list them."""
+    notes = []
+    for status in SKIPPED:
+        idx = [i for i, q in enumerate(quality) if q.status == status]
+        if idx:
+            names = ", ".join(str(image_paths[i]) for i in idx[:3]) + (", ..." if len(idx) > 3 else "")
+            notes.append(f"VO skipped {len(idx)} of {len(quality)} frames as {status} "
+                         f"({STATUSES[status].split(': ')[0]}): {names}")
+    return notes
 
 
 # ------------------------------------------------------------------------------------------------- files

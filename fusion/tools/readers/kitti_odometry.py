@@ -83,7 +83,7 @@ def convert(src: str | Path) -> Dataset:
     body_T_cam = Transform(quat_wxyz=tuple(rot_to_quat_wxyz(FRD_R_CAMOPT)))
     meta = DatasetMeta(
         name=f"kitti-odometry-{root.name}", description="KITTI odometry: monocular grey camera 10 Hz",
-        source=str(root), licence="KITTI: CC BY-NC-SA 3.0", master_clock="imu",
+        source=str(root), licence="KITTI: CC BY-NC-SA 3.0", master_clock="cam0",
         sensors=[Sensor(id="cam0", kind="camera", file="cam0.csv", calibration="cam0_calibration.yaml",
                         image_dir="cam0", body_T_sensor=body_T_cam, description=f"KITTI {img_dir.name}")],
         ground_truth=GroundTruthMeta(description="KITTI poses; body = camera with FRD axes; world = first body frame")
