@@ -885,7 +885,8 @@ def fuzz() -> None:
         print(f"  datasets: {', '.join(name for name, _ in datasets)}; {n} random corruptions each; "
               f"{time.perf_counter() - t0:.0f} s")
         print(f"  cases {counts['cases']}, commands {counts['commands']}, refused (exit 1, one line) "
-              f"{counts['refused']}, accepted bad named inputs {counts['accepted_bad']}")
+              f"{counts['refused']}, accepted bad named inputs {counts['accepted_bad']}, random corruptions still "
+              f"valid {counts['random_valid']} of {counts['random']}")
         print(f"  tracebacks {counts['tracebacks']}, half-written output folders {counts['half_written']}, "
               f"inputs deleted/changed {counts['inputs_changed']}")
 

@@ -249,7 +249,10 @@ def _check_output(run: Runner, label: str, out: Path, code: int) -> None:
 def _commands(run: Runner, label: str, ds: Path, work: Path, *, do_run: bool, expect_refusal: bool | None) -> None:
     """validate, info, and a short EKF run on ``ds``; the dataset must not change."""
     before = digest(ds)
-    run(label, "validate", ds, expect_refusal=expect_refusal)
+    code, _ = run(label, "validate", ds, expect_refusal=expect_refusal)
+    if expect_refusal is None:
+        run.counts["random"] += 1
+        run.counts["random_valid"] += code == 0  # still a valid dataset (a flipped digit, a huge value in range)
     run(label, "info", ds, expect_refusal=expect_refusal)
     if do_run:
         out = work / f"run-{run.counts['commands']}"
