@@ -1,11 +1,11 @@
 """Fuzz harness for bad input (issue 21): every named case plus random corruptions of each dataset, through
 ``fusion validate``, ``fusion info`` and a short ``fusion run --estimator ekf``.
 
-Counted per command: **tracebacks** (a ``Traceback`` in the output, an exit code other than 0/1, or in-process an
-exception that escaped the CLI), **half-written output folders** (a failed run that left its ``--out`` folder
-or a temporary sibling, a successful one whose folder lacks ``trajectory.tum``/``run.json``) and **inputs
-changed** (any byte of the dataset, or of a file handed to ``convert``, differs afterwards). All three must
-be 0. ``refused`` counts the commands that exited 1 with an ``error:`` line.
+Counted per command: **tracebacks** (a ``Traceback`` in the output, an exit code other than 0 and 1 (2 only with
+typer's usage message), or in-process an exception that escaped the CLI), **half-written output folders** (a
+failed run that left its ``--out`` folder or a temporary sibling, a successful one whose folder lacks
+``trajectory.tum``/``run.json``) and **inputs changed** (any byte of the dataset, or of a file handed to
+``convert``, differs afterwards). All three must be 0. ``refused`` counts the commands that exited 1 with an ``error:`` line.
 
     .venv/bin/python scripts/bench.py fuzz      # real datasets converted first, subprocesses
     tests/test_hardening.py::test_fuzz_fast_subset   # the simulated drive, in-process
@@ -227,7 +227,8 @@ class Runner:
             code, out = r.exit_code, r.output
             escaped = r.exception is not None and not isinstance(r.exception, SystemExit)
         self.counts["commands"] += 1
-        if "Traceback" in out or escaped or code not in (0, 1):
+        usage_error = code == 2 and "Usage:" in out  # typer's own option parsing: one message, no traceback
+        if "Traceback" in out or escaped or not (code in (0, 1) or usage_error):
             self.counts["tracebacks"] += 1
             self.failures.append(f"traceback: {label}: fusion {' '.join(args)}\n{out[-2000:]}")
         if code == 1 and "error:" in out:

@@ -190,7 +190,8 @@ def test_force_replaces_a_dataset_written_before_markers(copy):
 
     assert is_legacy_dataset(copy)
     code, out = cli("simulate", "standstill", copy, "--duration", "3", "--force")
-    assert code == 0, out and (copy / MARKER).is_file()
+    assert code == 0, out
+    assert (copy / MARKER).is_file()
     (copy / MARKER).unlink()
     (copy / "README.md").write_text("x")
     assert not is_legacy_dataset(copy)

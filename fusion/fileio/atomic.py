@@ -173,12 +173,12 @@ def read_marker(path: str | Path) -> dict | None:
     return data if isinstance(data, dict) and data.get("tool") == "fusion" else None
 
 
-def check_replaceable(path: str | Path, *, overwrite: bool, protect: Iterable[str | Path] = (),
+def check_replaceable(path: str | Path, force: bool = False, *, protect: Iterable[str | Path] = (),
                       legacy: Callable[[Path], bool] | None = None) -> None:
     """Raise :class:`FileExistsError` unless :func:`atomic_directory` may create or replace ``path``.
 
     Call it before long work starts (the same check runs again when the folder is written). The rules:
-    a missing or empty folder is fine. An existing one needs ``overwrite`` (``--force``), must not hold (or
+    a missing or empty folder is fine. An existing one needs ``force`` (``--force``), must not hold (or
     be) any of ``protect`` (the inputs), must have been written by this tool (:data:`MARKER`, or ``legacy``
     returns True for folders written before markers existed) and must hold no file the tool did not write.
     """
@@ -198,7 +198,7 @@ def check_replaceable(path: str | Path, *, overwrite: bool, protect: Iterable[st
     entries = [e for e in path.iterdir()]
     if not entries:
         return
-    if not overwrite:
+    if not force:
         raise FileExistsError(f"{path} exists and is not empty (use --force to replace it)")
     marker = read_marker(path)
     if marker is None:
@@ -229,7 +229,7 @@ def atomic_directory(path: str | Path, *, overwrite: bool = False, kind: str = "
     path = Path(path)
     protect = list(protect)
     clean_stale(path)
-    check_replaceable(path, overwrite=overwrite, protect=protect, legacy=legacy)
+    check_replaceable(path, overwrite, protect=protect, legacy=legacy)
     with _named(path):
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent))
@@ -240,7 +240,7 @@ def atomic_directory(path: str | Path, *, overwrite: bool = False, kind: str = "
 
         marker = {"tool": "fusion", "version": __version__, "kind": kind, "files": sorted(_listing(tmp))}
         write_text_atomic(tmp / MARKER, json.dumps(marker, indent=1) + "\n")
-        check_replaceable(path, overwrite=overwrite, protect=protect, legacy=legacy)  # changed meanwhile?
+        check_replaceable(path, overwrite, protect=protect, legacy=legacy)  # changed meanwhile?
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

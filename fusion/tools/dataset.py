@@ -519,7 +519,7 @@ def check_dataset_target(out_dir: str | Path, *, overwrite: bool = False, protec
     """Raise :class:`FileExistsError` now (before a long conversion) if :func:`write_dataset` would refuse."""
     from fusion.fileio.atomic import check_replaceable
 
-    check_replaceable(out_dir, overwrite=overwrite, protect=protect, legacy=is_legacy_dataset)
+    check_replaceable(out_dir, overwrite, protect=protect, legacy=is_legacy_dataset)
 
 
 def write_dataset(dataset: Dataset, out_dir: str | Path, *, overwrite: bool = False, protect=()) -> Path:
