@@ -15,6 +15,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from fusion.choices import Align, Estimator
 from fusion.units import AccelUnit, GyroUnit
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -170,11 +171,18 @@ def simulate(
 _CONFIG = Annotated[Optional[Path], typer.Option(help="YAML config")]
 _GNSS_DECIMATE = Annotated[int, typer.Option(min=1, help="keep 1 GNSS fix in N")]
 _GNSS_OUTAGE = Annotated[Optional[list[str]], typer.Option(help="drop GNSS in T0:T1 [s from start]; repeatable")]
-_NO_VO = Annotated[bool, typer.Option(help="do not use VO (relative or absolute)")]
+_NO_VO = Annotated[bool, typer.Option("--no-vo", help="do not use VO (relative or absolute)")]
 _VO = Annotated[Optional[Path], typer.Option(help="vo_measurements.csv (or the folder of `fusion vo`) to use; "
                                             "default: run the VO when the dataset has a camera")]
-_NO_WHEEL = Annotated[bool, typer.Option(help="do not use wheel speed")]
-_ALIGN = Annotated[str, typer.Option(help="metrics (ATE/RPE) alignment: none, se3, posyaw, sim3")]
+_NO_WHEEL = Annotated[bool, typer.Option("--no-wheel", help="do not use wheel speed")]
+_NO_GNSS = Annotated[bool, typer.Option("--no-gnss", help="do not use GNSS (dead reckoning; needs "
+                                        "sensors.init.heading_deg)")]
+_ALIGN = Annotated[Align, typer.Option(help="metrics (ATE/RPE) alignment")]
+_DELAY = Annotated[Optional[list[str]], typer.Option(help="simulate transport delay: SENSOR=SECONDS (sensor id "
+                                                     "or kind, e.g. gnss=0.3); repeatable")]
+_JITTER = Annotated[float, typer.Option(min=0.0, help="simulate transport jitter: each record delayed by "
+                                        "U[0, JITTER) more [s]")]
+_FORCE = Annotated[bool, typer.Option("--force", help="replace the output folder if it exists and is not empty")]
 _RERUN = Annotated[Optional[Path], typer.Option("--rerun", help="also write a Rerun recording (.rrd)")]
 _RERUN_SPAWN = Annotated[bool, typer.Option("--rerun-spawn", help="stream to a Rerun viewer started here")]
 
@@ -199,41 +207,35 @@ def _log_rerun(path, spawn, ds, inputs, comp, vo_quality) -> None:
             log.vo_quality(vo_quality)
 
 
-def _prepare(dataset: Path, config: Path | None, gnss_decimate: int, gnss_outage: list[str] | None, no_vo: bool,
-             vo: Path | None, no_wheel: bool):
-    """What ``run`` and ``compare`` share: the config, the dataset, the VO and the pre-processed inputs.
-    Returns ``(cfg, dataset, inputs, vo_quality, outages)``."""
+def _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss, delay=None, jitter=0.0):
+    """Check every option before any work: ``(cfg, ablation, transport)``."""
     from fusion.config import load_config
-    from fusion.estimation.inputs import Ablation, prepare_inputs
-    from fusion.tools.dataset import read_dataset
+    from fusion.errors import ConfigError
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.pipeline import Transport, parse_delays
 
+    if no_vo and vo is not None:
+        raise ConfigError("--no-vo and --vo: choose one")
+    if vo is not None and not vo.exists():
+        raise ConfigError(f"--vo {vo}: not found")
     cfg = load_config(config)
-    ds = read_dataset(dataset, cfg.validation)
-    outages = _parse_outages(gnss_outage or [])
-    vo_meas, b_R_c, vo_quality = _vo_for_run(ds, cfg, vo, no_vo)
-    inputs = prepare_inputs(ds, cfg, Ablation(gnss_decimate, outages, no_vo, no_wheel), vo=vo_meas, body_R_cam=b_R_c)
-    return cfg, ds, inputs, vo_quality, outages
+    ablation = Ablation(gnss_decimate, _parse_outages(gnss_outage or []), no_vo, no_wheel, no_gnss)
+    return cfg, ablation, Transport(parse_delays(delay or []), jitter)
 
 
-def _vo_for_run(ds, cfg, vo_path: Path | None, no_vo: bool):
-    """``(measurements, body_R_cam, quality)`` for ``run`` and ``compare``: from a file, else computed when the
-    dataset has a camera (quality only then)."""
-    from fusion.tools.dataset import SensorKind
-
-    cams = [s for s in ds.meta.sensors if s.kind == SensorKind.CAMERA]
-    if no_vo or (vo_path is None and not cams):
-        return (), None, None
-    from fusion.tools.vo_run import body_R_cam, read_vo_measurements, run_vo
-
-    b_R_c = body_R_cam(cams[0]) if cams else None
-    if vo_path is not None:
-        return tuple(read_vo_measurements(vo_path)), b_R_c, None
+def _prepare_dataset(dataset: Path, cfg, ablation, vo: Path | None):
+    """Read the dataset and get its VO (with a progress bar when it runs)."""
     from rich.progress import Progress
 
+    from fusion.tools.pipeline import prepare
+
     with Progress(transient=True) as bar:
-        task = bar.add_task("vo", total=1.0)
-        res, _ = run_vo(ds, cfg.vo, progress=lambda f: bar.update(task, completed=f))
-    return tuple(res.measurements), b_R_c, res.quality
+        task = bar.add_task("vo", total=1.0, visible=False)
+
+        def progress(f):
+            bar.update(task, completed=f, visible=True)
+
+        return prepare(dataset, cfg, ablation, vo, progress=progress)
 
 
 def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
@@ -251,63 +253,48 @@ def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
     return tuple(out)
 
 
-class EstimatorName(StrEnum):
-    EKF = "ekf"
-    ISAM2 = "isam2"
-    FIXED_LAG = "fixed-lag"
-    BATCH = "batch"
-    ONLINE = "online"
-
-
 @app.command()
 @_handle_errors
 def run(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
-    out: Annotated[Path, typer.Option(help="output folder (created; files in it are replaced atomically)")],
-    estimator: Annotated[EstimatorName, typer.Option(help="estimator")] = EstimatorName.ISAM2,
+    out: Annotated[Path, typer.Option(help="output folder (built aside and swapped in whole; see --force)")],
+    estimator: Annotated[Estimator, typer.Option(help="estimator")] = Estimator.ISAM2,
     config: _CONFIG = None,
     gnss_decimate: _GNSS_DECIMATE = 1,
     gnss_outage: _GNSS_OUTAGE = None,
     no_vo: _NO_VO = False,
     vo: _VO = None,
     no_wheel: _NO_WHEEL = False,
-    align: _ALIGN = "se3",
+    no_gnss: _NO_GNSS = False,
+    align: _ALIGN = Align.SE3,
+    delay: _DELAY = None,
+    jitter: _JITTER = 0.0,
+    force: _FORCE = False,
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
 ) -> None:
-    """Estimate the trajectory of a dataset and write trajectory.tum/.csv, updates, config and metrics."""
+    """Estimate the trajectory of a dataset: trajectory, filtered, updates, health, config, run and metrics files."""
     from rich.progress import Progress
 
-    from fusion.config import dump_config
-    from fusion.estimation.api import run_estimator
-    from fusion.fileio.atomic import write_text_atomic
-    from fusion.tools.outputs import evaluate_result, updates_table, write_json, write_trajectory
+    from fusion.fileio.atomic import check_replaceable
+    from fusion.tools.pipeline import run_prepared
 
-    cfg, ds, inputs, vo_quality, _ = _prepare(dataset, config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel)
+    cfg, ablation, transport = _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss, delay, jitter)
+    check_replaceable(out, force)
+    p = _prepare_dataset(dataset, cfg, ablation, vo)
     with Progress(transient=True) as bar:
         task = bar.add_task(f"{estimator.value}", total=1.0)
-        result = run_estimator(estimator.value, inputs, cfg, progress=lambda f: bar.update(task, completed=f))
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for key, tr in result.trajectories.items():
-        stem = "filtered" if key == "filtered" else "trajectory"
-        written += write_trajectory(out, stem, tr)
-    written.append(write_text_atomic(out / "updates.csv", updates_table(result)))
-    written.append(write_text_atomic(out / "config.yaml", dump_config(cfg)))
-    summary = {"estimator": estimator.value, "init": result.init_how, "timing": result.timing, "notes": result.notes}
-    metrics = {}
-    if ds.recording.ground_truth is not None:
-        metrics = evaluate_result(result, ds.recording.ground_truth, align)
-        written.append(write_json(out / "metrics.json", metrics))
-        for name, m in metrics.items():
-            typer.echo(f"{name}: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f} m, "
-                       f"{m['align']}-aligned), rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
-    written.append(write_json(out / "run.json", summary))
+        result = run_prepared(p, estimator, transport=transport, align=align,
+                              progress=lambda f: bar.update(task, completed=f))
+    written = result.write(out, force=force)
+    for name, m in (result.metrics or {}).items():
+        typer.echo(f"{name}: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f} m, "
+                   f"{m['align']}-aligned), rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
     if rerun is not None or rerun_spawn:
         from fusion.tools.compare import Comparison
 
-        comp = Comparison(runs={estimator.value: result}, metrics=metrics)
-        _log_rerun(rerun, rerun_spawn, ds, inputs, comp, vo_quality)
+        comp = Comparison(runs={estimator.value: result}, metrics=result.metrics or {})
+        _log_rerun(rerun, rerun_spawn, p.ds, p.inputs(), comp, p.vo_quality)
         if rerun is not None:
             typer.echo(f"wrote {rerun}")
     for n in result.notes:
@@ -329,15 +316,17 @@ def compare(
     no_vo: _NO_VO = False,
     vo: _VO = None,
     no_wheel: _NO_WHEEL = False,
-    align: _ALIGN = "se3",
+    no_gnss: _NO_GNSS = False,
+    align: _ALIGN = Align.SE3,
+    force: _FORCE = False,
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
 ) -> None:
-    """Every estimator on the same inputs: report.html, metrics.json, each estimate (docs/compare.md)."""
+    """Every estimator on the same records: report.html, metrics.json, each estimate (docs/compare.md)."""
     from rich.progress import Progress
 
     from fusion.errors import ConfigError
-    from fusion.estimation.api import Estimator
+    from fusion.fileio.atomic import check_replaceable
     from fusion.tools.compare import run_comparison, write_comparison
 
     names = [e.strip() for e in estimators.split(",") if e.strip()]
@@ -345,18 +334,20 @@ def compare(
     if bad or not names:
         raise ConfigError(f"--estimators: unknown {', '.join(bad) or '(empty)'} (choose from "
                           f"{', '.join(x.value for x in Estimator)})")
-    cfg, ds, inputs, vo_quality, outages = _prepare(dataset, config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel)
-    labelled = [(lab.t0_s, lab.t1_s) for lab in ds.meta.labels if lab.kind == "gnss_outage"]
-    windows = labelled + [(inputs.t_start + a, inputs.t_start + b) for a, b in outages]
+    cfg, ablation, _ = _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss)
+    check_replaceable(out, force)
+    p = _prepare_dataset(dataset, cfg, ablation, vo)
+    labelled = [(lab.t0_s, lab.t1_s) for lab in p.ds.meta.labels if lab.kind == "gnss_outage"]
+    windows = labelled + [(p.t_start + a, p.t_start + b) for a, b in ablation.gnss_outages]
     with Progress(transient=True) as bar:
         tasks = {e: bar.add_task(e, total=1.0) for e in names}
-        comp = run_comparison(inputs, cfg, names, ds.recording.ground_truth, windows, align,
-                              progress=lambda e, f: bar.update(tasks[e], completed=f))
+        comp = run_comparison(p, names, windows, align, progress=lambda e, f: bar.update(tasks[e], completed=f))
     command = "fusion compare " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else ""
-    files = write_comparison(out, comp, inputs, cfg, ds.recording.ground_truth, f"fusion compare: {ds.meta.name}",
-                             vo_quality, command)
+    inputs = p.inputs()
+    files = write_comparison(out, comp, inputs, cfg, p.ds.recording.ground_truth, f"fusion compare: {p.ds.meta.name}",
+                             p.vo_quality, command, force=force)
     if rerun is not None or rerun_spawn:
-        _log_rerun(rerun, rerun_spawn, ds, inputs, comp, vo_quality)
+        _log_rerun(rerun, rerun_spawn, p.ds, inputs, comp, p.vo_quality)
     if comp.metrics:
         typer.echo(f"{'trajectory':22s} {'ATE m':>8s} {'horiz m':>8s} {'rot deg':>8s} {'NEES':>7s} {'wall s':>7s}")
         for name, m in comp.metrics.items():
@@ -422,7 +413,7 @@ def visual_odometry(
 def evaluate(
     estimate: Annotated[Path, typer.Argument(help="estimated trajectory, TUM (t x y z qx qy qz qw)")],
     reference: Annotated[Path, typer.Argument(help="reference trajectory, TUM (e.g. a dataset's ground_truth.tum)")],
-    align: Annotated[str, typer.Option(help="none, se3, posyaw (translation + yaw) or sim3")] = "se3",
+    align: Annotated[Align, typer.Option(help="none, se3, posyaw (translation + yaw) or sim3")] = Align.SE3,
     max_gap: Annotated[Optional[float], typer.Option(help="largest reference gap to interpolate over [s]")] = None,
     rpe_delta: Annotated[float, typer.Option(help="RPE segment length [m]")] = 100.0,
     free_frame: Annotated[bool, typer.Option(
@@ -438,10 +429,6 @@ def evaluate(
     from fusion.errors import ConfigError, EstimatorError
     from fusion.tools.tum import read_tum
 
-    try:
-        Align(align)
-    except ValueError:
-        raise ConfigError(f"--align '{align}': expected none, se3, posyaw or sim3") from None
     te, pe, qe = read_tum(estimate)
     tr, pr, qr = read_tum(reference)
     try:

@@ -43,6 +43,9 @@ class SyncConfig(_Model):
                                    "the course rate (slow vehicles: a noisy course) [s]")
     min_correlation: float = Field(0.5, gt=0, le=1, description="an estimate below this correlation is reported "
                                    "as unreliable [-]")
+    reorder_window_s: float = Field(0.0, ge=0, description="a session holds records this long to restore their "
+                                    "time order (0 = apply on arrival; later ones are late: the graph inserts them "
+                                    "at their time, the EKF refuses them) [s]")
 
 
 class LowPassConfig(_Model):
@@ -240,6 +243,22 @@ class GraphConfig(_Model):
     online_speed: float = Field(0.0, ge=0, description="online: replay speed x real time (0 = as fast as possible)")
 
 
+class HealthConfig(_Model):
+    """The health state of each estimate (``docs/architecture.md``, "Health")."""
+
+    gnss_stale_factor: float = Field(3.0, gt=0, description="GNSS is stale after this many of its median fix "
+                                     "intervals without an accepted fix [-]")
+    gnss_stale_min_s: float = Field(0.5, ge=0, description="... and at least this long [s]")
+    sensor_stale_factor: float = Field(5.0, gt=0, description="another sensor (wheel, VO) is stale after this many "
+                                       "of its median intervals without a sample [-]")
+    sensor_stale_min_s: float = Field(0.5, ge=0, description="... and at least this long [s]")
+    gnss_refused_window: int = Field(10, ge=1, description="the last N GNSS fixes counted for the refused share [count]")
+    gnss_refused_share: float = Field(0.5, gt=0, le=1, description="DEGRADED when more than this share of them was "
+                                      "refused [-]")
+    lost_sigma_m: float = Field(50.0, gt=0, description="LOST when the horizontal position sigma exceeds this [m]")
+    row_interval_s: float = Field(1.0, gt=0, description="health.csv: a row at every change and at least this often [s]")
+
+
 class Config(_Model):
     """Root of the configuration. Each subsystem has its own section."""
 
@@ -249,6 +268,7 @@ class Config(_Model):
     sensors: SensorsConfig = SensorsConfig()
     ekf: EkfConfig = EkfConfig()
     graph: GraphConfig = GraphConfig()
+    health: HealthConfig = HealthConfig()
     vo: VoConfig = VoConfig()
 
     @field_validator("*", mode="before")

@@ -78,7 +78,8 @@ def test_evaluate_matches_run_metrics_and_rejects_bad_input(sim_dataset, tmp_pat
     assert ours == pytest.approx(json.loads((out / "metrics.json").read_text())["ekf"]["ate"]["rmse"], abs=1e-4)
     r = CliRunner().invoke(app, ["evaluate", str(out / "trajectory.tum"), str(sim_dataset / "ground_truth.tum"),
                                  "--align", "affine"])
-    assert r.exit_code == 1 and "--align 'affine'" in r.output
+    # a choice checked by the option parser before any work: exit 2 (usage error), naming option and value
+    assert r.exit_code == 2 and "'--align'" in r.output and "affine" in r.output
     bad = tmp_path / "bad.tum"
     bad.write_text("0 1 2 3 0 0 0 1\n0.1 1 2 nan 0 0 0 1\n")
     r = CliRunner().invoke(app, ["evaluate", str(bad), str(sim_dataset / "ground_truth.tum")])

@@ -10,8 +10,7 @@ from fusion.config import Config, EkfConfig
 from fusion.core.metrics import nees
 from fusion.estimation import ekf as E
 from fusion.estimation.ekf import EkfSensorFusion
-from fusion.estimation.ekf_runner import run_ekf
-from fusion.estimation.inputs import prepare_inputs
+from fusion.tools.pipeline import run_dataset
 from fusion.sim.config import load_scenario
 from fusion.sim.simulate import simulate
 
@@ -159,7 +158,7 @@ def test_jacobians_match_finite_differences(seed):
 # ----------------------------------------------------------------------------- simulation runs
 def _run(over, seed=0, cfg=EXACT):
     ds, _ = simulate(load_scenario("urban-loop", over), seed)
-    r = run_ekf(prepare_inputs(ds, cfg), cfg.ekf)
+    r = run_dataset(ds, "ekf", cfg)
     tr = r.trajectories["ekf"]
     gt = ds.recording.ground_truth
     j = np.searchsorted(gt.stamp_s, tr.t - 1e-9)
@@ -218,7 +217,7 @@ def test_kitti00_full_length(kitti00_dataset):
 
     cfg = load_config(ROOT / "data" / "configs" / "kitti00.yaml")
     ds = read_dataset(kitti00_dataset)
-    r = run_ekf(prepare_inputs(ds, cfg), cfg.ekf)
+    r = run_dataset(ds, "ekf", cfg)
     tr, gt = r.trajectories["ekf"], ds.recording.ground_truth
     m = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align="se3")
     print(f"KITTI 00 EKF: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f}) over "
@@ -232,13 +231,13 @@ def test_wheel_speed_with_a_scale_error_keeps_the_ekf_consistent():
     consistent (mean NEES < 3) and no worse than without the wheel speed; at the CAN rate with no inflation it
     is overconfident (NEES > 8)."""
     from fusion.config import Config
-    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.estimation.inputs import Ablation
 
     ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 180.0, "wheel": {"scale_error": 0.01}}), 2)
     gt = ds.recording.ground_truth
 
     def run(cfg, ablation=Ablation()):
-        tr = run_ekf(prepare_inputs(ds, cfg, ablation), cfg.ekf).trajectories["ekf"]
+        tr = run_dataset(ds, "ekf", cfg, ablation=ablation).trajectories["ekf"]
         j = np.searchsorted(gt.stamp_s, tr.t)
         e = np.column_stack([tr.p_ned[:, 1] - gt.ned_p_body[j, 1], tr.p_ned[:, 0] - gt.ned_p_body[j, 0]])
         return float(np.sqrt(np.mean(np.sum(e**2, 1)))), float(nees(e, tr.doc_cov[:, :2, :2]).mean())

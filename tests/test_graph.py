@@ -9,10 +9,11 @@ import pytest
 from fusion.config import Config, load_config
 from fusion.core.metrics import evaluate, nees
 from fusion.estimation import graph as G
-from fusion.estimation.ekf_runner import run_ekf
-from fusion.estimation.inputs import Ablation, prepare_inputs
+from fusion.estimation.inputs import Ablation
+from fusion.estimation.session import open_session
 from fusion.sim.config import load_scenario
 from fusion.sim.simulate import simulate
+from fusion.tools.pipeline import dataset_datum, dataset_records, replay, run_dataset
 
 from conftest import ROOT
 
@@ -23,6 +24,27 @@ NO_WHEEL = {"wheel": {"enabled": False}}
 def urban60():
     ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0, **NO_WHEEL}), 2)
     return ds
+
+
+def _late(ds, every: int, delay_s: float, cfg: Config):
+    """The dataset's records in arrival order with every ``every``-th GNSS fix ``delay_s`` late, and the
+    indices of the late ones among the fixes."""
+    recs = list(dataset_records(ds))
+    n, late = 0, []
+    keyed = []
+    for i, r in enumerate(recs):
+        t = r.stamp_s
+        if type(r).__name__ == "GnssFix":
+            if n % every == 0:
+                t += delay_s
+                late.append(n)
+            n += 1
+        keyed.append((t, i, r))
+    return [r for _, _, r in sorted(keyed)], late
+
+
+def _run_records(ds, records, cfg: Config, mode: str):
+    return replay(records, open_session(mode, cfg, ds, datum=dataset_datum(ds, cfg)))
 
 
 def _ate_h(tr, gt, align="se3"):
@@ -83,7 +105,7 @@ def test_noiseless_simulation_error_is_small():
     over = {"duration_s": 60.0, "noiseless": True, **NO_WHEEL,
             "imu": {"accel_static_bias": [0, 0, 0], "gyro_static_bias": [0, 0, 0]}}
     ds, _ = simulate(load_scenario("urban-loop", over), 0)
-    r = G.run_graph(prepare_inputs(ds, Config()), Config(), "isam2")
+    r = run_dataset(ds, "isam2", Config())
     gt = ds.recording.ground_truth
     assert _ate_h(r.trajectories["smoothed"], gt, "none") < 0.05
     assert _ate_h(r.trajectories["filtered"], gt, "none") < 0.10
@@ -91,11 +113,10 @@ def test_noiseless_simulation_error_is_small():
 
 def test_isam2_matches_batch_and_filtered_beats_ekf(urban60):
     cfg = Config()
-    inp = prepare_inputs(urban60, cfg)
     gt = urban60.recording.ground_truth
-    isam = G.run_graph(inp, cfg, "isam2")
-    batch = G.run_graph(inp, cfg, "batch")
-    ekf = run_ekf(inp, cfg.ekf)
+    isam = run_dataset(urban60, "isam2", cfg)
+    batch = run_dataset(urban60, "batch", cfg)
+    ekf = run_dataset(urban60, "ekf", cfg)
     a_i, a_b = _ate_h(isam.trajectories["smoothed"], gt), _ate_h(batch.trajectories["smoothed"], gt)
     a_f, a_e = _ate_h(isam.trajectories["filtered"], gt), _ate_h(ekf.trajectories["ekf"], gt)
     print(f"urban-loop 60 s horizontal ATE: isam2 {a_i:.3f}, batch {a_b:.3f}, filtered {a_f:.3f}, EKF {a_e:.3f} m")
@@ -106,10 +127,9 @@ def test_isam2_matches_batch_and_filtered_beats_ekf(urban60):
 def test_late_gnss_is_inserted_at_its_true_time(urban60):
     """Every third fix arrives 300 ms late: the smoothed trajectory equals the in-order one within 3 cm."""
     cfg = Config()
-    inp = prepare_inputs(urban60, cfg)
-    ref = G.run_graph(inp, cfg, "isam2")
-    late = {i: 0.3 for i in range(0, len(inp.gnss), 3)}
-    r = G.run_graph(inp, cfg, "isam2", late=late)
+    ref = run_dataset(urban60, "isam2", cfg)
+    records, _ = _late(urban60, 3, 0.3, cfg)
+    r = _run_records(urban60, records, cfg, "isam2")
     assert r.timing["late_measurements"] >= 150  # the fixes after the start (t > 9.5 s)
     a, b = ref.trajectories["smoothed"], r.trajectories["smoothed"]
     assert len(a) == len(b)
@@ -118,9 +138,8 @@ def test_late_gnss_is_inserted_at_its_true_time(urban60):
 
 def test_fixed_lag_takes_out_of_order_input_and_stays_bounded(urban60):
     cfg = Config()
-    inp = prepare_inputs(urban60, cfg)
-    late = {i: 0.3 for i in range(0, len(inp.gnss), 2)}
-    r = G.run_graph(inp, cfg, "fixed-lag", late=late)
+    records, _ = _late(urban60, 2, 0.3, cfg)
+    r = _run_records(urban60, records, cfg, "fixed-lag")
     gt = urban60.recording.ground_truth
     assert r.timing["recoveries"] == 0
     assert _ate_h(r.trajectories["smoothed"], gt) < 0.5 and _ate_h(r.trajectories["filtered"], gt) < 1.0
@@ -128,7 +147,6 @@ def test_fixed_lag_takes_out_of_order_input_and_stays_bounded(urban60):
 
 def test_a_gtsam_failure_is_recovered_and_reported(urban60, monkeypatch):
     cfg = Config()
-    inp = prepare_inputs(urban60, cfg)
     calls = {"n": 0}
     real = G.GraphSmoother._solve
 
@@ -140,7 +158,7 @@ def test_a_gtsam_failure_is_recovered_and_reported(urban60, monkeypatch):
         return real(self)
 
     monkeypatch.setattr(G.GraphSmoother, "_solve", flaky)
-    r = G.run_graph(inp, cfg, "isam2")
+    r = run_dataset(urban60, "isam2", cfg)
     assert r.timing["recoveries"] == 1 and any("re-anchored" in n for n in r.notes)
     assert _ate_h(r.trajectories["smoothed"], urban60.recording.ground_truth) < 1.0
 
@@ -152,8 +170,7 @@ def test_kitti00_full_length_with_decimated_gnss(kitti00_dataset):
 
     cfg = load_config(ROOT / "data" / "configs" / "kitti00.yaml")
     ds = read_dataset(kitti00_dataset)
-    inp = prepare_inputs(ds, cfg, Ablation(gnss_decimate=10))
-    r = G.run_graph(inp, cfg, "isam2")
+    r = run_dataset(ds, "isam2", cfg, ablation=Ablation(gnss_decimate=10))
     gt = ds.recording.ground_truth
     sm = evaluate(*(getattr(r.trajectories["smoothed"], k) for k in ("t", "p_ned", "q_wxyz")),
                   gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align="se3")
@@ -174,9 +191,8 @@ def test_smoothed_and_filtered_nees_over_seeds_are_inside_the_95_percent_interva
     vals = {"smoothed": [], "filtered": [], "fixed-lag smoothed": []}
     for seed in range(6):
         ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0, **NO_WHEEL}), seed)
-        inp = prepare_inputs(ds, cfg)
-        r = G.run_graph(inp, cfg, "isam2")
-        fl = G.run_graph(inp, cfg, "fixed-lag")
+        r = run_dataset(ds, "isam2", cfg)
+        fl = run_dataset(ds, "fixed-lag", cfg)
         gt = ds.recording.ground_truth
         for key in vals:
             tr = fl.trajectories["smoothed"] if key.startswith("fixed-lag") else r.trajectories[key]
@@ -207,7 +223,7 @@ def test_tunnel_drift_with_and_without_vo():
     driven = float(np.diff(np.interp([60.0, 120.0], m.t, m.distance))[0])
     drift = {}
     for name, v in (("without", ()), ("with", vo)):
-        r = G.run_graph(prepare_inputs(ds, Config(), vo=v), Config(), "isam2")
+        r = run_dataset(ds, "isam2", Config(), vo=v)
         tr = r.trajectories["filtered"]
         k = np.searchsorted(tr.t, 119.9)
         j = np.searchsorted(gt.stamp_s, tr.t[k])
@@ -223,8 +239,8 @@ def test_gnss_between_grid_keyframes_attached_by_preintegration(urban60):
     cfg = base.model_copy(update={"graph": base.graph.model_copy(update={"keyframe_at_gnss": False,
                                                                           "keyframe_rate_hz": 2.0})})
     gt = urban60.recording.ground_truth
-    ref = G.run_graph(prepare_inputs(urban60, base), base, "isam2")
-    r = G.run_graph(prepare_inputs(urban60, cfg), cfg, "isam2")
+    ref = run_dataset(urban60, "isam2", base)
+    r = run_dataset(urban60, "isam2", cfg)
     assert r.timing["keyframes"] < 0.25 * ref.timing["keyframes"]
     a, b = _ate_h(ref.trajectories["smoothed"], gt), _ate_h(r.trajectories["smoothed"], gt)
     print(f"keyframe per fix {a:.3f} m, 2 Hz keyframes + preintegrated fixes {b:.3f} m")
@@ -235,11 +251,10 @@ def test_export_at_imu_rate(urban60):
     """graph.export_imu_rate: every IMU sample after the start, propagated from its keyframe; as accurate."""
     base = Config()
     cfg = base.model_copy(update={"graph": base.graph.model_copy(update={"export_imu_rate": True})})
-    inp = prepare_inputs(urban60, cfg)
-    r = G.run_graph(inp, cfg, "isam2")
-    ref = G.run_graph(inp, base, "isam2")
+    r = run_dataset(urban60, "isam2", cfg)
+    ref = run_dataset(urban60, "isam2", base)
     sm = r.trajectories["smoothed"]
-    n_imu = int((inp.imu.stamp_s >= sm.t[0]).sum())
+    n_imu = int((urban60.recording.first("imu").stamp_s >= sm.t[0]).sum())
     assert abs(len(sm) - n_imu) <= 2 and np.all(np.diff(sm.t) > 0)
     gt = urban60.recording.ground_truth
     a, b = _ate_h(ref.trajectories["smoothed"], gt), _ate_h(sm, gt)
@@ -250,19 +265,13 @@ def test_late_fixes_inserted_beat_late_fixes_dropped(urban60):
     """The exact advantage over a filter: an EKF cannot apply a fix older than its state and must drop it.
     With every second fix 300 ms late, inserting them at their true time is measurably better than dropping
     them (what the EKF does)."""
-    from dataclasses import replace
-
     cfg = Config()
-    inp = prepare_inputs(urban60, cfg)
-    late = {i: 0.3 for i in range(0, len(inp.gnss), 2)}
-    keep = np.array([i not in late for i in range(len(inp.gnss))])
-    g = inp.gnss
-    dropped = replace(inp, gnss=replace(g, t=g.t[keep], ned=g.ned[keep], sigma_h=g.sigma_h[keep],
-                                        sigma_v=g.sigma_v[keep], reason=g.reason[keep],
-                                        speed_mps=g.speed_mps[keep], course_rad=g.course_rad[keep]))
+    records, late = _late(urban60, 2, 0.3, cfg)
+    late_t = set(urban60.recording.first("gnss").stamp_s[late].tolist())
+    dropped = [r for r in records if not (type(r).__name__ == "GnssFix" and r.stamp_s in late_t)]
     gt = urban60.recording.ground_truth
-    a = _ate_h(G.run_graph(inp, cfg, "isam2", late=late).trajectories["smoothed"], gt)
-    b = _ate_h(G.run_graph(dropped, cfg, "isam2").trajectories["smoothed"], gt)
+    a = _ate_h(_run_records(urban60, records, cfg, "isam2").trajectories["smoothed"], gt)
+    b = _ate_h(_run_records(urban60, dropped, cfg, "isam2").trajectories["smoothed"], gt)
     print(f"every 2nd fix 300 ms late: inserted {a:.3f} m, dropped {b:.3f} m")
     assert a < b
 
@@ -275,7 +284,7 @@ def test_wheel_speed_scale_is_estimated(mode):
     ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 180.0, "wheel": {"scale_error": 0.03}}), 5)
     gt = ds.recording.ground_truth
     cfg = Config()
-    r = G.run_graph(prepare_inputs(ds, cfg), cfg, mode)
+    r = run_dataset(ds, mode, cfg)
     note = next(n for n in r.notes if n.startswith("wheel-speed scale estimated"))
     s = float(note.split()[3])
     assert s == pytest.approx(1 / 1.03, abs=0.002)
@@ -283,7 +292,7 @@ def test_wheel_speed_scale_is_estimated(mode):
     tr = r.trajectories[key]
     a_wheel = _ate_h(tr, gt)
     cfg_nw = Config()
-    r_nw = G.run_graph(prepare_inputs(ds, cfg_nw, Ablation(no_wheel=True)), cfg_nw, mode)
+    r_nw = run_dataset(ds, mode, cfg_nw, ablation=Ablation(no_wheel=True))
     assert a_wheel < _ate_h(r_nw.trajectories[key], gt)
     if mode == "isam2":
         j = np.searchsorted(gt.stamp_s, r.trajectories["filtered"].t)
@@ -292,7 +301,7 @@ def test_wheel_speed_scale_is_estimated(mode):
         assert float(nees(e, f.doc_cov[:, :2, :2]).mean()) < 2.0
         fixed = cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={
             "wheel": cfg.sensors.wheel.model_copy(update={"scale_sigma": 0.0})})})
-        g = G.run_graph(prepare_inputs(ds, fixed), fixed, "isam2").trajectories["filtered"]
+        g = run_dataset(ds, "isam2", fixed).trajectories["filtered"]
         e = np.column_stack([g.p_ned[:, 1] - gt.ned_p_body[j, 1], g.p_ned[:, 0] - gt.ned_p_body[j, 0]])
         assert float(nees(e, g.doc_cov[:, :2, :2]).mean()) > 10.0
 

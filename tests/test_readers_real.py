@@ -262,15 +262,16 @@ def test_planetary_rover_accuracy(tmp_path):
     the clocks seconds apart and the drifting VO positions used as 8 cm fixes)."""
     src = shared("planetary_rover")
     from fusion.config import load_config
-    from fusion.estimation.inputs import prepare_inputs
     from fusion.tools.compare import run_comparison
+    from fusion.tools.pipeline import prepare
     from fusion.tools.readers import planetary_rover
 
     ds = read_dataset(write_dataset(planetary_rover.convert(src), tmp_path / "p"))
     cfg = load_config(ROOT / "data" / "configs" / "planetary-rover.yaml")
-    inputs = prepare_inputs(ds, cfg)
+    p = prepare(ds, cfg)
+    inputs = p.inputs()
     assert inputs.vo_position is None and len(inputs.vo_displacement) > 300
-    m = run_comparison(inputs, cfg, ["ekf"], ds.recording.ground_truth, []).metrics["ekf"]  # as fusion compare
+    m = run_comparison(p, ["ekf"], []).metrics["ekf"]  # as fusion compare
     c = m["consistency"]["position_horizontal"]
     print(f"\nrover EKF: horizontal ATE {m['ate']['horizontal']['rmse']:.2f} m, NEES {c['mean']:.1f}")
     assert m["ate"]["horizontal"]["rmse"] < 1.2

@@ -108,6 +108,28 @@ class VoPosition:
     sensor_id: str = "vo0"
 
 
+@dataclass(frozen=True, slots=True)
+class VoStart:
+    """The frame a VO's next relative measurement starts from, when it does not start where the previous
+    one ended (the VO's first frame, or its first after a reset). An estimator that needs its state at that
+    time (the EKF's clone, the graph's keyframe) takes it here, before the measurement arrives."""
+
+    stamp_s: float
+    camera_id: str = "cam0"
+
+
+# The one ordering rule for records with equal timestamps (docs/architecture.md): measurements first, GNSS
+# before wheel speed before VO positions before VO (an update before a new chain's start), the IMU sample last,
+# so every measurement stamped t is applied at t before the IMU sample stamped t starts the next interval.
+RECORD_RANK: dict[type, int] = {GnssFix: 0, WheelSpeed: 1, VoPosition: 2, VoMeasurement: 3, VoStart: 4,
+                                CameraFrame: 5, ImuSample: 9}
+
+
+def record_rank(record: Any) -> int:
+    """The tie rank of a record at equal timestamps (:data:`RECORD_RANK`)."""
+    return RECORD_RANK.get(type(record), 8)
+
+
 # ----------------------------------------------------------------------------------------------- streams
 def _freeze(a: Any) -> Any:
     if isinstance(a, np.ndarray):
@@ -153,6 +175,26 @@ class Stream:
 
     def at(self, i: int) -> Any:
         return self.record(**self._row(i))
+
+    def records(self) -> Iterator[Any]:
+        """Every row as its record, in order; the same records as ``iter(stream)``, built column-wise
+        (about 1 us a record instead of ~10)."""
+        cols, names = [], []
+        for f in fields(self):
+            if f.name in ("record", "kind"):
+                continue
+            v = getattr(self, f.name)
+            names.append(f.name)
+            if isinstance(v, np.ndarray):
+                cols.append([tuple(r) for r in v.tolist()] if v.ndim == 2 else v.tolist())
+            else:
+                cols.append([v] * len(self))
+        make = self._make_record
+        for row in zip(*cols):
+            yield make(dict(zip(names, row)))
+
+    def _make_record(self, row: dict[str, Any]) -> Any:
+        return self.record(**row)
 
     def select(self, mask_or_index: np.ndarray) -> Self:
         """A new stream with the selected rows (boolean mask or integer index)."""
@@ -221,7 +263,9 @@ class GnssStream(Stream):
         super().__post_init__()
 
     def at(self, i: int) -> GnssFix:
-        row = self._row(i)
+        return self._make_record(self._row(i))
+
+    def _make_record(self, row: dict[str, Any]) -> GnssFix:
         row["fix_quality"] = FixQuality(int(row["fix_quality"]))
         return GnssFix(**row)
 
@@ -240,6 +284,9 @@ class CameraStream(Stream):
 
     def at(self, i: int) -> CameraFrame:
         return CameraFrame(float(self.stamp_s[i]), str(self.image_path[i]), self.camera_id)
+
+    def _make_record(self, row: dict[str, Any]) -> CameraFrame:
+        return CameraFrame(float(row["stamp_s"]), str(row["image_path"]), row["camera_id"])
 
 
 @dataclass(frozen=True)

@@ -13,19 +13,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import StrEnum
 
 import numpy as np
 
+from fusion.choices import Align
 from fusion.core.alignment import Similarity, umeyama
 from fusion.core.frames import quat_wxyz_to_rot, rotation_angle, slerp_wxyz
-
-
-class Align(StrEnum):
-    NONE = "none"
-    SE3 = "se3"
-    POSYAW = "posyaw"
-    SIM3 = "sim3"
 
 
 @dataclass(frozen=True)

@@ -23,21 +23,29 @@ from typing import Any
 import numpy as np
 
 from fusion.core.frames import wrap_angle
-from fusion.core.measurements import Recording
+from fusion.core.measurements import Recording, record_rank
 
 
 def _sensor_of(record: Any) -> str:
     return getattr(record, "sensor_id", None) or getattr(record, "camera_id", "?")
 
 
-def merge(recording: Recording) -> Iterator[Any]:
-    """All records of all streams in non-decreasing time; ties keep the order of ``recording.streams``."""
-    def keyed(k: int, stream):
-        return ((float(t), k, j, stream) for j, t in enumerate(stream.stamp_s))
+def merge(recording: Recording | Iterable[Iterable[Any]]) -> Iterator[Any]:
+    """All records of all streams (a recording's, or any record iterables each in time order) in
+    non-decreasing time. Equal times follow :data:`fusion.core.measurements.RECORD_RANK` (measurements
+    before the IMU sample), then the order of the streams."""
+    sources = [s.records() for s in recording.streams.values()] if isinstance(recording, Recording) else recording
 
-    iters = [keyed(k, s) for k, s in enumerate(recording.streams.values())]
-    for _, _, j, stream in heapq.merge(*iters, key=lambda x: (x[0], x[1], x[2])):
-        yield stream.at(j)
+    def keyed(k: int, records: Iterable[Any]):
+        for j, r in enumerate(records):
+            yield (float(r.stamp_s), record_rank(r), k, j, r)
+
+    for item in heapq.merge(*(keyed(k, s) for k, s in enumerate(sources)), key=lambda x: x[:4]):
+        yield item[4]
+
+
+_SEEN_MAX = 200_000  # (sensor, stamp) keys remembered for duplicate detection before old ones are forgotten
+_SEEN_KEEP_S = 60.0  # ... keeping those of the last minute before the release time
 
 
 class SyncEventKind(StrEnum):
@@ -79,13 +87,23 @@ class ReorderBuffer:
             self.events.append(SyncEvent(SyncEventKind.DUPLICATE, key[0], t, 0.0, record))
             return []
         self._seen.add(key)
+        if len(self._seen) > _SEEN_MAX:
+            self._forget(self._released_until - _SEEN_KEEP_S)
         if t < self._released_until:
             self.events.append(SyncEvent(SyncEventKind.LATE, key[0], t, self._released_until - t, record))
             self.late.append(record)
             return []
-        heapq.heappush(self._heap, (t, next(self._seq), record))
+        if self.window_s <= 0.0 and not self._heap:  # nothing to wait for: released at once
+            self._released_until = t
+            self._newest = max(self._newest, t)
+            return [record]
+        heapq.heappush(self._heap, (t, record_rank(record), next(self._seq), record))
         self._newest = max(self._newest, t)
         return self._release(self._newest - self.window_s)
+
+    def _forget(self, before: float) -> None:
+        """Bound the duplicate memory: a record older than this is late anyway, duplicate or not."""
+        self._seen = {k for k in self._seen if k[1] >= before}
 
     def flush(self) -> list[Any]:
         """Release everything still held (end of stream)."""
@@ -94,7 +112,7 @@ class ReorderBuffer:
     def _release(self, until: float) -> list[Any]:
         out = []
         while self._heap and self._heap[0][0] <= until:
-            t, _, rec = heapq.heappop(self._heap)
+            t, _, _, rec = heapq.heappop(self._heap)
             out.append(rec)
             self._released_until = t
         return out

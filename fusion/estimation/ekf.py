@@ -20,11 +20,10 @@ measurement with a chi-square test on its NIS.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-
 import numpy as np
 
 from fusion.core.frames import euler_zyx_to_rot, rot_to_euler_zyx, wrap_angle
+from fusion.estimation.result import UpdateRecord
 
 N_STATE = 7
 IDX_PE, IDX_PN, IDX_PSI, IDX_THETA, IDX_PHI, IDX_VE, IDX_VN = range(7)
@@ -150,17 +149,6 @@ def h_vo_direction(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     H[0, 7], H[0, 8] = -dN / r2, dE / r2
     H[0, 9] = -1.0
     return np.array([math.atan2(dE, dN) - x[9]]), H
-
-
-@dataclass(frozen=True, slots=True)
-class UpdateRecord:
-    t: float
-    sensor: str
-    innovation: tuple[float, ...]
-    nis: float
-    dof: int
-    accepted: bool
-    reason: str  # "" when accepted; "nis", "fix_quality", "hdop", ...
 
 
 class EkfSensorFusion:

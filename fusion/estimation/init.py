@@ -47,11 +47,17 @@ def tilt_from_accel(f_mean: np.ndarray) -> tuple[float, float]:
 
 
 def initial_state(inputs: Inputs) -> InitialState:
-    c = inputs.models.cfg.init
-    imu = inputs.imu
+    return initial_state_from(inputs.imu, inputs.gnss, inputs.models)
+
+
+def initial_state_from(imu, gnss, models, first_candidate: int = 0) -> InitialState:
+    """The initial state from pre-processed IMU (:class:`ImuStream`) and GNSS (:class:`GnssObs` or None)
+    up to now: every decision uses only data up to the chosen start, so a session can call it as data
+    arrives (it raises :class:`EstimatorError` until it can start). Fixes before ``first_candidate`` were
+    tried already and are not candidates again (their verdict cannot change)."""
+    c = models.cfg.init
     t0 = float(imu.stamp_s[0])
-    gnss = inputs.gnss
-    lever = inputs.models.lever_arm_m
+    lever = models.lever_arm_m
 
     if gnss is None or not len(gnss):
         if c.heading_deg is None:
@@ -63,6 +69,7 @@ def initial_state(inputs: Inputs) -> InitialState:
                             np.full(3, c.sigma_velocity_mps),
                             np.radians([c.sigma_tilt_deg, c.sigma_tilt_deg, c.sigma_yaw_deg]), "configured heading, origin")
     usable = (gnss.reason == "") & (gnss.t >= t0 + c.gravity_window_s)
+    usable[:first_candidate] = False
     if c.heading_deg is None:
         usable &= np.isfinite(gnss.course_rad) & (gnss.speed_mps >= c.min_speed_mps)
         # a velocity 0.5-3 s earlier exists, to separate the acceleration from gravity in the tilt
@@ -97,7 +104,7 @@ def initial_state(inputs: Inputs) -> InitialState:
         yaw = course = float(gnss.course_rad[i])
         speed = float(gnss.speed_mps[i])
         how = f"GNSS course at {speed:.1f} m/s"
-    roll, pitch, tilt_how = _tilt(inputs, i, t_init, yaw)
+    roll, pitch, tilt_how = _tilt(imu, gnss, c, i, t_init, yaw)
     R = euler_zyx_to_rot(yaw, pitch, roll)
     p = gnss.ned[i].copy()
     if not np.isfinite(p[2]):
@@ -111,7 +118,7 @@ def initial_state(inputs: Inputs) -> InitialState:
                         f"{how}; {tilt_how}; start t={t_init:.3f}")
 
 
-def _tilt(inputs: Inputs, i: int, t_init: float, yaw: float) -> tuple[float, float, str]:
+def _tilt(imu, gnss, c, i: int, t_init: float, yaw: float) -> tuple[float, float, str]:
     """Roll and pitch at ``t_init`` from the specific force over the window before it, corrected by the
     kinematic acceleration the GNSS velocity shows over the same window (the vehicle may be accelerating).
 
@@ -119,8 +126,6 @@ def _tilt(inputs: Inputs, i: int, t_init: float, yaw: float) -> tuple[float, flo
     specific forces are rotated into the body axes at ``t_init`` with the gyro. Then ``R(yaw, pitch, roll)
     f = a - g`` is solved for pitch and roll by least squares.
     """
-    c = inputs.models.cfg.init
-    imu, gnss = inputs.imu, inputs.gnss
     vel = np.column_stack([gnss.speed_mps * np.cos(gnss.course_rad), gnss.speed_mps * np.sin(gnss.course_rad)])
     # a chord velocity (from the previous fix) is the mean over its interval: it belongs to the midpoint
     t_v = gnss.t.copy()

@@ -1,8 +1,9 @@
-"""Estimator inputs: one dataset, pre-processed once, fed identically to every estimator (no file IO except
-the IMU calibration file named in the config).
+"""Pre-processed inputs as whole arrays (no file IO except the IMU calibration file named in the config).
 
-``prepare_inputs`` applies the pre-processing (IMU calibration and LPF, GNSS to NED), the shared sensor
-models (sigmas, condition evaluator) and the ablations (``--gnss-decimate``, ``--gnss-outage``, ``--no-vo``).
+The estimators consume records one at a time through a session (:mod:`fusion.estimation.session`), whose
+streaming pre-processor does what ``prepare_inputs`` does here in one vectorised pass (IMU calibration and
+LPF, GNSS to NED, the shared sensor models' sigmas and condition evaluator, the ablations). The reports and
+plots use these arrays; a test keeps the two paths equal.
 """
 
 from __future__ import annotations
@@ -22,10 +23,13 @@ from fusion.estimation.models import SensorModels
 
 @dataclass(frozen=True)
 class Ablation:
+    """What a run leaves out, at the source (a session never sees the dropped records)."""
+
     gnss_decimate: int = 1  # keep 1 fix in N
     gnss_outages: tuple[tuple[float, float], ...] = ()  # [s from the start of the data]
     no_vo: bool = False
     no_wheel: bool = False
+    no_gnss: bool = False
 
 
 @dataclass(frozen=True)
@@ -146,7 +150,7 @@ def prepare_inputs(dataset, cfg: Config, ablation: Ablation = Ablation(),
     t_start = float(imu.stamp_s[0])
     notes: list[str] = []
 
-    gnss_stream: GnssStream | None = rec.first("gnss")
+    gnss_stream: GnssStream | None = None if ablation.no_gnss else rec.first("gnss")
     lever = None
     if gnss_stream is not None:
         lever = dataset.sensor(gnss_stream.sensor_id).lever_arm_m

@@ -103,3 +103,33 @@ class SensorModels:
 def chi2_gate(probability: float, dof: int) -> float:
     """NIS threshold: the ``probability`` quantile of chi-square with ``dof`` degrees of freedom."""
     return float(chi2.ppf(probability, dof))
+
+
+def modelling_differences(cfg: SensorsConfig, setup, ekf_wheel_rate_hz: float = 2.0) -> list[dict[str, str]]:
+    """How each sensor the run has is modelled by the EKF and by the graph, where the two differ (rows of
+    the measurement, gate or robust kernel, rate, clone). Every estimator gets the same records; this is
+    what remains different (``fusion compare`` lists it in the report)."""
+    out = []
+    g = cfg.gnss
+    if setup.gnss_id is not None:
+        down = "down too (altitude)" if g.use_altitude else "north/east (down: 1 km sigma)"
+        out.append({"sensor": "gnss", "ekf": f"east/north rows, chi-square gate p={g.gate_probability:g}, "
+                    "covariance re-opened after refusals in a row",
+                    "graph": f"{down}, robust kernel {g.robust} k={g.robust_k:g}, no gate"})
+    if setup.wheel_id is not None and cfg.wheel.enabled:
+        out.append({"sensor": "wheel speed", "ekf": f"at most {ekf_wheel_rate_hz:g} Hz, scale as extra sigma "
+                    f"({cfg.wheel.scale_sigma:g} x speed), gate p={cfg.wheel.gate_probability:g}",
+                    "graph": "at every keyframe, scale estimated (random walk), no gate"})
+    if cfg.nonholonomic.enabled:
+        out.append({"sensor": "non-holonomic", "ekf": f"lateral row at {cfg.nonholonomic.rate_hz:g} Hz",
+                    "graph": "lateral and vertical rows at every keyframe"})
+    camera_vo = setup.camera_id is not None and cfg.vo.enabled
+    if camera_vo:
+        out.append({"sensor": "camera VO", "ekf": f"one clone; rotation + direction rows, gate p={cfg.vo.gate_probability:g}",
+                    "graph": f"between-keyframe rotation + direction factors, robust kernel {cfg.vo.robust}"})
+    if setup.vo_position_id is not None and cfg.vo_position.enabled:
+        used = "not used (its one clone serves the camera VO)" if camera_vo and cfg.vo_position.mode == "relative" \
+            else f"{cfg.vo_position.mode}, gate p={cfg.vo_position.gate_probability:g}"
+        out.append({"sensor": "VO positions", "ekf": used,
+                    "graph": f"{cfg.vo_position.mode}, robust kernel {cfg.vo_position.robust}"})
+    return out

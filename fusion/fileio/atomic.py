@@ -52,3 +52,10 @@ def atomic_directory(path: str | Path, *, overwrite: bool = False) -> Iterator[P
     os.replace(tmp, path)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def check_replaceable(path: str | Path, force: bool) -> None:
+    """Before any work: an output folder that exists and is not empty is replaced only with ``force``."""
+    path = Path(path)
+    if path.exists() and not force and (not path.is_dir() or any(path.iterdir())):
+        raise FileExistsError(f"{path} exists and is not empty (use --force to replace it)")

@@ -21,7 +21,7 @@ from fusion.core.metrics import consistency, outage_drift
 from fusion.estimation.inputs import Inputs
 from fusion.estimation.result import RunResult, Trajectory
 from fusion.fileio.atomic import write_text_atomic
-from fusion.tools.outputs import evaluate_result, updates_table, write_json, write_trajectory
+from fusion.tools.outputs import updates_table, write_json, write_trajectory
 from fusion.tools.report import HtmlReport, figure
 
 @dataclass
@@ -35,19 +35,22 @@ class Comparison:
         return {name: tr for r in self.runs.values() for name, tr in r.named_trajectories().items()}
 
 
-def run_comparison(inputs: Inputs, cfg: Config, estimators: list[str], gt: GroundTruth | None,
-                   outages: list[tuple[float, float]], align: str = "se3",
-                   progress: Callable[[str, float], None] | None = None) -> Comparison:
-    from fusion.estimation.api import run_estimator
+def run_comparison(prepared, estimators: list[str], outages: list[tuple[float, float]], align: str = "se3",
+                   progress: Callable[[str, float], None] | None = None, transport=None) -> Comparison:
+    """Every estimator on the same records (:class:`fusion.tools.pipeline.Prepared`), each through its own
+    session; metrics, consistency and outage drift against the ground truth when there is one."""
+    from fusion.tools.pipeline import Transport, run_prepared
 
+    gt = prepared.ds.recording.ground_truth
     comp = Comparison(outages=outages)
     for est in estimators:
         t0 = time.perf_counter()
-        comp.runs[est] = run_estimator(est, inputs, cfg, progress=(lambda f, e=est: progress(e, f)) if progress else None)
+        comp.runs[est] = run_prepared(prepared, est, align=align, transport=transport or Transport(),
+                                      progress=(lambda f, e=est: progress(e, f)) if progress else None)
         comp.wall_s[est] = time.perf_counter() - t0
     if gt is not None:
         for r in comp.runs.values():
-            comp.metrics.update(evaluate_result(r, gt, align))
+            comp.metrics.update(r.metrics or {})
         for name, tr in comp.trajectories().items():
             m = comp.metrics[name]
             s = error_series(tr, gt, m["alignment"])
@@ -116,18 +119,25 @@ def nis_summary(r: RunResult) -> dict:
 
 # ------------------------------------------------------------------------------------------------ writing
 def write_comparison(out: Path, comp: Comparison, inputs: Inputs, cfg: Config, gt: GroundTruth | None,
-                     title: str, vo_quality=None, command: str = "") -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
-    files = []
-    for name, tr in comp.trajectories().items():
-        files += write_trajectory(out, name, tr)
-    for est, r in comp.runs.items():
-        if r.updates:
-            files.append(write_text_atomic(out / f"{est}-updates.csv", updates_table(r)))
-    if comp.metrics:
-        files.append(write_json(out / "metrics.json", comp.metrics))
-    files.append(_report(comp, inputs, cfg, gt, title, vo_quality, command).write(out / "report.html"))
-    return files
+                     title: str, vo_quality=None, command: str = "", force: bool = False) -> list[Path]:
+    """The comparison's folder, built in a temporary sibling and swapped in at once (``force`` replaces an
+    existing non-empty folder): each estimate, each run's updates and health, metrics.json, report.html."""
+    from fusion.fileio.atomic import atomic_directory
+    from fusion.tools.outputs import health_table
+
+    names = []
+    with atomic_directory(out, overwrite=force) as tmp:
+        for name, tr in comp.trajectories().items():
+            names += [p.name for p in write_trajectory(tmp, name, tr)]
+        for est, r in comp.runs.items():
+            if r.updates:
+                names.append(write_text_atomic(tmp / f"{est}-updates.csv", updates_table(r)).name)
+            if r.health:
+                names.append(write_text_atomic(tmp / f"{est}-health.csv", health_table(r)).name)
+        if comp.metrics:
+            names.append(write_json(tmp / "metrics.json", comp.metrics).name)
+        names.append(_report(comp, inputs, cfg, gt, title, vo_quality, command).write(tmp / "report.html").name)
+    return [out / n for n in names]
 
 
 _PLOT_SCRIPT = """<script>
@@ -274,6 +284,33 @@ def _report(comp: Comparison, inputs: Inputs, cfg: Config, gt: GroundTruth | Non
     axes[1].set_xlabel("time [s]")
     rep.heading("Sensor status")
     rep.figure(fig, "GNSS and VO status timelines")
+
+    health = {e: r.health for e, r in comp.runs.items() if r.health}
+    if health:
+        fig, ax = subplots(figsize=(11, 0.5 + 0.45 * len(health)))
+        _bands(ax, outages)
+        colours = {"OK": "#2ca02c", "DEGRADED": "#ff7f0e", "DEAD_RECKONING": "#9467bd", "LOST": "#d62728",
+                   "INITIALISING": "#7f7f7f"}
+        end = max((r.init_t + r.timing.get("data_s", 0.0)) for r in comp.runs.values())
+        seen = set()
+        for row, (e, rows) in enumerate(health.items()):
+            for h, nxt in zip(rows, rows[1:] + [None]):
+                t1 = nxt.t if nxt is not None else end
+                lab = h.state.value if h.state.value not in seen else None
+                seen.add(h.state.value)
+                ax.broken_barh([(rel(h.t), max(t1 - h.t, 1e-3))], (row - 0.4, 0.8), color=colours[h.state.value],
+                               label=lab)
+        ax.set_yticks(range(len(health)), list(health))
+        ax.set(xlabel="time [s]", title="health state of each estimate")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+        rep.heading("Health")
+        rep.figure(fig, "health state over time (each row holds until the next; docs/architecture.md)")
+    modelling = next((r.info.get("modelling") for r in comp.runs.values() if r.info.get("modelling")), None)
+    if modelling:
+        rep.heading("How each estimator models the sensors")
+        rep.paragraph("Every estimator got the same records; these are the remaining differences in how a sensor "
+                      "is modelled.")
+        rep.table(["sensor", "EKF", "graph"], [[m["sensor"], m["ekf"], m["graph"]] for m in modelling])
 
     rep.heading("Run times")
     rep.table(["estimator", "wall s", "data s", "x real time", "update p50 ms", "update p99 ms"],

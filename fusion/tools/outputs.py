@@ -1,6 +1,8 @@
-"""Writers of estimator results: TUM, CSV (document state + standard deviations), updates, metrics.
+"""Writers of estimator results: TUM, CSV (document state + standard deviations), updates, health, metrics.
 
-Every file is written atomically (temporary file, then rename).
+Every file is written atomically (temporary file, then rename); a run's whole folder is built in a
+temporary sibling and swapped in with one rename (:func:`write_run`), so an interrupted write leaves either
+the old folder or the new one, never a mix.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from fusion.estimation.result import DOC_STATE, RunResult, Trajectory
-from fusion.fileio.atomic import write_text_atomic
+from fusion.fileio.atomic import atomic_directory, write_text_atomic
 from fusion.tools.table import format_table
 from fusion.tools.tum import format_tum
 
@@ -44,6 +46,63 @@ def updates_table(result: RunResult) -> str:
     for k in range(width):
         cols[f"innovation_{k}"] = np.array([u.innovation[k] if k < len(u.innovation) else np.nan for u in ups])
     return format_table(cols, list(cols), {"t": ".9f", "sensor": "s", "reason": "s", "accepted": ".0f", "dof": ".0f"})
+
+
+def health_table(result: RunResult) -> str:
+    """``health.csv``: one row per change of state (and at least every ``health.row_interval_s``); each row
+    holds until the next one."""
+    rows = result.health
+    cols = {"t": np.array([h.t for h in rows]), "state": np.array([h.state.value for h in rows], dtype=object),
+            "since_gnss_s": np.array([h.since_gnss_s for h in rows]),
+            "sigma_h_m": np.array([h.sigma_h_m for h in rows]),
+            "reasons": np.array(["; ".join(h.reasons) for h in rows], dtype=object)}
+    return format_table(cols, list(cols), {"t": ".9f", "state": "s", "reasons": "s", "since_gnss_s": ".4g",
+                                           "sigma_h_m": ".4g"})
+
+
+def health_share(result: RunResult) -> dict[str, float]:
+    """Share of the covered time in each health state (each row holds until the next)."""
+    rows = result.health
+    if not rows:
+        return {}
+    t = np.array([h.t for h in rows] + [rows[-1].t])
+    end = result.init_t + result.timing.get("data_s", 0.0)
+    if np.isfinite(end) and end > t[-1]:
+        t[-1] = end
+    dur = np.diff(t)
+    total = float(dur.sum())
+    out: dict[str, float] = {}
+    for h, d in zip(rows, dur):
+        out[h.state.value] = out.get(h.state.value, 0.0) + float(d)
+    return {k: v / total for k, v in out.items()} if total > 0 else {}
+
+
+def run_summary(result: RunResult) -> dict:
+    """``run.json``: initialisation, timing, notes, health share, the run's inputs and modelling."""
+    return {"estimator": result.estimator, "init": result.init_how, "init_t": result.init_t,
+            "timing": result.timing, "notes": result.notes, "health_share": health_share(result), **result.info}
+
+
+def write_run(result: RunResult, out: Path, *, force: bool = False) -> list[Path]:
+    """Everything ``fusion run`` writes, built in a temporary sibling of ``out`` and swapped in at once:
+    ``trajectory.tum/.csv`` (smoothed, or the EKF's), ``filtered.tum/.csv`` (graph modes), ``updates.csv``,
+    ``health.csv``, ``config.yaml``, ``run.json`` and ``metrics.json`` (with ground truth). An existing
+    non-empty ``out`` is replaced only with ``force``."""
+    from fusion.config import dump_config
+
+    names = []
+    with atomic_directory(out, overwrite=force) as tmp:
+        for key, tr in result.trajectories.items():
+            stem = "filtered" if key == "filtered" else "trajectory"
+            names += [p.name for p in write_trajectory(tmp, stem, tr)]
+        names.append(write_text_atomic(tmp / "updates.csv", updates_table(result)).name)
+        names.append(write_text_atomic(tmp / "health.csv", health_table(result)).name)
+        if result.config is not None:
+            names.append(write_text_atomic(tmp / "config.yaml", dump_config(result.config)).name)
+        if result.metrics is not None:
+            names.append(write_json(tmp / "metrics.json", result.metrics).name)
+        names.append(write_json(tmp / "run.json", run_summary(result)).name)
+    return [out / n for n in names]
 
 
 def write_trajectory(out: Path, stem: str, tr: Trajectory) -> list[Path]:

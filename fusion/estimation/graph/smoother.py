@@ -1,28 +1,5 @@
-"""The factor-graph smoother (GTSAM): IMU preintegration, GNSS, VO, wheel speed, non-holonomic (no IO).
-
-One streaming core, :class:`GraphSmoother`, serves the four modes:
-
-- ``isam2``: incremental smoothing (iSAM2), unbounded graph; after each keyframe the newest state is the
-  causal **filtered** estimate; at the end every keyframe has its **smoothed** estimate.
-- ``fixed-lag``: the same factors in GTSAM's ``IncrementalFixedLagSmoother`` (bounded window ``lag_s``); a
-  keyframe's smoothed estimate is the one it had when it left the window.
-- ``batch``: Levenberg-Marquardt on the whole graph, started from the iSAM2 estimate.
-- ``online``: fixed-lag fed through a reorder buffer by a (real-time or faster) replay; reports the latency
-  of each estimate (:mod:`fusion.estimation.online`).
-
-States per keyframe ``k``: ``X(k)`` Pose3 (body to NED), ``V(k)`` velocity in NED, ``B(k)`` IMU bias.
-Keyframes lie on a fixed grid (``keyframe_rate_hz``) and at each GNSS / VO time, so those measurements attach
-exactly; a measurement older than the newest keyframe (late) attaches to the keyframe before it through the
-IMU preintegrated from that keyframe to the measurement time.
-
-Factors: ``CombinedImuFactor`` (NED, ``MakeSharedD``); GNSS as ``GPSFactorArm`` with the lever arm and a
-down sigma of 1 km unless altitude is used (the document's north/east-only measurement); VO scale-free
-(relative rotation as a ``BetweenFactorPose3`` with a free translation, plus the translation direction,
-:func:`vo_factors`); absolute VO positions as ``GPSFactor``;
-wheel speed and the non-holonomic constraint on the body velocity ``R^T v``; priors on the first state.
-GNSS and VO carry a robust kernel (Huber or Cauchy). Numerical failures of GTSAM (indeterminant systems)
-are caught: the smoother re-anchors on the last good estimate with marginal priors and goes on.
-"""
+"""The streaming smoother (:class:`GraphSmoother`): keyframes, measurement attachment, iSAM2 or fixed-lag
+updates, numerical recovery (no IO)."""
 
 from __future__ import annotations
 
@@ -35,206 +12,21 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-def S(k: int) -> int:
-    """The wheel-speed scale at keyframe k (a random walk from keyframe to keyframe)."""
-    return gtsam.symbol("s", k)
-
 from fusion.config import Config
-from fusion.core.frames import GRAVITY_MPS2, rot_to_euler_zyx, rot_to_quat_wxyz
 from fusion.errors import EstimatorError
-from fusion.estimation.init import InitialState, initial_state
-from fusion.estimation.inputs import BodyVo, Inputs, VoDisplacement
+from fusion.estimation.graph.factors import (DOWN_SIGMA_UNUSED_M, S, _robust, body_velocity_factor,
+                                             displacement_factor, imu_params, late_position_factor,
+                                             position_measurement, vo_factors)
+from fusion.estimation.init import InitialState
+from fusion.estimation.inputs import BodyVo, VoDisplacement
 from fusion.estimation.models import SensorModels
-from fusion.estimation.result import RunResult, Trajectory
-
-DOWN_SIGMA_UNUSED_M = 1000.0  # "no altitude information" on the down axis of a 3-D position factor
-
-
-def position_measurement(z: np.ndarray, sigma_ne, sigma_down: float, use_altitude: bool,
-                         down_guess: float) -> tuple[np.ndarray, np.ndarray]:
-    """A north/east position as a 3-D factor measurement: the measured down and its sigma when altitude is
-    used (and finite), else the current down estimate with DOWN_SIGMA_UNUSED_M (no information)."""
-    zz = np.array(z, float)
-    if use_altitude and np.isfinite(zz[2]):
-        sd = sigma_down
-    else:
-        zz[2], sd = down_guess, DOWN_SIGMA_UNUSED_M
-    return zz, np.array([sigma_ne[0], sigma_ne[1], sd])
 
 
 def _estimate_in(values: gtsam.Values, k: int, t: float) -> "Estimate":
     return Estimate(t, k, values.atPose3(X(k)), np.asarray(values.atVector(V(k))), values.atConstantBias(B(k)))
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
-
-def _robust(kind: str, k: float, base):
-    if kind == "huber":
-        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
-    if kind == "cauchy":
-        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k), base)
-    return base
-
-
-def imu_params(models: SensorModels, integration_sigma: float) -> gtsam.PreintegrationCombinedParams:
-    """NED preintegration parameters. ``integration_sigma`` decorrelates the preintegrated position from the
-    velocity: below ~3e-3 iSAM2's Cholesky declares even a two-keyframe IMU graph indeterminate (measured on
-    the simulator; ``graph.integration_sigma``)."""
-    n = models.imu
-    p = gtsam.PreintegrationCombinedParams.MakeSharedD(GRAVITY_MPS2)
-    I3 = np.eye(3)
-    p.setAccelerometerCovariance(I3 * n.accel_noise_density**2)
-    p.setGyroscopeCovariance(I3 * n.gyro_noise_density**2)
-    p.setIntegrationCovariance(I3 * integration_sigma**2)
-    p.setBiasAccCovariance(I3 * n.accel_random_walk**2)
-    p.setBiasOmegaCovariance(I3 * n.gyro_random_walk**2)
-    return p
-
-
-# ----------------------------------------------------------------------------------- custom factors
-def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, speed: float | None,
-                         sig_speed: float, sig_lat: float, sig_vert: float, ks: int | None = None,
-                         scale: float = 1.0) -> gtsam.LinearContainerFactor:
-    """``R^T v = [s * speed, 0, 0]`` (wheel speed + non-holonomic), or rows y, z only without a speed. With
-    ``ks`` the speed scale ``s`` is a variable (a 1-vector, linearised at ``scale``), else ``s = 1``.
-
-    Linearised once, at the keyframe's predicted state (``LinearContainerFactor``, evaluated in C++): a
-    Python ``CustomFactor`` here is re-evaluated by iSAM2 at every update and makes each update O(n).
-    The linearisation error is second order in the attitude error of the prediction.
-    """
-    rows = [0, 1, 2] if speed is not None else [1, 2]
-    sig = np.array([sig_speed, sig_lat, sig_vert])[rows]
-    use_scale = ks is not None and speed is not None
-    s0 = scale if use_scale else 1.0
-    target = np.array([s0 * speed if speed is not None else 0.0, 0.0, 0.0])[rows]
-    R = pose.rotation().matrix()
-    vb = R.T @ np.asarray(vel, float)
-    Hp = np.zeros((3, 6))
-    Hp[:, :3] = _skew(vb)  # right perturbation: d(R Exp(w))^T v / dw = [R^T v]x
-    r0 = vb[rows] - target
-    noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
-    point = gtsam.Values()
-    point.insert(kx, pose)
-    point.insert(kv, np.asarray(vel, float))
-    if use_scale:
-        Hs = np.array([[-speed], [0.0], [0.0]])[rows]
-        lin = gtsam.JacobianFactor(kx, Hp[rows], kv, R.T[rows], ks, Hs, -r0, noise)
-        point.insert(ks, np.array([s0]))
-    else:
-        lin = gtsam.JacobianFactor(kx, Hp[rows], kv, R.T[rows], -r0, noise)
-    return gtsam.LinearContainerFactor(lin, point)
-
-
-def displacement_factor(ki: int, kj: int, d_ne: np.ndarray, model) -> gtsam.CustomFactor:
-    """North/east displacement ``p_j - p_i`` (world frame) between two keyframe positions, with analytic
-    Jacobians (Pose3 perturbs its translation in body axes: ``d t / d v = R``). A Python factor, so iSAM2
-    re-evaluates it whenever it relinearises one of its poses; metric odometry comes at ~1 Hz, so that is cheap."""
-    d_ne = np.asarray(d_ne, float)
-
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        pi, pj = values.atPose3(this.keys()[0]), values.atPose3(this.keys()[1])
-        if jacobians is not None:
-            Hi, Hj = np.zeros((2, 6)), np.zeros((2, 6))
-            Hi[:, 3:] = -pi.rotation().matrix()[:2]
-            Hj[:, 3:] = pj.rotation().matrix()[:2]
-            jacobians[0], jacobians[1] = Hi, Hj
-        return (pj.translation() - pi.translation())[:2] - d_ne
-
-    return gtsam.CustomFactor(model, [ki, kj], error)
-
-
-def _numeric_jacobians(fn, values: gtsam.Values, keys, eps: float = 1e-6):
-    """Central differences of ``fn(values)`` over each key (Pose3 by retract, vectors by addition)."""
-    out = []
-    for key in keys:
-        try:
-            base = values.atPose3(key)
-            dim, is_pose = 6, True
-        except RuntimeError:
-            base = values.atVector(key)
-            dim, is_pose = len(base), False
-        cols = []
-        for i in range(dim):
-            d = np.zeros(dim)
-            d[i] = eps
-            vp, vm = gtsam.Values(values), gtsam.Values(values)
-            if is_pose:
-                vp.update(key, base.retract(d))
-                vm.update(key, base.retract(-d))
-            else:
-                vp.update(key, base + d)
-                vm.update(key, base - d)
-            cols.append((fn(vp) - fn(vm)) / (2 * eps))
-        out.append(np.column_stack(cols))
-    return out
-
-
-def vo_factors(ki: int, kj: int, vo: BodyVo, pose_i: gtsam.Pose3, pose_j: gtsam.Pose3, sigma_rot: float,
-               sigma_dir: float, use_direction: bool, robust: tuple[str, float] = ("none", 1.0)) -> list:
-    """Scale-free monocular VO between two keyframe poses.
-
-    - Relative rotation: a ``BetweenFactorPose3`` whose translation sigma is 1 km, so only
-      ``Log(dR^-1 R_i^T R_j)`` counts (C++, exact).
-    - Translation direction (when the baseline allows): ``R_i^T (p_j - p_i) / |.|`` against the measured
-      unit vector, in the 2-D tangent plane of the measurement; linearised at the keyframes' predicted
-      poses (``LinearContainerFactor``, C++; a Python factor is re-evaluated at every iSAM2 update).
-    """
-    rel_t = pose_i.rotation().unrotate(pose_j.translation() - pose_i.translation())
-    model = _robust(robust[0], robust[1], gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rot] * 3 + [1e3] * 3)))
-    between = gtsam.BetweenFactorPose3(ki, kj, gtsam.Pose3(gtsam.Rot3(vo.dR), rel_t), model)
-    out = [between]
-    u = vo.direction
-    if not use_direction or u is None:
-        return out
-    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    b1 = np.cross(u, a)
-    b1 /= np.linalg.norm(b1)
-    b2 = np.cross(u, b1)
-
-    def residual(values: gtsam.Values) -> np.ndarray:
-        pi, pj = values.atPose3(ki), values.atPose3(kj)
-        d = pi.rotation().unrotate(pj.translation() - pi.translation())
-        dd = d / max(np.linalg.norm(d), 1e-9)
-        return np.array([b1 @ dd, b2 @ dd])
-
-    point = gtsam.Values()
-    point.insert(ki, pose_i)
-    point.insert(kj, pose_j)
-    Ji, Jj = _numeric_jacobians(residual, point, [ki, kj])
-    w = 1.0 / sigma_dir
-    lin = gtsam.JacobianFactor(ki, w * Ji, kj, w * Jj, -w * residual(point), gtsam.noiseModel.Unit.Create(2))
-    out.append(gtsam.LinearContainerFactor(lin, point))
-    return out
-
-
-def late_position_factor(kx: int, kv: int, pim: gtsam.PreintegratedCombinedMeasurements, bias,
-                         z: np.ndarray, lever: np.ndarray, sigmas: np.ndarray, pose: gtsam.Pose3,
-                         vel: np.ndarray) -> gtsam.LinearContainerFactor:
-    """A position measured between keyframes: the state at its time is the keyframe's propagated by the IMU
-    preintegrated up to that time (bias held at its estimate when the measurement came).
-
-    Linearised once at the keyframe's current estimate (``LinearContainerFactor``, evaluated in C++; a Python
-    factor would be re-evaluated at every iSAM2 update). No robust kernel: the measurement is weighted as a
-    Gaussian at the linearisation point."""
-
-    def residual(values: gtsam.Values) -> np.ndarray:
-        nav = pim.predict(gtsam.NavState(values.atPose3(kx), values.atVector(kv)), bias)
-        p = nav.pose()
-        return p.translation() + p.rotation().rotate(lever) - z
-
-    point = gtsam.Values()
-    point.insert(kx, pose)
-    point.insert(kv, np.asarray(vel, float))
-    r0 = residual(point)
-    Jx, Jv = _numeric_jacobians(residual, point, [kx, kv])
-    w = 1.0 / np.asarray(sigmas, float)
-    lin = gtsam.JacobianFactor(kx, w[:, None] * Jx, kv, w[:, None] * Jv, -w * r0, gtsam.noiseModel.Unit.Create(3))
-    return gtsam.LinearContainerFactor(lin, point)
-
-
-# --------------------------------------------------------------------------------------- smoother
 @dataclass
 class Estimate:
     t: float
@@ -248,10 +40,14 @@ class Estimate:
     latency_s: float = float("nan")
 
 
+class _AnchorFailed(RuntimeError):
+    """The anchor of a recovery failed to solve (caught by :meth:`GraphSmoother._recover`)."""
+
+
 @dataclass
 class _Pending:
     t: float
-    kind: str  # "gnss" | "vo_position" | "vo_displacement" | "vo"
+    kind: str  # "gnss" | "vo_position" | "vo_displacement" | "vo" | "keyframe"
     data: object
 
 
@@ -288,6 +84,7 @@ class GraphSmoother:
         self.kf_t: list[float] = []
         self.kf_est: dict[int, Estimate] = {}  # latest (filtered) estimate of each key at insertion time
         self.left_window: dict[int, Estimate] = {}
+        self.left_order: list[int] = []  # keys of left_window in the order they were added
         self._cov_t = -np.inf  # fixed-lag: time of the last leaving keyframe given a covariance
         self.imu_t: list[float] = []
         self.imu_a: list[np.ndarray] = []
@@ -302,6 +99,8 @@ class GraphSmoother:
         self.next_grid = init.t
         self.pim = gtsam.PreintegratedCombinedMeasurements(self.params, gtsam.imuBias.ConstantBias())
         self.t_last = init.t
+        self._recovering = False
+        self._failures = 0  # numerical failures since the last good update
         self._start(init)
 
     # ------------------------------------------------------------------------------------ solver
@@ -407,7 +206,13 @@ class GraphSmoother:
                     self._cov_t = self.kf_t[k]
                 except (RuntimeError, IndexError):  # a near-singular marginal: the estimate without one
                     pass
-            self.left_window[k] = e
+            self._leave(k, e)
+
+    def _leave(self, k: int, e: "Estimate") -> None:
+        """Keyframe k's final estimate: it left the window (fixed-lag) or the solver (a re-anchor)."""
+        if k not in self.left_window:
+            self.left_order.append(k)
+        self.left_window[k] = e
 
     def _estimate(self, key: str, k: int):
         if key == "X":
@@ -426,46 +231,76 @@ class GraphSmoother:
             if self.gc.filtered_covariance:
                 est.cov_pose, est.cov_vel, est.cov_pose_vel = self._joint_covariance(k)
         except RuntimeError as exc:  # gtsam: IndeterminantLinearSystemException and friends
-            self._recover(k, t, " ".join(str(exc).split())[:160])
+            reason = " ".join(str(exc).split())[:160]
+            if self._recovering:  # the anchor itself failed: the caller tries the next way (never recursive)
+                raise _AnchorFailed(reason) from None
+            self._recover(k, t, reason)
             return
         dt = time.perf_counter() - t0
         self.stats.update_s.append(dt)
         self.stats.updates += 1
         est.latency_s = time.perf_counter() - wall_in
         self.kf_est[k] = est
+        if not self._recovering:
+            self._failures = 0
         if self.on_estimate is not None:
             self.on_estimate(est)
 
     def _recover(self, k: int, t: float, reason: str) -> None:
-        """Re-anchor: a new solver (QR from now on) whose priors are the last good estimate and covariance."""
-        self.stats.recoveries.append(f"t={t:.3f} keyframe {k}: {reason}; re-anchored on the last estimate, "
-                                     "QR factorisation from here on")
+        """Re-anchor after a numerical failure, never recursively: a new solver (QR from now on) whose priors
+        are the last good estimate and its covariance; if that fails too (or failures repeat at consecutive
+        keyframes), a reset: the same estimate with the initial sigmas, which an anchor alone cannot make
+        singular. A reset that fails raises :class:`EstimatorError` with both reasons."""
+        self._failures += 1
         last = max((j for j in self.kf_est), default=None)
+        if last is None:
+            raise EstimatorError(f"the smoother failed at its first state: {reason}")
         try:  # keep the smoothed estimates of the old graph: the new one starts at the anchor
             old = self.solver.calculateEstimate()
             for j in self.kf_est:
                 if j not in self.left_window and old.exists(X(j)):
-                    self.left_window[j] = _estimate_in(old, j, self.kf_t[j])
+                    self._leave(j, _estimate_in(old, j, self.kf_t[j]))
         except RuntimeError:
-            self.left_window.update({j: e for j, e in self.kf_est.items() if j not in self.left_window})
-        if last is None:
-            raise EstimatorError(f"the smoother failed at its first state: {reason}")
+            for j, e in self.kf_est.items():
+                if j not in self.left_window:
+                    self._leave(j, e)
         e = self.kf_est[last]
         pose, vel = e.pose, e.velocity
         if last != k and self.new_values.exists(X(k)):  # the failed keyframe's prediction from the last good one
             pose, vel = self.new_values.atPose3(X(k)), self.new_values.atVector(V(k))
+        if not (np.all(np.isfinite(pose.translation())) and np.all(np.isfinite(vel))):
+            pose, vel = e.pose, e.velocity
         self.gc = self.gc.model_copy(update={"factorization": "QR"})
-        self._make_solver()
-        self._scale_k = None  # a new chain at the next wheel factor, around its last estimate
+        init = InitialState(t, pose.translation(), vel, pose.rotation().matrix(), np.ones(3), np.ones(3),
+                            np.ones(3), "re-anchor")
         # the last covariance, inflated for the prediction step and floored (a marginal can be near singular)
         cp = (e.cov_pose if e.cov_pose is not None else np.diag([1e-2] * 3 + [1.0] * 3)) + np.diag([1e-6] * 3 + [1e-2] * 3)
         cv = (e.cov_vel if e.cov_vel is not None else np.eye(3) * 0.25) + np.eye(3) * 1e-2
-        init = InitialState(t, pose.translation(), vel, pose.rotation().matrix(), np.ones(3), np.ones(3),
-                            np.ones(3), "re-anchor")
-        # the new anchor is keyframe k (its values predicted from the last good one)
+        c = self.sc.init
+        reset_p = np.diag([np.radians(c.sigma_tilt_deg) ** 2] * 2 + [np.radians(c.sigma_yaw_deg) ** 2]
+                          + [max(c.sigma_position_m, 1.0) ** 2] * 3)
+        ways = [("re-anchored on the last estimate", cp, cv, e.bias),
+                ("reset on the last estimate with the initial sigmas", reset_p,
+                 np.eye(3) * max(c.sigma_velocity_mps, 0.5) ** 2, gtsam.imuBias.ConstantBias())]
+        if self._failures >= 2:  # failed again right after a re-anchor: the marginal is not to be trusted
+            ways = ways[1:]
         del self.kf_t[k:]
         self.pending = [p for p in self.pending if p.t > t]
-        self._start(init, e.bias, cp, cv, None, anchor=True)
+        for how, cov_pose, cov_vel, bias in ways:
+            self._make_solver()
+            self._scale_k = None  # a new chain at the next wheel factor, around its last estimate
+            self._recovering = True
+            try:
+                self._start(init, bias, cov_pose, cov_vel, None, anchor=True)
+            except _AnchorFailed as exc:
+                del self.kf_t[k:]
+                reason = f"{reason}; then {exc}"
+                continue
+            finally:
+                self._recovering = False
+            self.stats.recoveries.append(f"t={t:.3f} keyframe {k}: {reason}; {how}, QR factorisation from here on")
+            return
+        raise EstimatorError(f"t={t:.3f}: the smoother could not recover ({reason})")
 
     # --------------------------------------------------------------------------------- keyframes
     def _make_keyframe(self, t: float, wall_in: float) -> int:
@@ -577,6 +412,8 @@ class GraphSmoother:
             c = self.sc.vo_position
             model = _robust(c.robust, c.robust_k, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(d.sigma_ne, float)))
             self._add(displacement_factor(X(i), X(k), d.d_ne, model))
+        elif p.kind == "keyframe":
+            return
         elif p.kind == "vo":
             vo: BodyVo = p.data
             i = self._keyframe_at(vo.t0)
@@ -616,6 +453,11 @@ class GraphSmoother:
 
     def add_vo(self, vo: BodyVo) -> None:
         self._add_measurement(_Pending(vo.t1, "vo", vo), None)
+
+    def add_keyframe(self, t: float) -> None:
+        """A keyframe at ``t`` with no measurement of its own: where a camera VO chain starts, so that its
+        first measurement has a keyframe at its start."""
+        self._add_measurement(_Pending(t, "keyframe", None), None)
 
     def _add_measurement(self, p: _Pending, wall_in: float | None) -> None:
         if p.kind == "gnss" and not self.gc.keyframe_at_gnss and p.t > self.t_last + 1e-9:
@@ -777,227 +619,3 @@ class GraphSmoother:
             except (RuntimeError, IndexError):  # keys of an earlier (re-anchored) graph
                 continue
         return out
-
-
-# ----------------------------------------------------------------------------------- conversion
-def doc_covariance(R: np.ndarray, cov_pose: np.ndarray | None, cov_vel: np.ndarray | None,
-                   cov_cross: np.ndarray | None = None) -> np.ndarray | None:
-    """Covariance of ``[P_E, P_N, psi, theta, phi, V_E, V_N]`` from the joint marginal of a Pose3 ([rot,
-    trans] in body axes) and a velocity (NED). Position: ``R S_t R^T``; Euler angles: ``E S_rot E^T`` with E
-    the body-rate to Euler-rate map (a right perturbation acts like a body rate); ``cov_cross`` (6x3) carries
-    the pose-velocity terms (zero when absent, as from batch ``Marginals``)."""
-    if cov_pose is None or cov_vel is None:
-        return None
-    yaw, th, ph = rot_to_euler_zyx(R)
-    ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
-    E = np.array([[0.0, sp / ct, cp / ct], [0.0, cp, -sp], [1.0, sp * st / ct, cp * st / ct]])  # (psi, theta, phi)
-    J = np.zeros((9, 9))
-    Rp = R[[1, 0], :]  # E, N rows
-    J[0:2, 3:6] = Rp
-    J[2:5, 0:3] = E
-    J[5:7, 6:9] = np.eye(3)[[1, 0]]
-    full = np.zeros((9, 9))
-    full[:6, :6] = cov_pose
-    full[6:, 6:] = cov_vel
-    if cov_cross is not None:
-        full[:6, 6:] = cov_cross
-        full[6:, :6] = cov_cross.T
-    return (J @ full @ J.T)[:7, :7]
-
-
-def _trajectory(name: str, ests: list[Estimate], causal: bool, covs: dict | None = None) -> Trajectory:
-    t = np.array([e.t for e in ests])
-    R = np.array([e.pose.rotation().matrix() for e in ests]).reshape(-1, 3, 3)
-    p = np.array([e.pose.translation() for e in ests]).reshape(-1, 3)
-    v = np.array([e.velocity for e in ests]).reshape(-1, 3)
-    cov = None
-    if ests and (covs is not None or ests[0].cov_pose is not None):
-        cs = []
-        for e, Ri in zip(ests, R):
-            cp, cv, cx = (covs.get(e.key, (None, None, None)) if covs is not None
-                          else (e.cov_pose, e.cov_vel, e.cov_pose_vel))
-            c = doc_covariance(Ri, cp, cv, cx)
-            cs.append(c if c is not None else np.full((7, 7), np.nan))
-        cov = np.array(cs)
-    return Trajectory(name, t, p, rot_to_quat_wxyz(R) if len(R) else np.zeros((0, 4)), v, cov, causal)
-
-
-def feed(smoother: GraphSmoother, inputs: Inputs, t_init: float, progress: Callable[[float], None] | None,
-         late: dict[int, float] | None = None, speed: float = 0.0) -> list:
-    """Replay the inputs into the smoother in arrival order. ``late`` maps a GNSS row to a delivery delay [s]
-    (out-of-order input). ``speed`` > 0 paces the replay at that multiple of real time (online mode), else
-    as fast as possible. Returns the condition-evaluator refusals as update records."""
-    from fusion.estimation.ekf import UpdateRecord
-
-    events: list[tuple[float, int, int]] = []
-    g = inputs.gnss
-    refused = []
-    if g is not None:
-        for i, t in enumerate(g.t):
-            if t <= t_init:
-                continue
-            if g.reason[i]:
-                refused.append(UpdateRecord(float(t), "gnss", (), float("nan"), 2, False, str(g.reason[i])))
-                continue
-            events.append((float(t) + (late or {}).get(i, 0.0), 1, i))
-    if inputs.vo_position is not None:
-        events += [(float(t), 2, i) for i, t in enumerate(inputs.vo_position.t) if t > t_init]
-    prev_end = None
-    for i, d in enumerate(inputs.vo_displacement):
-        if d.t0 <= t_init:
-            continue
-        if prev_end is None or abs(d.t0 - prev_end) > 1e-9:
-            events.append((d.t0, 5, -1))  # the start of a chain: a keyframe there
-        events.append((d.t1, 5, i))
-        prev_end = d.t1
-    for i, m in enumerate(inputs.vo):
-        if m.t0 < t_init:
-            continue
-        if m.reason:
-            refused.append(UpdateRecord(m.t1, "vo", (), float("nan"), 0, False, m.reason))
-            continue
-        events.append((m.t1, 3, i))
-    if inputs.wheel is not None:
-        events += [(float(t), 0, i) for i, t in enumerate(inputs.wheel.stamp_s)]
-    imu = inputs.imu
-    k0 = max(int(np.searchsorted(imu.stamp_s, t_init, side="right")) - 1, 0)
-    events += [(float(imu.stamp_s[k]), 9, k) for k in range(k0, len(imu.stamp_s))]  # after the rest at one time
-    events.sort()
-    n = len(events)
-    every = max(n // 200, 1)
-    wall0 = time.perf_counter()
-    t0 = events[0][0] if events else 0.0
-    for c, (t, kind, i) in enumerate(events):
-        if speed > 0:  # real-time replay: wait until this record's arrival time
-            wait = wall0 + (t - t0) / speed - time.perf_counter()
-            if wait > 0:
-                time.sleep(wait)
-        if kind == 9:
-            smoother.add_imu(t, imu.accel_mps2[i], imu.gyro_radps[i], time.perf_counter())
-        elif kind == 0:
-            smoother.add_wheel(t, float(inputs.wheel.speed_mps[i]))
-        elif kind == 1:
-            smoother.add_gnss(float(g.t[i]), g.ned[i], float(g.sigma_h[i]), float(g.sigma_v[i]))
-        elif kind == 2:
-            vp = inputs.vo_position
-            smoother.add_vo_position(float(vp.t[i]), vp.ned[i], vp.sigma[i, :2])
-        elif kind == 3:
-            smoother.add_vo(inputs.vo[i])
-        elif kind == 5:
-            smoother.add_vo_displacement(t, inputs.vo_displacement[i] if i >= 0 else None)
-        if progress is not None and c % every == 0:
-            progress(c / n)
-    return refused
-
-
-def run_graph(inputs: Inputs, cfg: Config, mode: str = "isam2", progress: Callable[[float], None] | None = None,
-              late: dict[int, float] | None = None) -> RunResult:
-    wall0 = time.perf_counter()
-    init = initial_state(inputs)
-    filtered: list[Estimate] = []
-    smoother = GraphSmoother(inputs.models, cfg, init, "isam2" if mode == "batch" else mode, filtered.append,
-                             keep_graph=mode == "batch")
-    refused = feed(smoother, inputs, init.t, progress, late, cfg.graph.online_speed if mode == "online" else 0.0)
-    wall_filter = time.perf_counter() - wall0
-    notes = list(inputs.notes) + smoother.stats.notes + smoother.stats.recoveries
-    if smoother._scale_k is not None:
-        notes.append(f"wheel-speed scale estimated {smoother.scale_est:.4f} (prior 1 +- {cfg.sensors.wheel.scale_sigma:g}"
-                     " on top of sensors.wheel.scale)")
-    trajectories: dict[str, Trajectory] = {}
-    timing: dict[str, float] = {}
-    t_sm = time.perf_counter()
-    if mode == "batch":
-        values = _merge_values(smoother.full_values, smoother.solver.calculateEstimate())
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(cfg.graph.batch_max_iterations)
-        try:
-            optimizer = gtsam.LevenbergMarquardtOptimizer(smoother.full_graph, values, params)
-            result = optimizer.optimize()
-            notes.append(f"batch: {optimizer.iterations()} LM iterations, error {smoother.full_graph.error(values):.1f}"
-                         f" -> {smoother.full_graph.error(result):.1f}")
-        except RuntimeError as exc:
-            notes.append(f"batch: LM failed ({' '.join(str(exc).split())[:160]}); the iSAM2 estimate is returned")
-            result = values
-        ests = [_estimate_in(result, k, smoother.kf_t[k]) for k in sorted(smoother.kf_est) if result.exists(X(k))]
-        covs = None
-        if cfg.graph.smoothed_covariance:
-            try:
-                marg = gtsam.Marginals(smoother.full_graph, result)
-                covs = {e.key: (marg.marginalCovariance(X(e.key)), marg.marginalCovariance(V(e.key)), None) for e in ests}
-            except RuntimeError as exc:
-                notes.append(f"batch: marginals failed ({' '.join(str(exc).split())[:160]})")
-        trajectories["smoothed"] = _trajectory("batch", ests, False, covs)
-    else:
-        sm = smoother.smoothed()
-        ests = list(sm.values())
-        covs = None
-        if cfg.graph.smoothed_covariance:
-            if mode == "isam2":
-                covs = smoother.smoothed_covariances(sm.keys())
-            elif mode == "fixed-lag":  # kept as each keyframe left the window, from the solver for those in it
-                covs = {k: (e.cov_pose, e.cov_vel, e.cov_pose_vel) for k, e in smoother.left_window.items()
-                        if e.cov_pose is not None}
-                covs.update(smoother.smoothed_covariances([k for k in sm if k not in smoother.left_window]))
-        filt = sorted(_unique(filtered), key=lambda e: e.t)
-        if cfg.graph.export_imu_rate:  # covariances stay at keyframes: the propagated rows carry none
-            ests, filt, covs = at_imu_rate(ests, inputs.imu, smoother.params), at_imu_rate(filt, inputs.imu, smoother.params), None
-        trajectories["smoothed"] = _trajectory(f"{mode}-smoothed", ests, False, covs)
-        trajectories["filtered"] = _trajectory(f"{mode}-filtered", filt, True)
-    wall = time.perf_counter() - wall0
-    span = float(inputs.imu.stamp_s[-1] - init.t)
-    upd = np.array(smoother.stats.update_s) * 1e3
-    timing.update({"wall_s": wall, "filter_wall_s": wall_filter, "smoothing_wall_s": time.perf_counter() - t_sm,
-                   "data_s": span, "realtime_factor": span / wall if wall > 0 else float("inf"),
-                   "keyframes": smoother.stats.keyframes,
-                   "update_ms_p50": float(np.percentile(upd, 50)) if len(upd) else float("nan"),
-                   "update_ms_p99": float(np.percentile(upd, 99)) if len(upd) else float("nan"),
-                   "late_measurements": smoother.stats.late, "recoveries": len(smoother.stats.recoveries)})
-    lat = np.array([e.latency_s for e in filtered if np.isfinite(e.latency_s)]) * 1e3
-    if len(lat):  # from the IMU sample that closed a keyframe to its estimate
-        timing.update({"latency_ms_p50": float(np.percentile(lat, 50)), "latency_ms_p99": float(np.percentile(lat, 99))})
-    return RunResult(mode, trajectories, refused, timing, notes, init.how)
-
-
-def at_imu_rate(ests: list[Estimate], imu, params: gtsam.PreintegrationCombinedParams) -> list[Estimate]:
-    """Estimates at every IMU sample: each keyframe's state propagated by the IMU preintegrated from it with
-    its own bias, up to the next keyframe (so the export is continuous at keyframes up to the correction)."""
-    ts, acc, gyr = imu.stamp_s, imu.accel_mps2, imu.gyro_radps
-    out: list[Estimate] = []
-    for n, e in enumerate(ests):
-        t_end = ests[n + 1].t if n + 1 < len(ests) else float(ts[-1]) + 1e-9
-        out.append(e)
-        pim = gtsam.PreintegratedCombinedMeasurements(params, e.bias)
-        nav0 = gtsam.NavState(e.pose, e.velocity)
-        j = int(np.searchsorted(ts, e.t, side="right"))
-        t_prev = e.t
-        while j < len(ts) and ts[j] < t_end - 1e-9:
-            pim.integrateMeasurement(acc[j - 1], gyr[j - 1], ts[j] - t_prev)
-            nav = pim.predict(nav0, e.bias)
-            out.append(Estimate(float(ts[j]), e.key, nav.pose(), np.asarray(nav.velocity()), e.bias))
-            t_prev = ts[j]
-            j += 1
-    return out
-
-
-def _unique(ests: list[Estimate]) -> list[Estimate]:
-    """The last filtered estimate of each keyframe (a late measurement re-estimates the newest one)."""
-    last: dict[int, Estimate] = {}
-    for e in ests:
-        if e.key not in last:
-            last[e.key] = e
-    return list(last.values())
-
-
-def _merge_values(initial: gtsam.Values, est: gtsam.Values) -> gtsam.Values:
-    """``initial`` with every key that ``est`` has replaced by its estimate."""
-    out = gtsam.Values(est)
-    for key in initial.keys():
-        if not out.exists(key):
-            ch = chr(gtsam.Symbol(key).chr())
-            if ch == "x":
-                out.insert(key, initial.atPose3(key))
-            elif ch == "v":
-                out.insert(key, initial.atVector(key))
-            else:
-                out.insert(key, initial.atConstantBias(key))
-    return out

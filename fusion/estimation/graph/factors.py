@@ -1,0 +1,203 @@
+"""Factors of the graph (GTSAM), built from the shared sensor models (no IO).
+
+Keys: ``X(k)`` Pose3 (body to NED), ``V(k)`` velocity in NED, ``B(k)`` IMU bias, ``S(k)`` the wheel-speed
+scale (a 1-vector) at keyframe ``k``.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from fusion.core.frames import GRAVITY_MPS2
+from fusion.estimation.inputs import BodyVo
+from fusion.estimation.models import SensorModels
+
+
+def S(k: int) -> int:
+    """The wheel-speed scale at keyframe k (a random walk from keyframe to keyframe)."""
+    return gtsam.symbol("s", k)
+
+
+DOWN_SIGMA_UNUSED_M = 1000.0  # "no altitude information" on the down axis of a 3-D position factor
+
+
+def position_measurement(z: np.ndarray, sigma_ne, sigma_down: float, use_altitude: bool,
+                         down_guess: float) -> tuple[np.ndarray, np.ndarray]:
+    """A north/east position as a 3-D factor measurement: the measured down and its sigma when altitude is
+    used (and finite), else the current down estimate with DOWN_SIGMA_UNUSED_M (no information)."""
+    zz = np.array(z, float)
+    if use_altitude and np.isfinite(zz[2]):
+        sd = sigma_down
+    else:
+        zz[2], sd = down_guess, DOWN_SIGMA_UNUSED_M
+    return zz, np.array([sigma_ne[0], sigma_ne[1], sd])
+
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _robust(kind: str, k: float, base):
+    if kind == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
+    if kind == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k), base)
+    return base
+
+
+def imu_params(models: SensorModels, integration_sigma: float) -> gtsam.PreintegrationCombinedParams:
+    """NED preintegration parameters. ``integration_sigma`` decorrelates the preintegrated position from the
+    velocity: below ~3e-3 iSAM2's Cholesky declares even a two-keyframe IMU graph indeterminate (measured on
+    the simulator; ``graph.integration_sigma``)."""
+    n = models.imu
+    p = gtsam.PreintegrationCombinedParams.MakeSharedD(GRAVITY_MPS2)
+    I3 = np.eye(3)
+    p.setAccelerometerCovariance(I3 * n.accel_noise_density**2)
+    p.setGyroscopeCovariance(I3 * n.gyro_noise_density**2)
+    p.setIntegrationCovariance(I3 * integration_sigma**2)
+    p.setBiasAccCovariance(I3 * n.accel_random_walk**2)
+    p.setBiasOmegaCovariance(I3 * n.gyro_random_walk**2)
+    return p
+
+
+# ----------------------------------------------------------------------------------- custom factors
+def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, speed: float | None,
+                         sig_speed: float, sig_lat: float, sig_vert: float, ks: int | None = None,
+                         scale: float = 1.0) -> gtsam.LinearContainerFactor:
+    """``R^T v = [s * speed, 0, 0]`` (wheel speed + non-holonomic), or rows y, z only without a speed. With
+    ``ks`` the speed scale ``s`` is a variable (a 1-vector, linearised at ``scale``), else ``s = 1``.
+
+    Linearised once, at the keyframe's predicted state (``LinearContainerFactor``, evaluated in C++): a
+    Python ``CustomFactor`` here is re-evaluated by iSAM2 at every update and makes each update O(n).
+    The linearisation error is second order in the attitude error of the prediction.
+    """
+    rows = [0, 1, 2] if speed is not None else [1, 2]
+    sig = np.array([sig_speed, sig_lat, sig_vert])[rows]
+    use_scale = ks is not None and speed is not None
+    s0 = scale if use_scale else 1.0
+    target = np.array([s0 * speed if speed is not None else 0.0, 0.0, 0.0])[rows]
+    R = pose.rotation().matrix()
+    vb = R.T @ np.asarray(vel, float)
+    Hp = np.zeros((3, 6))
+    Hp[:, :3] = _skew(vb)  # right perturbation: d(R Exp(w))^T v / dw = [R^T v]x
+    r0 = vb[rows] - target
+    noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+    point = gtsam.Values()
+    point.insert(kx, pose)
+    point.insert(kv, np.asarray(vel, float))
+    if use_scale:
+        Hs = np.array([[-speed], [0.0], [0.0]])[rows]
+        lin = gtsam.JacobianFactor(kx, Hp[rows], kv, R.T[rows], ks, Hs, -r0, noise)
+        point.insert(ks, np.array([s0]))
+    else:
+        lin = gtsam.JacobianFactor(kx, Hp[rows], kv, R.T[rows], -r0, noise)
+    return gtsam.LinearContainerFactor(lin, point)
+
+
+def displacement_factor(ki: int, kj: int, d_ne: np.ndarray, model) -> gtsam.CustomFactor:
+    """North/east displacement ``p_j - p_i`` (world frame) between two keyframe positions, with analytic
+    Jacobians (Pose3 perturbs its translation in body axes: ``d t / d v = R``). A Python factor, so iSAM2
+    re-evaluates it whenever it relinearises one of its poses; metric odometry comes at ~1 Hz, so that is cheap."""
+    d_ne = np.asarray(d_ne, float)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        pi, pj = values.atPose3(this.keys()[0]), values.atPose3(this.keys()[1])
+        if jacobians is not None:
+            Hi, Hj = np.zeros((2, 6)), np.zeros((2, 6))
+            Hi[:, 3:] = -pi.rotation().matrix()[:2]
+            Hj[:, 3:] = pj.rotation().matrix()[:2]
+            jacobians[0], jacobians[1] = Hi, Hj
+        return (pj.translation() - pi.translation())[:2] - d_ne
+
+    return gtsam.CustomFactor(model, [ki, kj], error)
+
+
+def _numeric_jacobians(fn, values: gtsam.Values, keys, eps: float = 1e-6):
+    """Central differences of ``fn(values)`` over each key (Pose3 by retract, vectors by addition)."""
+    out = []
+    for key in keys:
+        try:
+            base = values.atPose3(key)
+            dim, is_pose = 6, True
+        except RuntimeError:
+            base = values.atVector(key)
+            dim, is_pose = len(base), False
+        cols = []
+        for i in range(dim):
+            d = np.zeros(dim)
+            d[i] = eps
+            vp, vm = gtsam.Values(values), gtsam.Values(values)
+            if is_pose:
+                vp.update(key, base.retract(d))
+                vm.update(key, base.retract(-d))
+            else:
+                vp.update(key, base + d)
+                vm.update(key, base - d)
+            cols.append((fn(vp) - fn(vm)) / (2 * eps))
+        out.append(np.column_stack(cols))
+    return out
+
+
+def vo_factors(ki: int, kj: int, vo: BodyVo, pose_i: gtsam.Pose3, pose_j: gtsam.Pose3, sigma_rot: float,
+               sigma_dir: float, use_direction: bool, robust: tuple[str, float] = ("none", 1.0)) -> list:
+    """Scale-free monocular VO between two keyframe poses.
+
+    - Relative rotation: a ``BetweenFactorPose3`` whose translation sigma is 1 km, so only
+      ``Log(dR^-1 R_i^T R_j)`` counts (C++, exact).
+    - Translation direction (when the baseline allows): ``R_i^T (p_j - p_i) / |.|`` against the measured
+      unit vector, in the 2-D tangent plane of the measurement; linearised at the keyframes' predicted
+      poses (``LinearContainerFactor``, C++; a Python factor is re-evaluated at every iSAM2 update).
+    """
+    rel_t = pose_i.rotation().unrotate(pose_j.translation() - pose_i.translation())
+    model = _robust(robust[0], robust[1], gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_rot] * 3 + [1e3] * 3)))
+    between = gtsam.BetweenFactorPose3(ki, kj, gtsam.Pose3(gtsam.Rot3(vo.dR), rel_t), model)
+    out = [between]
+    u = vo.direction
+    if not use_direction or u is None:
+        return out
+    a = np.array([1.0, 0.0, 0.0]) if abs(u[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b1 = np.cross(u, a)
+    b1 /= np.linalg.norm(b1)
+    b2 = np.cross(u, b1)
+
+    def residual(values: gtsam.Values) -> np.ndarray:
+        pi, pj = values.atPose3(ki), values.atPose3(kj)
+        d = pi.rotation().unrotate(pj.translation() - pi.translation())
+        dd = d / max(np.linalg.norm(d), 1e-9)
+        return np.array([b1 @ dd, b2 @ dd])
+
+    point = gtsam.Values()
+    point.insert(ki, pose_i)
+    point.insert(kj, pose_j)
+    Ji, Jj = _numeric_jacobians(residual, point, [ki, kj])
+    w = 1.0 / sigma_dir
+    lin = gtsam.JacobianFactor(ki, w * Ji, kj, w * Jj, -w * residual(point), gtsam.noiseModel.Unit.Create(2))
+    out.append(gtsam.LinearContainerFactor(lin, point))
+    return out
+
+
+def late_position_factor(kx: int, kv: int, pim: gtsam.PreintegratedCombinedMeasurements, bias,
+                         z: np.ndarray, lever: np.ndarray, sigmas: np.ndarray, pose: gtsam.Pose3,
+                         vel: np.ndarray) -> gtsam.LinearContainerFactor:
+    """A position measured between keyframes: the state at its time is the keyframe's propagated by the IMU
+    preintegrated up to that time (bias held at its estimate when the measurement came).
+
+    Linearised once at the keyframe's current estimate (``LinearContainerFactor``, evaluated in C++; a Python
+    factor would be re-evaluated at every iSAM2 update). No robust kernel: the measurement is weighted as a
+    Gaussian at the linearisation point."""
+
+    def residual(values: gtsam.Values) -> np.ndarray:
+        nav = pim.predict(gtsam.NavState(values.atPose3(kx), values.atVector(kv)), bias)
+        p = nav.pose()
+        return p.translation() + p.rotation().rotate(lever) - z
+
+    point = gtsam.Values()
+    point.insert(kx, pose)
+    point.insert(kv, np.asarray(vel, float))
+    r0 = residual(point)
+    Jx, Jv = _numeric_jacobians(residual, point, [kx, kv])
+    w = 1.0 / np.asarray(sigmas, float)
+    lin = gtsam.JacobianFactor(kx, w[:, None] * Jx, kv, w[:, None] * Jv, -w * r0, gtsam.noiseModel.Unit.Create(3))
+    return gtsam.LinearContainerFactor(lin, point)

@@ -1,0 +1,59 @@
+"""One streaming session core for every estimator (no IO): typed records in, estimates and health out.
+
+    session = open_session("fixed-lag", cfg, setup)     # or dataset=...: the sensor metadata from it
+    for record in records:                              # ImuSample, GnssFix, WheelSpeed, VoMeasurement, ...
+        for estimate in session.push(record):           # filtered (and, fixed-lag, smoothed) estimates
+            ...
+    result = session.finish()                           # the RunResult of the whole drive
+
+Every interface drives this: ``fusion run`` and ``fusion compare`` (through :mod:`fusion.tools.pipeline`),
+the benchmark harness and the service. See ``docs/architecture.md``.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from fusion.config import Config
+from fusion.core.geodesy import Datum
+from fusion.estimation.api import Estimator
+from fusion.estimation.result import Estimate, Health, RunResult
+from fusion.estimation.session.setup import ImuNoiseMeta, SensorSetup
+
+
+class Session(Protocol):
+    """What every estimator's session offers."""
+
+    estimator: str
+
+    def push(self, record) -> list[Estimate]:
+        """One raw record (:mod:`fusion.core.measurements`); the estimates it produced, oldest first."""
+        ...
+
+    def finish(self) -> RunResult:
+        """End of the stream: the final smoothing and the result of the whole session."""
+        ...
+
+    def health(self) -> Health:
+        """The health of the newest estimate (``INITIALISING`` before the first)."""
+        ...
+
+
+def open_session(estimator: Estimator | str, config: Config | None = None, dataset=None, *,
+                 setup: SensorSetup | None = None, datum: Datum | None = None, backend=None) -> Session:
+    """A new session of ``estimator`` (``ekf``, ``isam2``, ``fixed-lag``, ``batch``; ``online`` is a
+    fixed-lag session). The sensor metadata comes from ``setup``, else from ``dataset`` (lever arms,
+    extrinsics, the IMU noise it declares, its datum). ``backend``: the EKF class (default the numpy one)."""
+    from fusion.estimation.session.ekf import EkfSession
+    from fusion.estimation.session.graph import GraphSession
+
+    cfg = config or Config()
+    est = Estimator(estimator)
+    if setup is None:
+        setup = SensorSetup.from_dataset(dataset) if dataset is not None else SensorSetup()
+    if est == Estimator.EKF:
+        return EkfSession(cfg, setup, datum, backend)
+    return GraphSession(cfg, setup, est.value, datum)
+
+
+__all__ = ["ImuNoiseMeta", "SensorSetup", "Session", "open_session"]

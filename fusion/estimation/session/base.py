@@ -1,0 +1,288 @@
+"""What every estimator's session shares (no IO): the reorder buffer, the streaming pre-processor, the
+initialisation from the data seen so far, the health monitor, and the conversion to :class:`Estimate`.
+
+A subclass implements ``_begin(init)`` (build the estimator at the initial state), ``_apply(item)`` (one
+model-ready item after initialisation; returns the new estimates) and ``_result()``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from fusion.config import Config
+from fusion.core.geodesy import Datum
+from fusion.core.measurements import ImuStream
+from fusion.core.sync import ReorderBuffer
+from fusion.errors import EstimatorError
+from fusion.estimation.init import InitialState, initial_state_from
+from fusion.estimation.inputs import BodyVo, GnssObs, VoDisplacement
+from fusion.estimation.models import SensorModels
+from fusion.estimation.result import Estimate, EstimateKind, Health, HealthState, RunResult, UpdateRecord
+from fusion.estimation.session.health import HealthLog, HealthMonitor
+from fusion.estimation.session.preprocess import (ChainStart, GnssReady, ImuReady, Preprocessor, Ready, VoFixReady,
+                                                  WheelReady, ready_time)
+from fusion.estimation.session.setup import SensorSetup
+
+_KEEP_BEFORE_CANDIDATE_S = 10.0  # data kept before the newest untried fix while waiting to start [s]
+
+
+class _Growing:
+    """A growing (N, 7) IMU buffer (t, accel, gyro) with amortised appends, for the initialisation."""
+
+    def __init__(self) -> None:
+        self.a = np.empty((1024, 7))
+        self.n = 0
+
+    def append(self, t: float, acc: np.ndarray, gyr: np.ndarray) -> None:
+        if self.n == len(self.a):
+            self.a = np.concatenate([self.a, np.empty_like(self.a)])
+        self.a[self.n, 0] = t
+        self.a[self.n, 1:4] = acc
+        self.a[self.n, 4:7] = gyr
+        self.n += 1
+
+    def drop_before(self, t: float) -> None:
+        k = int(np.searchsorted(self.a[: self.n, 0], t))
+        if k > 0:
+            self.a[: self.n - k] = self.a[k: self.n]
+            self.n -= k
+
+    def stream(self) -> ImuStream:
+        v = self.a[: self.n]
+        return ImuStream(v[:, 0].copy(), v[:, 1:4].copy(), v[:, 4:7].copy())
+
+
+def estimate_of(t: float, kind: EstimateKind, ned_R_body: np.ndarray, ned_p: np.ndarray, ned_v: np.ndarray,
+                doc_cov: np.ndarray | None, health: Health, euler=None) -> Estimate:
+    """An :class:`Estimate` from a pose and velocity (``euler``: yaw, pitch, roll when already known)."""
+    from fusion.core.frames import rot_to_euler_zyx
+
+    e = rot_to_euler_zyx(ned_R_body) if euler is None else euler
+    doc = np.array([ned_p[1], ned_p[0], e[0], e[1], e[2], ned_v[1], ned_v[0]])
+    return Estimate(t, kind, np.asarray(ned_p, float), np.asarray(ned_v, float), doc, doc_cov, health, ned_R_body)
+
+
+def doc_sigma_h(doc_cov: np.ndarray | None) -> float:
+    """Horizontal 1-sigma (the larger of east and north) of a document-state covariance [m]."""
+    if doc_cov is None:
+        return math.nan
+    d = max(doc_cov[0, 0], doc_cov[1, 1])
+    return float(math.sqrt(d)) if d >= 0 else math.nan
+
+
+class SessionBase:
+    estimator: str = ""
+
+    def __init__(self, cfg: Config, setup: SensorSetup, datum: Datum | None = None) -> None:
+        self.cfg, self.setup = cfg, setup
+        self.models = SensorModels.resolve(cfg.sensors, setup.imu_noise, setup.gnss_lever_arm_m)
+        self.pre = Preprocessor(cfg, setup, self.models, datum)
+        self.reorder = ReorderBuffer(cfg.sync.reorder_window_s)
+        others = tuple(s for s in (setup.wheel_id, setup.vo_position_id, setup.camera_id and "vo") if s)
+        self.monitor = HealthMonitor(cfg.health, setup.gnss_id is not None, others)
+        self.health_log = HealthLog(cfg.health.row_interval_s)
+        self.updates: list[UpdateRecord] = []
+        self.notes: list[str] = []
+        self.init: InitialState | None = None
+        self.stopped = ""
+        self._health = Health(math.nan, HealthState.INITIALISING, ("waiting to start",))
+        self._health_t = -math.inf
+        self._buf: list[Ready] = []
+        self._imu = _Growing()
+        self._fixes: list[GnssReady] = []
+        self._tried = 0  # fixes already tried as the start (none of them could be)
+        self._candidate = -math.inf  # the newest fix not yet tried
+        self._wall0: float | None = None
+        self._last_imu_t = -math.inf
+        self.records_pushed = 0
+        self.init_error = ""
+
+    # ----------------------------------------------------------------------------------------- protocol
+    def push(self, record) -> list[Estimate]:
+        """One raw record (any order within ``sync.reorder_window_s``; later ones are handled as late)."""
+        if self._wall0 is None:
+            self._wall0 = time.perf_counter()
+        self.records_pushed += 1
+        out: list[Estimate] = []
+        for r in self.reorder.push(record):
+            out += self._record(r)
+        if self.reorder.late:
+            late, self.reorder.late = self.reorder.late, []
+            for r in late:
+                out += self._record(r)
+        return out
+
+    def health(self) -> Health:
+        return self._health
+
+    def finish(self) -> RunResult:
+        """Flush what the reorder buffer holds and build the result of the whole session."""
+        if self._wall0 is None:
+            self._wall0 = time.perf_counter()
+        for r in self.reorder.flush():
+            self._record(r)
+        for ev in self.reorder.events:
+            if ev.kind == "duplicate":
+                self.updates.append(UpdateRecord(ev.stamp_s, ev.sensor_id, (), math.nan, 0, False, "duplicate"))
+        if self.init is None:
+            why = self.init_error or "no IMU data"
+            raise EstimatorError(f"{self.estimator}: no estimate: {why}")
+        res = self._result()
+        res.health = self.health_log.rows
+        res.init_t = self.init.t
+        res.init_how = self.init.how
+        res.config = self.cfg
+        wall = time.perf_counter() - self._wall0
+        span = max(self._last_imu_t - self.init.t, 0.0)
+        res.timing.update({"wall_s": wall, "data_s": span, "realtime_factor": span / wall if wall > 0 else math.inf,
+                           "records": self.records_pushed})
+        res.notes = self.notes + res.notes
+        if self.pre.ignored:
+            res.notes.append("records of sensors this run does not use: "
+                             + ", ".join(f"{k} {v}" for k, v in sorted(self.pre.ignored.items())))
+        return res
+
+    # ------------------------------------------------------------------------------------------ inputs
+    def _record(self, r) -> list[Estimate]:
+        out: list[Estimate] = []
+        for item in self.pre.push(r):
+            item = self._arrive(item)
+            if item is None:
+                continue
+            self._observe(item)
+            if self.stopped:
+                continue
+            if self.init is None:
+                out += self._wait(item)
+            else:
+                try:
+                    out += self._apply(item)
+                except EstimatorError as exc:
+                    self._stop(str(exc))
+        return out
+
+    def _arrive(self, item: Ready) -> Ready | None:
+        """Every item as it arrives, before and after the start (a subclass may drop or mark it)."""
+        return item
+
+    def _observe(self, item: Ready) -> None:
+        m = self.monitor
+        if isinstance(item, ImuReady):
+            self._last_imu_t = max(self._last_imu_t, item.t)
+        elif isinstance(item, GnssReady):
+            m.gnss_seen(item.t)
+        elif isinstance(item, WheelReady):
+            m.sensor_seen(self.setup.wheel_id, item.t)
+        elif isinstance(item, (VoDisplacement, VoFixReady)) or (isinstance(item, ChainStart) and item.source == "vo_position"):
+            m.sensor_seen(self.setup.vo_position_id, ready_time(item))
+        elif isinstance(item, BodyVo) or isinstance(item, ChainStart):
+            m.sensor_seen("vo", ready_time(item))
+
+    def _stop(self, why: str) -> None:
+        self.stopped = why
+        self.monitor.stopped = why
+        self.notes.append(f"{self.estimator}: stopped: {why}")
+        self._health = self.monitor.assess(self._last_imu_t)
+        self.health_log.add(self._health)
+
+    # ---------------------------------------------------------------------------------- initialisation
+    def _wait(self, item: Ready) -> list[Estimate]:
+        """Before the start: keep the item; try to start when the IMU has passed a new fix (or, without
+        GNSS, the gravity window)."""
+        self._buf.append(item)
+        if isinstance(item, GnssReady):
+            self._fixes.append(item)
+            self._candidate = item.t
+            return []
+        if not isinstance(item, ImuReady):
+            return []
+        self._imu.append(item.t, item.accel, item.gyro)
+        c = self.models.cfg.init
+        if self.setup.gnss_id is None:
+            if self.init_error or item.t - self._imu.a[0, 0] <= c.gravity_window_s:
+                return []
+        elif not item.t > self._candidate:
+            return []
+        try:
+            init = initial_state_from(self._imu.stream(), self._gnss_obs(), self.models, first_candidate=self._tried)
+        except EstimatorError as exc:
+            self.init_error = str(exc)
+            self._tried = len(self._fixes)
+            self._candidate = math.inf  # the next fix is the next candidate
+            self._prune()
+            return []
+        return self._start(init)
+
+    def _gnss_obs(self) -> GnssObs | None:
+        if self.setup.gnss_id is None:
+            return None
+        f = self._fixes
+        return GnssObs(np.array([x.t for x in f]), np.array([x.ned for x in f]).reshape(-1, 3),
+                       np.array([x.sigma_h for x in f]), np.array([x.sigma_v for x in f]),
+                       np.array([x.reason for x in f], dtype=object), np.array([x.speed_mps for x in f]),
+                       np.array([x.course_rad for x in f]), bool(f) and all(x.course_is_chord for x in f))
+
+    def _prune(self) -> None:
+        """While waiting: forget what no later start can need (more than a few seconds before the newest
+        fix), so a long standstill costs bounded memory and time."""
+        if not self._fixes:
+            return
+        horizon = self._fixes[-1].t - _KEEP_BEFORE_CANDIDATE_S
+        if self._imu.n and self._imu.a[0, 0] < horizon - 5.0:
+            self._imu.drop_before(horizon)
+            keep = [i for i, f in enumerate(self._fixes) if f.t >= horizon]
+            drop = len(self._fixes) - len(keep)
+            self._fixes = self._fixes[drop:]
+            self._tried = max(self._tried - drop, 0)
+            self._buf = [b for b in self._buf if ready_time(b) >= horizon]
+
+    def _start(self, init: InitialState) -> list[Estimate]:
+        self.init = init
+        self.monitor.start(init.t)
+        self._begin(init)
+        buf, self._buf, self._fixes = self._buf, [], []
+        self._imu = _Growing()
+        # the IMU sample at or before the start holds over the first interval; the rest replays in order
+        before = [b for b in buf if isinstance(b, ImuReady) and b.t <= init.t]
+        out: list[Estimate] = []
+        try:
+            if before:
+                out += self._apply(before[-1])
+            for b in buf:
+                if isinstance(b, ImuReady) and b.t <= init.t:
+                    continue
+                out += self._apply(b)
+        except EstimatorError as exc:
+            self._stop(str(exc))
+        return out
+
+    # ------------------------------------------------------------------------------------------ health
+    def _assess(self, t: float, sigma_h: float) -> Health:
+        h = self.monitor.assess(t, sigma_h)
+        self._health = h
+        self.health_log.add(h)
+        return h
+
+    # ----------------------------------------------------------------------------------- for subclasses
+    def _begin(self, init: InitialState) -> None:
+        raise NotImplementedError
+
+    def _apply(self, item: Ready) -> list[Estimate]:
+        raise NotImplementedError
+
+    def _result(self) -> RunResult:
+        raise NotImplementedError
+
+
+def euler_estimate(t: float, x: np.ndarray, P: np.ndarray | None, down_m: float, health: Health) -> Estimate:
+    """An :class:`Estimate` from the document's state ``x`` (7,) and its covariance."""
+    p = np.array([x[1], x[0], down_m])
+    v = np.array([x[6], x[5], 0.0])
+    return Estimate(t, EstimateKind.FILTERED, p, v, x[:7], None if P is None else P[:7, :7], health)
+
+
+SessionFactory = Callable[..., SessionBase]

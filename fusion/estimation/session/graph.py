@@ -1,0 +1,148 @@
+"""The factor-graph smoother as a streaming session (no IO): isam2, fixed-lag, and batch (isam2 while
+streaming, then Levenberg-Marquardt over the whole graph at :meth:`finish`).
+
+Each keyframe gives the **filtered** estimate of the newest state (causal). A fixed-lag session also
+returns each keyframe's **smoothed** estimate as it leaves the window. :meth:`finish` returns the smoothed
+trajectory of the whole drive (the window's and the departed keyframes' for fixed-lag; every keyframe's
+for isam2; LM's for batch) and the filtered one.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from fusion.config import Config
+from fusion.core.geodesy import Datum
+from fusion.estimation.graph.batch import optimize_batch
+from fusion.estimation.graph.export import at_imu_rate, doc_covariance, first_per_keyframe, trajectory_of
+from fusion.estimation.graph.smoother import Estimate as KeyframeEstimate
+from fusion.estimation.graph.smoother import GraphSmoother
+from fusion.estimation.init import InitialState
+from fusion.estimation.inputs import BodyVo, VoDisplacement
+from fusion.estimation.result import Estimate, EstimateKind, RunResult, UpdateRecord
+from fusion.estimation.session.base import SessionBase, _Growing, doc_sigma_h, estimate_of
+from fusion.estimation.session.preprocess import ChainStart, GnssReady, ImuReady, Ready, VoFixReady, WheelReady
+from fusion.estimation.session.setup import SensorSetup
+
+
+class GraphSession(SessionBase):
+    def __init__(self, cfg: Config, setup: SensorSetup, mode: str = "isam2", datum: Datum | None = None) -> None:
+        super().__init__(cfg, setup, datum)
+        self.mode = mode
+        self.estimator = mode
+        self._imu_all = _Growing() if cfg.graph.export_imu_rate else None  # the IMU-rate export needs them all
+
+    def _begin(self, init: InitialState) -> None:
+        self._new: list[KeyframeEstimate] = []
+        self.filtered: list[KeyframeEstimate] = []
+        self._left_seen = 0
+        self.smoother = GraphSmoother(self.models, self.cfg, init, "isam2" if self.mode == "batch" else self.mode,
+                                      self._on_keyframe, keep_graph=self.mode == "batch")
+
+    def _on_keyframe(self, e: KeyframeEstimate) -> None:
+        self._new.append(e)
+        self.filtered.append(e)
+
+    # ------------------------------------------------------------------------------------------- input
+    def _apply(self, item: Ready) -> list[Estimate]:
+        sm, t_init = self.smoother, self.init.t
+        if isinstance(item, ImuReady):
+            if self._imu_all is not None:
+                self._imu_all.append(item.t, item.accel, item.gyro)
+            sm.add_imu(item.t, item.accel, item.gyro, time.perf_counter())
+        elif isinstance(item, WheelReady):
+            sm.add_wheel(item.t, item.speed_mps)
+        elif isinstance(item, GnssReady):
+            if item.t <= t_init:
+                return []
+            if item.reason:
+                self.updates.append(UpdateRecord(item.t, "gnss", (), math.nan, 2, False, item.reason))
+                self.monitor.gnss_verdict(item.t, False)
+                return []
+            sm.add_gnss(item.t, item.ned, item.sigma_h, item.sigma_v, time.perf_counter())
+            self.monitor.gnss_verdict(item.t, True)  # a robust kernel weighs it; no gate refuses it
+        elif isinstance(item, VoFixReady):
+            if item.t > t_init:
+                sm.add_vo_position(item.t, item.ned, item.sigma[:2])
+        elif isinstance(item, VoDisplacement):
+            if item.t0 > t_init:
+                sm.add_vo_displacement(item.t1, item)
+        elif isinstance(item, ChainStart):
+            if item.t > t_init:
+                if item.source == "vo_position":
+                    sm.add_vo_displacement(item.t, None)
+                else:
+                    sm.add_keyframe(item.t)
+        elif isinstance(item, BodyVo):
+            if item.t0 < t_init:
+                return []
+            if item.reason:
+                self.updates.append(UpdateRecord(item.t1, "vo", (), math.nan, 0, False, item.reason))
+                return []
+            sm.add_vo(item)
+        return self._estimates()
+
+    def _estimates(self) -> list[Estimate]:
+        out: list[Estimate] = []
+        if self._new:
+            new, self._new = self._new, []
+            for e in new:
+                est = self._public(e, EstimateKind.FILTERED)
+                out.append(est)
+        order = self.smoother.left_order
+        if self.mode in ("fixed-lag", "online") and len(order) > self._left_seen:
+            for k in order[self._left_seen:]:
+                out.append(self._public(self.smoother.left_window[k], EstimateKind.SMOOTHED, assess=False))
+            self._left_seen = len(order)
+        return out
+
+    def _public(self, e: KeyframeEstimate, kind: EstimateKind, assess: bool = True) -> Estimate:
+        R = e.pose.rotation().matrix()
+        cov = doc_covariance(R, e.cov_pose, e.cov_vel, e.cov_pose_vel)
+        h = self._assess(e.t, doc_sigma_h(cov)) if assess else self._health
+        return estimate_of(e.t, kind, R, np.asarray(e.pose.translation()), np.asarray(e.velocity), cov, h)
+
+    # ------------------------------------------------------------------------------------------ result
+    def _result(self) -> RunResult:
+        sm, cfg, mode = self.smoother, self.cfg, self.mode
+        notes = list(sm.stats.notes) + list(sm.stats.recoveries)
+        if sm._scale_k is not None:
+            notes.append(f"wheel-speed scale estimated {sm.scale_est:.4f} (prior 1 +- {cfg.sensors.wheel.scale_sigma:g}"
+                         " on top of sensors.wheel.scale)")
+        t_sm = time.perf_counter()
+        trajectories = {}
+        if mode == "batch":
+            ests, covs, batch_notes = optimize_batch(sm, cfg)
+            notes += [f"batch: {n}" for n in batch_notes]
+            trajectories["smoothed"] = trajectory_of("batch", ests, False, covs)
+        else:
+            smoothed = sm.smoothed()
+            ests = list(smoothed.values())
+            covs = None
+            if cfg.graph.smoothed_covariance:
+                if mode == "isam2":
+                    covs = sm.smoothed_covariances(smoothed.keys())
+                else:  # kept as each keyframe left the window, from the solver for those in it
+                    covs = {k: (e.cov_pose, e.cov_vel, e.cov_pose_vel) for k, e in sm.left_window.items()
+                            if e.cov_pose is not None}
+                    covs.update(sm.smoothed_covariances([k for k in smoothed if k not in sm.left_window]))
+            filt = first_per_keyframe(self.filtered)
+            if self._imu_all is not None:  # covariances stay at keyframes: the propagated rows carry none
+                imu = self._imu_all.stream()
+                ests, filt, covs = at_imu_rate(ests, imu, sm.params), at_imu_rate(filt, imu, sm.params), None
+            trajectories["smoothed"] = trajectory_of(f"{mode}-smoothed", ests, False, covs)
+            trajectories["filtered"] = trajectory_of(f"{mode}-filtered", filt, True)
+        upd = np.array(sm.stats.update_s) * 1e3
+        timing = {"smoothing_wall_s": time.perf_counter() - t_sm, "keyframes": sm.stats.keyframes,
+                  "update_ms_p50": float(np.percentile(upd, 50)) if len(upd) else math.nan,
+                  "update_ms_p99": float(np.percentile(upd, 99)) if len(upd) else math.nan,
+                  "late_measurements": sm.stats.late, "recoveries": len(sm.stats.recoveries)}
+        lat = np.array([e.latency_s for e in self.filtered if np.isfinite(e.latency_s)]) * 1e3
+        if len(lat):  # from the IMU sample that closed a keyframe to its estimate
+            timing.update({"latency_ms_p50": float(np.percentile(lat, 50)),
+                           "latency_ms_p99": float(np.percentile(lat, 99))})
+        return RunResult(mode, trajectories, self.updates, timing, notes)
+

@@ -1,0 +1,216 @@
+"""Streaming pre-processing (no IO): raw typed records in, model-ready items out, one record at a time.
+
+The batch path is this path run over a whole dataset (``fusion run`` pushes every record through it);
+:func:`fusion.estimation.inputs.prepare_inputs` is the vectorised version the reports use, and a test keeps
+the two equal.
+
+- IMU: the seed's ``a_preproc = LPF[a_IMU] - beta_0 - lambda dt - L(T)`` (and the same for the gyro), the
+  first-order IIR run causally, sample by sample (``y_{-1} = x_0`` as in :func:`fusion.core.preprocess.iir_lowpass`).
+- GNSS: to NED about the datum (the setup's, else the first fix of ``preprocess.gnss.min_fix_quality``), the
+  model sigma and the condition evaluator's verdict (shared sensor models), the course from the previous fix
+  when the receiver gives neither course nor speed (a receiver with Doppler speed but no course is standing
+  still: its course stays unknown).
+- VO positions: NED fixes (``sensors.vo_position.mode: absolute``) or the displacement chain (``relative``).
+- Camera VO: to body axes through the extrinsic, with the VO quality verdict.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from fusion.config import Config
+from fusion.core.geodesy import Datum, geodetic_to_ned
+from fusion.core.measurements import (CameraFrame, FixQuality, GnssFix, ImuSample, VoMeasurement, VoPosition,
+                                      VoStart, WheelSpeed)
+from fusion.estimation.inputs import BodyVo, VoDisplacement, vo_to_body
+from fusion.estimation.models import SensorModels
+from fusion.estimation.session.setup import SensorSetup
+
+COURSE_MAX_INTERVAL_S = 15.0  # a course from two fixes further apart than this is not a course
+
+
+@dataclass(frozen=True, slots=True)
+class ImuReady:
+    t: float
+    accel: np.ndarray  # specific force, body frame (FRD) [m/s^2]
+    gyro: np.ndarray  # body rate [rad/s]
+
+
+@dataclass(frozen=True, slots=True)
+class GnssReady:
+    t: float
+    ned: np.ndarray  # antenna position [m]; down NaN unless preprocess.gnss.use_altitude
+    sigma_h: float  # per horizontal axis [m]
+    sigma_v: float  # [m]
+    reason: str  # "" = usable, else why the condition evaluator refused it
+    speed_mps: float
+    course_rad: float
+    course_is_chord: bool  # the course is the chord from the previous fix (no receiver course)
+
+
+@dataclass(frozen=True, slots=True)
+class WheelReady:
+    t: float
+    speed_mps: float  # after sensors.wheel.scale
+
+
+@dataclass(frozen=True, slots=True)
+class VoFixReady:
+    """A VO position used as an absolute fix (``sensors.vo_position.mode: absolute``)."""
+
+    t: float
+    ned: np.ndarray
+    sigma: np.ndarray  # (3,) [m]
+
+
+@dataclass(frozen=True, slots=True)
+class ChainStart:
+    """The start of a VO chain (a camera VO's first frame, or a VO-position chain's first sample): the
+    estimators need their state at this time for the measurement that will end there."""
+
+    t: float
+    source: str  # "vo" | "vo_position"
+
+
+Ready = ImuReady | GnssReady | WheelReady | VoFixReady | VoDisplacement | BodyVo | ChainStart
+
+
+def ready_time(item: Ready) -> float:
+    return item.t1 if isinstance(item, (VoDisplacement, BodyVo)) else item.t
+
+
+class Preprocessor:
+    """Turns raw records into model-ready items; stateful (the LPF, the datum, the previous fix, the chain)."""
+
+    def __init__(self, cfg: Config, setup: SensorSetup, models: SensorModels, datum: Datum | None = None) -> None:
+        from calibration.imu_model import load_imu_calibration
+
+        self.cfg, self.setup, self.models = cfg, setup, models
+        lp = cfg.preprocess.imu.lowpass
+        self._alpha = lp.alpha if lp.enabled and lp.alpha > 0 else 0.0
+        self._zero_start = lp.enabled and not lp.init_with_first_sample
+        self._y: list[float] | None = None  # LPF state: accel x, y, z, gyro x, y, z
+        calib = cfg.preprocess.imu.calibration_file
+        self._calib = load_imu_calibration(calib) if calib else None
+        self.datum = datum or setup.datum
+        g = cfg.preprocess.gnss
+        if self.datum is None and g.datum_lat_deg is not None and g.datum_lon_deg is not None \
+                and g.datum_alt_m is not None:
+            self.datum = Datum(g.datum_lat_deg, g.datum_lon_deg, g.datum_alt_m)
+        self._prev_fix: tuple[float, np.ndarray] | None = None
+        self._anchor: tuple[float, np.ndarray, np.ndarray] | None = None  # VO-position chain
+        self._vp_last_t = -math.inf
+        self.ignored: dict[str, int] = {}  # records of sensors the session does not use, by id
+
+    # ------------------------------------------------------------------------------------------ dispatch
+    def push(self, record) -> list[Ready]:
+        """The model-ready items of one raw record (none, one, or a displacement plus a chain start)."""
+        if isinstance(record, ImuSample):
+            if record.sensor_id != self.setup.imu_id:
+                return self._ignore(record.sensor_id)
+            return [self.imu(record)]
+        if isinstance(record, GnssFix):
+            if record.sensor_id != self.setup.gnss_id:
+                return self._ignore(record.sensor_id)
+            return self.gnss(record)
+        if isinstance(record, WheelSpeed):
+            if record.sensor_id != self.setup.wheel_id or not self.cfg.sensors.wheel.enabled:
+                return self._ignore(record.sensor_id)
+            return [WheelReady(float(record.stamp_s), float(record.speed_mps) * self.cfg.sensors.wheel.scale)]
+        if isinstance(record, VoPosition):
+            if record.sensor_id != self.setup.vo_position_id or not self.cfg.sensors.vo_position.enabled:
+                return self._ignore(record.sensor_id)
+            return self.vo_position(record)
+        if isinstance(record, VoMeasurement):
+            if not self.cfg.sensors.vo.enabled or self.setup.camera_id is None:
+                return self._ignore(record.camera_id)
+            return [vo_to_body(record, self.setup.body_R_cam, self.models.vo_condition(record))]
+        if isinstance(record, VoStart):
+            if not self.cfg.sensors.vo.enabled or self.setup.camera_id is None:
+                return self._ignore(record.camera_id)
+            return [ChainStart(float(record.stamp_s), "vo")]
+        if isinstance(record, CameraFrame):  # the images feed the VO upstream, not the estimators
+            return self._ignore(record.camera_id)
+        raise TypeError(f"not a measurement record: {type(record).__name__}")
+
+    def _ignore(self, sensor_id: str) -> list[Ready]:
+        self.ignored[sensor_id] = self.ignored.get(sensor_id, 0) + 1
+        return []
+
+    # ----------------------------------------------------------------------------------------------- IMU
+    def imu(self, s: ImuSample) -> ImuReady:
+        x = [*s.accel_mps2, *s.gyro_radps]
+        a = self._alpha
+        if a > 0.0:
+            if self._y is None:
+                self._y = [0.0] * 6 if self._zero_start else list(x)
+            y = self._y
+            b = 1.0 - a
+            for i in range(6):  # y_k = a y_{k-1} + (1 - a) x_k (seed eq. LPF)
+                y[i] = a * y[i] + b * x[i]
+            x = y
+        acc, gyr = np.array(x[:3]), np.array(x[3:])
+        if self._calib is not None:
+            c = self._calib
+            t = np.array([s.stamp_s])
+            temp = np.array([s.temperature_c])
+            acc = acc - c.accelerometer.bias(t, c.calibration_time_s, temp)[0]
+            gyr = gyr - c.gyroscope.bias(t, c.calibration_time_s, temp)[0]
+        return ImuReady(float(s.stamp_s), acc, gyr)
+
+    # ---------------------------------------------------------------------------------------------- GNSS
+    def gnss(self, f: GnssFix) -> list[Ready]:
+        m, gcfg = self.models, self.cfg.preprocess.gnss
+        q = int(f.fix_quality)
+        if self.datum is None:
+            if q < max(gcfg.min_fix_quality, 1):
+                return []  # nothing to place it against yet (and it would be refused anyway)
+            self.datum = Datum(float(f.lat_deg), float(f.lon_deg), float(f.alt_m))
+        ned = geodetic_to_ned(np.array([f.lat_deg]), np.array([f.lon_deg]), np.array([f.alt_m]), self.datum)[0]
+        sig = np.asarray(f.sigma_ned_m, float)
+        sigma_h = float(m.gnss_sigma_h(sig[None, :2], np.array([q]))[0])
+        sigma_v = float(sig[2]) if math.isfinite(sig[2]) else 2.0 * sigma_h
+        sigma_v = max(sigma_v, m.cfg.gnss.sigma_floor_m)
+        reason = str(m.gnss_condition(np.array([q]), np.array([f.hdop]), np.array([f.num_sats]))[0])
+        speed, course, chord = float(f.speed_mps), float(f.course_rad), False
+        if not math.isfinite(course) and not math.isfinite(speed):  # no Doppler: the chord from the last fix
+            chord = True
+            speed = course = math.nan
+            prev = self._prev_fix
+            if prev is not None and 0.0 < f.stamp_s - prev[0] <= COURSE_MAX_INTERVAL_S:
+                dt = f.stamp_s - prev[0]
+                dn, de = ned[0] - prev[1][0], ned[1] - prev[1][1]
+                moved = math.hypot(dn, de)
+                if moved > 3.0 * math.sqrt(2.0) * sigma_h:  # a shorter chord is the noise of two fixes
+                    speed, course = moved / dt, math.atan2(de, dn)
+        self._prev_fix = (float(f.stamp_s), ned)
+        return [GnssReady(float(f.stamp_s), ned, sigma_h, sigma_v, reason, speed, course, chord)]
+
+    # ---------------------------------------------------------------------------------------- VO position
+    def vo_position(self, r: VoPosition) -> list[Ready]:
+        if self.datum is None:
+            return []
+        c = self.cfg.sensors.vo_position
+        ned = geodetic_to_ned(np.array([r.lat_deg]), np.array([r.lon_deg]), np.array([r.alt_m]), self.datum)[0]
+        sig = np.asarray(r.sigma_ned_m, float)
+        sig = np.maximum(np.where(np.isfinite(sig), sig, c.sigma_default_m), c.sigma_floor_m)
+        t = float(r.stamp_s)
+        if c.mode != "relative":
+            return [VoFixReady(t, ned, sig)]
+        out: list[Ready] = []
+        if self._anchor is None or t - self._vp_last_t > c.max_interval_s:  # a gap breaks the chain
+            self._anchor = (t, ned, sig)
+            out.append(ChainStart(t, "vo_position"))
+        elif t - self._anchor[0] >= c.interval_s - 1e-9:
+            t0, ned0, sig0 = self._anchor
+            out.append(VoDisplacement(t0, t, ned[:2] - ned0[:2], np.hypot(sig0[:2], sig[:2])))
+            self._anchor = (t, ned, sig)
+        self._vp_last_t = t
+        return out
+
+
+def is_usable_fix(quality: int, cfg: Config) -> bool:
+    return quality >= max(cfg.preprocess.gnss.min_fix_quality, int(FixQuality.GPS))
