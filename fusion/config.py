@@ -101,6 +101,8 @@ class GnssModelConfig(_Model):
                                              "fix's reported sigma, else by fix quality (1.5 m GPS, 0.7 DGPS, 0.3 float, 0.02 fixed RTK)")
     sigma_floor_m: float = Field(0.05, gt=0, description="lower bound on the sigma used [m]")
     sigma_scale: float = Field(1.0, gt=0, description="multiplies the sigma (receivers are often optimistic) [-]")
+    max_sigma_m: float = Field(1000.0, gt=0, description="refuse fixes whose sigma exceeds this: they carry no "
+                               "position information and only make the graph ill-conditioned [m]")
     lever_arm_m: tuple[float, float, float] | None = Field(None, description="antenna in the body frame (FRD) [m]; none = dataset")
     min_fix_quality: int = Field(1, ge=0, le=8, description="reject fixes of lower NMEA quality [0-8]")
     max_hdop: float = Field(5.0, gt=0, description="reject fixes with a larger HDOP (when reported) [-]")

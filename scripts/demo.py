@@ -47,14 +47,15 @@ def main(argv: list[str]) -> int:
         "--force")
     run("validate", str(kitti))
     run("compare", str(kitti), "--config", str(ROOT / "data" / "configs" / "kitti00.yaml"), "--gnss-decimate", "10",
-        "--estimators", estimators, "--out", str(out / "kitti00-compare"), "--rerun", str(out / "kitti00.rrd"))
+        "--estimators", estimators, "--out", str(out / "kitti00-compare"), "--rerun", str(out / "kitti00.rrd"),
+        "--force")
 
     sim = out / "sim-drive"
     run("simulate", "urban-loop", str(sim), "--seed", "1", "--force",
         "--duration", "25" if a.quick else "90", "--config", str(ROOT / "data" / "scenarios" / "demo-drive.yaml"))
     run("vo", str(sim), "--out", str(out / "sim-drive-vo"))
     run("compare", str(sim), "--vo", str(out / "sim-drive-vo"), "--estimators", estimators,
-        "--out", str(out / "sim-drive-compare"), "--rerun", str(out / "sim-drive.rrd"))
+        "--out", str(out / "sim-drive-compare"), "--rerun", str(out / "sim-drive.rrd"), "--force")
 
     table("KITTI 00, 1 GNSS fix in 10, SE(3)-aligned against the ground truth:", out / "kitti00-compare" / "metrics.json")
     table("Simulated drive with camera (VO in the fusion), 15 s GNSS outage:", out / "sim-drive-compare" / "metrics.json")

@@ -90,6 +90,11 @@ def initial_state_from(imu, gnss, models, first_candidate: int = 0) -> InitialSt
             else:
                 break  # only the first usable fix matters
     idx = np.flatnonzero(usable)
+    if not len(idx) and len(gnss) and not (gnss.reason == "").any():
+        from collections import Counter
+
+        why = ", ".join(f"{k} {v}" for k, v in Counter(str(r) for r in gnss.reason).most_common())
+        raise EstimatorError(f"every GNSS fix so far was refused by the condition evaluator ({why}): no start")
     if not len(idx):
         raise EstimatorError(f"never drove straight faster than {c.min_speed_mps} m/s with two usable GNSS fixes: "
                              "the heading cannot be initialised (set sensors.init.heading_deg)")

@@ -179,7 +179,7 @@ def prepare_inputs(dataset, cfg: Config, ablation: Ablation = Ablation(),
         ned = geodetic_to_ned(g.lat_deg, g.lon_deg, g.alt_m, datum)
         sig_h = models.gnss_sigma_h(g.sigma_ned_m[:, :2], g.fix_quality)
         sig_v = np.where(np.isfinite(g.sigma_ned_m[:, 2]), g.sigma_ned_m[:, 2], 2 * sig_h)
-        reason = models.gnss_condition(g.fix_quality, g.hdop, g.num_sats)
+        reason = models.gnss_condition(g.fix_quality, g.hdop, g.num_sats, sig_h)
         speed, course = g.speed_mps, g.course_rad
         chord = not np.isfinite(course).any()
         if chord:

@@ -71,11 +71,15 @@ class SensorModels:
             s = np.where(np.isfinite(rep) & (rep > 0), rep, table)
         return np.maximum(s * g.sigma_scale, g.sigma_floor_m)
 
-    def gnss_condition(self, quality: np.ndarray, hdop: np.ndarray, num_sats: np.ndarray) -> np.ndarray:
-        """The document's condition evaluator: reason a fix is refused (``""`` = accepted)."""
+    def gnss_condition(self, quality: np.ndarray, hdop: np.ndarray, num_sats: np.ndarray,
+                       sigma_h: np.ndarray | None = None) -> np.ndarray:
+        """The document's condition evaluator: reason a fix is refused (``""`` = accepted). A fix whose model
+        sigma exceeds ``sensors.gnss.max_sigma_m`` carries no position information: refused as ``sigma``."""
         g = self.cfg.gnss
         q, h, n = np.asarray(quality), np.asarray(hdop, float), np.asarray(num_sats, float)
         reason = np.full(len(q), "", dtype=object)
+        if sigma_h is not None:
+            reason[~(np.asarray(sigma_h, float) <= g.max_sigma_m)] = "sigma"
         reason[np.isfinite(n) & (n < g.min_satellites)] = "satellites"
         reason[np.isfinite(h) & (h > g.max_hdop)] = "hdop"
         reason[(q < max(g.min_fix_quality, 1))] = "fix_quality"

@@ -203,6 +203,14 @@ class Dataset:
     # files produced while writing (rendered images): each is called with the folder being written
     producers: list[Callable[[Path], None]] = field(default_factory=list)
 
+    def records(self, vo=(), ablation=None):
+        """Every record (:mod:`fusion.core.measurements`) in arrival order, on the master clock; ``vo``: camera
+        VO measurements to interleave (with their chain starts), ``ablation``: what to leave out."""
+        from fusion.estimation.inputs import Ablation
+        from fusion.tools.pipeline import dataset_records
+
+        return dataset_records(self, vo, ablation or Ablation())
+
     def sensor(self, sensor_id: str) -> Sensor:
         return next(s for s in self.meta.sensors if s.id == sensor_id)
 

@@ -40,6 +40,22 @@ class Estimate:
     latency_s: float = float("nan")
 
 
+MAX_CONSECUTIVE_FAILURES = 20  # numerical failures at consecutive keyframes before the smoother gives up
+
+
+def _key_names(message: str) -> str:
+    """GTSAM's messages name keys as integers ("near variable 8646911284551352321"): as ``x1``."""
+    import re
+
+    def name(m):
+        try:
+            return gtsam.DefaultKeyFormatter(int(m.group(0)))
+        except (OverflowError, ValueError):
+            return m.group(0)
+
+    return re.sub(r"\b\d{12,}\b", name, message)
+
+
 class _AnchorFailed(RuntimeError):
     """The anchor of a recovery failed to solve (caught by :meth:`GraphSmoother._recover`)."""
 
@@ -226,12 +242,14 @@ class GraphSmoother:
         try:
             self._solve()
             est = Estimate(t, k, self._estimate("X", k), np.asarray(self._estimate("V", k)), self._estimate("B", k))
+            if not (np.all(np.isfinite(est.pose.translation())) and np.all(np.isfinite(est.velocity))):
+                raise RuntimeError("non-finite estimate")
             if self._scale_k is not None:
                 self.scale_est = float(self.solver.calculateEstimateVector(S(self._scale_k))[0])
             if self.gc.filtered_covariance:
                 est.cov_pose, est.cov_vel, est.cov_pose_vel = self._joint_covariance(k)
         except RuntimeError as exc:  # gtsam: IndeterminantLinearSystemException and friends
-            reason = " ".join(str(exc).split())[:160]
+            reason = _key_names(" ".join(str(exc).split())[:160])
             if self._recovering:  # the anchor itself failed: the caller tries the next way (never recursive)
                 raise _AnchorFailed(reason) from None
             self._recover(k, t, reason)
@@ -252,6 +270,8 @@ class GraphSmoother:
         keyframes), a reset: the same estimate with the initial sigmas, which an anchor alone cannot make
         singular. A reset that fails raises :class:`EstimatorError` with both reasons."""
         self._failures += 1
+        if self._failures > MAX_CONSECUTIVE_FAILURES:
+            raise EstimatorError(f"t={t:.3f}: the smoother failed at {self._failures} keyframes in a row ({reason})")
         last = max((j for j in self.kf_est), default=None)
         if last is None:
             raise EstimatorError(f"the smoother failed at its first state: {reason}")

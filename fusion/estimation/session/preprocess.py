@@ -174,7 +174,8 @@ class Preprocessor:
         sigma_h = float(m.gnss_sigma_h(sig[None, :2], np.array([q]))[0])
         sigma_v = float(sig[2]) if math.isfinite(sig[2]) else 2.0 * sigma_h
         sigma_v = max(sigma_v, m.cfg.gnss.sigma_floor_m)
-        reason = str(m.gnss_condition(np.array([q]), np.array([f.hdop]), np.array([f.num_sats]))[0])
+        reason = str(m.gnss_condition(np.array([q]), np.array([f.hdop]), np.array([f.num_sats]),
+                                      np.array([sigma_h]))[0])
         speed, course, chord = float(f.speed_mps), float(f.course_rad), False
         if not math.isfinite(course) and not math.isfinite(speed):  # no Doppler: the chord from the last fix
             chord = True
