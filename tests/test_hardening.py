@@ -231,6 +231,18 @@ def test_atomic_directory_rule_applies_to_every_output_folder(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == sorted([MARKER, "trajectory.tum"])
 
 
+def test_run_force_never_replaces_a_dataset(sim, tmp_path):
+    """A dataset is a fusion folder too, but of another kind: ``run --out DATASET --force`` keeps it."""
+    other = tmp_path / "other"
+    shutil.copytree(sim, other)
+    before = _digest(other)
+    out = one_error("run", other, "--estimator", "ekf", "--out", other, "--force")
+    assert "is the input" in out
+    out = one_error("run", sim, "--estimator", "ekf", "--out", other, "--force")
+    assert "it holds fusion output of kind 'dataset' and this command writes kind 'output'" in out
+    assert _digest(other) == before
+
+
 def test_a_failed_write_leaves_nothing(tmp_path):
     with pytest.raises(RuntimeError):
         with atomic_directory(tmp_path / "o") as tmp:

@@ -173,14 +173,15 @@ def read_marker(path: str | Path) -> dict | None:
     return data if isinstance(data, dict) and data.get("tool") == "fusion" else None
 
 
-def check_replaceable(path: str | Path, force: bool = False, *, protect: Iterable[str | Path] = (),
-                      legacy: Callable[[Path], bool] | None = None) -> None:
+def check_replaceable(path: str | Path, force: bool = False, *, kind: str = "output",
+                      protect: Iterable[str | Path] = (), legacy: Callable[[Path], bool] | None = None) -> None:
     """Raise :class:`FileExistsError` unless :func:`atomic_directory` may create or replace ``path``.
 
     Call it before long work starts (the same check runs again when the folder is written). The rules:
     a missing or empty folder is fine. An existing one needs ``force`` (``--force``), must not hold (or
-    be) any of ``protect`` (the inputs), must have been written by this tool (:data:`MARKER`, or ``legacy``
-    returns True for folders written before markers existed) and must hold no file the tool did not write.
+    be) any of ``protect`` (the inputs), must have been written by this tool as the same ``kind`` of output
+    (:data:`MARKER`; a dataset is never replaced by a run's output), or ``legacy`` returns True for folders
+    written before markers existed, and must hold no file the tool did not write.
     """
     path = Path(path)
     target = path.resolve()
@@ -207,6 +208,9 @@ def check_replaceable(path: str | Path, force: bool = False, *, protect: Iterabl
         raise FileExistsError(f"{path}: not replaced: this folder was not written by fusion (no {MARKER}); "
                               "--force only replaces the tool's own outputs. Remove it yourself or choose another "
                               "output folder")
+    if marker.get("kind") != kind:
+        raise FileExistsError(f"{path}: not replaced: it holds fusion output of kind '{marker.get('kind')}' and this "
+                              f"command writes kind '{kind}'; choose another output folder")
     extra = sorted(_listing(path) - set(marker.get("files", [])))
     if extra:
         shown = ", ".join(extra[:3]) + (f" and {len(extra) - 3} more" if len(extra) > 3 else "")
@@ -229,7 +233,7 @@ def atomic_directory(path: str | Path, *, overwrite: bool = False, kind: str = "
     path = Path(path)
     protect = list(protect)
     clean_stale(path)
-    check_replaceable(path, overwrite, protect=protect, legacy=legacy)
+    check_replaceable(path, overwrite, kind=kind, protect=protect, legacy=legacy)
     with _named(path):
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent))
@@ -240,7 +244,7 @@ def atomic_directory(path: str | Path, *, overwrite: bool = False, kind: str = "
 
         marker = {"tool": "fusion", "version": __version__, "kind": kind, "files": sorted(_listing(tmp))}
         write_text_atomic(tmp / MARKER, json.dumps(marker, indent=1) + "\n")
-        check_replaceable(path, overwrite, protect=protect, legacy=legacy)  # changed meanwhile?
+        check_replaceable(path, overwrite, kind=kind, protect=protect, legacy=legacy)  # changed meanwhile?
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -239,6 +239,14 @@ class Dataset:
     # files produced while writing (rendered images): each is called with the folder being written
     producers: list[Callable[[Path], None]] = field(default_factory=list)
 
+    def records(self, vo=(), ablation=None):
+        """Every record (:mod:`fusion.core.measurements`) in arrival order, on the master clock; ``vo``: camera
+        VO measurements to interleave (with their chain starts), ``ablation``: what to leave out."""
+        from fusion.estimation.inputs import Ablation
+        from fusion.tools.pipeline import dataset_records
+
+        return dataset_records(self, vo, ablation or Ablation())
+
     def sensor(self, sensor_id: str) -> Sensor:
         return next(s for s in self.meta.sensors if s.id == sensor_id)
 
@@ -519,7 +527,7 @@ def check_dataset_target(out_dir: str | Path, *, overwrite: bool = False, protec
     """Raise :class:`FileExistsError` now (before a long conversion) if :func:`write_dataset` would refuse."""
     from fusion.fileio.atomic import check_replaceable
 
-    check_replaceable(out_dir, overwrite, protect=protect, legacy=is_legacy_dataset)
+    check_replaceable(out_dir, overwrite, kind="dataset", protect=protect, legacy=is_legacy_dataset)
 
 
 def write_dataset(dataset: Dataset, out_dir: str | Path, *, overwrite: bool = False, protect=()) -> Path:
