@@ -90,7 +90,7 @@ def _handle_errors(fn):
 
         try:
             return fn(*args, **kwargs)
-        except typer.Exit:
+        except (typer.Exit, typer.Abort, typer.TyperException):  # typer's own exits and usage errors
             raise
         except BaseException as exc:
             if _DEBUG and not isinstance(exc, SystemExit):
