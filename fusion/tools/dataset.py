@@ -171,7 +171,7 @@ class DatasetMeta(_Meta):
         files = [s.file for s in self.sensors]
         if len(set(files)) != len(files):
             raise ValueError(f"sensor files must be distinct: {files}")
-        if self.sensors and not any(self.master_clock in (s.id, s.kind.value) for s in self.sensors):
+        if not any(self.master_clock in (s.id, s.kind.value) for s in self.sensors):
             raise ValueError(f"master_clock '{self.master_clock}' names no sensor (give a sensor id: "
                              f"{', '.join(ids)}, or a kind: {', '.join(sorted({s.kind.value for s in self.sensors}))})")
         return self
