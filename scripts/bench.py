@@ -887,6 +887,8 @@ def fuzz() -> None:
         print(f"  cases {counts['cases']}, commands {counts['commands']}, refused (exit 1, one line) "
               f"{counts['refused']}, accepted bad named inputs {counts['accepted_bad']}, random corruptions still "
               f"valid {counts['random_valid']} of {counts['random']}")
+        print(f"  runs killed (SIGKILL at a random moment) {counts['killed']}: folder absent {counts['killed_before_swap']}, "
+              f"complete {counts['killed_after_swap']}; each re-run cleaned up and succeeded unless counted below")
         print(f"  tracebacks {counts['tracebacks']}, half-written output folders {counts['half_written']}, "
               f"inputs deleted/changed {counts['inputs_changed']}")
 

@@ -337,6 +337,35 @@ def _option_cases(run: Runner, ds: Path, work: Path) -> None:
         run.failures.append(f"input changed: option cases: {ds}")
 
 
+def _kill_cases(run: Runner, ds: Path, work: Path, rng: random.Random, n: int = 6) -> None:
+    """SIGKILL a ``fusion run`` at a random moment: its folder is absent or complete, never half-written, and the
+    next run into the same place cleans the leftovers and succeeds."""
+    import signal
+    import time
+
+    for i in range(n):
+        out = work / f"killed-{i}"
+        p = subprocess.Popen([sys.executable, "-m", "fusion.cli", "run", str(ds), "--estimator", "ekf", "--no-vo",
+                              "--out", str(out)], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(rng.uniform(0.5, 4.0))
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+        complete = out.is_dir() and (out / "trajectory.tum").is_file() and (out / "run.json").is_file()
+        run.counts["killed_before_swap"] += not out.exists()
+        run.counts["killed_after_swap"] += complete
+        if out.exists() and not complete:
+            run.counts["half_written"] += 1
+            run.failures.append(f"half-written: killed run left {out}")
+        code, text = run("re-run after SIGKILL", "run", ds, "--estimator", "ekf", "--no-vo", "--out", out, "--force")
+        leftovers = [q.name for q in out.parent.glob(f".{out.name}.*")]
+        if code != 0 or leftovers:
+            run.counts["half_written"] += 1
+            run.failures.append(f"half-written: re-run after SIGKILL: exit {code}, leftovers {leftovers}: {text[-500:]}")
+        run.counts["killed"] += 1
+        run.counts["cases"] += 1
+        shutil.rmtree(out, ignore_errors=True)
+
+
 def run_all(datasets: list[tuple[str, Path]], work: Path, *, n_random: int = 20, seed: int = 0,
             subprocess_mode: bool = True, run_every: int = 1, run_on: set[str] | None = None,
             verbose: bool = False) -> Counter:
@@ -357,6 +386,8 @@ def run_all(datasets: list[tuple[str, Path]], work: Path, *, n_random: int = 20,
     ds = work / "clean"
     shutil.copytree(ds0, ds)
     _option_cases(run, ds, work)
+    if subprocess_mode:
+        _kill_cases(run, ds, work, rng)
     shutil.rmtree(ds)
     for name, src in datasets:
         for i in range(n_random):
