@@ -7,6 +7,7 @@ a result can be reproduced from it. ``docs/configuration.md`` lists the fields.
 
 from __future__ import annotations
 
+from enum import StrEnum
 from pathlib import Path
 
 import yaml
@@ -194,9 +195,19 @@ class SensorsConfig(_Model):
     init: InitConfig = InitConfig()
 
 
+class EkfBackend(StrEnum):
+    """Which implementation runs the EKF (``docs/realtime-ekf.md``): the C++ core when built (auto), or numpy."""
+
+    AUTO = "auto"
+    CPP = "cpp"
+    PYTHON = "python"
+
+
 class EkfConfig(_Model):
     """The document's EKF baseline (``docs/ekf-baseline.md``)."""
 
+    backend: EkfBackend = Field(EkfBackend.AUTO, description="auto (C++ when built, else Python), cpp (the C++ core "
+                                "of fusion/rt; an error when it is not built) or python (numpy)")
     output_rate_hz: float | None = Field(None, gt=0, description="record the state at this rate; none = every IMU step")
     max_dt_s: float = Field(0.1, gt=0, description="an IMU gap longer than this is bridged in steps of this size [s]")
     residual_gyro_bias_radps: float = Field(1e-3, ge=0, description="1-sigma of the gyro bias left after pre-processing "

@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from fusion.config import EkfConfig
-from fusion.estimation.ekf import N_STATE, EkfSensorFusion, UpdateRecord
+from fusion.estimation.ekf import N_STATE, UpdateRecord
 from fusion.estimation.init import initial_state
 from fusion.estimation.inputs import Inputs
 from fusion.estimation.models import chi2_gate
@@ -54,8 +54,18 @@ def _events(inputs: Inputs, t_init: float, wheel_rate_hz: float) -> list[tuple[f
     return ev
 
 
-def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | None = None) -> RunResult:
+def lockout_note(t: float, count: int) -> str:
+    return f"t={t:.2f}: {count} GNSS fixes refused in a row, covariance re-opened"
+
+
+def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | None = None, *,
+            batch: bool = True) -> RunResult:
+    """``cfg.backend`` picks the filter (fusion.estimation.ekf_cpp); with the C++ one, ``batch`` runs the whole
+    loop below in C++ (fusion/rt/runner.hpp), else this loop drives the C++ filter step by step."""
+    from fusion.estimation.ekf_cpp import filter_class, resolve_backend, run_events
+
     wall0 = time.perf_counter()
+    backend = resolve_backend(cfg.backend)
     models = inputs.models
     sc = models.cfg
     init = initial_state(inputs)
@@ -64,7 +74,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
                              cfg.residual_gyro_bias_radps * np.sqrt(2 * cfg.residual_bias_tau_s)))
     accel_nd = float(np.hypot(models.imu.accel_noise_density,
                               cfg.residual_accel_bias_mps2 * np.sqrt(2 * cfg.residual_bias_tau_s)))
-    ekf = EkfSensorFusion(gyro_nd, accel_nd)
+    ekf = filter_class(backend)(gyro_nd, accel_nd)
     yaw, pitch, roll = init.euler
     x0 = np.array([init.p_ned[1], init.p_ned[0], yaw, pitch, roll, init.v_ned[1], init.v_ned[0]])
     sp, sv, sa = init.sigma_p, init.sigma_v, init.sigma_att
@@ -116,7 +126,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
                 ekf.inflate(slice(0, 2), y**2 + g.sigma_h[i] ** 2)
                 ekf.inflate(slice(5, 7), (y / max(t - last_accepted, 1.0)) ** 2 + 4.0)
                 gate = np.inf
-                notes.append(f"t={t:.2f}: {rejected_in_row} GNSS fixes refused in a row, covariance re-opened")
+                notes.append(lockout_note(t, rejected_in_row))
             rec = ekf.update_gnss(z, float(g.sigma_h[i]), models.lever_arm_m, gate, t)
             rejected_in_row = 0 if rec.accepted else rejected_in_row + 1
             if rec.accepted:
@@ -155,6 +165,17 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
 
     n_imu = len(ts)
     report_every = max(1, (n_imu - k0) // 200)
+    if backend == "cpp" and batch:  # the same loop in C++, one call per progress step
+        rec_t, rec_x, rec_P, cpp_updates, lockouts = run_events(inputs, events, dict(
+            gyro_nd=gyro_nd, accel_nd=accel_nd, x0=x0, p0_diag=np.diag(ekf.covariance()), t_init=init.t, k0=k0,
+            max_dt=cfg.max_dt_s, out_dt=out_dt, max_consecutive_rejections=cfg.max_consecutive_rejections,
+            gate_gnss=gates["gnss"], gate_wheel=gates["wheel"], gate_nhc=gates["nhc"], gate_vopos=gates["vo_position"],
+            lever=models.lever_arm_m, sigma_lateral=sc.nonholonomic.sigma_lateral_mps, sigma_rot=sigma_rot,
+            sigma_dir=sigma_dir, min_baseline=sc.vo.min_baseline_m,
+            vo_gate=lambda dof: chi2_gate(sc.vo.gate_probability, dof)), progress)
+        updates += cpp_updates
+        notes += [lockout_note(t, c) for t, c in lockouts]
+        n_imu = 0  # the loop below has nothing left to do
     for k in range(max(k0, 0), n_imu - 1):
         t_next = ts[k + 1]
         while e < n_ev and events[e][0] <= t_next:
@@ -172,6 +193,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
             progress((k - k0) / max(n_imu - 1 - k0, 1))
     t_arr = np.asarray(rec_t)
     X = np.asarray(rec_x).reshape(-1, N_STATE)
+    n_imu = len(ts)
     traj = Trajectory.from_doc_state("ekf", t_arr, X, np.full(len(t_arr), down), np.asarray(rec_P), causal=True)
     wall = time.perf_counter() - wall0
     span = float(ts[-1] - init.t)
