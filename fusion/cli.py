@@ -259,6 +259,12 @@ class EstimatorName(StrEnum):
     ONLINE = "online"
 
 
+class EkfBackendName(StrEnum):
+    AUTO = "auto"
+    CPP = "cpp"
+    PYTHON = "python"
+
+
 @app.command()
 @_handle_errors
 def run(
@@ -274,6 +280,8 @@ def run(
     align: _ALIGN = "se3",
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
+    backend: Annotated[Optional[EkfBackendName], typer.Option(
+        help="EKF implementation: auto (C++ when built, else Python), cpp, python (overrides ekf.backend)")] = None,
 ) -> None:
     """Estimate the trajectory of a dataset and write trajectory.tum/.csv, updates, config and metrics."""
     from rich.progress import Progress
@@ -284,6 +292,14 @@ def run(
     from fusion.tools.outputs import evaluate_result, updates_table, write_json, write_trajectory
 
     cfg, ds, inputs, vo_quality, _ = _prepare(dataset, config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel)
+    if backend is not None:
+        from fusion.config import EkfBackend
+
+        cfg = cfg.model_copy(update={"ekf": cfg.ekf.model_copy(update={"backend": EkfBackend(backend.value)})})
+    if estimator == EstimatorName.EKF:
+        from fusion.estimation.ekf_cpp import resolve_backend
+
+        typer.echo(f"ekf backend: {resolve_backend(cfg.ekf.backend)}")
     with Progress(transient=True) as bar:
         task = bar.add_task(f"{estimator.value}", total=1.0)
         result = run_estimator(estimator.value, inputs, cfg, progress=lambda f: bar.update(task, completed=f))

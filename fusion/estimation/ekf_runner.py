@@ -14,6 +14,7 @@ from fusion.estimation.inputs import Inputs
 from fusion.estimation.models import chi2_gate
 from fusion.estimation.result import RunResult, Trajectory
 
+NHC_GATE_PROBABILITY = 0.9999
 # event kinds in processing order at equal times: measurements first, then a new VO clone
 _GNSS, _WHEEL, _NHC, _VOPOS, _VO, _CLONE, _DISP, _DCLONE = range(8)  # at one time: an update before a clone
 
@@ -54,6 +55,23 @@ def _events(inputs: Inputs, t_init: float, wheel_rate_hz: float) -> list[tuple[f
     return ev
 
 
+def noise_densities(models, cfg: EkfConfig) -> tuple[float, float]:
+    """White noise plus the residual bias as Gauss-Markov-equivalent white noise (density^2 = 2 sigma^2 tau)."""
+    gyro_nd = float(np.hypot(models.imu.gyro_noise_density,
+                             cfg.residual_gyro_bias_radps * np.sqrt(2 * cfg.residual_bias_tau_s)))
+    accel_nd = float(np.hypot(models.imu.accel_noise_density,
+                              cfg.residual_accel_bias_mps2 * np.sqrt(2 * cfg.residual_bias_tau_s)))
+    return gyro_nd, accel_nd
+
+
+def initial_doc_state(init) -> tuple[np.ndarray, np.ndarray]:
+    """The shared initial state (fusion.estimation.init) as the document's x0 and P0 diagonal."""
+    yaw, pitch, roll = init.euler
+    x0 = np.array([init.p_ned[1], init.p_ned[0], yaw, pitch, roll, init.v_ned[1], init.v_ned[0]])
+    sp, sv, sa = init.sigma_p, init.sigma_v, init.sigma_att
+    return x0, np.array([sp[1], sp[0], sa[2], sa[1], sa[0], sv[1], sv[0]]) ** 2
+
+
 def lockout_note(t: float, count: int) -> str:
     return f"t={t:.2f}: {count} GNSS fixes refused in a row, covariance re-opened"
 
@@ -69,16 +87,10 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     models = inputs.models
     sc = models.cfg
     init = initial_state(inputs)
-    # white noise plus the residual bias as Gauss-Markov-equivalent white noise (density^2 = 2 sigma^2 tau)
-    gyro_nd = float(np.hypot(models.imu.gyro_noise_density,
-                             cfg.residual_gyro_bias_radps * np.sqrt(2 * cfg.residual_bias_tau_s)))
-    accel_nd = float(np.hypot(models.imu.accel_noise_density,
-                              cfg.residual_accel_bias_mps2 * np.sqrt(2 * cfg.residual_bias_tau_s)))
+    gyro_nd, accel_nd = noise_densities(models, cfg)
     ekf = filter_class(backend)(gyro_nd, accel_nd)
-    yaw, pitch, roll = init.euler
-    x0 = np.array([init.p_ned[1], init.p_ned[0], yaw, pitch, roll, init.v_ned[1], init.v_ned[0]])
-    sp, sv, sa = init.sigma_p, init.sigma_v, init.sigma_att
-    ekf.initialization(x0, np.array([sp[1], sp[0], sa[2], sa[1], sa[0], sv[1], sv[0]]) ** 2)
+    x0, p0_diag = initial_doc_state(init)
+    ekf.initialization(x0, p0_diag)
     down = float(init.p_ned[2])
 
     imu = inputs.imu
@@ -86,7 +98,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     k0 = int(np.searchsorted(ts, init.t, side="right")) - 1
     events = _events(inputs, init.t, cfg.wheel_rate_hz)
     gates = {"gnss": chi2_gate(sc.gnss.gate_probability, 2), "wheel": chi2_gate(sc.wheel.gate_probability, 1),
-             "nhc": chi2_gate(0.9999, 1),
+             "nhc": chi2_gate(NHC_GATE_PROBABILITY, 1),
              "vo_position": chi2_gate(sc.vo_position.gate_probability, 2)}
     updates: list[UpdateRecord] = []
     notes = list(inputs.notes)
@@ -167,7 +179,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     report_every = max(1, (n_imu - k0) // 200)
     if backend == "cpp" and batch:  # the same loop in C++, one call per progress step
         rec_t, rec_x, rec_P, cpp_updates, lockouts = run_events(inputs, events, dict(
-            gyro_nd=gyro_nd, accel_nd=accel_nd, x0=x0, p0_diag=np.diag(ekf.covariance()), t_init=init.t, k0=k0,
+            gyro_nd=gyro_nd, accel_nd=accel_nd, x0=x0, p0_diag=p0_diag, t_init=init.t, k0=k0,
             max_dt=cfg.max_dt_s, out_dt=out_dt, max_consecutive_rejections=cfg.max_consecutive_rejections,
             gate_gnss=gates["gnss"], gate_wheel=gates["wheel"], gate_nhc=gates["nhc"], gate_vopos=gates["vo_position"],
             lever=models.lever_arm_m, sigma_lateral=sc.nonholonomic.sigma_lateral_mps, sigma_rot=sigma_rot,
