@@ -134,14 +134,14 @@ void bind_filter(nb::module_& m, const char* name) {
       .def_prop_ro("has_clone", &E::has_clone)
       .def_prop_ro("gyro_nd", &E::gyro_noise_density)
       .def_prop_ro("accel_nd", &E::accel_noise_density)
-      .def_prop_ro("x", [](const E& e) { return to_numpy(e.x(), {static_cast<std::size_t>(e.n())}); })
+      .def_prop_ro("x", [](const E& e) { return to_numpy(e.x(), {static_cast<std::size_t>(e.n())}); }, nb::rv_policy::move)
       .def_prop_ro("P", [](const E& e) {
         const int n = e.n();
         std::vector<T> c(static_cast<std::size_t>(n * n));
         for (int i = 0; i < n; ++i)
           for (int j = 0; j < n; ++j) c[i * n + j] = e.P()[i * N_MAX + j];
         return to_numpy(c.data(), {static_cast<std::size_t>(n), static_cast<std::size_t>(n)});
-      });
+      }, nb::rv_policy::move);
 }
 
 // ---------------------------------------------------------------------------------------- batch runner
