@@ -7,7 +7,8 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test bench clean chromium
 
-$(STAMP): pyproject.toml
+# the C++ EKF (fusion/rt) is compiled by the install: a change to its sources reinstalls
+$(STAMP): pyproject.toml $(wildcard fusion/rt/*.hpp fusion/rt/*.cpp fusion/rt/CMakeLists.txt)
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'

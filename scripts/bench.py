@@ -174,6 +174,137 @@ def ekf_step() -> None:
           f"update {tg * 1e6:7.1f} us (ratio ours/filterpy {tu / tg:5.2f})")
 
 
+def _runner_arrays(n: int, gnss_every_step: bool):
+    """Synthetic input of the C++ batch runner: n IMU samples at 100 Hz, a GNSS fix at each or none."""
+    rng = np.random.default_rng(0)
+    t = np.arange(n) * 0.01
+    f = rng.normal(0, 1, (n, 3)) + np.array([0, 0, -9.81])
+    ng = n - 1 if gnss_every_step else 0
+    e0 = np.zeros(0)
+    a = {"imu_t": t, "gyro": rng.normal(0, 0.1, (n, 3)), "accel": f,
+         "ev_t": t[1:ng + 1].copy(), "ev_kind": np.zeros(ng, np.int32), "ev_index": np.arange(ng, dtype=np.int32),
+         "gnss_en": rng.normal(0, 1, (ng, 2)), "gnss_sigma": np.ones(ng), "gnss_reason": np.zeros(ng, np.int32),
+         "wheel_speed": e0, "wheel_sigma": e0, "vopos_en": np.zeros((0, 2)), "vopos_sigma": np.zeros((0, 2)),
+         "vo_dR": np.zeros((0, 9)), "vo_dir": np.zeros((0, 3)), "vo_has_dir": np.zeros(0, np.uint8),
+         "vo_reason": np.zeros(0, np.int32), "vo_t0": e0, "vo_gate": e0, "disp_en": np.zeros((0, 2)),
+         "disp_sigma": np.zeros((0, 2)), "disp_t0": e0}
+    p = {"gyro_nd": 1e-3, "accel_nd": 1e-2, "x0": np.array([0, 0, 0.3, 0.01, 0.02, 5, 3.0]), "p0_diag": np.ones(7),
+         "t_init": 0.0, "k0": 0, "max_dt": 0.1, "out_dt": 0.0, "max_consecutive_rejections": 10 ** 9,
+         "gate_gnss": np.inf, "gate_wheel": np.inf, "gate_nhc": np.inf, "gate_vopos": np.inf, "lever": np.zeros(3),
+         "sigma_lateral": 0.3, "sigma_rot": 0.01, "sigma_dir": 0.05, "min_baseline": 0.5}
+    return a, p
+
+
+@case
+def ekf_cpp() -> None:
+    """C++ EKF (fusion/rt): predict/GNSS update in ns from C++, per Python call and batched, vs numpy and plain
+    C++; KITTI 00 real-time factor cpp vs python; float's accuracy cost; heap allocations in the hot loop."""
+    import shutil
+    import subprocess
+
+    from fusion.estimation import ekf_cpp as C
+    from fusion.estimation.ekf import EkfSensorFusion
+
+    why = C.unavailable_reason()
+    if why:
+        print(f"  skipped: {why}")
+        return
+    from fusion.rt import _ekf_rt
+
+    cpp = {}
+    if shutil.which("g++"):
+        with tempfile.TemporaryDirectory() as tmp:
+            exe = Path(tmp) / "bench_ekf_rt"
+            subprocess.run(["g++", "-std=c++17", "-O2", "-I", str(ROOT / "fusion" / "rt"), str(ROOT / "scripts" /
+                            "bench_ekf_rt.cpp"), "-o", str(exe)], check=True)
+            for line in subprocess.run([str(exe)], check=True, capture_output=True, text=True).stdout.splitlines():
+                k, v = line.split()
+                cpp[k] = float(v)
+            alloc = Path(tmp) / "alloc"
+            subprocess.run(["g++", "-std=c++17", "-O2", "-I", str(ROOT / "fusion" / "rt"), str(ROOT / "tests" / "cpp" /
+                            "ekf_alloc_count.cpp"), "-o", str(alloc)], check=True)
+            allocs = subprocess.run([str(alloc)], check=True, capture_output=True, text=True).stdout.split("\n")
+    else:
+        print("  g++ not found: the C++ timing loop and the allocation count are skipped")
+    # per Python call: the C++ filter through nanobind, the numpy filter, the straightforward numpy peer
+    rng = np.random.default_rng(0)
+    n = 5000
+    w, f = rng.normal(0, 0.1, (n, 3)), rng.normal(0, 1, (n, 3)) + np.array([0, 0, -9.81])
+    z = rng.normal(0, 1, (n, 2))
+    x0, lever = np.array([0, 0, 0.3, 0.01, 0.02, 5, 3.0]), np.zeros(3)
+    per_call = {}
+    for name, cls in (("cpp", C.EkfSensorFusionCpp), ("numpy", EkfSensorFusion)):
+        e = cls(1e-3, 1e-2)
+        e.initialization(x0, np.ones(7))
+        per_call[name + "_predict"] = best_of(lambda: [e.predict(w[k], f[k], 0.01) for k in range(n)], 3) / n
+        per_call[name + "_gnss"] = best_of(lambda: [e.update_gnss(z[k], 1.0, lever, np.inf) for k in range(n)], 3) / n
+    peer = _NumpyEkf(1e-3, 1e-2)
+    peer.x = x0.copy()
+    per_call["peer_predict"] = best_of(lambda: [peer.predict(w[k], f[k], 0.01) for k in range(n)], 3) / n
+    per_call["peer_gnss"] = best_of(lambda: [peer.update(z[k], 1.0) for k in range(n)], 3) / n
+    # batch: the runner over n IMU samples without events, and with a GNSS fix at every sample
+    nb = 50000
+    batch = {}
+    for key, with_gnss in (("none", False), ("gnss", True)):
+        a, p = _runner_arrays(nb, with_gnss)
+        batch[key] = best_of(lambda: _ekf_rt.Runner(a, p, []).run(nb), 3) / (nb - 1)
+    b_pred, b_gnss = batch["none"], batch["gnss"] - batch["none"]
+
+    def row(label, c_key, py_key, b):
+        c = f"{cpp[c_key]:8.0f}" if c_key in cpp else "       -"
+        print(f"  {label:<14} C++ {c} ns | batch {b * 1e9:7.0f} ns | Python call: cpp {per_call['cpp_' + py_key] * 1e9:7.0f} ns,"
+              f" numpy EKF {per_call['numpy_' + py_key] * 1e9:7.0f} ns, numpy peer {per_call['peer_' + py_key] * 1e9:7.0f} ns"
+              f" | numpy EKF / C++ {per_call['numpy_' + py_key] * 1e9 / cpp.get(c_key, np.nan):6.0f}x")
+
+    row("predict", "double_predict", "predict", b_pred)
+    row("GNSS update", "double_gnss", "gnss", b_gnss)
+    if cpp:
+        print(f"  C++ detail [ns]: predict {cpp['double_predict']:.0f} (with the VO clone {cpp['double_predict_clone']:.0f}),"
+              f" GNSS {cpp['double_gnss']:.0f} (lever arm {cpp['double_gnss_lever']:.0f}, with clone"
+              f" {cpp['double_gnss_clone']:.0f}); float: predict {cpp['float_predict']:.0f}, GNSS {cpp['float_gnss']:.0f}")
+        print(f"  plain C++ peer (dense, 2x2 inverse, short update, no Joseph/gate): predict {cpp['plain_predict']:.0f} ns,"
+              f" GNSS {cpp['plain_gnss']:.0f} ns; ratio ours/plain: predict {cpp['double_predict'] / cpp['plain_predict']:.2f},"
+              f" GNSS {cpp['double_gnss'] / cpp['plain_gnss']:.1f}")
+        print(f"  heap allocations after initialisation (counting malloc/new): {allocs[0]}; {allocs[1]} (calls, allocations)")
+    # the whole KITTI 00 run, in process
+    from fusion.config import EkfBackend
+    from fusion.estimation.ekf_runner import run_ekf
+    from fusion.estimation.inputs import prepare_inputs
+
+    with tempfile.TemporaryDirectory() as tmp:
+        ds, cfg = _kitti(tmp)
+        inp = prepare_inputs(ds, cfg)
+        cfgs = {b: cfg.ekf.model_copy(update={"backend": EkfBackend(b)}) for b in ("python", "cpp")}
+        walls = {}
+        res = {}
+        for name, backend, kw, rep in (("python", "python", {}, 2), ("cpp batch", "cpp", {}, 5),
+                                       ("cpp stepwise", "cpp", {"batch": False}, 3),
+                                       ("cpp float", "cpp", {"dtype": np.float32}, 3)):
+            best = None
+            for _ in range(rep):
+                r = run_ekf(inp, cfgs[backend], **kw)
+                if best is None or r.timing["wall_s"] < best.timing["wall_s"]:
+                    best = r
+            res[name], walls[name] = best, best.timing["wall_s"]
+        span = res["python"].timing["data_s"]
+        py = res["python"].timing["realtime_factor"]
+        print(f"  KITTI 00 EKF ({span:.0f} s, {res['python'].timing['imu_steps']} IMU steps, best of 2-5):"
+              + "".join(f" {k} {walls[k]:.3f} s ({res[k].timing['realtime_factor']:,.0f}x real time)," for k in walls))
+        print(f"    ratio of real-time factors: cpp batch / python {res['cpp batch'].timing['realtime_factor'] / py:.1f}x,"
+              f" cpp stepwise / python {res['cpp stepwise'].timing['realtime_factor'] / py:.1f}x")
+        gt = ds.recording.ground_truth
+        d, fl, pyt = (res[k].trajectories["ekf"] for k in ("cpp batch", "cpp float", "python"))
+        diff = np.hypot(*(fl.p_ned[:, :2] - d.p_ned[:, :2]).T)
+        print(f"    cpp double vs python: max |dp| {np.abs(d.p_ned - pyt.p_ned).max():.1e} m;"
+              f" float vs double: horizontal max {diff.max() * 1e3:.2f} mm, RMS {np.sqrt(np.mean(diff ** 2)) * 1e3:.2f} mm,"
+              f" yaw max {1e3 * np.degrees(np.abs(np.angle(np.exp(1j * (fl.doc_state[:, 2] - d.doc_state[:, 2])))).max()):.2f} mdeg")
+        for k, tr in (("double", d), ("float", fl)):
+            g = np.column_stack([np.interp(tr.t, gt.stamp_s, gt.ned_p_body[:, i]) for i in range(2)])
+            e = np.hypot(*(tr.p_ned[:, :2] - g).T)
+            print(f"    horizontal error to the ground truth (unaligned), {k}: RMS {np.sqrt(np.mean(e ** 2)):.3f} m,"
+                  f" max {e.max():.3f} m")
+
+
 @case
 def estimators_kitti00() -> None:
     """Real-time factor and update latency on KITTI 00 (10 Hz keyframes): EKF, isam2, fixed-lag, online, batch;

@@ -77,9 +77,10 @@ def lockout_note(t: float, count: int) -> str:
 
 
 def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | None = None, *,
-            batch: bool = True) -> RunResult:
+            batch: bool = True, dtype=np.float64) -> RunResult:
     """``cfg.backend`` picks the filter (fusion.estimation.ekf_cpp); with the C++ one, ``batch`` runs the whole
-    loop below in C++ (fusion/rt/runner.hpp), else this loop drives the C++ filter step by step."""
+    loop below in C++ (fusion/rt/runner.hpp), else this loop drives the C++ filter step by step; ``dtype``
+    float32 runs the C++ filter in float (its accuracy cost: scripts/bench.py ekf_cpp)."""
     from fusion.estimation.ekf_cpp import filter_class, resolve_backend, run_events
 
     wall0 = time.perf_counter()
@@ -88,7 +89,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     sc = models.cfg
     init = initial_state(inputs)
     gyro_nd, accel_nd = noise_densities(models, cfg)
-    ekf = filter_class(backend)(gyro_nd, accel_nd)
+    ekf = filter_class(backend, dtype)(gyro_nd, accel_nd)
     x0, p0_diag = initial_doc_state(init)
     ekf.initialization(x0, p0_diag)
     down = float(init.p_ned[2])
@@ -184,7 +185,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
             gate_gnss=gates["gnss"], gate_wheel=gates["wheel"], gate_nhc=gates["nhc"], gate_vopos=gates["vo_position"],
             lever=models.lever_arm_m, sigma_lateral=sc.nonholonomic.sigma_lateral_mps, sigma_rot=sigma_rot,
             sigma_dir=sigma_dir, min_baseline=sc.vo.min_baseline_m,
-            vo_gate=lambda dof: chi2_gate(sc.vo.gate_probability, dof)), progress)
+            vo_gate=lambda dof: chi2_gate(sc.vo.gate_probability, dof)), progress, dtype)
         updates += cpp_updates
         notes += [lockout_note(t, c) for t, c in lockouts]
         n_imu = 0  # the loop below has nothing left to do
