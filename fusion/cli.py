@@ -297,9 +297,9 @@ def run(
 
         cfg = cfg.model_copy(update={"ekf": cfg.ekf.model_copy(update={"backend": EkfBackend(backend.value)})})
     if estimator == EstimatorName.EKF:
-        from fusion.estimation.ekf_cpp import resolve_backend
+        from fusion.estimation.ekf_cpp import backend_line
 
-        typer.echo(f"ekf backend: {resolve_backend(cfg.ekf.backend)}")
+        typer.echo(backend_line(cfg.ekf.backend))
     with Progress(transient=True) as bar:
         task = bar.add_task(f"{estimator.value}", total=1.0)
         result = run_estimator(estimator.value, inputs, cfg, progress=lambda f: bar.update(task, completed=f))

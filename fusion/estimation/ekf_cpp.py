@@ -77,6 +77,13 @@ def resolve_backend(name: str) -> str:
     return "python" if why else "cpp"
 
 
+def backend_line(name: str) -> str:
+    """``ekf backend: cpp`` or ``ekf backend: python`` and, when ``auto`` fell back, why."""
+    chosen = resolve_backend(name)
+    why = unavailable_reason() if chosen == "python" and str(name) == "auto" else ""
+    return f"ekf backend: {chosen}" + (f" ({why})" if why else "")
+
+
 def filter_class(backend: str, dtype=np.float64):
     """The stepwise filter class of a resolved backend (``float32``: the C++ filter in float)."""
     if backend == "python":
