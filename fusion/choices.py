@@ -21,3 +21,11 @@ class Align(StrEnum):
     SE3 = "se3"
     POSYAW = "posyaw"  # translation + yaw (4 DOF)
     SIM3 = "sim3"
+
+
+class EkfBackend(StrEnum):
+    """Which implementation runs the EKF (``docs/realtime-ekf.md``): the C++ core when built (auto), or numpy."""
+
+    AUTO = "auto"
+    CPP = "cpp"
+    PYTHON = "python"

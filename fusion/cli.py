@@ -15,7 +15,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from fusion.choices import Align, Estimator
+from fusion.choices import Align, EkfBackend, Estimator
 from fusion.units import AccelUnit, GyroUnit
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -272,6 +272,8 @@ def run(
     force: _FORCE = False,
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
+    backend: Annotated[Optional[EkfBackend], typer.Option(
+        help="EKF implementation: auto (C++ when built, else Python), cpp, python (overrides ekf.backend)")] = None,
 ) -> None:
     """Estimate the trajectory of a dataset: trajectory, filtered, updates, health, config, run and metrics files."""
     from rich.progress import Progress
@@ -280,6 +282,12 @@ def run(
     from fusion.tools.pipeline import run_prepared
 
     cfg, ablation, transport = _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss, delay, jitter)
+    if backend is not None:
+        cfg = cfg.model_copy(update={"ekf": cfg.ekf.model_copy(update={"backend": backend})})
+    if estimator == Estimator.EKF:
+        from fusion.estimation.ekf_cpp import backend_line
+
+        typer.echo(backend_line(cfg.ekf.backend))  # (an unbuilt cpp backend is a one-line error here)
     check_replaceable(out, force)
     p = _prepare_dataset(dataset, cfg, ablation, vo)
     with Progress(transient=True) as bar:

@@ -282,3 +282,26 @@ def test_fuzzed_sigmas_and_streams_end_with_a_trajectory_or_a_one_line_reason(
     for tr in res.trajectories.values():
         assert len(tr) >= 1 and np.all(np.isfinite(tr.p_ned)) and np.all(np.isfinite(tr.q_wxyz))
     assert all(math.isfinite(h.t) for h in res.health)
+
+
+@pytest.mark.parametrize("backend", ["python", "cpp"])
+def test_the_vectorised_ekf_path_equals_the_session(backend, kitti00_dataset):
+    """ekf_runner.run_ekf (whole arrays; with the C++ backend one batch call, docs/realtime-ekf.md) is a
+    fast path of the session's EKF: on KITTI 00 (1 fix in 10) and a simulated drive with wheel speed its
+    trajectory, covariances and update records equal the session's to 1e-9."""
+    from fusion.estimation import ekf_cpp
+    from fusion.estimation.ekf_runner import run_ekf
+
+    if backend == "cpp" and not ekf_cpp.available():
+        pytest.skip(f"C++ EKF not built: {ekf_cpp.unavailable_reason()}")
+    cfg = _cfg(ekf={"backend": backend})
+    sim, _ = simulate(load_scenario("urban-loop", {"duration_s": 40.0}), 2)
+    for ds, ablation in ((read_dataset(kitti00_dataset), Ablation(gnss_decimate=10)), (sim, Ablation())):
+        a = run_ekf(prepare_inputs(ds, cfg, ablation), cfg.ekf)
+        b = run_dataset(ds, "ekf", cfg, ablation=ablation)
+        ta, tb = a.trajectories["ekf"], b.trajectories["ekf"]
+        assert len(ta) == len(tb) > 1000
+        assert np.abs(ta.t - tb.t).max() <= 1e-9 and np.abs(ta.doc_state - tb.doc_state).max() <= 1e-9
+        assert np.abs(ta.doc_cov - tb.doc_cov).max() <= 1e-9
+        assert [(u.t, u.sensor, u.accepted, u.reason) for u in a.updates] == \
+               [(u.t, u.sensor, u.accepted, u.reason) for u in b.updates]

@@ -22,7 +22,7 @@ import numpy as np
 
 from fusion.config import Config
 from fusion.core.geodesy import Datum
-from fusion.estimation.ekf import N_STATE, EkfSensorFusion
+from fusion.estimation.ekf import N_STATE
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
 from fusion.estimation.models import chi2_gate
@@ -53,7 +53,11 @@ class EkfSession(SessionBase):
     def __init__(self, cfg: Config, setup: SensorSetup, datum: Datum | None = None, backend=None) -> None:
         super().__init__(cfg, setup, datum)
         self.ec = cfg.ekf
-        self._backend = backend or EkfSensorFusion
+        if backend is None:  # ekf.backend: the C++ core when built (auto), else numpy
+            from fusion.estimation.ekf_cpp import filter_class, resolve_backend
+
+            backend = filter_class(resolve_backend(cfg.ekf.backend))
+        self._backend = backend
         self._wheel_last = -math.inf  # wheel decimation (ekf.wheel_rate_hz), over every sample from the first
         self._camera_vo = setup.camera_id is not None and cfg.sensors.vo.enabled
         if self._camera_vo and setup.vo_position_id is not None and cfg.sensors.vo_position.enabled \
