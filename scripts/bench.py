@@ -310,17 +310,17 @@ def estimators_kitti00() -> None:
     """Real-time factor and update latency on KITTI 00 (10 Hz keyframes): EKF, isam2, fixed-lag, online, batch;
     peer: a straightforward iSAM2 loop (default params, full calculateEstimate() every keyframe)."""
     from fusion.core.metrics import evaluate
-    from fusion.estimation.api import run_estimator
-    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.pipeline import prepare, run_prepared
 
     with tempfile.TemporaryDirectory() as tmp:
         ds, cfg = _kitti(tmp)
         gt = ds.recording.ground_truth
         for dec in (1, 10):
-            inp = prepare_inputs(ds, cfg, Ablation(gnss_decimate=dec))
+            p = prepare(ds, cfg, Ablation(gnss_decimate=dec))
             print(f"  --gnss-decimate {dec}")
             for name in ("ekf", "isam2", "fixed-lag", "online", "batch"):
-                r = run_estimator(name, inp, cfg)
+                r = run_prepared(p, name)
                 t = r.timing
                 figs = []
                 for key, tr in r.trajectories.items():
@@ -397,16 +397,15 @@ def _naive_isam2(ds, cfg) -> None:
 def fixed_lag_latency() -> None:
     """fixed-lag update latency against drive length (simulated urban-loop, 1 / 5 / 20 min): flat is the goal."""
     from fusion.config import Config
-    from fusion.estimation.graph import run_graph
-    from fusion.estimation.inputs import prepare_inputs
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate
+    from fusion.tools.pipeline import run_dataset
 
     cfg = Config()
     for minutes in (1, 5, 20):
         ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0 * minutes}), 0)
         for mode in ("fixed-lag", "isam2"):
-            r = run_graph(prepare_inputs(ds, cfg), cfg, mode)
+            r = run_dataset(ds, mode, cfg)
             t = r.timing
             print(f"  {minutes:3d} min {mode:9s}: update p50 {t['update_ms_p50']:6.2f} ms, p99 {t['update_ms_p99']:7.2f} ms, "
                   f"{t['realtime_factor']:5.0f}x real time")
@@ -648,27 +647,25 @@ def accuracy() -> None:
     """Accuracy figures of docs/accuracy.md not in estimators_kitti00: simulated 10-min urban loop, tunnel
     drift with/without (synthetic) VO, comma2k19 and the planetary rover (when ../shared/data is present)."""
     from fusion.config import Config, load_config
-    from fusion.estimation.api import run_estimator
-    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.estimation.inputs import Ablation
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate
     from fusion.sim.vo import synthetic_vo
+    from fusion.tools.pipeline import run_dataset
 
     cfg = Config()
     ds, _ = simulate(load_scenario("urban-loop"), 1)
-    inp = prepare_inputs(ds, cfg, Ablation(no_wheel=True))
     print("  simulated urban-loop, 600 s, seed 1, no wheel speed")
     for name in ("ekf", "isam2", "batch"):
-        print(_ate_line(name, run_estimator(name, inp, cfg), ds.recording.ground_truth))
+        print(_ate_line(name, run_dataset(ds, name, cfg, ablation=Ablation(no_wheel=True)), ds.recording.ground_truth))
 
     ds, m = simulate(load_scenario("tunnel", {"wheel": {"enabled": False}}), 0)
     gt = ds.recording.ground_truth
     vo = tuple(synthetic_vo(gt, 10.0, 0.1, 2.0, np.random.default_rng(0)))
     driven = float(np.diff(np.interp([60.0, 120.0], m.t, m.distance))[0])
     for label, v in (("without VO", ()), ("with VO", vo)):
-        inp = prepare_inputs(ds, cfg, vo=v)
         for name in ("ekf", "isam2"):
-            r = run_estimator(name, inp, cfg)
+            r = run_dataset(ds, name, cfg, vo=v)
             tr = r.trajectories["ekf" if name == "ekf" else "filtered"]
             k = np.searchsorted(tr.t, 119.9)
             e = np.linalg.norm(tr.p_ned[k, :2] - gt.ned_p_body[np.searchsorted(gt.stamp_s, tr.t[k]), :2])
@@ -687,10 +684,9 @@ def accuracy() -> None:
         with tempfile.TemporaryDirectory() as tmp:  # through the files, as `fusion convert` + `fusion run`
             ds = read_dataset(write_dataset(conv.convert(fmt, str(shared / src))[0], Path(tmp) / "ds"))
         c = load_config(config)
-        inp = prepare_inputs(ds, c)
         print(f"  {fmt}")
         for name in ("ekf", "isam2"):
-            print(_ate_line(name, run_estimator(name, inp, c), ds.recording.ground_truth))
+            print(_ate_line(name, run_dataset(ds, name, c), ds.recording.ground_truth))
         if fmt == "planetary-rover":  # what the two corrections do, EKF: VO positions as fixes, no VO, raw clocks
             _rover_ablation(ds, c)
 
@@ -698,8 +694,9 @@ def accuracy() -> None:
 def _rover_ablation(ds, c) -> None:
     from dataclasses import replace
 
-    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.estimation.inputs import Ablation
     from fusion.tools.compare import run_comparison
+    from fusion.tools.pipeline import prepare
 
     gt = ds.recording.ground_truth
     fixes = c.model_copy(update={"sensors": c.sensors.model_copy(update={
@@ -711,7 +708,7 @@ def _rover_ablation(ds, c) -> None:
                                ("VO positions as fixes", ds, fixes, Ablation()),
                                ("no VO", ds, c, Ablation(no_vo=True)),
                                ("raw clocks, VO positions as fixes (before)", raw, fixes, Ablation())):
-        m = run_comparison(prepare_inputs(d, cfg, abl), cfg, ["ekf"], gt, []).metrics["ekf"]  # as fusion compare
+        m = run_comparison(prepare(d, cfg, abl), ["ekf"], []).metrics["ekf"]  # as fusion compare
         print(f"    ekf, {label:42s}: horizontal {m['ate']['horizontal']['rmse']:.2f} m, rotation "
               f"{m['ate']['rotation_deg']['rmse']:.1f} deg, NEES {m['consistency']['position_horizontal']['mean']:.1f}")
 
@@ -721,12 +718,12 @@ def tunnel_rendered_vo() -> None:
     """Tunnel (60 s GNSS outage) with rendered 10 fps images and the real VO: filtered drift at the end of the
     outage, EKF and isam2, with and without VO (wheel speed off). About 2 minutes."""
     from fusion.config import Config
-    from fusion.estimation.api import run_estimator
-    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.estimation.inputs import Ablation
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate
     from fusion.tools.dataset import read_dataset, write_dataset
-    from fusion.tools.vo_run import body_R_cam, run_vo
+    from fusion.tools.pipeline import run_dataset
+    from fusion.tools.vo_run import run_vo
 
     cfg = Config()
     scen = load_scenario("tunnel", {"camera": {"enabled": True, "rate_hz": 10.0}})
@@ -739,9 +736,9 @@ def tunnel_rendered_vo() -> None:
         d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt.ned_p_body, axis=0), axis=1))])
         driven = float(np.interp(120.0, gt.stamp_s, d) - np.interp(60.0, gt.stamp_s, d))
         for label, v in (("without VO", ()), ("with VO", tuple(res.measurements))):
-            inp = prepare_inputs(ds, cfg, Ablation(no_wheel=True), vo=v, body_R_cam=body_R_cam(cam))
             for name in ("ekf", "isam2"):
-                tr = run_estimator(name, inp, cfg).trajectories["ekf" if name == "ekf" else "filtered"]
+                r = run_dataset(ds, name, cfg, ablation=Ablation(no_wheel=True), vo=v)
+                tr = r.trajectories["ekf" if name == "ekf" else "filtered"]
                 k = np.searchsorted(tr.t, 119.9)
                 e = np.linalg.norm(tr.p_ned[k, :2] - gt.ned_p_body[np.searchsorted(gt.stamp_s, tr.t[k]), :2])
                 print(f"  tunnel ({driven:.0f} m in the outage), {label:10s} {name:5s} filtered drift {e:6.2f} m = "
@@ -933,9 +930,8 @@ def wheel_scale() -> None:
     the EKF's position NEES with a 1 % error, naive (50 Hz, no scale in the sigma) and as configured (2 Hz)."""
     from fusion.config import Config
     from fusion.core.metrics import nees
-    from fusion.estimation import graph as G
-    from fusion.estimation.ekf_runner import run_ekf
-    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.pipeline import run_dataset
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate
 
@@ -948,9 +944,9 @@ def wheel_scale() -> None:
         e = np.column_stack([tr.p_ned[:, 1] - gt.ned_p_body[j, 1], tr.p_ned[:, 0] - gt.ned_p_body[j, 0]])
         return e, float(np.sqrt(np.mean(np.sum(e**2, 1))))
 
-    r = G.run_graph(prepare_inputs(ds, cfg), cfg, "isam2")
+    r = run_dataset(ds, "isam2", cfg)
     note = next(n for n in r.notes if n.startswith("wheel-speed scale estimated"))
-    r_nw = G.run_graph(prepare_inputs(ds, cfg, Ablation(no_wheel=True)), cfg, "isam2")
+    r_nw = run_dataset(ds, "isam2", cfg, ablation=Ablation(no_wheel=True))
     print(f"  graph, 3 % scale error: {note.split(' (')[0]} (true {1 / 1.03:.4f}); smoothed horizontal error "
           f"{h_err(r.trajectories['smoothed'])[1]:.3f} m with wheel, {h_err(r_nw.trajectories['smoothed'])[1]:.3f} m without")
     ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 180.0, "wheel": {"scale_error": 0.01}}), 2)
@@ -960,7 +956,7 @@ def wheel_scale() -> None:
         "sensors": cfg.sensors.model_copy(update={"wheel": cfg.sensors.wheel.model_copy(update={"scale_sigma": 0.0})})})
     for label, c, ab in (("naive", naive, Ablation()), ("as configured", cfg, Ablation()),
                          ("without wheel", cfg, Ablation(no_wheel=True))):
-        tr = run_ekf(prepare_inputs(ds, c, ab), c.ekf).trajectories["ekf"]
+        tr = run_dataset(ds, "ekf", c, ablation=ab).trajectories["ekf"]
         e, rmse = h_err(tr)
         print(f"  EKF, 1 % scale error, {label:13s}: horizontal error {rmse:.3f} m, mean NEES "
               f"{float(nees(e, tr.doc_cov[:, :2, :2]).mean()):.2f}")
@@ -998,6 +994,108 @@ def compare_real() -> None:
                 print(f"    {name:20s} ATE {m['ate']['rmse']:6.2f} ({m['ate']['horizontal']['rmse']:.2f}) m, rotation "
                       f"{m['ate']['rotation_deg']['rmse']:5.2f} deg, t_rel {m['t_rel_percent']:.2f} %, NEES "
                       f"{c.get('mean', float('nan')):.2f}, above bound {c.get('share_above_bound', float('nan')):.2f}")
+
+
+BEFORE_SESSION_CORE = "130d638"  # the last commit before the streaming session core (issue 14)
+
+
+class _NullFilter:
+    """The EKF interface doing nothing: a session driving it costs exactly the session core's own work."""
+
+    def __init__(self, *a) -> None:
+        self._x, self._P = np.zeros(7), np.eye(7)
+
+    def initialization(self, x0, p0) -> None:
+        self._x = np.asarray(x0, float).copy()
+
+    def predict(self, *a) -> None:
+        pass
+
+    def state(self):
+        return self._x.copy()
+
+    def covariance(self):
+        return self._P.copy()
+
+    def __getattr__(self, name):  # every update: an accepted record
+        from fusion.estimation.result import UpdateRecord
+
+        return lambda *a, **k: UpdateRecord(0.0, name, (), 0.0, 1, True, "")
+
+
+@case
+def session_core() -> None:
+    """The streaming session core against the design before it (commit BEFORE_SESSION_CORE, run side by side
+    from a git worktree): KITTI 00 every fix and 1 in 10, in-process real-time factor (run.json) and the whole
+    `fusion run` process, accuracy; the session core's own cost per pushed IMU record."""
+    import json
+    import subprocess
+
+    from fusion.config import Config
+    from fusion.estimation.session import open_session
+    from fusion.tools.pipeline import prepare, replay
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        ds, cfg = _kitti(str(tmp))
+        old = tmp / "before"
+        have_old = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), BEFORE_SESSION_CORE],
+                                  capture_output=True).returncode == 0
+        if not have_old:
+            print(f"  (no git worktree of {BEFORE_SESSION_CORE}: the previous design is not measured)")
+        conf = str(ROOT / "data" / "configs" / "kitti00.yaml")
+        try:
+            for dec in (1, 10):
+                print(f"  KITTI 00 --gnss-decimate {dec}")
+                for est in ("ekf", "isam2", "fixed-lag"):
+                    row = {}
+                    for label, root in (("now", ROOT), ("before", old if have_old else None)):
+                        if root is None:
+                            continue
+                        out = tmp / f"{label}-{est}-{dec}"
+                        env = {**os.environ, "PYTHONPATH": str(root)}
+                        t0 = time.perf_counter()
+                        subprocess.run([sys.executable, "-m", "fusion.cli", "run", str(tmp / "k00"), "--estimator", est,
+                                        "--config", conf, "--gnss-decimate", str(dec), "--out", str(out)],
+                                       check=True, capture_output=True, cwd=root, env=env)
+                        wall = time.perf_counter() - t0
+                        run = json.loads((out / "run.json").read_text())
+                        met = json.loads((out / "metrics.json").read_text())[est]
+                        row[label] = (run["timing"]["realtime_factor"], run["timing"]["data_s"] / wall,
+                                      met["ate"]["rmse"], met["ate"]["horizontal"]["rmse"])
+                    now = row["now"]
+                    line = (f"    {est:9s} now: {now[0]:6.0f}x in process, {now[1]:5.0f}x whole process, ATE {now[2]:.4f} m"
+                            f" (h {now[3]:.4f})")
+                    if "before" in row:
+                        b = row["before"]
+                        line += (f" | before: {b[0]:6.0f}x, {b[1]:5.0f}x, ATE {b[2]:.4f} m | ratio now/before:"
+                                 f" {now[0] / b[0]:.2f} in process, {now[1] / b[1]:.2f} whole, ATE {now[2] / b[2]:.4f}")
+                    print(line)
+        finally:
+            if have_old:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
+        # the core's own cost per record: a session whose filter does nothing, and the real ones
+        p = prepare(ds, cfg)
+        records = list(p.records())
+        n_imu = sum(1 for r in records if type(r).__name__ == "ImuSample")
+        for label, est, kw in (("session core alone (no-op filter)", "ekf", {"backend": _NullFilter}),
+                               ("EKF, numpy filter", "ekf", {"backend": None, "cfg": "python"}),
+                               ("EKF, C++ filter", "ekf", {"backend": None, "cfg": "cpp"}),
+                               ("isam2", "isam2", {})):
+            c = cfg
+            if kw.get("cfg"):
+                c = cfg.model_copy(update={"ekf": cfg.ekf.model_copy(update={"backend": kw["cfg"]})})
+
+            def once():
+                replay(records, open_session(est, c, setup=p.setup(), datum=p.datum, backend=kw.get("backend")))
+
+            try:
+                w = best_of(once, 3)
+            except Exception as exc:  # the C++ backend not built
+                print(f"  {label}: skipped ({exc})")
+                continue
+            print(f"  {label:34s}: {w / len(records) * 1e6:6.2f} us per pushed record ({len(records)} records,"
+                  f" {n_imu} IMU), {w / n_imu * 1e6:6.2f} us per IMU record")
 
 
 def main(argv: list[str]) -> int:

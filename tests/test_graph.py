@@ -321,3 +321,26 @@ def test_displacement_factor_jacobians_match_numeric_ones():
     A = f.linearize(vals).jacobian()[0]
     num = np.hstack(_numeric_jacobians(lambda v: f.unwhitenedError(v), vals, [1, 2]))
     assert np.allclose(A, num, atol=1e-7)
+
+
+def test_document_state_covariance_matches_the_numeric_jacobian():
+    """doc_covariance maps a Pose3 + velocity marginal to [P_E, P_N, psi, theta, phi, V_E, V_N]: equal to
+    J S J^T with J by central differences through the Pose3 retraction (rotated pose, random SPD S)."""
+    from fusion.core.frames import rot_to_euler_zyx
+
+    rng = np.random.default_rng(3)
+    pose = gtsam.Pose3(gtsam.Rot3.Ypr(0.8, -0.15, 0.25), np.array([3.0, -2.0, 0.5]))
+    vel = np.array([4.0, -1.0, 0.2])
+    A = rng.normal(size=(9, 9))
+    S = A @ A.T + 0.1 * np.eye(9)
+
+    def doc(xi):
+        p = pose.retract(xi[:6])
+        e = rot_to_euler_zyx(p.rotation().matrix())
+        v = vel + xi[6:]
+        t = p.translation()
+        return np.array([t[1], t[0], e[0], e[1], e[2], v[1], v[0]])
+
+    J = np.column_stack([(doc(d) - doc(-d)) / 2e-6 for d in np.eye(9) * 1e-6])
+    got = G.doc_covariance(pose.rotation().matrix(), S[:6, :6], S[6:, 6:], S[:6, 6:])
+    assert np.allclose(got, J @ S @ J.T, rtol=1e-6, atol=1e-8)

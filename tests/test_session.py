@@ -305,3 +305,26 @@ def test_the_vectorised_ekf_path_equals_the_session(backend, kitti00_dataset):
         assert np.abs(ta.doc_cov - tb.doc_cov).max() <= 1e-9
         assert [(u.t, u.sensor, u.accepted, u.reason) for u in a.updates] == \
                [(u.t, u.sensor, u.accepted, u.reason) for u in b.updates]
+
+
+def test_the_readme_api_example_runs(tmp_path, monkeypatch):
+    """The README's Python example, run as written (in a folder holding a simulated `out/sim`): it prints an
+    estimate and writes the files `fusion run` writes, with a smoothed trajectory against the truth."""
+    import re
+
+    from conftest import ROOT
+
+    text = (ROOT / "README.md").read_text()
+    code = re.search(r"## Python API.*?```python\n(.*?)```", text, re.S).group(1)
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 30.0}), 1)
+    write_dataset(ds, tmp_path / "out" / "sim")
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "README.md", "exec"), {})
+    out = tmp_path / "out" / "sim-api"
+    assert {"trajectory.tum", "filtered.tum", "health.csv", "run.json"} <= {p.name for p in out.iterdir()}
+    from fusion.tools.tum import read_tum
+
+    t, p, _ = read_tum(out / "trajectory.tum")
+    gt = ds.recording.ground_truth
+    j = np.searchsorted(gt.stamp_s, t - 1e-9)
+    assert len(t) > 100 and np.sqrt(np.mean(np.sum((p[:, :2] - gt.ned_p_body[j, :2]) ** 2, 1))) < 1.0

@@ -10,29 +10,40 @@ from fusion.estimation.graph.smoother import Estimate
 from fusion.estimation.result import Trajectory
 
 
+def doc_covariances(R: np.ndarray, cov_pose: np.ndarray, cov_vel: np.ndarray,
+                    cov_cross: np.ndarray | None = None) -> np.ndarray:
+    """Covariances of ``[P_E, P_N, psi, theta, phi, V_E, V_N]`` (N, 7, 7) from the joint marginals of a Pose3
+    ([rot, trans] in body axes) and a velocity (NED), for N estimates at once (``R`` (N, 3, 3)).
+
+    ``C = J S J^T`` with ``J`` mapping the tangent to the document's state: position ``R`` (E, N rows);
+    Euler angles ``E`` the body-rate to Euler-rate map (a right perturbation acts like a body rate); velocity
+    the E, N rows. ``cov_cross`` (N, 6, 3) carries the pose-velocity terms (zero when absent, as from batch
+    ``Marginals``)."""
+    R = np.asarray(R, float).reshape(-1, 3, 3)
+    n = len(R)
+    _, th, ph = rot_to_euler_zyx(R).T
+    ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
+    J = np.zeros((n, 7, 9))
+    J[:, 0:2, 3:6] = R[:, [1, 0], :]  # E, N rows
+    J[:, 2, 1], J[:, 2, 2] = sp / ct, cp / ct  # psi_dot
+    J[:, 3, 1], J[:, 3, 2] = cp, -sp  # theta_dot
+    J[:, 4, 0], J[:, 4, 1], J[:, 4, 2] = 1.0, sp * st / ct, cp * st / ct  # phi_dot
+    J[:, 5, 7], J[:, 6, 6] = 1.0, 1.0  # V_E, V_N
+    full = np.zeros((n, 9, 9))
+    full[:, :6, :6] = cov_pose
+    full[:, 6:, 6:] = cov_vel
+    if cov_cross is not None:
+        full[:, :6, 6:] = cov_cross
+        full[:, 6:, :6] = np.swapaxes(cov_cross, 1, 2)
+    return np.einsum("nij,njk,nlk->nil", J, full, J)
+
+
 def doc_covariance(R: np.ndarray, cov_pose: np.ndarray | None, cov_vel: np.ndarray | None,
                    cov_cross: np.ndarray | None = None) -> np.ndarray | None:
-    """Covariance of ``[P_E, P_N, psi, theta, phi, V_E, V_N]`` from the joint marginal of a Pose3 ([rot,
-    trans] in body axes) and a velocity (NED). Position: ``R S_t R^T``; Euler angles: ``E S_rot E^T`` with E
-    the body-rate to Euler-rate map (a right perturbation acts like a body rate); ``cov_cross`` (6x3) carries
-    the pose-velocity terms (zero when absent, as from batch ``Marginals``)."""
+    """:func:`doc_covariances` of one estimate (None when a marginal is missing)."""
     if cov_pose is None or cov_vel is None:
         return None
-    yaw, th, ph = rot_to_euler_zyx(R)
-    ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
-    E = np.array([[0.0, sp / ct, cp / ct], [0.0, cp, -sp], [1.0, sp * st / ct, cp * st / ct]])  # (psi, theta, phi)
-    J = np.zeros((9, 9))
-    Rp = R[[1, 0], :]  # E, N rows
-    J[0:2, 3:6] = Rp
-    J[2:5, 0:3] = E
-    J[5:7, 6:9] = np.eye(3)[[1, 0]]
-    full = np.zeros((9, 9))
-    full[:6, :6] = cov_pose
-    full[6:, 6:] = cov_vel
-    if cov_cross is not None:
-        full[:6, 6:] = cov_cross
-        full[6:, :6] = cov_cross.T
-    return (J @ full @ J.T)[:7, :7]
+    return doc_covariances(R[None], cov_pose[None], cov_vel[None], None if cov_cross is None else cov_cross[None])[0]
 
 
 def trajectory_of(name: str, ests: list[Estimate], causal: bool, covs: dict | None = None) -> Trajectory:
@@ -42,13 +53,15 @@ def trajectory_of(name: str, ests: list[Estimate], causal: bool, covs: dict | No
     v = np.array([e.velocity for e in ests]).reshape(-1, 3)
     cov = None
     if ests and (covs is not None or ests[0].cov_pose is not None):
-        cs = []
-        for e, Ri in zip(ests, R):
-            cp, cv, cx = (covs.get(e.key, (None, None, None)) if covs is not None
-                          else (e.cov_pose, e.cov_vel, e.cov_pose_vel))
-            c = doc_covariance(Ri, cp, cv, cx)
-            cs.append(c if c is not None else np.full((7, 7), np.nan))
-        cov = np.array(cs)
+        marg = [covs.get(e.key, (None, None, None)) if covs is not None else (e.cov_pose, e.cov_vel, e.cov_pose_vel)
+                for e in ests]
+        cov = np.full((len(ests), 7, 7), np.nan)
+        have = np.array([m[0] is not None and m[1] is not None for m in marg])
+        if have.any():
+            idx = np.flatnonzero(have)
+            cross = [marg[i][2] for i in idx]
+            cx = np.array([c if c is not None else np.zeros((6, 3)) for c in cross])
+            cov[idx] = doc_covariances(R[idx], np.array([marg[i][0] for i in idx]), np.array([marg[i][1] for i in idx]), cx)
     return Trajectory(name, t, p, rot_to_quat_wxyz(R) if len(R) else np.zeros((0, 4)), v, cov, causal)
 
 
