@@ -31,27 +31,27 @@ import numpy as np
 
 from calibration.camera_model import CameraModel
 from fusion.core.frames import rot_to_quat_wxyz
-from fusion.core.measurements import VoMeasurement
+from fusion.core.measurements import VoMeasurement, VoStatus
 from vo.config import Matcher, VoConfig
 from vo.frontend import KltTracker, OrbMatcher, normalize
 from vo.geometry import relative_pose, rotation_compensated_parallax, undistort_px
 
-STATUSES = {
-    "ok": "keyframe with a relative motion (rotation + direction at VO scale)",
-    "tracking": "frame tracked, not a keyframe (no measurement)",
-    "first": "first frame: features detected",
-    "standstill": "no parallax and no flow: the camera is at rest (rotation = identity, no direction)",
-    "pure_rotation": "no parallax but flow: rotation only (from the homography), no direction",
-    "too_few_tracks": "tracking lost (fewer than min_tracked): re-initialised at this frame",
-    "too_few_inliers": "essential matrix failed or has fewer than min_inliers: re-initialised at this frame",
-    "implausible_motion": "the estimated rotation explains the flow worse than no rotation (a degenerate essential "
+STATUSES: dict[VoStatus, str] = {
+    VoStatus.OK: "keyframe with a relative motion (rotation + direction at VO scale)",
+    VoStatus.TRACKING: "frame tracked, not a keyframe (no measurement)",
+    VoStatus.FIRST: "first frame: features detected",
+    VoStatus.STANDSTILL: "no parallax and no flow: the camera is at rest (rotation = identity, no direction)",
+    VoStatus.PURE_ROTATION: "no parallax but flow: rotation only (from the homography), no direction",
+    VoStatus.TOO_FEW_TRACKS: "tracking lost (fewer than min_tracked): re-initialised at this frame",
+    VoStatus.TOO_FEW_INLIERS: "essential matrix failed or has fewer than min_inliers: re-initialised at this frame",
+    VoStatus.IMPLAUSIBLE_MOTION: "the estimated rotation explains the flow worse than no rotation (a degenerate essential "
                           "matrix, also after a RANSAC retry): re-initialised at this frame",
-    "scale_carried": "keyframe with a relative motion whose length is carried from the last step (fewer than "
+    VoStatus.SCALE_CARRIED: "keyframe with a relative motion whose length is carried from the last step (fewer than "
                      "min_scale_points landmarks); vo_quality.csv only, the measurement's status is ok",
-    "blank": "image without texture (std < 2 grey levels): skipped",
-    "repeated_frame": "identical to the previous image: skipped",
-    "wrong_size": "image size differs from the calibration: skipped",
-    "unreadable": "image file missing or not decodable: skipped",
+    VoStatus.BLANK: "image without texture (std < 2 grey levels): skipped",
+    VoStatus.REPEATED_FRAME: "identical to the previous image: skipped",
+    VoStatus.WRONG_SIZE: "image size differs from the calibration: skipped",
+    VoStatus.UNREADABLE: "image file missing or not decodable: skipped",
 }
 
 
@@ -166,21 +166,21 @@ class MonoVO:
     def _process(self, t: float, image: np.ndarray | None) -> FrameQuality:
         cfg = self.cfg
         if image is None:
-            return FrameQuality(t, "unreadable")
+            return FrameQuality(t, VoStatus.UNREADABLE)
         if image.shape[0] != self.cam.height or image.shape[1] != self.cam.width:
-            return FrameQuality(t, "wrong_size")
+            return FrameQuality(t, VoStatus.WRONG_SIZE)
         img = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         if img.dtype != np.uint8:
             img = cv2.convertScaleAbs(img)
         mean, std = cv2.meanStdDev(img)
         if float(std[0, 0]) < 2.0:
-            return FrameQuality(t, "blank")
+            return FrameQuality(t, VoStatus.BLANK)
         if self._prev_img is not None and np.array_equal(img, self._prev_img):
-            return FrameQuality(t, "repeated_frame")
+            return FrameQuality(t, VoStatus.REPEATED_FRAME)
         exposure = self._prev_mean is not None and abs(float(mean[0, 0]) - self._prev_mean) > 0.3 * max(self._prev_mean, 1.0)
         self._prev_img, self._prev_mean = img, float(mean[0, 0])
         work = normalize(img) if cfg.normalize_images else img
-        q = FrameQuality(t, "tracking", exposure_change=exposure)
+        q = FrameQuality(t, VoStatus.TRACKING, exposure_change=exposure)
 
         t0 = time.perf_counter()
         if self.klt is not None:
@@ -198,7 +198,7 @@ class MonoVO:
                 self._next_orb_id += q.tracked
             self._new_keyframe(t, R, p, q)
             self._add_pose(t, R, p)
-            q.status, q.keyframe = "first", True
+            q.status, q.keyframe = VoStatus.FIRST, True
             return q
 
         # correspondences keyframe -> current
@@ -221,7 +221,7 @@ class MonoVO:
         q.flow_px = float(np.median(np.linalg.norm(pb_raw - pa_raw, axis=1))) if len(common) else float("nan")
         n_kf = max(len(kf.ids), 1)
         if len(common) < cfg.min_tracked:
-            return self._reset(t, q, "too_few_tracks")
+            return self._reset(t, q, VoStatus.TOO_FEW_TRACKS)
         due = (q.flow_px > cfg.keyframe_parallax_px or len(common) < cfg.keyframe_min_tracked_ratio * n_kf
                or t - kf.t >= cfg.max_keyframe_interval_s)
         if not due:
@@ -236,7 +236,7 @@ class MonoVO:
             return self._standstill(t, q, t0, len(common))  # sub-pixel jitter: no geometry to find
         if rel is None or rel.inliers.sum() < cfg.min_inliers:
             q.inliers = 0 if rel is None else int(rel.inliers.sum())
-            return self._reset(t, q, "too_few_inliers")
+            return self._reset(t, q, VoStatus.TOO_FEW_INLIERS)
         inl = rel.inliers
         q.inliers, q.inlier_ratio = int(inl.sum()), float(inl.mean())
         q.parallax_px = float(np.median(rotation_compensated_parallax(pa[inl], pb[inl], self.K, rel.R)))
@@ -248,15 +248,15 @@ class MonoVO:
             alt_par = (float(np.median(rotation_compensated_parallax(pa[alt.inliers], pb[alt.inliers], self.K, alt.R)))
                        if alt is not None and alt.inliers.sum() >= cfg.min_inliers else np.inf)
             if alt_par > 2.0 * q.flow_px + 5.0:
-                return self._reset(t, q, "implausible_motion")
+                return self._reset(t, q, VoStatus.IMPLAUSIBLE_MOTION)
             rel, inl = alt, alt.inliers
             q.inliers, q.inlier_ratio, q.parallax_px = int(inl.sum()), float(inl.mean()), alt_par
         if q.parallax_px < cfg.min_parallax_px:
             if t - kf.t < cfg.max_keyframe_interval_s:  # wait for more baseline
                 q.ms_geometry = 1000 * (time.perf_counter() - t0)
                 return q
-            status = "standstill" if q.flow_px < cfg.standstill_flow_px else "pure_rotation"
-            R_ab = np.eye(3) if status == "standstill" else self._homography_rotation(pa, pb, rel.R)
+            status = VoStatus.STANDSTILL if q.flow_px < cfg.standstill_flow_px else VoStatus.PURE_ROTATION
+            R_ab = np.eye(3) if status == VoStatus.STANDSTILL else self._homography_rotation(pa, pb, rel.R)
             c0_R_c1 = R_ab.T
             R_new = kf.R @ c0_R_c1
             q.status, q.keyframe = status, True
@@ -291,19 +291,19 @@ class MonoVO:
                 weights = _scale_weights(Xl, gamma, kf.p, kf.p + float(np.median(ratios)) * d)
         q.scale_points = len(ratios)
         if not self.scaled_once:
-            s, how = 1.0, "ok"
+            s, how = 1.0, VoStatus.OK
         elif len(ratios) >= cfg.min_scale_points:
-            s, how = _weighted_median(ratios, weights), "ok"
+            s, how = _weighted_median(ratios, weights), VoStatus.OK
         else:
-            s, how = self.last_step, "scale_carried"
+            s, how = self.last_step, VoStatus.SCALE_CARRIED
         q.scale_ratio = s / self.last_step if self.scaled_once else 1.0
         self.scaled_once = True
         self.last_step = s
         c0_t_c1 = s * (-rel.R.T @ rel.t)
         p_new = kf.p + kf.R @ c0_t_c1
         self._update_landmarks(ids_in, p_new, rays)
-        q.status, q.keyframe = ("ok" if how == "ok" else "scale_carried"), True
-        self._measure(kf.t, t, c0_R_c1, c0_t_c1, "ok", q, False, q.inliers, q.parallax_px)
+        q.status, q.keyframe = (VoStatus.OK if how == VoStatus.OK else VoStatus.SCALE_CARRIED), True
+        self._measure(kf.t, t, c0_R_c1, c0_t_c1, VoStatus.OK, q, False, q.inliers, q.parallax_px)
         q.ms_geometry = 1000 * (time.perf_counter() - t0)
         self._new_keyframe(t, R_new, p_new, q)
         self._add_pose(t, R_new, p_new)
@@ -314,8 +314,8 @@ class MonoVO:
         if t - self.kf.t < self.cfg.max_keyframe_interval_s:
             return q
         kf = self.kf
-        q.status, q.keyframe = "standstill", True
-        self._measure(kf.t, t, np.eye(3), np.zeros(3), "standstill", q, True, n, float("nan"))
+        q.status, q.keyframe = VoStatus.STANDSTILL, True
+        self._measure(kf.t, t, np.eye(3), np.zeros(3), VoStatus.STANDSTILL, q, True, n, float("nan"))
         q.ms_geometry = 1000 * (time.perf_counter() - t0)
         self._new_keyframe(t, kf.R, kf.p, q)
         self._add_pose(t, kf.R, kf.p)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field, fields, replace
-from enum import IntEnum
+from enum import IntEnum, StrEnum
 from typing import Any, ClassVar, Self
 
 import numpy as np
@@ -73,6 +73,24 @@ class WheelSpeed:
     sensor_id: str = "wheel0"
 
 
+class VoStatus(StrEnum):
+    """What the VO made of a frame (``vo_quality.csv``; a measurement's ``status``)."""
+
+    OK = "ok"
+    TRACKING = "tracking"
+    FIRST = "first"
+    STANDSTILL = "standstill"
+    PURE_ROTATION = "pure_rotation"
+    TOO_FEW_TRACKS = "too_few_tracks"
+    TOO_FEW_INLIERS = "too_few_inliers"
+    IMPLAUSIBLE_MOTION = "implausible_motion"
+    SCALE_CARRIED = "scale_carried"
+    BLANK = "blank"
+    REPEATED_FRAME = "repeated_frame"
+    WRONG_SIZE = "wrong_size"
+    UNREADABLE = "unreadable"
+
+
 @dataclass(frozen=True, slots=True)
 class VoMeasurement:
     """Relative camera motion between two frames, from monocular VO.
@@ -91,7 +109,7 @@ class VoMeasurement:
     num_tracked: int = 0
     inlier_ratio: float = float("nan")
     parallax_px: float = float("nan")
-    status: str = "ok"
+    status: str = VoStatus.OK  # a VoStatus value (a plain string when read back from a file)
     camera_id: str = "cam0"
 
 

@@ -15,7 +15,7 @@ import numpy as np
 from fusion.config import Config
 from fusion.core.frames import FRD_R_CAMOPT, quat_wxyz_to_rot
 from fusion.core.geodesy import Datum, geodetic_to_ned
-from fusion.core.measurements import GnssStream, ImuStream, VoMeasurement, VoPositionStream, WheelSpeedStream
+from fusion.core.measurements import GnssStream, ImuStream, VoMeasurement, VoPositionStream, VoStatus, WheelSpeedStream
 from fusion.core.preprocess import choose_datum, preprocess_imu
 from fusion.errors import DataError
 from fusion.estimation.models import SensorModels
@@ -100,7 +100,7 @@ def vo_to_body(m: VoMeasurement, body_R_cam: np.ndarray, reason: str) -> BodyVo:
     dR = body_R_cam @ cR @ body_R_cam.T
     t = body_R_cam @ np.asarray(m.c0_t_c1, float)
     n = float(np.linalg.norm(t))
-    direction = t / n if n > 1e-9 and m.status == "ok" else None
+    direction = t / n if n > 1e-9 and m.status == VoStatus.OK else None
     return BodyVo(float(m.stamp_from_s), float(m.stamp_s), dR, direction, reason)
 
 

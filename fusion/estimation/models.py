@@ -14,7 +14,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from fusion.config import SensorsConfig
-from fusion.core.measurements import VoMeasurement
+from fusion.core.measurements import VoMeasurement, VoStatus
 
 DEFAULT_IMU_NOISE = {"accelerometer_noise_density": 2e-3, "accelerometer_random_walk": 3e-4,
                      "gyroscope_noise_density": 1.7e-4, "gyroscope_random_walk": 2e-6}
@@ -94,7 +94,7 @@ class SensorModels:
 
     def vo_condition(self, m: VoMeasurement) -> str:
         v = self.cfg.vo
-        if m.status != "ok":
+        if m.status != VoStatus.OK:
             return f"status:{m.status}"
         if m.num_tracked < v.min_tracked:
             return "tracked"
