@@ -282,3 +282,49 @@ def test_fuzzed_sigmas_and_streams_end_with_a_trajectory_or_a_one_line_reason(
     for tr in res.trajectories.values():
         assert len(tr) >= 1 and np.all(np.isfinite(tr.p_ned)) and np.all(np.isfinite(tr.q_wxyz))
     assert all(math.isfinite(h.t) for h in res.health)
+
+
+@pytest.mark.parametrize("backend", ["python", "cpp"])
+def test_the_vectorised_ekf_path_equals_the_session(backend, kitti00_dataset):
+    """ekf_runner.run_ekf (whole arrays; with the C++ backend one batch call, docs/realtime-ekf.md) is a
+    fast path of the session's EKF: on KITTI 00 (1 fix in 10) and a simulated drive with wheel speed its
+    trajectory, covariances and update records equal the session's to 1e-9."""
+    from fusion.estimation import ekf_cpp
+    from fusion.estimation.ekf_runner import run_ekf
+
+    if backend == "cpp" and not ekf_cpp.available():
+        pytest.skip(f"C++ EKF not built: {ekf_cpp.unavailable_reason()}")
+    cfg = _cfg(ekf={"backend": backend})
+    sim, _ = simulate(load_scenario("urban-loop", {"duration_s": 40.0}), 2)
+    for ds, ablation in ((read_dataset(kitti00_dataset), Ablation(gnss_decimate=10)), (sim, Ablation())):
+        a = run_ekf(prepare_inputs(ds, cfg, ablation), cfg.ekf)
+        b = run_dataset(ds, "ekf", cfg, ablation=ablation)
+        ta, tb = a.trajectories["ekf"], b.trajectories["ekf"]
+        assert len(ta) == len(tb) > 1000
+        assert np.abs(ta.t - tb.t).max() <= 1e-9 and np.abs(ta.doc_state - tb.doc_state).max() <= 1e-9
+        assert np.abs(ta.doc_cov - tb.doc_cov).max() <= 1e-9
+        assert [(u.t, u.sensor, u.accepted, u.reason) for u in a.updates] == \
+               [(u.t, u.sensor, u.accepted, u.reason) for u in b.updates]
+
+
+def test_the_readme_api_example_runs(tmp_path, monkeypatch):
+    """The README's Python example, run as written (in a folder holding a simulated `out/sim`): it prints an
+    estimate and writes the files `fusion run` writes, with a smoothed trajectory against the truth."""
+    import re
+
+    from conftest import ROOT
+
+    text = (ROOT / "README.md").read_text()
+    code = re.search(r"## Python API.*?```python\n(.*?)```", text, re.S).group(1)
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 30.0}), 1)
+    write_dataset(ds, tmp_path / "out" / "sim")
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "README.md", "exec"), {})
+    out = tmp_path / "out" / "sim-api"
+    assert {"trajectory.tum", "filtered.tum", "health.csv", "run.json"} <= {p.name for p in out.iterdir()}
+    from fusion.tools.tum import read_tum
+
+    t, p, _ = read_tum(out / "trajectory.tum")
+    gt = ds.recording.ground_truth
+    j = np.searchsorted(gt.stamp_s, t - 1e-9)
+    assert len(t) > 100 and np.sqrt(np.mean(np.sum((p[:, :2] - gt.ned_p_body[j, :2]) ** 2, 1))) < 1.0

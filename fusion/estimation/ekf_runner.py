@@ -8,12 +8,13 @@ from collections.abc import Callable
 import numpy as np
 
 from fusion.config import EkfConfig
-from fusion.estimation.ekf import N_STATE, EkfSensorFusion, UpdateRecord
+from fusion.estimation.ekf import N_STATE, UpdateRecord
 from fusion.estimation.init import initial_state
 from fusion.estimation.inputs import Inputs
 from fusion.estimation.models import chi2_gate
 from fusion.estimation.result import RunResult, Trajectory
 
+NHC_GATE_PROBABILITY = 0.9999
 # event kinds in processing order at equal times: measurements first, then a new VO clone
 _GNSS, _WHEEL, _NHC, _VOPOS, _VO, _CLONE, _DISP, _DCLONE = range(8)  # at one time: an update before a clone
 
@@ -38,7 +39,11 @@ def _events(inputs: Inputs, t_init: float, wheel_rate_hz: float) -> list[tuple[f
     nhc = inputs.models.cfg.nonholonomic
     if nhc.enabled:
         t_end = float(inputs.imu.stamp_s[-1])
-        ev += [(float(t), _NHC, 0) for t in np.arange(t_init + 1.0 / nhc.rate_hz, t_end, 1.0 / nhc.rate_hz)]
+        # the session's grid: start + k (start + dt - start), every point up to the last IMU sample
+        start = t_init + 1.0 / nhc.rate_hz
+        step = (start + 1.0 / nhc.rate_hz) - start
+        grid = start + np.arange(int(np.floor((t_end - start) / step)) + 2) * step
+        ev += [(float(t), _NHC, 0) for t in grid[grid <= t_end]]
     if inputs.vo_position is not None:
         ev += [(float(t), _VOPOS, i) for i, t in enumerate(inputs.vo_position.t) if t > t_init]
     for i, m in enumerate(inputs.vo):
@@ -54,21 +59,43 @@ def _events(inputs: Inputs, t_init: float, wheel_rate_hz: float) -> list[tuple[f
     return ev
 
 
-def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | None = None) -> RunResult:
-    wall0 = time.perf_counter()
-    models = inputs.models
-    sc = models.cfg
-    init = initial_state(inputs)
-    # white noise plus the residual bias as Gauss-Markov-equivalent white noise (density^2 = 2 sigma^2 tau)
+def noise_densities(models, cfg: EkfConfig) -> tuple[float, float]:
+    """White noise plus the residual bias as Gauss-Markov-equivalent white noise (density^2 = 2 sigma^2 tau)."""
     gyro_nd = float(np.hypot(models.imu.gyro_noise_density,
                              cfg.residual_gyro_bias_radps * np.sqrt(2 * cfg.residual_bias_tau_s)))
     accel_nd = float(np.hypot(models.imu.accel_noise_density,
                               cfg.residual_accel_bias_mps2 * np.sqrt(2 * cfg.residual_bias_tau_s)))
-    ekf = EkfSensorFusion(gyro_nd, accel_nd)
+    return gyro_nd, accel_nd
+
+
+def initial_doc_state(init) -> tuple[np.ndarray, np.ndarray]:
+    """The shared initial state (fusion.estimation.init) as the document's x0 and P0 diagonal."""
     yaw, pitch, roll = init.euler
     x0 = np.array([init.p_ned[1], init.p_ned[0], yaw, pitch, roll, init.v_ned[1], init.v_ned[0]])
     sp, sv, sa = init.sigma_p, init.sigma_v, init.sigma_att
-    ekf.initialization(x0, np.array([sp[1], sp[0], sa[2], sa[1], sa[0], sv[1], sv[0]]) ** 2)
+    return x0, np.array([sp[1], sp[0], sa[2], sa[1], sa[0], sv[1], sv[0]]) ** 2
+
+
+def lockout_note(t: float, count: int) -> str:
+    return f"t={t:.2f}: {count} GNSS fixes refused in a row, covariance re-opened"
+
+
+def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | None = None, *,
+            batch: bool = True, dtype=np.float64) -> RunResult:
+    """``cfg.backend`` picks the filter (fusion.estimation.ekf_cpp); with the C++ one, ``batch`` runs the whole
+    loop below in C++ (fusion/rt/runner.hpp), else this loop drives the C++ filter step by step; ``dtype``
+    float32 runs the C++ filter in float (its accuracy cost: scripts/bench.py ekf_cpp)."""
+    from fusion.estimation.ekf_cpp import filter_class, resolve_backend, run_events
+
+    wall0 = time.perf_counter()
+    backend = resolve_backend(cfg.backend)
+    models = inputs.models
+    sc = models.cfg
+    init = initial_state(inputs)
+    gyro_nd, accel_nd = noise_densities(models, cfg)
+    ekf = filter_class(backend, dtype)(gyro_nd, accel_nd)
+    x0, p0_diag = initial_doc_state(init)
+    ekf.initialization(x0, p0_diag)
     down = float(init.p_ned[2])
 
     imu = inputs.imu
@@ -76,7 +103,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     k0 = int(np.searchsorted(ts, init.t, side="right")) - 1
     events = _events(inputs, init.t, cfg.wheel_rate_hz)
     gates = {"gnss": chi2_gate(sc.gnss.gate_probability, 2), "wheel": chi2_gate(sc.wheel.gate_probability, 1),
-             "nhc": chi2_gate(0.9999, 1),
+             "nhc": chi2_gate(NHC_GATE_PROBABILITY, 1),
              "vo_position": chi2_gate(sc.vo_position.gate_probability, 2)}
     updates: list[UpdateRecord] = []
     notes = list(inputs.notes)
@@ -116,7 +143,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
                 ekf.inflate(slice(0, 2), y**2 + g.sigma_h[i] ** 2)
                 ekf.inflate(slice(5, 7), (y / max(t - last_accepted, 1.0)) ** 2 + 4.0)
                 gate = np.inf
-                notes.append(f"t={t:.2f}: {rejected_in_row} GNSS fixes refused in a row, covariance re-opened")
+                notes.append(lockout_note(t, rejected_in_row))
             rec = ekf.update_gnss(z, float(g.sigma_h[i]), models.lever_arm_m, gate, t)
             rejected_in_row = 0 if rec.accepted else rejected_in_row + 1
             if rec.accepted:
@@ -155,6 +182,17 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
 
     n_imu = len(ts)
     report_every = max(1, (n_imu - k0) // 200)
+    if backend == "cpp" and batch:  # the same loop in C++, one call per progress step
+        rec_t, rec_x, rec_P, cpp_updates, lockouts = run_events(inputs, events, dict(
+            gyro_nd=gyro_nd, accel_nd=accel_nd, x0=x0, p0_diag=p0_diag, t_init=init.t, k0=k0,
+            max_dt=cfg.max_dt_s, out_dt=out_dt, max_consecutive_rejections=cfg.max_consecutive_rejections,
+            gate_gnss=gates["gnss"], gate_wheel=gates["wheel"], gate_nhc=gates["nhc"], gate_vopos=gates["vo_position"],
+            lever=models.lever_arm_m, sigma_lateral=sc.nonholonomic.sigma_lateral_mps, sigma_rot=sigma_rot,
+            sigma_dir=sigma_dir, min_baseline=sc.vo.min_baseline_m,
+            vo_gate=lambda dof: chi2_gate(sc.vo.gate_probability, dof)), progress, dtype)
+        updates += cpp_updates
+        notes += [lockout_note(t, c) for t, c in lockouts]
+        n_imu = 0  # the loop below has nothing left to do
     for k in range(max(k0, 0), n_imu - 1):
         t_next = ts[k + 1]
         while e < n_ev and events[e][0] <= t_next:
@@ -172,6 +210,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
             progress((k - k0) / max(n_imu - 1 - k0, 1))
     t_arr = np.asarray(rec_t)
     X = np.asarray(rec_x).reshape(-1, N_STATE)
+    n_imu = len(ts)
     traj = Trajectory.from_doc_state("ekf", t_arr, X, np.full(len(t_arr), down), np.asarray(rec_P), causal=True)
     wall = time.perf_counter() - wall0
     span = float(ts[-1] - init.t)
