@@ -201,54 +201,24 @@ def _log_rerun(path, spawn, ds, inputs, comp, vo_quality) -> None:
 
 def _prepare(dataset: Path, config: Path | None, gnss_decimate: int, gnss_outage: list[str] | None, no_vo: bool,
              vo: Path | None, no_wheel: bool):
-    """What ``run`` and ``compare`` share: the config, the dataset, the VO and the pre-processed inputs.
+    """What ``run`` and ``compare`` share (fusion.tools.recording.prepare), with a progress bar for the VO.
     Returns ``(cfg, dataset, inputs, vo_quality, outages)``."""
-    from fusion.config import load_config
-    from fusion.estimation.inputs import Ablation, prepare_inputs
-    from fusion.tools.dataset import read_dataset
+    import contextlib
 
-    cfg = load_config(config)
-    ds = read_dataset(dataset, cfg.validation)
-    outages = _parse_outages(gnss_outage or [])
-    vo_meas, b_R_c, vo_quality = _vo_for_run(ds, cfg, vo, no_vo)
-    inputs = prepare_inputs(ds, cfg, Ablation(gnss_decimate, outages, no_vo, no_wheel), vo=vo_meas, body_R_cam=b_R_c)
-    return cfg, ds, inputs, vo_quality, outages
-
-
-def _vo_for_run(ds, cfg, vo_path: Path | None, no_vo: bool):
-    """``(measurements, body_R_cam, quality)`` for ``run`` and ``compare``: from a file, else computed when the
-    dataset has a camera (quality only then)."""
-    from fusion.tools.dataset import SensorKind
-
-    cams = [s for s in ds.meta.sensors if s.kind == SensorKind.CAMERA]
-    if no_vo or (vo_path is None and not cams):
-        return (), None, None
-    from fusion.tools.vo_run import body_R_cam, read_vo_measurements, run_vo
-
-    b_R_c = body_R_cam(cams[0]) if cams else None
-    if vo_path is not None:
-        return tuple(read_vo_measurements(vo_path)), b_R_c, None
     from rich.progress import Progress
 
-    with Progress(transient=True) as bar:
-        task = bar.add_task("vo", total=1.0)
-        res, _ = run_vo(ds, cfg.vo, progress=lambda f: bar.update(task, completed=f))
-    return tuple(res.measurements), b_R_c, res.quality
+    from fusion.tools.recording import prepare
 
+    with contextlib.ExitStack() as stack:
+        bar = {}
 
-def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
-    from fusion.errors import ConfigError
+        def vo_progress(f: float) -> None:  # the bar opens only when the VO runs
+            if not bar:
+                bar["p"] = stack.enter_context(Progress(transient=True))
+                bar["task"] = bar["p"].add_task("vo", total=1.0)
+            bar["p"].update(bar["task"], completed=f)
 
-    out = []
-    for v in values:
-        try:
-            a, b = (float(x) for x in v.split(":"))
-        except ValueError:
-            raise ConfigError(f"--gnss-outage '{v}': expected T0:T1 in seconds from the start") from None
-        if not b > a:
-            raise ConfigError(f"--gnss-outage '{v}': T1 must be after T0")
-        out.append((a, b))
-    return tuple(out)
+        return prepare(dataset, config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, vo_progress=vo_progress)
 
 
 class EstimatorName(StrEnum):
@@ -278,31 +248,17 @@ def run(
     """Estimate the trajectory of a dataset and write trajectory.tum/.csv, updates, config and metrics."""
     from rich.progress import Progress
 
-    from fusion.config import dump_config
     from fusion.estimation.api import run_estimator
-    from fusion.fileio.atomic import write_text_atomic
-    from fusion.tools.outputs import evaluate_result, updates_table, write_json, write_trajectory
+    from fusion.tools.recording import write_run
 
     cfg, ds, inputs, vo_quality, _ = _prepare(dataset, config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel)
     with Progress(transient=True) as bar:
         task = bar.add_task(f"{estimator.value}", total=1.0)
         result = run_estimator(estimator.value, inputs, cfg, progress=lambda f: bar.update(task, completed=f))
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for key, tr in result.trajectories.items():
-        stem = "filtered" if key == "filtered" else "trajectory"
-        written += write_trajectory(out, stem, tr)
-    written.append(write_text_atomic(out / "updates.csv", updates_table(result)))
-    written.append(write_text_atomic(out / "config.yaml", dump_config(cfg)))
-    summary = {"estimator": estimator.value, "init": result.init_how, "timing": result.timing, "notes": result.notes}
-    metrics = {}
-    if ds.recording.ground_truth is not None:
-        metrics = evaluate_result(result, ds.recording.ground_truth, align)
-        written.append(write_json(out / "metrics.json", metrics))
-        for name, m in metrics.items():
-            typer.echo(f"{name}: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f} m, "
-                       f"{m['align']}-aligned), rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
-    written.append(write_json(out / "run.json", summary))
+    written, metrics = write_run(out, estimator.value, result, cfg, ds, align)
+    for name, m in metrics.items():
+        typer.echo(f"{name}: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f} m, "
+                   f"{m['align']}-aligned), rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
     if rerun is not None or rerun_spawn:
         from fusion.tools.compare import Comparison
 
@@ -339,6 +295,7 @@ def compare(
     from fusion.errors import ConfigError
     from fusion.estimation.api import Estimator
     from fusion.tools.compare import run_comparison, write_comparison
+    from fusion.tools.recording import outage_windows
 
     names = [e.strip() for e in estimators.split(",") if e.strip()]
     bad = [e for e in names if e not in {x.value for x in Estimator}]
@@ -346,8 +303,7 @@ def compare(
         raise ConfigError(f"--estimators: unknown {', '.join(bad) or '(empty)'} (choose from "
                           f"{', '.join(x.value for x in Estimator)})")
     cfg, ds, inputs, vo_quality, outages = _prepare(dataset, config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel)
-    labelled = [(lab.t0_s, lab.t1_s) for lab in ds.meta.labels if lab.kind == "gnss_outage"]
-    windows = labelled + [(inputs.t_start + a, inputs.t_start + b) for a, b in outages]
+    windows = outage_windows(ds, inputs, outages)
     with Progress(transient=True) as bar:
         tasks = {e: bar.add_task(e, total=1.0) for e in names}
         comp = run_comparison(inputs, cfg, names, ds.recording.ground_truth, windows, align,
@@ -365,6 +321,73 @@ def compare(
                        f"{m['ate']['rotation_deg']['rmse']:8.2f} {c.get('mean', float('nan')):7.2f} "
                        f"{m['timing']['wall_s']:7.2f}")
     typer.echo(f"report: {out / 'report.html'} ({len(files)} files in {out})")
+
+
+class BatchBackend(StrEnum):
+    LOCAL = "local"
+    RAY = "ray"
+
+
+@app.command()
+@_handle_errors
+def batch(
+    inputs: Annotated[list[str], typer.Argument(help="dataset folders, globs (quoted) or text files listing dataset "
+                                                     "folders, one a line (bag files: convert them first)")],
+    out: Annotated[Path, typer.Option(help="output folder: OUT/<name>/ per recording, summary.csv, summary.html")],
+    estimator: Annotated[Optional[list[str]], typer.Option(help="estimator (repeatable or comma list); one: what "
+                                                           "`fusion run` writes, several: what `fusion compare` "
+                                                           "writes")] = None,
+    config: _CONFIG = None,
+    backend: Annotated[BatchBackend, typer.Option(help="local: a process pool; ray: one Ray task per recording")] = BatchBackend.LOCAL,
+    address: Annotated[Optional[str], typer.Option(help="ray: 'auto' (a running cluster) or ray://HOST:PORT; "
+                                                   "default: start a local Ray instance")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="recordings at once (local, or a local Ray instance's CPUs); "
+                                                   "default: the cores here")] = None,
+) -> None:
+    """Many recordings at once, resumable: done ones are skipped, a broken one is reported (docs/scale.md)."""
+    from rich.console import Console
+
+    from fusion.tools.batch import resolve_inputs, run_batch
+
+    names = [e.strip() for v in (estimator or ["isam2"]) for e in v.split(",") if e.strip()]
+    if address is not None and backend != BatchBackend.RAY:
+        from fusion.errors import ConfigError
+
+        raise ConfigError("--address needs --backend ray")
+    recordings, notes = resolve_inputs(inputs)
+    for n in notes:
+        typer.echo(f"note: {n}", err=True)
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    state = {"k": 0, "n": len(recordings), "bar": None}
+
+    def on_start(n_todo: int) -> None:
+        if console.is_terminal and n_todo:
+            from rich.progress import Progress
+
+            state["bar"] = Progress(console=console, transient=True)
+            state["bar"].start()
+            state["task"] = state["bar"].add_task(f"{backend.value}", total=n_todo)
+
+    def on_outcome(o) -> None:
+        state["k"] += 1
+        what = {"done": f"{o.record.get('wall_s', float('nan')):.1f} s", "skipped": "finished earlier",
+                "failed": o.error}[o.status]
+        (state["bar"].console if state["bar"] else console).print(
+            f"[{state['k']}/{state['n']}] {o.status} {o.name}: {what}", markup=False)
+        if state["bar"] is not None and o.status != "skipped":
+            state["bar"].advance(state["task"])
+
+    try:
+        res = run_batch(recordings, out, names, config, backend.value, address, workers, on_outcome, on_start)
+    finally:
+        if state["bar"] is not None:
+            state["bar"].stop()
+    if res.startup_s:
+        typer.echo(f"ray start-up {res.startup_s:.1f} s")
+    typer.echo(f"summary: {out / 'summary.csv'}, {out / 'summary.html'} ({res.wall_s:.1f} s)")
+    typer.echo(f"done {res.count('done')} / failed {res.count('failed')} / skipped {res.count('skipped')}")
+    if res.count("failed"):
+        raise typer.Exit(1)
 
 
 @app.command("vo")
