@@ -268,7 +268,8 @@ def run_job(spec: dict) -> dict:
             record = {"format": MARKER_FORMAT, "dataset": spec["dataset"], "estimators": spec["estimators"],
                       "config": spec["config"], "config_sha256": spec["config_sha256"],
                       "wall_s": time.perf_counter() - t0, "host": socket.gethostname(), "pid": os.getpid(),
-                      "backend": spec.get("backend", ""), "finished": time.time(), **facts}
+                      "backend": spec.get("backend", ""), "attempt": spec.get("attempt"), "finished": time.time(),
+                      **facts}
             write_json(tmp / MARKER, record)
         return {"status": "done", "record": record}
     except FusionError as exc:
@@ -477,27 +478,39 @@ def _run_local(todo: list[dict], out: Path, workers: int, report: Callable[[Outc
                     s.shutdown(wait=True, cancel_futures=True)
 
 
+def _ray():
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError("--backend ray needs Ray: pip install 'fusion-nav[ray]'") from None
+    return ray
+
+
+def start_ray(address: str | None = None, cpus: int | None = None) -> None:
+    """``ray.init`` as the batch does it: a local instance of ``cpus`` CPUs when ``address`` is None, else a
+    connection (``auto``, ``ray://HOST:PORT``); workers get THREAD_ENV (one BLAS/OpenMP thread each)."""
+    ray = _ray()
+    kwargs = {"runtime_env": {"env_vars": THREAD_ENV}, "include_dashboard": False, "log_to_driver": False,
+              "configure_logging": False}
+    try:
+        if address is None:
+            ray.init(num_cpus=cpus, **kwargs)
+        else:
+            ray.init(address=address, **kwargs)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        raise ConfigError(f"--address {address}: cannot start or reach Ray: {_one_line(exc)}") from None
+
+
 def _run_ray(todo: list[dict], out: Path, address: str | None, workers: int | None,
              report: Callable[[Outcome], None]) -> float:
     """One Ray task per recording (1 CPU each), retried once on a crash or an unexpected exception. Starts a
     local Ray instance of ``workers`` CPUs when ``address`` is None, else connects (``auto``, ``ray://...``).
     Returns the start-up time [s]: init until the first task has run."""
-    try:
-        import ray
-    except ImportError:
-        raise ConfigError("--backend ray needs Ray: pip install 'fusion-nav[ray]'") from None
     t0 = time.perf_counter()
+    ray = _ray()
     started_here = not ray.is_initialized()
     if started_here:
-        kwargs = {"runtime_env": {"env_vars": THREAD_ENV}, "include_dashboard": False, "log_to_driver": False,
-                  "configure_logging": False}
-        try:
-            if address is None:
-                ray.init(num_cpus=workers, **kwargs)
-            else:
-                ray.init(address=address, **kwargs)
-        except (ConnectionError, RuntimeError, ValueError) as exc:
-            raise ConfigError(f"--address {address}: cannot start or reach Ray: {_one_line(exc)}") from None
+        start_ray(address, workers)
     task = ray.remote(num_cpus=1, max_retries=ATTEMPTS - 1, retry_exceptions=[JobError])(run_job)
     ray.get(ray.remote(num_cpus=1)(_worker_init).remote())  # the first task: a worker is up
     startup = time.perf_counter() - t0
@@ -508,7 +521,7 @@ def _run_ray(todo: list[dict], out: Path, address: str | None, workers: int | No
         while pending or refs:
             while pending and len(refs) < limit:
                 spec = pending.pop(0)
-                refs[task.remote(spec)] = spec
+                refs[task.remote({**spec, "attempt": None})] = spec  # Ray counts the attempts itself
             ready, _ = ray.wait(list(refs), num_returns=1)
             for ref in ready:
                 spec = refs.pop(ref)
@@ -582,6 +595,7 @@ def write_summary(out: Path, outcomes: list[Outcome], estimators: list[str]) -> 
     ate_key = f"ate_{estimators[0]}_m"
     pts = [(r["distance_m"], r[ate_key], r["name"]) for r in rows
            if r[ate_key] is not None and r["distance_m"] is not None]
+    rep.heading("Error against distance")
     if pts:
         subplots = figure()
         fig, ax = subplots(figsize=(8, 4.5))
@@ -594,6 +608,7 @@ def write_summary(out: Path, outcomes: list[Outcome], estimators: list[str]) -> 
         rep.figure(fig, f"ATE of {estimators[0]} against the distance driven, one point per recording")
     else:
         rep.paragraph("No recording has ground truth (or none finished): no error plot.")
+    rep.heading("Recordings, the worst first")
     rep.table(header, [[_cell(r[h]) for h in header] for r in rows])
     files.append(rep.write(out / "summary.html"))
     return files
