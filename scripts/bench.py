@@ -869,6 +869,112 @@ def compare_real() -> None:
                       f"{c.get('mean', float('nan')):.2f}, above bound {c.get('share_above_bound', float('nan')):.2f}")
 
 
+def _fusion_cli(*args, check: bool = True) -> float:
+    """Wall time [s] of one `fusion ...` command in its own interpreter (as a user runs it)."""
+    import subprocess
+
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "fusion.cli", *map(str, args)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                       stderr=subprocess.PIPE, text=True)
+    if check and r.returncode != 0:
+        raise RuntimeError(f"fusion {' '.join(map(str, args))}: {r.stderr.strip()}")
+    return time.perf_counter() - t0
+
+
+def _markers(out: Path) -> list[dict]:
+    import json
+
+    return [json.loads(p.read_text()) for p in sorted(out.glob("*/batch.json"))]
+
+
+@case
+def batch_fleet() -> None:
+    """fusion batch on 8 simulated 2-minute drives: local pool and Ray (2 workers) against one-by-one `fusion run`; Ray's start-up."""
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.batch import process_recording, resolve_inputs
+    from fusion.tools.dataset import write_dataset
+
+    print(f"  load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())} ({os.cpu_count()} cores)")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        scen = load_scenario("urban-loop", {"duration_s": 120.0})
+        for k in range(8):
+            write_dataset(simulate(scen, k)[0], tmp / "fleet" / f"drive{k}")
+        recs, _ = resolve_inputs([str(tmp / "fleet" / "*")])
+        t_one = sum(_fusion_cli("run", r.path, "--out", tmp / "one" / r.name) for r in recs)
+        t0 = time.perf_counter()
+        for r in recs:  # the same work in one process, one after the other: no interpreter start-ups
+            process_recording(r.path, tmp / "inproc" / r.name, ["isam2"], None)
+        t_inproc = time.perf_counter() - t0
+        t_local = _fusion_cli("batch", tmp / "fleet" / "*", "--out", tmp / "local", "--workers", 2)
+        t_ray = _fusion_cli("batch", tmp / "fleet" / "*", "--out", tmp / "ray", "--backend", "ray", "--workers", 2,
+                            check=False)
+        ray_ok = len(_markers(tmp / "ray")) == 8
+        import importlib.util
+
+        if ray_ok and importlib.util.find_spec("ray"):
+            import ray
+
+            from fusion.tools.batch import start_ray
+
+            t0 = time.perf_counter()
+            start_ray(None, 2)
+            ray.get(ray.remote(lambda: 0).remote())
+            t_init = time.perf_counter() - t0
+            ray.shutdown()
+        marks = _markers(tmp / "local")
+        cpu = float(np.mean([m["cpu_s"] for m in marks]))
+        wall = float(np.mean([m["wall_s"] for m in marks]))
+        print(f"  one-by-one fusion run (8 processes in turn): {t_one:6.2f} s")
+        print(f"  in one process, in turn (no start-ups)     : {t_inproc:6.2f} s")
+        print(f"  fusion batch --backend local --workers 2   : {t_local:6.2f} s   {t_one / t_local:4.2f}x one-by-one "
+              f"(goal >= 1.6x: {'met' if t_one / t_local >= 1.6 else 'missed'}), {t_inproc / t_local:4.2f}x in-process")
+        if ray_ok:
+            print(f"  fusion batch --backend ray --workers 2     : {t_ray:6.2f} s   {t_one / t_ray:4.2f}x one-by-one "
+                  f"(goal >= 1.5x: {'met' if t_one / t_ray >= 1.5 else 'missed'}), {t_inproc / t_ray:4.2f}x in-process")
+            print(f"  Ray start-up (ray.init of 2 CPUs + a first task), alone: {t_init:.2f} s")
+        else:
+            print("  ray: not installed or failed (pip install '.[ray]')")
+        rss = max(m.get("worker_max_rss_mb", float("nan")) for m in marks)
+        print(f"  per recording (local): {wall:.2f} s wall, {cpu:.2f} core-s for 120 s of data "
+              f"({cpu / 120 * 3600:.0f} core-s per drive-hour), worker peak resident memory {rss:.0f} MB")
+    print(f"  load average after : {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+
+
+@case
+def batch_fleet_cost() -> None:
+    """Core-seconds per recording through fusion batch (local, 1 worker) on real drives and a simulated camera drive."""
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.dataset import write_dataset
+
+    print(f"  load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        runs = [("KITTI 00 (car, IMU 100 Hz + GPS 1 Hz)", "k00", ["--config", ROOT / "data" / "configs" / "kitti00.yaml"])]
+        _fusion_cli("convert", "kitti-gtsam", "default", tmp / "src" / "k00", "--ground-truth",
+                    ROOT / "data" / "kitti00_groundtruth")
+        for title, fmt, src, name, extra in (
+                ("comma2k19 (car, IMU + GNSS 10 Hz + CAN speed)", "comma2k19", "comma2k19_example1", "comma", []),
+                ("planetary rover (IMU + GNSS + VO positions)", "planetary-rover", "planetary_rover", "rover",
+                 ["--config", ROOT / "data" / "configs" / "planetary-rover.yaml"])):
+            if (_shared() / src).exists():
+                _fusion_cli("convert", fmt, _shared() / src, tmp / "src" / name)
+                runs.append((title, name, extra))
+        write_dataset(simulate(load_scenario("urban-loop", {"duration_s": 20.0, "camera": {"enabled": True}}), 3)[0],
+                      tmp / "src" / "cam")
+        runs.append(("simulated urban loop with the front camera (VO runs), 20 s", "cam", []))
+        for title, name, extra in runs:
+            out = tmp / f"out-{name}"
+            _fusion_cli("batch", tmp / "src" / name, "--out", out, "--workers", 1, *extra)
+            m = _markers(out)[0]
+            print(f"  {title}: {m['duration_s']:.0f} s of data, {m['cpu_s']:.2f} core-s "
+                  f"({m['cpu_s'] / m['duration_s'] * 3600:.0f} core-s per drive-hour), wall {m['wall_s']:.2f} s, "
+                  f"peak resident {m.get('worker_max_rss_mb', float('nan')):.0f} MB")
+    print(f"  load average after : {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "

@@ -69,7 +69,7 @@ def _check_batch(out: Path, result) -> None:
         assert 0.0 < float(r["ate_isam2_m"]) < 1.5  # 1.5 m GNSS noise, 20 s
         assert float(r["duration_s"]) == pytest.approx(20.0, abs=0.02)
         assert 80 < float(r["distance_m"]) < 160  # 50 km/h legs with a stop, over the estimated ~10 s
-        assert float(r["wall_s"]) > 0
+        assert float(r["wall_s"]) > 0 and float(r["cpu_s"]) > 0
     html = (out / "summary.html").read_text()
     assert "Error against distance" in html and "data:image/png;base64," in html and "broken" in html
     assert not (out / "broken").exists()  # a failed recording leaves no folder
@@ -87,7 +87,7 @@ def _same_outputs(a: Path, b: Path, marker: bool = True) -> None:
     if marker:
         ma, mb = (json.loads((d / B.MARKER).read_text()) for d in (a, b))
         for m in (ma, mb):
-            for k in ("wall_s", "host", "pid", "backend", "attempt", "finished"):
+            for k in ("wall_s", "cpu_s", "host", "pid", "backend", "attempt", "finished"):
                 m.pop(k)
         assert ma == mb
 

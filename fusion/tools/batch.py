@@ -259,7 +259,7 @@ def run_job(spec: dict) -> dict:
     running = out_root / STATE_DIR / f"{name}.running"
     write_text_atomic(running, json.dumps({"host": socket.gethostname(), "pid": os.getpid(),
                                            "attempt": spec.get("attempt", 1), "started": time.time()}) + "\n")
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     try:
         with atomic_directory(out_root / name) as tmp:
             tmp.chmod(0o777 & ~_umask())  # mkdtemp makes it 0700; a result folder is as readable as `fusion run`'s
@@ -267,9 +267,13 @@ def run_job(spec: dict) -> dict:
             facts.update(health_facts(tmp, spec["estimators"][0]))
             record = {"format": MARKER_FORMAT, "dataset": spec["dataset"], "estimators": spec["estimators"],
                       "config": spec["config"], "config_sha256": spec["config_sha256"],
-                      "wall_s": time.perf_counter() - t0, "host": socket.gethostname(), "pid": os.getpid(),
+                      "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "host": socket.gethostname(), "pid": os.getpid(),
                       "backend": spec.get("backend", ""), "attempt": spec.get("attempt"), "finished": time.time(),
                       **facts}
+            with contextlib.suppress(ImportError):  # the worker's peak so far (Linux: kB), for sizing
+                import resource
+
+                record["worker_max_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
             write_json(tmp / MARKER, record)
         return {"status": "done", "record": record}
     except FusionError as exc:
@@ -545,12 +549,13 @@ def summary_rows(outcomes: list[Outcome], estimators: list[str]) -> tuple[list[s
     those without ground truth (largest share of time not in the most common health state first)."""
     states = sorted({s for o in outcomes for s in o.record.get("health", {})})
     header = (["name", "status", "duration_s", "distance_m"] + [f"ate_{e}_m" for e in estimators]
-              + [f"health_{s}" for s in states] + ["sensors_excluded", "wall_s", "error", "dataset"])
+              + [f"health_{s}" for s in states] + ["sensors_excluded", "wall_s", "cpu_s", "error", "dataset"])
     rows = []
     for o in outcomes:
         r = o.record
         row = {"name": o.name, "status": o.status, "duration_s": r.get("duration_s"), "distance_m": r.get("distance_m"),
                "sensors_excluded": ";".join(r.get("sensors_excluded", [])), "wall_s": r.get("wall_s"),
+               "cpu_s": r.get("cpu_s"),
                "error": o.error, "dataset": o.path}
         for e in estimators:
             row[f"ate_{e}_m"] = r.get("ate_m", {}).get(e)
