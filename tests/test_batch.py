@@ -87,7 +87,7 @@ def _same_outputs(a: Path, b: Path, marker: bool = True) -> None:
     if marker:
         ma, mb = (json.loads((d / B.MARKER).read_text()) for d in (a, b))
         for m in (ma, mb):
-            for k in ("wall_s", "cpu_s", "host", "pid", "backend", "attempt", "finished"):
+            for k in ("wall_s", "cpu_s", "worker_max_rss_mb", "host", "pid", "backend", "attempt", "finished"):
                 m.pop(k)
         assert ma == mb
 
