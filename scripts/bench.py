@@ -902,15 +902,17 @@ def batch_fleet() -> None:
         for k in range(8):
             write_dataset(simulate(scen, k)[0], tmp / "fleet" / f"drive{k}")
         recs, _ = resolve_inputs([str(tmp / "fleet" / "*")])
-        t_one = sum(_fusion_cli("run", r.path, "--out", tmp / "one" / r.name) for r in recs)
-        t0 = time.perf_counter()
-        for r in recs:  # the same work in one process, one after the other: no interpreter start-ups
-            process_recording(r.path, tmp / "inproc" / r.name, ["isam2"], None)
-        t_inproc = time.perf_counter() - t0
-        t_local = _fusion_cli("batch", tmp / "fleet" / "*", "--out", tmp / "local", "--workers", 2)
-        t_ray = _fusion_cli("batch", tmp / "fleet" / "*", "--out", tmp / "ray", "--backend", "ray", "--workers", 2,
-                            check=False)
-        ray_ok = len(_markers(tmp / "ray")) == 8
+        t_one = t_inproc = t_local = t_ray = float("inf")
+        for k in range(2):  # best of 2 rounds, the four ways interleaved (the machine may be shared)
+            t_one = min(t_one, sum(_fusion_cli("run", r.path, "--out", tmp / f"one{k}" / r.name) for r in recs))
+            t0 = time.perf_counter()
+            for r in recs:  # the same work in one process, one after the other: no interpreter start-ups
+                process_recording(r.path, tmp / f"inproc{k}" / r.name, ["isam2"], None)
+            t_inproc = min(t_inproc, time.perf_counter() - t0)
+            t_local = min(t_local, _fusion_cli("batch", tmp / "fleet" / "*", "--out", tmp / f"local{k}", "--workers", 2))
+            t_ray = min(t_ray, _fusion_cli("batch", tmp / "fleet" / "*", "--out", tmp / f"ray{k}", "--backend", "ray",
+                                           "--workers", 2, check=False))
+        ray_ok = len(_markers(tmp / "ray0")) == 8
         import importlib.util
 
         if ray_ok and importlib.util.find_spec("ray"):
@@ -923,7 +925,7 @@ def batch_fleet() -> None:
             ray.get(ray.remote(lambda: 0).remote())
             t_init = time.perf_counter() - t0
             ray.shutdown()
-        marks = _markers(tmp / "local")
+        marks = _markers(tmp / "local0")
         cpu = float(np.mean([m["cpu_s"] for m in marks]))
         wall = float(np.mean([m["wall_s"] for m in marks]))
         print(f"  one-by-one fusion run (8 processes in turn): {t_one:6.2f} s")

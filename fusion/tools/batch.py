@@ -127,7 +127,9 @@ def _bag_message(path: str) -> str:
 
 def _dataset_dir(p: Path, where: str) -> Path:
     if not (p / "dataset.yaml").is_file():
-        raise ConfigError(f"{where}: not a dataset folder (no dataset.yaml)")
+        hint = (f"; for the dataset folders in it, give the glob '{p / '*'}'"
+                if any((c / "dataset.yaml").is_file() for c in p.iterdir() if c.is_dir()) else "")
+        raise ConfigError(f"{where}: not a dataset folder (no dataset.yaml){hint}")
     return p
 
 
