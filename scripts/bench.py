@@ -869,15 +869,25 @@ def compare_real() -> None:
                       f"{c.get('mean', float('nan')):.2f}, above bound {c.get('share_above_bound', float('nan')):.2f}")
 
 
+_CHILD_CPU = [0.0]  # CPU time [s] of the last _fusion_cli command and every process it waited for
+
+
 def _fusion_cli(*args, check: bool = True) -> float:
-    """Wall time [s] of one `fusion ...` command in its own interpreter (as a user runs it)."""
+    """Wall time [s] of one `fusion ...` command in its own interpreter (as a user runs it); its CPU time
+    (with its reaped descendants: the batch's workers, not Ray's daemons) goes to _CHILD_CPU[0]."""
+    import resource
     import subprocess
 
-    t0 = time.perf_counter()
+    def child_cpu() -> float:
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return ru.ru_utime + ru.ru_stime
+
+    t0, c0 = time.perf_counter(), child_cpu()
     r = subprocess.run([sys.executable, "-m", "fusion.cli", *map(str, args)], cwd=ROOT, stdout=subprocess.DEVNULL,
                        stderr=subprocess.PIPE, text=True)
     if check and r.returncode != 0:
         raise RuntimeError(f"fusion {' '.join(map(str, args))}: {r.stderr.strip()}")
+    _CHILD_CPU[0] = child_cpu() - c0
     return time.perf_counter() - t0
 
 
@@ -903,13 +913,19 @@ def batch_fleet() -> None:
             write_dataset(simulate(scen, k)[0], tmp / "fleet" / f"drive{k}")
         recs, _ = resolve_inputs([str(tmp / "fleet" / "*")])
         t_one = t_inproc = t_local = t_ray = float("inf")
+        cpu_one = cpu_local = 0.0
         for k in range(2):  # best of 2 rounds, the four ways interleaved (the machine may be shared)
-            t_one = min(t_one, sum(_fusion_cli("run", r.path, "--out", tmp / f"one{k}" / r.name) for r in recs))
+            t, c = 0.0, 0.0
+            for r in recs:
+                t += _fusion_cli("run", r.path, "--out", tmp / f"one{k}" / r.name)
+                c += _CHILD_CPU[0]
+            t_one, cpu_one = min(t_one, t), c
             t0 = time.perf_counter()
             for r in recs:  # the same work in one process, one after the other: no interpreter start-ups
                 process_recording(r.path, tmp / f"inproc{k}" / r.name, ["isam2"], None)
             t_inproc = min(t_inproc, time.perf_counter() - t0)
             t_local = min(t_local, _fusion_cli("batch", tmp / "fleet" / "*", "--out", tmp / f"local{k}", "--workers", 2))
+            cpu_local = _CHILD_CPU[0]
             t_ray = min(t_ray, _fusion_cli("batch", tmp / "fleet" / "*", "--out", tmp / f"ray{k}", "--backend", "ray",
                                            "--workers", 2, check=False))
         ray_ok = len(_markers(tmp / "ray0")) == 8
@@ -939,13 +955,18 @@ def batch_fleet() -> None:
         else:
             print("  ray: not installed or failed (pip install '.[ray]')")
         rss = max(m.get("worker_max_rss_mb", float("nan")) for m in marks)
+        jobs = sum(m["cpu_s"] for m in marks)
+        idle = cpu_local + jobs / 2  # the driver's work is serial (start, summary), the jobs split over 2 cores
+        print(f"  CPU time: one-by-one {cpu_one:.1f} core-s; fusion batch local: driver {cpu_local:.1f} core-s + jobs "
+              f"{jobs:.1f} core-s. On 2 idle cores that is about {idle:.1f} s against {cpu_one:.1f} s, "
+              f"{cpu_one / idle:.2f}x (an estimate from CPU times, not a measurement; worker start-up not counted)")
         print(f"  per recording (local): {wall:.2f} s wall, {cpu:.2f} core-s for 120 s of data "
               f"({cpu / 120 * 3600:.0f} core-s per drive-hour), worker peak resident memory {rss:.0f} MB")
     print(f"  load average after : {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
 
 
 @case
-def batch_fleet_cost() -> None:
+def cost_per_recording() -> None:
     """Core-seconds per recording through fusion batch (local, 1 worker) on real drives and a simulated camera drive."""
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate
