@@ -338,7 +338,8 @@ def batch(
                                                            "`fusion run` writes, several: what `fusion compare` "
                                                            "writes")] = None,
     config: _CONFIG = None,
-    backend: Annotated[BatchBackend, typer.Option(help="local: a process pool; ray: one Ray task per recording")] = BatchBackend.LOCAL,
+    backend: Annotated[BatchBackend, typer.Option(help="local: a process pool; ray: one Ray task per "
+                                                  "recording")] = BatchBackend.LOCAL,
     address: Annotated[Optional[str], typer.Option(help="ray: 'auto' (a running cluster) or ray://HOST:PORT; "
                                                    "default: start a local Ray instance")] = None,
     workers: Annotated[Optional[int], typer.Option(help="recordings at once (local, or a local Ray instance's CPUs); "

@@ -226,8 +226,8 @@ def test_summary_order_worst_first():
             rec["health"] = health
         return B.Outcome(name, f"/d/{name}", status, error="x" if status == "failed" else "", record=rec)
 
-    outs = [o("a", "done", 0.5), o("b", "failed"), o("c", "skipped", 2.0), o("d", "done", None, {"ok": 0.9, "lost": 0.1}),
-            o("e", "done", None, {"ok": 0.5, "lost": 0.5})]
+    outs = [o("a", "done", 0.5), o("b", "failed"), o("c", "skipped", 2.0),
+            o("d", "done", None, {"ok": 0.9, "lost": 0.1}), o("e", "done", None, {"ok": 0.5, "lost": 0.5})]
     header, rows = B.summary_rows(outs, ["isam2"])
     assert [r["name"] for r in rows] == ["b", "c", "a", "e", "d"]
     assert {"health_ok", "health_lost"} <= set(header)

@@ -269,7 +269,8 @@ def run_job(spec: dict) -> dict:
             facts.update(health_facts(tmp, spec["estimators"][0]))
             record = {"format": MARKER_FORMAT, "dataset": spec["dataset"], "estimators": spec["estimators"],
                       "config": spec["config"], "config_sha256": spec["config_sha256"],
-                      "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "host": socket.gethostname(), "pid": os.getpid(),
+                      "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+                      "host": socket.gethostname(), "pid": os.getpid(),
                       "backend": spec.get("backend", ""), "attempt": spec.get("attempt"), "finished": time.time(),
                       **facts}
             with contextlib.suppress(ImportError):  # the worker's peak so far (Linux: kB), for sizing
@@ -372,11 +373,13 @@ def run_batch(recordings: list[Recording], out: Path, estimators: list[str], con
             marker = read_marker(folder)
             if marker is not None:
                 if marker.get("estimators") != estimators:
-                    raise ConfigError(f"{folder / MARKER}: made with --estimator {','.join(marker.get('estimators') or [])}, "
-                                      f"not {','.join(estimators)}; use another --out")
+                    made = ",".join(marker.get("estimators") or [])
+                    raise ConfigError(f"{folder / MARKER}: made with --estimator {made}, not {','.join(estimators)}; "
+                                      "use another --out")
                 if marker.get("config_sha256") != digest:
-                    raise ConfigError(f"{folder / MARKER}: made with another resolved config ({marker.get('config') or 'the defaults'}"
-                                      f"); use another --out")
+                    made = marker.get("config") or "the defaults"
+                    raise ConfigError(f"{folder / MARKER}: made with another resolved config ({made}); "
+                                      "use another --out")
                 outcomes[rec.name] = Outcome(rec.name, str(rec.path), "skipped", record=marker)
                 continue
             if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
