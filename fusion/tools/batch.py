@@ -263,6 +263,9 @@ def run_job(spec: dict) -> dict:
                                            "attempt": spec.get("attempt", 1), "started": time.time()}) + "\n")
     t0, c0 = time.perf_counter(), time.process_time()
     try:
+        done = read_marker(out_root / name)
+        if done is not None:  # an earlier attempt finished, then its worker was lost before it could say so
+            return {"status": "done", "record": done}
         with atomic_directory(out_root / name) as tmp:
             tmp.chmod(0o777 & ~_umask())  # mkdtemp makes it 0700; a result folder is as readable as `fusion run`'s
             facts = process_recording(spec["dataset"], tmp, spec["estimators"], spec["config"], spec.get("command", ""))
@@ -472,6 +475,10 @@ def _run_local(todo: list[dict], out: Path, workers: int, report: Callable[[Outc
                         slots[i].shutdown(wait=False, cancel_futures=True)
                         slots[i] = None
                         _clean_leftovers(out, spec["name"])
+                        done = read_marker(out / spec["name"])
+                        if done is not None:  # lost after its folder was in place: it is finished
+                            report(_outcome(spec, {"status": "done", "record": done}, spec["attempt"]))
+                            continue
                         why = "the worker process died (killed, out of memory or crashed)"
                     except JobError as exc:
                         why = str(exc)
