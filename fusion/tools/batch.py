@@ -619,10 +619,11 @@ def write_summary(out: Path, outcomes: list[Outcome], estimators: list[str]) -> 
         ax.plot([p[0] for p in pts], [p[1] for p in pts], "o", color="C0")
         for d, e, name in sorted(pts, key=lambda p: -p[1])[:10]:
             ax.annotate(name, (d, e), fontsize=7, xytext=(3, 3), textcoords="offset points")
-        ax.set(xlabel="distance [m] (estimated path)", ylabel=f"ATE rmse [m] ({estimators[0]}, se3-aligned)",
+        ax.set(xlabel="distance [m] (estimated path)", ylabel=f"ATE rmse [m] ({estimators[0]})",
                title="error against distance")
         ax.grid(alpha=0.3)
-        rep.figure(fig, f"ATE of {estimators[0]} against the distance driven, one point per recording")
+        rep.figure(fig, f"ATE of {estimators[0]} against the distance driven, one point per recording (fusion run's "
+                        "alignment: se3, or position + yaw on a nearly straight path)")
     else:
         rep.paragraph("No recording has ground truth (or none finished): no error plot.")
     rep.heading("Recordings, the worst first")
