@@ -70,6 +70,8 @@ def _check_batch(out: Path, result) -> None:
         assert float(r["duration_s"]) == pytest.approx(20.0, abs=0.02)
         assert 80 < float(r["distance_m"]) < 160  # 50 km/h legs with a stop, over the estimated ~10 s
         assert float(r["wall_s"]) > 0 and float(r["cpu_s"]) > 0
+        shares = [float(r[k]) for k in r if k.startswith("health_")]  # the run's health.csv, time shares
+        assert shares and sum(shares) == pytest.approx(1.0, abs=1e-9)
     html = (out / "summary.html").read_text()
     assert "Error against distance" in html and "data:image/png;base64," in html and "broken" in html
     assert not (out / "broken").exists()  # a failed recording leaves no folder

@@ -1,8 +1,9 @@
-"""Estimator inputs: one dataset, pre-processed once, fed identically to every estimator (no file IO except
-the IMU calibration file named in the config).
+"""Pre-processed inputs as whole arrays (no file IO except the IMU calibration file named in the config).
 
-``prepare_inputs`` applies the pre-processing (IMU calibration and LPF, GNSS to NED), the shared sensor
-models (sigmas, condition evaluator) and the ablations (``--gnss-decimate``, ``--gnss-outage``, ``--no-vo``).
+The estimators consume records one at a time through a session (:mod:`fusion.estimation.session`), whose
+streaming pre-processor does what ``prepare_inputs`` does here in one vectorised pass (IMU calibration and
+LPF, GNSS to NED, the shared sensor models' sigmas and condition evaluator, the ablations). The reports and
+plots use these arrays; a test keeps the two paths equal.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy as np
 from fusion.config import Config
 from fusion.core.frames import FRD_R_CAMOPT, quat_wxyz_to_rot
 from fusion.core.geodesy import Datum, geodetic_to_ned
-from fusion.core.measurements import GnssStream, ImuStream, VoMeasurement, VoPositionStream, WheelSpeedStream
+from fusion.core.measurements import GnssStream, ImuStream, VoMeasurement, VoPositionStream, VoStatus, WheelSpeedStream
 from fusion.core.preprocess import choose_datum, preprocess_imu
 from fusion.errors import DataError
 from fusion.estimation.models import SensorModels
@@ -22,10 +23,13 @@ from fusion.estimation.models import SensorModels
 
 @dataclass(frozen=True)
 class Ablation:
+    """What a run leaves out, at the source (a session never sees the dropped records)."""
+
     gnss_decimate: int = 1  # keep 1 fix in N
     gnss_outages: tuple[tuple[float, float], ...] = ()  # [s from the start of the data]
     no_vo: bool = False
     no_wheel: bool = False
+    no_gnss: bool = False
 
 
 @dataclass(frozen=True)
@@ -96,7 +100,7 @@ def vo_to_body(m: VoMeasurement, body_R_cam: np.ndarray, reason: str) -> BodyVo:
     dR = body_R_cam @ cR @ body_R_cam.T
     t = body_R_cam @ np.asarray(m.c0_t_c1, float)
     n = float(np.linalg.norm(t))
-    direction = t / n if n > 1e-9 and m.status == "ok" else None
+    direction = t / n if n > 1e-9 and m.status == VoStatus.OK else None
     return BodyVo(float(m.stamp_from_s), float(m.stamp_s), dR, direction, reason)
 
 
@@ -146,7 +150,7 @@ def prepare_inputs(dataset, cfg: Config, ablation: Ablation = Ablation(),
     t_start = float(imu.stamp_s[0])
     notes: list[str] = []
 
-    gnss_stream: GnssStream | None = rec.first("gnss")
+    gnss_stream: GnssStream | None = None if ablation.no_gnss else rec.first("gnss")
     lever = None
     if gnss_stream is not None:
         lever = dataset.sensor(gnss_stream.sensor_id).lever_arm_m
@@ -175,7 +179,7 @@ def prepare_inputs(dataset, cfg: Config, ablation: Ablation = Ablation(),
         ned = geodetic_to_ned(g.lat_deg, g.lon_deg, g.alt_m, datum)
         sig_h = models.gnss_sigma_h(g.sigma_ned_m[:, :2], g.fix_quality)
         sig_v = np.where(np.isfinite(g.sigma_ned_m[:, 2]), g.sigma_ned_m[:, 2], 2 * sig_h)
-        reason = models.gnss_condition(g.fix_quality, g.hdop, g.num_sats)
+        reason = models.gnss_condition(g.fix_quality, g.hdop, g.num_sats, sig_h)
         speed, course = g.speed_mps, g.course_rad
         chord = not np.isfinite(course).any()
         if chord:

@@ -171,32 +171,41 @@ def _name(paths: list[Path]) -> list[Recording]:
 def process_recording(dataset_dir: str | Path, out_dir: str | Path, estimators: list[str],
                       config: str | Path | None, command: str = "") -> dict:
     """What ``fusion run`` (one estimator) or ``fusion compare`` (several) does to one recording, writing the
-    same files into ``out_dir``; returns small facts for the fleet summary (duration, distance, ATE).
+    same files into ``out_dir``; returns small facts for the fleet summary (duration, distance, ATE, health).
 
-    The adapter between the batch and the single-recording path: it calls the same library functions as
-    the two commands (default options: no ablation, VO when the dataset has a camera, se3 alignment)."""
-    from fusion.estimation.api import run_estimator
-    from fusion.tools.compare import run_comparison, write_comparison
-    from fusion.tools.recording import outage_windows, prepare, write_run
-
-    out_dir = Path(out_dir)
-    cfg, ds, inputs, vo_quality, outages = prepare(Path(dataset_dir), Path(config) if config else None)
-    gt = ds.recording.ground_truth
-    if len(estimators) == 1:
-        result = run_estimator(estimators[0], inputs, cfg)
-        _, metrics = write_run(out_dir, estimators[0], result, cfg, ds, "se3")
-        trajectories = result.named_trajectories()
-    else:
-        comp = run_comparison(inputs, cfg, list(estimators), gt, outage_windows(ds, inputs, outages), "se3")
-        write_comparison(out_dir, comp, inputs, cfg, gt, f"fusion compare: {ds.meta.name}", vo_quality, command)
-        metrics, trajectories = comp.metrics, comp.trajectories()
-    t0, t1 = ds.recording.time_span_s
-    main = trajectories[estimators[0]]
+    The adapter between the batch and the single-recording path: the pipeline the two commands run
+    (:mod:`fusion.tools.pipeline`), with their default options (no ablation, VO when the dataset has a
+    camera, se3 alignment)."""
     import numpy as np
 
+    from fusion.config import load_config
+    from fusion.tools.compare import run_comparison, write_comparison
+    from fusion.tools.outputs import health_share
+    from fusion.tools.pipeline import prepare, run_prepared
+
+    out_dir = Path(out_dir)
+    cfg = load_config(Path(config) if config else None)
+    p = prepare(Path(dataset_dir), cfg)
+    gt = p.ds.recording.ground_truth
+    if len(estimators) == 1:
+        result = run_prepared(p, estimators[0], align="se3")
+        result.write(out_dir, force=True)  # out_dir: the batch's own (empty) temporary folder
+        metrics, trajectories, main_run = result.metrics or {}, result.named_trajectories(), result
+    else:
+        labelled = [(lab.t0_s, lab.t1_s) for lab in p.ds.meta.labels if lab.kind == "gnss_outage"]
+        comp = run_comparison(p, list(estimators), labelled, "se3")
+        write_comparison(out_dir, comp, p.inputs(), cfg, gt, f"fusion compare: {p.ds.meta.name}", p.vo_quality,
+                         command, force=True)
+        metrics, trajectories, main_run = comp.metrics, comp.trajectories(), comp.runs[estimators[0]]
+    t0, t1 = p.ds.recording.time_span_s
+    main = trajectories[estimators[0]]
     distance = float(np.sum(np.linalg.norm(np.diff(main.p_ned[:, :2], axis=0), axis=1))) if len(main) > 1 else 0.0
-    return {"duration_s": t1 - t0, "distance_m": distance,
-            "ate_m": {e: metrics[e]["ate"]["rmse"] for e in estimators if e in metrics}}
+    facts = {"duration_s": t1 - t0, "distance_m": distance,
+             "ate_m": {e: metrics[e]["ate"]["rmse"] for e in estimators if e in metrics}}
+    share = health_share(main_run)
+    if share:
+        facts["health"] = share
+    return facts
 
 
 def health_facts(out_dir: Path, estimator: str) -> dict:
@@ -269,7 +278,7 @@ def run_job(spec: dict) -> dict:
         with atomic_directory(out_root / name) as tmp:
             tmp.chmod(0o777 & ~_umask())  # mkdtemp makes it 0700; a result folder is as readable as `fusion run`'s
             facts = process_recording(spec["dataset"], tmp, spec["estimators"], spec["config"], spec.get("command", ""))
-            facts.update(health_facts(tmp, spec["estimators"][0]))
+            facts = {**health_facts(tmp, spec["estimators"][0]), **facts}  # the run's own health share first
             record = {"format": MARKER_FORMAT, "dataset": spec["dataset"], "estimators": spec["estimators"],
                       "config": spec["config"], "config_sha256": spec["config_sha256"],
                       "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
@@ -448,8 +457,8 @@ def _run_local(todo: list[dict], out: Path, workers: int, report: Callable[[Outc
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     ctx = mp.get_context(method)
     if method == "forkserver":  # workers fork from a server that has the estimation code imported already
-        ctx.set_forkserver_preload(["fusion.tools.batch", "fusion.tools.recording", "fusion.estimation.graph",
-                                    "fusion.estimation.ekf_runner", "fusion.tools.compare"])
+        ctx.set_forkserver_preload(["fusion.tools.batch", "fusion.tools.pipeline", "fusion.estimation.session",
+                                    "fusion.estimation.graph", "fusion.tools.compare"])
     pending = deque(todo)
     slots: list[ProcessPoolExecutor | None] = [None] * min(workers, len(todo))
     running: dict = {}  # future -> (slot index, spec)
