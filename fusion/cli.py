@@ -445,6 +445,74 @@ def compare(
     typer.echo(f"report: {out / 'report.html'} ({len(files)} files in {out})")
 
 
+class BatchBackend(StrEnum):
+    LOCAL = "local"
+    RAY = "ray"
+
+
+@app.command()
+@_handle_errors
+def batch(
+    inputs: Annotated[list[str], typer.Argument(help="dataset folders, globs (quoted) or text files listing dataset "
+                                                     "folders, one a line (bag files: convert them first)")],
+    out: Annotated[Path, typer.Option(help="output folder: OUT/<name>/ per recording, summary.csv, summary.html")],
+    estimator: Annotated[Optional[list[str]], typer.Option(help="estimator (repeatable or comma list); one: what "
+                                                           "`fusion run` writes, several: what `fusion compare` "
+                                                           "writes")] = None,
+    config: _CONFIG = None,
+    backend: Annotated[BatchBackend, typer.Option(help="local: a process pool; ray: one Ray task per "
+                                                  "recording")] = BatchBackend.LOCAL,
+    address: Annotated[Optional[str], typer.Option(help="ray: 'auto' (a running cluster) or ray://HOST:PORT; "
+                                                   "default: start a local Ray instance")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="recordings at once (local, or a local Ray instance's CPUs); "
+                                                   "default: the cores here")] = None,
+) -> None:
+    """Many recordings at once, resumable: done ones are skipped, a broken one is reported (docs/scale.md)."""
+    from rich.console import Console
+
+    from fusion.tools.batch import resolve_inputs, run_batch
+
+    names = [e.strip() for v in (estimator or ["isam2"]) for e in v.split(",") if e.strip()]
+    if address is not None and backend != BatchBackend.RAY:
+        from fusion.errors import ConfigError
+
+        raise ConfigError("--address needs --backend ray")
+    recordings, notes = resolve_inputs(inputs)
+    for n in notes:
+        typer.echo(f"note: {n}", err=True)
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    state = {"k": 0, "n": len(recordings), "bar": None}
+
+    def on_start(n_todo: int) -> None:
+        if console.is_terminal and n_todo:
+            from rich.progress import Progress
+
+            state["bar"] = Progress(console=console, transient=True)
+            state["bar"].start()
+            state["task"] = state["bar"].add_task(f"{backend.value}", total=n_todo)
+
+    def on_outcome(o) -> None:
+        state["k"] += 1
+        what = {"done": f"{o.record.get('wall_s', float('nan')):.1f} s", "skipped": "finished earlier",
+                "failed": o.error}[o.status]
+        (state["bar"].console if state["bar"] else console).print(
+            f"[{state['k']}/{state['n']}] {o.status} {o.name}: {what}", markup=False)
+        if state["bar"] is not None and o.status != "skipped":
+            state["bar"].advance(state["task"])
+
+    try:
+        res = run_batch(recordings, out, names, config, backend.value, address, workers, on_outcome, on_start)
+    finally:
+        if state["bar"] is not None:
+            state["bar"].stop()
+    if res.startup_s:
+        typer.echo(f"ray start-up {res.startup_s:.1f} s")
+    typer.echo(f"summary: {out / 'summary.csv'}, {out / 'summary.html'} ({res.wall_s:.1f} s)")
+    typer.echo(f"done {res.count('done')} / failed {res.count('failed')} / skipped {res.count('skipped')}")
+    if res.count("failed"):
+        raise typer.Exit(1)
+
+
 @app.command("vo")
 @_handle_errors
 def visual_odometry(
