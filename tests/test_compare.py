@@ -74,7 +74,7 @@ def test_report_renders_in_headless_chromium(compared, tmp_path):
     plots = re.search(r'data-plots="(\d+)"', body.group(0))
     loaded = re.search(r'data-plots-loaded="(\d+)"', body.group(0))
     assert plots and loaded, "the page's load script did not run"
-    assert int(plots.group(1)) == 5  # trajectories, error against time, 3-sigma bounds, NEES, sensor timelines
+    assert int(plots.group(1)) == 6  # trajectories, error against time, 3-sigma bounds, NEES, sensor timelines, health
     assert loaded.group(1) == plots.group(1)
     console = [ln for ln in r.stderr.splitlines() if "CONSOLE" in ln or "Uncaught" in ln]
     assert not console, console
