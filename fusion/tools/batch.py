@@ -341,16 +341,13 @@ def _lock(out: Path) -> Iterator[None]:
 
 
 def _clean_leftovers(out: Path, name: str) -> None:
-    """Remove what a killed job of ``name`` left: its in-flight marker and its temporary build folder
-    (``.<name>.XXXXXXXX.tmp``, made by atomic_directory). Both are the batch's own files."""
-    import shutil
+    """Remove what a killed job of ``name`` left: its in-flight marker and the temporary build folder of its
+    dead process (:func:`fusion.fileio.atomic.clean_stale`, the one rule for every atomic writer)."""
+    from fusion.fileio.atomic import clean_stale
 
     with contextlib.suppress(OSError):
         (out / STATE_DIR / f"{name}.running").unlink()
-    pattern = re.compile(rf"^\.{re.escape(name)}\.[A-Za-z0-9_]{{8}}\.tmp$")
-    for p in out.iterdir():
-        if pattern.match(p.name) and p.is_dir():
-            shutil.rmtree(p, ignore_errors=True)
+    clean_stale(out / name)
 
 
 def run_batch(recordings: list[Recording], out: Path, estimators: list[str], config: Path | None = None,
