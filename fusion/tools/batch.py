@@ -26,7 +26,6 @@ import io
 import json
 import math
 import os
-import re
 import socket
 import time
 from collections.abc import Callable, Iterator
