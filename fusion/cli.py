@@ -54,6 +54,7 @@ class SourceFormat(StrEnum):
     PLANETARY_ROVER = "planetary-rover"
     NMEA = "nmea"
     IMU_RDA = "imu-rda"
+    ROSBAG = "rosbag"
 
 
 @app.command()
@@ -69,13 +70,28 @@ def convert(
     gyro_unit: Annotated[str, typer.Option(help="imu-rda: rad/s or deg/s")] = "deg/s",
     accel_unit: Annotated[str, typer.Option(help="imu-rda: m/s^2 or g")] = "g",
     force: Annotated[bool, typer.Option(help="replace OUT_DIR if it exists")] = False,
+    topic: Annotated[Optional[list[str]], typer.Option(help="rosbag: KIND=NAME (imu, gnss, odom) overrides the "
+                                                         "topic found by message type")] = None,
+    stamp: Annotated[str, typer.Option(help="rosbag: header (the messages' header stamps) or record (receive time)")] = "header",
+    imu_extrinsic: Annotated[Optional[str], typer.Option(help="rosbag: base_link_T_imu as static_transform_publisher's "
+                                                              "'x y z yaw pitch roll' [m, rad] or 'x y z qx qy qz qw'; "
+                                                              "default: /tf_static")] = None,
+    gnss_lever_arm: Annotated[Optional[str], typer.Option(help="rosbag: antenna 'x y z' in base_link (FLU) [m]; "
+                                                               "default: /tf_static")] = None,
+    heading: Annotated[str, typer.Option(help="rosbag: the IMU orientation's yaw reference, true or magnetic")] = "true",
+    declination_deg: Annotated[float, typer.Option(help="rosbag: magnetic declination, east positive [deg]")] = 0.0,
 ) -> None:
     """Convert a recorded dataset into the project's dataset format (written atomically)."""
     from fusion.tools import convert as conv
     from fusion.tools.dataset import write_dataset
 
-    dataset, messages = conv.convert(fmt.value, src, ground_truth=ground_truth, gnss_file=gnss_file, strict=strict,
-                                    rate_hz=rate, gyro_unit=gyro_unit, accel_unit=accel_unit)
+    if fmt == SourceFormat.ROSBAG:
+        dataset, messages = conv.convert_rosbag(src, topic or [], stamp=stamp, imu_extrinsic=imu_extrinsic,
+                                                gnss_lever_arm=gnss_lever_arm, heading=heading,
+                                                declination_deg=declination_deg)
+    else:
+        dataset, messages = conv.convert(fmt.value, src, ground_truth=ground_truth, gnss_file=gnss_file, strict=strict,
+                                         rate_hz=rate, gyro_unit=gyro_unit, accel_unit=accel_unit)
     write_dataset(dataset, out_dir, overwrite=force)
     for m in messages:
         typer.echo(f"note: {m}")

@@ -118,11 +118,35 @@ class VoStart:
     camera_id: str = "cam0"
 
 
+@dataclass(frozen=True, slots=True)
+class OrientationSample:
+    """An absolute attitude from an IMU/AHRS (``sensor_msgs/Imu.orientation``), already in the body frame:
+    ``ned_q_body`` (w, x, y, z) rotates body (FRD) coordinates into the local level frame (north, east, down
+    with the heading reference the sensor declares: true, or magnetic before the declination is applied).
+    ``sigma_rpy_rad``: 1-sigma roll, pitch, yaw [rad], NaN when the source gives none."""
+
+    stamp_s: float
+    ned_q_body: tuple[float, float, float, float]
+    sigma_rpy_rad: tuple[float, float, float] = (float("nan"),) * 3
+    sensor_id: str = "ahrs0"
+
+
+@dataclass(frozen=True, slots=True)
+class BodyVelocity:
+    """Velocity of the body origin in body axes (FRD) from wheel odometry (``nav_msgs/Odometry.twist``)
+    [m/s]; ``sigma_mps`` its 1-sigma per axis, NaN when the source gives none."""
+
+    stamp_s: float
+    body_v_mps: tuple[float, float, float]
+    sigma_mps: tuple[float, float, float] = (float("nan"),) * 3
+    sensor_id: str = "odom0"
+
+
 # The one ordering rule for records with equal timestamps (docs/architecture.md): measurements first, GNSS
 # before wheel speed before VO positions before VO (an update before a new chain's start), the IMU sample last,
 # so every measurement stamped t is applied at t before the IMU sample stamped t starts the next interval.
 RECORD_RANK: dict[type, int] = {GnssFix: 0, WheelSpeed: 1, VoPosition: 2, VoMeasurement: 3, VoStart: 4,
-                                CameraFrame: 5, ImuSample: 9}
+                                CameraFrame: 5, OrientationSample: 6, BodyVelocity: 7, ImuSample: 9}
 
 
 def record_rank(record: Any) -> int:
@@ -323,6 +347,34 @@ class VoPositionStream(Stream):
 
 
 @dataclass(frozen=True)
+class OrientationStream(Stream):
+    ned_q_body: np.ndarray  # (N, 4) wxyz
+    sigma_rpy_rad: np.ndarray = None  # (N, 3) NaN when absent
+    sensor_id: str = "ahrs0"
+    record: ClassVar[type] = OrientationSample
+    kind: ClassVar[str] = "orientation"
+
+    def __post_init__(self) -> None:
+        if self.sigma_rpy_rad is None:
+            object.__setattr__(self, "sigma_rpy_rad", np.full((len(self.stamp_s), 3), np.nan))
+        super().__post_init__()
+
+
+@dataclass(frozen=True)
+class BodyVelocityStream(Stream):
+    body_v_mps: np.ndarray  # (N, 3) FRD
+    sigma_mps: np.ndarray = None  # (N, 3) NaN when absent
+    sensor_id: str = "odom0"
+    record: ClassVar[type] = BodyVelocity
+    kind: ClassVar[str] = "body_velocity"
+
+    def __post_init__(self) -> None:
+        if self.sigma_mps is None:
+            object.__setattr__(self, "sigma_mps", np.full((len(self.stamp_s), 3), np.nan))
+        super().__post_init__()
+
+
+@dataclass(frozen=True)
 class GroundTruth(Stream):
     """Reference trajectory of the body origin in NED: ``ned_p_body`` [m], ``ned_q_body`` (w, x, y, z)."""
 
@@ -342,7 +394,8 @@ class GroundTruth(Stream):
 
 
 STREAM_TYPES: dict[str, type[Stream]] = {
-    cls.kind: cls for cls in (ImuStream, GnssStream, CameraStream, WheelSpeedStream, VoPositionStream)
+    cls.kind: cls for cls in (ImuStream, GnssStream, CameraStream, WheelSpeedStream, VoPositionStream,
+                              OrientationStream, BodyVelocityStream)
 }
 
 

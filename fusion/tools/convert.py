@@ -50,3 +50,24 @@ def convert(fmt: str, src: str | Path, *, ground_truth: str | Path | None = None
             notes.append(f"... and {len(report.skipped) - 10} more malformed lines")
         return ds, notes
     raise ValueError(f"unknown format {fmt}")
+
+
+def convert_rosbag(src: str | Path, topics: list[str], *, stamp: str = "header", imu_extrinsic: str | None = None,
+                   gnss_lever_arm: str | None = None, heading: str = "true",
+                   declination_deg: float = 0.0) -> tuple[Dataset, list[str]]:
+    """``fusion convert rosbag``: ``topics`` as ``KIND=NAME`` strings (see :mod:`fusion.tools.readers.rosbag`)."""
+    from fusion.tools.dataset import HeadingReference
+    from fusion.tools.readers import rosbag
+
+    chosen: dict[str, str] = {}
+    for item in topics:
+        kind, sep, name = item.partition("=")
+        if not sep or kind not in rosbag.KINDS or not name:
+            raise DataError.at("--topic", None, None, f"expected KIND=NAME with KIND one of "
+                               f"{', '.join(rosbag.KINDS)}, got {item!r}")
+        chosen[kind] = name
+    if heading not in ("true", "magnetic"):
+        raise DataError.at("--heading", None, None, f"expected true or magnetic, got {heading!r}")
+    opts = rosbag.RosbagOptions(chosen, stamp, imu_extrinsic, gnss_lever_arm,
+                                heading_reference=HeadingReference(heading), declination_deg=declination_deg)
+    return rosbag.convert(src, opts)

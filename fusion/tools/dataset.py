@@ -20,10 +20,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from fusion.config import ValidationConfig
 from fusion.core.measurements import (
+    BodyVelocityStream,
     CameraStream,
     GnssStream,
     GroundTruth,
     ImuStream,
+    OrientationStream,
     Recording,
     Stream,
     VoPositionStream,
@@ -64,6 +66,16 @@ class SensorKind(StrEnum):
     CAMERA = "camera"
     WHEEL_SPEED = "wheel_speed"
     VO_POSITION = "vo_position"
+    ORIENTATION = "orientation"
+    BODY_VELOCITY = "body_velocity"
+
+
+class HeadingReference(StrEnum):
+    """What an orientation sensor's yaw is measured from: true north, or magnetic north (then
+    ``declination_deg`` turns it into true: ``yaw_true = yaw_magnetic + declination``)."""
+
+    TRUE = "true"
+    MAGNETIC = "magnetic"
 
 
 class ImuNoise(_Meta):
@@ -88,6 +100,9 @@ class Sensor(_Meta):
     noise: ImuNoise | None = None
     # gnss: antenna phase centre in the body frame [m]
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # orientation: the yaw's reference, and the magnetic declination (east positive) [deg]
+    heading_reference: HeadingReference = HeadingReference.TRUE
+    declination_deg: float = 0.0
     # camera
     calibration: str | None = None
     image_dir: str | None = None
@@ -182,6 +197,17 @@ def schema(kind: SensorKind | str, limits: ValidationConfig, sensor: Sensor | No
         return [t, Column("speed_mps", lo=-vmax, hi=vmax, unit="m/s"),
                 *[Column(f"{w}_mps", present=False, nullable=True, lo=-vmax, hi=vmax, unit="m/s")
                   for w in ("fl", "fr", "rl", "rr")]]
+    if kind == SensorKind.ORIENTATION:
+        return [t, *[Column(f"q{c}", lo=-1.000001, hi=1.000001, doc="ned_q_body (body FRD to local level NED)")
+                     for c in "wxyz"],
+                *[Column(f"sigma_{a}_rad", present=False, nullable=True, lo=0, hi=7, unit="rad", doc=f"1-sigma {a}")
+                  for a in ("roll", "pitch", "yaw")]]
+    if kind == SensorKind.BODY_VELOCITY:
+        vmax = limits.max_abs_speed_mps
+        return [t, *[Column(f"v{ax}_mps", lo=-vmax, hi=vmax, unit="m/s", doc=f"body velocity along {ax} (FRD)")
+                     for ax in "xyz"],
+                *[Column(f"sigma_v{ax}_mps", present=False, nullable=True, lo=0, hi=vmax, unit="m/s")
+                  for ax in "xyz"]]
     if kind == "ground_truth":
         vmax = limits.max_abs_speed_mps
         return [t, *[Column(f"{ax}_m", unit="m") for ax in ("north", "east", "down")],
@@ -297,6 +323,18 @@ def _read_stream(root: Path, sensor: Sensor, limits: ValidationConfig) -> Stream
     if sensor.kind == SensorKind.WHEEL_SPEED:
         return WheelSpeedStream(t, tab["speed_mps"], np.column_stack([tab[f"{w}_mps"] for w in ("fl", "fr", "rl", "rr")]),
                                 sensor_id=sensor.id)
+    if sensor.kind == SensorKind.ORIENTATION:
+        q = np.column_stack([tab[f"q{c}"] for c in "wxyz"])
+        norm = np.linalg.norm(q, axis=1)
+        bad = np.flatnonzero(np.abs(norm - 1.0) > 1e-3)
+        if len(bad):
+            raise DataError([Issue(str(path), i + 2, "qw", f"quaternion norm {norm[i]:.6f} is not 1") for i in bad[:5]])
+        return OrientationStream(t, q / norm[:, None],
+                                 np.column_stack([tab[f"sigma_{a}_rad"] for a in ("roll", "pitch", "yaw")]),
+                                 sensor_id=sensor.id)
+    if sensor.kind == SensorKind.BODY_VELOCITY:
+        return BodyVelocityStream(t, np.column_stack([tab[f"v{c}_mps"] for c in "xyz"]),
+                                  np.column_stack([tab[f"sigma_v{c}_mps"] for c in "xyz"]), sensor_id=sensor.id)
     if sensor.kind == SensorKind.CAMERA:
         issues = []
         calib = root / sensor.calibration
@@ -357,6 +395,16 @@ def stream_table(stream: Stream, sensor: Sensor) -> str:
                 **{f"{w}_mps": stream.wheels_mps[:, i] for i, w in enumerate(("fl", "fr", "rl", "rr"))}}
         order = [k for k, v in cols.items() if k in ("t", "speed_mps") or np.isfinite(v).any()]
         return format_table(cols, order, {"t": ".9f"})
+    if isinstance(stream, OrientationStream):
+        cols = {"t": t, **{f"q{c}": stream.ned_q_body[:, i] for i, c in enumerate("wxyz")},
+                **{f"sigma_{a}_rad": stream.sigma_rpy_rad[:, i] for i, a in enumerate(("roll", "pitch", "yaw"))}}
+        order = [k for k, v in cols.items() if not k.startswith("sigma") or np.isfinite(v).any()]
+        return format_table(cols, order, {"t": ".9f", **{f"q{c}": ".12f" for c in "wxyz"}})
+    if isinstance(stream, BodyVelocityStream):
+        cols = {"t": t, **{f"v{c}_mps": stream.body_v_mps[:, i] for i, c in enumerate("xyz")},
+                **{f"sigma_v{c}_mps": stream.sigma_mps[:, i] for i, c in enumerate("xyz")}}
+        order = [k for k, v in cols.items() if not k.startswith("sigma") or np.isfinite(v).any()]
+        return format_table(cols, order, {"t": ".9f"})
     if isinstance(stream, CameraStream):
         return format_table({"t": t, "image": stream.image_path}, ["t", "image"], {"t": ".9f", "image": "s"})
     raise TypeError(type(stream))
@@ -407,6 +455,9 @@ def dump_meta(meta: DatasetMeta) -> str:
             s.pop("noise", None)
         if kind != "gnss":
             s.pop("lever_arm_m", None)
+        if kind != "orientation":
+            s.pop("heading_reference", None)
+            s.pop("declination_deg", None)
         if kind != "camera":
             s.pop("calibration", None)
             s.pop("image_dir", None)

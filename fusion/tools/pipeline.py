@@ -73,7 +73,7 @@ def dataset_records(ds, vo: Iterable[VoMeasurement] = (), ablation: Ablation = A
                 tt = stream.stamp_s[keep] - t_start
                 keep = keep[(tt < a) | (tt >= b)]
             stream = stream.select(keep)
-        elif kind == "wheel_speed" and ablation.no_wheel:
+        elif kind in ("wheel_speed", "body_velocity") and ablation.no_wheel:
             continue
         elif kind == "vo_position" and ablation.no_vo:
             continue
