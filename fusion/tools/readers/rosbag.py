@@ -146,6 +146,8 @@ def _tf_static(reader) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
     """child frame -> (parent, translation, parent_R_child) from ``/tf_static``."""
     out: dict[str, tuple[str, np.ndarray, np.ndarray]] = {}
     conns = [c for c in reader.connections if c.msgtype in TF_TYPES and c.topic == "/tf_static"]
+    if not conns:  # an empty selection would mean "every connection"
+        return out
     for conn, _, raw in reader.messages(connections=conns):
         msg = reader.deserialize(raw, conn.msgtype)
         for tr in msg.transforms:

@@ -1,0 +1,139 @@
+"""ROS bags in: a simulated drive written with rosbags' writers (ROS 1 bag, ROS 2 MCAP) with a rotated IMU
+mount in ENU/FLU conventions, converted back and compared with the original dataset; bad bags."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fusion.cli import app
+from fusion.core.frames import FRD_R_FLU, NED_R_ENU, euler_zyx_to_rot, quat_wxyz_to_rot, rot_to_quat_wxyz
+from fusion.errors import DataError
+from fusion.sim.config import load_scenario
+from fusion.sim.simulate import simulate
+from fusion.tools.readers import rosbag
+from fusion.tools.ros_write import Msgs, typestore, write_bag
+
+# the IMU mount: yaw 90 deg, roll 90 deg (rotated about two axes), 10 cm forward, 5 cm up
+MOUNT = "0.1 0.0 0.05 1.5707963267948966 0 1.5707963267948966"
+ROS_STATUS = {0: -1, 1: 0, 2: 1, 4: 2}
+
+
+@pytest.fixture(scope="module")
+def drive():
+    scen = load_scenario("urban-loop", {"duration_s": 12.0})
+    ds, _ = simulate(scen, seed=4)
+    return ds
+
+
+def _bag_messages(ds, ros1: bool, tf: bool):
+    m = Msgs(typestore(ros1))
+    _, base_R_imu = rosbag.parse_transform(MOUNT, "mount")
+    imu_R_frd = base_R_imu.T @ FRD_R_FLU
+    rec = ds.recording
+    imu, gnss, gt = rec.streams["imu0"], rec.streams["gnss0"], rec.ground_truth
+    out = []
+    if tf:
+        q = rot_to_quat_wxyz(base_R_imu)
+        out.append(("/tf_static", "tf2_msgs/msg/TFMessage", float(imu.stamp_s[0]),
+                    m.tf_static(float(imu.stamp_s[0]), "base_link", "imu_link", (0.1, 0.0, 0.05), q)))
+    for i in range(len(imu)):
+        t = float(imu.stamp_s[i])
+        ned_R_body = quat_wxyz_to_rot(gt.ned_q_body[min(np.searchsorted(gt.stamp_s, t), len(gt) - 1)])
+        enu_R_imu = NED_R_ENU.T @ ned_R_body @ imu_R_frd.T
+        cov = np.diag([1e-4, 1e-4, 4e-3])
+        out.append(("/imu/data", "sensor_msgs/msg/Imu", t,
+                    m.imu(t, "imu_link", imu_R_frd @ imu.accel_mps2[i], imu_R_frd @ imu.gyro_radps[i],
+                          rot_to_quat_wxyz(enu_R_imu), cov)))
+    for i in range(len(gnss)):
+        t = float(gnss.stamp_s[i])
+        s = gnss.sigma_ned_m[i]
+        out.append(("/fix", "sensor_msgs/msg/NavSatFix", t,
+                    m.navsatfix(t, "gps", gnss.lat_deg[i], gnss.lon_deg[i], gnss.alt_m[i],
+                                ROS_STATUS[int(gnss.fix_quality[i])], (s[1] ** 2, s[0] ** 2, s[2] ** 2))))
+    for i in range(0, len(gt), 5):
+        t = float(gt.stamp_s[i])
+        R = quat_wxyz_to_rot(gt.ned_q_body[i])
+        v_flu = FRD_R_FLU @ (R.T @ gt.ned_v_body[i])
+        out.append(("/odom", "nav_msgs/msg/Odometry", t,
+                    m.odometry(t, "odom", "base_link", NED_R_ENU.T @ gt.ned_p_body[i],
+                               rot_to_quat_wxyz(NED_R_ENU.T @ R @ FRD_R_FLU), v_flu,
+                               twist_cov=np.diag([0.01, 0.02, 0.03, 1, 1, 1]))))
+    out.append(("/diagnostics_text", "std_msgs/msg/String", float(imu.stamp_s[0]),
+                m.store.types["std_msgs/msg/String"](data="hello")))
+    out.sort(key=lambda r: r[2])
+    return out
+
+
+@pytest.mark.parametrize("ros1,tf", [(True, False), (False, True)], ids=["ros1-bag-option", "ros2-mcap-tf_static"])
+def test_round_trip(drive, tmp_path, ros1, tf):
+    path = tmp_path / ("drive.bag" if ros1 else "drive_mcap")
+    write_bag(path, ros1, _bag_messages(drive, ros1, tf))
+    opts = rosbag.RosbagOptions(imu_extrinsic=None if tf else MOUNT, gnss_lever_arm="0 0 0")
+    if not ros1:  # the plain .mcap file inside the folder reads the same
+        (mcap,) = path.glob("*.mcap")
+        path = tmp_path / "plain.mcap"
+        mcap.rename(path)
+    ds, notes = rosbag.convert(path, opts)
+    assert any("/diagnostics_text" in n for n in notes)  # unknown topics are listed
+    a, b = drive.recording.streams, ds.recording.streams
+    np.testing.assert_allclose(b["imu0"].stamp_s, a["imu0"].stamp_s, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(b["imu0"].accel_mps2, a["imu0"].accel_mps2, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(b["imu0"].gyro_radps, a["imu0"].gyro_radps, atol=1e-9, rtol=0)
+    g0, g1 = a["gnss0"], b["gnss0"]
+    np.testing.assert_allclose(g1.stamp_s, g0.stamp_s, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(np.c_[g1.lat_deg, g1.lon_deg, g1.alt_m], np.c_[g0.lat_deg, g0.lon_deg, g0.alt_m],
+                               atol=1e-9, rtol=0)
+    np.testing.assert_allclose(g1.sigma_ned_m, g0.sigma_ned_m, atol=1e-9, rtol=0)
+    np.testing.assert_array_equal(g1.fix_quality, g0.fix_quality)
+    # orientation: the body's attitude back in NED/FRD, to 1e-9 rad
+    gt = drive.recording.ground_truth
+    o = b["ahrs0"]
+    idx = np.minimum(np.searchsorted(gt.stamp_s, o.stamp_s), len(gt) - 1)
+    for k in range(0, len(o), 97):
+        dR = quat_wxyz_to_rot(o.ned_q_body[k]).T @ quat_wxyz_to_rot(gt.ned_q_body[idx[k]])
+        assert np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)) < 1e-7  # arccos near 1 loses half the digits
+    np.testing.assert_allclose(o.sigma_rpy_rad[0], [1e-2, 1e-2, np.sqrt(4e-3)], rtol=1e-12)
+    # odometry twist: body velocity in FRD
+    v = b["odom0"]
+    np.testing.assert_allclose(v.stamp_s, gt.stamp_s[::5], atol=1e-9, rtol=0)
+    R = np.stack([quat_wxyz_to_rot(q) for q in gt.ned_q_body[::5]])
+    np.testing.assert_allclose(v.body_v_mps, np.einsum("nji,nj->ni", R, gt.ned_v_body[::5]), atol=1e-9, rtol=0)
+    np.testing.assert_allclose(v.sigma_mps[0], np.sqrt([0.01, 0.02, 0.03]), rtol=1e-12)
+
+
+def test_transform_parsing():
+    t, R = rosbag.parse_transform("1 2 3 0.3 -0.2 0.1", "x")
+    np.testing.assert_allclose(R, euler_zyx_to_rot(0.3, -0.2, 0.1))
+    q = rot_to_quat_wxyz(R)
+    _, R2 = rosbag.parse_transform(f"1 2 3 {q[1]} {q[2]} {q[3]} {q[0]}", "x")
+    np.testing.assert_allclose(R2, R, atol=1e-12)
+    with pytest.raises(DataError, match="expected"):
+        rosbag.parse_transform("1 2 3", "--imu-extrinsic")
+
+
+def test_errors(drive, tmp_path):
+    m = Msgs(typestore(True))
+    t0 = 1.0
+    no_imu = tmp_path / "no_imu.bag"
+    write_bag(no_imu, True, [("/fix", "sensor_msgs/msg/NavSatFix", t0, m.navsatfix(t0, "gps", 48.0, 11.0, 500.0, 0))])
+    with pytest.raises(DataError, match="no sensor_msgs/Imu topic"):
+        rosbag.convert(no_imu)
+    corrupt = tmp_path / "corrupt.bag"
+    corrupt.write_bytes(b"#ROSBAG V2.0\n" + b"\x13" * 300)
+    with pytest.raises(DataError, match="not a readable ROS bag"):
+        rosbag.convert(corrupt)
+    good = tmp_path / "good.bag"
+    write_bag(good, True, _bag_messages(drive, True, False)[:50])
+    truncated = tmp_path / "truncated.bag"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(DataError, match="ROS bag|messages"):
+        rosbag.convert(truncated)
+    with pytest.raises(DataError, match="has type std_msgs/msg/String; imu needs"):
+        rosbag.convert(good, rosbag.RosbagOptions(topics={"imu": "/diagnostics_text"}))
+    # the CLI: one line, exit 1, no traceback
+    r = CliRunner().invoke(app, ["convert", "rosbag", str(corrupt), str(tmp_path / "out")])
+    assert r.exit_code == 1 and "Traceback" not in r.output and "corrupt.bag" in r.output
+    r = CliRunner().invoke(app, ["convert", "rosbag", str(good), str(tmp_path / "out"), "--topic", "camera=/x"])
+    assert r.exit_code == 1 and "KIND=NAME" in r.output
