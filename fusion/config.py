@@ -189,6 +189,35 @@ class InitConfig(_Model):
     sigma_gyro_bias_radps: float = Field(1e-3, gt=0, description="graph: prior on the gyroscope bias [rad/s]")
 
 
+class OrientationModelConfig(_Model):
+    """Absolute attitude from an IMU/AHRS (``sensor_msgs/Imu.orientation``; ``orientation`` streams)."""
+
+    enabled: bool = True
+    sigma_tilt_deg: float = Field(1.0, gt=0, description="roll/pitch 1-sigma when the source gives none [deg]")
+    sigma_yaw_deg: float = Field(3.0, gt=0, description="yaw 1-sigma when the source gives none [deg]")
+    sigma_floor_deg: float = Field(0.2, gt=0, description="no sigma below this (reported sigmas are often "
+                                   "optimistic, and the samples are correlated) [deg]")
+    magnetic_sigma_yaw_deg: float = Field(5.0, gt=0, description="yaw 1-sigma floor of a magnetic heading "
+                                          "(local disturbances, declination error) [deg]")
+    use_tilt: bool = Field(True, description="use roll/pitch too (else the yaw only)")
+    rate_hz: float = Field(10.0, gt=0, description="EKF: at most this rate (the samples' errors are correlated) [Hz]")
+    gate_probability: float = Field(0.9999, gt=0, lt=1)
+    robust: str = Field("huber", pattern="^(none|huber|cauchy)$", description="graph: robust kernel")
+    robust_k: float = Field(1.345, gt=0)
+
+
+class BodyVelocityModelConfig(_Model):
+    """Velocity in body axes from wheel odometry (``nav_msgs/Odometry.twist``; ``body_velocity`` streams)."""
+
+    enabled: bool = True
+    sigma_mps: float = Field(0.05, gt=0, description="per-axis 1-sigma when the source gives none [m/s]")
+    sigma_floor_mps: float = Field(0.02, gt=0, description="no sigma below this [m/s]")
+    scale_sigma: float = Field(0.05, ge=0, description="relative 1-sigma of the odometry's speed scale, added "
+                               "(x speed) in quadrature to the forward sigma [-]")
+    rate_hz: float = Field(5.0, gt=0, description="EKF: at most this rate [Hz]")
+    gate_probability: float = Field(0.9999, gt=0, lt=1)
+
+
 class SensorsConfig(_Model):
     """The one sensor-model definition shared by the EKF and the factor graph."""
 
@@ -198,6 +227,8 @@ class SensorsConfig(_Model):
     vo_position: VoPositionModelConfig = VoPositionModelConfig()
     wheel: WheelModelConfig = WheelModelConfig()
     nonholonomic: NonholonomicConfig = NonholonomicConfig()
+    orientation: OrientationModelConfig = OrientationModelConfig()
+    body_velocity: BodyVelocityModelConfig = BodyVelocityModelConfig()
     init: InitConfig = InitConfig()
 
 

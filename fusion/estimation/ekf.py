@@ -246,6 +246,28 @@ class EkfSensorFusion:
         h, H = h_lateral(self.x)
         return self._update([0.0], h, H, np.array([[sigma * sigma]]), gate, t=t, sensor="nonholonomic")
 
+    def update_orientation(self, euler: np.ndarray, sigma_rpy: np.ndarray, use_tilt: bool, gate: float,
+                           t=0.0) -> UpdateRecord:
+        """Absolute attitude (AHRS): the Euler angles ``[psi, theta, phi]`` measured directly (H selects them),
+        or the yaw only; ``sigma_rpy`` is roll, pitch, yaw [rad]."""
+        rows = [0, 1, 2] if use_tilt else [0]
+        H = np.zeros((3, N_STATE))
+        H[:, 2:5] = np.eye(3)
+        sig = np.asarray(sigma_rpy, float)[[2, 1, 0]]
+        H, sig = H[rows], sig[rows]
+        z = np.asarray(euler, float)[rows]
+        return self._update(z, H @ self.x[:N_STATE], H, np.diag(sig**2), gate, angle_rows=range(len(rows)), t=t,
+                            sensor="orientation")
+
+    def update_body_velocity(self, v_body: np.ndarray, sigma: np.ndarray, gate: float, t=0.0) -> UpdateRecord:
+        """Wheel odometry's body velocity: forward (:func:`h_speed`) and lateral (:func:`h_lateral`) rows
+        (the state has no vertical velocity)."""
+        hf, Hf = h_speed(self.x)
+        hl, Hl = h_lateral(self.x)
+        s = np.asarray(sigma, float)
+        return self._update(np.asarray(v_body, float)[:2], np.concatenate([hf, hl]), np.vstack([Hf, Hl]),
+                            np.diag(s[:2] ** 2), gate, t=t, sensor="body_velocity")
+
     # ---------------------------------------------------------------------------------- VO, cloned
     def clone(self) -> None:
         """Start a VO interval: append ``[P_E, P_N, psi, theta, phi]`` and its correlations to the state."""

@@ -50,7 +50,7 @@ def initial_state(inputs: Inputs) -> InitialState:
     return initial_state_from(inputs.imu, inputs.gnss, inputs.models)
 
 
-def initial_state_from(imu, gnss, models, first_candidate: int = 0) -> InitialState:
+def initial_state_from(imu, gnss, models, first_candidate: int = 0, heading_rad: float | None = None) -> InitialState:
     """The initial state from pre-processed IMU (:class:`ImuStream`) and GNSS (:class:`GnssObs` or None)
     up to now: every decision uses only data up to the chosen start, so a session can call it as data
     arrives (it raises :class:`EstimatorError` until it can start). Fixes before ``first_candidate`` were
@@ -60,14 +60,18 @@ def initial_state_from(imu, gnss, models, first_candidate: int = 0) -> InitialSt
     lever = models.lever_arm_m
 
     if gnss is None or not len(gnss):
-        if c.heading_deg is None:
-            raise EstimatorError("no GNSS: set sensors.init.heading_deg to start without a course")
+        # the heading: configured, else the orientation stream's first yaw (``heading_rad``)
+        if c.heading_deg is None and heading_rad is None:
+            raise EstimatorError("no GNSS: set sensors.init.heading_deg (or give an orientation stream) to start "
+                                 "without a course")
         w = imu.stamp_s <= t0 + c.gravity_window_s
         roll, pitch = tilt_from_accel(imu.accel_mps2[w].mean(0))
-        R = euler_zyx_to_rot(np.radians(c.heading_deg), pitch, roll)
+        yaw = np.radians(c.heading_deg) if c.heading_deg is not None else heading_rad
+        how = "configured heading, origin" if c.heading_deg is not None else "orientation heading, origin"
+        R = euler_zyx_to_rot(yaw, pitch, roll)
         return InitialState(t0, np.zeros(3), np.zeros(3), R, np.full(3, c.sigma_position_m),
                             np.full(3, c.sigma_velocity_mps),
-                            np.radians([c.sigma_tilt_deg, c.sigma_tilt_deg, c.sigma_yaw_deg]), "configured heading, origin")
+                            np.radians([c.sigma_tilt_deg, c.sigma_tilt_deg, c.sigma_yaw_deg]), how)
     usable = (gnss.reason == "") & (gnss.t >= t0 + c.gravity_window_s)
     usable[:first_candidate] = False
     if c.heading_deg is None:

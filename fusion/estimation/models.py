@@ -92,6 +92,27 @@ class SensorModels:
         w = self.cfg.wheel
         return float(np.hypot(w.sigma_mps, w.scale_sigma * speed_mps))
 
+    # ------------------------------------------------------------------------- orientation, body velocity
+    def orientation_sigmas(self, reported_rpy: np.ndarray, magnetic: bool) -> np.ndarray:
+        """Roll, pitch, yaw 1-sigma [rad]: reported, else configured; floored (and a magnetic yaw floored at
+        ``magnetic_sigma_yaw_deg``). The same numbers weigh the EKF row and the graph factor."""
+        c = self.cfg.orientation
+        rep = np.asarray(reported_rpy, float)
+        default = np.radians([c.sigma_tilt_deg, c.sigma_tilt_deg, c.sigma_yaw_deg])
+        s = np.maximum(np.where(np.isfinite(rep) & (rep > 0), rep, default), np.radians(c.sigma_floor_deg))
+        if magnetic:
+            s[2] = max(s[2], np.radians(c.magnetic_sigma_yaw_deg))
+        return s
+
+    def body_velocity_sigmas(self, v: np.ndarray, reported: np.ndarray) -> np.ndarray:
+        """Body x, y, z velocity 1-sigma [m/s]: reported, else configured; floored; the forward one with the
+        odometry's scale uncertainty (``scale_sigma x |v_x|``) in quadrature."""
+        c = self.cfg.body_velocity
+        rep = np.asarray(reported, float)
+        s = np.maximum(np.where(np.isfinite(rep) & (rep > 0), rep, c.sigma_mps), c.sigma_floor_mps)
+        s[0] = float(np.hypot(s[0], c.scale_sigma * abs(float(v[0]))))
+        return s
+
     def vo_condition(self, m: VoMeasurement) -> str:
         v = self.cfg.vo
         if m.status != "ok":
@@ -136,4 +157,13 @@ def modelling_differences(cfg: SensorsConfig, setup, ekf_wheel_rate_hz: float = 
             else f"{cfg.vo_position.mode}, gate p={cfg.vo_position.gate_probability:g}"
         out.append({"sensor": "VO positions", "ekf": used,
                     "graph": f"{cfg.vo_position.mode}, robust kernel {cfg.vo_position.robust}"})
+    if getattr(setup, "orientation_id", None) is not None and cfg.orientation.enabled:
+        rows = "roll, pitch, yaw" if cfg.orientation.use_tilt else "yaw"
+        out.append({"sensor": "orientation", "ekf": f"{rows} rows (Euler angles) at most {cfg.orientation.rate_hz:g} Hz, "
+                    f"gate p={cfg.orientation.gate_probability:g}",
+                    "graph": f"rotation prior at every keyframe (body-axis tangent), robust kernel {cfg.orientation.robust}"})
+    if getattr(setup, "body_velocity_id", None) is not None and cfg.body_velocity.enabled:
+        out.append({"sensor": "body velocity", "ekf": f"forward + lateral rows at most {cfg.body_velocity.rate_hz:g} Hz "
+                    "(no vertical velocity state), replaces the non-holonomic row",
+                    "graph": "x, y, z rows at every keyframe (replaces the non-holonomic factor there), no gate"})
     return out

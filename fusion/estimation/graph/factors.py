@@ -96,6 +96,22 @@ def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, s
     return gtsam.LinearContainerFactor(lin, point)
 
 
+def measured_body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, v_body: np.ndarray,
+                                  sigma: np.ndarray) -> gtsam.LinearContainerFactor:
+    """``R^T v = v_body`` (wheel odometry's body velocity, all three axes), linearised once at the keyframe's
+    predicted state like :func:`body_velocity_factor`."""
+    R = pose.rotation().matrix()
+    vb = R.T @ np.asarray(vel, float)
+    Hp = np.zeros((3, 6))
+    Hp[:, :3] = _skew(vb)
+    r0 = vb - np.asarray(v_body, float)
+    point = gtsam.Values()
+    point.insert(kx, pose)
+    point.insert(kv, np.asarray(vel, float))
+    lin = gtsam.JacobianFactor(kx, Hp, kv, R.T, -r0, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, float)))
+    return gtsam.LinearContainerFactor(lin, point)
+
+
 def displacement_factor(ki: int, kj: int, d_ne: np.ndarray, model) -> gtsam.CustomFactor:
     """North/east displacement ``p_j - p_i`` (world frame) between two keyframe positions, with analytic
     Jacobians (Pose3 perturbs its translation in body axes: ``d t / d v = R``). A Python factor, so iSAM2

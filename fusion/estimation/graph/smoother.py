@@ -16,7 +16,7 @@ from fusion.config import Config
 from fusion.errors import EstimatorError
 from fusion.estimation.graph.factors import (DOWN_SIGMA_UNUSED_M, S, _robust, body_velocity_factor,
                                              displacement_factor, imu_params, late_position_factor,
-                                             position_measurement, vo_factors)
+                                             measured_body_velocity_factor, position_measurement, vo_factors)
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
 from fusion.estimation.models import SensorModels
@@ -110,6 +110,8 @@ class GraphSmoother:
         self.wheel_t: list[float] = []
         self.wheel_v: list[float] = []
         self.scale_est = 1.0  # wheel-speed scale, the newest estimate
+        self.ori: tuple[list[float], list] = ([], [])  # orientation samples (t, (R, sigma_rpy))
+        self.bvel: tuple[list[float], list] = ([], [])  # body-velocity samples (t, (v, sigma))
         self._scale_k: int | None = None  # keyframe of the newest scale variable in the solver
         self._scale_t = -np.inf
         self.next_grid = init.t
@@ -355,7 +357,34 @@ class GraphSmoother:
         p.setBiasOmegaCovariance(p.getBiasOmegaCovariance() * scale)
         return p
 
+    @staticmethod
+    def _nearest(series: tuple[list[float], list], t: float, tol: float = 0.1):
+        ts, vals = series
+        i = bisect_right(ts, t)
+        best = min((j for j in (i - 1, i) if 0 <= j < len(ts)), key=lambda j: abs(ts[j] - t), default=None)
+        return vals[best] if best is not None and abs(ts[best] - t) <= tol else None
+
+    def _absolute_factors(self, k: int, t: float) -> bool:
+        """Orientation prior and measured body velocity at keyframe k (True when the body velocity replaced
+        the wheel-speed and non-holonomic factors)."""
+        pose = self.new_values.atPose3(X(k))
+        o = self._nearest(self.ori, t)
+        if o is not None:
+            R, sig = o
+            c = self.sc.orientation
+            rot_sig = sig if c.use_tilt else np.array([1e3, 1e3, sig[2]])
+            model = _robust(c.robust, c.robust_k, gtsam.noiseModel.Diagonal.Sigmas(np.r_[rot_sig, [1e4] * 3]))
+            self._add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(gtsam.Rot3(R), pose.translation()), model))
+        b = self._nearest(self.bvel, t)
+        if b is None:
+            return False
+        v, sig = b
+        self._add(measured_body_velocity_factor(X(k), V(k), pose, self.new_values.atVector(V(k)), v, sig))
+        return True
+
     def _vehicle_factors(self, k: int, t: float) -> None:
+        if (self.ori[0] or self.bvel[0]) and self._absolute_factors(k, t):
+            return
         nh = self.sc.nonholonomic
         speed = self._wheel_at(t)
         if speed is None and not nh.enabled:
@@ -457,6 +486,14 @@ class GraphSmoother:
         return None
 
     # ------------------------------------------------------------------------------------- input
+    def add_orientation(self, t: float, R: np.ndarray, sigma_rpy: np.ndarray) -> None:
+        self.ori[0].append(t)
+        self.ori[1].append((np.asarray(R, float), np.asarray(sigma_rpy, float)))
+
+    def add_body_velocity(self, t: float, v: np.ndarray, sigma: np.ndarray) -> None:
+        self.bvel[0].append(t)
+        self.bvel[1].append((np.asarray(v, float), np.asarray(sigma, float)))
+
     def add_wheel(self, t: float, speed: float) -> None:
         self.wheel_t.append(t)
         self.wheel_v.append(speed)

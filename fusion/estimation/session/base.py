@@ -23,8 +23,8 @@ from fusion.estimation.inputs import BodyVo, GnssObs, VoDisplacement
 from fusion.estimation.models import SensorModels
 from fusion.estimation.result import Estimate, EstimateKind, Health, HealthState, RunResult, UpdateRecord
 from fusion.estimation.session.health import HealthLog, HealthMonitor
-from fusion.estimation.session.preprocess import (ChainStart, GnssReady, ImuReady, Preprocessor, Ready, VoFixReady,
-                                                  WheelReady, ready_time)
+from fusion.estimation.session.preprocess import (BodyVelReady, ChainStart, GnssReady, ImuReady, OrientationReady,
+                                                  Preprocessor, Ready, VoFixReady, WheelReady, ready_time)
 from fusion.estimation.session.setup import SensorSetup
 
 _KEEP_BEFORE_CANDIDATE_S = 10.0  # data kept before the newest untried fix while waiting to start [s]
@@ -82,7 +82,8 @@ class SessionBase:
         self.models = SensorModels.resolve(cfg.sensors, setup.imu_noise, setup.gnss_lever_arm_m)
         self.pre = Preprocessor(cfg, setup, self.models, datum)
         self.reorder = ReorderBuffer(cfg.sync.reorder_window_s)
-        others = tuple(s for s in (setup.wheel_id, setup.vo_position_id, setup.camera_id and "vo") if s)
+        others = tuple(s for s in (setup.wheel_id, setup.vo_position_id, setup.camera_id and "vo",
+                                   setup.orientation_id, setup.body_velocity_id) if s)
         self.monitor = HealthMonitor(cfg.health, setup.gnss_id is not None, others)
         self.health_log = HealthLog(cfg.health.row_interval_s)
         self.updates: list[UpdateRecord] = []
@@ -100,6 +101,7 @@ class SessionBase:
         self._last_imu_t = -math.inf
         self.records_pushed = 0
         self.init_error = ""
+        self._heading: float | None = None  # the first orientation sample's yaw (GNSS-free start)
 
     # ----------------------------------------------------------------------------------------- protocol
     def push(self, record) -> list[Estimate]:
@@ -179,6 +181,10 @@ class SessionBase:
             m.sensor_seen(self.setup.wheel_id, item.t)
         elif isinstance(item, (VoDisplacement, VoFixReady)) or (isinstance(item, ChainStart) and item.source == "vo_position"):
             m.sensor_seen(self.setup.vo_position_id, ready_time(item))
+        elif isinstance(item, OrientationReady):
+            m.sensor_seen(self.setup.orientation_id, item.t)
+        elif isinstance(item, BodyVelReady):
+            m.sensor_seen(self.setup.body_velocity_id, item.t)
         elif isinstance(item, BodyVo) or isinstance(item, ChainStart):
             m.sensor_seen("vo", ready_time(item))
 
@@ -194,6 +200,9 @@ class SessionBase:
         """Before the start: keep the item; try to start when the IMU has passed a new fix (or, without
         GNSS, the gravity window)."""
         self._buf.append(item)
+        if isinstance(item, OrientationReady) and self._heading is None:
+            self._heading = float(item.euler[0])  # without GNSS: the first absolute heading starts the run
+            return []
         if isinstance(item, GnssReady):
             self._fixes.append(item)
             self._candidate = item.t
@@ -203,12 +212,15 @@ class SessionBase:
         self._imu.append(item.t, item.accel, item.gyro)
         c = self.models.cfg.init
         if self.setup.gnss_id is None:
-            if self.init_error or item.t - self._imu.a[0, 0] <= c.gravity_window_s:
+            if item.t - self._imu.a[0, 0] <= c.gravity_window_s:
+                return []
+            if self.init_error and not (self._heading is not None and "heading" in self.init_error):
                 return []
         elif not item.t > self._candidate:
             return []
         try:
-            init = initial_state_from(self._imu.stream(), self._gnss_obs(), self.models, first_candidate=self._tried)
+            init = initial_state_from(self._imu.stream(), self._gnss_obs(), self.models, first_candidate=self._tried,
+                                      heading_rad=self._heading)
         except EstimatorError as exc:
             self.init_error = str(exc)
             self._tried = len(self._fixes)

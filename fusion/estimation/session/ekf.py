@@ -28,14 +28,14 @@ from fusion.estimation.inputs import BodyVo, VoDisplacement
 from fusion.estimation.models import chi2_gate
 from fusion.estimation.result import Estimate, RunResult, Trajectory, UpdateRecord
 from fusion.estimation.session.base import SessionBase, doc_sigma_h, euler_estimate
-from fusion.estimation.session.preprocess import (ChainStart, GnssReady, ImuReady, Ready, VoFixReady, WheelReady,
-                                                  ready_time)
+from fusion.estimation.session.preprocess import (BodyVelReady, ChainStart, GnssReady, ImuReady, OrientationReady,
+                                                  Ready, VoFixReady, WheelReady, ready_time)
 from fusion.estimation.session.setup import SensorSetup
 
 _NHC = object()  # the non-holonomic pseudo measurement (generated, not received)
 # processing order at equal times (see the module docstring)
 _RANK = {GnssReady: 0, WheelReady: 1, "nhc": 2, VoFixReady: 3, BodyVo: 4, "vo_start": 5, VoDisplacement: 6,
-         "disp_start": 7}
+         "disp_start": 7, OrientationReady: 8, BodyVelReady: 9}
 _HEALTH_EVERY_S = 0.1  # the health of EKF estimates is re-assessed at most this often [s]
 
 
@@ -57,7 +57,14 @@ class EkfSession(SessionBase):
             from fusion.estimation.ekf_cpp import filter_class, resolve_backend
 
             backend = filter_class(resolve_backend(cfg.ekf.backend))
+        self._new_sensors = setup.orientation_id is not None or setup.body_velocity_id is not None
+        if self._new_sensors and not hasattr(backend, "update_orientation"):
+            from fusion.estimation.ekf import EkfSensorFusion
+
+            backend = EkfSensorFusion
+            self.notes.append("EKF: the numpy filter is used (the C++ port has no orientation or body-velocity update)")
         self._backend = backend
+        self._last_by_kind = {OrientationReady: -math.inf, BodyVelReady: -math.inf}
         self._wheel_last = -math.inf  # wheel decimation (ekf.wheel_rate_hz), over every sample from the first
         self._camera_vo = setup.camera_id is not None and cfg.sensors.vo.enabled
         if self._camera_vo and setup.vo_position_id is not None and cfg.sensors.vo_position.enabled \
@@ -66,6 +73,12 @@ class EkfSession(SessionBase):
 
     # ------------------------------------------------------------------------------------------ set-up
     def _arrive(self, item: Ready) -> Ready | None:
+        if isinstance(item, (OrientationReady, BodyVelReady)):  # decimated: correlated errors counted once
+            c = self.models.cfg.orientation if isinstance(item, OrientationReady) else self.models.cfg.body_velocity
+            if item.t - self._last_by_kind[type(item)] >= 1.0 / c.rate_hz - 1e-9:
+                self._last_by_kind[type(item)] = item.t
+                return item
+            return None
         if isinstance(item, WheelReady):  # at most ekf.wheel_rate_hz: correlated errors counted once
             if item.t - self._wheel_last >= 1.0 / self.ec.wheel_rate_hz - 1e-9:
                 self._wheel_last = item.t
@@ -170,7 +183,14 @@ class EkfSession(SessionBase):
     def _update(self, item, t: float) -> None:
         ekf, m, sc, up = self.ekf, self.models, self.models.cfg, self.updates
         if item is _NHC:
-            up.append(ekf.update_lateral(sc.nonholonomic.sigma_lateral_mps, self.gates["nhc"], t))
+            if self.setup.body_velocity_id is None:  # the odometry's lateral row replaces it
+                up.append(ekf.update_lateral(sc.nonholonomic.sigma_lateral_mps, self.gates["nhc"], t))
+        elif isinstance(item, OrientationReady):
+            c = sc.orientation
+            up.append(ekf.update_orientation(item.euler, item.sigma_rpy, c.use_tilt,
+                                             chi2_gate(c.gate_probability, 3 if c.use_tilt else 1), t))
+        elif isinstance(item, BodyVelReady):
+            up.append(ekf.update_body_velocity(item.v, item.sigma, chi2_gate(sc.body_velocity.gate_probability, 2), t))
         elif isinstance(item, GnssReady):
             if item.reason:
                 up.append(UpdateRecord(t, "gnss", (), math.nan, 2, False, item.reason))
@@ -234,6 +254,10 @@ class EkfSession(SessionBase):
 
 
 def _sensor(item) -> str:
+    if isinstance(item, OrientationReady):
+        return "orientation"
+    if isinstance(item, BodyVelReady):
+        return "body_velocity"
     if isinstance(item, GnssReady):
         return "gnss"
     if isinstance(item, WheelReady):

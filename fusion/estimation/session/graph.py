@@ -24,7 +24,8 @@ from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
 from fusion.estimation.result import Estimate, EstimateKind, RunResult, UpdateRecord
 from fusion.estimation.session.base import SessionBase, _Growing, doc_sigma_h, estimate_of
-from fusion.estimation.session.preprocess import ChainStart, GnssReady, ImuReady, Ready, VoFixReady, WheelReady
+from fusion.estimation.session.preprocess import (BodyVelReady, ChainStart, GnssReady, ImuReady, OrientationReady, Ready,
+                                                  VoFixReady, WheelReady)
 from fusion.estimation.session.setup import SensorSetup
 
 
@@ -55,6 +56,10 @@ class GraphSession(SessionBase):
             sm.add_imu(item.t, item.accel, item.gyro, time.perf_counter())
         elif isinstance(item, WheelReady):
             sm.add_wheel(item.t, item.speed_mps)
+        elif isinstance(item, OrientationReady):
+            sm.add_orientation(item.t, item.R, item.sigma_rpy)
+        elif isinstance(item, BodyVelReady):
+            sm.add_body_velocity(item.t, item.v, item.sigma)
         elif isinstance(item, GnssReady):
             if item.t <= t_init:
                 return []

@@ -23,8 +23,9 @@ import numpy as np
 
 from fusion.config import Config
 from fusion.core.geodesy import Datum, geodetic_to_ned
-from fusion.core.measurements import (CameraFrame, FixQuality, GnssFix, ImuSample, VoMeasurement, VoPosition,
-                                      VoStart, WheelSpeed)
+from fusion.core.frames import quat_wxyz_to_rot, rot_to_euler_zyx, rot_z, wrap_angle
+from fusion.core.measurements import (BodyVelocity, CameraFrame, FixQuality, GnssFix, ImuSample, OrientationSample,
+                                      VoMeasurement, VoPosition, VoStart, WheelSpeed)
 from fusion.estimation.inputs import BodyVo, VoDisplacement, vo_to_body
 from fusion.estimation.models import SensorModels
 from fusion.estimation.session.setup import SensorSetup
@@ -58,6 +59,23 @@ class WheelReady:
 
 
 @dataclass(frozen=True, slots=True)
+class OrientationReady:
+    """An absolute attitude, heading true (a magnetic one has the declination applied)."""
+
+    t: float
+    R: np.ndarray  # ned_R_body
+    euler: np.ndarray  # yaw, pitch, roll [rad]
+    sigma_rpy: np.ndarray  # roll, pitch, yaw 1-sigma [rad] (shared sensor models)
+
+
+@dataclass(frozen=True, slots=True)
+class BodyVelReady:
+    t: float
+    v: np.ndarray  # body (FRD) velocity [m/s]
+    sigma: np.ndarray  # (3,) [m/s] (shared sensor models)
+
+
+@dataclass(frozen=True, slots=True)
 class VoFixReady:
     """A VO position used as an absolute fix (``sensors.vo_position.mode: absolute``)."""
 
@@ -75,7 +93,8 @@ class ChainStart:
     source: str  # "vo" | "vo_position"
 
 
-Ready = ImuReady | GnssReady | WheelReady | VoFixReady | VoDisplacement | BodyVo | ChainStart
+Ready = (ImuReady | GnssReady | WheelReady | VoFixReady | VoDisplacement | BodyVo | ChainStart | OrientationReady
+         | BodyVelReady)
 
 
 def ready_time(item: Ready) -> float:
@@ -132,6 +151,15 @@ class Preprocessor:
             if not self.cfg.sensors.vo.enabled or self.setup.camera_id is None:
                 return self._ignore(record.camera_id)
             return [ChainStart(float(record.stamp_s), "vo")]
+        if isinstance(record, OrientationSample):
+            if record.sensor_id != self.setup.orientation_id or not self.cfg.sensors.orientation.enabled:
+                return self._ignore(record.sensor_id)
+            return [self.orientation(record)]
+        if isinstance(record, BodyVelocity):
+            if record.sensor_id != self.setup.body_velocity_id or not self.cfg.sensors.body_velocity.enabled:
+                return self._ignore(record.sensor_id)
+            v = np.asarray(record.body_v_mps, float)
+            return [BodyVelReady(float(record.stamp_s), v, self.models.body_velocity_sigmas(v, record.sigma_mps))]
         if isinstance(record, CameraFrame):  # the images feed the VO upstream, not the estimators
             return self._ignore(record.camera_id)
         raise TypeError(f"not a measurement record: {type(record).__name__}")
@@ -160,6 +188,15 @@ class Preprocessor:
             acc = acc - c.accelerometer.bias(t, c.calibration_time_s, temp)[0]
             gyr = gyr - c.gyroscope.bias(t, c.calibration_time_s, temp)[0]
         return ImuReady(float(s.stamp_s), acc, gyr)
+
+    def orientation(self, r: OrientationSample) -> OrientationReady:
+        R = quat_wxyz_to_rot(np.asarray(r.ned_q_body, float))
+        if self.setup.orientation_magnetic and self.setup.declination_rad:
+            R = rot_z(self.setup.declination_rad) @ R  # yaw_true = yaw_magnetic + declination
+        e = rot_to_euler_zyx(R)
+        e[0] = wrap_angle(e[0])
+        return OrientationReady(float(r.stamp_s), R, e,
+                                self.models.orientation_sigmas(r.sigma_rpy_rad, self.setup.orientation_magnetic))
 
     # ---------------------------------------------------------------------------------------------- GNSS
     def gnss(self, f: GnssFix) -> list[Ready]:

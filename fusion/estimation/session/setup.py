@@ -36,6 +36,10 @@ class SensorSetup:
     camera_id: str | None = None
     body_R_cam: np.ndarray = field(default_factory=lambda: FRD_R_CAMOPT.copy())  # camera optical -> body
     datum: Datum | None = None  # None: the first fix of sufficient quality
+    orientation_id: str | None = None  # an absolute attitude stream (AHRS)
+    orientation_magnetic: bool = False  # its yaw is magnetic (declination_rad turns it into true)
+    declination_rad: float = 0.0
+    body_velocity_id: str | None = None  # wheel odometry's body velocity
 
     @classmethod
     def from_dataset(cls, ds, *, no_gnss: bool = False, no_wheel: bool = False, no_vo: bool = False,
@@ -52,6 +56,7 @@ class SensorSetup:
 
         imu, gnss, wheel = first("imu"), first("gnss"), first("wheel_speed")
         vop, cam = first("vo_position"), first("camera")
+        ori, bvel = first("orientation"), first("body_velocity")
         noise = None
         if imu is not None and imu.noise is not None:
             n = imu.noise
@@ -68,4 +73,8 @@ class SensorSetup:
                    tuple(gnss.lever_arm_m) if gnss is not None else (0.0, 0.0, 0.0),
                    wheel.id if wheel is not None and not no_wheel else None,
                    vop.id if vop is not None and not no_vo else None,
-                   cam.id if cam is not None and not no_vo else None, body_R_cam, datum)
+                   cam.id if cam is not None and not no_vo else None, body_R_cam, datum,
+                   ori.id if ori is not None else None,
+                   ori is not None and str(ori.heading_reference) == "magnetic",
+                   float(np.radians(ori.declination_deg)) if ori is not None else 0.0,
+                   bvel.id if bvel is not None and not no_wheel else None)
