@@ -137,3 +137,59 @@ def test_errors(drive, tmp_path):
     assert r.exit_code == 1 and "Traceback" not in r.output and "corrupt.bag" in r.output
     r = CliRunner().invoke(app, ["convert", "rosbag", str(good), str(tmp_path / "out"), "--topic", "camera=/x"])
     assert r.exit_code == 1 and "KIND=NAME" in r.output
+
+
+def _converted(drive, tmp_path):
+    path = tmp_path / "drive.bag"
+    write_bag(path, True, _bag_messages(drive, True, False))
+    ds, _ = rosbag.convert(path, rosbag.RosbagOptions(imu_extrinsic=MOUNT, gnss_lever_arm="0 0 0"))
+    return ds
+
+
+def test_equal_results_on_bag_and_dataset(drive, tmp_path):
+    """The EKF on the bag (IMU + GNSS, its extra streams left out) equals the EKF on the original dataset."""
+    from fusion.config import Config
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.pipeline import run_dataset
+
+    arm = np.asarray(drive.sensor("gnss0").lever_arm_m) * [1, -1, -1]  # FRD -> base_link FLU
+    path = tmp_path / "drive.bag"
+    write_bag(path, True, _bag_messages(drive, True, False))
+    ds, _ = rosbag.convert(path, rosbag.RosbagOptions(imu_extrinsic=MOUNT, gnss_lever_arm=" ".join(map(str, arm))))
+    np.testing.assert_allclose(ds.sensor("gnss0").lever_arm_m, drive.sensor("gnss0").lever_arm_m, atol=1e-12)
+    ds.meta = ds.meta.model_copy(update={"datum": drive.meta.datum})  # a bag has no datum: the same frame
+    from fusion.core.frames import rot_to_euler_zyx
+
+    yaw0 = float(np.degrees(rot_to_euler_zyx(quat_wxyz_to_rot(drive.recording.ground_truth.ned_q_body[0]))[0]))
+    cfg = Config.model_validate({"sensors": {"orientation": {"enabled": False}, "init": {"heading_deg": yaw0}}})
+    ab = Ablation(no_wheel=True)
+    a = run_dataset(drive, "ekf", cfg, ablation=ab)
+    b = run_dataset(ds, "ekf", cfg, ablation=ab)
+    ta, tb = a.trajectories["ekf"], b.trajectories["ekf"]
+    np.testing.assert_allclose(tb.t, ta.t, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(tb.p_ned, ta.p_ned, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("estimator", ["ekf", "isam2"])
+def test_gnss_free_imu_odometry_orientation(drive, tmp_path, estimator):
+    """Without GNSS: the IMU, the odometry's body velocity and the orientation, from the origin, the
+    heading from the orientation stream (no datum, no configured heading); DEAD_RECKONING health."""
+    from fusion.config import Config
+    from fusion.estimation.inputs import Ablation
+    from fusion.estimation.result import HealthState
+    from fusion.tools.pipeline import run_dataset
+
+    ds = _converted(drive, tmp_path)
+    res = run_dataset(ds, estimator, Config(), ablation=Ablation(no_gnss=True))
+    traj = res.trajectories["ekf" if estimator == "ekf" else "smoothed"]
+    gt = drive.recording.ground_truth
+    p_true = gt.ned_p_body
+    i0 = int(np.searchsorted(gt.stamp_s, res.init_t))
+    i1 = int(np.searchsorted(gt.stamp_s, traj.t[-1]))
+    dist = float(np.sum(np.linalg.norm(np.diff(gt.ned_p_body[i0:i1 + 1, :2], axis=0), axis=1)))
+    true_end = p_true[i1, :2] - p_true[i0, :2]
+    err = float(np.linalg.norm(traj.p_ned[-1, :2] - true_end))
+    assert dist > 10.0
+    assert err < 0.01 * dist, (err, dist)  # 1 % of the distance on a 12 s urban drive
+    assert res.init_how == "orientation heading, origin"
+    assert {h.state for h in res.health} >= {HealthState.DEAD_RECKONING}
