@@ -323,6 +323,12 @@ def run(
             typer.echo(f"wrote {rerun}")
     for n in result.notes:
         typer.echo(f"note: {n}")
+    from fusion.tools.outputs import unaided_s
+
+    unaided = unaided_s(result)
+    if unaided > 0:
+        typer.echo(f"unaided (DEAD_RECKONING, no absolute position): {unaided:.1f} s of "
+                   f"{result.timing['data_s']:.1f} s")
     rt = result.timing
     typer.echo(f"{estimator.value}: {rt['data_s']:.1f} s of data in {rt['wall_s']:.2f} s "
                f"({rt['realtime_factor']:.0f}x real time); wrote {len(written)} files to {out}")
@@ -380,6 +386,23 @@ def compare(
                        f"{m['ate']['rotation_deg']['rmse']:8.2f} {c.get('mean', float('nan')):7.2f} "
                        f"{m['timing']['wall_s']:7.2f}")
     typer.echo(f"report: {out / 'report.html'} ({len(files)} files in {out})")
+
+
+@app.command("export")
+@_handle_errors
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="a `fusion run` output folder")],
+    out: Annotated[Path, typer.Argument(help="output folder (tum, kitti) or ROS 2 bag folder to create (mcap)")],
+    fmt: Annotated[str, typer.Option("--format", help="tum | kitti | mcap (nav_msgs/Odometry, sensor_msgs/NavSatFix)")] = "tum",
+    frame: Annotated[str, typer.Option(help="enu (REP-103: ENU world, FLU base_link) or ned (NED world, FRD body)")] = "enu",
+    dataset: Annotated[Optional[Path], typer.Option(help="mcap: the run's dataset, for its GNSS fixes as NavSatFix")] = None,
+    force: Annotated[bool, typer.Option(help="mcap: replace OUT if it exists")] = False,
+) -> None:
+    """Export a run's trajectories (smoothed and filtered) in ENU/FLU for ROS and evo, or NED/FRD."""
+    from fusion.tools.export import export_run
+
+    for p in export_run(run_dir, out, fmt, frame, dataset, force=force):
+        typer.echo(f"wrote {p}")
 
 
 @app.command("vo")

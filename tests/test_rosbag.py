@@ -193,3 +193,32 @@ def test_gnss_free_imu_odometry_orientation(drive, tmp_path, estimator):
     assert err < 0.01 * dist, (err, dist)  # 1 % of the distance on a 12 s urban drive
     assert res.init_how == "orientation heading, origin"
     assert {h.state for h in res.health} >= {HealthState.DEAD_RECKONING}
+
+
+def test_export_enu(drive, tmp_path):
+    """A run written, exported in ENU (TUM, KITTI, MCAP); the MCAP read back through AnyReader."""
+    from fusion.config import Config
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.export import export_run
+    from fusion.tools.pipeline import run_dataset
+
+    ds = _converted(drive, tmp_path)
+    res = run_dataset(ds, "ekf", Config(), ablation=Ablation(no_gnss=True))
+    res.write(tmp_path / "run")
+    run = __import__("json").loads((tmp_path / "run" / "run.json").read_text())
+    assert run["unaided_s"] > 0.9 * res.timing["data_s"]
+    tr = res.trajectories["ekf"]
+    (tum,) = export_run(tmp_path / "run", tmp_path / "tum", "tum", "enu")
+    a = np.loadtxt(tum)
+    np.testing.assert_allclose(a[:, 1:4], tr.p_ned[:, [1, 0, 2]] * [1, 1, -1], atol=2e-6)
+    i = len(a) // 2  # ENU/FLU attitude: the body's forward axis is the same vector in both frames
+    R_enu = quat_wxyz_to_rot(np.r_[a[i, 7], a[i, 4:7]])
+    R_ned = quat_wxyz_to_rot(tr.q_wxyz[i])
+    np.testing.assert_allclose(NED_R_ENU @ R_enu[:, 0], R_ned[:, 0], atol=1e-6)
+    kitti, _ = export_run(tmp_path / "run", tmp_path / "kitti", "kitti", "enu")
+    np.testing.assert_allclose(np.loadtxt(kitti)[:, [3, 7, 11]], a[:, 1:4], atol=1e-6)
+    (bag,) = export_run(tmp_path / "run", tmp_path / "bag", "mcap", "enu")
+    with rosbag.open_bag(bag) as r:
+        n = sum(1 for _ in r.messages())
+        assert {c.msgtype for c in r.connections} == {"nav_msgs/msg/Odometry"}
+    assert n == len(a)

@@ -77,10 +77,22 @@ def health_share(result: RunResult) -> dict[str, float]:
     return {k: v / total for k, v in out.items()} if total > 0 else {}
 
 
+def unaided_s(result: RunResult) -> float:
+    """Seconds the run spent in DEAD_RECKONING (no absolute position: no GNSS, or GNSS lost)."""
+    share = health_share(result).get("DEAD_RECKONING", 0.0)
+    rows = result.health
+    if not rows:
+        return 0.0
+    end = max(result.init_t + result.timing.get("data_s", 0.0), rows[-1].t)
+    return float(share * (end - rows[0].t))
+
+
 def run_summary(result: RunResult) -> dict:
-    """``run.json``: initialisation, timing, notes, health share, the run's inputs and modelling."""
+    """``run.json``: initialisation, timing, notes, health share, the unaided time, the run's inputs and
+    modelling."""
     return {"estimator": result.estimator, "init": result.init_how, "init_t": result.init_t,
-            "timing": result.timing, "notes": result.notes, "health_share": health_share(result), **result.info}
+            "timing": result.timing, "notes": result.notes, "health_share": health_share(result),
+            "unaided_s": unaided_s(result), **result.info}
 
 
 def write_run(result: RunResult, out: Path, *, force: bool = False) -> list[Path]:
