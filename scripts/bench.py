@@ -1000,6 +1000,50 @@ def compare_real() -> None:
                       f"{c.get('mean', float('nan')):.2f}, above bound {c.get('share_above_bound', float('nan')):.2f}")
 
 
+@case
+def rosbag_convert() -> None:
+    """ROS bag conversion speed (messages/s), beside rosbags' bare iteration + deserialisation; GNSS-free drift."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_rosbag import MOUNT, _bag_messages
+
+    from fusion.config import Config
+    from fusion.estimation.inputs import Ablation
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.readers import rosbag
+    from fusion.tools.pipeline import run_dataset
+    from fusion.tools.ros_write import write_bag
+
+    ds0, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0}), seed=4)
+    with tempfile.TemporaryDirectory() as tmp:
+        for ros1 in (True, False):
+            path = Path(tmp) / ("d.bag" if ros1 else "d_mcap")
+            msgs = _bag_messages(ds0, ros1, False)
+            write_bag(path, ros1, msgs)
+            n = len(msgs)
+
+            def bare():
+                with rosbag.open_bag(path) as r:
+                    for c, _, raw in r.messages():
+                        r.deserialize(raw, c.msgtype)
+
+            t_bare = best_of(bare, 3)
+            opts = rosbag.RosbagOptions(imu_extrinsic=MOUNT)
+            t_conv = best_of(lambda: rosbag.convert(path, opts), 3)
+            print(f"  {'ROS 1 bag' if ros1 else 'ROS 2 MCAP'}: {n} messages, convert {n / t_conv:,.0f} msg/s, "
+                  f"rosbags iterate+deserialise {n / t_bare:,.0f} msg/s (ratio {t_conv / t_bare:.2f}x the time)")
+        ds, _ = rosbag.convert(path, opts)
+        gt = ds0.recording.ground_truth
+        for est in ("ekf", "isam2"):
+            res = run_dataset(ds, est, Config(), ablation=Ablation(no_gnss=True))
+            tr = res.trajectories["ekf" if est == "ekf" else "smoothed"]
+            i0, i1 = np.minimum(np.searchsorted(gt.stamp_s, [res.init_t, tr.t[-1]]), len(gt) - 1)
+            dist = float(np.linalg.norm(np.diff(gt.ned_p_body[i0:i1 + 1, :2], axis=0), axis=1).sum())
+            err = float(np.linalg.norm(tr.p_ned[-1, :2] - (gt.ned_p_body[i1, :2] - gt.ned_p_body[i0, :2])))
+            print(f"  GNSS-free {est} (IMU + odometry + orientation, simulated urban-loop 60 s from the bag): "
+                  f"final error {err:.2f} m over {dist:.0f} m = {100 * err / dist:.2f} % of distance")
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "
