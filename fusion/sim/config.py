@@ -172,6 +172,28 @@ class WheelSimConfig(_Model):
     track_width_m: float = Field(1.6, gt=0)
 
 
+class AhrsSimConfig(_Model):
+    """An AHRS-style orientation output (``sensor_msgs/Imu.orientation``): the true attitude with tilt noise
+    and a magnetic heading (declination removed, a constant disturbance and white noise added)."""
+
+    enabled: bool = False
+    rate_hz: float = Field(50.0, gt=0)
+    sigma_tilt_deg: float = Field(0.2, ge=0, description="roll/pitch white noise [deg]")
+    sigma_heading_deg: float = Field(1.0, ge=0, description="heading white noise [deg]")
+    heading_bias_deg: float = Field(0.5, description="constant magnetic disturbance [deg]")
+    declination_deg: float = Field(3.0, description="magnetic declination the sensor reports against (east +) [deg]")
+
+
+class OdometrySimConfig(_Model):
+    """Wheel odometry's body velocity (``nav_msgs/Odometry.twist``) of a skid-steer robot."""
+
+    enabled: bool = False
+    rate_hz: float = Field(20.0, gt=0)
+    scale_noise: float = Field(0.05, ge=0, le=0.5, description="relative 1-sigma of each sample's speed scale [-]")
+    scale_error: float = Field(0.0, ge=-0.2, le=0.2, description="constant speed scale error [-]")
+    sigma_mps: float = Field(0.01, ge=0, description="white noise per axis [m/s]")
+
+
 class CameraSimConfig(_Model):
     """A front camera rendered from a textured world (ground plane and building facades along the road).
 
@@ -263,6 +285,8 @@ class ScenarioConfig(_Model):
     imu: ImuSimConfig = ImuSimConfig()
     gnss: GnssSimConfig = GnssSimConfig()
     wheel: WheelSimConfig = WheelSimConfig()
+    ahrs: AhrsSimConfig = AhrsSimConfig()
+    odometry: OdometrySimConfig = OdometrySimConfig()
     camera: CameraSimConfig = CameraSimConfig()
     chessboard: ChessboardCaptureConfig = ChessboardCaptureConfig()
     static_imu: StaticImuCaptureConfig = StaticImuCaptureConfig()
@@ -271,7 +295,7 @@ class ScenarioConfig(_Model):
 
 
 # ------------------------------------------------------------------------------------------------ loading
-BUILTIN = ("urban-loop", "highway", "tunnel", "urban-canyon", "standstill")
+BUILTIN = ("urban-loop", "highway", "tunnel", "urban-canyon", "standstill", "skid-steer")
 
 
 def scenario_text(name: str) -> str:

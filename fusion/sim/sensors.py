@@ -189,3 +189,34 @@ def simulate_wheel(motion: Motion, cfg: WheelSimConfig, rng: np.random.Generator
         speed = np.round(speed / cfg.resolution_mps) * cfg.resolution_mps
         wheels = np.round(wheels / cfg.resolution_mps) * cfg.resolution_mps
     return WheelOutput(t, speed, wheels)
+
+
+def simulate_ahrs(motion: Motion, cfg, rng: np.random.Generator, *, noiseless: bool):
+    """(t, ned_q_body with a magnetic heading, sigma roll/pitch/yaw [rad]) at ``cfg.rate_hz``."""
+    from fusion.core.frames import euler_zyx_to_rot, rot_to_euler_zyx, rot_to_quat_wxyz
+
+    t = _grid(motion.t[-1], cfg.rate_hz)
+    _, _, R = _sample_motion(motion, t)
+    e = rot_to_euler_zyx(R)
+    z = np.zeros((len(t), 3)) if noiseless else rng.standard_normal((len(t), 3))
+    yaw = e[:, 0] - np.radians(cfg.declination_deg) + np.radians(cfg.heading_bias_deg) \
+        + np.radians(cfg.sigma_heading_deg) * z[:, 0]
+    pitch = e[:, 1] + np.radians(cfg.sigma_tilt_deg) * z[:, 1]
+    roll = e[:, 2] + np.radians(cfg.sigma_tilt_deg) * z[:, 2]
+    q = np.stack([rot_to_quat_wxyz(euler_zyx_to_rot(a, b, c)) for a, b, c in zip(yaw, pitch, roll)])
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    sig = np.tile(np.radians([cfg.sigma_tilt_deg, cfg.sigma_tilt_deg, cfg.sigma_heading_deg]), (len(t), 1))
+    return t, q, np.maximum(sig, 1e-6)
+
+
+def simulate_odometry(motion: Motion, cfg, rng: np.random.Generator, *, noiseless: bool):
+    """(t, body velocity FRD, sigma) at ``cfg.rate_hz``: ``v = (1 + scale_error + scale_noise n) R^T v_true
+    + sigma n'``; the reported sigma is the white noise and the scale noise at the true speed."""
+    t = _grid(motion.t[-1], cfg.rate_hz)
+    _, v, R = _sample_motion(motion, t)
+    vb = np.einsum("nji,nj->ni", R, v)
+    z = np.zeros((len(t), 4)) if noiseless else rng.standard_normal((len(t), 4))
+    scale = 1.0 + cfg.scale_error + cfg.scale_noise * z[:, :1]
+    meas = vb * scale + cfg.sigma_mps * z[:, 1:]
+    sig = np.sqrt(cfg.sigma_mps**2 + (cfg.scale_noise * vb) ** 2)
+    return t, meas, np.maximum(sig, 1e-3)

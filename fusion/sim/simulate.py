@@ -121,6 +121,25 @@ def simulate(scen: ScenarioConfig, seed: int = 0, progress: Progress | None = No
         add(Sensor(id="wheel0", kind="wheel_speed", file="wheel0.csv", description="CAN vehicle speed"),
             WheelSpeedStream(t0 + w.t + _clock_error(scen, "wheel0", w.t), w.speed_mps, w.wheels_mps))
 
+    if scen.ahrs.enabled:
+        from fusion.core.measurements import OrientationStream
+        from fusion.sim.sensors import simulate_ahrs
+
+        say("ahrs")
+        ta, qa, sa = simulate_ahrs(motion, scen.ahrs, np.random.Generator(np.random.PCG64(ss.spawn(1)[0])),
+                                   noiseless=scen.noiseless)
+        add(Sensor(id="ahrs0", kind="orientation", file="ahrs0.csv", heading_reference="magnetic",
+                   declination_deg=scen.ahrs.declination_deg, description="simulated AHRS orientation (magnetic heading)"),
+            OrientationStream(t0 + ta, qa, sa, sensor_id="ahrs0"))
+    if scen.odometry.enabled:
+        from fusion.core.measurements import BodyVelocityStream
+        from fusion.sim.sensors import simulate_odometry
+
+        say("odometry")
+        to, vo_, so = simulate_odometry(motion, scen.odometry, np.random.Generator(np.random.PCG64(ss.spawn(1)[0])),
+                                        noiseless=scen.noiseless)
+        add(Sensor(id="odom0", kind="body_velocity", file="odom0.csv", description="simulated wheel odometry twist"),
+            BodyVelocityStream(t0 + to, vo_, so, sensor_id="odom0"))
     texts = {"ground_truth_imu_bias.csv": _bias_table(t0 + imu.t, imu),
              "scenario.yaml": yaml.safe_dump(scen.model_dump(mode="json"), sort_keys=False)}
     producers = []
