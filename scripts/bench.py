@@ -1044,6 +1044,33 @@ def rosbag_convert() -> None:
                   f"final error {err:.2f} m over {dist:.0f} m = {100 * err / dist:.2f} % of distance")
 
 
+@case
+def skid_steer() -> None:
+    """GNSS-free drift of the simulated skid-steer robot (180 s, 3 seeds): IMU + odometry, and + orientation."""
+    from fusion.config import Config
+    from fusion.estimation.inputs import Ablation
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.pipeline import run_dataset
+
+    for seed in (1, 2, 3):
+        ds, _ = simulate(load_scenario("skid-steer"), seed=seed)
+        gt = ds.recording.ground_truth
+        for ori in (False, True):
+            # without the orientation stream the start heading is given (the true 60 deg)
+            cfg = Config.model_validate({"sensors": {"orientation": {"enabled": ori},
+                                                     "init": {"heading_deg": None if ori else 60.0}}})
+            line = []
+            for est in ("ekf", "isam2"):
+                res = run_dataset(ds, est, cfg, ablation=Ablation(no_gnss=True))
+                tr = res.trajectories["ekf" if est == "ekf" else "smoothed"]
+                i0, i1 = np.minimum(np.searchsorted(gt.stamp_s, [res.init_t, tr.t[-1]]), len(gt) - 1)
+                dist = float(np.linalg.norm(np.diff(gt.ned_p_body[i0:i1 + 1, :2], axis=0), axis=1).sum())
+                err = float(np.linalg.norm(tr.p_ned[-1, :2] - (gt.ned_p_body[i1, :2] - gt.ned_p_body[i0, :2])))
+                line.append(f"{est} {err:.2f} m = {100 * err / dist:.2f} %")
+            print(f"  seed {seed}, IMU + odometry{' + orientation' if ori else ''} over {dist:.0f} m: " + ", ".join(line))
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "

@@ -222,3 +222,57 @@ def test_export_enu(drive, tmp_path):
         n = sum(1 for _ in r.messages())
         assert {c.msgtype for c in r.connections} == {"nav_msgs/msg/Odometry"}
     assert n == len(a)
+
+
+def _skid_bag(ds, path):
+    """The simulated skid-steer robot as a ROS 1 bag: the AHRS's orientation inside the IMU messages of the
+    rotated IMU (MOUNT), the odometry's twist, in ROS conventions."""
+    m = Msgs(typestore(True))
+    _, base_R_imu = rosbag.parse_transform(MOUNT, "mount")
+    imu_R_frd = base_R_imu.T @ FRD_R_FLU
+    s = ds.recording.streams
+    imu, ahrs, odom = s["imu0"], s["ahrs0"], s["odom0"]
+    k = np.searchsorted(ahrs.stamp_s, imu.stamp_s)
+    out = []
+    for i in range(len(imu)):
+        t = float(imu.stamp_s[i])
+        j = k[i]
+        q = cov = None
+        if j < len(ahrs) and abs(ahrs.stamp_s[j] - t) < 1e-9:
+            q = rot_to_quat_wxyz(NED_R_ENU.T @ quat_wxyz_to_rot(ahrs.ned_q_body[j]) @ imu_R_frd.T)
+            cov = np.diag(ahrs.sigma_rpy_rad[j] ** 2)
+        out.append(("/imu/data", "sensor_msgs/msg/Imu", t,
+                    m.imu(t, "imu_link", imu_R_frd @ imu.accel_mps2[i], imu_R_frd @ imu.gyro_radps[i], q, cov)))
+    for i in range(len(odom)):
+        t = float(odom.stamp_s[i])
+        var = np.r_[odom.sigma_mps[i] ** 2, 1.0, 1.0, 1.0]
+        out.append(("/odom", "nav_msgs/msg/Odometry", t, m.odometry(t, "odom", "base_link", (0, 0, 0), (1, 0, 0, 0),
+                                                                    FRD_R_FLU @ odom.body_v_mps[i], twist_cov=np.diag(var))))
+    out.sort(key=lambda r: r[2])
+    write_bag(path, True, out)
+
+
+def test_skid_steer_robot_gnss_free(tmp_path):
+    """The simulated skid-steer robot (0.2-1 m/s, IMU rotated 90 deg about two axes, AHRS with a magnetic
+    heading, odometry with 5 % scale noise) through a ROS 1 bag, without GNSS: IMU + odometry + orientation.
+    Final position 0.22 % of the distance driven on this 100 s drive (seed 1); the bound is 1 % (the error
+    varies with the seed: `scripts/bench.py skid_steer`, docs/ros.md)."""
+    from fusion.config import Config
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.pipeline import run_dataset
+
+    ds0, _ = simulate(load_scenario("skid-steer", {"duration_s": 100.0}), seed=1)
+    _skid_bag(ds0, tmp_path / "robot.bag")
+    ds, _ = rosbag.convert(tmp_path / "robot.bag", rosbag.RosbagOptions(imu_extrinsic=MOUNT, heading_reference="magnetic",
+                                                                        declination_deg=3.0))
+    np.testing.assert_allclose(ds.recording.streams["imu0"].accel_mps2, ds0.recording.streams["imu0"].accel_mps2,
+                               atol=1e-9, rtol=0)
+    res = run_dataset(ds, "ekf", Config(), ablation=Ablation(no_gnss=True))
+    tr, gt = res.trajectories["ekf"], ds0.recording.ground_truth
+    i0, i1 = np.minimum(np.searchsorted(gt.stamp_s, [res.init_t, tr.t[-1]]), len(gt) - 1)
+    dist = float(np.linalg.norm(np.diff(gt.ned_p_body[i0:i1 + 1, :2], axis=0), axis=1).sum())
+    err = float(np.linalg.norm(tr.p_ned[-1, :2] - (gt.ned_p_body[i1, :2] - gt.ned_p_body[i0, :2])))
+    assert dist > 50.0
+    print(f"skid-steer GNSS-free EKF: {err:.3f} m over {dist:.1f} m = {100 * err / dist:.3f} %")
+    assert err < 0.01 * dist, (err, dist)
+    assert res.init_how == "orientation heading, origin"
