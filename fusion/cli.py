@@ -146,7 +146,7 @@ def info(
 @_handle_errors
 def simulate(
     scenario: Annotated[str, typer.Argument(help="built-in scenario (urban-loop, highway, tunnel, urban-canyon, "
-                                                 "standstill) or a scenario YAML file")],
+                                                 "standstill, skid-steer) or a scenario YAML file")],
     out_dir: Annotated[Path, typer.Argument(help="dataset folder to create")],
     seed: Annotated[int, typer.Option(help="random seed; the same seed gives the same bytes")] = 0,
     duration: Annotated[Optional[float], typer.Option(help="override the scenario duration [s]")] = None,

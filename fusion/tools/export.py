@@ -3,7 +3,7 @@
 - ``--frame enu``: REP-103, world ENU (x east, y north, z up) and body FLU (``base_link``):
   ``p_enu = ENU_R_NED p_ned``, ``enu_R_flu = ENU_R_NED ned_R_frd FRD_R_FLU``. ``--frame ned`` keeps NED/FRD.
 - ``tum``: ``t x y z qx qy qz qw`` (evo); ``kitti``: the 3x4 pose matrix per row plus a ``*.times.txt``;
-  ``mcap``: a ROS 2 bag folder (MCAP storage) with ``nav_msgs/Odometry`` on ``/fusion/smoothed`` and
+  ``mcap``: a ROS 2 bag folder (MCAP storage) with ``nav_msgs/Odometry`` on ``/fusion/trajectory`` (smoothed, or the EKF's) and
   ``/fusion/filtered`` (frame ``map``, child ``base_link``, twist in the child frame) and, with
   ``--dataset``, the input GNSS fixes as ``sensor_msgs/NavSatFix`` on ``/fusion/gnss``.
 """
@@ -19,7 +19,7 @@ from fusion.errors import DataError
 from fusion.fileio.atomic import atomic_directory, write_text_atomic
 
 _NEED = ("t", "north_m", "east_m", "down_m", "qw", "qx", "qy", "qz")
-STEMS = {"trajectory": "smoothed", "filtered": "filtered"}
+STEMS = {"trajectory": "trajectory", "filtered": "filtered"}  # trajectory: smoothed (graph) or the EKF
 
 
 def read_run_trajectory(path: Path) -> dict[str, np.ndarray]:
