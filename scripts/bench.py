@@ -1071,6 +1071,47 @@ def skid_steer() -> None:
             print(f"  seed {seed}, IMU + odometry{' + orientation' if ori else ''} over {dist:.0f} m: " + ", ".join(line))
 
 
+@case
+def euroc_gnss_free() -> None:
+    """EuRoC V1_01 micro without GNSS: isam2 on IMU + VO (95 frames, 4.75 s) and the EKF, Sim(3)-aligned."""
+    from dataclasses import replace
+
+    from fusion.config import Config
+    from fusion.core.measurements import Recording
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.dataset import read_dataset, write_dataset
+    from fusion.tools.pipeline import run_dataset
+    from fusion.tools.readers import euroc
+
+    src = _shared() / "euroc_v1_01_micro"
+    if not src.is_dir():
+        print("  skipped: no shared EuRoC data (FUSION_SHARED_DATA)")
+        return
+    cfg = Config.model_validate({"sensors": {"init": {"heading_deg": 0.0}}})  # any: the alignment takes it out
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = read_dataset(write_dataset(euroc.convert(src), Path(tmp) / "e"))
+        cam = ds.recording.first("camera")
+        t0, t1 = float(cam.stamp_s[0]) - 1.0, float(cam.stamp_s[-1])
+        rec = ds.recording
+        short = replace(ds, recording=Recording({k: v.between(t0, t1) for k, v in rec.streams.items()},
+                                                rec.ground_truth.between(t0, t1)))
+        for title, d in ((f"camera window ({t1 - t0:.1f} s)", short), ("whole run (145 s, VO for the first 5 s)", ds)):
+            for est in ("isam2", "ekf"):
+                res = run_dataset(d, est, cfg, ablation=Ablation(no_gnss=True), align="sim3")
+                key = "smoothed" if est != "ekf" else "ekf"
+                m = res.metrics.get(est if est == "ekf" else f"{est}-smoothed") or next(iter(res.metrics.values()))
+                tr = res.trajectories[key]
+                gt = d.recording.ground_truth
+                j = np.minimum(np.searchsorted(gt.stamp_s, tr.t), len(gt) - 1)
+                dist = float(np.linalg.norm(np.diff(gt.ned_p_body[j], axis=0), axis=1).sum())
+                p_est = tr.p_ned - tr.p_ned[0]
+                p_gt = gt.ned_p_body[j] - gt.ned_p_body[j[0]]
+                end = float(np.linalg.norm(p_est[-1] - p_gt[-1]))  # unaligned: from the same start, heading 0
+                print(f"  {title}, {est}: ATE {m['ate']['rmse']:.3f} m ({m['align']}-aligned, scale "
+                      f"{m['alignment']['scale']:.3g}) over {dist:.1f} m driven; unaligned end error {end:.1f} m "
+                      f"= {100 * end / max(dist, 1e-9):.0f} % of distance")
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "
