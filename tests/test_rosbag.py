@@ -276,3 +276,35 @@ def test_skid_steer_robot_gnss_free(tmp_path):
     print(f"skid-steer GNSS-free EKF: {err:.3f} m over {dist:.1f} m = {100 * err / dist:.3f} %")
     assert err < 0.01 * dist, (err, dist)
     assert res.init_how == "orientation heading, origin"
+
+
+def test_gps_common_gpsfix(tmp_path):
+    """gps_common/GPSFix (its definition carried by the ROS 1 bag) reads like NavSatFix."""
+    from rosbags.typesys import get_types_from_msg
+
+    store = typestore(True)
+    store.register(get_types_from_msg("int16 status\nuint16 position_source", "gps_common/msg/GPSStatus"))
+    store.register(get_types_from_msg("std_msgs/Header header\ngps_common/GPSStatus status\nfloat64 latitude\n"
+                                      "float64 longitude\nfloat64 altitude\nfloat64[9] position_covariance\n"
+                                      "uint8 position_covariance_type", "gps_common/msg/GPSFix"))
+    m = Msgs(store)
+    T = store.types
+    from rosbags.rosbag1 import Writer
+
+    path = tmp_path / "gpsfix.bag"
+    with Writer(path) as w:
+        ci = w.add_connection("/imu", "sensor_msgs/msg/Imu", typestore=store)
+        cg = w.add_connection("/gps/fix", "gps_common/msg/GPSFix", typestore=store)
+        for k in range(5):
+            t = 1.0 + 0.1 * k
+            w.write(ci, int(t * 1e9), store.serialize_ros1(m.imu(t, "base_link", (0, 0, 9.81), (0, 0, 0)),
+                                                           "sensor_msgs/msg/Imu"))
+            fix = T["gps_common/msg/GPSFix"](header=m.header(t, "gps"), status=T["gps_common/msg/GPSStatus"](
+                status=np.int16(2), position_source=np.uint16(0)), latitude=48.0 + k * 1e-6, longitude=11.0,
+                altitude=500.0, position_covariance=np.diag([4.0, 9.0, 16.0]).ravel(), position_covariance_type=np.uint8(2))
+            w.write(cg, int(t * 1e9), store.serialize_ros1(fix, "gps_common/msg/GPSFix"))
+    ds, _ = rosbag.convert(path)
+    g = ds.recording.streams["gnss0"]
+    assert len(g) == 5 and int(g.fix_quality[0]) == 4
+    np.testing.assert_allclose(g.sigma_ned_m[0], [3.0, 2.0, 4.0])
+    np.testing.assert_allclose(g.lat_deg, 48.0 + np.arange(5) * 1e-6)

@@ -35,7 +35,7 @@ from fusion.errors import DataError
 from fusion.tools.dataset import Dataset, DatasetMeta, HeadingReference, Sensor
 
 IMU_TYPES = ("sensor_msgs/msg/Imu",)
-GNSS_TYPES = ("sensor_msgs/msg/NavSatFix",)
+GNSS_TYPES = ("sensor_msgs/msg/NavSatFix", "gps_common/msg/GPSFix")  # the same field names for what is read
 ODOM_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/TwistStamped")
 TF_TYPES = ("tf2_msgs/msg/TFMessage",)
 KINDS = {"imu": IMU_TYPES, "gnss": GNSS_TYPES, "odom": ODOM_TYPES}
