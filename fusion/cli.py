@@ -70,7 +70,7 @@ def convert(
     gyro_unit: Annotated[str, typer.Option(help="imu-rda: rad/s or deg/s")] = "deg/s",
     accel_unit: Annotated[str, typer.Option(help="imu-rda: m/s^2 or g")] = "g",
     force: Annotated[bool, typer.Option(help="replace OUT_DIR if it exists")] = False,
-    topic: Annotated[Optional[list[str]], typer.Option(help="rosbag: KIND=NAME (imu, gnss, odom) overrides the "
+    topic: Annotated[Optional[list[str]], typer.Option(help="rosbag: KIND=NAME (imu, gnss, odom, camera) overrides the "
                                                          "topic found by message type")] = None,
     stamp: Annotated[str, typer.Option(help="rosbag: header (the messages' header stamps) or record (receive time)")] = "header",
     imu_extrinsic: Annotated[Optional[str], typer.Option(help="rosbag: base_link_T_imu as static_transform_publisher's "

@@ -308,3 +308,54 @@ def test_gps_common_gpsfix(tmp_path):
     assert len(g) == 5 and int(g.fix_quality[0]) == 4
     np.testing.assert_allclose(g.sigma_ned_m[0], [3.0, 2.0, 4.0])
     np.testing.assert_allclose(g.lat_deg, 48.0 + np.arange(5) * 1e-6)
+
+
+@pytest.mark.parametrize("ros1", [True, False], ids=["ros1", "ros2-mcap"])
+def test_camera_topics(tmp_path, ros1):
+    """sensor_msgs/Image (rgb8) and CameraInfo become cam0: the same pixels (BGR PNG), K and distortion,
+    the optical frame's mount from /tf_static (ROS 2) in FRD body axes."""
+    import cv2
+
+    from fusion.tools.dataset import read_dataset, write_dataset
+
+    store = typestore(ros1)
+    m = Msgs(store)
+    T = store.types
+    rng = np.random.default_rng(0)
+    imgs = [rng.integers(0, 255, (6, 8, 3), dtype=np.uint8) for _ in range(3)]
+    K = np.array([[400.0, 0, 4.0], [0, 410.0, 3.0], [0, 0, 1]])
+    D = np.array([-0.1, 0.01, 0.001, -0.002, 0.0])
+    kw = ({"D": D, "K": K.ravel(), "R": np.eye(3).ravel(), "P": np.c_[K, np.zeros(3)].ravel()} if ros1 else
+          {"d": D, "k": K.ravel(), "r": np.eye(3).ravel(), "p": np.c_[K, np.zeros(3)].ravel()})
+    roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
+    info = T["sensor_msgs/msg/CameraInfo"](header=m.header(1.0, "cam_optical"), height=6, width=8,
+                                           distortion_model="plumb_bob", binning_x=0, binning_y=0, roi=roi, **kw)
+    msgs = [("/cam/camera_info", "sensor_msgs/msg/CameraInfo", 1.0, info)]
+    # optical frame: z forward, x right, y down  ->  base_link FLU: x = z_opt, y = -x_opt, z = -y_opt
+    base_R_opt = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])
+    if not ros1:
+        msgs.append(("/tf_static", "tf2_msgs/msg/TFMessage", 1.0,
+                     m.tf_static(1.0, "base_link", "cam_optical", (0.5, 0.0, 1.0), rot_to_quat_wxyz(base_R_opt))))
+    for k, img in enumerate(imgs):
+        t = 1.0 + 0.1 * k
+        msgs.append(("/imu", "sensor_msgs/msg/Imu", t, m.imu(t, "base_link", (0, 0, 9.81), (0, 0, 0))))
+        msgs.append(("/cam/image_raw", "sensor_msgs/msg/Image", t, T["sensor_msgs/msg/Image"](
+            header=m.header(t, "cam_optical"), height=6, width=8, encoding="rgb8", is_bigendian=0, step=24,
+            data=img.ravel())))
+    msgs.sort(key=lambda r: r[2])
+    path = tmp_path / ("c.bag" if ros1 else "c_mcap")
+    write_bag(path, ros1, msgs)
+    ds, notes = rosbag.convert(path)
+    out = read_dataset(write_dataset(ds, tmp_path / "ds"))
+    cam = out.recording.streams["cam0"]
+    np.testing.assert_allclose(cam.stamp_s, [1.0, 1.1, 1.2], atol=1e-9)
+    for rel, img in zip(cam.image_path, imgs):
+        np.testing.assert_array_equal(cv2.imread(str(tmp_path / "ds" / rel), cv2.IMREAD_UNCHANGED), img[..., ::-1])
+    fs = cv2.FileStorage(str(tmp_path / "ds" / "cam0_calibration.yaml"), cv2.FILE_STORAGE_READ)
+    np.testing.assert_allclose(fs.getNode("camera_matrix").mat(), K)
+    np.testing.assert_allclose(fs.getNode("distortion_coefficients").mat().ravel()[:5], D)
+    s = out.sensor("cam0")
+    if not ros1:  # FRD_R_opt = the forward optical camera's [[0,0,1],[1,0,0],[0,1,0]]
+        np.testing.assert_allclose(quat_wxyz_to_rot(np.array(s.body_T_sensor.quat_wxyz)),
+                                   [[0, 0, 1], [1, 0, 0], [0, 1, 0]], atol=1e-12)
+        np.testing.assert_allclose(s.body_T_sensor.translation_m, [0.5, 0.0, -1.0], atol=1e-12)

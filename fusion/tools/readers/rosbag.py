@@ -37,8 +37,12 @@ from fusion.tools.dataset import Dataset, DatasetMeta, HeadingReference, Sensor
 IMU_TYPES = ("sensor_msgs/msg/Imu",)
 GNSS_TYPES = ("sensor_msgs/msg/NavSatFix", "gps_common/msg/GPSFix")  # the same field names for what is read
 ODOM_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/TwistStamped")
+CAMERA_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
 TF_TYPES = ("tf2_msgs/msg/TFMessage",)
-KINDS = {"imu": IMU_TYPES, "gnss": GNSS_TYPES, "odom": ODOM_TYPES}
+KINDS = {"imu": IMU_TYPES, "gnss": GNSS_TYPES, "odom": ODOM_TYPES, "camera": CAMERA_TYPES}
+ENCODINGS = {"mono8": (np.uint8, 1), "8UC1": (np.uint8, 1), "bgr8": (np.uint8, 3), "rgb8": (np.uint8, 3),
+             "mono16": (np.uint16, 1), "16UC1": (np.uint16, 1), "bgra8": (np.uint8, 4), "rgba8": (np.uint8, 4)}
 # NavSatStatus.status -> NMEA quality: NO_FIX -1 -> invalid, FIX 0 -> GPS, SBAS 1 -> DGPS, GBAS 2 -> RTK fixed
 # (drivers such as ublox_gps report an RTK-fixed solution as GBAS_FIX)
 NAVSAT_STATUS = {-1: FixQuality.INVALID, 0: FixQuality.GPS, 1: FixQuality.DGPS, 2: FixQuality.RTK_FIXED}
@@ -207,11 +211,23 @@ def convert(src: str | Path, opts: RosbagOptions | None = None) -> tuple[Dataset
         if imu_topic is None:
             raise DataError.at(path, None, None, "no sensor_msgs/Imu topic in the bag (topics: "
                                + ", ".join(sorted({f"{c.topic} [{c.msgtype}]" for c in reader.connections})) + ")")
-        used = {name for name, _ in chosen.values() if name} | {"/tf_static"}
+        info_conns = []
+        cam_topic = chosen["camera"][0]
+        if cam_topic:  # its CameraInfo: <namespace>/camera_info, else the only CameraInfo topic
+            infos = [c for c in reader.connections if c.msgtype in INFO_TYPES]
+            ns = cam_topic.rsplit("/", 1)[0]
+            same = [c for c in infos if c.topic.rsplit("/", 1)[0] == ns]
+            info_conns = same or (infos if len({c.topic for c in infos}) == 1 else [])
+        used = {name for name, _ in chosen.values() if name} | {"/tf_static"} | {c.topic for c in info_conns}
         skipped = sorted({f"{c.topic} [{c.msgtype}]" for c in reader.connections if c.topic not in used})
         if skipped:
             notes.append("skipped topics: " + ", ".join(skipped))
         tf = _tf_static(reader)
+        info = None
+        if info_conns:
+            for conn, _, raw in reader.messages(connections=info_conns):
+                info = reader.deserialize(raw, conn.msgtype)
+                break
         rows: dict[str, list] = {k: [] for k in KINDS}
         frames: dict[str, str] = {}
         kind_of = {c.id: k for k, (_, cs) in chosen.items() for c in cs}
@@ -222,6 +238,9 @@ def convert(src: str | Path, opts: RosbagOptions | None = None) -> tuple[Dataset
                 msg = reader.deserialize(raw, conn.msgtype)
                 t = _stamp(msg) if opts.stamp == "header" else t_rec * 1e-9
                 frames.setdefault(kind, msg.header.frame_id.lstrip("/"))
+                if kind == "camera":  # keep the bytes only (decoded when the dataset is written)
+                    msg = (msg.format if conn.msgtype.endswith("CompressedImage") else
+                           (msg.encoding, int(msg.height), int(msg.width), int(msg.step)), bytes(msg.data))
                 rows[kind].append((t, conn.msgtype, msg))
         except Exception as exc:  # rosbags raises several unrelated types on damaged chunks
             if isinstance(exc, DataError):
@@ -312,10 +331,63 @@ def convert(src: str | Path, opts: RosbagOptions | None = None) -> tuple[Dataset
         streams["odom0"] = BodyVelocityStream(t, np.array(v) @ FRD_R_FLU.T, np.array(s), sensor_id="odom0")
         sensors.append(Sensor(id="odom0", kind="body_velocity", file="body_velocity.csv",
                               description=f"{odom_topic} twist (child frame = {opts.base_frame}), FLU -> FRD"))
+    texts, producers = {}, []
+    if rows["camera"]:
+        if info is None:
+            notes.append(f"camera: {cam_topic} has no sensor_msgs/CameraInfo topic: its images are skipped "
+                         "(a camera needs a calibration)")
+        else:
+            _camera(rows["camera"], info, cam_topic, extrinsic, notes, sensors, streams, texts, producers)
     meta = DatasetMeta(name=path.stem or path.name, source=f"rosbag {path.name}",
                        master_clock="gnss" if "gnss0" in streams else "imu", sensors=sensors,
                        notes={"rosbag_stamp": opts.stamp, "rosbag_notes": "; ".join(notes)})
-    return Dataset(meta, Recording(streams)), notes
+    return Dataset(meta, Recording(streams), texts=texts, producers=producers), notes
+
+
+def _camera(rows, info, topic, extrinsic, notes, sensors, streams, texts, producers) -> None:
+    """``cam0``: the frames as PNG files (written by a producer), the calibration from CameraInfo (plumb_bob
+    / rational_polynomial's first five), ``body_T_sensor`` from the camera (optical) frame's transform."""
+    from calibration.camera_model import CameraModel, format_camera_yaml
+    from fusion.core.measurements import CameraStream
+    from fusion.tools.dataset import Transform
+
+    t, keep = _times([r[0] for r in rows], "camera", notes)
+    K = np.asarray(info.k if hasattr(info, "k") else info.K, float).reshape(3, 3)
+    D = np.asarray(info.d if hasattr(info, "d") else info.D, float)
+    dist = np.zeros(5)
+    dist[:min(len(D), 5)] = D[:5]
+    texts["cam0_calibration.yaml"] = format_camera_yaml(CameraModel(K, dist, int(info.width), int(info.height)))
+    trans, base_R_cam, how = extrinsic("camera", None, "/tf_static")
+    q = rot_to_quat_wxyz(FRD_R_FLU @ base_R_cam) if how != "identity" else np.array([1.0, 0, 0, 0])
+    paths = np.array([f"cam0/{i:06d}.png" for i in range(len(keep))], dtype=object)
+    frames = [rows[i][2] for i in keep]
+
+    def produce(folder: Path) -> None:
+        import cv2
+
+        (folder / "cam0").mkdir(parents=True, exist_ok=True)
+        for rel, (fmt, data) in zip(paths, frames):
+            if isinstance(fmt, str):  # CompressedImage
+                img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+                if img is None:
+                    raise DataError.at(topic, None, "data", f"cannot decode a {fmt!r} image")
+            else:
+                enc, h, w, step = fmt
+                if enc not in ENCODINGS:
+                    raise DataError.at(topic, None, "encoding", f"unsupported image encoding {enc!r}")
+                dtype, ch = ENCODINGS[enc]
+                row = np.frombuffer(data, np.uint8).reshape(h, step)[:, : w * ch * np.dtype(dtype).itemsize]
+                img = row.view(dtype).reshape(h, w, ch) if ch > 1 else row.view(dtype).reshape(h, w)
+                if enc.startswith("rgb"):
+                    img = img[..., [2, 1, 0, 3][:ch]]
+            cv2.imwrite(str(folder / rel), img)
+
+    producers.append(produce)
+    sensors.append(Sensor(id="cam0", kind="camera", file="cam0.csv", calibration="cam0_calibration.yaml",
+                          body_T_sensor=Transform(translation_m=tuple((FRD_R_FLU @ trans).tolist()),
+                                                  quat_wxyz=tuple((q / np.linalg.norm(q)).tolist())),
+                          description=f"{topic}; extrinsic from {how}"))
+    streams["cam0"] = CameraStream(t, paths, camera_id="cam0")
 
 
 def _times(t: list[float], kind: str, notes: list[str]) -> tuple[np.ndarray, np.ndarray]:
