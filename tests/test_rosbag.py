@@ -103,6 +103,18 @@ def test_round_trip(drive, tmp_path, ros1, tf):
     np.testing.assert_allclose(v.sigma_mps[0], np.sqrt([0.01, 0.02, 0.03]), rtol=1e-12)
 
 
+def test_stamp_record(tmp_path):
+    """--stamp record takes the bag's receive time instead of the header stamp."""
+    m = Msgs(typestore(True))
+    msgs = [("/imu", "sensor_msgs/msg/Imu", 2.0 + 0.01 * k + 0.05, m.imu(2.0 + 0.01 * k, "base_link", (0, 0, 9.8), (0, 0, 0)))
+            for k in range(10)]
+    write_bag(tmp_path / "s.bag", True, msgs)
+    h, _ = rosbag.convert(tmp_path / "s.bag")
+    r, _ = rosbag.convert(tmp_path / "s.bag", rosbag.RosbagOptions(stamp="record"))
+    np.testing.assert_allclose(h.recording.streams["imu0"].stamp_s, 2.0 + 0.01 * np.arange(10), atol=1e-9)
+    np.testing.assert_allclose(r.recording.streams["imu0"].stamp_s, 2.05 + 0.01 * np.arange(10), atol=1e-9)
+
+
 def test_transform_parsing():
     t, R = rosbag.parse_transform("1 2 3 0.3 -0.2 0.1", "x")
     np.testing.assert_allclose(R, euler_zyx_to_rot(0.3, -0.2, 0.1))
@@ -146,8 +158,9 @@ def _converted(drive, tmp_path):
     return ds
 
 
-def test_equal_results_on_bag_and_dataset(drive, tmp_path):
-    """The EKF on the bag (IMU + GNSS, its extra streams left out) equals the EKF on the original dataset."""
+@pytest.mark.parametrize("estimator", ["ekf", "isam2"])
+def test_equal_results_on_bag_and_dataset(drive, tmp_path, estimator):
+    """An estimator on the bag (IMU + GNSS, its extra streams left out) equals it on the original dataset."""
     from fusion.config import Config
     from fusion.estimation.inputs import Ablation
     from fusion.tools.pipeline import run_dataset
@@ -163,11 +176,13 @@ def test_equal_results_on_bag_and_dataset(drive, tmp_path):
     yaw0 = float(np.degrees(rot_to_euler_zyx(quat_wxyz_to_rot(drive.recording.ground_truth.ned_q_body[0]))[0]))
     cfg = Config.model_validate({"sensors": {"orientation": {"enabled": False}, "init": {"heading_deg": yaw0}}})
     ab = Ablation(no_wheel=True)
-    a = run_dataset(drive, "ekf", cfg, ablation=ab)
-    b = run_dataset(ds, "ekf", cfg, ablation=ab)
-    ta, tb = a.trajectories["ekf"], b.trajectories["ekf"]
+    a = run_dataset(drive, estimator, cfg, ablation=ab)
+    b = run_dataset(ds, estimator, cfg, ablation=ab)
+    key = "ekf" if estimator == "ekf" else "smoothed"
+    ta, tb = a.trajectories[key], b.trajectories[key]
     np.testing.assert_allclose(tb.t, ta.t, atol=1e-9, rtol=0)
     np.testing.assert_allclose(tb.p_ned, ta.p_ned, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(tb.q_wxyz, ta.q_wxyz, atol=1e-8, rtol=0)
 
 
 @pytest.mark.parametrize("estimator", ["ekf", "isam2"])
