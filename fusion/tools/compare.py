@@ -305,6 +305,12 @@ def _report(comp: Comparison, inputs: Inputs, cfg: Config, gt: GroundTruth | Non
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
         rep.heading("Health")
         rep.figure(fig, "health state over time (each row holds until the next; docs/architecture.md)")
+        from fusion.tools.outputs import unaided_s
+
+        unaided = {e: unaided_s(r) for e, r in comp.runs.items() if r.health}
+        if any(v > 0 for v in unaided.values()):
+            rep.paragraph("Unaided (DEAD_RECKONING, no absolute position): " + ", ".join(
+                f"{e} {v:.1f} s of {comp.runs[e].timing.get('data_s', float('nan')):.1f} s" for e, v in unaided.items()))
     modelling = next((r.info.get("modelling") for r in comp.runs.values() if r.info.get("modelling")), None)
     if modelling:
         rep.heading("How each estimator models the sensors")
