@@ -147,8 +147,10 @@ def test_errors(drive, tmp_path):
     # the CLI: one line, exit 1, no traceback
     r = CliRunner().invoke(app, ["convert", "rosbag", str(corrupt), str(tmp_path / "out")])
     assert r.exit_code == 1 and "Traceback" not in r.output and "corrupt.bag" in r.output
-    r = CliRunner().invoke(app, ["convert", "rosbag", str(good), str(tmp_path / "out"), "--topic", "camera=/x"])
+    r = CliRunner().invoke(app, ["convert", "rosbag", str(good), str(tmp_path / "out"), "--topic", "lidar=/x"])
     assert r.exit_code == 1 and "KIND=NAME" in r.output
+    r = CliRunner().invoke(app, ["convert", "rosbag", str(good), str(tmp_path / "out"), "--topic", "camera=/x"])
+    assert r.exit_code == 1 and "topic /x is not in the bag" in r.output and not (tmp_path / "out").exists()
 
 
 def _converted(drive, tmp_path):
