@@ -138,6 +138,8 @@ class Preprocessor:
         if isinstance(record, WheelSpeed):
             if record.sensor_id != self.setup.wheel_id or not self.cfg.sensors.wheel.enabled:
                 return self._ignore(record.sensor_id)
+            if self.setup.body_velocity_id is not None and self.cfg.sensors.body_velocity.enabled:
+                return self._ignore(record.sensor_id)  # the odometry's body velocity is used instead
             return [WheelReady(float(record.stamp_s), float(record.speed_mps) * self.cfg.sensors.wheel.scale)]
         if isinstance(record, VoPosition):
             if record.sensor_id != self.setup.vo_position_id or not self.cfg.sensors.vo_position.enabled:
