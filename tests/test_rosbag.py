@@ -115,6 +115,22 @@ def test_stamp_record(tmp_path):
     np.testing.assert_allclose(r.recording.streams["imu0"].stamp_s, 2.05 + 0.01 * np.arange(10), atol=1e-9)
 
 
+def test_no_fix_with_nan_position(tmp_path):
+    """NavSatFix NO_FIX messages with NaN positions are dropped (noted); the rest become INVALID/GPS fixes."""
+    m = Msgs(typestore(False))
+    msgs = [("/imu", "sensor_msgs/msg/Imu", 1.0 + 0.1 * k, m.imu(1.0 + 0.1 * k, "base_link", (0, 0, 9.8), (0, 0, 0)))
+            for k in range(5)]
+    msgs += [("/fix", "sensor_msgs/msg/NavSatFix", 1.05, m.navsatfix(1.05, "gps", np.nan, np.nan, np.nan, -1)),
+             ("/fix", "sensor_msgs/msg/NavSatFix", 1.15, m.navsatfix(1.15, "gps", 48.0, 11.0, 500.0, -1)),
+             ("/fix", "sensor_msgs/msg/NavSatFix", 1.25, m.navsatfix(1.25, "gps", 48.0, 11.0, 500.0, 0))]
+    msgs.sort(key=lambda r: r[2])
+    write_bag(tmp_path / "f_mcap", False, msgs)
+    ds, notes = rosbag.convert(tmp_path / "f_mcap")
+    g = ds.recording.streams["gnss0"]
+    assert g.fix_quality.tolist() == [0, 1] and any("1 fixes without a finite position" in n for n in notes)
+    assert np.isnan(g.sigma_ned_m).all()  # position_covariance_type 0: unknown
+
+
 def test_transform_parsing():
     t, R = rosbag.parse_transform("1 2 3 0.3 -0.2 0.1", "x")
     np.testing.assert_allclose(R, euler_zyx_to_rot(0.3, -0.2, 0.1))

@@ -303,6 +303,11 @@ def convert(src: str | Path, opts: RosbagOptions | None = None) -> tuple[Dataset
             arm_flu, how = arm_opt, "--gnss-lever-arm"
         else:
             arm_flu, _, how = extrinsic("gnss", None, "--gnss-lever-arm")
+        finite = [r for r in rows["gnss"] if np.isfinite([r[2].latitude, r[2].longitude, r[2].altitude]).all()]
+        if len(finite) < len(rows["gnss"]):  # NO_FIX messages often carry NaN positions
+            notes.append(f"gnss: {len(rows['gnss']) - len(finite)} fixes without a finite position dropped")
+        rows["gnss"] = finite
+    if rows["gnss"]:
         t, keep = _times([r[0] for r in rows["gnss"]], "gnss", notes)
         g = [rows["gnss"][i][2] for i in keep]
         fq = np.array([int(NAVSAT_STATUS.get(int(m.status.status), FixQuality.GPS)) for m in g])
