@@ -22,6 +22,60 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
                   help="IMU + GNSS + camera trajectory estimation: convert, validate and inspect datasets.")
 
 
+_DEBUG = False  # set by the global --debug option
+
+
+def _version(value: bool) -> None:
+    if value:
+        from fusion import __version__
+
+        typer.echo(f"fusion {__version__}")
+        raise typer.Exit()
+
+
+class _NoteHandler:
+    """Prints the library's warnings (``fusion.*`` loggers: leftovers removed, ...) as ``note:`` lines."""
+
+    @staticmethod
+    def install() -> None:
+        import logging
+
+        class Handler(logging.Handler):
+            def emit(self, record):
+                typer.echo(f"note: {record.getMessage()}", err=True)
+
+        root = logging.getLogger("fusion")
+        if not any(type(h).__name__ == "Handler" and getattr(h, "_fusion_cli", False) for h in root.handlers):
+            h = Handler(logging.WARNING)
+            h._fusion_cli = True
+            root.addHandler(h)
+        root.setLevel(logging.WARNING)
+        root.propagate = False
+
+
+@app.callback()
+def _main(
+    debug: Annotated[bool, typer.Option("--debug", help="print the traceback of an error")] = False,
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="print the version and exit")] = False,
+) -> None:
+    """IMU + GNSS + camera trajectory estimation: convert, validate and inspect datasets."""
+    global _DEBUG
+    _DEBUG = debug
+    _NoteHandler.install()
+
+
+def _os_message(exc: OSError) -> str:
+    """``path: reason`` of an OS error (permission, a folder where a file was expected, disk full, ...)."""
+    what = exc.strerror or type(exc).__name__
+    if isinstance(exc, IsADirectoryError):
+        what = "is a folder, expected a file"
+    elif isinstance(exc, PermissionError):
+        what = "permission denied"
+    where = f"{exc.filename}: " if exc.filename else ""
+    return f"{where}{what}" + (f" (and {exc.filename2})" if getattr(exc, "filename2", None) else "")
+
+
 def _fail(message: str, code: int = 1) -> None:
     from rich.console import Console
 
@@ -36,12 +90,26 @@ def _handle_errors(fn):
 
         try:
             return fn(*args, **kwargs)
-        except FusionError as exc:
-            _fail(str(exc).replace("[", r"\["))
-        except FileExistsError as exc:
-            _fail(str(exc))
-        except KeyboardInterrupt:
-            _fail("interrupted; no partial output was left", 130)
+        except (typer.Exit, typer.Abort, typer.TyperException):  # typer's own exits and usage errors
+            raise
+        except BaseException as exc:
+            if _DEBUG and not isinstance(exc, SystemExit):
+                import traceback
+
+                traceback.print_exc()
+            if isinstance(exc, FusionError):
+                _fail(str(exc).replace("[", r"\["))
+            if isinstance(exc, FileExistsError):
+                _fail(str(exc).replace("[", r"\["))
+            if isinstance(exc, KeyboardInterrupt):
+                _fail("interrupted; no partial output was left", 130)
+            if isinstance(exc, OSError):
+                _fail(_os_message(exc).replace("[", r"\["))
+            if isinstance(exc, Exception):  # a bug: one line, the traceback with --debug
+                msg = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+                _fail(msg.replace("[", r"\[") + ("" if _DEBUG else " (internal error; `fusion --debug ...` "
+                                                  "shows the traceback)"))
+            raise
 
     return wrapper
 
@@ -83,8 +151,10 @@ def convert(
 ) -> None:
     """Convert a recorded dataset into the project's dataset format (written atomically)."""
     from fusion.tools import convert as conv
-    from fusion.tools.dataset import write_dataset
+    from fusion.tools.dataset import check_dataset_target, write_dataset
 
+    inputs = [p for p in (None if fmt == SourceFormat.KITTI_GTSAM and src == "default" else src, ground_truth) if p]
+    check_dataset_target(out_dir, overwrite=force, protect=inputs)  # before the conversion starts
     if fmt == SourceFormat.ROSBAG:
         dataset, messages = conv.convert_rosbag(src, topic or [], stamp=stamp, imu_extrinsic=imu_extrinsic,
                                                 gnss_lever_arm=gnss_lever_arm, heading=heading,
@@ -92,7 +162,7 @@ def convert(
     else:
         dataset, messages = conv.convert(fmt.value, src, ground_truth=ground_truth, gnss_file=gnss_file, strict=strict,
                                          rate_hz=rate, gyro_unit=gyro_unit, accel_unit=accel_unit)
-    write_dataset(dataset, out_dir, overwrite=force)
+    write_dataset(dataset, out_dir, overwrite=force, protect=inputs)
     for m in messages:
         typer.echo(f"note: {m}")
     counts = ", ".join(f"{k} {len(s)}" for k, s in dataset.recording.streams.items())
@@ -160,7 +230,10 @@ def simulate(
 
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate as run_simulation
-    from fusion.tools.dataset import write_dataset
+    from fusion.tools.dataset import check_dataset_target, write_dataset
+
+    inputs = [p for p in (scenario if Path(scenario).is_file() else None, config) if p]
+    check_dataset_target(out_dir, overwrite=force, protect=inputs)  # before the simulation starts
 
     overrides = {}
     if duration is not None:
@@ -179,7 +252,7 @@ def simulate(
 
             raise ConfigError(f"scenario {scen.name}: {exc}") from None
         status.update("writing")
-        write_dataset(dataset, out_dir, overwrite=force)
+        write_dataset(dataset, out_dir, overwrite=force, protect=inputs)
     counts = ", ".join(f"{k} {len(s)}" for k, s in dataset.recording.streams.items())
     typer.echo(f"wrote {out_dir}: {scen.name}, {scen.duration_s:g} s, seed {seed}: {counts}")
 
@@ -258,11 +331,17 @@ def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
     from fusion.errors import ConfigError
 
     out = []
+    import math
+
     for v in values:
         try:
             a, b = (float(x) for x in v.split(":"))
         except ValueError:
             raise ConfigError(f"--gnss-outage '{v}': expected T0:T1 in seconds from the start") from None
+        if not (math.isfinite(a) and math.isfinite(b)):
+            raise ConfigError(f"--gnss-outage '{v}': T0 and T1 must be finite numbers of seconds")
+        if a < 0:
+            raise ConfigError(f"--gnss-outage '{v}': T0 must be >= 0 (seconds from the start of the data)")
         if not b > a:
             raise ConfigError(f"--gnss-outage '{v}': T1 must be after T0")
         out.append((a, b))
@@ -304,7 +383,7 @@ def run(
         from fusion.estimation.ekf_cpp import backend_line
 
         typer.echo(backend_line(cfg.ekf.backend))  # (an unbuilt cpp backend is a one-line error here)
-    check_replaceable(out, force)
+    check_replaceable(out, force, protect=[dataset, config, vo])
     p = _prepare_dataset(dataset, cfg, ablation, vo)
     with Progress(transient=True) as bar:
         task = bar.add_task(f"{estimator.value}", total=1.0)
@@ -365,7 +444,7 @@ def compare(
         raise ConfigError(f"--estimators: unknown {', '.join(bad) or '(empty)'} (choose from "
                           f"{', '.join(x.value for x in Estimator)})")
     cfg, ablation, _ = _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss)
-    check_replaceable(out, force)
+    check_replaceable(out, force, protect=[dataset, config, vo])
     p = _prepare_dataset(dataset, cfg, ablation, vo)
     labelled = [(lab.t0_s, lab.t1_s) for lab in p.ds.meta.labels if lab.kind == "gnss_outage"]
     windows = labelled + [(p.t_start + a, p.t_start + b) for a, b in ablation.gnss_outages]
@@ -403,6 +482,72 @@ def export(
 
     for p in export_run(run_dir, out, fmt, frame, dataset, force=force):
         typer.echo(f"wrote {p}")
+class BatchBackend(StrEnum):
+    LOCAL = "local"
+    RAY = "ray"
+
+
+@app.command()
+@_handle_errors
+def batch(
+    inputs: Annotated[list[str], typer.Argument(help="dataset folders, globs (quoted) or text files listing dataset "
+                                                     "folders, one a line (bag files: convert them first)")],
+    out: Annotated[Path, typer.Option(help="output folder: OUT/<name>/ per recording, summary.csv, summary.html")],
+    estimator: Annotated[Optional[list[str]], typer.Option(help="estimator (repeatable or comma list); one: what "
+                                                           "`fusion run` writes, several: what `fusion compare` "
+                                                           "writes")] = None,
+    config: _CONFIG = None,
+    backend: Annotated[BatchBackend, typer.Option(help="local: a process pool; ray: one Ray task per "
+                                                  "recording")] = BatchBackend.LOCAL,
+    address: Annotated[Optional[str], typer.Option(help="ray: 'auto' (a running cluster) or ray://HOST:PORT; "
+                                                   "default: start a local Ray instance")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="recordings at once (local, or a local Ray instance's CPUs); "
+                                                   "default: the cores here")] = None,
+) -> None:
+    """Many recordings at once, resumable: done ones are skipped, a broken one is reported (docs/scale.md)."""
+    from rich.console import Console
+
+    from fusion.tools.batch import resolve_inputs, run_batch
+
+    names = [e.strip() for v in (estimator or ["isam2"]) for e in v.split(",") if e.strip()]
+    if address is not None and backend != BatchBackend.RAY:
+        from fusion.errors import ConfigError
+
+        raise ConfigError("--address needs --backend ray")
+    recordings, notes = resolve_inputs(inputs)
+    for n in notes:
+        typer.echo(f"note: {n}", err=True)
+    console = Console(stderr=True, highlight=False, soft_wrap=True)
+    state = {"k": 0, "n": len(recordings), "bar": None}
+
+    def on_start(n_todo: int) -> None:
+        if console.is_terminal and n_todo:
+            from rich.progress import Progress
+
+            state["bar"] = Progress(console=console, transient=True)
+            state["bar"].start()
+            state["task"] = state["bar"].add_task(f"{backend.value}", total=n_todo)
+
+    def on_outcome(o) -> None:
+        state["k"] += 1
+        what = {"done": f"{o.record.get('wall_s', float('nan')):.1f} s", "skipped": "finished earlier",
+                "failed": o.error}[o.status]
+        (state["bar"].console if state["bar"] else console).print(
+            f"[{state['k']}/{state['n']}] {o.status} {o.name}: {what}", markup=False)
+        if state["bar"] is not None and o.status != "skipped":
+            state["bar"].advance(state["task"])
+
+    try:
+        res = run_batch(recordings, out, names, config, backend.value, address, workers, on_outcome, on_start)
+    finally:
+        if state["bar"] is not None:
+            state["bar"].stop()
+    if res.startup_s:
+        typer.echo(f"ray start-up {res.startup_s:.1f} s")
+    typer.echo(f"summary: {out / 'summary.csv'}, {out / 'summary.html'} ({res.wall_s:.1f} s)")
+    typer.echo(f"done {res.count('done')} / failed {res.count('failed')} / skipped {res.count('skipped')}")
+    if res.count("failed"):
+        raise typer.Exit(1)
 
 
 @app.command("vo")
@@ -476,6 +621,12 @@ def evaluate(
     from fusion.errors import ConfigError, EstimatorError
     from fusion.tools.tum import read_tum
 
+    import math
+
+    if not (math.isfinite(rpe_delta) and rpe_delta > 0):
+        raise ConfigError(f"--rpe-delta {rpe_delta:g}: must be a positive length [m]")
+    if max_gap is not None and not (math.isfinite(max_gap) and max_gap > 0):
+        raise ConfigError(f"--max-gap {max_gap:g}: must be a positive time [s]")
     te, pe, qe = read_tum(estimate)
     tr, pr, qr = read_tum(reference)
     try:

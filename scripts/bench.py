@@ -310,17 +310,17 @@ def estimators_kitti00() -> None:
     """Real-time factor and update latency on KITTI 00 (10 Hz keyframes): EKF, isam2, fixed-lag, online, batch;
     peer: a straightforward iSAM2 loop (default params, full calculateEstimate() every keyframe)."""
     from fusion.core.metrics import evaluate
-    from fusion.estimation.api import run_estimator
-    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.pipeline import prepare, run_prepared
 
     with tempfile.TemporaryDirectory() as tmp:
         ds, cfg = _kitti(tmp)
         gt = ds.recording.ground_truth
         for dec in (1, 10):
-            inp = prepare_inputs(ds, cfg, Ablation(gnss_decimate=dec))
+            p = prepare(ds, cfg, Ablation(gnss_decimate=dec))
             print(f"  --gnss-decimate {dec}")
             for name in ("ekf", "isam2", "fixed-lag", "online", "batch"):
-                r = run_estimator(name, inp, cfg)
+                r = run_prepared(p, name)
                 t = r.timing
                 figs = []
                 for key, tr in r.trajectories.items():
@@ -397,16 +397,15 @@ def _naive_isam2(ds, cfg) -> None:
 def fixed_lag_latency() -> None:
     """fixed-lag update latency against drive length (simulated urban-loop, 1 / 5 / 20 min): flat is the goal."""
     from fusion.config import Config
-    from fusion.estimation.graph import run_graph
-    from fusion.estimation.inputs import prepare_inputs
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate
+    from fusion.tools.pipeline import run_dataset
 
     cfg = Config()
     for minutes in (1, 5, 20):
         ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0 * minutes}), 0)
         for mode in ("fixed-lag", "isam2"):
-            r = run_graph(prepare_inputs(ds, cfg), cfg, mode)
+            r = run_dataset(ds, mode, cfg)
             t = r.timing
             print(f"  {minutes:3d} min {mode:9s}: update p50 {t['update_ms_p50']:6.2f} ms, p99 {t['update_ms_p99']:7.2f} ms, "
                   f"{t['realtime_factor']:5.0f}x real time")
@@ -648,27 +647,25 @@ def accuracy() -> None:
     """Accuracy figures of docs/accuracy.md not in estimators_kitti00: simulated 10-min urban loop, tunnel
     drift with/without (synthetic) VO, comma2k19 and the planetary rover (when ../shared/data is present)."""
     from fusion.config import Config, load_config
-    from fusion.estimation.api import run_estimator
-    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.estimation.inputs import Ablation
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate
     from fusion.sim.vo import synthetic_vo
+    from fusion.tools.pipeline import run_dataset
 
     cfg = Config()
     ds, _ = simulate(load_scenario("urban-loop"), 1)
-    inp = prepare_inputs(ds, cfg, Ablation(no_wheel=True))
     print("  simulated urban-loop, 600 s, seed 1, no wheel speed")
     for name in ("ekf", "isam2", "batch"):
-        print(_ate_line(name, run_estimator(name, inp, cfg), ds.recording.ground_truth))
+        print(_ate_line(name, run_dataset(ds, name, cfg, ablation=Ablation(no_wheel=True)), ds.recording.ground_truth))
 
     ds, m = simulate(load_scenario("tunnel", {"wheel": {"enabled": False}}), 0)
     gt = ds.recording.ground_truth
     vo = tuple(synthetic_vo(gt, 10.0, 0.1, 2.0, np.random.default_rng(0)))
     driven = float(np.diff(np.interp([60.0, 120.0], m.t, m.distance))[0])
     for label, v in (("without VO", ()), ("with VO", vo)):
-        inp = prepare_inputs(ds, cfg, vo=v)
         for name in ("ekf", "isam2"):
-            r = run_estimator(name, inp, cfg)
+            r = run_dataset(ds, name, cfg, vo=v)
             tr = r.trajectories["ekf" if name == "ekf" else "filtered"]
             k = np.searchsorted(tr.t, 119.9)
             e = np.linalg.norm(tr.p_ned[k, :2] - gt.ned_p_body[np.searchsorted(gt.stamp_s, tr.t[k]), :2])
@@ -687,10 +684,9 @@ def accuracy() -> None:
         with tempfile.TemporaryDirectory() as tmp:  # through the files, as `fusion convert` + `fusion run`
             ds = read_dataset(write_dataset(conv.convert(fmt, str(shared / src))[0], Path(tmp) / "ds"))
         c = load_config(config)
-        inp = prepare_inputs(ds, c)
         print(f"  {fmt}")
         for name in ("ekf", "isam2"):
-            print(_ate_line(name, run_estimator(name, inp, c), ds.recording.ground_truth))
+            print(_ate_line(name, run_dataset(ds, name, c), ds.recording.ground_truth))
         if fmt == "planetary-rover":  # what the two corrections do, EKF: VO positions as fixes, no VO, raw clocks
             _rover_ablation(ds, c)
 
@@ -698,8 +694,9 @@ def accuracy() -> None:
 def _rover_ablation(ds, c) -> None:
     from dataclasses import replace
 
-    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.estimation.inputs import Ablation
     from fusion.tools.compare import run_comparison
+    from fusion.tools.pipeline import prepare
 
     gt = ds.recording.ground_truth
     fixes = c.model_copy(update={"sensors": c.sensors.model_copy(update={
@@ -711,7 +708,7 @@ def _rover_ablation(ds, c) -> None:
                                ("VO positions as fixes", ds, fixes, Ablation()),
                                ("no VO", ds, c, Ablation(no_vo=True)),
                                ("raw clocks, VO positions as fixes (before)", raw, fixes, Ablation())):
-        m = run_comparison(prepare_inputs(d, cfg, abl), cfg, ["ekf"], gt, []).metrics["ekf"]  # as fusion compare
+        m = run_comparison(prepare(d, cfg, abl), ["ekf"], []).metrics["ekf"]  # as fusion compare
         print(f"    ekf, {label:42s}: horizontal {m['ate']['horizontal']['rmse']:.2f} m, rotation "
               f"{m['ate']['rotation_deg']['rmse']:.1f} deg, NEES {m['consistency']['position_horizontal']['mean']:.1f}")
 
@@ -721,12 +718,12 @@ def tunnel_rendered_vo() -> None:
     """Tunnel (60 s GNSS outage) with rendered 10 fps images and the real VO: filtered drift at the end of the
     outage, EKF and isam2, with and without VO (wheel speed off). About 2 minutes."""
     from fusion.config import Config
-    from fusion.estimation.api import run_estimator
-    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.estimation.inputs import Ablation
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate
     from fusion.tools.dataset import read_dataset, write_dataset
-    from fusion.tools.vo_run import body_R_cam, run_vo
+    from fusion.tools.pipeline import run_dataset
+    from fusion.tools.vo_run import run_vo
 
     cfg = Config()
     scen = load_scenario("tunnel", {"camera": {"enabled": True, "rate_hz": 10.0}})
@@ -739,9 +736,9 @@ def tunnel_rendered_vo() -> None:
         d = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt.ned_p_body, axis=0), axis=1))])
         driven = float(np.interp(120.0, gt.stamp_s, d) - np.interp(60.0, gt.stamp_s, d))
         for label, v in (("without VO", ()), ("with VO", tuple(res.measurements))):
-            inp = prepare_inputs(ds, cfg, Ablation(no_wheel=True), vo=v, body_R_cam=body_R_cam(cam))
             for name in ("ekf", "isam2"):
-                tr = run_estimator(name, inp, cfg).trajectories["ekf" if name == "ekf" else "filtered"]
+                r = run_dataset(ds, name, cfg, ablation=Ablation(no_wheel=True), vo=v)
+                tr = r.trajectories["ekf" if name == "ekf" else "filtered"]
                 k = np.searchsorted(tr.t, 119.9)
                 e = np.linalg.norm(tr.p_ned[k, :2] - gt.ned_p_body[np.searchsorted(gt.stamp_s, tr.t[k]), :2])
                 print(f"  tunnel ({driven:.0f} m in the outage), {label:10s} {name:5s} filtered drift {e:6.2f} m = "
@@ -933,9 +930,8 @@ def wheel_scale() -> None:
     the EKF's position NEES with a 1 % error, naive (50 Hz, no scale in the sigma) and as configured (2 Hz)."""
     from fusion.config import Config
     from fusion.core.metrics import nees
-    from fusion.estimation import graph as G
-    from fusion.estimation.ekf_runner import run_ekf
-    from fusion.estimation.inputs import Ablation, prepare_inputs
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.pipeline import run_dataset
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate
 
@@ -948,9 +944,9 @@ def wheel_scale() -> None:
         e = np.column_stack([tr.p_ned[:, 1] - gt.ned_p_body[j, 1], tr.p_ned[:, 0] - gt.ned_p_body[j, 0]])
         return e, float(np.sqrt(np.mean(np.sum(e**2, 1))))
 
-    r = G.run_graph(prepare_inputs(ds, cfg), cfg, "isam2")
+    r = run_dataset(ds, "isam2", cfg)
     note = next(n for n in r.notes if n.startswith("wheel-speed scale estimated"))
-    r_nw = G.run_graph(prepare_inputs(ds, cfg, Ablation(no_wheel=True)), cfg, "isam2")
+    r_nw = run_dataset(ds, "isam2", cfg, ablation=Ablation(no_wheel=True))
     print(f"  graph, 3 % scale error: {note.split(' (')[0]} (true {1 / 1.03:.4f}); smoothed horizontal error "
           f"{h_err(r.trajectories['smoothed'])[1]:.3f} m with wheel, {h_err(r_nw.trajectories['smoothed'])[1]:.3f} m without")
     ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 180.0, "wheel": {"scale_error": 0.01}}), 2)
@@ -960,7 +956,7 @@ def wheel_scale() -> None:
         "sensors": cfg.sensors.model_copy(update={"wheel": cfg.sensors.wheel.model_copy(update={"scale_sigma": 0.0})})})
     for label, c, ab in (("naive", naive, Ablation()), ("as configured", cfg, Ablation()),
                          ("without wheel", cfg, Ablation(no_wheel=True))):
-        tr = run_ekf(prepare_inputs(ds, c, ab), c.ekf).trajectories["ekf"]
+        tr = run_dataset(ds, "ekf", c, ablation=ab).trajectories["ekf"]
         e, rmse = h_err(tr)
         print(f"  EKF, 1 % scale error, {label:13s}: horizontal error {rmse:.3f} m, mean NEES "
               f"{float(nees(e, tr.doc_cov[:, :2, :2]).mean()):.2f}")
@@ -1110,6 +1106,257 @@ def euroc_gnss_free() -> None:
                 print(f"  {title}, {est}: ATE {m['ate']['rmse']:.3f} m ({m['align']}-aligned, scale "
                       f"{m['alignment']['scale']:.3g}) over {dist:.1f} m driven; unaligned end error {end:.1f} m "
                       f"= {100 * end / max(dist, 1e-9):.0f} % of distance")
+_CHILD_CPU = [0.0]  # CPU time [s] of the last _fusion_cli command and every process it waited for
+
+
+def _fusion_cli(*args, check: bool = True) -> float:
+    """Wall time [s] of one `fusion ...` command in its own interpreter (as a user runs it); its CPU time
+    (with its reaped descendants: the batch's workers, not Ray's daemons) goes to _CHILD_CPU[0]."""
+    import resource
+    import subprocess
+
+    def child_cpu() -> float:
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return ru.ru_utime + ru.ru_stime
+
+    t0, c0 = time.perf_counter(), child_cpu()
+    r = subprocess.run([sys.executable, "-m", "fusion.cli", *map(str, args)], cwd=ROOT, stdout=subprocess.DEVNULL,
+                       stderr=subprocess.PIPE, text=True)
+    if check and r.returncode != 0:
+        raise RuntimeError(f"fusion {' '.join(map(str, args))}: {r.stderr.strip()}")
+    _CHILD_CPU[0] = child_cpu() - c0
+    return time.perf_counter() - t0
+
+
+def _markers(out: Path) -> list[dict]:
+    import json
+
+    return [json.loads(p.read_text()) for p in sorted(out.glob("*/batch.json"))]
+
+
+@case
+def batch_fleet() -> None:
+    """fusion batch on 8 simulated 2-minute drives: local pool and Ray (2 workers) against one-by-one `fusion run`; Ray's start-up."""
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.batch import process_recording, resolve_inputs
+    from fusion.tools.dataset import write_dataset
+
+    print(f"  load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())} ({os.cpu_count()} cores)")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        scen = load_scenario("urban-loop", {"duration_s": 120.0})
+        for k in range(8):
+            write_dataset(simulate(scen, k)[0], tmp / "fleet" / f"drive{k}")
+        recs, _ = resolve_inputs([str(tmp / "fleet" / "*")])
+        t_one = t_inproc = t_local = t_ray = float("inf")
+        cpu_one = cpu_local = 0.0
+        for k in range(2):  # best of 2 rounds, the four ways interleaved (the machine may be shared)
+            t, c = 0.0, 0.0
+            for r in recs:
+                t += _fusion_cli("run", r.path, "--out", tmp / f"one{k}" / r.name)
+                c += _CHILD_CPU[0]
+            t_one, cpu_one = min(t_one, t), c
+            t0 = time.perf_counter()
+            for r in recs:  # the same work in one process, one after the other: no interpreter start-ups
+                process_recording(r.path, tmp / f"inproc{k}" / r.name, ["isam2"], None)
+            t_inproc = min(t_inproc, time.perf_counter() - t0)
+            t_local = min(t_local, _fusion_cli("batch", tmp / "fleet" / "*", "--out", tmp / f"local{k}", "--workers", 2))
+            cpu_local = _CHILD_CPU[0]
+            t_ray = min(t_ray, _fusion_cli("batch", tmp / "fleet" / "*", "--out", tmp / f"ray{k}", "--backend", "ray",
+                                           "--workers", 2, check=False))
+        ray_ok = len(_markers(tmp / "ray0")) == 8
+        import importlib.util
+
+        if ray_ok and importlib.util.find_spec("ray"):
+            import ray
+
+            from fusion.tools.batch import start_ray
+
+            t0 = time.perf_counter()
+            start_ray(None, 2)
+            ray.get(ray.remote(lambda: 0).remote())
+            t_init = time.perf_counter() - t0
+            ray.shutdown()
+        marks = _markers(tmp / "local0")
+        cpu = float(np.mean([m["cpu_s"] for m in marks]))
+        wall = float(np.mean([m["wall_s"] for m in marks]))
+        print(f"  one-by-one fusion run (8 processes in turn): {t_one:6.2f} s")
+        print(f"  in one process, in turn (no start-ups)     : {t_inproc:6.2f} s")
+        print(f"  fusion batch --backend local --workers 2   : {t_local:6.2f} s   {t_one / t_local:4.2f}x one-by-one "
+              f"(goal >= 1.6x: {'met' if t_one / t_local >= 1.6 else 'missed'}), {t_inproc / t_local:4.2f}x in-process")
+        if ray_ok:
+            print(f"  fusion batch --backend ray --workers 2     : {t_ray:6.2f} s   {t_one / t_ray:4.2f}x one-by-one "
+                  f"(goal >= 1.5x: {'met' if t_one / t_ray >= 1.5 else 'missed'}), {t_inproc / t_ray:4.2f}x in-process")
+            print(f"  Ray start-up (ray.init of 2 CPUs + a first task), alone: {t_init:.2f} s")
+        else:
+            print("  ray: not installed or failed (pip install '.[ray]')")
+        rss = max(m.get("worker_max_rss_mb", float("nan")) for m in marks)
+        jobs = sum(m["cpu_s"] for m in marks)
+        idle = cpu_local + jobs / 2  # the driver's work is serial (start, summary), the jobs split over 2 cores
+        print(f"  CPU time: one-by-one {cpu_one:.1f} core-s; fusion batch local: driver {cpu_local:.1f} core-s + jobs "
+              f"{jobs:.1f} core-s. On 2 idle cores that is about {idle:.1f} s against {cpu_one:.1f} s, "
+              f"{cpu_one / idle:.2f}x (an estimate from CPU times, not a measurement; worker start-up not counted)")
+        print(f"  per recording (local): {wall:.2f} s wall, {cpu:.2f} core-s for 120 s of data "
+              f"({cpu / 120 * 3600:.0f} core-s per drive-hour), worker peak resident memory {rss:.0f} MB")
+    print(f"  load average after : {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+
+
+@case
+def cost_per_recording() -> None:
+    """Core-seconds per recording through fusion batch (local, 1 worker) on real drives and a simulated camera drive."""
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.dataset import write_dataset
+
+    print(f"  load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        runs = [("KITTI 00 (car, IMU 100 Hz + GPS 1 Hz)", "k00", ["--config", ROOT / "data" / "configs" / "kitti00.yaml"])]
+        _fusion_cli("convert", "kitti-gtsam", "default", tmp / "src" / "k00", "--ground-truth",
+                    ROOT / "data" / "kitti00_groundtruth")
+        for title, fmt, src, name, extra in (
+                ("comma2k19 (car, IMU + GNSS 10 Hz + CAN speed)", "comma2k19", "comma2k19_example1", "comma", []),
+                ("planetary rover (IMU + GNSS + VO positions)", "planetary-rover", "planetary_rover", "rover",
+                 ["--config", ROOT / "data" / "configs" / "planetary-rover.yaml"])):
+            if (_shared() / src).exists():
+                _fusion_cli("convert", fmt, _shared() / src, tmp / "src" / name)
+                runs.append((title, name, extra))
+        write_dataset(simulate(load_scenario("urban-loop", {"duration_s": 20.0, "camera": {"enabled": True}}), 3)[0],
+                      tmp / "src" / "cam")
+        runs.append(("simulated urban loop with the front camera (VO runs), 20 s", "cam", []))
+        for title, name, extra in runs:
+            out = tmp / f"out-{name}"
+            _fusion_cli("batch", tmp / "src" / name, "--out", out, "--workers", 1, *extra)
+            m = _markers(out)[0]
+            print(f"  {title}: {m['duration_s']:.0f} s of data, {m['cpu_s']:.2f} core-s "
+                  f"({m['cpu_s'] / m['duration_s'] * 3600:.0f} core-s per drive-hour), wall {m['wall_s']:.2f} s, "
+                  f"peak resident {m.get('worker_max_rss_mb', float('nan')):.0f} MB")
+    print(f"  load average after : {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+BEFORE_SESSION_CORE = "130d638"  # the last commit before the streaming session core (issue 14)
+
+
+class _NullFilter:
+    """The EKF interface doing nothing: a session driving it costs exactly the session core's own work."""
+
+    def __init__(self, *a) -> None:
+        self._x, self._P = np.zeros(7), np.eye(7)
+
+    def initialization(self, x0, p0) -> None:
+        self._x = np.asarray(x0, float).copy()
+
+    def predict(self, *a) -> None:
+        pass
+
+    def state(self):
+        return self._x.copy()
+
+    def covariance(self):
+        return self._P.copy()
+
+    def __getattr__(self, name):  # every update: an accepted record
+        from fusion.estimation.result import UpdateRecord
+
+        return lambda *a, **k: UpdateRecord(0.0, name, (), 0.0, 1, True, "")
+
+
+@case
+def session_core() -> None:
+    """The streaming session core against the design before it (commit BEFORE_SESSION_CORE, run side by side
+    from a git worktree): KITTI 00 every fix and 1 in 10, in-process real-time factor (run.json) and the whole
+    `fusion run` process, accuracy; the session core's own cost per pushed IMU record."""
+    import json
+    import subprocess
+
+    from fusion.config import Config
+    from fusion.estimation.session import open_session
+    from fusion.tools.pipeline import prepare, replay
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        ds, cfg = _kitti(str(tmp))
+        old = tmp / "before"
+        have_old = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), BEFORE_SESSION_CORE],
+                                  capture_output=True).returncode == 0
+        if not have_old:
+            print(f"  (no git worktree of {BEFORE_SESSION_CORE}: the previous design is not measured)")
+        conf = str(ROOT / "data" / "configs" / "kitti00.yaml")
+        try:
+            for dec in (1, 10):
+                print(f"  KITTI 00 --gnss-decimate {dec}")
+                for est in ("ekf", "isam2", "fixed-lag"):
+                    row = {}
+                    for label, root in (("now", ROOT), ("before", old if have_old else None)):
+                        if root is None:
+                            continue
+                        out = tmp / f"{label}-{est}-{dec}"
+                        env = {**os.environ, "PYTHONPATH": str(root)}
+                        t0 = time.perf_counter()
+                        subprocess.run([sys.executable, "-m", "fusion.cli", "run", str(tmp / "k00"), "--estimator", est,
+                                        "--config", conf, "--gnss-decimate", str(dec), "--out", str(out)],
+                                       check=True, capture_output=True, cwd=root, env=env)
+                        wall = time.perf_counter() - t0
+                        run = json.loads((out / "run.json").read_text())
+                        met = json.loads((out / "metrics.json").read_text())[est]
+                        row[label] = (run["timing"]["realtime_factor"], run["timing"]["data_s"] / wall,
+                                      met["ate"]["rmse"], met["ate"]["horizontal"]["rmse"])
+                    now = row["now"]
+                    line = (f"    {est:9s} now: {now[0]:6.0f}x in process, {now[1]:5.0f}x whole process, ATE {now[2]:.4f} m"
+                            f" (h {now[3]:.4f})")
+                    if "before" in row:
+                        b = row["before"]
+                        line += (f" | before: {b[0]:6.0f}x, {b[1]:5.0f}x, ATE {b[2]:.4f} m | ratio now/before:"
+                                 f" {now[0] / b[0]:.2f} in process, {now[1] / b[1]:.2f} whole, ATE {now[2] / b[2]:.4f}")
+                    print(line)
+        finally:
+            if have_old:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
+        # the core's own cost per record: a session whose filter does nothing, and the real ones
+        p = prepare(ds, cfg)
+        records = list(p.records())
+        n_imu = sum(1 for r in records if type(r).__name__ == "ImuSample")
+        for label, est, kw in (("session core alone (no-op filter)", "ekf", {"backend": _NullFilter}),
+                               ("EKF, numpy filter", "ekf", {"backend": None, "cfg": "python"}),
+                               ("EKF, C++ filter", "ekf", {"backend": None, "cfg": "cpp"}),
+                               ("isam2", "isam2", {})):
+            c = cfg
+            if kw.get("cfg"):
+                c = cfg.model_copy(update={"ekf": cfg.ekf.model_copy(update={"backend": kw["cfg"]})})
+
+            def once():
+                replay(records, open_session(est, c, setup=p.setup(), datum=p.datum, backend=kw.get("backend")))
+
+            try:
+                w = best_of(once, 3)
+            except Exception as exc:  # the C++ backend not built
+                print(f"  {label}: skipped ({exc})")
+                continue
+            print(f"  {label:34s}: {w / len(records) * 1e6:6.2f} us per pushed record ({len(records)} records,"
+                  f" {n_imu} IMU), {w / n_imu * 1e6:6.2f} us per IMU record")
+
+
+@case
+def fuzz() -> None:
+    """Bad input (issue 21): the named cases + random corruptions of each real dataset through validate, info
+    and a short EKF run, as subprocesses: tracebacks, half-written outputs and changed inputs must all be 0."""
+    import fuzz as fz
+
+    n = int(os.environ.get("FUZZ_N", "25"))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        t0 = time.perf_counter()
+        datasets = [("sim", fz.simulated(tmp))] + fz.convert_real(_shared(), tmp)
+        counts = fz.run_all(datasets, tmp / "work", n_random=n, seed=0, subprocess_mode=True,
+                            run_on={"sim", "comma2k19", "euroc"})
+        print(f"  datasets: {', '.join(name for name, _ in datasets)}; {n} random corruptions each; "
+              f"{time.perf_counter() - t0:.0f} s")
+        print(f"  cases {counts['cases']}, commands {counts['commands']}, refused (exit 1, one line) "
+              f"{counts['refused']}, accepted bad named inputs {counts['accepted_bad']}, random corruptions still "
+              f"valid {counts['random_valid']} of {counts['random']}")
+        print(f"  runs killed (SIGKILL at a random moment) {counts['killed']}: folder absent {counts['killed_before_swap']}, "
+              f"complete {counts['killed_after_swap']}; each re-run cleaned up and succeeded unless counted below")
+        print(f"  tracebacks {counts['tracebacks']}, half-written output folders {counts['half_written']}, "
+              f"inputs deleted/changed {counts['inputs_changed']}")
 
 
 def main(argv: list[str]) -> int:
