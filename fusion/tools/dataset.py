@@ -353,7 +353,8 @@ def read_dataset(root: str | Path, limits: ValidationConfig | None = None) -> Da
 
 # Longest plausible median sample interval per kind [s]: beyond it the times are not seconds.
 _MAX_INTERVAL_S = {SensorKind.IMU: 0.5, SensorKind.GNSS: 120.0, SensorKind.CAMERA: 30.0,
-                   SensorKind.WHEEL_SPEED: 2.0, SensorKind.VO_POSITION: 120.0, "ground_truth": 120.0}
+                   SensorKind.WHEEL_SPEED: 2.0, SensorKind.VO_POSITION: 120.0, "ground_truth": 120.0,
+                   SensorKind.ORIENTATION: 2.0, SensorKind.BODY_VELOCITY: 2.0}
 _MAX_STAMP_S = 1e11  # seconds since 1970 reach 1e11 in the year 5138: larger times are ms or ns
 
 
