@@ -122,6 +122,7 @@ class SourceFormat(StrEnum):
     PLANETARY_ROVER = "planetary-rover"
     NMEA = "nmea"
     IMU_RDA = "imu-rda"
+    ROSBAG = "rosbag"
 
 
 @app.command()
@@ -137,6 +138,16 @@ def convert(
     gyro_unit: Annotated[str, typer.Option(help="imu-rda: rad/s or deg/s")] = "deg/s",
     accel_unit: Annotated[str, typer.Option(help="imu-rda: m/s^2 or g")] = "g",
     force: Annotated[bool, typer.Option(help="replace OUT_DIR if it exists")] = False,
+    topic: Annotated[Optional[list[str]], typer.Option(help="rosbag: KIND=NAME (imu, gnss, odom, camera) overrides the "
+                                                         "topic found by message type")] = None,
+    stamp: Annotated[str, typer.Option(help="rosbag: header (the messages' header stamps) or record (receive time)")] = "header",
+    imu_extrinsic: Annotated[Optional[str], typer.Option(help="rosbag: base_link_T_imu as static_transform_publisher's "
+                                                              "'x y z yaw pitch roll' [m, rad] or 'x y z qx qy qz qw'; "
+                                                              "default: /tf_static")] = None,
+    gnss_lever_arm: Annotated[Optional[str], typer.Option(help="rosbag: antenna 'x y z' in base_link (FLU) [m]; "
+                                                               "default: /tf_static")] = None,
+    heading: Annotated[str, typer.Option(help="rosbag: the IMU orientation's yaw reference, true or magnetic")] = "true",
+    declination_deg: Annotated[float, typer.Option(help="rosbag: magnetic declination, east positive [deg]")] = 0.0,
 ) -> None:
     """Convert a recorded dataset into the project's dataset format (written atomically)."""
     from fusion.tools import convert as conv
@@ -144,8 +155,13 @@ def convert(
 
     inputs = [p for p in (None if fmt == SourceFormat.KITTI_GTSAM and src == "default" else src, ground_truth) if p]
     check_dataset_target(out_dir, overwrite=force, protect=inputs)  # before the conversion starts
-    dataset, messages = conv.convert(fmt.value, src, ground_truth=ground_truth, gnss_file=gnss_file, strict=strict,
-                                    rate_hz=rate, gyro_unit=gyro_unit, accel_unit=accel_unit)
+    if fmt == SourceFormat.ROSBAG:
+        dataset, messages = conv.convert_rosbag(src, topic or [], stamp=stamp, imu_extrinsic=imu_extrinsic,
+                                                gnss_lever_arm=gnss_lever_arm, heading=heading,
+                                                declination_deg=declination_deg)
+    else:
+        dataset, messages = conv.convert(fmt.value, src, ground_truth=ground_truth, gnss_file=gnss_file, strict=strict,
+                                         rate_hz=rate, gyro_unit=gyro_unit, accel_unit=accel_unit)
     write_dataset(dataset, out_dir, overwrite=force, protect=inputs)
     for m in messages:
         typer.echo(f"note: {m}")
@@ -200,7 +216,7 @@ def info(
 @_handle_errors
 def simulate(
     scenario: Annotated[str, typer.Argument(help="built-in scenario (urban-loop, highway, tunnel, urban-canyon, "
-                                                 "standstill) or a scenario YAML file")],
+                                                 "standstill, skid-steer) or a scenario YAML file")],
     out_dir: Annotated[Path, typer.Argument(help="dataset folder to create")],
     seed: Annotated[int, typer.Option(help="random seed; the same seed gives the same bytes")] = 0,
     duration: Annotated[Optional[float], typer.Option(help="override the scenario duration [s]")] = None,
@@ -386,6 +402,12 @@ def run(
             typer.echo(f"wrote {rerun}")
     for n in result.notes:
         typer.echo(f"note: {n}")
+    from fusion.tools.outputs import unaided_s
+
+    unaided = unaided_s(result)
+    if unaided > 0:
+        typer.echo(f"unaided (DEAD_RECKONING, no absolute position): {unaided:.1f} s of "
+                   f"{result.timing['data_s']:.1f} s")
     rt = result.timing
     typer.echo(f"{estimator.value}: {rt['data_s']:.1f} s of data in {rt['wall_s']:.2f} s "
                f"({rt['realtime_factor']:.0f}x real time); wrote {len(written)} files to {out}")
@@ -445,6 +467,21 @@ def compare(
     typer.echo(f"report: {out / 'report.html'} ({len(files)} files in {out})")
 
 
+@app.command("export")
+@_handle_errors
+def export(
+    run_dir: Annotated[Path, typer.Argument(help="a `fusion run` output folder")],
+    out: Annotated[Path, typer.Argument(help="output folder (tum, kitti) or ROS 2 bag folder to create (mcap)")],
+    fmt: Annotated[str, typer.Option("--format", help="tum | kitti | mcap (nav_msgs/Odometry, sensor_msgs/NavSatFix)")] = "tum",
+    frame: Annotated[str, typer.Option(help="enu (REP-103: ENU world, FLU base_link) or ned (NED world, FRD body)")] = "enu",
+    dataset: Annotated[Optional[Path], typer.Option(help="mcap: the run's dataset, for its GNSS fixes as NavSatFix")] = None,
+    force: Annotated[bool, typer.Option(help="mcap: replace OUT if it exists")] = False,
+) -> None:
+    """Export a run's trajectories (smoothed and filtered) in ENU/FLU for ROS and evo, or NED/FRD."""
+    from fusion.tools.export import export_run
+
+    for p in export_run(run_dir, out, fmt, frame, dataset, force=force):
+        typer.echo(f"wrote {p}")
 class BatchBackend(StrEnum):
     LOCAL = "local"
     RAY = "ray"

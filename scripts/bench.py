@@ -996,6 +996,116 @@ def compare_real() -> None:
                       f"{c.get('mean', float('nan')):.2f}, above bound {c.get('share_above_bound', float('nan')):.2f}")
 
 
+@case
+def rosbag_convert() -> None:
+    """ROS bag conversion speed (messages/s), beside rosbags' bare iteration + deserialisation; GNSS-free drift."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_rosbag import MOUNT, _bag_messages
+
+    from fusion.config import Config
+    from fusion.estimation.inputs import Ablation
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.readers import rosbag
+    from fusion.tools.pipeline import run_dataset
+    from fusion.tools.ros_write import write_bag
+
+    ds0, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0}), seed=4)
+    with tempfile.TemporaryDirectory() as tmp:
+        for ros1 in (True, False):
+            path = Path(tmp) / ("d.bag" if ros1 else "d_mcap")
+            msgs = _bag_messages(ds0, ros1, False)
+            write_bag(path, ros1, msgs)
+            n = len(msgs)
+
+            def bare():
+                with rosbag.open_bag(path) as r:
+                    for c, _, raw in r.messages():
+                        r.deserialize(raw, c.msgtype)
+
+            t_bare = best_of(bare, 3)
+            opts = rosbag.RosbagOptions(imu_extrinsic=MOUNT)
+            t_conv = best_of(lambda: rosbag.convert(path, opts), 3)
+            print(f"  {'ROS 1 bag' if ros1 else 'ROS 2 MCAP'}: {n} messages, convert {n / t_conv:,.0f} msg/s, "
+                  f"rosbags iterate+deserialise {n / t_bare:,.0f} msg/s (ratio {t_conv / t_bare:.2f}x the time)")
+        ds, _ = rosbag.convert(path, opts)
+        gt = ds0.recording.ground_truth
+        for est in ("ekf", "isam2"):
+            res = run_dataset(ds, est, Config(), ablation=Ablation(no_gnss=True))
+            tr = res.trajectories["ekf" if est == "ekf" else "smoothed"]
+            i0, i1 = np.minimum(np.searchsorted(gt.stamp_s, [res.init_t, tr.t[-1]]), len(gt) - 1)
+            dist = float(np.linalg.norm(np.diff(gt.ned_p_body[i0:i1 + 1, :2], axis=0), axis=1).sum())
+            err = float(np.linalg.norm(tr.p_ned[-1, :2] - (gt.ned_p_body[i1, :2] - gt.ned_p_body[i0, :2])))
+            print(f"  GNSS-free {est} (IMU + odometry + orientation, simulated urban-loop 60 s from the bag): "
+                  f"final error {err:.2f} m over {dist:.0f} m = {100 * err / dist:.2f} % of distance")
+
+
+@case
+def skid_steer() -> None:
+    """GNSS-free drift of the simulated skid-steer robot (180 s, 3 seeds): IMU + odometry, and + orientation."""
+    from fusion.config import Config
+    from fusion.estimation.inputs import Ablation
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.pipeline import run_dataset
+
+    for seed in (1, 2, 3):
+        ds, _ = simulate(load_scenario("skid-steer"), seed=seed)
+        gt = ds.recording.ground_truth
+        for ori in (False, True):
+            # without the orientation stream the start heading is given (the true 60 deg)
+            cfg = Config.model_validate({"sensors": {"orientation": {"enabled": ori},
+                                                     "init": {"heading_deg": None if ori else 60.0}}})
+            line = []
+            for est in ("ekf", "isam2"):
+                res = run_dataset(ds, est, cfg, ablation=Ablation(no_gnss=True))
+                tr = res.trajectories["ekf" if est == "ekf" else "smoothed"]
+                i0, i1 = np.minimum(np.searchsorted(gt.stamp_s, [res.init_t, tr.t[-1]]), len(gt) - 1)
+                dist = float(np.linalg.norm(np.diff(gt.ned_p_body[i0:i1 + 1, :2], axis=0), axis=1).sum())
+                err = float(np.linalg.norm(tr.p_ned[-1, :2] - (gt.ned_p_body[i1, :2] - gt.ned_p_body[i0, :2])))
+                line.append(f"{est} {err:.2f} m = {100 * err / dist:.2f} %")
+            print(f"  seed {seed}, IMU + odometry{' + orientation' if ori else ''} over {dist:.0f} m: " + ", ".join(line))
+
+
+@case
+def euroc_gnss_free() -> None:
+    """EuRoC V1_01 micro without GNSS: isam2 on IMU + VO (95 frames, 4.75 s) and the EKF, Sim(3)-aligned."""
+    from dataclasses import replace
+
+    from fusion.config import Config
+    from fusion.core.measurements import Recording
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.dataset import read_dataset, write_dataset
+    from fusion.tools.pipeline import run_dataset
+    from fusion.tools.readers import euroc
+
+    src = _shared() / "euroc_v1_01_micro"
+    if not src.is_dir():
+        print("  skipped: no shared EuRoC data (FUSION_SHARED_DATA)")
+        return
+    cfg = Config.model_validate({"sensors": {"init": {"heading_deg": 0.0}}})  # any: the alignment takes it out
+    with tempfile.TemporaryDirectory() as tmp:
+        ds = read_dataset(write_dataset(euroc.convert(src), Path(tmp) / "e"))
+        cam = ds.recording.first("camera")
+        t0, t1 = float(cam.stamp_s[0]) - 1.0, float(cam.stamp_s[-1])
+        rec = ds.recording
+        short = replace(ds, recording=Recording({k: v.between(t0, t1) for k, v in rec.streams.items()},
+                                                rec.ground_truth.between(t0, t1)))
+        for title, d in ((f"camera window ({t1 - t0:.1f} s)", short), ("whole run (145 s, VO for the first 5 s)", ds)):
+            for est in ("isam2", "ekf"):
+                res = run_dataset(d, est, cfg, ablation=Ablation(no_gnss=True), align="sim3")
+                key = "smoothed" if est != "ekf" else "ekf"
+                m = res.metrics.get(est if est == "ekf" else f"{est}-smoothed") or next(iter(res.metrics.values()))
+                tr = res.trajectories[key]
+                gt = d.recording.ground_truth
+                j = np.minimum(np.searchsorted(gt.stamp_s, tr.t), len(gt) - 1)
+                dist = float(np.linalg.norm(np.diff(gt.ned_p_body[j], axis=0), axis=1).sum())
+                p_est = tr.p_ned - tr.p_ned[0]
+                p_gt = gt.ned_p_body[j] - gt.ned_p_body[j[0]]
+                end = float(np.linalg.norm(p_est[-1] - p_gt[-1]))  # unaligned: from the same start, heading 0
+                print(f"  {title}, {est}: ATE {m['ate']['rmse']:.3f} m ({m['align']}-aligned, scale "
+                      f"{m['alignment']['scale']:.3g}) over {dist:.1f} m driven; unaligned end error {end:.1f} m "
+                      f"= {100 * end / max(dist, 1e-9):.0f} % of distance")
 _CHILD_CPU = [0.0]  # CPU time [s] of the last _fusion_cli command and every process it waited for
 
 
