@@ -575,5 +575,90 @@ def simulate_calibration(
     typer.echo(f"wrote {out_dir}: {scen.chessboard.views} chessboard views, static IMU logs, truth files")
 
 
+class Durability(StrEnum):
+    PROCESS = "process"
+    POWER = "power"
+
+
+@app.command()
+@_handle_errors
+def serve(
+    data_dir: Annotated[Path, typer.Option(help="where the sessions live (DATA_DIR/sessions/ID/)")],
+    host: Annotated[str, typer.Option(help="interface to listen on (non-loopback needs tokens)")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="TCP port")] = 8765,
+    durability: Annotated[Durability, typer.Option(help="process: an ack survives kill -9 (bytes in the kernel); "
+                                                   "power: survives power loss (fdatasync before the ack)")] = Durability.PROCESS,
+    token_file: Annotated[Optional[Path], typer.Option(help="bearer tokens, one a line (also: env FUSION_TOKENS, "
+                                                       "comma-separated)")] = None,
+    max_sessions_per_token: Annotated[int, typer.Option(help="open sessions per token")] = 64,
+    max_queued_records: Annotated[int, typer.Option(help="records received but not yet estimated, per session; "
+                                                    "past it the socket is not read")] = 2000,
+    idle_timeout: Annotated[float, typer.Option(help="close a session with no connection and no frame for this "
+                                                "long [s]")] = 900.0,
+    ssl_certfile: Annotated[Optional[Path], typer.Option(help="TLS certificate (PEM), passed to uvicorn")] = None,
+    ssl_keyfile: Annotated[Optional[Path], typer.Option(help="TLS private key (PEM), passed to uvicorn")] = None,
+) -> None:
+    """Serve live estimator sessions over WebSocket (docs/service.md): acknowledged means durable."""
+    from fusion.service.app import Limits, load_tokens, run_server
+
+    tokens = load_tokens(token_file)
+    limits = Limits(max_sessions_per_token=max_sessions_per_token, max_queued_records=max_queued_records,
+                    idle_timeout_s=idle_timeout)
+    tls = {"ssl_certfile": str(ssl_certfile), "ssl_keyfile": str(ssl_keyfile)} if ssl_certfile else {}
+    scheme = "wss" if tls else "ws"
+    typer.echo(f"fusion serve: {scheme}://{host}:{port}, data in {data_dir}, durability {durability.value}, "
+               f"{len(tokens)} token(s)" + ("" if tokens else " (no auth: loopback only)"))
+    run_server(data_dir, host, port, durability.value, tokens, limits, **tls)
+
+
+@app.command()
+@_handle_errors
+def stream(
+    dataset: Annotated[Path, typer.Argument(help="dataset folder to replay as live sensors")],
+    url: Annotated[str, typer.Option(help="server, ws://HOST:PORT (wss:// with TLS)")],
+    out: Annotated[Path, typer.Option(help="output folder: filtered.tum, trajectory.tum, stream.json")],
+    token: Annotated[Optional[str], typer.Option(help="bearer token (default: env FUSION_TOKEN)")] = None,
+    speed: Annotated[str, typer.Option(help="1 (real time), N (N x real time) or max")] = "1",
+    estimator: Annotated[Estimator, typer.Option(help="the session's estimator")] = Estimator.FIXED_LAG,
+    final: Annotated[str, typer.Option(help="final smoothing at close: isam2, batch or none")] = "isam2",
+    config: _CONFIG = None,
+    reconnect_timeout: Annotated[float, typer.Option(help="give up after this long without a connection [s]")] = 60.0,
+) -> None:
+    """Stream a dataset to `fusion serve`, paced by sensor time; reconnects and resumes; writes the results."""
+    import os
+
+    import yaml
+
+    from fusion.client import ServiceError, stream_dataset
+    from fusion.config import load_config
+
+    if speed == "max":
+        pace = None
+    else:
+        try:
+            pace = float(speed)
+        except ValueError:
+            pace = -1.0
+        if not pace > 0:
+            _fail(f"--speed {speed}: expected a positive number or 'max'")
+    if final not in ("isam2", "batch", "none"):
+        _fail(f"--final {final}: expected isam2, batch or none")
+    overlay = yaml.safe_load(config.read_text()) if config is not None else {}
+    load_config(config)  # the same checks as fusion run (one-line errors)
+    tok = token or os.environ.get("FUSION_TOKEN")
+    try:
+        summary = stream_dataset(dataset, url, tok, out, speed=pace, estimator=estimator.value, final=final,
+                                 config=overlay, reconnect_timeout_s=reconnect_timeout)
+    except ServiceError as exc:
+        _fail(str(exc))
+    p50, p99 = summary["ack_ms_p50"], summary["ack_ms_p99"]
+    e99 = summary["estimate_latency_ms_p99"]
+    typer.echo(f"session {summary['session_id']}: {summary['acked']}/{summary['frames']} frames acked, "
+               f"{summary['estimates']} estimates, {summary['reconnects']} reconnects, ack p50/p99 "
+               f"{p50:.2f}/{p99:.2f} ms, estimate p99 {e99 if e99 is not None else float('nan'):.1f} ms; wrote {out}")
+    if summary["acked"] < summary["frames"]:
+        _fail(f"{summary['frames'] - summary['acked']} frames were not acknowledged")
+
+
 if __name__ == "__main__":  # pragma: no cover
     app()

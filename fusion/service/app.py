@@ -1,0 +1,797 @@
+"""``fusion serve``: live estimator sessions over WebSocket (FastAPI + uvicorn, one process, one event loop).
+
+Per session: the WebSocket reader decodes and checks frames and queues them; the committer appends every
+queued frame to the log in one write (group commit; fdatasync too with ``durability=power``) and only then
+acks the cumulative ``durable_seq``; the estimator task hands committed frames to the session's worker
+process and streams its estimates back. Protocol, promises and limits: ``docs/service.md``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import hmac
+import json
+import logging
+import math
+import os
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import msgpack
+from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
+from fastapi.responses import PlainTextResponse, Response
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from fusion.service import log as slog
+from fusion.service.records import RecordError, decode
+
+log = logging.getLogger("fusion.serve")
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_frame_bytes: int = 1 << 20  # one WebSocket message [bytes]
+    max_records_per_frame: int = 1000
+    max_sessions_per_token: int = 64
+    max_queued_records: int = 2000  # received, not yet estimated (a few seconds of 100 Hz IMU + GNSS)
+    stall_close_s: float = 10.0  # a full queue for this long closes the socket with 1013
+    max_outbox: int = 2000  # messages waiting for a client that does not read; past it: 1013
+    idle_timeout_s: float = 900.0  # no frame and no connection for this long: the session is closed
+
+
+@dataclass
+class ServerConfig:
+    data_dir: Path
+    tokens: tuple[str, ...] = ()
+    durability: Literal["process", "power"] = "process"
+    limits: Limits = field(default_factory=Limits)
+
+
+def token_id(token: str) -> str:
+    """What the server stores about a token: a hash (the token itself is never written)."""
+    return hashlib.sha256(token.encode()).hexdigest()[:32]
+
+
+# ------------------------------------------------------------------------------------------------ metrics
+class Metrics:
+    def __init__(self) -> None:
+        r = self.registry = CollectorRegistry()
+        self.sessions = Gauge("fusion_sessions", "open sessions", registry=r)
+        self.connections = Gauge("fusion_connections", "attached WebSocket connections", registry=r)
+        self.records = Counter("fusion_records", "records received and logged", registry=r)
+        self.records_rate = Gauge("fusion_records_per_second", "records logged per second (last 10 s)", registry=r)
+        self.frames = Counter("fusion_frames", "frames received", ["outcome"], registry=r)
+        self.ack = Histogram("fusion_ack_seconds", "frame received to its ack sent", registry=r,
+                             buckets=(.0002, .0005, .001, .002, .005, .01, .02, .05, .1, .5, 1.0))
+        self.commit_records = Histogram("fusion_commit_records", "records per log write (group commit)",
+                                        registry=r, buckets=(1, 10, 20, 50, 100, 200, 500, 1000, 5000))
+        self.writes = Counter("fusion_log_writes", "log writes", registry=r)
+        self.fsyncs = Counter("fusion_fsyncs", "fdatasync calls", registry=r)
+        self.queue = Gauge("fusion_queue_records", "records queued (not yet estimated), all sessions", registry=r)
+        self.queue_max = Gauge("fusion_queue_records_max", "records queued in the fullest session", registry=r)
+        self.estimates = Counter("fusion_estimates", "estimates sent", ["kind"], registry=r)
+        self.errors = Counter("fusion_record_errors", "records refused", registry=r)
+        self.closed_1013 = Counter("fusion_closed_overload", "sockets closed with 1013", registry=r)
+        self._hist: list[tuple[float, float]] = []
+
+    def tick_rate(self) -> None:
+        now = time.monotonic()
+        total = self.records._value.get()
+        self._hist.append((now, total))
+        self._hist = [(t, v) for t, v in self._hist if now - t <= 10.0]
+        t0, v0 = self._hist[0]
+        self.records_rate.set((total - v0) / (now - t0) if now > t0 else 0.0)
+
+
+# ----------------------------------------------------------------------------------------------- requests
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class NoiseIn(_In):
+    accelerometer_noise_density: float = Field(gt=0)
+    accelerometer_random_walk: float = Field(gt=0)
+    gyroscope_noise_density: float = Field(gt=0)
+    gyroscope_random_walk: float = Field(gt=0)
+
+
+class DatumIn(_In):
+    lat_deg: float = Field(ge=-90, le=90)
+    lon_deg: float = Field(ge=-180, le=360)
+    alt_m: float = 0.0
+
+
+class SetupIn(_In):
+    name: str = "session"
+    imu_id: str = Field("imu0", pattern=r"^[A-Za-z0-9_.-]+$")
+    imu_noise: NoiseIn | None = None
+    gnss_id: str | None = Field("gnss0", pattern=r"^[A-Za-z0-9_.-]+$")
+    gnss_lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    wheel_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]+$")
+    vo_position_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]+$")
+    datum: DatumIn | None = None
+
+
+class CreateIn(_In):
+    estimator: Literal["ekf", "isam2", "fixed-lag", "batch", "online"] = "fixed-lag"
+    config: dict = {}
+    setup: SetupIn = SetupIn()
+
+
+class CloseIn(_In):
+    final: Literal["isam2", "batch", "none"] = "isam2"
+
+
+class PoseIn(_In):
+    t: float | None = None  # default: the newest record's time
+    p_ned: tuple[float, float, float]
+    q_wxyz: tuple[float, float, float, float]
+    v_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sigma_p_m: float = Field(1.0, gt=0)
+    sigma_v_mps: float = Field(0.5, gt=0)
+    sigma_att_deg: float = Field(2.0, gt=0)
+
+
+# ------------------------------------------------------------------------------------------------ session
+@dataclass
+class Frame:
+    seq: int
+    records: list
+    received: float
+    errors: list
+
+
+@dataclass
+class Control:
+    kind: str  # reset | set_pose
+    pose: dict | None
+    done: asyncio.Future
+
+
+class Session:
+    """One live session: its log, its worker process, its queue and at most one attached connection."""
+
+    def __init__(self, server: "Server", sid: str, meta: dict, worker, log_: slog.Log) -> None:
+        self.server, self.id, self.meta = server, sid, meta
+        self.folder = server.cfg.data_dir / "sessions" / sid
+        self.worker, self.log = worker, log_
+        self.thread = ThreadPoolExecutor(1, thread_name_prefix=f"session-{sid[:8]}")
+        self.inbox: list = []  # Frames and Controls, not yet logged
+        self.pending: list = []  # logged, not yet estimated
+        self.queued = 0  # records received, not yet estimated
+        self.last_seq = meta.get("durable_seq", 0)  # newest sequence number received
+        self.durable_seq = self.last_seq
+        self.segment = 0
+        self.t_newest = -math.inf
+        self.wake_commit = asyncio.Event()
+        self.wake_estimate = asyncio.Event()
+        self.space = asyncio.Event()
+        self.space.set()
+        self.conn: Connection | None = None
+        self.state = "open"
+        self.failed = ""
+        self.status_cache: dict = {}
+        self.last_activity = time.monotonic()
+        self.estimates_sent = 0
+        self.errors = 0
+        self.closing = False
+        self.tasks = [asyncio.create_task(self._committer()), asyncio.create_task(self._estimator())]
+
+    @property
+    def owner(self) -> str:
+        return self.meta["owner"]
+
+    async def call(self, cmd: str, args=None):
+        return await asyncio.get_running_loop().run_in_executor(self.thread, self.worker.call, cmd, args)
+
+    # ------------------------------------------------------------------------------------------ input
+    def enqueue(self, item) -> None:
+        self.inbox.append(item)
+        if isinstance(item, Frame):
+            self.queued += len(item.records)
+            self.last_seq = item.seq
+            if self.queued >= self.server.cfg.limits.max_queued_records:
+                self.space.clear()
+        self.server.update_queue()
+        self.wake_commit.set()
+
+    async def _committer(self) -> None:
+        m = self.server.metrics
+        while True:
+            await self.wake_commit.wait()
+            self.wake_commit.clear()
+            if not self.inbox:
+                continue
+            batch, self.inbox = self.inbox, []
+            chunks, n = [], 0
+            for item in batch:
+                if isinstance(item, Frame):
+                    chunks.append(slog.entry({"k": "f", "seq": item.seq, "r": [slog.pack_record(r) for r in item.records]}))
+                    n += len(item.records)
+                else:
+                    chunks.append(slog.entry({"k": item.kind, "pose": item.pose}))
+            if self.log.power:
+                await asyncio.get_running_loop().run_in_executor(self.server.io, self.log.append, chunks)
+                m.fsyncs.inc()
+            else:
+                self.log.append(chunks)
+            m.writes.inc()
+            m.commit_records.observe(n)
+            m.records.inc(n)
+            seqs = [i.seq for i in batch if isinstance(i, Frame)]
+            if seqs:
+                self.durable_seq = max(self.durable_seq, max(seqs))
+                now = time.perf_counter()
+                if self.conn is not None:
+                    self.conn.send({"type": "ack", "durable_seq": self.durable_seq})
+                for i in batch:
+                    if isinstance(i, Frame):
+                        m.ack.observe(now - i.received)
+            self.pending += batch
+            self.wake_estimate.set()
+
+    async def _estimator(self) -> None:
+        m = self.server.metrics
+        while True:
+            await self.wake_estimate.wait()
+            self.wake_estimate.clear()
+            while self.pending:
+                batch, self.pending = self.pending, []
+                frames: list[tuple[int, list]] = []
+                for item in batch + [None]:
+                    if isinstance(item, Frame):
+                        frames.append((item.seq, item.records))
+                        continue
+                    if frames:
+                        await self._push(frames, m)
+                        frames = []
+                    if isinstance(item, Control):
+                        try:
+                            st = await self.call("reset", item.pose)
+                            self.segment += 1
+                            st["segment"] = self.segment
+                            self.status_cache = st
+                            item.done.set_result(st)
+                        except Exception as exc:  # noqa: BLE001
+                            item.done.set_exception(exc)
+            self.server.update_queue()
+
+    async def _push(self, frames, m) -> None:
+        n = sum(len(r) for _, r in frames)
+        if not self.failed:
+            try:
+                res = await self.call("push", frames)
+            except Exception as exc:  # noqa: BLE001 - the worker process died: this session only
+                self.failed = str(exc)
+                res = {"messages": [{"type": "health", "state": "LOST", "reasons": [f"estimator failed: {exc}"]}],
+                       "failed": self.failed}
+                log.warning("session %s: %s", self.id, exc)
+            if res["failed"]:
+                self.failed = res["failed"]
+            conn = self.conn
+            for msg in res["messages"]:
+                if msg["type"] in ("filtered", "smoothed"):
+                    m.estimates.labels(msg["type"]).inc()
+                    self.estimates_sent += 1
+                    msg = {**msg, "type": "estimate" if msg["type"] == "filtered" else "smoothed"}
+                if conn is not None:
+                    conn.send(msg)
+        self.queued -= n
+        if self.queued < self.server.cfg.limits.max_queued_records:
+            self.space.set()
+        self.server.update_queue()
+
+    async def drain(self) -> None:
+        """Until everything received is logged and estimated."""
+        while self.inbox or self.pending or self.queued > 0:
+            await asyncio.sleep(0.005)
+
+    async def control(self, kind: str, pose: dict | None) -> dict:
+        fut = asyncio.get_running_loop().create_future()
+        self.enqueue(Control(kind, pose, fut))
+        return await fut
+
+    async def status(self) -> dict:
+        if self.state == "open" and not self.failed:
+            try:
+                self.status_cache = await self.call("status")
+            except Exception as exc:  # noqa: BLE001
+                self.failed = str(exc)
+        st = self.status_cache
+        return {"session_id": self.id, "state": self.state, "estimator": self.meta["estimator"],
+                "created": self.meta["created"], "durable_seq": self.durable_seq, "received_seq": self.last_seq,
+                "connected": self.conn is not None, "queued_records": self.queued, "segment": self.segment,
+                "records": st.get("records"), "filtered": st.get("filtered"), "smoothed": st.get("smoothed"),
+                "health": st.get("health"), "failed": self.failed or st.get("failed") or "",
+                "record_errors": self.errors, "log_writes": self.log.writes, "fsyncs": self.log.fsyncs,
+                "closed_reason": self.meta.get("closed_reason", ""), "datum": st.get("datum"),
+                "last_close_code": self.meta.get("last_close_code")}
+
+    async def close(self, final: str, reason: str = "closed by the client") -> dict:
+        self.closing = True
+        if self.conn is not None:
+            await self.conn.close(1000, "session closed")
+        await self.drain()
+        st = await self.status()
+        self.server.write_meta(self, state="closing")
+        segment = _current_segment(self.folder)
+        datum = st.get("datum") or (self.meta["setup"].get("datum"))
+        slog.materialise(self.folder, segment, self.meta["setup"], datum, self.meta["config_yaml"], self.id)
+        try:
+            out = await self.call("finish", (str(self.folder), final)) if not self.failed else \
+                {"notes": [f"the estimator failed: {self.failed}"], "result": None, "final": None}
+        except Exception as exc:  # noqa: BLE001
+            out = {"notes": [f"finish failed: {exc}"], "result": None, "final": None}
+        self.state = "closed"
+        for t in self.tasks:
+            t.cancel()
+        self.log.close()
+        self.worker.stop()
+        self.thread.shutdown(wait=False)
+        self.meta.update({"closed_reason": reason, "result": out["result"], "final": out["final"],
+                          "notes": out["notes"]})
+        self.server.write_meta(self, state="closed")
+        return {"session_id": self.id, "state": "closed", "result": out["result"], "final": out["final"],
+                "notes": out["notes"], "durable_seq": self.durable_seq}
+
+
+def _current_segment(folder: Path) -> list[dict]:
+    rec = slog.read_log(folder / "log.bin")
+    return slog.current_segment(rec.entries)[1]
+
+
+# ---------------------------------------------------------------------------------------------- connection
+class Connection:
+    """One attached WebSocket: an outbox drained by a sender task (a client that does not read fills the
+    outbox, and past ``max_outbox`` its socket is closed with 1013; the session is not held up)."""
+
+    def __init__(self, ws: WebSocket, binary: bool, limits: Limits, metrics: Metrics) -> None:
+        self.ws, self.binary, self.limits, self.metrics = ws, binary, limits, metrics
+        self.outbox: asyncio.Queue = asyncio.Queue()
+        self.closed = asyncio.Event()
+        self.close_code: int | None = None
+        self.sender = asyncio.create_task(self._send_loop())
+
+    def send(self, msg: dict) -> None:
+        if self.closed.is_set():
+            return
+        if self.outbox.qsize() >= self.limits.max_outbox:
+            self.metrics.closed_1013.inc()
+            asyncio.get_running_loop().create_task(self.close(1013, "client is not reading; reconnect"))
+            return
+        self.outbox.put_nowait(msg)
+
+    async def _send_loop(self) -> None:
+        try:
+            while True:
+                msg = await self.outbox.get()
+                if self.binary:
+                    await self.ws.send_bytes(msgpack.packb(msg, use_bin_type=True))
+                else:
+                    await self.ws.send_text(json.dumps(msg, allow_nan=False, default=_nan_none))
+        except asyncio.CancelledError:
+            raise
+        except Exception:  # noqa: BLE001 - the peer went away
+            self.closed.set()
+
+    async def close(self, code: int, reason: str) -> None:
+        if self.closed.is_set():
+            return
+        self.closed.set()
+        self.close_code = code
+        self.sender.cancel()
+        try:
+            await asyncio.wait_for(self.ws.close(code, reason), 2.0)
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def _nan_none(o):
+    return None
+
+
+# -------------------------------------------------------------------------------------------------- server
+class Server:
+    def __init__(self, cfg: ServerConfig) -> None:
+        self.cfg = cfg
+        self.metrics = Metrics()
+        self.sessions: dict[str, Session] = {}
+        self.io = ThreadPoolExecutor(4, thread_name_prefix="fsync")
+        self.lock = asyncio.Lock()
+        (cfg.data_dir / "sessions").mkdir(parents=True, exist_ok=True)
+        self._token_ids = {token_id(t): t for t in cfg.tokens}
+
+    # ------------------------------------------------------------------------------------------- auth
+    def authenticate(self, header: str | None) -> str | None:
+        """The token's id, or None. Every configured token is compared, in constant time."""
+        if not self.cfg.tokens:
+            return token_id("")
+        if not header or not header.startswith("Bearer "):
+            return None
+        given = header[7:].strip().encode()
+        found = None
+        for t in self.cfg.tokens:
+            if hmac.compare_digest(given, t.encode()):
+                found = t
+        return token_id(found) if found is not None else None
+
+    def session_of(self, sid: str, owner: str) -> Session:
+        s = self.sessions.get(sid)
+        if s is None or not hmac.compare_digest(s.owner, owner):
+            raise HTTPException(404, "no such session")
+        return s
+
+    # ------------------------------------------------------------------------------------------- state
+    def write_meta(self, s: Session, **update) -> None:
+        from fusion.fileio.atomic import write_text_atomic
+
+        s.meta.update(update)
+        write_text_atomic(s.folder / "session.json", json.dumps(s.meta, indent=1) + "\n")
+
+    def update_queue(self) -> None:
+        q = [s.queued for s in self.sessions.values()]
+        self.metrics.queue.set(sum(q))
+        self.metrics.queue_max.set(max(q, default=0))
+        self.metrics.sessions.set(sum(1 for s in self.sessions.values() if s.state == "open"))
+
+    async def create(self, req: CreateIn, owner: str) -> Session:
+        from fusion.config import Config, dump_config
+        from fusion.service.worker import Worker
+
+        mine = sum(1 for s in self.sessions.values() if s.owner == owner and s.state == "open")
+        if mine >= self.cfg.limits.max_sessions_per_token:
+            raise HTTPException(429, f"this token has {mine} open sessions (limit "
+                                f"{self.cfg.limits.max_sessions_per_token}); close one")
+        try:
+            cfg = Config.model_validate(req.config)
+        except ValidationError as exc:
+            e = exc.errors()[0]
+            raise HTTPException(422, f"config: {'.'.join(map(str, e['loc']))}: {e['msg']}") from None
+        sid = uuid.uuid4().hex
+        folder = self.cfg.data_dir / "sessions" / sid
+        folder.mkdir(parents=True)
+        meta = {"session_id": sid, "owner": owner, "estimator": req.estimator, "created": time.time(),
+                "setup": req.setup.model_dump(mode="json"), "config_json": cfg.model_dump_json(),
+                "config_yaml": dump_config(cfg), "state": "open", "durable_seq": 0}
+        worker = await asyncio.get_running_loop().run_in_executor(
+            self.io, Worker, req.estimator, meta["config_json"], meta["setup"])
+        s = Session(self, sid, meta, worker, slog.Log(folder / "log.bin", self.cfg.durability == "power"))
+        self.sessions[sid] = s
+        self.write_meta(s)
+        self.update_queue()
+        return s
+
+    async def recover(self) -> None:
+        """Every session left open by a previous run: cut the torn tail, replay the log, accept frames."""
+        from fusion.service.worker import Worker
+
+        for folder in sorted((self.cfg.data_dir / "sessions").iterdir()):
+            meta_p = folder / "session.json"
+            if not meta_p.is_file():
+                continue
+            meta = json.loads(meta_p.read_text())
+            if meta.get("state") == "closed":
+                s = _ClosedSession(self, meta)
+                self.sessions[meta["session_id"]] = s
+                continue
+            try:
+                rec = slog.read_log(folder / "log.bin", repair=True)
+                worker = await asyncio.get_running_loop().run_in_executor(
+                    self.io, Worker, meta["estimator"], meta["config_json"], meta["setup"])
+                seg_i, seg = slog.current_segment(rec.entries)
+                durable = max((e["seq"] for e in rec.entries if e.get("k") == "f"), default=0)
+                meta["durable_seq"] = durable
+                s = Session(self, meta["session_id"], meta, worker,
+                            slog.Log(folder / "log.bin", self.cfg.durability == "power"))
+                s.segment = seg_i
+                # replay the current segment (its first entry may be a reset / set_pose)
+                frames = []
+                for e in seg:
+                    if e.get("k") == "f":
+                        frames.append((e["seq"], [slog.unpack_record(a) for a in e["r"]]))
+                    else:
+                        await s.call("reset", e.get("pose"))
+                for i in range(0, len(frames), 200):
+                    await s.call("push", frames[i: i + 200])
+                s.status_cache = await s.call("status")
+                s.segment = seg_i
+                st = s.status_cache
+                slog.materialise(folder, seg, meta["setup"], st.get("datum") or meta["setup"].get("datum"),
+                                 meta["config_yaml"], meta["session_id"])
+                self.sessions[s.id] = s
+                self.write_meta(s, recovered=time.time(), truncated_bytes=rec.truncated_bytes,
+                                truncated_reason=rec.reason)
+                log.warning("recovered session %s: %d frames, durable_seq %d%s", s.id, len(frames), durable,
+                            f", cut {rec.truncated_bytes} bytes ({rec.reason})" if rec.truncated_bytes else "")
+            except Exception as exc:  # noqa: BLE001 - one bad session folder must not stop the server
+                log.error("could not recover session %s: %s", folder.name, exc)
+        self.update_queue()
+
+    async def housekeeping(self) -> None:
+        while True:
+            await asyncio.sleep(1.0)
+            self.metrics.tick_rate()
+            now = time.monotonic()
+            for s in list(self.sessions.values()):
+                if s.state == "open" and s.conn is None and not s.closing and \
+                        now - s.last_activity > self.cfg.limits.idle_timeout_s:
+                    log.warning("session %s idle: closing it", s.id)
+                    asyncio.create_task(s.close("isam2", "idle timeout"))
+
+    async def shutdown(self) -> None:
+        for s in self.sessions.values():
+            if isinstance(s, Session) and s.state == "open":
+                for t in s.tasks:
+                    t.cancel()
+                s.log.close()
+                s.worker.stop()
+
+
+class _ClosedSession:
+    """A closed session after a restart: status and trajectories only."""
+
+    def __init__(self, server: Server, meta: dict) -> None:
+        self.server, self.meta, self.id = server, meta, meta["session_id"]
+        self.folder = server.cfg.data_dir / "sessions" / self.id
+        self.state = "closed"
+        self.conn = None
+        self.queued = 0
+
+    @property
+    def owner(self) -> str:
+        return self.meta["owner"]
+
+    async def status(self) -> dict:
+        return {"session_id": self.id, "state": "closed", "estimator": self.meta["estimator"],
+                "durable_seq": self.meta.get("durable_seq"), "closed_reason": self.meta.get("closed_reason", ""),
+                "notes": self.meta.get("notes", [])}
+
+
+# ------------------------------------------------------------------------------------------------- the app
+def create_app(cfg: ServerConfig) -> FastAPI:
+    from contextlib import asynccontextmanager
+
+    server_box: dict = {}
+
+    @asynccontextmanager
+    async def lifespan(app):
+        server = Server(cfg)
+        server_box["s"] = server
+        app.state.server = server
+        await server.recover()
+        hk = asyncio.create_task(server.housekeeping())
+        yield
+        hk.cancel()
+        await server.shutdown()
+
+    app = FastAPI(title="fusion serve", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
+
+    def server() -> Server:
+        return server_box["s"]
+
+    def owner(request: Request) -> str:
+        o = server().authenticate(request.headers.get("authorization"))
+        if o is None:
+            raise HTTPException(401, "missing or invalid bearer token", headers={"WWW-Authenticate": "Bearer"})
+        return o
+
+    @app.get("/healthz")
+    async def healthz():
+        return {"ok": True}
+
+    @app.get("/metrics")
+    async def metrics(_: str = Depends(owner)):
+        server().metrics.tick_rate()
+        return Response(generate_latest(server().metrics.registry), media_type="text/plain; version=0.0.4")
+
+    @app.post("/v1/sessions")
+    async def create_session(req: CreateIn, who: str = Depends(owner)):
+        s = await server().create(req, who)
+        return {"session_id": s.id}
+
+    @app.get("/v1/sessions/{sid}")
+    async def get_session(sid: str, who: str = Depends(owner)):
+        return await server().session_of(sid, who).status()
+
+    @app.get("/v1/sessions/{sid}/trajectory")
+    async def trajectory(sid: str, kind: Literal["filtered", "smoothed"] = "filtered",
+                         format: Literal["tum", "csv"] = "tum", who: str = Depends(owner)):
+        s = server().session_of(sid, who)
+        if s.state == "closed":
+            sub = s.meta.get("result") if kind == "filtered" else (s.meta.get("final") or s.meta.get("result"))
+            stem = "filtered" if kind == "filtered" and s.meta["estimator"] not in ("ekf",) else "trajectory"
+            path = s.folder / (sub or "result") / f"{stem}.{format}"
+            if not sub or not path.is_file():
+                raise HTTPException(404, f"the closed session has no {kind} trajectory")
+            return PlainTextResponse(path.read_text())
+        try:
+            return PlainTextResponse(await s.call("trajectory", (kind, format)))
+        except Exception as exc:  # noqa: BLE001
+            raise HTTPException(409, f"the estimator failed: {exc}") from None
+
+    @app.post("/v1/sessions/{sid}/close")
+    async def close(sid: str, req: CloseIn | None = None, who: str = Depends(owner)):
+        s = server().session_of(sid, who)
+        if s.state == "closed" or getattr(s, "closing", False):
+            raise HTTPException(409, "the session is closed (or closing)")
+        return await s.close((req or CloseIn()).final)
+
+    @app.post("/v1/sessions/{sid}/reset")
+    async def reset(sid: str, who: str = Depends(owner)):
+        s = server().session_of(sid, who)
+        if s.state != "open" or s.closing:
+            raise HTTPException(409, "the session is not open")
+        st = await s.control("reset", None)
+        return {"session_id": sid, "segment": st["segment"], "durable_seq": s.durable_seq}
+
+    @app.post("/v1/sessions/{sid}/set_pose")
+    async def set_pose(sid: str, req: PoseIn, who: str = Depends(owner)):
+        s = server().session_of(sid, who)
+        if s.state != "open" or s.closing:
+            raise HTTPException(409, "the session is not open")
+        pose = req.model_dump()
+        if pose["t"] is None:
+            if not math.isfinite(s.t_newest):
+                raise HTTPException(409, "no record yet: give t")
+            pose["t"] = s.t_newest
+        st = await s.control("set_pose", pose)
+        return {"session_id": sid, "segment": st["segment"], "durable_seq": s.durable_seq}
+
+    @app.websocket("/v1/sessions/{sid}/stream")
+    async def stream(ws: WebSocket, sid: str):
+        srv = server()
+        who = srv.authenticate(ws.headers.get("authorization"))
+        await ws.accept()
+        if who is None:
+            await ws.close(1008, "missing or invalid bearer token")
+            return
+        s = srv.sessions.get(sid)
+        if s is None or not hmac.compare_digest(s.owner, who) or s.state != "open" or getattr(s, "closing", False):
+            await ws.close(1008, "no such open session")
+            return
+        await _stream(srv, s, ws)
+
+    return app
+
+
+async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
+    lim, m = srv.cfg.limits, srv.metrics
+    binary = ws.query_params.get("encoding", "msgpack") != "json"
+    if s.conn is not None:  # the newest connection wins (the old one is a half-open leftover)
+        await s.conn.close(1000, "replaced by a new connection")
+    conn = s.conn = Connection(ws, binary, lim, m)
+    m.connections.inc()
+    conn.send({"type": "hello", "session_id": s.id, "durable_seq": s.durable_seq,
+               "max_records_per_frame": lim.max_records_per_frame, "max_frame_bytes": lim.max_frame_bytes})
+    sensors = {"imu": s.meta["setup"].get("imu_id") or "imu0", "gnss": s.meta["setup"].get("gnss_id"),
+               "wheel_speed": s.meta["setup"].get("wheel_id"), "vo_position": s.meta["setup"].get("vo_position_id")}
+    from fusion.config import Config
+
+    limits_v = Config.model_validate_json(s.meta["config_json"]).validation
+    try:
+        while not conn.closed.is_set():
+            if not s.space.is_set():  # the queue is full: stop reading (TCP backpressure), then 1013
+                try:
+                    await asyncio.wait_for(s.space.wait(), lim.stall_close_s)
+                except asyncio.TimeoutError:
+                    m.closed_1013.inc()
+                    await conn.close(1013, "session overloaded; retry later")
+                    break
+            recv = asyncio.create_task(ws.receive())
+            closed = asyncio.create_task(conn.closed.wait())
+            done, _ = await asyncio.wait({recv, closed}, return_when=asyncio.FIRST_COMPLETED)
+            if recv not in done:
+                recv.cancel()
+                break
+            closed.cancel()
+            msg = recv.result()
+            if msg["type"] == "websocket.disconnect":
+                break
+            raw = msg.get("bytes")
+            text = msg.get("text")
+            t_recv = time.perf_counter()
+            s.last_activity = time.monotonic()
+            size = len(raw) if raw is not None else len(text.encode()) if text is not None else 0
+            if size > lim.max_frame_bytes:
+                m.frames.labels("oversized").inc()
+                conn.send({"type": "error", "seq": None, "record": None, "field": None,
+                           "message": f"frame of {size} bytes is over the limit of {lim.max_frame_bytes}"})
+                continue
+            try:
+                frame = msgpack.unpackb(raw, raw=False, strict_map_key=True) if raw is not None else json.loads(text)
+            except Exception as exc:  # noqa: BLE001
+                m.frames.labels("garbage").inc()
+                conn.send({"type": "error", "seq": None, "record": None, "field": None,
+                           "message": f"frame is not {'msgpack' if raw is not None else 'JSON'}: "
+                                      f"{type(exc).__name__}"})
+                continue
+            seq = frame.get("seq") if isinstance(frame, dict) else None
+            recs = frame.get("records") if isinstance(frame, dict) else None
+            if isinstance(seq, bool) or not isinstance(seq, int) or seq < 1 or seq > 2**62 \
+                    or not isinstance(recs, list):
+                m.frames.labels("malformed").inc()
+                conn.send({"type": "error", "seq": seq if isinstance(seq, int) else None, "record": None,
+                           "field": "seq" if not isinstance(seq, int) or isinstance(seq, bool) else "records",
+                           "message": "a frame is {seq: integer >= 1, records: [record, ...]}"})
+                continue
+            if seq <= s.last_seq:  # a resend of what was received already: drop it, ack what is durable
+                m.frames.labels("duplicate").inc()
+                conn.send({"type": "ack", "durable_seq": s.durable_seq})
+                continue
+            if len(recs) > lim.max_records_per_frame:
+                m.frames.labels("too_many_records").inc()
+                conn.send({"type": "error", "seq": seq, "record": None, "field": "records",
+                           "message": f"{len(recs)} records in one frame (limit {lim.max_records_per_frame})"})
+                continue
+            good, errors = [], []
+            for i, r in enumerate(recs):
+                try:
+                    good.append(decode(r, limits_v, sensors))
+                except RecordError as exc:
+                    errors.append((i, exc))
+            for i, exc in errors[:20]:
+                typ = recs[i].get("type") if isinstance(recs[i], dict) else None
+                conn.send({"type": "error", "seq": seq, "record": i, "record_type": typ, "field": exc.field,
+                           "message": f"frame {seq} record {i} ({typ}): {exc}"})
+            if errors:
+                s.errors += len(errors)
+                m.errors.inc(len(errors))
+            if good:
+                s.t_newest = max(s.t_newest, max(r.stamp_s for r in good))
+            m.frames.labels("ok").inc()
+            s.enqueue(Frame(seq, good, t_recv, errors))
+    except Exception as exc:  # noqa: BLE001 - a broken connection ends this connection only
+        log.info("session %s: connection ended: %s", s.id, exc)
+    finally:
+        m.connections.dec()
+        if s.conn is conn:
+            s.conn = None
+            s.meta["last_close_code"] = conn.close_code
+        conn.closed.set()
+        conn.sender.cancel()
+        s.last_activity = time.monotonic()
+
+
+# --------------------------------------------------------------------------------------------------- serve
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+def load_tokens(token_file: Path | None) -> tuple[str, ...]:
+    from fusion.errors import ConfigError
+
+    tokens: list[str] = []
+    if token_file is not None:
+        try:
+            text = token_file.read_text()
+        except OSError as exc:
+            raise ConfigError(f"--token-file {token_file}: {exc.strerror}") from None
+        tokens += [line.strip() for line in text.splitlines() if line.strip() and not line.startswith("#")]
+    env = os.environ.get("FUSION_TOKENS", "")
+    tokens += [t.strip() for t in env.split(",") if t.strip()]
+    for t in tokens:
+        if len(t) < 16:
+            raise ConfigError("a token must have 16 characters or more (e.g. python -c 'import secrets; "
+                              "print(secrets.token_urlsafe(24))')")
+    return tuple(dict.fromkeys(tokens))
+
+
+def run_server(data_dir: Path, host: str, port: int, durability: str, tokens: tuple[str, ...],
+               limits: Limits = Limits(), **uvicorn_kw) -> None:
+    import uvicorn
+
+    from fusion.errors import ConfigError
+
+    if host not in LOOPBACK and not tokens:
+        raise ConfigError(f"--host {host} is not loopback: refusing to serve without tokens "
+                          "(--token-file or FUSION_TOKENS)")
+    cfg = ServerConfig(Path(data_dir), tokens, durability, limits)
+    app = create_app(cfg)
+    uvicorn.run(app, host=host, port=port, ws_max_size=limits.max_frame_bytes, ws_ping_interval=20.0,
+                ws_ping_timeout=20.0, log_level="warning", lifespan="on", **uvicorn_kw)
+

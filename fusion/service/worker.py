@@ -1,0 +1,265 @@
+"""The estimator of one service session, in its own process (a numerical failure, even a crash in GTSAM,
+degrades that session only, and the event loop is never blocked by an estimator step).
+
+The parent sends commands over a pipe and gets one reply per command. Processes are forked from a
+forkserver that has already imported the estimators, so a new session starts in milliseconds and shares
+their code pages.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+_CTX = None
+
+
+def context():
+    global _CTX
+    if _CTX is None:
+        _CTX = mp.get_context("forkserver")
+        _CTX.set_forkserver_preload(["fusion.service.worker", "fusion.estimation.session",
+                                     "fusion.estimation.session.graph", "fusion.estimation.session.ekf",
+                                     "fusion.tools.pipeline", "gtsam"])
+    return _CTX
+
+
+def estimate_msg(e, seq: int) -> dict:
+    h = e.health
+    return {"type": str(e.kind), "seq": seq, "t": e.t, "p_ned": [float(x) for x in e.ned_p_body],
+            "v_ned": [float(x) for x in e.ned_v_body], "q_wxyz": [float(x) for x in e.ned_q_body],
+            "doc_state": [float(x) for x in e.doc_state],
+            "doc_cov": None if e.doc_cov is None else [float(x) for x in np.asarray(e.doc_cov).ravel()],
+            "health": health_msg(h)}
+
+
+def health_msg(h) -> dict:
+    return {"state": str(h.state), "reasons": list(h.reasons), "t": h.t,
+            "since_gnss_s": None if math.isnan(h.since_gnss_s) else h.since_gnss_s,
+            "sigma_h_m": None if math.isnan(h.sigma_h_m) else h.sigma_h_m}
+
+
+class _State:
+    def __init__(self, estimator: str, cfg_json: str, setup: dict) -> None:
+        from fusion.config import Config
+
+        self.estimator = estimator
+        self.cfg = Config.model_validate_json(cfg_json)
+        self.setup_d = setup
+        self.segment = 0
+        self.new_session()
+
+    def setup(self):
+        from fusion.core.geodesy import Datum
+        from fusion.estimation.session.setup import ImuNoiseMeta, SensorSetup
+
+        s = self.setup_d
+        d = s.get("datum")
+        return SensorSetup(s.get("name") or "session", s.get("imu_id") or "imu0",
+                           ImuNoiseMeta(**s["imu_noise"]) if s.get("imu_noise") else None, s.get("gnss_id"),
+                           tuple(s.get("gnss_lever_arm_m") or (0.0, 0.0, 0.0)), s.get("wheel_id"),
+                           s.get("vo_position_id"), None, datum=Datum(**d) if d else None)
+
+    def new_session(self, pose: dict | None = None) -> None:
+        from fusion.estimation.session import open_session
+
+        self.session = open_session(self.estimator, self.cfg, setup=self.setup(), datum=self._datum())
+        self.filtered: list = []
+        self.smoothed: list = []
+        self.failed = ""
+        self.health = None
+        self.records = 0
+        self.t_min = -math.inf
+        if pose is not None:
+            self._set_pose(pose)
+
+    def _datum(self):
+        from fusion.core.geodesy import Datum
+
+        d = getattr(self, "datum_d", None) or self.setup_d.get("datum")
+        return Datum(**d) if d else None
+
+    @property
+    def datum_d(self) -> dict | None:
+        s = getattr(self, "session", None)
+        d = getattr(getattr(s, "pre", None), "datum", None)
+        return None if d is None else {"lat_deg": d.lat_deg, "lon_deg": d.lon_deg, "alt_m": d.alt_m}
+
+    def _set_pose(self, pose: dict) -> None:
+        """Start the new segment at a given state instead of initialising from the data."""
+        from fusion.core.frames import quat_wxyz_to_rot
+        from fusion.estimation.init import InitialState
+
+        t = float(pose["t"])
+        init = InitialState(t, np.asarray(pose["p_ned"], float), np.asarray(pose.get("v_ned") or (0, 0, 0), float),
+                            quat_wxyz_to_rot(np.asarray(pose["q_wxyz"], float)),
+                            np.full(3, float(pose.get("sigma_p_m", 1.0))),
+                            np.full(3, float(pose.get("sigma_v_mps", 0.5))),
+                            np.full(3, math.radians(float(pose.get("sigma_att_deg", 2.0)))), "set_pose")
+        self.session._start(init)
+        self.t_min = t
+
+    # ------------------------------------------------------------------------------------------ commands
+    def push(self, frames: list[tuple[int, list]]) -> dict:
+        """Frames of typed records; the estimate messages they produced, and health changes."""
+        out: list[dict] = []
+        for seq, recs in frames:
+            for r in recs:
+                self.records += 1
+                if self.failed or r.stamp_s < self.t_min:
+                    continue
+                try:
+                    est = self.session.push(r)
+                except Exception as exc:  # noqa: BLE001 - the session degrades, the server goes on
+                    self.failed = f"{type(exc).__name__}: {exc}"
+                    out.append({"type": "health", "state": "LOST", "reasons": [f"estimator failed: {self.failed}"]})
+                    break
+                for e in est:
+                    if str(e.kind) == "filtered":
+                        self.filtered.append(e)
+                    else:
+                        self.smoothed.append(e)
+                    out.append(estimate_msg(e, seq))
+                    if str(e.kind) == "filtered" and (self.health is None or e.health.state != self.health.state
+                                                      or e.health.reasons != self.health.reasons):
+                        self.health = e.health
+                        out.append({"type": "health", "seq": seq, **health_msg(e.health)})
+        return {"messages": out, "failed": self.failed}
+
+    def trajectory(self, kind: str, fmt: str) -> str:
+        from fusion.estimation.result import Trajectory
+        from fusion.tools.outputs import trajectory_table
+        from fusion.tools.tum import format_tum
+
+        ests = self.filtered if kind == "filtered" else self.smoothed
+        t = np.array([e.t for e in ests])
+        p = np.array([e.ned_p_body for e in ests]).reshape(-1, 3)
+        q = np.array([e.ned_q_body for e in ests]).reshape(-1, 4)
+        if fmt == "tum":
+            return format_tum(t, p, q)
+        v = np.array([e.ned_v_body for e in ests]).reshape(-1, 3)
+        return trajectory_table(Trajectory(kind, t, p, q, v, None, kind == "filtered"))
+
+    def status(self) -> dict:
+        h = self.session.health()
+        return {"records": self.records, "filtered": len(self.filtered), "smoothed": len(self.smoothed),
+                "failed": self.failed, "health": health_msg(h), "datum": self.datum_d, "segment": self.segment}
+
+    def finish(self, folder: str, final: str) -> dict:
+        """The session's result into ``folder/result``; the final smoothing over the log's dataset into
+        ``folder/final`` (``final``: isam2, batch or none)."""
+        from fusion.errors import FusionError
+        from fusion.tools.pipeline import run_dataset
+
+        folder_p = Path(folder)
+        out = {"notes": [], "result": None, "final": None}
+        try:
+            res = self.session.finish()
+            res.info.update({"dataset": folder_p.name, "service": True})
+            res.write(folder_p / "result", force=True)
+            out["result"] = "result"
+            out["notes"] += res.notes
+        except FusionError as exc:
+            out["notes"].append(f"{self.estimator}: {exc}")
+        except Exception as exc:  # noqa: BLE001
+            out["notes"].append(f"{self.estimator}: failed at finish: {type(exc).__name__}: {exc}")
+        if final != "none":
+            if final == self.estimator and out["result"]:
+                out["final"] = "result"
+            else:
+                try:
+                    fin = run_dataset(folder_p, final, self.cfg)
+                    fin.write(folder_p / "final", force=True)
+                    out["final"] = "final"
+                    out["notes"] += [f"final {final}: {n}" for n in fin.notes]
+                except Exception as exc:  # noqa: BLE001
+                    out["notes"].append(f"final {final}: {type(exc).__name__}: {exc}")
+        return out
+
+
+def serve(conn, estimator: str, cfg_json: str, setup: dict) -> None:
+    """The worker's loop: ``(command, args)`` in, ``("ok", value)`` or ``("error", text)`` out."""
+    import os
+
+    try:
+        os.nice(0)
+    except OSError:
+        pass
+    from fusion.core.measurements import ImuSample  # noqa: F401  (unpickling records)
+
+    try:
+        state = _State(estimator, cfg_json, setup)
+    except Exception as exc:  # noqa: BLE001
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        return
+    conn.send(("ok", None))
+    while True:
+        try:
+            cmd, args = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            if cmd == "push":
+                val = state.push(args)
+            elif cmd == "reset":
+                state.segment += 1
+                state.new_session(args)
+                val = state.status()
+            elif cmd == "status":
+                val = state.status()
+            elif cmd == "trajectory":
+                val = state.trajectory(*args)
+            elif cmd == "finish":
+                val = state.finish(*args)
+            elif cmd == "stop":
+                conn.send(("ok", None))
+                return
+            else:
+                raise ValueError(f"unknown command {cmd}")
+            conn.send(("ok", val))
+        except Exception as exc:  # noqa: BLE001
+            conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}"))
+
+
+class Worker:
+    """The parent's handle on one worker process (blocking calls: run them in the session's thread)."""
+
+    def __init__(self, estimator: str, cfg_json: str, setup: dict) -> None:
+        ctx = context()
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=serve, args=(child, estimator, cfg_json, setup), daemon=True)
+        self.proc.start()
+        child.close()
+        self.call_reply()
+
+    def call_reply(self):
+        try:
+            status, val = self.conn.recv()
+        except (EOFError, OSError):
+            raise RuntimeError(f"the estimator process ended (exit code {self.proc.exitcode})") from None
+        if status != "ok":
+            raise RuntimeError(val.splitlines()[0] if isinstance(val, str) else str(val))
+        return val
+
+    def call(self, cmd: str, args=None):
+        try:
+            self.conn.send((cmd, args))
+        except (BrokenPipeError, OSError):
+            raise RuntimeError(f"the estimator process ended (exit code {self.proc.exitcode})") from None
+        return self.call_reply()
+
+    def stop(self) -> None:
+        try:
+            if self.proc.is_alive():
+                self.conn.send(("stop", None))
+                self.proc.join(2.0)
+        except Exception:  # noqa: BLE001
+            pass
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(1.0)
+        self.conn.close()
