@@ -145,9 +145,11 @@ class Client:
     # -------------------------------------------------------------------------------------------- stream
     async def stream(self, sid: str, frames: list[tuple[float, list[dict]]], *, speed: float | None = 1.0,
                      on_message=None, window: int = 64, reconnect_timeout_s: float = 60.0,
-                     ack_timeout_s: float = 60.0, encoding: str = "msgpack") -> StreamStats:
+                     ack_timeout_s: float = 60.0, encoding: str = "msgpack",
+                     wait_estimates: bool = True) -> StreamStats:
         """Send ``frames`` (from :func:`frames_of`) paced at ``speed`` x sensor time (None: as fast as the
-        server acks, at most ``window`` frames in flight); returns when every frame is acked."""
+        server acks, at most ``window`` frames in flight); returns when every frame is acked (and, with
+        ``wait_estimates``, estimated: the server says so in ``estimated`` messages)."""
         from websockets.asyncio.client import connect
         from websockets.exceptions import ConnectionClosed, InvalidStatus
 
@@ -161,6 +163,7 @@ class Client:
         sent_at = [math.nan] * n  # the first send of each frame (seq = index + 1)
         durable = 0
         acked_upto = 0
+        estimated = 0
         next_i = 0
         last_ok = time.perf_counter()
         url = f"{self.ws_url}/v1/sessions/{sid}/stream" + ("?encoding=json" if encoding == "json" else "")
@@ -179,7 +182,10 @@ class Client:
                     st.ack_ms.append((now - sent_at[acked_upto]) * 1e3)
                 acked_upto += 1
             st.acked = acked_upto
-            if acked_upto >= n:
+            check_done()
+
+        def check_done() -> None:
+            if acked_upto >= n and (not wait_estimates or estimated >= n):
                 done.set()
 
         while not done.is_set():
@@ -190,6 +196,7 @@ class Client:
                     if hello.get("type") != "hello":
                         raise ServiceError(f"unexpected first message {hello.get('type')!r}")
                     last_ok = time.perf_counter()
+                    estimated = max(estimated, int(hello.get("estimated_seq", 0)))
                     on_ack(int(hello["durable_seq"]))
                     next_i = acked_upto  # resend everything not acknowledged
 
@@ -213,12 +220,16 @@ class Client:
                             next_i = i + 1
 
                     async def receiver():
+                        nonlocal estimated
                         async for raw in ws:
                             msg = self._decode(raw)
                             typ = msg.get("type")
                             now = time.perf_counter()
                             if typ == "ack":
                                 on_ack(int(msg["durable_seq"]))
+                            elif typ == "estimated":
+                                estimated = max(estimated, int(msg["estimated_seq"]))
+                                check_done()
                             elif typ in ("estimate", "smoothed"):
                                 if typ == "estimate":
                                     st.estimates += 1

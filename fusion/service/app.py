@@ -167,6 +167,7 @@ class Session:
         self.queued = 0  # records received, not yet estimated
         self.last_seq = meta.get("durable_seq", 0)  # newest sequence number received
         self.durable_seq = self.last_seq
+        self.estimated_seq = 0  # the newest frame the estimator has processed
         self.segment = 0
         self.t_newest = -math.inf
         self.wake_commit = asyncio.Event()
@@ -282,6 +283,9 @@ class Session:
                     msg = {**msg, "type": "estimate" if msg["type"] == "filtered" else "smoothed"}
                 if conn is not None:
                     conn.send(msg)
+        self.estimated_seq = max(self.estimated_seq, frames[-1][0])
+        if self.conn is not None:
+            self.conn.send({"type": "estimated", "estimated_seq": self.estimated_seq})
         self.queued -= n
         if self.queued < self.server.cfg.limits.max_queued_records:
             self.space.set()
@@ -311,7 +315,7 @@ class Session:
                 "health": st.get("health"), "failed": self.failed or st.get("failed") or "",
                 "record_errors": self.errors, "log_writes": self.log.writes, "fsyncs": self.log.fsyncs,
                 "closed_reason": self.meta.get("closed_reason", ""), "datum": st.get("datum"),
-                "last_close_code": self.meta.get("last_close_code")}
+                "last_close_code": self.meta.get("last_close_code"), "worker_pid": self.worker.proc.pid}
 
     async def close(self, final: str, reason: str = "closed by the client") -> dict:
         self.closing = True
@@ -356,12 +360,16 @@ class Connection:
         self.outbox: asyncio.Queue = asyncio.Queue()
         self.closed = asyncio.Event()
         self.close_code: int | None = None
+        self.last_sent = time.monotonic()
         self.sender = asyncio.create_task(self._send_loop())
 
     def send(self, msg: dict) -> None:
         if self.closed.is_set():
             return
-        if self.outbox.qsize() >= self.limits.max_outbox:
+        q = self.outbox.qsize()
+        if q >= self.limits.max_outbox and (time.monotonic() - self.last_sent > 1.0 or q >= 20 * self.limits.max_outbox):
+            # a burst (the start replays the buffered data) is fine while the client reads; a full outbox with
+            # no send completed for a second is a client that does not read
             self.metrics.closed_1013.inc()
             asyncio.get_running_loop().create_task(self.close(1013, "client is not reading; reconnect"))
             return
@@ -374,7 +382,8 @@ class Connection:
                 if self.binary:
                     await self.ws.send_bytes(msgpack.packb(msg, use_bin_type=True))
                 else:
-                    await self.ws.send_text(json.dumps(msg, allow_nan=False, default=_nan_none))
+                    await self.ws.send_text(json.dumps(msg, allow_nan=True))
+                self.last_sent = time.monotonic()
         except asyncio.CancelledError:
             raise
         except Exception:  # noqa: BLE001 - the peer went away
@@ -392,8 +401,15 @@ class Connection:
             pass
 
 
-def _nan_none(o):
-    return None
+def clean(o):
+    """JSON-safe: NaN and infinities become null."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [clean(v) for v in o]
+    return o
 
 
 # -------------------------------------------------------------------------------------------------- server
@@ -597,7 +613,7 @@ def create_app(cfg: ServerConfig) -> FastAPI:
 
     @app.get("/v1/sessions/{sid}")
     async def get_session(sid: str, who: str = Depends(owner)):
-        return await server().session_of(sid, who).status()
+        return clean(await server().session_of(sid, who).status())
 
     @app.get("/v1/sessions/{sid}/trajectory")
     async def trajectory(sid: str, kind: Literal["filtered", "smoothed"] = "filtered",
@@ -620,7 +636,7 @@ def create_app(cfg: ServerConfig) -> FastAPI:
         s = server().session_of(sid, who)
         if s.state == "closed" or getattr(s, "closing", False):
             raise HTTPException(409, "the session is closed (or closing)")
-        return await s.close((req or CloseIn()).final)
+        return clean(await s.close((req or CloseIn()).final))
 
     @app.post("/v1/sessions/{sid}/reset")
     async def reset(sid: str, who: str = Depends(owner)):
@@ -667,7 +683,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
         await s.conn.close(1000, "replaced by a new connection")
     conn = s.conn = Connection(ws, binary, lim, m)
     m.connections.inc()
-    conn.send({"type": "hello", "session_id": s.id, "durable_seq": s.durable_seq,
+    conn.send({"type": "hello", "session_id": s.id, "durable_seq": s.durable_seq, "estimated_seq": s.estimated_seq,
                "max_records_per_frame": lim.max_records_per_frame, "max_frame_bytes": lim.max_frame_bytes})
     sensors = {"imu": s.meta["setup"].get("imu_id") or "imu0", "gnss": s.meta["setup"].get("gnss_id"),
                "wheel_speed": s.meta["setup"].get("wheel_id"), "vo_position": s.meta["setup"].get("vo_position_id")}

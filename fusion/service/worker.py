@@ -37,10 +37,13 @@ def estimate_msg(e, seq: int) -> dict:
             "health": health_msg(h)}
 
 
+def _f(x: float) -> float | None:
+    return None if not math.isfinite(x) else float(x)
+
+
 def health_msg(h) -> dict:
-    return {"state": str(h.state), "reasons": list(h.reasons), "t": h.t,
-            "since_gnss_s": None if math.isnan(h.since_gnss_s) else h.since_gnss_s,
-            "sigma_h_m": None if math.isnan(h.sigma_h_m) else h.sigma_h_m}
+    return {"state": str(h.state), "reasons": list(h.reasons), "t": _f(h.t),
+            "since_gnss_s": _f(h.since_gnss_s), "sigma_h_m": _f(h.sigma_h_m)}
 
 
 class _State:

@@ -1,0 +1,401 @@
+"""fusion serve over loopback, against a real server process on a free port: auth, equality with the offline
+run of the session's log, kill -9 and restart (zero acknowledged records lost, same result), bad clients.
+
+The data is the first 40 s of the real KITTI 00 drive (gtsam wheel IMU 100 Hz + GPS 1 Hz, data/ ground truth).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from tests.conftest import ROOT
+
+TOKEN_A = "token-a-0123456789abcdef"
+TOKEN_B = "token-b-0123456789abcdef"
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    """40 s of KITTI 00 as a dataset folder."""
+    from fusion.core.measurements import Recording
+    from fusion.tools.dataset import Dataset, write_dataset
+    from fusion.tools.readers import kitti_gtsam
+
+    ds = kitti_gtsam.convert("default", ROOT / "data" / "kitti00_groundtruth")
+    t0 = float(ds.recording.first("imu").stamp_s[1])
+    streams = {k: s.between(t0, t0 + 40.0) for k, s in ds.recording.streams.items()}
+    out = tmp_path_factory.mktemp("clip") / "kitti00-40s"
+    gt = ds.recording.ground_truth
+    gt = gt.between(t0, t0 + 40.0) if gt is not None else None
+    write_dataset(Dataset(ds.meta.model_copy(update={"name": "kitti00-40s"}), Recording(streams, gt)), out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference(clip, tmp_path_factory):
+    """The uninterrupted offline run of the clip (fixed-lag), as fusion run writes it."""
+    from fusion.tools.pipeline import run_dataset
+
+    out = tmp_path_factory.mktemp("ref") / "run"
+    run_dataset(clip, "fixed-lag").write(out)
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    def __init__(self, data_dir: Path, *extra: str, tokens: str = f"{TOKEN_A},{TOKEN_B}") -> None:
+        self.data_dir, self.extra, self.tokens = data_dir, extra, tokens
+        self.port = _free_port()
+        self.proc = None
+        self.start()
+
+    def start(self) -> None:
+        env = os.environ | {"FUSION_TOKENS": self.tokens}
+        self.proc = subprocess.Popen([sys.executable, "-m", "fusion.cli", "serve", "--data-dir", str(self.data_dir),
+                                      "--port", str(self.port), *self.extra], env=env, cwd=ROOT,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{self.port}/healthz", timeout=1) as r:
+                    if r.status == 200:
+                        return
+            except OSError:
+                time.sleep(0.1)
+            assert self.proc.poll() is None, self.proc.stdout.read().decode()
+        raise AssertionError("server did not start")
+
+    @property
+    def url(self) -> str:
+        return f"ws://127.0.0.1:{self.port}"
+
+    def kill9(self) -> None:
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+
+
+@pytest.fixture
+def server(tmp_path):
+    s = Server(tmp_path / "srv", "--max-outbox", "200")
+    yield s
+    s.stop()
+
+
+def _http(url: str, token: str | None, method: str = "GET", body: dict | None = None):
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    data = json.dumps(body).encode() if body is not None else None
+    if data:
+        headers["Content-Type"] = "application/json"
+    req = urllib.request.Request(url, data=data, method=method, headers=headers)
+    try:
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return r.status, r.read().decode()
+    except urllib.error.HTTPError as exc:
+        return exc.code, exc.read().decode()
+
+
+async def _ws_close_code(url: str, token: str | None) -> int:
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import ConnectionClosed
+
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    async with connect(url, additional_headers=headers) as ws:
+        try:
+            while True:
+                await asyncio.wait_for(ws.recv(), 5)
+        except ConnectionClosed as exc:
+            return exc.rcvd.code
+
+
+def _imu(t: float) -> dict:
+    return {"type": "imu", "stamp_s": t, "accel_mps2": [0.0, 0.0, -9.81], "gyro_radps": [0.0, 0.0, 0.0]}
+
+
+# ------------------------------------------------------------------------------------------------- auth
+def test_auth_refuses_missing_wrong_and_foreign_tokens(server, tmp_path):
+    base = f"http://127.0.0.1:{server.port}"
+    assert _http(f"{base}/v1/sessions", None, "POST", {})[0] == 401
+    assert _http(f"{base}/v1/sessions", "wrong-token-0123456789", "POST", {})[0] == 401
+    assert _http(f"{base}/metrics", None)[0] == 401
+    code, body = _http(f"{base}/healthz", None)
+    assert code == 200 and json.loads(body) == {"ok": True}  # reveals nothing
+    code, body = _http(f"{base}/v1/sessions", TOKEN_A, "POST", {"estimator": "fixed-lag"})
+    assert code == 200
+    sid = json.loads(body)["session_id"]
+    assert _http(f"{base}/v1/sessions/{sid}", TOKEN_A)[0] == 200
+    assert _http(f"{base}/v1/sessions/{sid}", TOKEN_B)[0] == 404  # another token's session is invisible
+    assert _http(f"{base}/v1/sessions/{sid}/close", TOKEN_B, "POST", {})[0] == 404
+    ws = f"{server.url}/v1/sessions/{sid}/stream"
+    assert asyncio.run(_ws_close_code(ws, None)) == 1008
+    assert asyncio.run(_ws_close_code(ws, "wrong-token-0123456789")) == 1008
+    assert asyncio.run(_ws_close_code(ws, TOKEN_B)) == 1008
+    # fusion stream exits non-zero with a one-line reason on an auth failure
+    r = subprocess.run([sys.executable, "-m", "fusion.cli", "stream", str(tmp_path), "--url", server.url,
+                        "--token", "wrong-token-0123456789", "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode != 0
+    # (the dataset folder is empty: the error is about it or about auth, never a traceback)
+    assert "Traceback" not in r.stderr and r.stderr.strip().count("\n") == 0, r.stderr
+    # a non-loopback host without tokens is refused
+    r = subprocess.run([sys.executable, "-m", "fusion.cli", "serve", "--data-dir", str(tmp_path / "x"),
+                        "--host", "0.0.0.0", "--port", str(_free_port())], capture_output=True, text=True, cwd=ROOT,
+                       env={k: v for k, v in os.environ.items() if k != "FUSION_TOKENS"}, timeout=60)
+    assert r.returncode == 1 and "refusing to serve without tokens" in r.stderr
+
+
+def test_stream_auth_failure_is_one_line(server, clip, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "fusion.cli", "stream", str(clip), "--url", server.url,
+                        "--token", "wrong-token-0123456789", "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 1 and "authentication refused" in r.stderr and "Traceback" not in r.stderr
+
+
+# --------------------------------------------------------------------------------------------- equality
+def test_streamed_filtered_equals_offline_run_of_its_log(server, clip, reference, tmp_path):
+    from fusion.client import stream_dataset
+    from fusion.tools.pipeline import run_dataset
+
+    live = []
+    summary = stream_dataset(clip, server.url, TOKEN_A, tmp_path / "out", speed=None,
+                             on_message=lambda m: live.append(m) if m["type"] == "estimate" else None)
+    assert summary["acked"] == summary["frames"] and summary["reconnects"] == 0
+    folder = server.data_dir / "sessions" / summary["session_id"]
+    offline = run_dataset(folder, "fixed-lag")  # fusion run DATA_DIR/sessions/ID --estimator fixed-lag
+    off = offline.trajectories["filtered"]
+    # every estimate message the client received equals the offline filtered estimate at its time
+    assert len(live) == summary["estimates"] == len(off.t)
+    t = np.array([m["t"] for m in live])
+    p = np.array([m["p_ned"] for m in live])
+    np.testing.assert_array_equal(t, off.t)
+    np.testing.assert_allclose(p, off.p_ned, rtol=0, atol=1e-9)
+    # filtered.tum from the server equals the offline run's, byte for byte, and the uninterrupted run's
+    streamed = (tmp_path / "out" / "filtered.tum").read_text()
+    offline.write(tmp_path / "offline")
+    assert streamed == (tmp_path / "offline" / "filtered.tum").read_text()
+    assert streamed == (reference / "filtered.tum").read_text()
+    # the smoothed trajectory from close is the final isam2 over the log, close to the truth-free reference
+    smoothed = np.loadtxt(tmp_path / "out" / "trajectory.tum")
+    assert len(smoothed) > 0.9 * len(off.t)
+    js = json.loads((tmp_path / "out" / "stream.json").read_text())
+    for k in ("session_id", "sent", "acked", "estimates", "reconnects", "ack_ms_p50", "ack_ms_p99",
+              "estimate_latency_ms_p50", "estimate_latency_ms_p99"):
+        assert k in js
+    code, text = _http(f"http://127.0.0.1:{server.port}/metrics", TOKEN_A)
+    assert code == 200 and "fusion_fsyncs_total" in text and "fusion_ack_seconds_bucket" in text
+
+
+# ----------------------------------------------------------------------------------------------- kill -9
+@pytest.mark.parametrize("trial", [0, 1])
+def test_kill9_mid_stream_loses_no_acked_record(clip, reference, tmp_path, trial):
+    from fusion.client import Client, frames_of, setup_json
+    from fusion.config import Config
+    from fusion.service import log as slog
+    from fusion.tools.dataset import read_dataset
+    from fusion.tools.pipeline import Prepared, dataset_datum
+
+    srv = Server(tmp_path / "srv")
+    try:
+        ds = read_dataset(clip)
+        p = Prepared(Config(), ds, (), None, datum=dataset_datum(ds, Config()))
+        frames = frames_of(p.records())
+        c = Client(srv.url, TOKEN_A)
+        sid = c.create_session("fixed-lag", {}, setup_json(p.setup()))
+        acked_before_kill = []
+        killed = threading.Event()
+
+        def on_message(m):
+            if m["type"] == "ack" and not killed.is_set():
+                acked_before_kill.append(m["durable_seq"])
+
+        def killer():
+            time.sleep(1.0 + 0.7 * trial)
+            killed.set()
+            srv.kill9()
+            srv.start()  # same port, same data dir: recovery
+
+        th = threading.Thread(target=killer)
+        th.start()
+        stats = asyncio.run(c.stream(sid, frames, speed=12.0, on_message=on_message, reconnect_timeout_s=60))
+        th.join()
+        assert stats.reconnects >= 1 and stats.acked == len(frames)
+        acked = max(acked_before_kill)
+        assert 0 < acked < len(frames)  # killed mid-stream
+        # the log holds every frame once: nothing acknowledged was lost, no duplicate was logged
+        entries = slog.read_log(srv.data_dir / "sessions" / sid / "log.bin").entries
+        seqs = [e["seq"] for e in entries if e["k"] == "f"]
+        assert seqs == list(range(1, len(frames) + 1))
+        c.close_session(sid, "none")
+        assert c.trajectory(sid, "filtered") == (reference / "filtered.tum").read_text()
+    finally:
+        srv.stop()
+
+
+def test_torn_tail_is_cut_on_recovery(tmp_path):
+    from fusion.core.measurements import ImuSample
+    from fusion.service import log as slog
+
+    path = tmp_path / "log.bin"
+    lg = slog.Log(path, power=True)
+    lg.append([slog.entry({"k": "f", "seq": i, "r": [slog.pack_record(ImuSample(i * 0.01, (0, 0, -9.8), (0, 0, 0)))]})
+               for i in (1, 2, 3)])
+    lg.close()
+    good = path.stat().st_size
+    with open(path, "ab") as f:  # a torn entry: a header promising more than was written
+        f.write(slog.entry({"k": "f", "seq": 4, "r": []})[:-3])
+    rec = slog.read_log(path, repair=True)
+    assert [e["seq"] for e in rec.entries] == [1, 2, 3] and rec.reason == "torn entry"
+    assert path.stat().st_size == good
+    data = bytearray(path.read_bytes())  # a flipped byte in the last entry: the CRC catches it
+    data[-2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    rec = slog.read_log(path, repair=True)
+    assert [e["seq"] for e in rec.entries] == [1, 2] and rec.reason == "CRC mismatch"
+
+
+# ------------------------------------------------------------------------------------------- bad clients
+def test_bad_clients_do_not_disturb_the_server(server, clip, tmp_path):
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import ConnectionClosed
+
+    from fusion.client import Client, frames_of, setup_json
+    from fusion.config import Config
+    from fusion.tools.dataset import read_dataset
+    from fusion.tools.pipeline import Prepared, dataset_datum
+
+    c = Client(server.url, TOKEN_A)
+    hdr = {"Authorization": f"Bearer {TOKEN_A}"}
+
+    async def garbage_then_good(sid):
+        out = []
+        async with connect(f"{server.url}/v1/sessions/{sid}/stream", additional_headers=hdr) as ws:
+            assert msgpack.unpackb(await ws.recv())["type"] == "hello"
+            await ws.send(b"\xc1\xff\x00 not msgpack")
+            await ws.send("{not json")
+            await ws.send(msgpack.packb({"seq": "x", "records": []}))
+            bad = _imu(1.0) | {"accel_mps2": [0.0, "a", 1.0]}
+            await ws.send(msgpack.packb({"seq": 1, "records": [_imu(0.99), bad, _imu(1.01)]}))
+            while True:
+                m = msgpack.unpackb(await asyncio.wait_for(ws.recv(), 10))
+                out.append(m)
+                if m["type"] == "ack" and m["durable_seq"] >= 1:
+                    return out
+
+    sid = c.create_session("fixed-lag")
+    msgs = asyncio.run(garbage_then_good(sid))
+    errs = [m for m in msgs if m["type"] == "error"]
+    assert len(errs) == 4
+    rec_err = [m for m in errs if m["record"] is not None]
+    assert rec_err[0]["record"] == 1 and rec_err[0]["field"] == "accel_mps2" and rec_err[0]["seq"] == 1
+    assert c.status(sid)["records"] == 2  # the two good records of the frame went on
+
+    async def oversized(sid):
+        async with connect(f"{server.url}/v1/sessions/{sid}/stream", additional_headers=hdr, max_size=None) as ws:
+            await ws.recv()
+            await ws.send(b"\x00" * (2 << 20))
+            try:
+                while True:
+                    await asyncio.wait_for(ws.recv(), 10)
+            except ConnectionClosed as exc:
+                return exc.rcvd.code if exc.rcvd else None
+
+    assert asyncio.run(oversized(sid)) == 1009
+
+    # a client that disconnects mid-frame: a WebSocket frame header promising 1000 bytes, 10 sent, then gone
+    s = socket.create_connection(("127.0.0.1", server.port))
+    s.sendall((f"GET /v1/sessions/{sid}/stream HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+               f"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
+               f"Authorization: Bearer {TOKEN_A}\r\n\r\n").encode())
+    assert b"101" in s.recv(4096).split(b"\r\n")[0]
+    s.sendall(bytes([0x82, 0xFE, 0x03, 0xE8]) + b"\x01\x02\x03\x04" + b"x" * 10)
+    s.close()
+
+    # a client that never reads: many frames with a refused record each (an error message each), no reading
+    sid2 = c.create_session("fixed-lag")
+
+    async def never_reads():
+        sock = socket.socket()
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        sock.connect(("127.0.0.1", server.port))
+        async with connect(f"{server.url}/v1/sessions/{sid2}/stream", additional_headers=hdr, sock=sock,
+                           max_queue=1, ping_interval=None) as ws:
+            bad = {"type": "imu", "stamp_s": 1.0}
+            try:
+                for i in range(1, 20001):
+                    await asyncio.wait_for(ws.send(msgpack.packb({"seq": i, "records": [bad] * 5})), 5)
+                    if i % 500 == 0 and c.status(sid2)["last_close_code"] == 1013:
+                        return i
+            except (ConnectionClosed, asyncio.TimeoutError):
+                return -1
+        return None
+
+    # meanwhile another session streams normally and completes
+    ds = read_dataset(clip)
+    p = Prepared(Config(), ds, (), None, datum=dataset_datum(ds, Config()))
+    frames = frames_of(p.records())[:100]
+    sid3 = c.create_session("fixed-lag", {}, setup_json(p.setup()))
+    result = {}
+    th = threading.Thread(target=lambda: result.update(stats=asyncio.run(c.stream(sid3, frames, speed=None))))
+    th.start()
+    assert asyncio.run(never_reads()) is not None
+    th.join(60)
+    assert result["stats"].acked == len(frames)
+    deadline = time.monotonic() + 20
+    while c.status(sid2)["connected"] and time.monotonic() < deadline:
+        time.sleep(0.2)
+    st2 = c.status(sid2)
+    assert not st2["connected"] and st2["last_close_code"] == 1013
+    # the server is alive and every session still answers
+    assert _http(f"http://127.0.0.1:{server.port}/healthz", None)[0] == 200
+    assert c.status(sid)["state"] == "open" and c.status(sid3)["records"] == sum(len(f[1]) for f in frames)
+    code, text = _http(f"http://127.0.0.1:{server.port}/metrics", TOKEN_A)
+    assert 'fusion_frames_total{outcome="garbage"} 2.0' in text
+
+
+def test_a_dead_estimator_degrades_its_session_only(server, clip):
+    from fusion.client import Client, frames_of, setup_json
+    from fusion.config import Config
+    from fusion.tools.dataset import read_dataset
+    from fusion.tools.pipeline import Prepared, dataset_datum
+
+    ds = read_dataset(clip)
+    p = Prepared(Config(), ds, (), None, datum=dataset_datum(ds, Config()))
+    frames = frames_of(p.records())[:150]
+    c = Client(server.url, TOKEN_A)
+    a = c.create_session("fixed-lag", {}, setup_json(p.setup()))
+    b = c.create_session("fixed-lag", {}, setup_json(p.setup()))
+    os.kill(c.status(a)["worker_pid"], signal.SIGKILL)  # as a crash inside GTSAM would
+    sa = asyncio.run(c.stream(a, frames, speed=None))
+    sb = asyncio.run(c.stream(b, frames, speed=None))
+    assert sa.acked == sb.acked == len(frames)  # still durable and acknowledged
+    assert c.status(a)["failed"] and not c.status(b)["failed"]
+    assert sb.estimates > 0 and sa.estimates == 0
+    assert any(h.get("state") == "LOST" for h in sa.health)
