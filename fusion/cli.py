@@ -595,6 +595,8 @@ def serve(
                                                     "past it the socket is not read")] = 2000,
     idle_timeout: Annotated[float, typer.Option(help="close a session with no connection and no frame for this "
                                                 "long [s]")] = 900.0,
+    stall_close: Annotated[float, typer.Option(help="a full queue, or a client not reading, for this long closes "
+                                               "the socket with 1013 [s]")] = 10.0,
     max_outbox: Annotated[int, typer.Option(help="messages waiting for a client that does not read; past it the "
                                             "socket is closed with 1013")] = 2000,
     ssl_certfile: Annotated[Optional[Path], typer.Option(help="TLS certificate (PEM), passed to uvicorn")] = None,
@@ -605,7 +607,8 @@ def serve(
 
     tokens = load_tokens(token_file)
     limits = Limits(max_sessions_per_token=max_sessions_per_token, max_queued_records=max_queued_records,
-                    idle_timeout_s=idle_timeout, max_outbox=max_outbox)
+                    idle_timeout_s=idle_timeout, max_outbox=max_outbox,
+                    stall_close_s=stall_close)
     tls = {"ssl_certfile": str(ssl_certfile), "ssl_keyfile": str(ssl_keyfile)} if ssl_certfile else {}
     scheme = "wss" if tls else "ws"
     typer.echo(f"fusion serve: {scheme}://{host}:{port}, data in {data_dir}, durability {durability.value}, "

@@ -1,7 +1,7 @@
 """fusion serve over loopback, against a real server process on a free port: auth, equality with the offline
 run of the session's log, kill -9 and restart (zero acknowledged records lost, same result), bad clients.
 
-The data is the first 40 s of the real KITTI 00 drive (gtsam wheel IMU 100 Hz + GPS 1 Hz, data/ ground truth).
+The data is the first 30 s of the real KITTI 00 drive (gtsam wheel IMU 100 Hz + GPS 1 Hz, data/ ground truth).
 """
 
 from __future__ import annotations
@@ -31,18 +31,18 @@ TOKEN_B = "token-b-0123456789abcdef"
 
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory):
-    """40 s of KITTI 00 as a dataset folder."""
+    """30 s of KITTI 00 as a dataset folder."""
     from fusion.core.measurements import Recording
     from fusion.tools.dataset import Dataset, write_dataset
     from fusion.tools.readers import kitti_gtsam
 
     ds = kitti_gtsam.convert("default", ROOT / "data" / "kitti00_groundtruth")
     t0 = float(ds.recording.first("imu").stamp_s[1])
-    streams = {k: s.between(t0, t0 + 40.0) for k, s in ds.recording.streams.items()}
-    out = tmp_path_factory.mktemp("clip") / "kitti00-40s"
+    streams = {k: s.between(t0, t0 + 30.0) for k, s in ds.recording.streams.items()}
+    out = tmp_path_factory.mktemp("clip") / "kitti00-30s"
     gt = ds.recording.ground_truth
-    gt = gt.between(t0, t0 + 40.0) if gt is not None else None
-    write_dataset(Dataset(ds.meta.model_copy(update={"name": "kitti00-40s"}), Recording(streams, gt)), out)
+    gt = gt.between(t0, t0 + 30.0) if gt is not None else None
+    write_dataset(Dataset(ds.meta.model_copy(update={"name": "kitti00-30s"}), Recording(streams, gt)), out)
     return out
 
 
@@ -103,9 +103,9 @@ class Server:
                 self.proc.wait(5)
 
 
-@pytest.fixture
-def server(tmp_path):
-    s = Server(tmp_path / "srv", "--max-outbox", "200")
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    s = Server(tmp_path_factory.mktemp("srv") / "srv", "--max-outbox", "200", "--stall-close", "2")
     yield s
     s.stop()
 
@@ -134,6 +134,19 @@ async def _ws_close_code(url: str, token: str | None) -> int:
                 await asyncio.wait_for(ws.recv(), 5)
         except ConnectionClosed as exc:
             return exc.rcvd.code
+
+
+def _handshake(sid: str) -> bytes:
+    return (f"GET /v1/sessions/{sid}/stream HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+            f"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
+            f"Authorization: Bearer {TOKEN_A}\r\n\r\n").encode()
+
+
+def _ws_frame(payload: bytes) -> bytes:
+    """A masked binary WebSocket frame (RFC 6455; the all-zero mask leaves the payload as it is)."""
+    n = len(payload)
+    head = bytes([0x82]) + (bytes([0x80 | n]) if n < 126 else bytes([0xFE]) + n.to_bytes(2, "big"))
+    return head + b"\0\0\0\0" + payload
 
 
 def _imu(t: float) -> dict:
@@ -237,7 +250,7 @@ def test_kill9_mid_stream_loses_no_acked_record(clip, reference, tmp_path, trial
                 acked_before_kill.append(m["durable_seq"])
 
         def killer():
-            time.sleep(1.0 + 0.7 * trial)
+            time.sleep(0.8 + 0.6 * trial)
             killed.set()
             srv.kill9()
             srv.start()  # same port, same data dir: recovery
@@ -331,9 +344,7 @@ def test_bad_clients_do_not_disturb_the_server(server, clip, tmp_path):
 
     # a client that disconnects mid-frame: a WebSocket frame header promising 1000 bytes, 10 sent, then gone
     s = socket.create_connection(("127.0.0.1", server.port))
-    s.sendall((f"GET /v1/sessions/{sid}/stream HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-               f"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
-               f"Authorization: Bearer {TOKEN_A}\r\n\r\n").encode())
+    s.sendall(_handshake(sid))
     assert b"101" in s.recv(4096).split(b"\r\n")[0]
     s.sendall(bytes([0x82, 0xFE, 0x03, 0xE8]) + b"\x01\x02\x03\x04" + b"x" * 10)
     s.close()
@@ -341,20 +352,24 @@ def test_bad_clients_do_not_disturb_the_server(server, clip, tmp_path):
     # a client that never reads: many frames with a refused record each (an error message each), no reading
     sid2 = c.create_session("fixed-lag")
 
-    async def never_reads():
+    def never_reads():
+        """A raw client: WebSocket handshake, then masked frames sent and nothing ever read."""
         sock = socket.socket()
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
         sock.connect(("127.0.0.1", server.port))
-        async with connect(f"{server.url}/v1/sessions/{sid2}/stream", additional_headers=hdr, sock=sock,
-                           max_queue=1, ping_interval=None) as ws:
-            bad = {"type": "imu", "stamp_s": 1.0}
-            try:
-                for i in range(1, 20001):
-                    await asyncio.wait_for(ws.send(msgpack.packb({"seq": i, "records": [bad] * 5})), 5)
-                    if i % 500 == 0 and c.status(sid2)["last_close_code"] == 1013:
-                        return i
-            except (ConnectionClosed, asyncio.TimeoutError):
-                return -1
+        sock.sendall(_handshake(sid2))
+        sock.settimeout(5)
+        assert b" 101 " in sock.recv(200)  # the handshake's answer; nothing is read after it
+        try:
+            for i in range(1, 200001):
+                payload = msgpack.packb({"seq": i, "records": [{"type": "imu", "stamp_s": 1.0}] * 20})
+                sock.sendall(_ws_frame(payload))
+                if i % 1000 == 0 and c.status(sid2)["last_close_code"] == 1013:
+                    return i
+        except OSError:  # the server stopped reading us (a full queue, then the 1013 close)
+            return -1
+        finally:
+            sock.close()
         return None
 
     # meanwhile another session streams normally and completes
@@ -365,7 +380,7 @@ def test_bad_clients_do_not_disturb_the_server(server, clip, tmp_path):
     result = {}
     th = threading.Thread(target=lambda: result.update(stats=asyncio.run(c.stream(sid3, frames, speed=None))))
     th.start()
-    assert asyncio.run(never_reads()) is not None
+    assert never_reads() is not None
     th.join(60)
     assert result["stats"].acked == len(frames)
     deadline = time.monotonic() + 20

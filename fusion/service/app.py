@@ -310,7 +310,8 @@ class Session:
         st = self.status_cache
         return {"session_id": self.id, "state": self.state, "estimator": self.meta["estimator"],
                 "created": self.meta["created"], "durable_seq": self.durable_seq, "received_seq": self.last_seq,
-                "connected": self.conn is not None, "queued_records": self.queued, "segment": self.segment,
+                "connected": self.conn is not None, "queued_records": self.queued,
+                "outbox": self.conn.outbox.qsize() if self.conn is not None else 0, "segment": self.segment,
                 "records": st.get("records"), "filtered": st.get("filtered"), "smoothed": st.get("smoothed"),
                 "health": st.get("health"), "failed": self.failed or st.get("failed") or "",
                 "record_errors": self.errors, "log_writes": self.log.writes, "fsyncs": self.log.fsyncs,
@@ -362,10 +363,21 @@ class Connection:
         self.close_code: int | None = None
         self.last_sent = time.monotonic()
         self.sender = asyncio.create_task(self._send_loop())
+        self.watchdog = asyncio.create_task(self._watch())
+
+    async def _watch(self) -> None:
+        """A client that does not read: messages wait and no send completes for ``stall_close_s``."""
+        while not self.closed.is_set():
+            await asyncio.sleep(0.25)
+            if self.outbox.qsize() and time.monotonic() - self.last_sent > self.limits.stall_close_s:
+                self.metrics.closed_1013.inc()
+                await self.close(1013, "client is not reading; reconnect")
 
     def send(self, msg: dict) -> None:
         if self.closed.is_set():
             return
+        if self.outbox.empty():
+            self.last_sent = time.monotonic()  # the stall clock runs from the first waiting message
         q = self.outbox.qsize()
         if q >= self.limits.max_outbox and (time.monotonic() - self.last_sent > 1.0 or q >= 20 * self.limits.max_outbox):
             # a burst (the start replays the buffered data) is fine while the client reads; a full outbox with
@@ -395,6 +407,8 @@ class Connection:
         self.closed.set()
         self.close_code = code
         self.sender.cancel()
+        if asyncio.current_task() is not self.watchdog:
+            self.watchdog.cancel()
         try:
             await asyncio.wait_for(self.ws.close(code, reason), 2.0)
         except Exception:  # noqa: BLE001
@@ -771,6 +785,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
             s.meta["last_close_code"] = conn.close_code
         conn.closed.set()
         conn.sender.cancel()
+        conn.watchdog.cancel()
         s.last_activity = time.monotonic()
 
 
