@@ -39,7 +39,8 @@ class StreamStats:
     smoothed: int = 0
     reconnects: int = 0
     errors: list = field(default_factory=list)
-    ack_ms: list = field(default_factory=list)
+    ack_ms: list = field(default_factory=list)  # from the actual send of each frame to its ack
+    ack_sched_ms: list = field(default_factory=list)  # from its scheduled send time (open loop)
     estimate_latency_ms: list = field(default_factory=list)  # from the actual send of the triggering frame
     estimate_latency_sched_ms: list = field(default_factory=list)  # from its scheduled send time
     health: list = field(default_factory=list)
@@ -146,7 +147,7 @@ class Client:
     async def stream(self, sid: str, frames: list[tuple[float, list[dict]]], *, speed: float | None = 1.0,
                      on_message=None, window: int = 64, reconnect_timeout_s: float = 60.0,
                      ack_timeout_s: float = 60.0, encoding: str = "msgpack",
-                     wait_estimates: bool = True) -> StreamStats:
+                     wait_estimates: bool = True, start_delay_s: float = 0.0) -> StreamStats:
         """Send ``frames`` (from :func:`frames_of`) paced at ``speed`` x sensor time (None: as fast as the
         server acks, at most ``window`` frames in flight); returns when every frame is acked (and, with
         ``wait_estimates``, estimated: the server says so in ``estimated`` messages)."""
@@ -158,7 +159,7 @@ class Client:
         if n == 0:
             return st
         t0 = frames[0][0]
-        wall0 = time.perf_counter()
+        wall0 = time.perf_counter() + start_delay_s
         sched = [wall0 + (f[0] - t0) / speed if speed else 0.0 for f in frames]
         sent_at = [math.nan] * n  # the first send of each frame (seq = index + 1)
         durable = 0
@@ -180,6 +181,8 @@ class Client:
             while acked_upto < min(durable, n):
                 if not math.isnan(sent_at[acked_upto]):
                     st.ack_ms.append((now - sent_at[acked_upto]) * 1e3)
+                    if speed:
+                        st.ack_sched_ms.append((now - sched[acked_upto]) * 1e3)
                 acked_upto += 1
             st.acked = acked_upto
             check_done()

@@ -1000,6 +1000,217 @@ def compare_real() -> None:
                       f"{c.get('mean', float('nan')):.2f}, above bound {c.get('share_above_bound', float('nan')):.2f}")
 
 
+# ------------------------------------------------------------------------------------------ fusion serve
+_SERVE_TOKEN = "bench-token-0123456789abcdef"
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start_server(data_dir: Path, port: int, durability: str = "process", core: int | None = None):
+    """``fusion serve`` in its own process (pinned to ``core`` with taskset when given); waits for /healthz."""
+    import shutil
+    import subprocess
+    import urllib.request
+
+    cmd = [sys.executable, "-m", "fusion.cli", "serve", "--data-dir", str(data_dir), "--port", str(port),
+           "--durability", durability, "--max-queued-records", "5000"]
+    if core is not None and shutil.which("taskset"):
+        cmd = ["taskset", "-c", str(core), *cmd]
+    proc = subprocess.Popen(cmd, env=os.environ | {"FUSION_TOKENS": _SERVE_TOKEN}, cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < 60:
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1):
+                return proc, time.perf_counter() - t0
+        except OSError:
+            time.sleep(0.05)
+    raise RuntimeError("server did not start")
+
+
+def _stop_server(proc) -> None:
+    import subprocess
+
+    proc.terminate()
+    try:
+        proc.wait(15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+
+
+def _pss_tree_mb(pid: int) -> float:
+    """Proportional set size of a process and all its descendants [MB] (shared pages split among them)."""
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            for line in open(f"/proc/{p}/smaps_rollup"):
+                if line.startswith("Pss:"):
+                    total += int(line.split()[1])
+            for task in os.listdir(f"/proc/{p}/task"):
+                todo += [int(c) for c in open(f"/proc/{p}/task/{task}/children").read().split()]
+        except (FileNotFoundError, ProcessLookupError, PermissionError):
+            continue
+    return total / 1024.0
+
+
+def _metric(text: str, name: str) -> float:
+    for line in text.splitlines():
+        if line.startswith(name + " "):
+            return float(line.split()[1])
+    return float("nan")
+
+
+def _server_pid(proc) -> int:
+    """The Python server under taskset (taskset execs, so it is the same pid)."""
+    return proc.pid
+
+
+@case
+def serve_load() -> None:
+    """fusion serve under open-loop load: sessions x rate, knee, ack p50/p99 (process, power), records per fsync, memory per session."""
+    import json
+    import subprocess
+    import urllib.request
+
+    src = _shared() / "comma2k19_example1"
+    if not src.exists():
+        print(f"  skipped: {src} not found (real IMU 100 Hz + GNSS 10 Hz drive needed)")
+        return
+    seconds = float(os.environ.get("BENCH_SERVE_SECONDS", "20"))
+    ncpu = os.cpu_count() or 1
+    server_core, gen_core = (1, 0) if ncpu > 1 else (None, None)
+    print(f"  data: comma2k19 Example_1 (real; IMU 104 Hz in frames of 0.1 s = ~10 records, GNSS 10 Hz), "
+          f"{seconds:.0f} s per session; fixed-lag; server pinned to core {server_core}, load generator on core "
+          f"{gen_core} (its own process); machine: {ncpu} cores shared with other jobs")
+    points = [("process", 1.0, n) for n in (1, 4, 8, 12, 16, 24)] + [("process", 2.0, n) for n in (4, 8)] + \
+             [("power", 1.0, n) for n in (1, 8)]
+    only = os.environ.get("BENCH_SERVE_POINTS")  # e.g. "process:1:8,power:1:8"
+    if only:
+        points = [(d, float(r), int(n)) for d, r, n in (x.split(":") for x in only.split(","))]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
+                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        rows = []
+        print(f"  {'durab.':7s} {'rate':>4s} {'sess':>4s} {'ack p50':>8s} {'ack p99':>8s} {'est p50':>8s} "
+              f"{'est p99':>8s} {'worst p99':>9s} {'rec/write':>9s} {'MB/sess':>7s} {'real time':>9s}")
+        for durability, speed, n in points:
+            port = _free_port()
+            proc, _ = _start_server(tmp / f"srv-{durability}-{speed}-{n}", port, durability, server_core)
+            try:
+                idle = _pss_tree_mb(_server_pid(proc))
+                cmd = [sys.executable, "-m", "fusion.service.loadgen", "--url", f"ws://127.0.0.1:{port}", "--token",
+                       _SERVE_TOKEN, "--dataset", str(tmp / "comma"), "--sessions", str(n), "--speed", str(speed),
+                       "--seconds", str(seconds), "--json", str(tmp / "load.json")]
+                if gen_core is not None:
+                    cmd = ["taskset", "-c", str(gen_core), *cmd]
+                gen = subprocess.Popen(cmd, cwd=ROOT)
+                time.sleep(3.0 + seconds / speed / 2)
+                mid = _pss_tree_mb(_server_pid(proc))
+                gen.wait(600)
+                req = urllib.request.Request(f"http://127.0.0.1:{port}/metrics",
+                                             headers={"Authorization": f"Bearer {_SERVE_TOKEN}"})
+                text = urllib.request.urlopen(req).read().decode()
+            finally:
+                _stop_server(proc)
+            res = json.loads((tmp / "load.json").read_text())
+            recs = _metric(text, "fusion_records_total")
+            per_write = recs / max(_metric(text, "fusion_log_writes_total"), 1)
+            per_fsync = recs / _metric(text, "fusion_fsyncs_total") if durability == "power" else float("nan")
+            rt = res["failed"] == 0 and (res["worst_session_est_p99_ms"] or 1e9) <= 50.0
+            rows.append((durability, speed, n, res, rt))
+            print(f"  {durability:7s} {speed:4.0f} {n:4d} {res['ack_ms_p50']:8.2f} {res['ack_ms_p99']:8.2f} "
+                  f"{res['est_ms_p50']:8.1f} {res['est_ms_p99']:8.1f} {res['worst_session_est_p99_ms']:9.1f} "
+                  f"{per_write:9.1f} {(mid - idle) / n:7.1f} {'yes' if rt else 'NO':>9s}"
+                  + (f"  (records per fsync {per_fsync:.1f})" if durability == "power" else ""))
+        ok = [n for d, s, n, r, rt in rows if d == "process" and s == 1.0 and rt]
+        print(f"  knee (process, 1x): {max(ok) if ok else 0} sessions all real time with filtered-estimate p99 <= 50 ms"
+              f" (goal >= 16); latencies from the scheduled send time [ms]; MB/sess = (PSS of server + workers "
+              f"mid-run - idle) / sessions")
+
+
+@case
+def serve_kill9() -> None:
+    """fusion serve: kill -9 mid-stream and restart, 20 trials: acked records lost, result equal to an uninterrupted run, recovery time."""
+    import asyncio
+    import random
+    import threading
+
+    from fusion.client import Client, frames_of, setup_json
+    from fusion.config import Config
+    from fusion.core.measurements import Recording
+    from fusion.service import log as slog
+    from fusion.tools.dataset import Dataset, read_dataset, write_dataset
+    from fusion.tools.pipeline import Prepared, dataset_datum, run_dataset
+    from fusion.tools.readers import kitti_gtsam
+
+    trials = int(os.environ.get("BENCH_KILL9_TRIALS", "20"))
+    rng = random.Random(7)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        ds = kitti_gtsam.convert("default", ROOT / "data" / "kitti00_groundtruth")
+        t0 = float(ds.recording.first("imu").stamp_s[1])
+        streams = {k: s_.between(t0, t0 + 30.0) for k, s_ in ds.recording.streams.items()}
+        write_dataset(Dataset(ds.meta.model_copy(update={"name": "clip", "ground_truth": None}), Recording(streams)),
+                      tmp / "clip")
+        ref = run_dataset(tmp / "clip", "fixed-lag")
+        ref.write(tmp / "ref")
+        ref_text = (tmp / "ref" / "filtered.tum").read_text()
+        d = read_dataset(tmp / "clip")
+        p = Prepared(Config(), d, (), None, datum=dataset_datum(d, Config()))
+        frames = frames_of(p.records())
+        passed, lost_total, recov, acked_at_kill = 0, 0, [], []
+        for k in range(trials):
+            port = _free_port()
+            data = tmp / f"srv{k}"
+            proc, _ = _start_server(data, port)
+            c = Client(f"ws://127.0.0.1:{port}", _SERVE_TOKEN)
+            sid = c.create_session("fixed-lag", {}, setup_json(p.setup()))
+            acks: list[int] = []
+            killed = threading.Event()
+            box = {}
+
+            def on_message(m):
+                if m["type"] == "ack" and not killed.is_set():
+                    acks.append(m["durable_seq"])
+
+            def killer(delay=rng.uniform(0.3, 2.2)):
+                time.sleep(delay)
+                killed.set()
+                proc.kill()
+                proc.wait()
+                box["proc"], box["recovery_s"] = _start_server(data, port)
+
+            th = threading.Thread(target=killer)
+            th.start()
+            st = asyncio.run(c.stream(sid, frames, speed=12.0, on_message=on_message, reconnect_timeout_s=60))
+            th.join()
+            entries = slog.read_log(data / "sessions" / sid / "log.bin").entries
+            seqs = [e["seq"] for e in entries if e["k"] == "f"]
+            acked = max(acks, default=0)
+            lost = sum(1 for q in range(1, acked + 1) if q not in set(seqs))
+            c.close_session(sid, "none")
+            equal = c.trajectory(sid, "filtered") == ref_text
+            _stop_server(box["proc"])
+            ok = lost == 0 and seqs == list(range(1, len(frames) + 1)) and equal and st.acked == len(frames)
+            passed += ok
+            lost_total += lost
+            recov.append(box["recovery_s"])
+            acked_at_kill.append(acked)
+        print(f"  {passed}/{trials} trials: every frame logged once, result equal to the uninterrupted run")
+        print(f"  acknowledged frames lost: {lost_total}; acked before the kill: {min(acked_at_kill)}..{max(acked_at_kill)}"
+              f" of {len(frames)} frames")
+        print(f"  restart to /healthz (recovery replays the log): median {np.median(recov):.2f} s, max {max(recov):.2f} s")
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "

@@ -704,6 +704,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
     from fusion.config import Config
 
     limits_v = Config.model_validate_json(s.meta["config_json"]).validation
+    closed = asyncio.ensure_future(conn.closed.wait())
     try:
         while not conn.closed.is_set():
             if not s.space.is_set():  # the queue is full: stop reading (TCP backpressure), then 1013
@@ -713,13 +714,11 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
                     m.closed_1013.inc()
                     await conn.close(1013, "session overloaded; retry later")
                     break
-            recv = asyncio.create_task(ws.receive())
-            closed = asyncio.create_task(conn.closed.wait())
+            recv = asyncio.ensure_future(ws.receive())
             done, _ = await asyncio.wait({recv, closed}, return_when=asyncio.FIRST_COMPLETED)
             if recv not in done:
                 recv.cancel()
                 break
-            closed.cancel()
             msg = recv.result()
             if msg["type"] == "websocket.disconnect":
                 break
@@ -784,6 +783,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
             s.conn = None
             s.meta["last_close_code"] = conn.close_code
         conn.closed.set()
+        closed.cancel()
         conn.sender.cancel()
         conn.watchdog.cancel()
         s.last_activity = time.monotonic()

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 _CTX = None
+_NICE = 5  # the workers' niceness above the server's
 
 
 def context():
@@ -188,8 +189,8 @@ def serve(conn, estimator: str, cfg_json: str, setup: dict) -> None:
     """The worker's loop: ``(command, args)`` in, ``("ok", value)`` or ``("error", text)`` out."""
     import os
 
-    try:
-        os.nice(0)
+    try:  # estimation yields to the event loop: a durable ack never waits behind an estimator step
+        os.nice(_NICE)
     except OSError:
         pass
     from fusion.core.measurements import ImuSample  # noqa: F401  (unpickling records)

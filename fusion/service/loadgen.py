@@ -1,0 +1,92 @@
+"""An open-loop load generator for ``fusion serve`` (its own process; ``scripts/bench.py serve_load`` runs it).
+
+    python -m fusion.service.loadgen --url ws://127.0.0.1:8765 --token T --dataset DIR --sessions 16 \
+        --speed 1 --seconds 20 --json out.json
+
+Each session replays the same dataset's IMU and GNSS (no wheel, no VO) in frames of ``--frame-s`` sensor
+time (0.1 s: 10 IMU records and, at 10 Hz, one fix), every frame sent at its scheduled time: the latencies
+are measured from that scheduled time, so a stall of the server or of the generator is not hidden.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+import time
+
+import numpy as np
+
+
+def _pct(v, q):
+    return float(np.percentile(v, q)) if len(v) else None
+
+
+async def _run(a) -> dict:
+    from dataclasses import replace
+
+    from fusion.client import Client, frames_of, setup_json
+    from fusion.config import Config
+    from fusion.tools.dataset import read_dataset
+    from fusion.tools.pipeline import Prepared, dataset_datum
+
+    ds = read_dataset(a.dataset)
+    p = Prepared(Config(), ds, (), None, datum=dataset_datum(ds, Config()))
+    setup = replace(p.setup(), wheel_id=None, vo_position_id=None, camera_id=None)
+    t0 = p.t_start
+    recs = [r for r in p.records() if type(r).__name__ in ("ImuSample", "GnssFix") and r.stamp_s - t0 <= a.seconds]
+    frames = frames_of(recs, a.frame_s)
+    c = Client(a.url, a.token)
+    loop = asyncio.get_running_loop()
+    sids = [await loop.run_in_executor(None, c.create_session, a.estimator, {}, setup_json(setup))
+            for _ in range(a.sessions)]
+    await asyncio.sleep(0.5)
+    wall0 = time.perf_counter()
+    # the sessions' frames are spread over one frame period (vehicles do not share a clock phase)
+    stats = await asyncio.gather(*[c.stream(s, frames, speed=a.speed, window=10**9, ack_timeout_s=120.0,
+                                            start_delay_s=a.frame_s / a.speed * i / max(a.sessions, 1))
+                                   for i, s in enumerate(sids)])
+    wall = time.perf_counter() - wall0
+    data_s = (frames[-1][0] - frames[0][0]) / a.speed
+    ack = np.concatenate([st.ack_sched_ms for st in stats]) if stats else np.array([])
+    est = np.concatenate([st.estimate_latency_sched_ms for st in stats]) if stats else np.array([])
+    ack_sent = np.concatenate([st.ack_ms for st in stats]) if stats else np.array([])
+    per = [{"wall_s": st.wall_s, "estimates": st.estimates, "est_p99_ms": _pct(st.estimate_latency_sched_ms, 99),
+            "ack_p99_ms": _pct(st.ack_sched_ms, 99), "reconnects": st.reconnects} for st in stats]
+    status = [await loop.run_in_executor(None, c.status, s) for s in sids]
+    for s in sids:
+        await loop.run_in_executor(None, c.close_session, s, "none")
+    return {"sessions": a.sessions, "speed": a.speed, "frames_per_session": len(frames),
+            "records_per_session": len(recs), "data_wall_s": data_s, "wall_s": wall,
+            "ack_ms_p50": _pct(ack, 50), "ack_ms_p99": _pct(ack, 99),
+            "ack_from_send_ms_p50": _pct(ack_sent, 50), "ack_from_send_ms_p99": _pct(ack_sent, 99), "est_ms_p50": _pct(est, 50),
+            "est_ms_p99": _pct(est, 99), "worst_session_est_p99_ms": max((x["est_p99_ms"] or 0) for x in per),
+            "estimates": int(sum(x["estimates"] for x in per)), "failed": sum(1 for s in status if s["failed"]),
+            "per_session": per}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--url", required=True)
+    ap.add_argument("--token", default=None)
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--sessions", type=int, default=1)
+    ap.add_argument("--speed", type=float, default=1.0)
+    ap.add_argument("--seconds", type=float, default=20.0, help="sensor time replayed per session [s]")
+    ap.add_argument("--frame-s", type=float, default=0.1)
+    ap.add_argument("--estimator", default="fixed-lag")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    res = asyncio.run(_run(a))
+    text = json.dumps(res, indent=1)
+    if a.json:
+        with open(a.json, "w") as f:
+            f.write(text)
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
