@@ -252,28 +252,27 @@ class Client:
                             if done.is_set():
                                 return
 
-                    tasks = [asyncio.create_task(sender()), asyncio.create_task(receiver()),
-                             asyncio.create_task(done.wait())]
-                    # run until every frame is acked, the connection ends, or acks stop coming
-                    while not done.is_set():
-                        fin, _ = await asyncio.wait(tasks[1:], timeout=ack_timeout_s if next_i >= n else None,
-                                                    return_when=asyncio.FIRST_COMPLETED)
-                        if not fin:
-                            raise ServiceError(f"{n - acked_upto} frames unacknowledged after {ack_timeout_s:.0f} s")
-                        if tasks[1] in fin:
-                            exc = tasks[1].exception()
-                            if exc is not None:
-                                raise exc
-                            break
-                    for t in tasks:
-                        t.cancel()
-                    for t in tasks:
-                        try:
-                            await t
-                        except (asyncio.CancelledError, ConnectionClosed):
-                            pass
+                    tasks = [asyncio.create_task(sender()), asyncio.create_task(receiver())]
+                    try:  # until every frame is acked, the connection ends, or acks stop coming
+                        progress, seen = time.perf_counter(), (acked_upto, estimated)
+                        while not done.is_set():
+                            fin, _ = await asyncio.wait(tasks, timeout=1.0, return_when=asyncio.FIRST_COMPLETED)
+                            if tasks[1] in fin or (tasks[0] in fin and tasks[0].exception() is not None):
+                                break
+                            if (acked_upto, estimated) != seen:
+                                progress, seen = time.perf_counter(), (acked_upto, estimated)
+                            elif next_i >= n and time.perf_counter() - progress > ack_timeout_s:
+                                raise ServiceError(f"{n - acked_upto} frames unacknowledged after "
+                                                   f"{ack_timeout_s:.0f} s")
+                    finally:
+                        for t in tasks:
+                            t.cancel()
+                        await asyncio.gather(*tasks, return_exceptions=True)
                     if done.is_set():
                         break
+                    exc = tasks[1].exception() if tasks[1].done() and not tasks[1].cancelled() else None
+                    if isinstance(exc, ConnectionClosed):
+                        raise exc
                     raise ConnectionError("the connection ended")
             except ServiceError:
                 raise

@@ -1090,26 +1090,28 @@ def serve_load() -> None:
     print(f"  data: comma2k19 Example_1 (real; IMU 104 Hz in frames of 0.1 s = ~10 records, GNSS 10 Hz), "
           f"{seconds:.0f} s per session; fixed-lag; server pinned to core {server_core}, load generator on core "
           f"{gen_core} (its own process); machine: {ncpu} cores shared with other jobs")
-    points = [("process", 1.0, n) for n in (1, 4, 8, 12, 16, 24)] + [("process", 2.0, n) for n in (4, 8)] + \
-             [("power", 1.0, n) for n in (1, 8)]
-    only = os.environ.get("BENCH_SERVE_POINTS")  # e.g. "process:1:8,power:1:8"
+    fl, ekf = "fixed-lag", "ekf"  # the EKF sessions measure the service itself (an EKF step costs ~20 us)
+    points = [("process", 1.0, n, fl) for n in (1, 2, 4, 8, 16)] + [("process", 2.0, n, fl) for n in (1, 4)] + \
+             [("power", 1.0, n, fl) for n in (1, 4)] + [("process", 1.0, n, ekf) for n in (16, 32)] + \
+             [("power", 1.0, 16, ekf)]
+    only = os.environ.get("BENCH_SERVE_POINTS")  # e.g. "process:1:8:fixed-lag,power:1:16:ekf"
     if only:
-        points = [(d, float(r), int(n)) for d, r, n in (x.split(":") for x in only.split(","))]
+        points = [(d, float(r), int(n), e) for d, r, n, e in (x.split(":") for x in only.split(","))]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
                        check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
         rows = []
-        print(f"  {'durab.':7s} {'rate':>4s} {'sess':>4s} {'ack p50':>8s} {'ack p99':>8s} {'est p50':>8s} "
+        print(f"  {'estim.':9s} {'durab.':7s} {'rate':>4s} {'sess':>4s} {'ack p50':>8s} {'ack p99':>8s} {'est p50':>8s} "
               f"{'est p99':>8s} {'worst p99':>9s} {'rec/write':>9s} {'MB/sess':>7s} {'real time':>9s}")
-        for durability, speed, n in points:
+        for durability, speed, n, est in points:
             port = _free_port()
             proc, _ = _start_server(tmp / f"srv-{durability}-{speed}-{n}", port, durability, server_core)
             try:
                 idle = _pss_tree_mb(_server_pid(proc))
                 cmd = [sys.executable, "-m", "fusion.service.loadgen", "--url", f"ws://127.0.0.1:{port}", "--token",
                        _SERVE_TOKEN, "--dataset", str(tmp / "comma"), "--sessions", str(n), "--speed", str(speed),
-                       "--seconds", str(seconds), "--json", str(tmp / "load.json")]
+                       "--seconds", str(seconds), "--estimator", est, "--json", str(tmp / "load.json")]
                 if gen_core is not None:
                     cmd = ["taskset", "-c", str(gen_core), *cmd]
                 gen = subprocess.Popen(cmd, cwd=ROOT)
@@ -1126,13 +1128,14 @@ def serve_load() -> None:
             per_write = recs / max(_metric(text, "fusion_log_writes_total"), 1)
             per_fsync = recs / _metric(text, "fusion_fsyncs_total") if durability == "power" else float("nan")
             rt = res["failed"] == 0 and (res["worst_session_est_p99_ms"] or 1e9) <= 50.0
-            rows.append((durability, speed, n, res, rt))
-            print(f"  {durability:7s} {speed:4.0f} {n:4d} {res['ack_ms_p50']:8.2f} {res['ack_ms_p99']:8.2f} "
+            rows.append((durability, speed, n, est, res, rt))
+            print(f"  {est:9s} {durability:7s} {speed:4.0f} {n:4d} {res['ack_ms_p50']:8.2f} {res['ack_ms_p99']:8.2f} "
                   f"{res['est_ms_p50']:8.1f} {res['est_ms_p99']:8.1f} {res['worst_session_est_p99_ms']:9.1f} "
                   f"{per_write:9.1f} {(mid - idle) / n:7.1f} {'yes' if rt else 'NO':>9s}"
                   + (f"  (records per fsync {per_fsync:.1f})" if durability == "power" else ""))
-        ok = [n for d, s, n, r, rt in rows if d == "process" and s == 1.0 and rt]
-        print(f"  knee (process, 1x): {max(ok) if ok else 0} sessions all real time with filtered-estimate p99 <= 50 ms"
+        ok = [n for d, s, n, e, r, rt in rows if d == "process" and s == 1.0 and e == fl and rt]
+        ok_ekf = [n for d, s, n, e, r, rt in rows if d == "process" and s == 1.0 and e == ekf and rt]
+        print(f"  knee (process, 1x): fixed-lag {max(ok) if ok else 0}, ekf {max(ok_ekf) if ok_ekf else 0} sessions all real time with filtered-estimate p99 <= 50 ms"
               f" (goal >= 16); latencies from the scheduled send time [ms]; MB/sess = (PSS of server + workers "
               f"mid-run - idle) / sessions")
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 _CTX = None
-_NICE = 5  # the workers' niceness above the server's
+_NICE = 15  # the workers' niceness above the server's (weight 36 against 1024: the event loop wins)
 
 
 def context():
