@@ -1090,7 +1090,7 @@ def serve_load() -> None:
     print(f"  data: comma2k19 Example_1 (real; IMU 104 Hz in frames of 0.1 s = ~10 records, GNSS 10 Hz), "
           f"{seconds:.0f} s per session; fixed-lag; server pinned to core {server_core}, load generator on core "
           f"{gen_core} (its own process); machine: {ncpu} cores shared with other jobs")
-    fl, ekf = "fixed-lag", "ekf"  # the EKF sessions measure the service itself (an EKF step costs ~20 us)
+    fl, ekf = "fixed-lag", "ekf"  # an EKF session sends an estimate at every IMU sample: 100 messages/s
     points = [("process", 1.0, n, fl) for n in (1, 2, 4, 8, 16)] + [("process", 2.0, n, fl) for n in (1, 4)] + \
              [("power", 1.0, n, fl) for n in (1, 4)] + [("process", 1.0, n, ekf) for n in (16, 32)] + \
              [("power", 1.0, 16, ekf)]

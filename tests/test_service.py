@@ -414,3 +414,35 @@ def test_a_dead_estimator_degrades_its_session_only(server, clip):
     assert c.status(a)["failed"] and not c.status(b)["failed"]
     assert sb.estimates > 0 and sa.estimates == 0
     assert any(h.get("state") == "LOST" for h in sa.health)
+
+
+def test_reset_and_set_pose_are_logged_in_order(server, clip):
+    from fusion.client import Client, frames_of, setup_json
+    from fusion.config import Config
+    from fusion.service import log as slog
+    from fusion.tools.dataset import read_dataset
+    from fusion.tools.pipeline import Prepared, dataset_datum
+
+    ds = read_dataset(clip)
+    p = Prepared(Config(), ds, (), None, datum=dataset_datum(ds, Config()))
+    frames = frames_of(p.records())
+    c = Client(server.url, TOKEN_A)
+    sid = c.create_session("fixed-lag", {}, setup_json(p.setup()))
+    base = f"/v1/sessions/{sid}"
+    # seq numbers continue across the calls: the stream resumes after what is durable
+    asyncio.run(c.stream(sid, frames[:100], speed=None))
+    assert c.request("POST", f"{base}/reset", {})["segment"] == 1
+    asyncio.run(c.stream(sid, frames[:200], speed=None))
+    t_pose = frames[199][0]
+    r = c.request("POST", f"{base}/set_pose", {"p_ned": [0.0, 0.0, 0.0], "q_wxyz": [1.0, 0.0, 0.0, 0.0]})
+    assert r["segment"] == 2
+    asyncio.run(c.stream(sid, frames[:260], speed=None))
+    st = c.status(sid)
+    assert st["segment"] == 2 and st["durable_seq"] == 260 and not st["failed"]
+    filtered = np.loadtxt(c.trajectory(sid, "filtered").splitlines())
+    assert len(filtered) > 0 and filtered[0, 0] > t_pose - 1e-6  # the new segment started at the given pose
+    kinds = [e["k"] for e in slog.read_log(server.data_dir / "sessions" / sid / "log.bin").entries]
+    assert kinds == ["f"] * 100 + ["reset"] + ["f"] * 100 + ["set_pose"] + ["f"] * 60
+    c.close_session(sid, "none")
+    imu = np.loadtxt(server.data_dir / "sessions" / sid / "imu.csv", delimiter=",", skiprows=1)
+    assert len(imu) == sum(1 for f in frames[200:260] for r in f[1] if r["type"] == "imu")  # the last segment
