@@ -223,11 +223,11 @@ class Client:
                             next_i = i + 1
 
                     async def receiver():
-                        nonlocal estimated
+                        nonlocal estimated, last_ok
                         async for raw in ws:
                             msg = self._decode(raw)
                             typ = msg.get("type")
-                            now = time.perf_counter()
+                            now = last_ok = time.perf_counter()  # the reconnect timeout runs from here
                             if typ == "ack":
                                 on_ack(int(msg["durable_seq"]))
                             elif typ == "estimated":

@@ -371,6 +371,7 @@ class Connection:
             await asyncio.sleep(0.25)
             if self.outbox.qsize() and time.monotonic() - self.last_sent > self.limits.stall_close_s:
                 self.metrics.closed_1013.inc()
+                log.warning("a client did not read for %.0f s: closing with 1013", self.limits.stall_close_s)
                 await self.close(1013, "client is not reading; reconnect")
 
     def send(self, msg: dict) -> None:
@@ -712,6 +713,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
                     await asyncio.wait_for(s.space.wait(), lim.stall_close_s)
                 except asyncio.TimeoutError:
                     m.closed_1013.inc()
+                    log.warning("session %s: queue full for %.0f s: closing with 1013", s.id, lim.stall_close_s)
                     await conn.close(1013, "session overloaded; retry later")
                     break
             recv = asyncio.ensure_future(ws.receive())
