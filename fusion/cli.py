@@ -329,6 +329,9 @@ def compare(
     force: _FORCE = False,
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
+    plot: Annotated[Optional[str], typer.Option(help="comma-separated trajectories or estimators the report's "
+                                                "figures draw (e.g. ekf,isam2; an estimator draws its filtered "
+                                                "estimate too); default: all")] = None,
 ) -> None:
     """Every estimator on the same records: report.html, metrics.json, each estimate (docs/compare.md)."""
     from rich.progress import Progress
@@ -343,6 +346,12 @@ def compare(
         raise ConfigError(f"--estimators: unknown {', '.join(bad) or '(empty)'} (choose from "
                           f"{', '.join(x.value for x in Estimator)})")
     cfg, ablation, _ = _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss)
+    shown = [x.strip() for x in plot.split(",") if x.strip()] if plot else None
+    if shown:
+        known = set(names) | {f"{e}-filtered" for e in names}
+        if any(x not in known for x in shown):
+            raise ConfigError(f"--plot: unknown {', '.join(x for x in shown if x not in known)} (choose from "
+                              f"{', '.join(sorted(known))})")
     check_replaceable(out, force)
     p = _prepare_dataset(dataset, cfg, ablation, vo)
     labelled = [(lab.t0_s, lab.t1_s) for lab in p.ds.meta.labels if lab.kind == "gnss_outage"]
@@ -353,7 +362,7 @@ def compare(
     command = "fusion compare " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else ""
     inputs = p.inputs()
     files = write_comparison(out, comp, inputs, cfg, p.ds.recording.ground_truth, f"fusion compare: {p.ds.meta.name}",
-                             p.vo_quality, command, force=force)
+                             p.vo_quality, command, force=force, plot=shown)
     if rerun is not None or rerun_spawn:
         _log_rerun(rerun, rerun_spawn, p.ds, inputs, comp, p.vo_quality)
     if comp.metrics:

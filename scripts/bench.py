@@ -990,6 +990,8 @@ def compare_real() -> None:
             fusion("compare", tmp / ds, "--out", out, *extra)
             print(f"  {title}:")
             for name, m in json.loads((out / "metrics.json").read_text()).items():
+                if name == "summary":
+                    continue
                 c = m.get("consistency", {}).get("position_horizontal", {})
                 print(f"    {name:20s} ATE {m['ate']['rmse']:6.2f} ({m['ate']['horizontal']['rmse']:.2f}) m, rotation "
                       f"{m['ate']['rotation_deg']['rmse']:5.2f} deg, t_rel {m['t_rel_percent']:.2f} %, NEES "

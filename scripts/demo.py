@@ -28,7 +28,10 @@ def run(*args: str) -> None:
 def table(title: str, metrics: Path) -> None:
     print(f"\n{title}")
     print(f"  {'trajectory':20s} {'ATE horiz m':>12s} {'ATE 3-D m':>10s} {'rot deg':>8s} {'NEES':>7s}")
-    for name, m in json.loads(metrics.read_text()).items():
+    doc = json.loads(metrics.read_text())
+    for name, m in doc.items():
+        if name == "summary":
+            continue
         c = m.get("consistency", {}).get("position_horizontal", {})
         print(f"  {name:20s} {m['ate']['horizontal']['rmse']:12.3f} {m['ate']['rmse']:10.3f} "
               f"{m['ate']['rotation_deg']['rmse']:8.2f} {c.get('mean', float('nan')):7.2f}")

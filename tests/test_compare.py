@@ -44,6 +44,7 @@ def compared(tmp_path_factory):
 def test_metrics_json_is_keyed_by_estimator(compared):
     out, stdout = compared
     m = json.loads((out / "metrics.json").read_text())
+    summary = m.pop("summary")
     assert set(m) == {"ekf", "isam2", "isam2-filtered", "batch"}
     for v in m.values():
         assert set(v["ate"]) >= {"rmse", "mean", "median", "max", "horizontal", "vertical", "rotation_deg"}
@@ -57,6 +58,39 @@ def test_metrics_json_is_keyed_by_estimator(compared):
     for f in ("ekf.tum", "isam2.tum", "isam2-filtered.csv", "batch.tum", "report.html"):
         assert (out / f).is_file()
     assert "report:" in stdout
+    # the verdict: the best by the horizontal ATE, its ratio to the EKF, the span covered, the start delay
+    horiz = {n: v["ate"]["horizontal"]["rmse"] for n, v in m.items()}
+    assert summary["best"] == min(horiz, key=horiz.get)
+    assert summary["ratio_to_ekf"] == pytest.approx(horiz["ekf"] / horiz[summary["best"]], rel=1e-9)
+    assert summary["covered_s"] == pytest.approx(m[summary["best"]]["duration_s"])
+    assert summary["data_s"] == pytest.approx(45.0, abs=0.02) and summary["covered_s"] < summary["data_s"]
+    assert 0 < summary["init_delay_s"] < 20
+    assert summary["covered_s"] + summary["init_delay_s"] == pytest.approx(45.0, abs=0.2)
+    assert summary["alignment"]["used"] == "se3" and summary["alignment"]["why"]
+    for name, v in summary["trajectories"].items():
+        w = v["worst_interval"]
+        assert 0 <= w["t0_s"] < w["t1_s"] <= 45.0 + 1e-6 and 0 < w["mean_m"] <= w["max_m"]
+        assert w["mean_m"] >= horiz[name] * 0.5  # the worst window is no better than the run's typical error
+
+
+def test_graph_updates_log_every_factor_once(compared):
+    """isam2's updates.csv: one row per GNSS fix after the start (each became a factor, or a refusal says
+    why), one per VO measurement, no row twice, and no camera frame taken for a duplicate."""
+    out, _ = compared
+    rows = (out / "isam2-updates.csv").read_text().splitlines()
+    header, body = rows[0].split(","), [r.split(",") for r in rows[1:]]
+    assert header[:4] == ["t", "sensor", "accepted", "reason"]
+    keys = [(r[0], r[1]) for r in body]
+    assert len(keys) == len(set(keys)), "a measurement logged twice"
+    assert not [r for r in body if r[3] == "duplicate"]
+    gnss = np.loadtxt(out.parent / "ds" / "gnss0.csv", delimiter=",", skiprows=1, usecols=0)
+    init_t = json.loads((out / "metrics.json").read_text())["summary"]["trajectories"]["isam2"]["init_delay_s"]
+    after = int(np.sum(gnss > init_t + 1e-9))
+    g = [r for r in body if r[1] == "gnss"]
+    assert len(g) == after and sum(r[2] == "1" for r in g) == after  # no gate: every good fix is a factor
+    vo = [r for r in body if r[1] == "vo"]
+    ekf_vo = [r for r in (out / "ekf-updates.csv").read_text().splitlines()[1:] if r.split(",")[1] == "vo"]
+    assert abs(len(vo) - len(ekf_vo)) <= 2 and sum(r[2] == "1" for r in vo) > 100
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Chromium not installed (Debian package 'chromium'; `make test` "
@@ -74,8 +108,16 @@ def test_report_renders_in_headless_chromium(compared, tmp_path):
     plots = re.search(r'data-plots="(\d+)"', body.group(0))
     loaded = re.search(r'data-plots-loaded="(\d+)"', body.group(0))
     assert plots and loaded, "the page's load script did not run"
-    assert int(plots.group(1)) == 5  # trajectories, error against time, 3-sigma bounds, NEES, sensor timelines
+    assert int(plots.group(1)) == 5  # trajectories, error against time + health, 3-sigma bounds, NEES, sensors
     assert loaded.group(1) == plots.group(1)
+    assert 'data-verdict-visible="yes"' in body.group(0), "the verdict box is not visible at the top of the page"
+    verdict = re.search(r'<div class="verdict" id="verdict">(.*?)</div>', r.stdout, re.S)
+    assert verdict and "better than the EKF" in verdict.group(1) and "covered:" in verdict.group(1)
+    assert "no VO in this run" not in r.stdout  # (the VO runs here: its quality and its updates are shown)
+    decimals = re.findall(r"<td>-?([0-9]*\.[0-9]+)</td>", r.stdout)
+    assert len(decimals) > 50
+    for cell in decimals:  # 3 significant figures in every table (counts are integers, not rounded)
+        assert len(cell.replace(".", "").lstrip("0")) <= 3, cell
     console = [ln for ln in r.stderr.splitlines() if "CONSOLE" in ln or "Uncaught" in ln]
     assert not console, console
 
@@ -150,3 +192,26 @@ def test_rerun_spawn_without_a_display_is_a_clear_error(tmp_path):
     r = subprocess.run([sys.executable, "-m", "fusion.cli", "run", str(tmp_path / "ds"), "--out", str(tmp_path / "o"),
                         "--estimator", "ekf", "--rerun-spawn"], capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 1 and "no display" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_three_significant_figures():
+    from fusion.tools.report import sig3
+
+    cases = {0.968418: "0.968", 7.969: "7.97", 9.999: "10.0", 123.4: "123", 1234.5: "1230", 0.0012345: "0.00123",
+             -2.5e-5: "-2.50e-05", 0.0: "0", 45.0: "45.0", 123456.0: "1.23e+05"}
+    for v, want in cases.items():
+        assert sig3(v) == want, (v, sig3(v), want)
+    assert sig3(float("nan")) == "\u2013"
+
+
+def test_worst_interval_finds_the_bump():
+    from fusion.tools.compare import worst_interval
+
+    t = np.arange(0.0, 100.0, 0.1)
+    err = np.full_like(t, 0.5)
+    err[(t >= 60) & (t < 70)] = 3.0  # a 10 s bump
+    w = worst_interval(t, err, 10.0)
+    assert w["t0_s"] == pytest.approx(60.0, abs=0.11) and w["mean_m"] == pytest.approx(3.0, abs=0.05)
+    assert w["max_m"] == 3.0
+    w = worst_interval(t, err)  # default window: a tenth of the span (10 s here)
+    assert w["t1_s"] - w["t0_s"] == pytest.approx(9.99, abs=0.02)

@@ -82,7 +82,7 @@ class ReorderBuffer:
 
     def push(self, record: Any) -> list[Any]:
         t = float(record.stamp_s)
-        key = (_sensor_of(record), t)
+        key = (_sensor_of(record), t, type(record).__name__)  # (a camera's frame and its VO share a stamp)
         if key in self._seen:
             self.events.append(SyncEvent(SyncEventKind.DUPLICATE, key[0], t, 0.0, record))
             return []

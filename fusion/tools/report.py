@@ -8,8 +8,11 @@ from __future__ import annotations
 import base64
 import html
 import io
+import math
 from collections.abc import Sequence
 from pathlib import Path
+
+import numpy as np
 
 from fusion.fileio.atomic import write_text_atomic
 
@@ -21,6 +24,8 @@ th { background: #f2f2f2; } td:first-child, th:first-child { text-align: left; }
 figure { margin: 1em 0; } img { max-width: 100%; } .warn { color: #a40; }
 code { background: #f4f4f4; padding: 0 3px; }
 .bar { background: #4a7fb5; height: 0.9em; }
+.verdict { border: 2px solid #4a7fb5; background: #f3f7fc; padding: 0.6em 1.2em; margin: 1em 0 1.5em; }
+.verdict h2 { margin: 0.2em 0 0.4em; font-size: 1.2em; } .verdict li { margin: 0.2em 0; }
 """
 
 
@@ -45,6 +50,15 @@ class HtmlReport:
     def paragraph(self, text: str, css: str = "") -> None:
         cls = f' class="{css}"' if css else ""
         self.parts.append(f"<p{cls}>{html.escape(text)}</p>")
+
+    def verdict(self, title: str, lines: Sequence[str], warnings: Sequence[str] = ()) -> None:
+        """The box at the top of a report (``id="verdict"``): what a reader decides from."""
+        items = "".join(f"<li>{html.escape(x)}</li>" for x in lines)
+        items += "".join(f'<li class="warn">{html.escape(x)}</li>' for x in warnings)
+        self.parts.append(f'<div class="verdict" id="verdict"><h2>{html.escape(title)}</h2><ul>{items}</ul></div>')
+
+    def items(self, lines: Sequence[str]) -> None:
+        self.parts.append("<ul>" + "".join(f"<li>{html.escape(x)}</li>" for x in lines) + "</ul>")
 
     def code(self, text: str) -> None:
         self.parts.append(f"<pre><code>{html.escape(text)}</code></pre>")
@@ -76,9 +90,9 @@ class HtmlReport:
         rows = []
         for lab, v in zip(labels, values):
             w = 100.0 * v / top
-            rows.append(f"<tr><td>{html.escape(str(lab))}</td><td>{v:.4g}</td><td style=\"width:420px;text-align:left\">"
+            rows.append(f"<tr><td>{html.escape(str(lab))}</td><td>{sig3(v)}</td><td style=\"width:420px;text-align:left\">"
                         f"<div class=\"bar\" style=\"width:{w:.1f}%\"></div></td></tr>")
-        ref = f"<caption>{html.escape(unit)}; overall {reference:.4g}</caption>" if reference is not None else ""
+        ref = f"<caption>{html.escape(unit)}; overall {sig3(reference)}</caption>" if reference is not None else ""
         self.parts.append(f"<table>{ref}{''.join(rows)}</table>")
 
     def html(self) -> str:
@@ -89,7 +103,25 @@ class HtmlReport:
         return write_text_atomic(path, self.html())
 
 
+def sig3(v: float, digits: int = 3) -> str:
+    """``v`` rounded to 3 significant figures, without an exponent between 1e-3 and 1e5 (``0.968``, ``7.97``,
+    ``123``, ``12300``); NaN as a dash."""
+    v = float(v)
+    if math.isnan(v):
+        return "\u2013"
+    if math.isinf(v) or v == 0:
+        return "inf" if v > 0 else "-inf" if v < 0 else "0"
+    r = float(f"{v:.{digits}g}")
+    a = abs(r)
+    if a >= 1e5 or a < 1e-3:
+        return f"{r:.{digits - 1}e}"
+    decimals = digits - 1 - math.floor(math.log10(a))
+    return f"{r:.{max(decimals, 0)}f}"
+
+
 def _fmt(v: object) -> str:
-    if isinstance(v, float):
-        return f"{v:.6g}"
+    if isinstance(v, bool):
+        return str(v)
+    if isinstance(v, (float, np.floating)):
+        return sig3(v)
     return str(v)

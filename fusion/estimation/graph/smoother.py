@@ -60,6 +60,9 @@ class _AnchorFailed(RuntimeError):
     """The anchor of a recovery failed to solve (caught by :meth:`GraphSmoother._recover`)."""
 
 
+_SENSOR = {"gnss": "gnss", "vo_position": "vo_position", "vo_displacement": "vo_position", "vo": "vo"}
+
+
 @dataclass
 class _Pending:
     t: float
@@ -117,6 +120,9 @@ class GraphSmoother:
         self.t_last = init.t
         self._recovering = False
         self._failures = 0  # numerical failures since the last good update
+        # every measurement the graph added as a factor or refused, once: (t, sensor, accepted, reason)
+        self.factor_log: list[tuple[float, str, bool, str]] = []
+        self._solved_log = 0  # factor_log entries up to here are in the solver (later: in new_factors)
         self._start(init)
 
     # ------------------------------------------------------------------------------------ solver
@@ -175,6 +181,9 @@ class GraphSmoother:
         self.pim.resetIntegrationAndSetBias(bias)
         self.next_grid = init.t + (1.0 / self.gc.keyframe_rate_hz if self.gc.keyframe_rate_hz > 0 else np.inf)
         self._update(k, init.t, time.perf_counter())
+
+    def _log(self, t: float, sensor: str, accepted: bool, reason: str = "") -> None:
+        self.factor_log.append((float(t), sensor, accepted, reason))
 
     def _add(self, f, keep: bool = True) -> None:
         self.new_factors.add(f)
@@ -259,6 +268,7 @@ class GraphSmoother:
         self.stats.updates += 1
         est.latency_s = time.perf_counter() - wall_in
         self.kf_est[k] = est
+        self._solved_log = len(self.factor_log)
         if not self._recovering:
             self._failures = 0
         if self.on_estimate is not None:
@@ -305,7 +315,14 @@ class GraphSmoother:
         if self._failures >= 2:  # failed again right after a re-anchor: the marginal is not to be trusted
             ways = ways[1:]
         del self.kf_t[k:]
+        for p in self.pending:
+            if p.t <= t and p.kind in _SENSOR and p.data is not None:
+                self._log(p.t, _SENSOR[p.kind], False, "dropped_in_recovery")
         self.pending = [p for p in self.pending if p.t > t]
+        # the factors added since the last solve are in the failed update: the new solver starts without them
+        self.factor_log[self._solved_log:] = [(ti, s, False, "dropped_in_recovery") if ok else (ti, s, ok, r)
+                                              for ti, s, ok, r in self.factor_log[self._solved_log:]]
+        self._solved_log = len(self.factor_log)
         for how, cov_pose, cov_vel, bias in ways:
             self._make_solver()
             self._scale_k = None  # a new chain at the next wheel factor, around its last estimate
@@ -404,8 +421,9 @@ class GraphSmoother:
     def _down_before(self, k: int) -> float:
         return self.kf_est[k - 1].pose.translation()[2] if (k - 1) in self.kf_est else 0.0
 
-    def _gnss_factor(self, k: int, z: np.ndarray, sigma_h: float, sigma_v: float) -> None:
+    def _gnss_factor(self, k: int, z: np.ndarray, sigma_h: float, sigma_v: float, t: float | None = None) -> None:
         g = self.sc.gnss
+        self._log(self.kf_t[k] if t is None else t, "gnss", True)
         zz, sig = position_measurement(z, (sigma_h, sigma_h), sigma_v, g.use_altitude, self._down_before(k))
         model = _robust(g.robust, g.robust_k, gtsam.noiseModel.Diagonal.Sigmas(sig))
         self._add(gtsam.GPSFactorArm(X(k), zz, self.m.lever_arm_m, model))
@@ -414,9 +432,10 @@ class GraphSmoother:
     def _attach(self, k: int, p: _Pending) -> None:
         if p.kind == "gnss":
             z, sh, sv = p.data
-            self._gnss_factor(k, z, sh, sv)
+            self._gnss_factor(k, z, sh, sv, p.t)
         elif p.kind == "vo_position":
             z, sig = p.data
+            self._log(p.t, "vo_position", True)
             zz, sigmas = position_measurement(z, sig, DOWN_SIGMA_UNUSED_M, False, self._down_before(k))
             model = _robust(self.sc.gnss.robust, self.sc.gnss.robust_k, gtsam.noiseModel.Diagonal.Sigmas(sigmas))
             self._add(gtsam.GPSFactor(X(k), zz, model))
@@ -428,7 +447,9 @@ class GraphSmoother:
             if i is None or i < self.first_kf:
                 self.stats.notes.append(f"t={d.t1:.2f}: VO displacement without a keyframe at its start in this "
                                         "solver, skipped")
+                self._log(p.t, "vo_position", False, "no_keyframe_at_start")
                 return
+            self._log(p.t, "vo_position", True)
             c = self.sc.vo_position
             model = _robust(c.robust, c.robust_k, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(d.sigma_ne, float)))
             self._add(displacement_factor(X(i), X(k), d.d_ne, model))
@@ -438,7 +459,9 @@ class GraphSmoother:
             vo: BodyVo = p.data
             i = self._keyframe_at(vo.t0)
             if i is None or i < self.first_kf:  # its start is not in this solver (before a re-anchor)
+                self._log(p.t, "vo", False, "no_keyframe_at_start")
                 return
+            self._log(p.t, "vo", True)
             c = self.sc.vo
             pose_i = self.kf_est[i].pose if i in self.kf_est else self.new_values.atPose3(X(i))
             pose_k = self.new_values.atPose3(X(k)) if self.new_values.exists(X(k)) else self.kf_est[k].pose
@@ -493,13 +516,18 @@ class GraphSmoother:
         if k is not None and k in self.kf_est:
             if p.kind == "gnss":
                 z, sh, sv = p.data
-                self._gnss_factor(k, z, sh, sv)
+                self._gnss_factor(k, z, sh, sv, p.t)
                 self._update(max(self.kf_est), self.kf_t[max(self.kf_est)], wall_in or time.perf_counter())
+            elif p.kind != "keyframe":
+                self._log(p.t, _SENSOR[p.kind], False, "late")
             return
         if p.kind != "gnss":
+            if p.kind != "keyframe" and p.data is not None:
+                self._log(p.t, _SENSOR[p.kind], False, "late")
             return  # late VO is dropped (the clone interval has passed)
         i = bisect_right(self.kf_t, p.t) - 1
         if i < 0 or i not in self.kf_est or p.t - self.kf_t[i] > self.gc.imu_history_s:
+            self._log(p.t, "gnss", False, "late_beyond_imu_history")
             return
         self._attach_preintegrated(i, p)
         newest = max(self.kf_est)
@@ -518,6 +546,7 @@ class GraphSmoother:
         zz, sig = position_measurement(z, (sh, sh), sv, self.sc.gnss.use_altitude, pose.translation()[2])
         self._add(late_position_factor(X(i), V(i), pim, bias, zz, self.m.lever_arm_m, sig, pose, vel))
         self.stats.gnss_used += 1
+        self._log(p.t, "gnss", True)
 
     def _integrate_range(self, pim, t0: float, t1: float) -> None:
         """Integrate the stored IMU samples over [t0, t1] (zero-order hold, partial first/last steps)."""
@@ -567,6 +596,8 @@ class GraphSmoother:
                 i = bisect_right(self.kf_t, p.t) - 1
                 if i >= 0 and i in self.kf_est:
                     self._attach_preintegrated(i, p)
+                else:
+                    self._log(p.t, "gnss", False, "no_keyframe_before")
             newest = max(self.kf_est)
             self._update(newest, self.kf_t[newest], wall_in or time.perf_counter())
 

@@ -39,6 +39,7 @@ class GraphSession(SessionBase):
         self._new: list[KeyframeEstimate] = []
         self.filtered: list[KeyframeEstimate] = []
         self._left_seen = 0
+        self._logged = 0  # entries of the smoother's factor_log already in self.updates
         self.smoother = GraphSmoother(self.models, self.cfg, init, "isam2" if self.mode == "batch" else self.mode,
                                       self._on_keyframe, keep_graph=self.mode == "batch")
 
@@ -85,7 +86,18 @@ class GraphSession(SessionBase):
             sm.add_vo(item)
         return self._estimates()
 
+    def _drain_factor_log(self) -> None:
+        """Each measurement the smoother added as a factor or refused becomes one update record (no NIS: the
+        graph weighs a factor with its robust kernel instead of gating it)."""
+        log = self.smoother.factor_log
+        if len(log) > self._logged:
+            dof = {"gnss": 3 if self.cfg.sensors.gnss.use_altitude else 2, "vo_position": 2, "vo": 0}
+            for t, sensor, ok, reason in log[self._logged:]:
+                self.updates.append(UpdateRecord(t, sensor, (), math.nan, dof.get(sensor, 0), ok, reason))
+            self._logged = len(log)
+
     def _estimates(self) -> list[Estimate]:
+        self._drain_factor_log()
         out: list[Estimate] = []
         if self._new:
             new, self._new = self._new, []
@@ -108,6 +120,8 @@ class GraphSession(SessionBase):
     # ------------------------------------------------------------------------------------------ result
     def _result(self) -> RunResult:
         sm, cfg, mode = self.smoother, self.cfg, self.mode
+        self._drain_factor_log()
+        self.updates.sort(key=lambda u: u.t)  # (a late measurement is logged when it arrives)
         notes = list(sm.stats.notes) + list(sm.stats.recoveries)
         if sm._scale_k is not None:
             notes.append(f"wheel-speed scale estimated {sm.scale_est:.4f} (prior 1 +- {cfg.sensors.wheel.scale_sigma:g}"

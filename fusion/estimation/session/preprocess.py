@@ -133,7 +133,7 @@ class Preprocessor:
                 return self._ignore(record.camera_id)
             return [ChainStart(float(record.stamp_s), "vo")]
         if isinstance(record, CameraFrame):  # the images feed the VO upstream, not the estimators
-            return self._ignore(record.camera_id)
+            return [] if self.setup.camera_id is not None else self._ignore(f"{record.camera_id} (images)")
         raise TypeError(f"not a measurement record: {type(record).__name__}")
 
     def _ignore(self, sensor_id: str) -> list[Ready]:
