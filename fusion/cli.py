@@ -225,17 +225,19 @@ def _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss, d
 
 def _prepare_dataset(dataset: Path, cfg, ablation, vo: Path | None):
     """Read the dataset and get its VO (with a progress bar when it runs)."""
-    from rich.progress import Progress
-
     from fusion.tools.pipeline import prepare
+    from fusion.tools.term import progress as progress_display
 
-    with Progress(transient=True) as bar:
+    with progress_display() as bar:
         task = bar.add_task("vo", total=1.0, visible=False)
 
         def progress(f):
             bar.update(task, completed=f, visible=True)
 
-        return prepare(dataset, cfg, ablation, vo, progress=progress)
+        p = prepare(dataset, cfg, ablation, vo, progress=progress)
+    if p.vo_how:
+        typer.echo(p.vo_how)
+    return p
 
 
 def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
@@ -276,7 +278,7 @@ def run(
         help="EKF implementation: auto (C++ when built, else Python), cpp, python (overrides ekf.backend)")] = None,
 ) -> None:
     """Estimate the trajectory of a dataset: trajectory, filtered, updates, health, config, run and metrics files."""
-    from rich.progress import Progress
+    from fusion.tools.term import progress as progress_display
 
     from fusion.fileio.atomic import check_replaceable
     from fusion.tools.pipeline import run_prepared
@@ -290,7 +292,7 @@ def run(
         typer.echo(backend_line(cfg.ekf.backend))  # (an unbuilt cpp backend is a one-line error here)
     check_replaceable(out, force)
     p = _prepare_dataset(dataset, cfg, ablation, vo)
-    with Progress(transient=True) as bar:
+    with progress_display() as bar:
         task = bar.add_task(f"{estimator.value}", total=1.0)
         result = run_prepared(p, estimator, transport=transport, align=align,
                               progress=lambda f: bar.update(task, completed=f))
@@ -334,7 +336,7 @@ def compare(
                                                 "estimate too); default: all")] = None,
 ) -> None:
     """Every estimator on the same records: report.html, metrics.json, each estimate (docs/compare.md)."""
-    from rich.progress import Progress
+    from fusion.tools.term import progress as progress_display
 
     from fusion.errors import ConfigError
     from fusion.fileio.atomic import check_replaceable
@@ -356,7 +358,7 @@ def compare(
     p = _prepare_dataset(dataset, cfg, ablation, vo)
     labelled = [(lab.t0_s, lab.t1_s) for lab in p.ds.meta.labels if lab.kind == "gnss_outage"]
     windows = labelled + [(p.t_start + a, p.t_start + b) for a, b in ablation.gnss_outages]
-    with Progress(transient=True) as bar:
+    with progress_display() as bar:
         tasks = {e: bar.add_task(e, total=1.0) for e in names}
         comp = run_comparison(p, names, windows, align, progress=lambda e, f: bar.update(tasks[e], completed=f))
     command = "fusion compare " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else ""
@@ -390,12 +392,12 @@ def visual_odometry(
     """Monocular VO: vo_trajectory.tum/.csv, vo_measurements.csv, vo_quality.csv (docs/vo.md)."""
     from collections import Counter
 
-    from rich.progress import Progress
+    from fusion.tools.term import progress as progress_display
 
     from fusion.config import load_config
     from fusion.errors import ConfigError
     from fusion.tools.dataset import read_dataset
-    from fusion.tools.vo_run import body_R_cam, run_vo, write_vo_outputs
+    from fusion.tools.vo_run import body_R_cam, run_vo, vo_fingerprint, write_vo_outputs
 
     cfg = load_config(config)
     vo_cfg = cfg.vo
@@ -411,13 +413,13 @@ def visual_odometry(
 
     with contextlib.ExitStack() as stack:
         log = stack.enter_context(RerunLogger(rerun, rerun_spawn)) if rerun is not None or rerun_spawn else None
-        with Progress(transient=True) as bar:
+        with progress_display() as bar:
             task = bar.add_task("vo", total=1.0)
             res, sensor = run_vo(ds, vo_cfg, camera, progress=lambda f: bar.update(task, completed=f),
                                  on_frame=vo_frame_logger(log) if log else None)
         if log is not None:
             log.vo_quality(res.quality)
-    files = write_vo_outputs(out, res, body_R_cam(sensor))
+    files = write_vo_outputs(out, res, body_R_cam(sensor), source=vo_fingerprint(ds, vo_cfg, camera))
     n = len(res.quality)
     ms = sum(q.ms_track + q.ms_geometry + q.ms_detect for q in res.quality) / max(n, 1)
     counts = ", ".join(f"{k} {v}" for k, v in Counter(q.status for q in res.quality).most_common())

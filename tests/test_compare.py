@@ -215,3 +215,26 @@ def test_worst_interval_finds_the_bump():
     assert w["max_m"] == 3.0
     w = worst_interval(t, err)  # default window: a tenth of the span (10 s here)
     assert w["t1_s"] - w["t0_s"] == pytest.approx(9.99, abs=0.02)
+
+
+def test_run_reuses_the_vo_output_of_fusion_vo(tmp_path):
+    """`fusion vo DS --out DS-vo` then `fusion run DS`: the run says it reuses that output and uses exactly its
+    measurements; another vo config (or --no-vo) does not reuse it, and says why."""
+    scen = load_scenario("urban-loop", {"duration_s": 12.0, "camera": {"enabled": True, "rate_hz": 5.0},
+                                        "wheel": {"enabled": False}})
+    write_dataset(simulate(scen, seed=3)[0], tmp_path / "ds")
+    r = _cli("vo", tmp_path / "ds", "--out", tmp_path / "ds-vo")
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "ds-vo" / "vo_source.json").is_file()
+    n_meas = len((tmp_path / "ds-vo" / "vo_measurements.csv").read_text().splitlines()) - 1
+    r = _cli("run", tmp_path / "ds", "--out", tmp_path / "o1", "--estimator", "ekf")
+    assert r.returncode == 0, r.stderr
+    assert f"VO: reusing {tmp_path / 'ds-vo'} ({n_meas} measurements" in r.stdout, r.stdout
+    assert json.loads((tmp_path / "o1" / "run.json").read_text())["vo_measurements"] == n_meas
+    (tmp_path / "c.yaml").write_text("vo:\n  max_features: 250\n")
+    r = _cli("run", tmp_path / "ds", "--out", tmp_path / "o2", "--estimator", "ekf", "--config", tmp_path / "c.yaml")
+    assert r.returncode == 0, r.stderr
+    assert "VO: computed on cam0" in r.stdout and "another vo config" in r.stdout, r.stdout
+    r = _cli("run", tmp_path / "ds", "--out", tmp_path / "o3", "--estimator", "ekf", "--no-vo")
+    assert r.returncode == 0 and "VO: off (--no-vo)" in r.stdout, r.stdout
+    assert json.loads((tmp_path / "o3" / "run.json").read_text())["vo_measurements"] == 0

@@ -174,6 +174,7 @@ class Prepared:
     vo_quality: list | None = None
     ablation: Ablation = Ablation()
     datum: Datum | None = None
+    vo_how: str = ""  # where the VO measurements came from (``--vo``, a reused ``fusion vo`` output, computed)
 
     def inputs(self):
         """The same pre-processing as whole arrays (:func:`fusion.estimation.inputs.prepare_inputs`), for
@@ -205,7 +206,9 @@ class Prepared:
 def prepare(dataset: str | Path | object, cfg: Config, ablation: Ablation = Ablation(), vo_path: Path | None = None,
             progress: Callable[[float], None] | None = None) -> Prepared:
     """Read the dataset (when given a path) and get its VO: from ``vo_path`` (``fusion vo``'s folder or
-    file), else computed when the dataset has a camera."""
+    file), else from a ``fusion vo`` output of this dataset in ``<dataset>-vo`` computed from the same frames
+    and ``vo`` config (:func:`fusion.tools.vo_run.find_vo_output`), else computed when the dataset has a
+    camera. ``Prepared.vo_how`` says which."""
     from fusion.tools.dataset import SensorKind, read_dataset
 
     ds = read_dataset(dataset, cfg.validation) if isinstance(dataset, (str, Path)) else dataset
@@ -213,17 +216,27 @@ def prepare(dataset: str | Path | object, cfg: Config, ablation: Ablation = Abla
         from fusion.errors import DataError
 
         raise DataError.at(ds.root or ds.meta.name, None, "sensors", "an IMU stream is required (10 samples or more)")
-    vo, quality = (), None
+    vo, quality, how = (), None, ""
     cams = [s for s in ds.meta.sensors if s.kind == SensorKind.CAMERA]
     if not ablation.no_vo and (vo_path is not None or cams) and cfg.sensors.vo.enabled:
-        from fusion.tools.vo_run import read_vo_measurements, run_vo
+        from fusion.tools.vo_run import default_vo_dir, find_vo_output, read_vo_measurements, read_vo_quality, run_vo
 
-        if vo_path is not None:
-            vo = tuple(read_vo_measurements(vo_path))
+        cam = cams[0].id if cams else "cam0"
+        found, why = (None, "") if vo_path is not None or ds.root is None else find_vo_output(ds, cfg.vo)
+        if vo_path is not None or found is not None:
+            src = vo_path if vo_path is not None else found
+            vo, quality = tuple(read_vo_measurements(src, cam)), read_vo_quality(src)
+            how = (f"VO: {len(vo)} measurements from {src}" if vo_path is not None else
+                   f"VO: reusing {src} ({len(vo)} measurements; fusion vo output of these frames, same vo config)")
         else:
             res, _ = run_vo(ds, cfg.vo, progress=progress)
             vo, quality = tuple(res.measurements), res.quality
-    return Prepared(cfg, ds, vo, quality, ablation, dataset_datum(ds, cfg))
+            how = (f"VO: computed on {cam} ({len(quality)} frames, {len(vo)} measurements); {why}"
+                   + (f"; `fusion vo {ds.root} --out {default_vo_dir(ds.root)}` once and later runs reuse it"
+                      if ds.root is not None else ""))
+    elif cams and ablation.no_vo:
+        how = "VO: off (--no-vo)"
+    return Prepared(cfg, ds, vo, quality, ablation, dataset_datum(ds, cfg), how)
 
 
 def run_prepared(p: Prepared, estimator: Estimator | str, *, transport: Transport = Transport(),

@@ -126,10 +126,11 @@ def _offset(ds: Dataset, cfg: Config) -> dict[str, Any]:
 
 
 def render_summary(summary: dict[str, Any]) -> None:
-    from rich.console import Console
     from rich.table import Table
 
-    con = Console(highlight=False)
+    from fusion.tools.term import console
+
+    con = console(highlight=False)
     con.print(f"[bold]{summary['name']}[/bold]  {summary['root']}")
     con.print(f"master clock {summary['master_clock']}, {summary['start_s']:.3f} .. {summary['end_s']:.3f} s "
               f"({summary['duration_s']:.1f} s)")

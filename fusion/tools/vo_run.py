@@ -138,14 +138,100 @@ def document_form(res: VoResult, b_R_c: np.ndarray) -> str:
     return format_table(cols, list(cols), {"t": ".9f"})
 
 
-def write_vo_outputs(out: Path, res: VoResult, b_R_c: np.ndarray) -> list[Path]:
+def write_vo_outputs(out: Path, res: VoResult, b_R_c: np.ndarray, source: dict | None = None) -> list[Path]:
+    """The files of ``fusion vo``; ``source`` (:func:`vo_fingerprint`) is written as ``vo_source.json``, so
+    that ``fusion run`` can reuse the output."""
     out.mkdir(parents=True, exist_ok=True)
+    (out / VO_SOURCE).unlink(missing_ok=True)  # (our own marker: the folder is not reusable while rewritten)
     q = rot_to_quat_wxyz(np.array(res.poses_R)) if res.poses_R else np.zeros((0, 4))
     p = np.array(res.poses_p) if res.poses_p else np.zeros((0, 3))
     tb, pb, Rb = body_trajectory(res, b_R_c)
     qb = rot_to_quat_wxyz(Rb) if len(tb) else np.zeros((0, 4))
-    return [write_text_atomic(out / "vo_trajectory.tum", format_tum(np.array(res.poses_t), p, q)),
-            write_text_atomic(out / "vo_body.tum", format_tum(tb, pb, qb)),
-            write_text_atomic(out / "vo_trajectory.csv", document_form(res, b_R_c)),
-            write_text_atomic(out / "vo_measurements.csv", measurements_table(res.measurements)),
-            write_text_atomic(out / "vo_quality.csv", quality_table(res))]
+    files = [write_text_atomic(out / "vo_trajectory.tum", format_tum(np.array(res.poses_t), p, q)),
+             write_text_atomic(out / "vo_body.tum", format_tum(tb, pb, qb)),
+             write_text_atomic(out / "vo_trajectory.csv", document_form(res, b_R_c)),
+             write_text_atomic(out / "vo_measurements.csv", measurements_table(res.measurements)),
+             write_text_atomic(out / "vo_quality.csv", quality_table(res))]
+    if source is not None:  # last: the folder is complete
+        import json
+
+        files.append(write_text_atomic(out / VO_SOURCE, json.dumps(source, indent=2) + "\n"))
+    return files
+
+
+# ------------------------------------------------------------------------------------- reusing an output
+VO_SOURCE = "vo_source.json"  # what a `fusion vo` output was computed from (dataset, camera, frames, vo config)
+
+
+def vo_fingerprint(ds: Dataset, cfg: VoConfig, camera_id: str | None = None) -> dict:
+    """What a VO output depends on: the camera's frames (times and image files: names, sizes, mtimes), its
+    calibration file and the ``vo`` config. Two equal fingerprints give the same measurements."""
+    import hashlib
+    import json
+
+    sensor = camera_of(ds, camera_id)
+    stream: CameraStream = ds.recording.streams[sensor.id]
+    h = hashlib.sha256(np.ascontiguousarray(stream.stamp_s, dtype=float).tobytes())
+    for p in [*map(str, stream.image_path), str(sensor.calibration)]:
+        f = ds.root / p
+        st = f.stat() if f.exists() else None
+        h.update(f"{p}:{st.st_size if st else -1}:{st.st_mtime_ns if st else -1};".encode())
+    cfg_hash = hashlib.sha256(json.dumps(cfg.model_dump(mode="json"), sort_keys=True).encode()).hexdigest()
+    return {"dataset": str(Path(ds.root).resolve()), "camera": sensor.id, "frames": len(stream),
+            "frames_sha256": h.hexdigest(), "vo_config_sha256": cfg_hash}
+
+
+def default_vo_dir(root: str | Path) -> Path:
+    """Where ``fusion run`` and ``fusion compare`` look for a ``fusion vo`` output of a dataset: the sibling
+    folder ``<dataset>-vo`` (``fusion vo out/simcam --out out/simcam-vo``)."""
+    root = Path(root)
+    return root.parent / f"{root.name}-vo"
+
+
+def find_vo_output(ds: Dataset, cfg: VoConfig) -> tuple[Path | None, str]:
+    """A reusable ``fusion vo`` output of this dataset in :func:`default_vo_dir`: ``(folder, "")`` when its
+    fingerprint matches, else ``(None, why not)``."""
+    import json
+
+    d = default_vo_dir(ds.root)
+    src = d / VO_SOURCE
+    if not (d / "vo_measurements.csv").is_file():
+        return None, f"no fusion vo output in {d}"
+    if not src.is_file():
+        return None, f"{d} has no {VO_SOURCE} (written by fusion vo since this version)"
+    try:
+        old = json.loads(src.read_text())
+    except (OSError, ValueError):
+        return None, f"{src} unreadable"
+    new = vo_fingerprint(ds, cfg)
+    diff = [k for k in ("camera", "frames", "frames_sha256", "vo_config_sha256") if old.get(k) != new.get(k)]
+    if diff:
+        what = {"camera": "another camera", "frames": "other frames", "frames_sha256": "other images",
+                "vo_config_sha256": "another vo config"}
+        return None, f"{d} was computed from {', '.join(dict.fromkeys(what[k] for k in diff))}"
+    return d, ""
+
+
+def read_vo_quality(path: str | Path) -> list | None:
+    """``vo_quality.csv`` of a ``fusion vo`` folder (or next to a ``vo_measurements.csv``), None when absent."""
+    from vo.odometry import FrameQuality
+
+    path = Path(path)
+    f = (path if path.is_dir() else path.parent) / "vo_quality.csv"
+    if not f.is_file():
+        return None
+    ints = ("keyframe", "tracked", "new_features", "inliers", "scale_points", "exposure_change")
+    cols = [Column("t"), Column("status", kind="str"),
+            *[Column(n, kind="int", lo=0) for n in ints],
+            *[Column(n, nullable=True) for n in ("flow_px", "inlier_ratio", "parallax_px", "scale_ratio", "ms_track",
+                                                 "ms_geometry", "ms_detect")]]
+    tab = read_table(f, cols, time_column="t")
+    out = []
+    for i in range(len(tab)):
+        kw = {n: int(tab[n][i]) for n in ints}
+        kw["keyframe"], kw["exposure_change"] = bool(kw["keyframe"]), bool(kw["exposure_change"])
+        out.append(FrameQuality(float(tab["t"][i]), str(tab["status"][i]),
+                                **kw, **{n: float(tab[n][i]) for n in ("flow_px", "inlier_ratio", "parallax_px",
+                                                                       "scale_ratio", "ms_track", "ms_geometry",
+                                                                       "ms_detect")}))
+    return out
