@@ -18,8 +18,31 @@ import typer
 from fusion.choices import Align, EkfBackend, Estimator
 from fusion.units import AccelUnit, GyroUnit
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="IMU + GNSS + camera trajectory estimation: convert, validate and inspect datasets.")
+_HELP = """Trajectory of a vehicle from an IMU, a single-antenna GNSS and a front camera: a GTSAM factor-graph
+smoother (isam2, fixed-lag, batch, online) and the design document's EKF as the baseline, monocular VO,
+IMU and camera calibration, a simulator with exact ground truth, and comparison reports.
+
+\b
+The usual path:
+  fusion convert FORMAT SRC DATASET     a recording (KITTI, comma2k19, EuRoC, NMEA, ...) as a dataset folder
+  fusion validate DATASET               every problem with file, line and field
+  fusion info DATASET                   streams, rates, gaps, datum, clock offsets
+  fusion vo DATASET --out DATASET-vo    monocular VO (run and compare reuse it)
+  fusion run DATASET --out DIR          one estimator: trajectory.tum/.csv, health, metrics
+  fusion compare DATASET --out DIR      every estimator: report.html with the verdict, metrics.json
+  fusion plot DIR... --ref GT.tum       trajectories, errors and speeds of runs, like evo_traj
+  fusion evaluate EST.tum REF.tum       ATE/RPE/KITTI drift, evo-compatible
+
+Units: metres, seconds, degrees unless an option says otherwise. Docs: docs/commands.md."""
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, rich_markup_mode=None,
+                  context_settings={"max_content_width": 110},
+                  help=_HELP)
+
+
+def _examples(*lines: str) -> str:
+    """An Examples section for a command's --help (kept as written: click's "\\b" marker)."""
+    return "\b\nExamples:\n" + "\n".join(f"  {x}" for x in lines)
 
 
 def _fail(message: str, code: int = 1) -> None:
@@ -56,7 +79,10 @@ class SourceFormat(StrEnum):
     IMU_RDA = "imu-rda"
 
 
-@app.command()
+@app.command(epilog=_examples('fusion convert kitti-gtsam default out/kitti00 --ground-truth data/kitti00_groundtruth',
+                   'fusion convert comma2k19 ../shared/data/comma2k19_example1 out/comma',
+                   'fusion convert nmea ../shared/data/4seasons_nmea/septentrio.nmea out/4seasons',
+                   'fusion convert imu-rda ../shared/data/imu_static_adis16405/adis_16405_imu1.rda out/adis --rate 100'))
 @_handle_errors
 def convert(
     fmt: Annotated[SourceFormat, typer.Argument(metavar="FORMAT", help="source format")],
@@ -84,7 +110,8 @@ def convert(
     typer.echo(f"wrote {out_dir}: {counts}" + (f", ground truth {len(gt)}" if gt is not None else ""))
 
 
-@app.command()
+@app.command(epilog=_examples('fusion validate out/comma',
+                   'fusion validate out/comma --config my.yaml'))
 @_handle_errors
 def validate(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
@@ -101,7 +128,8 @@ def validate(
                + (", ground truth" if ds.recording.ground_truth is not None else "") + ")")
 
 
-@app.command()
+@app.command(epilog=_examples('fusion info out/comma',
+                   'fusion info out/comma --estimate-clock-offset --json out/comma-info.json'))
 @_handle_errors
 def info(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
@@ -126,7 +154,9 @@ def info(
         write_text_atomic(json_out, json.dumps(summary, indent=2) + "\n")
 
 
-@app.command()
+@app.command(epilog=_examples('fusion simulate urban-loop out/sim --seed 1',
+                   'fusion simulate urban-loop out/simcam --duration 30 --camera',
+                   'fusion simulate tunnel out/tunnel --noiseless'))
 @_handle_errors
 def simulate(
     scenario: Annotated[str, typer.Argument(help="built-in scenario (urban-loop, highway, tunnel, urban-canyon, "
@@ -169,8 +199,8 @@ def simulate(
 
 
 _CONFIG = Annotated[Optional[Path], typer.Option(help="YAML config")]
-_GNSS_DECIMATE = Annotated[int, typer.Option(min=1, help="keep 1 GNSS fix in N")]
-_GNSS_OUTAGE = Annotated[Optional[list[str]], typer.Option(help="drop GNSS in T0:T1 [s from start]; repeatable")]
+_GNSS_DECIMATE = Annotated[int, typer.Option(min=1, metavar="N", help="keep 1 GNSS fix in N [count]")]
+_GNSS_OUTAGE = Annotated[Optional[list[str]], typer.Option(metavar="T0:T1", help="drop GNSS in T0:T1 [s from start]; repeatable")]
 _NO_VO = Annotated[bool, typer.Option("--no-vo", help="do not use VO (relative or absolute)")]
 _VO = Annotated[Optional[Path], typer.Option(help="vo_measurements.csv (or the folder of `fusion vo`) to use; "
                                             "default: run the VO when the dataset has a camera")]
@@ -178,9 +208,9 @@ _NO_WHEEL = Annotated[bool, typer.Option("--no-wheel", help="do not use wheel sp
 _NO_GNSS = Annotated[bool, typer.Option("--no-gnss", help="do not use GNSS (dead reckoning; needs "
                                         "sensors.init.heading_deg)")]
 _ALIGN = Annotated[Align, typer.Option(help="metrics (ATE/RPE) alignment")]
-_DELAY = Annotated[Optional[list[str]], typer.Option(help="simulate transport delay: SENSOR=SECONDS (sensor id "
+_DELAY = Annotated[Optional[list[str]], typer.Option(metavar="SENSOR=S", help="simulate transport delay: SENSOR=SECONDS (sensor id "
                                                      "or kind, e.g. gnss=0.3); repeatable")]
-_JITTER = Annotated[float, typer.Option(min=0.0, help="simulate transport jitter: each record delayed by "
+_JITTER = Annotated[float, typer.Option(min=0.0, metavar="S", help="simulate transport jitter: each record delayed by "
                                         "U[0, JITTER) more [s]")]
 _FORCE = Annotated[bool, typer.Option("--force", help="replace the output folder if it exists and is not empty")]
 _RERUN = Annotated[Optional[Path], typer.Option("--rerun", help="also write a Rerun recording (.rrd)")]
@@ -255,7 +285,11 @@ def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
     return tuple(out)
 
 
-@app.command()
+@app.command(epilog=_examples('fusion run out/comma --out out/comma-isam2',
+                   'fusion run out/comma --estimator ekf --out out/comma-ekf --align posyaw',
+                   'fusion run out/kitti00 --config data/configs/kitti00.yaml --gnss-decimate 10 --out out/k-isam2',
+                   'fusion run out/simcam --vo out/simcam-vo --out out/simcam-isam2',
+                   'fusion run out/sim --estimator ekf --gnss-outage 20:40 --delay gnss=0.3 --out out/sim-ekf'))
 @_handle_errors
 def run(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
@@ -314,7 +348,9 @@ def run(
                f"({rt['realtime_factor']:.0f}x real time); wrote {len(written)} files to {out}")
 
 
-@app.command()
+@app.command(epilog=_examples('fusion compare out/comma --align posyaw --out out/comma-compare',
+                   'fusion compare out/kitti00 --config data/configs/kitti00.yaml --gnss-decimate 10 --out out/k-cmp',
+                   'fusion compare out/simcam --vo out/simcam-vo --estimators ekf,isam2 --plot isam2 --out out/simcam-cmp'))
 @_handle_errors
 def compare(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
@@ -377,7 +413,9 @@ def compare(
     typer.echo(f"report: {out / 'report.html'} ({len(files)} files in {out})")
 
 
-@app.command("vo")
+@app.command("vo", epilog=_examples('fusion vo out/simcam --out out/simcam-vo',
+                   'fusion vo out/kitti06 --out out/kitti06-vo --matcher orb',
+                   'fusion evaluate out/simcam-vo/vo_body.tum out/simcam/ground_truth.tum --align sim3 --free-frame'))
 @_handle_errors
 def visual_odometry(
     dataset: Annotated[Path, typer.Argument(help="dataset folder with a camera stream")],
@@ -427,7 +465,8 @@ def visual_odometry(
                f"wrote {len(files)} files to {out}")
 
 
-@app.command()
+@app.command(epilog=_examples('fusion evaluate out/comma-isam2/trajectory.tum out/comma/ground_truth.tum --align posyaw',
+                   'fusion evaluate est.tum ref.tum --rpe-delta 50 --json metrics.json'))
 @_handle_errors
 def evaluate(
     estimate: Annotated[Path, typer.Argument(help="estimated trajectory, TUM (t x y z qx qy qz qw)")],
@@ -471,7 +510,8 @@ def evaluate(
         write_json(json_out, m)
 
 
-@app.command("config")
+@app.command("config", epilog=_examples('fusion config',
+                   'fusion config data/configs/kitti00.yaml'))
 @_handle_errors
 def show_config(config: Annotated[Optional[Path], typer.Argument(help="YAML config to resolve")] = None) -> None:
     """Print the resolved configuration (defaults filled in) as YAML."""
@@ -489,7 +529,7 @@ _ACCEL_UNIT = Annotated[AccelUnit, typer.Option("--accel-unit", help="unit of ax
 _GYRO_UNIT = Annotated[GyroUnit, typer.Option("--gyro-unit", help="unit of gx, gy, gz in a plain CSV")]
 
 
-@calibrate_app.command("imu-bias")
+@calibrate_app.command("imu-bias", epilog=_examples('fusion calibrate imu-bias out/calib/static_imu/heading_*.csv --out out/imu_calibration.yaml'))
 @_handle_errors
 def calibrate_imu_bias(
     logs: Annotated[list[Path], typer.Argument(help="static logs, one per heading (the document's 4 directions); "
@@ -516,7 +556,8 @@ def calibrate_imu_bias(
     typer.echo(f"wrote {r.out} and {r.report}")
 
 
-@calibrate_app.command("imu-noise")
+@calibrate_app.command("imu-noise", epilog=_examples('fusion convert imu-rda ../shared/data/imu_static_adis16405/adis_16405_imu1.rda out/adis',
+                   'fusion calibrate imu-noise out/adis --out out/imu.yaml'))
 @_handle_errors
 def calibrate_imu_noise(
     log: Annotated[Path, typer.Argument(help="a long static log: dataset folder or plain CSV")],
@@ -537,7 +578,8 @@ def calibrate_imu_noise(
     typer.echo(f"wrote {r.out} and {r.report}")
 
 
-@calibrate_app.command("camera")
+@calibrate_app.command("camera", epilog=_examples("fusion calibrate camera '../shared/data/opencv_chessboard/*.jpg' --pattern 9x6 --square 0.025 --out out/cam.yml",
+                   "fusion calibrate camera 'out/calib/chessboard/*.png' --pattern 9x6 --square 0.03 --out out/cam.yml --model auto"))
 @_handle_errors
 def calibrate_camera(
     images: Annotated[str, typer.Argument(help="image glob, quoted (e.g. 'calib/*.png')")],
@@ -568,7 +610,7 @@ def calibrate_camera(
     typer.echo(f"wrote {out} and {out.with_suffix('.report.html')}")
 
 
-@app.command("simulate-calibration")
+@app.command("simulate-calibration", epilog=_examples('fusion simulate-calibration out/calib --seed 1'))
 @_handle_errors
 def simulate_calibration(
     out_dir: Annotated[Path, typer.Argument(help="folder to create")],
