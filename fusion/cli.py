@@ -126,6 +126,46 @@ def validate(
     n = sum(len(s) for s in ds.recording.streams.values())
     typer.echo(f"{dataset}: valid ({len(ds.recording.streams)} streams, {n} samples"
                + (", ground truth" if ds.recording.ground_truth is not None else "") + ")")
+    notes, steps = _dataset_next_steps(dataset, ds, cfg)
+    for m in notes:
+        typer.echo(f"note: {m}")
+    _next_steps(steps)
+
+
+def _dataset_next_steps(path: Path, ds, cfg) -> tuple[list[str], list[str]]:
+    """What ``fusion run`` will need that the dataset lacks, and the commands to run next."""
+    import shlex
+
+    from fusion.tools.vo_run import default_vo_dir
+
+    d = shlex.quote(str(path))
+    kinds = {s.kind for s in ds.recording.streams.values()}
+    imu = ds.recording.first("imu")
+    has_imu = imu is not None and len(imu) >= 10
+    gt = ds.recording.ground_truth is not None
+    notes, steps = [], []
+    if not has_imu:
+        notes.append("no IMU stream: fusion run and fusion compare need one (10 samples or more); add its CSV and "
+                     "its entry in dataset.yaml (docs/dataset-format.md)")
+        if "gnss" in kinds:
+            steps.append(f"fusion info {d}  # the GNSS track: fix quality, rate, gaps, extent")
+            if gt:
+                steps.append(f"fusion evaluate EST.tum {shlex.quote(str(path / 'ground_truth.tum'))}  # score another tool's estimate")
+        if "camera" in kinds:
+            steps.append(f"fusion vo {d} --out {shlex.quote(str(default_vo_dir(path)))}")
+        return notes, steps
+    if "gnss" not in kinds and cfg.sensors.init.heading_deg is None:
+        notes.append("no GNSS stream: fusion run needs --no-gnss and the initial heading (sensors.init.heading_deg "
+                     "in a --config YAML): dead reckoning")
+    steps.append(f"fusion info {d} --estimate-clock-offset")
+    if "camera" in kinds:
+        vo_dir = shlex.quote(str(default_vo_dir(path)))
+        steps.append(f"fusion vo {d} --out {vo_dir}  # run and compare reuse it")
+    no_gnss = " --no-gnss --config HEADING.yaml" if "gnss" not in kinds and cfg.sensors.init.heading_deg is None else ""
+    steps.append(f"fusion run {d} --out {shlex.quote(str(path) + '-isam2')}{no_gnss}")
+    if gt:
+        steps.append(f"fusion compare {d} --out {shlex.quote(str(path) + '-compare')}{no_gnss}")
+    return notes, steps
 
 
 @app.command(epilog=_examples('fusion info out/comma',
@@ -520,6 +560,33 @@ def show_config(config: Annotated[Optional[Path], typer.Argument(help="YAML conf
     sys.stdout.write(dump_config(load_config(config)))
 
 
+def _next_steps(commands: list[str]) -> None:
+    if commands:
+        typer.echo("next:")
+        for c in commands:
+            typer.echo(f"  {c}")
+
+
+def _calibration_next_steps(out_dir: Path, scen) -> list[str]:
+    """The commands that calibrate from what ``simulate-calibration`` wrote (docs/simulation.md)."""
+    import shlex
+
+    q = lambda p: shlex.quote(str(p))  # noqa: E731
+    cols, rows = scen.chessboard.inner_corners
+    imu = out_dir / "imu"
+    heading = sorted(imu.glob("heading_[0-9][0-9][0-9].csv"))
+    temps = sorted(imu.glob("temp_*c.csv"))
+    cmds = [f"fusion calibrate camera {q(out_dir / 'camera' / '*.png')} --pattern {cols}x{rows} "
+            f"--square {scen.chessboard.square_m:g} --out {q(out_dir / 'camera.yml')}"]
+    if heading:
+        cmds.append("fusion calibrate imu-bias " + " ".join(map(q, heading))
+                    + "".join(f" --temperature-log {q(t)}" for t in temps) + f" --out {q(out_dir / 'imu_calibration.yaml')}")
+    if (imu / "gyro_static.csv").is_file():
+        cmds.append(f"fusion calibrate imu-noise {q(imu / 'gyro_static.csv')} --out {q(out_dir / 'imu.yaml')}")
+    cmds.append(f"# the truth to compare with: {q(out_dir / 'camera_truth.yaml')}, {q(out_dir / 'imu_truth.yaml')}")
+    return cmds
+
+
 # ------------------------------------------------------------------------------------------ calibrate
 calibrate_app = typer.Typer(no_args_is_help=True, help="IMU biases, IMU noise (Allan deviation), camera intrinsics.")
 app.add_typer(calibrate_app, name="calibrate")
@@ -571,10 +638,12 @@ def calibrate_imu_noise(
     from fusion.tools.calibrate import calibrate_imu_noise as run
 
     r = run(log, out, rate_hz=rate, accel_unit=accel_unit.value, gyro_unit=gyro_unit.value, sensor_id=sensor)
-    typer.echo(f"{'axis':5} {'white N':>11} {'bias instab.':>12} {'random walk K':>13}")
+    units = {"gyro": ("rad/s/sqrt(Hz)", "rad/s", "rad/s^2/sqrt(Hz)"), "accel": ("m/s^2/sqrt(Hz)", "m/s^2", "m/s^3/sqrt(Hz)")}
+    typer.echo(f"{'axis':5} {'white N':>11} {'bias instab. B':>14} {'random walk K':>13}  units (N, B, K)")
     for k, f in r.fits.items():
-        bound = " (upper bound: no +1/2 slope in the log)" if f.random_walk_is_bound else ""
-        typer.echo(f"{k:5} {f.white:11.3e} {f.bias_instability:12.3e} {f.random_walk:13.3e}{bound}")
+        bound = " (K: upper bound, no +1/2 slope in the log)" if f.random_walk_is_bound else ""
+        u = units["gyro" if k.lower().startswith("g") else "accel"]
+        typer.echo(f"{k:5} {f.white:11.3e} {f.bias_instability:14.3e} {f.random_walk:13.3e}  {', '.join(u)}{bound}")
     typer.echo(f"wrote {r.out} and {r.report}")
 
 
@@ -607,6 +676,12 @@ def calibrate_camera(
                f"cx {c.cx:.3f} cy {c.cy:.3f} dist [{' '.join(f'{v:.5g}' for v in c.dist)}] RMS {res.rms_px:.4f} px")
     for name, reason in res.rejected:
         typer.echo(f"rejected {name}: {reason}", err=True)
+    not_found = [n for n, reason in res.rejected if "chessboard found" in reason]
+    total = len(res.views) + len(res.rejected)
+    if 2 * len(not_found) >= total:
+        typer.echo(f"warning: the {cols}x{rows} pattern was not found in {len(not_found)} of {total} views: check "
+                   f"--pattern (inner corners, COLSxROWS: a board of {cols + 1}x{rows + 1} squares has {cols}x{rows}); "
+                   "the calibration uses the remaining views only", err=True)
     typer.echo(f"wrote {out} and {out.with_suffix('.report.html')}")
 
 
@@ -626,6 +701,7 @@ def simulate_calibration(
     scen = load_scenario(scenario, None, config)
     write_calibration_captures(scen, seed, out_dir, overwrite=force)
     typer.echo(f"wrote {out_dir}: {scen.chessboard.views} chessboard views, static IMU logs, truth files")
+    _next_steps(_calibration_next_steps(out_dir, scen))
 
 
 if __name__ == "__main__":  # pragma: no cover
