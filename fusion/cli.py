@@ -550,6 +550,53 @@ def evaluate(
         write_json(json_out, m)
 
 
+@app.command("plot", epilog=_examples("fusion plot out/comma-ekf out/comma-isam2 --ref out/comma/ground_truth.tum",
+                                     "fusion plot out/comma-compare --ref out/comma/ground_truth.tum --save out/comma.png",
+                                     "fusion plot out/comma-isam2/trajectory.tum other_tool.tum --align posyaw --ref gt.tum"))
+@_handle_errors
+def plot_runs(
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN...", help="fusion run folders, fusion compare folders "
+                                               "or TUM files")],
+    ref: Annotated[Optional[Path], typer.Option(help="reference trajectory, TUM (e.g. a dataset's ground_truth.tum): "
+                                                "adds the horizontal error against time")] = None,
+    align: Annotated[Align, typer.Option(help="alignment of each trajectory onto --ref for its error")] = Align.SE3,
+    save: Annotated[Optional[Path], typer.Option(metavar="F.png", help="write the figure to this PNG instead of "
+                                                 "showing it")] = None,
+) -> None:
+    """Trajectories, horizontal errors and speeds of runs, on screen or to a PNG (like evo_traj)."""
+    import os
+
+    from fusion.errors import ConfigError
+    from fusion.tools.plot_runs import collect, plot
+
+    if save is None and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ConfigError("no display to show the figure on: give --save F.png")
+    curves = collect(runs)
+    reference = None
+    if ref is not None:
+        from fusion.tools.tum import read_tum
+
+        reference = read_tum(ref)
+    import matplotlib
+
+    if save is not None:
+        matplotlib.use("Agg", force=True)
+    fig = plot(curves, reference, align.value, ref.name if ref is not None else "reference")
+    if save is not None:
+        import io
+
+        from fusion.fileio.atomic import write_bytes_atomic
+
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110)
+        write_bytes_atomic(save, buf.getvalue())
+        typer.echo(f"wrote {save}: {len(curves)} trajectories" + (f" against {ref}" if ref is not None else ""))
+    else:
+        import matplotlib.pyplot as plt
+
+        plt.show()
+
+
 @app.command("config", epilog=_examples('fusion config',
                    'fusion config data/configs/kitti00.yaml'))
 @_handle_errors
