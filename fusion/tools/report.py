@@ -22,7 +22,7 @@ table { border-collapse: collapse; margin: 0.5em 0 1.5em; }
 th, td { border: 1px solid #ccc; padding: 3px 8px; text-align: right; }
 th { background: #f2f2f2; } td:first-child, th:first-child { text-align: left; }
 figure { margin: 1em 0; } img { max-width: 100%; } .warn { color: #a40; }
-code { background: #f4f4f4; padding: 0 3px; }
+code { background: #f4f4f4; padding: 0 3px; } pre { white-space: pre-wrap; overflow-wrap: anywhere; }
 .bar { background: #4a7fb5; height: 0.9em; }
 .verdict { border: 2px solid #4a7fb5; background: #f3f7fc; padding: 0.6em 1.2em; margin: 1em 0 1.5em; }
 .verdict h2 { margin: 0.2em 0 0.4em; font-size: 1.2em; } .verdict li { margin: 0.2em 0; }
