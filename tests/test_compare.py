@@ -142,6 +142,9 @@ def test_vo_rerun_logs_images_with_tracks(tmp_path):
     assert r.returncode == 0, r.stderr
     rows = count_rows(tmp_path / "vo.rrd")
     assert rows["/camera/image"] == 41 and rows["/camera/image/tracks"] >= 40
+    from rerun.chunk import RrdReader
+
+    assert len(list(RrdReader(str(tmp_path / "vo.rrd")).blueprints())) == 1  # map, time series, camera
 
 
 def test_compare_errors(tmp_path):

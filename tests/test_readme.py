@@ -3,12 +3,14 @@ folder: `.venv` and `data/` linked to this checkout's, `../shared/data` linked t
 
 A command that reads ../shared/data is skipped when the recordings are absent (and so is every later command
 that reads what it would have written). Each command must exit 0 without a traceback and write what it
-names (`--out`, the converted dataset). Slow (every command at full length, about 3-5 minutes on the shared
-2-core machine): `-m "not slow"` leaves it out.
+names (`--out`, the converted dataset). Slow (every command at full length: 356 s on the shared 2-core
+machine, which would take the suite past 15 minutes), so it runs when FUSION_README_COMMANDS=1 is set and
+skips, saying so, otherwise: `FUSION_README_COMMANDS=1 .venv/bin/python -m pytest tests/test_readme.py`.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import shlex
 import subprocess
@@ -42,6 +44,8 @@ def test_readme_commands_are_listed():
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("FUSION_README_COMMANDS") != "1", reason="every README command at full length "
+                    "takes about 6 minutes here: set FUSION_README_COMMANDS=1 to run them")
 def test_readme_commands_run_as_written(tmp_path):
     proj = tmp_path / "project"
     proj.mkdir()

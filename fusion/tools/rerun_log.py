@@ -6,12 +6,14 @@ Entities (world in NED, metres; time line ``time`` in seconds of the dataset's m
 - ``world/<estimate>`` (path, static), ``world/<estimate>/position`` (over time) and
   ``world/<estimate>/sigma3`` (3-sigma ellipsoids from the position covariance, over time);
 - ``world/gnss/used``, ``world/gnss/refused`` (fixes, over time);
-- ``camera/image`` and ``camera/image/tracks`` (frames with the tracked features) when the VO runs;
+- ``camera/image`` and ``camera/image/tracks`` (frames with the tracked features) when the VO runs, at most
+  ``IMAGE_MAX_WIDTH`` pixels wide and JPEG-compressed (a recording of a drive stays small);
 - time series ``plots/<estimate>/error_north_m``, ``sigma3_north_m``, ``nees``; ``plots/gnss/sigma_h_m``;
   ``plots/vo/tracked``, ``plots/vo/inliers``, ``plots/vo/parallax_px``.
 
 Time series go in one ``send_columns`` call each, not one log call per sample; only camera frames are
-logged one by one (one image each).
+logged one by one (one image each). The recording carries a blueprint (:func:`blueprint`): the map, the
+time series and the camera side by side.
 """
 
 from __future__ import annotations
@@ -24,9 +26,23 @@ import numpy as np
 
 from fusion.errors import FusionError
 
+IMAGE_MAX_WIDTH = 640  # camera frames wider than this are scaled down (the tracks with them)
+
+
+def blueprint(camera: bool = True):
+    """The layout a recording opens with: the NED map on the left; the time series (errors, 3-sigma, NEES,
+    GNSS sigma, VO quality) and the camera with its tracks on the right."""
+    import rerun.blueprint as rrb
+
+    right = [rrb.TimeSeriesView(origin="plots", name="errors and sensors")]
+    if camera:
+        right.append(rrb.Spatial2DView(origin="camera", name="camera"))
+    return rrb.Blueprint(rrb.Horizontal(rrb.Spatial3DView(origin="world", name="map (NED)"),
+                                        rrb.Vertical(*right), column_shares=[3, 2]), collapse_panels=True)
+
 
 class RerunLogger:
-    def __init__(self, path: Path | None, spawn: bool = False, application_id: str = "fusion"):
+    def __init__(self, path: Path | None, spawn: bool = False, application_id: str = "fusion", camera: bool = True):
         import rerun as rr
 
         self.rr = rr
@@ -36,13 +52,13 @@ class RerunLogger:
         if self.path_out is not None:  # written to a temporary sibling, renamed on close (atomic)
             self.path_out.parent.mkdir(parents=True, exist_ok=True)
             self._tmp = self.path_out.with_name(f".{self.path_out.name}.{os.getpid()}.tmp")
-            self.rec.save(str(self._tmp))
+            self.rec.save(str(self._tmp), default_blueprint=blueprint(camera))
         if spawn:
             if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
                 raise FusionError("--rerun-spawn: no display for the Rerun viewer here (DISPLAY is not set); "
                                   "write a recording with --rerun FILE.rrd and open it where a display is")
             try:
-                self.rec.spawn()
+                self.rec.spawn(default_blueprint=blueprint(camera))
             except Exception as exc:  # no viewer binary or no display
                 raise FusionError(f"--rerun-spawn: cannot start the Rerun viewer ({exc}); use --rerun FILE.rrd") from None
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_DOWN, static=True)  # NED: x north, y east, z down
@@ -109,9 +125,15 @@ class RerunLogger:
         if image is None:
             return
         self.rec.set_time("time", duration=float(t))
-        self.rec.log("camera/image", rr.Image(image))
+        scale = min(1.0, IMAGE_MAX_WIDTH / image.shape[1])
+        if scale < 1.0:
+            import cv2
+
+            image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        self.rec.log("camera/image", rr.Image(image).compress(jpeg_quality=80))
         if tracks is not None and len(tracks):
-            self.rec.log("camera/image/tracks", rr.Points2D(tracks, radii=2.0, colors=[(0, 255, 0)]))
+            self.rec.log("camera/image/tracks", rr.Points2D(np.asarray(tracks, float) * scale, radii=2.0,
+                                                            colors=[(0, 255, 0)]))
 
     def close(self) -> None:
         self.rec.flush()
