@@ -18,8 +18,31 @@ import typer
 from fusion.choices import Align, EkfBackend, Estimator
 from fusion.units import AccelUnit, GyroUnit
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="IMU + GNSS + camera trajectory estimation: convert, validate and inspect datasets.")
+_HELP = """Trajectory of a vehicle from an IMU, a single-antenna GNSS and a front camera: a GTSAM factor-graph
+smoother (isam2, fixed-lag, batch, online) and the design document's EKF as the baseline, monocular VO,
+IMU and camera calibration, a simulator with exact ground truth, and comparison reports.
+
+\b
+The usual path:
+  fusion convert FORMAT SRC DATASET     a recording (KITTI, comma2k19, EuRoC, NMEA, ...) as a dataset folder
+  fusion validate DATASET               every problem with file, line and field
+  fusion info DATASET                   streams, rates, gaps, datum, clock offsets
+  fusion vo DATASET --out DATASET-vo    monocular VO (run and compare reuse it)
+  fusion run DATASET --out DIR          one estimator: trajectory.tum/.csv, health, metrics
+  fusion compare DATASET --out DIR      every estimator: report.html with the verdict, metrics.json
+  fusion plot DIR... --ref GT.tum       trajectories, errors and speeds of runs, like evo_traj
+  fusion evaluate EST.tum REF.tum       ATE/RPE/KITTI drift, evo-compatible
+
+Units: metres, seconds, degrees unless an option says otherwise. Docs: docs/commands.md."""
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, rich_markup_mode=None,
+                  context_settings={"max_content_width": 110},
+                  help=_HELP)
+
+
+def _examples(*lines: str) -> str:
+    """An Examples section for a command's --help (kept as written: click's "\\b" marker)."""
+    return "\b\nExamples:\n" + "\n".join(f"  {x}" for x in lines)
 
 
 _DEBUG = False  # set by the global --debug option
@@ -125,7 +148,10 @@ class SourceFormat(StrEnum):
     ROSBAG = "rosbag"
 
 
-@app.command()
+@app.command(epilog=_examples('fusion convert kitti-gtsam default out/kitti00 --ground-truth data/kitti00_groundtruth',
+                   'fusion convert comma2k19 ../shared/data/comma2k19_example1 out/comma',
+                   'fusion convert nmea ../shared/data/4seasons_nmea/septentrio.nmea out/4seasons',
+                   'fusion convert imu-rda ../shared/data/imu_static_adis16405/adis_16405_imu1.rda out/adis --rate 100'))
 @_handle_errors
 def convert(
     fmt: Annotated[SourceFormat, typer.Argument(metavar="FORMAT", help="source format")],
@@ -170,7 +196,8 @@ def convert(
     typer.echo(f"wrote {out_dir}: {counts}" + (f", ground truth {len(gt)}" if gt is not None else ""))
 
 
-@app.command()
+@app.command(epilog=_examples('fusion validate out/comma',
+                   'fusion validate out/comma --config my.yaml'))
 @_handle_errors
 def validate(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
@@ -185,9 +212,50 @@ def validate(
     n = sum(len(s) for s in ds.recording.streams.values())
     typer.echo(f"{dataset}: valid ({len(ds.recording.streams)} streams, {n} samples"
                + (", ground truth" if ds.recording.ground_truth is not None else "") + ")")
+    notes, steps = _dataset_next_steps(dataset, ds, cfg)
+    for m in notes:
+        typer.echo(f"note: {m}")
+    _next_steps(steps)
 
 
-@app.command()
+def _dataset_next_steps(path: Path, ds, cfg) -> tuple[list[str], list[str]]:
+    """What ``fusion run`` will need that the dataset lacks, and the commands to run next."""
+    import shlex
+
+    from fusion.tools.vo_run import default_vo_dir
+
+    d = shlex.quote(str(path))
+    kinds = {s.kind for s in ds.recording.streams.values()}
+    imu = ds.recording.first("imu")
+    has_imu = imu is not None and len(imu) >= 10
+    gt = ds.recording.ground_truth is not None
+    notes, steps = [], []
+    if not has_imu:
+        notes.append("no IMU stream: fusion run and fusion compare need one (10 samples or more); add its CSV and "
+                     "its entry in dataset.yaml (docs/dataset-format.md)")
+        if "gnss" in kinds:
+            steps.append(f"fusion info {d}  # the GNSS track: fix quality, rate, gaps, extent")
+            if gt:
+                steps.append(f"fusion evaluate EST.tum {shlex.quote(str(path / 'ground_truth.tum'))}  # score another tool's estimate")
+        if "camera" in kinds:
+            steps.append(f"fusion vo {d} --out {shlex.quote(str(default_vo_dir(path)))}")
+        return notes, steps
+    if "gnss" not in kinds and cfg.sensors.init.heading_deg is None:
+        notes.append("no GNSS stream: fusion run needs --no-gnss and the initial heading (sensors.init.heading_deg "
+                     "in a --config YAML): dead reckoning")
+    steps.append(f"fusion info {d} --estimate-clock-offset")
+    if "camera" in kinds:
+        vo_dir = shlex.quote(str(default_vo_dir(path)))
+        steps.append(f"fusion vo {d} --out {vo_dir}  # run and compare reuse it")
+    no_gnss = " --no-gnss --config HEADING.yaml" if "gnss" not in kinds and cfg.sensors.init.heading_deg is None else ""
+    steps.append(f"fusion run {d} --out {shlex.quote(str(path) + '-isam2')}{no_gnss}")
+    if gt:
+        steps.append(f"fusion compare {d} --out {shlex.quote(str(path) + '-compare')}{no_gnss}")
+    return notes, steps
+
+
+@app.command(epilog=_examples('fusion info out/comma',
+                   'fusion info out/comma --estimate-clock-offset --json out/comma-info.json'))
 @_handle_errors
 def info(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
@@ -212,7 +280,9 @@ def info(
         write_text_atomic(json_out, json.dumps(summary, indent=2) + "\n")
 
 
-@app.command()
+@app.command(epilog=_examples('fusion simulate urban-loop out/sim --seed 1',
+                   'fusion simulate urban-loop out/simcam --duration 30 --camera',
+                   'fusion simulate tunnel out/tunnel --noiseless'))
 @_handle_errors
 def simulate(
     scenario: Annotated[str, typer.Argument(help="built-in scenario (urban-loop, highway, tunnel, urban-canyon, "
@@ -258,8 +328,8 @@ def simulate(
 
 
 _CONFIG = Annotated[Optional[Path], typer.Option(help="YAML config")]
-_GNSS_DECIMATE = Annotated[int, typer.Option(min=1, help="keep 1 GNSS fix in N")]
-_GNSS_OUTAGE = Annotated[Optional[list[str]], typer.Option(help="drop GNSS in T0:T1 [s from start]; repeatable")]
+_GNSS_DECIMATE = Annotated[int, typer.Option(min=1, metavar="N", help="keep 1 GNSS fix in N [count]")]
+_GNSS_OUTAGE = Annotated[Optional[list[str]], typer.Option(metavar="T0:T1", help="drop GNSS in T0:T1 [s from start]; repeatable")]
 _NO_VO = Annotated[bool, typer.Option("--no-vo", help="do not use VO (relative or absolute)")]
 _VO = Annotated[Optional[Path], typer.Option(help="vo_measurements.csv (or the folder of `fusion vo`) to use; "
                                             "default: run the VO when the dataset has a camera")]
@@ -267,9 +337,9 @@ _NO_WHEEL = Annotated[bool, typer.Option("--no-wheel", help="do not use wheel sp
 _NO_GNSS = Annotated[bool, typer.Option("--no-gnss", help="do not use GNSS (dead reckoning; needs "
                                         "sensors.init.heading_deg)")]
 _ALIGN = Annotated[Align, typer.Option(help="metrics (ATE/RPE) alignment")]
-_DELAY = Annotated[Optional[list[str]], typer.Option(help="simulate transport delay: SENSOR=SECONDS (sensor id "
+_DELAY = Annotated[Optional[list[str]], typer.Option(metavar="SENSOR=S", help="simulate transport delay: SENSOR=SECONDS (sensor id "
                                                      "or kind, e.g. gnss=0.3); repeatable")]
-_JITTER = Annotated[float, typer.Option(min=0.0, help="simulate transport jitter: each record delayed by "
+_JITTER = Annotated[float, typer.Option(min=0.0, metavar="S", help="simulate transport jitter: each record delayed by "
                                         "U[0, JITTER) more [s]")]
 _FORCE = Annotated[bool, typer.Option("--force", help="replace the output folder if it exists and is not empty")]
 _RERUN = Annotated[Optional[Path], typer.Option("--rerun", help="also write a Rerun recording (.rrd)")]
@@ -314,17 +384,19 @@ def _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss, d
 
 def _prepare_dataset(dataset: Path, cfg, ablation, vo: Path | None):
     """Read the dataset and get its VO (with a progress bar when it runs)."""
-    from rich.progress import Progress
-
     from fusion.tools.pipeline import prepare
+    from fusion.tools.term import progress as progress_display
 
-    with Progress(transient=True) as bar:
+    with progress_display() as bar:
         task = bar.add_task("vo", total=1.0, visible=False)
 
         def progress(f):
             bar.update(task, completed=f, visible=True)
 
-        return prepare(dataset, cfg, ablation, vo, progress=progress)
+        p = prepare(dataset, cfg, ablation, vo, progress=progress)
+    if p.vo_how:
+        typer.echo(p.vo_how)
+    return p
 
 
 def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
@@ -348,7 +420,11 @@ def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
     return tuple(out)
 
 
-@app.command()
+@app.command(epilog=_examples('fusion run out/comma --out out/comma-isam2',
+                   'fusion run out/comma --estimator ekf --out out/comma-ekf --align posyaw',
+                   'fusion run out/kitti00 --config data/configs/kitti00.yaml --gnss-decimate 10 --out out/k-isam2',
+                   'fusion run out/simcam --vo out/simcam-vo --out out/simcam-isam2',
+                   'fusion run out/sim --estimator ekf --gnss-outage 20:40 --delay gnss=0.3 --out out/sim-ekf'))
 @_handle_errors
 def run(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
@@ -371,7 +447,7 @@ def run(
         help="EKF implementation: auto (C++ when built, else Python), cpp, python (overrides ekf.backend)")] = None,
 ) -> None:
     """Estimate the trajectory of a dataset: trajectory, filtered, updates, health, config, run and metrics files."""
-    from rich.progress import Progress
+    from fusion.tools.term import progress as progress_display
 
     from fusion.fileio.atomic import check_replaceable
     from fusion.tools.pipeline import run_prepared
@@ -385,7 +461,7 @@ def run(
         typer.echo(backend_line(cfg.ekf.backend))  # (an unbuilt cpp backend is a one-line error here)
     check_replaceable(out, force, protect=[dataset, config, vo])
     p = _prepare_dataset(dataset, cfg, ablation, vo)
-    with Progress(transient=True) as bar:
+    with progress_display() as bar:
         task = bar.add_task(f"{estimator.value}", total=1.0)
         result = run_prepared(p, estimator, transport=transport, align=align,
                               progress=lambda f: bar.update(task, completed=f))
@@ -413,7 +489,9 @@ def run(
                f"({rt['realtime_factor']:.0f}x real time); wrote {len(written)} files to {out}")
 
 
-@app.command()
+@app.command(epilog=_examples('fusion compare out/comma --align posyaw --out out/comma-compare',
+                   'fusion compare out/kitti00 --config data/configs/kitti00.yaml --gnss-decimate 10 --out out/k-cmp',
+                   'fusion compare out/simcam --vo out/simcam-vo --estimators ekf,isam2 --plot isam2 --out out/simcam-cmp'))
 @_handle_errors
 def compare(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
@@ -430,9 +508,12 @@ def compare(
     force: _FORCE = False,
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
+    plot: Annotated[Optional[str], typer.Option(help="comma-separated trajectories or estimators the report's "
+                                                "figures draw (e.g. ekf,isam2; an estimator draws its filtered "
+                                                "estimate too); default: all")] = None,
 ) -> None:
     """Every estimator on the same records: report.html, metrics.json, each estimate (docs/compare.md)."""
-    from rich.progress import Progress
+    from fusion.tools.term import progress as progress_display
 
     from fusion.errors import ConfigError
     from fusion.fileio.atomic import check_replaceable
@@ -444,17 +525,23 @@ def compare(
         raise ConfigError(f"--estimators: unknown {', '.join(bad) or '(empty)'} (choose from "
                           f"{', '.join(x.value for x in Estimator)})")
     cfg, ablation, _ = _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss)
+    shown = [x.strip() for x in plot.split(",") if x.strip()] if plot else None
+    if shown:
+        known = set(names) | {f"{e}-filtered" for e in names}
+        if any(x not in known for x in shown):
+            raise ConfigError(f"--plot: unknown {', '.join(x for x in shown if x not in known)} (choose from "
+                              f"{', '.join(sorted(known))})")
     check_replaceable(out, force, protect=[dataset, config, vo])
     p = _prepare_dataset(dataset, cfg, ablation, vo)
     labelled = [(lab.t0_s, lab.t1_s) for lab in p.ds.meta.labels if lab.kind == "gnss_outage"]
     windows = labelled + [(p.t_start + a, p.t_start + b) for a, b in ablation.gnss_outages]
-    with Progress(transient=True) as bar:
+    with progress_display() as bar:
         tasks = {e: bar.add_task(e, total=1.0) for e in names}
         comp = run_comparison(p, names, windows, align, progress=lambda e, f: bar.update(tasks[e], completed=f))
     command = "fusion compare " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else ""
     inputs = p.inputs()
     files = write_comparison(out, comp, inputs, cfg, p.ds.recording.ground_truth, f"fusion compare: {p.ds.meta.name}",
-                             p.vo_quality, command, force=force)
+                             p.vo_quality, command, force=force, plot=shown)
     if rerun is not None or rerun_spawn:
         _log_rerun(rerun, rerun_spawn, p.ds, inputs, comp, p.vo_quality)
     if comp.metrics:
@@ -482,6 +569,8 @@ def export(
 
     for p in export_run(run_dir, out, fmt, frame, dataset, force=force):
         typer.echo(f"wrote {p}")
+
+
 class BatchBackend(StrEnum):
     LOCAL = "local"
     RAY = "ray"
@@ -550,7 +639,9 @@ def batch(
         raise typer.Exit(1)
 
 
-@app.command("vo")
+@app.command("vo", epilog=_examples('fusion vo out/simcam --out out/simcam-vo',
+                   'fusion vo out/kitti06 --out out/kitti06-vo --matcher orb',
+                   'fusion evaluate out/simcam-vo/vo_body.tum out/simcam/ground_truth.tum --align sim3 --free-frame'))
 @_handle_errors
 def visual_odometry(
     dataset: Annotated[Path, typer.Argument(help="dataset folder with a camera stream")],
@@ -565,12 +656,12 @@ def visual_odometry(
     """Monocular VO: vo_trajectory.tum/.csv, vo_measurements.csv, vo_quality.csv (docs/vo.md)."""
     from collections import Counter
 
-    from rich.progress import Progress
+    from fusion.tools.term import progress as progress_display
 
     from fusion.config import load_config
     from fusion.errors import ConfigError
     from fusion.tools.dataset import read_dataset
-    from fusion.tools.vo_run import body_R_cam, run_vo, write_vo_outputs
+    from fusion.tools.vo_run import body_R_cam, run_vo, vo_fingerprint, write_vo_outputs
 
     cfg = load_config(config)
     vo_cfg = cfg.vo
@@ -586,13 +677,13 @@ def visual_odometry(
 
     with contextlib.ExitStack() as stack:
         log = stack.enter_context(RerunLogger(rerun, rerun_spawn)) if rerun is not None or rerun_spawn else None
-        with Progress(transient=True) as bar:
+        with progress_display() as bar:
             task = bar.add_task("vo", total=1.0)
             res, sensor = run_vo(ds, vo_cfg, camera, progress=lambda f: bar.update(task, completed=f),
                                  on_frame=vo_frame_logger(log) if log else None)
         if log is not None:
             log.vo_quality(res.quality)
-    files = write_vo_outputs(out, res, body_R_cam(sensor))
+    files = write_vo_outputs(out, res, body_R_cam(sensor), source=vo_fingerprint(ds, vo_cfg, camera))
     n = len(res.quality)
     ms = sum(q.ms_track + q.ms_geometry + q.ms_detect for q in res.quality) / max(n, 1)
     counts = ", ".join(f"{k} {v}" for k, v in Counter(q.status for q in res.quality).most_common())
@@ -600,7 +691,8 @@ def visual_odometry(
                f"wrote {len(files)} files to {out}")
 
 
-@app.command()
+@app.command(epilog=_examples('fusion evaluate out/comma-isam2/trajectory.tum out/comma/ground_truth.tum --align posyaw',
+                   'fusion evaluate est.tum ref.tum --rpe-delta 50 --json metrics.json'))
 @_handle_errors
 def evaluate(
     estimate: Annotated[Path, typer.Argument(help="estimated trajectory, TUM (t x y z qx qy qz qw)")],
@@ -650,13 +742,88 @@ def evaluate(
         write_json(json_out, m)
 
 
-@app.command("config")
+@app.command("plot", epilog=_examples("fusion plot out/comma-ekf out/comma-isam2 --ref out/comma/ground_truth.tum",
+                                     "fusion plot out/comma-compare --ref out/comma/ground_truth.tum --save out/comma.png",
+                                     "fusion plot out/comma-isam2/trajectory.tum other_tool.tum --align posyaw --ref gt.tum"))
+@_handle_errors
+def plot_runs(
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN...", help="fusion run folders, fusion compare folders "
+                                               "or TUM files")],
+    ref: Annotated[Optional[Path], typer.Option(help="reference trajectory, TUM (e.g. a dataset's ground_truth.tum): "
+                                                "adds the horizontal error against time")] = None,
+    align: Annotated[Align, typer.Option(help="alignment of each trajectory onto --ref for its error")] = Align.SE3,
+    save: Annotated[Optional[Path], typer.Option(metavar="F.png", help="write the figure to this PNG instead of "
+                                                 "showing it")] = None,
+) -> None:
+    """Trajectories, horizontal errors and speeds of runs, on screen or to a PNG (like evo_traj)."""
+    import os
+
+    from fusion.errors import ConfigError
+    from fusion.tools.plot_runs import collect, plot
+
+    if save is None and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise ConfigError("no display to show the figure on: give --save F.png")
+    curves = collect(runs)
+    reference = None
+    if ref is not None:
+        from fusion.tools.tum import read_tum
+
+        reference = read_tum(ref)
+    import matplotlib
+
+    if save is not None:
+        matplotlib.use("Agg", force=True)
+    fig = plot(curves, reference, align.value, ref.name if ref is not None else "reference")
+    if save is not None:
+        import io
+
+        from fusion.fileio.atomic import write_bytes_atomic
+
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110)
+        write_bytes_atomic(save, buf.getvalue())
+        typer.echo(f"wrote {save}: {len(curves)} trajectories" + (f" against {ref}" if ref is not None else ""))
+    else:
+        import matplotlib.pyplot as plt
+
+        plt.show()
+
+
+@app.command("config", epilog=_examples('fusion config',
+                   'fusion config data/configs/kitti00.yaml'))
 @_handle_errors
 def show_config(config: Annotated[Optional[Path], typer.Argument(help="YAML config to resolve")] = None) -> None:
     """Print the resolved configuration (defaults filled in) as YAML."""
     from fusion.config import dump_config, load_config
 
     sys.stdout.write(dump_config(load_config(config)))
+
+
+def _next_steps(commands: list[str]) -> None:
+    if commands:
+        typer.echo("next:")
+        for c in commands:
+            typer.echo(f"  {c}")
+
+
+def _calibration_next_steps(out_dir: Path, scen) -> list[str]:
+    """The commands that calibrate from what ``simulate-calibration`` wrote (docs/simulation.md)."""
+    import shlex
+
+    q = lambda p: shlex.quote(str(p))  # noqa: E731
+    cols, rows = scen.chessboard.inner_corners
+    imu = out_dir / "imu"
+    heading = sorted(imu.glob("heading_[0-9][0-9][0-9].csv"))
+    temps = sorted(imu.glob("temp_*c.csv"))
+    cmds = [f"fusion calibrate camera {q(out_dir / 'camera' / '*.png')} --pattern {cols}x{rows} "
+            f"--square {scen.chessboard.square_m:g} --out {q(out_dir / 'camera.yml')}"]
+    if heading:
+        cmds.append("fusion calibrate imu-bias " + " ".join(map(q, heading))
+                    + "".join(f" --temperature-log {q(t)}" for t in temps) + f" --out {q(out_dir / 'imu_calibration.yaml')}")
+    if (imu / "gyro_static.csv").is_file():
+        cmds.append(f"fusion calibrate imu-noise {q(imu / 'gyro_static.csv')} --out {q(out_dir / 'imu.yaml')}")
+    cmds.append(f"# the truth to compare with: {q(out_dir / 'camera_truth.yaml')}, {q(out_dir / 'imu_truth.yaml')}")
+    return cmds
 
 
 # ------------------------------------------------------------------------------------------ calibrate
@@ -668,7 +835,7 @@ _ACCEL_UNIT = Annotated[AccelUnit, typer.Option("--accel-unit", help="unit of ax
 _GYRO_UNIT = Annotated[GyroUnit, typer.Option("--gyro-unit", help="unit of gx, gy, gz in a plain CSV")]
 
 
-@calibrate_app.command("imu-bias")
+@calibrate_app.command("imu-bias", epilog=_examples('fusion calibrate imu-bias out/calib/static_imu/heading_*.csv --out out/imu_calibration.yaml'))
 @_handle_errors
 def calibrate_imu_bias(
     logs: Annotated[list[Path], typer.Argument(help="static logs, one per heading (the document's 4 directions); "
@@ -695,7 +862,8 @@ def calibrate_imu_bias(
     typer.echo(f"wrote {r.out} and {r.report}")
 
 
-@calibrate_app.command("imu-noise")
+@calibrate_app.command("imu-noise", epilog=_examples('fusion convert imu-rda ../shared/data/imu_static_adis16405/adis_16405_imu1.rda out/adis',
+                   'fusion calibrate imu-noise out/adis --out out/imu.yaml'))
 @_handle_errors
 def calibrate_imu_noise(
     log: Annotated[Path, typer.Argument(help="a long static log: dataset folder or plain CSV")],
@@ -709,14 +877,17 @@ def calibrate_imu_noise(
     from fusion.tools.calibrate import calibrate_imu_noise as run
 
     r = run(log, out, rate_hz=rate, accel_unit=accel_unit.value, gyro_unit=gyro_unit.value, sensor_id=sensor)
-    typer.echo(f"{'axis':5} {'white N':>11} {'bias instab.':>12} {'random walk K':>13}")
+    units = {"gyro": ("rad/s/sqrt(Hz)", "rad/s", "rad/s^2/sqrt(Hz)"), "accel": ("m/s^2/sqrt(Hz)", "m/s^2", "m/s^3/sqrt(Hz)")}
+    typer.echo(f"{'axis':5} {'white N':>11} {'bias instab. B':>14} {'random walk K':>13}  units (N, B, K)")
     for k, f in r.fits.items():
-        bound = " (upper bound: no +1/2 slope in the log)" if f.random_walk_is_bound else ""
-        typer.echo(f"{k:5} {f.white:11.3e} {f.bias_instability:12.3e} {f.random_walk:13.3e}{bound}")
+        bound = " (K: upper bound, no +1/2 slope in the log)" if f.random_walk_is_bound else ""
+        u = units["gyro" if k.lower().startswith("g") else "accel"]
+        typer.echo(f"{k:5} {f.white:11.3e} {f.bias_instability:14.3e} {f.random_walk:13.3e}  {', '.join(u)}{bound}")
     typer.echo(f"wrote {r.out} and {r.report}")
 
 
-@calibrate_app.command("camera")
+@calibrate_app.command("camera", epilog=_examples("fusion calibrate camera '../shared/data/opencv_chessboard/*.jpg' --pattern 9x6 --square 0.025 --out out/cam.yml",
+                   "fusion calibrate camera 'out/calib/chessboard/*.png' --pattern 9x6 --square 0.03 --out out/cam.yml --model auto"))
 @_handle_errors
 def calibrate_camera(
     images: Annotated[str, typer.Argument(help="image glob, quoted (e.g. 'calib/*.png')")],
@@ -744,10 +915,16 @@ def calibrate_camera(
                f"cx {c.cx:.3f} cy {c.cy:.3f} dist [{' '.join(f'{v:.5g}' for v in c.dist)}] RMS {res.rms_px:.4f} px")
     for name, reason in res.rejected:
         typer.echo(f"rejected {name}: {reason}", err=True)
+    not_found = [n for n, reason in res.rejected if "chessboard found" in reason]
+    total = len(res.views) + len(res.rejected)
+    if 2 * len(not_found) >= total:
+        typer.echo(f"warning: the {cols}x{rows} pattern was not found in {len(not_found)} of {total} views: check "
+                   f"--pattern (inner corners, COLSxROWS: a board of {cols + 1}x{rows + 1} squares has {cols}x{rows}); "
+                   "the calibration uses the remaining views only", err=True)
     typer.echo(f"wrote {out} and {out.with_suffix('.report.html')}")
 
 
-@app.command("simulate-calibration")
+@app.command("simulate-calibration", epilog=_examples('fusion simulate-calibration out/calib --seed 1'))
 @_handle_errors
 def simulate_calibration(
     out_dir: Annotated[Path, typer.Argument(help="folder to create")],
@@ -763,6 +940,7 @@ def simulate_calibration(
     scen = load_scenario(scenario, None, config)
     write_calibration_captures(scen, seed, out_dir, overwrite=force)
     typer.echo(f"wrote {out_dir}: {scen.chessboard.views} chessboard views, static IMU logs, truth files")
+    _next_steps(_calibration_next_steps(out_dir, scen))
 
 
 class Durability(StrEnum):

@@ -163,7 +163,7 @@ class Preprocessor:
             v = np.asarray(record.body_v_mps, float)
             return [BodyVelReady(float(record.stamp_s), v, self.models.body_velocity_sigmas(v, record.sigma_mps))]
         if isinstance(record, CameraFrame):  # the images feed the VO upstream, not the estimators
-            return self._ignore(record.camera_id)
+            return [] if self.setup.camera_id is not None else self._ignore(f"{record.camera_id} (images)")
         raise TypeError(f"not a measurement record: {type(record).__name__}")
 
     def _ignore(self, sensor_id: str) -> list[Ready]:
