@@ -554,7 +554,8 @@ def compare(
     typer.echo(f"report: {out / 'report.html'} ({len(files)} files in {out})")
 
 
-@app.command("export")
+@app.command("export", epilog=_examples('fusion export out/sim-isam2 out/sim-isam2-enu --format tum --frame enu',
+                                       'fusion export out/sim-isam2 out/sim-isam2.mcap --format mcap --dataset out/sim'))
 @_handle_errors
 def export(
     run_dir: Annotated[Path, typer.Argument(help="a `fusion run` output folder")],
@@ -576,7 +577,8 @@ class BatchBackend(StrEnum):
     RAY = "ray"
 
 
-@app.command()
+@app.command(epilog=_examples("fusion batch 'fleet/*' --out out/fleet",
+                             "fusion batch drives.txt --out out/fleet --estimator ekf,isam2 --backend ray --workers 2"))
 @_handle_errors
 def batch(
     inputs: Annotated[list[str], typer.Argument(help="dataset folders, globs (quoted) or text files listing dataset "
@@ -948,7 +950,8 @@ class Durability(StrEnum):
     POWER = "power"
 
 
-@app.command()
+@app.command(epilog=_examples("FUSION_TOKENS=$(openssl rand -hex 16) fusion serve --data-dir out/service",
+                             "fusion serve --data-dir out/service --durability power --token-file tokens.txt"))
 @_handle_errors
 def serve(
     data_dir: Annotated[Path, typer.Option(help="where the sessions live (DATA_DIR/sessions/ID/)")],
@@ -984,7 +987,8 @@ def serve(
     run_server(data_dir, host, port, durability.value, tokens, limits, **tls)
 
 
-@app.command()
+@app.command(epilog=_examples("fusion stream out/kitti00 --url ws://127.0.0.1:8765 --token $TOKEN --speed 10 --out out/live",
+                             "fusion stream out/sim --url ws://127.0.0.1:8765 --speed max --estimator isam2 --out out/live-sim"))
 @_handle_errors
 def stream(
     dataset: Annotated[Path, typer.Argument(help="dataset folder to replay as live sensors")],

@@ -165,6 +165,7 @@ def test_several_estimators_write_what_compare_writes(fleet, tmp_path):
         assert (got / f).read_bytes() == (ref / f).read_bytes()
     mg, mr = (json.loads((d / "metrics.json").read_text()) for d in (got, ref))
     for m in (mg, mr):
+        m.pop("summary")  # the verdict: it quotes the wall times
         for v in m.values():
             v.pop("timing")
     assert mg == mr
