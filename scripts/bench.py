@@ -1236,6 +1236,12 @@ def cost_per_recording() -> None:
                   f"peak resident {m.get('worker_max_rss_mb', float('nan')):.0f} MB")
     print(f"  load average after : {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
 BEFORE_SESSION_CORE = "130d638"  # the last commit before the streaming session core (issue 14)
+# `fusion` from a given source tree: the editable install's import redirector (scikit-build-core puts it first
+# on sys.meta_path, ahead of PYTHONPATH) is removed, so the tree's own packages are imported
+_RUN_FROM = ("import runpy, sys; sys.meta_path = [f for f in sys.meta_path if 'Redirecting' not in type(f).__name__]; "
+             "sys.path.insert(0, {root!r}); sys.argv = ['fusion'] + sys.argv[1:]; "
+             "import fusion; assert fusion.__file__.startswith({root!r}), fusion.__file__; "
+             "runpy.run_module('fusion.cli', run_name='__main__')")
 
 
 class _NullFilter:
@@ -1292,11 +1298,10 @@ def session_core() -> None:
                         if root is None:
                             continue
                         out = tmp / f"{label}-{est}-{dec}"
-                        env = {**os.environ, "PYTHONPATH": str(root)}
                         t0 = time.perf_counter()
-                        subprocess.run([sys.executable, "-m", "fusion.cli", "run", str(tmp / "k00"), "--estimator", est,
-                                        "--config", conf, "--gnss-decimate", str(dec), "--out", str(out)],
-                                       check=True, capture_output=True, cwd=root, env=env)
+                        subprocess.run([sys.executable, "-c", _RUN_FROM.format(root=str(root)), "run", str(tmp / "k00"),
+                                        "--estimator", est, "--config", conf, "--gnss-decimate", str(dec), "--out",
+                                        str(out)], check=True, capture_output=True, cwd=root)
                         wall = time.perf_counter() - t0
                         run = json.loads((out / "run.json").read_text())
                         met = json.loads((out / "metrics.json").read_text())[est]
