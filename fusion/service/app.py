@@ -28,7 +28,9 @@ from fastapi.responses import PlainTextResponse, Response
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from fusion.choices import Estimator
 from fusion.service import log as slog
+from fusion.tools.dataset import DatumMeta, ImuNoise
 from fusion.service.records import RecordError, decode
 
 log = logging.getLogger("fusion.serve")
@@ -94,32 +96,19 @@ class _In(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class NoiseIn(_In):
-    accelerometer_noise_density: float = Field(gt=0)
-    accelerometer_random_walk: float = Field(gt=0)
-    gyroscope_noise_density: float = Field(gt=0)
-    gyroscope_random_walk: float = Field(gt=0)
-
-
-class DatumIn(_In):
-    lat_deg: float = Field(ge=-90, le=90)
-    lon_deg: float = Field(ge=-180, le=360)
-    alt_m: float = 0.0
-
-
 class SetupIn(_In):
     name: str = "session"
     imu_id: str = Field("imu0", pattern=r"^[A-Za-z0-9_.-]+$")
-    imu_noise: NoiseIn | None = None
+    imu_noise: ImuNoise | None = None  # the dataset.yaml model: the same names, units and bounds
     gnss_id: str | None = Field("gnss0", pattern=r"^[A-Za-z0-9_.-]+$")
     gnss_lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     wheel_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]+$")
     vo_position_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]+$")
-    datum: DatumIn | None = None
+    datum: DatumMeta | None = None
 
 
 class CreateIn(_In):
-    estimator: Literal["ekf", "isam2", "fixed-lag", "batch", "online"] = "fixed-lag"
+    estimator: Estimator = Estimator.FIXED_LAG
     config: dict = {}
     setup: SetupIn = SetupIn()
 
