@@ -29,3 +29,17 @@ class EkfBackend(StrEnum):
     AUTO = "auto"
     CPP = "cpp"
     PYTHON = "python"
+
+
+class BatchBackend(StrEnum):
+    """Where ``fusion batch`` runs its recordings."""
+
+    LOCAL = "local"  # a process pool on this machine
+    RAY = "ray"  # one Ray task per recording
+
+
+class Durability(StrEnum):
+    """What an acknowledgement of ``fusion serve`` promises (``docs/service.md``)."""
+
+    PROCESS = "process"  # the bytes reached the kernel: survives kill -9
+    POWER = "power"  # fdatasync before the ack: survives power loss

@@ -15,7 +15,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from fusion.choices import Align, EkfBackend, Estimator
+from fusion.choices import Align, BatchBackend, Durability, EkfBackend, Estimator
 from fusion.units import AccelUnit, GyroUnit
 
 _HELP = """Trajectory of a vehicle from an IMU, a single-antenna GNSS and a front camera: a GTSAM factor-graph
@@ -572,11 +572,6 @@ def export(
         typer.echo(f"wrote {p}")
 
 
-class BatchBackend(StrEnum):
-    LOCAL = "local"
-    RAY = "ray"
-
-
 @app.command(epilog=_examples("fusion batch 'fleet/*' --out out/fleet",
                              "fusion batch drives.txt --out out/fleet --estimator ekf,isam2 --backend ray --workers 2"))
 @_handle_errors
@@ -943,11 +938,6 @@ def simulate_calibration(
     write_calibration_captures(scen, seed, out_dir, overwrite=force)
     typer.echo(f"wrote {out_dir}: {scen.chessboard.views} chessboard views, static IMU logs, truth files")
     _next_steps(_calibration_next_steps(out_dir, scen))
-
-
-class Durability(StrEnum):
-    PROCESS = "process"
-    POWER = "power"
 
 
 @app.command(epilog=_examples("FUSION_TOKENS=$(openssl rand -hex 16) fusion serve --data-dir out/service",

@@ -28,7 +28,7 @@ from fastapi.responses import PlainTextResponse, Response
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from fusion.choices import Estimator
+from fusion.choices import Durability, Estimator
 from fusion.service import log as slog
 from fusion.tools.dataset import DatumMeta, ImuNoise
 from fusion.service.records import RecordError, decode
@@ -51,7 +51,7 @@ class Limits:
 class ServerConfig:
     data_dir: Path
     tokens: tuple[str, ...] = ()
-    durability: Literal["process", "power"] = "process"
+    durability: Durability = Durability.PROCESS
     limits: Limits = field(default_factory=Limits)
 
 

@@ -30,9 +30,9 @@ import socket
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from enum import StrEnum
 from pathlib import Path
 
+from fusion.choices import BatchBackend
 from fusion.errors import ConfigError, DataError, FusionError
 
 MARKER = "batch.json"  # the completion marker, written last inside each recording's folder
@@ -42,11 +42,6 @@ ATTEMPTS = 2  # a job lost to a crash or an unexpected exception is retried once
 THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
               "VECLIB_MAXIMUM_THREADS": "1", "NUMEXPR_NUM_THREADS": "1"}
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")
-
-
-class Backend(StrEnum):
-    LOCAL = "local"
-    RAY = "ray"
 
 
 class JobError(Exception):
@@ -350,16 +345,16 @@ def _clean_leftovers(out: Path, name: str) -> None:
 
 
 def run_batch(recordings: list[Recording], out: Path, estimators: list[str], config: Path | None = None,
-              backend: Backend | str = Backend.LOCAL, address: str | None = None, workers: int | None = None,
+              backend: BatchBackend | str = BatchBackend.LOCAL, address: str | None = None, workers: int | None = None,
               on_outcome: Callable[[Outcome], None] | None = None, on_start: Callable[[int], None] | None = None,
               write_summaries: bool = True) -> BatchResult:
     """Process every recording not done yet; skip the done ones; write ``summary.csv`` and ``summary.html``.
 
     ``on_start(n_to_run)`` is called once the skipped ones are known, ``on_outcome`` after each recording."""
-    from fusion.estimation.api import Estimator
+    from fusion.choices import Estimator
 
     t_start = time.perf_counter()
-    backend = Backend(backend)
+    backend = BatchBackend(backend)
     bad = [e for e in estimators if e not in {x.value for x in Estimator}]
     if bad or not estimators:
         raise ConfigError(f"--estimator: unknown {', '.join(bad) or '(none given)'} (choose from "
@@ -411,7 +406,7 @@ def run_batch(recordings: list[Recording], out: Path, estimators: list[str], con
                 on_outcome(o)
 
         if todo:
-            if backend == Backend.LOCAL:
+            if backend == BatchBackend.LOCAL:
                 _run_local(todo, out, workers or cores, report)
             else:  # a local Ray instance gets `workers` CPUs (default: this machine's); a cluster runs what fits
                 startup_s = _run_ray(todo, out, address, workers or (cores if address is None else None), report)

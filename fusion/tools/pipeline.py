@@ -23,7 +23,7 @@ from fusion.core.measurements import VoMeasurement, VoStart
 from fusion.core.preprocess import choose_datum
 from fusion.core.sync import merge
 from fusion.errors import ConfigError
-from fusion.estimation.api import Estimator
+from fusion.choices import Estimator
 from fusion.estimation.inputs import Ablation
 from fusion.estimation.result import Estimate, RunResult
 from fusion.estimation.session import Session, open_session

@@ -16,7 +16,7 @@ from typing import Protocol
 
 from fusion.config import Config
 from fusion.core.geodesy import Datum
-from fusion.estimation.api import Estimator
+from fusion.choices import Estimator
 from fusion.estimation.result import Estimate, Health, RunResult
 from fusion.estimation.session.setup import ImuNoiseMeta, SensorSetup
 
