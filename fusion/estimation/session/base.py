@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
 
 import numpy as np
 
@@ -57,11 +56,11 @@ class _Growing:
 
 
 def estimate_of(t: float, kind: EstimateKind, ned_R_body: np.ndarray, ned_p: np.ndarray, ned_v: np.ndarray,
-                doc_cov: np.ndarray | None, health: Health, euler=None) -> Estimate:
-    """An :class:`Estimate` from a pose and velocity (``euler``: yaw, pitch, roll when already known)."""
+                doc_cov: np.ndarray | None, health: Health) -> Estimate:
+    """An :class:`Estimate` from a pose and velocity."""
     from fusion.core.frames import rot_to_euler_zyx
 
-    e = rot_to_euler_zyx(ned_R_body) if euler is None else euler
+    e = rot_to_euler_zyx(ned_R_body)
     doc = np.array([ned_p[1], ned_p[0], e[0], e[1], e[2], ned_v[1], ned_v[0]])
     return Estimate(t, kind, np.asarray(ned_p, float), np.asarray(ned_v, float), doc, doc_cov, health, ned_R_body)
 
@@ -296,5 +295,3 @@ def euler_estimate(t: float, x: np.ndarray, P: np.ndarray | None, down_m: float,
     v = np.array([x[6], x[5], 0.0])
     return Estimate(t, EstimateKind.FILTERED, p, v, x[:7], None if P is None else P[:7, :7], health)
 
-
-SessionFactory = Callable[..., SessionBase]
