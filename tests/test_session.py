@@ -328,3 +328,38 @@ def test_the_readme_api_example_runs(tmp_path, monkeypatch):
     gt = ds.recording.ground_truth
     j = np.searchsorted(gt.stamp_s, t - 1e-9)
     assert len(t) > 100 and np.sqrt(np.mean(np.sum((p[:, :2] - gt.ned_p_body[j, :2]) ** 2, 1))) < 1.0
+
+
+@pytest.mark.parametrize("estimator", ["ekf", "isam2"])
+def test_start_at_a_given_state_instead_of_from_the_data(sim30, estimator):
+    """`start_at` (the service's set_pose) starts at the state it is given: the first estimate lies where
+    the truth is (within the 0.1 m sigma given and 1 s of driving), the drive ends close to the truth, and a
+    second start is refused with a one-line reason."""
+    from fusion.core.frames import quat_wxyz_to_rot
+    from fusion.errors import EstimatorError
+    from fusion.estimation.init import InitialState
+
+    ds = fusion.read_dataset(sim30)
+    gt = ds.recording.ground_truth
+    k = int(np.searchsorted(gt.stamp_s, gt.stamp_s[0] + 5.0))
+    t0 = float(gt.stamp_s[k])
+    init = InitialState(t0, gt.ned_p_body[k].copy(), gt.ned_v_body[k].copy(), quat_wxyz_to_rot(gt.ned_q_body[k]),
+                        np.full(3, 0.1), np.full(3, 0.05), np.full(3, math.radians(0.5)), "test")
+    session = open_session(estimator, Config(), ds, datum=dataset_datum(ds, Config()))
+    first = session.start_at(init)
+    with pytest.raises(EstimatorError, match="already started"):
+        session.start_at(init)
+    for r in ds.records():
+        if r.stamp_s > t0:
+            first += session.push(r)
+    filtered = [e for e in first if str(e.kind) == "filtered"]
+    assert filtered and filtered[0].t - t0 < 0.05
+    j = int(np.searchsorted(gt.stamp_s, filtered[0].t))
+    assert np.linalg.norm(filtered[0].ned_p_body[:2] - gt.ned_p_body[j, :2]) < 0.3
+    res = session.finish()
+    tr = res.trajectories["smoothed" if estimator == "isam2" else "ekf"] if len(res.trajectories) > 1 else \
+        next(iter(res.trajectories.values()))
+    assert tr.t[0] >= t0 - 1e-9
+    idx = np.clip(np.searchsorted(gt.stamp_s, tr.t), 0, len(gt.stamp_s) - 1)
+    err = np.linalg.norm(tr.p_ned[:, :2] - gt.ned_p_body[idx, :2], axis=1)
+    assert np.sqrt(np.mean(err**2)) < 3.0

@@ -104,7 +104,7 @@ class _State:
                             np.full(3, float(pose.get("sigma_p_m", 1.0))),
                             np.full(3, float(pose.get("sigma_v_mps", 0.5))),
                             np.full(3, math.radians(float(pose.get("sigma_att_deg", 2.0)))), "set_pose")
-        self.session._start(init)
+        self.session.start_at(init)
         self.t_min = t
 
     # ------------------------------------------------------------------------------------------ commands

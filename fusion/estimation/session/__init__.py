@@ -17,6 +17,7 @@ from typing import Protocol
 from fusion.config import Config
 from fusion.core.geodesy import Datum
 from fusion.choices import Estimator
+from fusion.estimation.init import InitialState
 from fusion.estimation.result import Estimate, Health, RunResult
 from fusion.estimation.session.setup import ImuNoiseMeta, SensorSetup
 
@@ -36,6 +37,10 @@ class Session(Protocol):
 
     def health(self) -> Health:
         """The health of the newest estimate (``INITIALISING`` before the first)."""
+        ...
+
+    def start_at(self, init: InitialState) -> list[Estimate]:
+        """Start from ``init`` instead of initialising from the data (before the first estimate only)."""
         ...
 
 

@@ -120,6 +120,13 @@ class SessionBase:
     def health(self) -> Health:
         return self._health
 
+    def start_at(self, init: InitialState) -> list[Estimate]:
+        """Start from a given state (the service's ``set_pose``) instead of initialising from the data.
+        Only before the start: a running session is reset by opening a new one."""
+        if self.init is not None:
+            raise EstimatorError(f"{self.estimator}: already started at t={self.init.t:.3f}; open a new session")
+        return self._start(init)
+
     def finish(self) -> RunResult:
         """Flush what the reorder buffer holds and build the result of the whole session."""
         if self._wall0 is None:
