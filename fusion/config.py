@@ -244,7 +244,18 @@ class EkfConfig(_Model):
     residual_accel_bias_mps2: float = Field(0.05, ge=0, description="same for the accelerometer [m/s^2]")
     residual_bias_tau_s: float = Field(100.0, gt=0, description="correlation time of the residual biases [s]")
     max_consecutive_rejections: int = Field(10, ge=1, description="after this many GNSS fixes refused in a row by "
-                                            "the NIS gate, inflate the covariance and accept the next one [count]")
+                                            "the NIS gate, the gate may re-open (inflate the covariance and accept a "
+                                            "fix) when the re-open rule below holds [count]")
+    reopen_consistent_fixes: int = Field(3, ge=1, description="re-open only on a fix consistent with the previous "
+                                         "N-1 refused ones (their innovations agree) [count]")
+    reopen_sigma: float = Field(3.0, gt=0, description="consistency and plausibility bounds in sigmas of the fixes "
+                                "(and of the filter's position) [-]")
+    reopen_velocity_error_mps: float = Field(2.0, ge=0, description="the dead-reckoned track's worst plausible "
+                                             "velocity error: the innovation may grow this fast since the last "
+                                             "accepted fix, and differ this fast between the refused ones [m/s]")
+    reopen_accel_error_mps2: float = Field(0.5, ge=0, description="... and its worst plausible acceleration error "
+                                           "(a fix further from the track than sigma, velocity and acceleration "
+                                           "errors allow is a jump, never re-opened to) [m/s^2]")
     wheel_rate_hz: float = Field(2.0, gt=0, description="use wheel speed at most this often: its errors (scale, "
                                  "slip) are correlated, and at the CAN rate the EKF would count them as independent "
                                  "[Hz]")
@@ -294,6 +305,32 @@ class HealthConfig(_Model):
                                       "refused [-]")
     lost_sigma_m: float = Field(50.0, gt=0, description="LOST when the horizontal position sigma exceeds this [m]")
     row_interval_s: float = Field(1.0, gt=0, description="health.csv: a row at every change and at least this often [s]")
+    sensor_window: int = Field(20, ge=3, description="per sensor: the last N updates counted for its refused share "
+                               "and its NIS trend [count]")
+    sensor_refused_share: float = Field(0.5, gt=0, le=1, description="a sensor is SUSPECT when more than this share "
+                                        "of its last sensor_window updates was refused [-]")
+    sensor_nis_ratio: float = Field(3.0, gt=0, description="... or when the mean NIS per degree of freedom of its "
+                                    "accepted ones exceeds this [-]")
+    gap_hold_s: float = Field(5.0, ge=0, description="a sensor stays SUSPECT this long after a gap (an interval over "
+                              "the stale limit) [s]")
+    rate_drop_factor: float = Field(2.0, gt=1, description="SUSPECT when the median of a sensor's last 10 intervals "
+                                    "exceeds this many times its long median (50) [-]")
+    moving_speed_mps: float = Field(2.0, gt=0, description="the vehicle counts as moving above this reference speed "
+                                    "(GNSS speed, else the estimate's) [m/s]")
+    gnss_frozen_s: float = Field(1.0, gt=0, description="EXCLUDE the GNSS after repeating the same position this "
+                                 "long while moving (the repeats are never applied) [s]")
+    wheel_stuck_mps: float = Field(0.05, ge=0, description="a wheel speed at most this counts as zero [m/s]")
+    wheel_inconsistent_mps: float = Field(1.5, gt=0, description="a wheel speed differing from the reference speed by "
+                                          "more than this (and 20 % of it) is inconsistent [m/s]")
+    wheel_exclude_s: float = Field(1.0, gt=0, description="EXCLUDE the wheel speed after being stuck at zero or "
+                                   "inconsistent this long while moving (those samples are not applied) [s]")
+    readmit_s: float = Field(1.0, gt=0, description="re-admit an excluded wheel speed after this long consistent [s]")
+    accel_saturation_mps2: float = Field(156.0, gt=0, description="an accelerometer axis at or above this is "
+                                         "saturated (16 g) [m/s^2]")
+    gyro_saturation_radps: float = Field(34.0, gt=0, description="a gyro axis at or above this is saturated "
+                                         "(about 2000 deg/s) [rad/s]")
+    clip_repeats: int = Field(5, ge=2, description="or an axis above 2 g / 3 rad/s repeating the same value this many "
+                              "samples in a row (clipping) [count]")
 
 
 class Config(_Model):

@@ -12,6 +12,7 @@ from fusion.estimation.ekf import N_STATE, UpdateRecord
 from fusion.estimation.init import initial_state
 from fusion.estimation.inputs import Inputs
 from fusion.estimation.models import chi2_gate
+from fusion.estimation.reopen import GnssReopen
 from fusion.estimation.result import RunResult, Trajectory
 
 NHC_GATE_PROBABILITY = 0.9999
@@ -125,11 +126,10 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
             ekf.predict(gyr[k], acc[k], dt)
             t_now += dt
 
-    rejected_in_row = 0
-    last_accepted = init.t
+    reopen = GnssReopen.from_config(cfg, init.t)
 
     def apply(kind: int, i: int, t: float) -> None:
-        nonlocal clone_t, rejected_in_row, last_accepted
+        nonlocal clone_t
         if kind == _GNSS:
             g = inputs.gnss
             if g.reason[i]:
@@ -137,17 +137,18 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
                 return
             z = np.array([g.ned[i, 1], g.ned[i, 0]])
             gate = gates["gnss"]
-            if rejected_in_row >= cfg.max_consecutive_rejections:
-                # gate lock-out: the filter has drifted away from every fix; re-open position and velocity
-                y = z - ekf.state()[:2]
-                ekf.inflate(slice(0, 2), y**2 + g.sigma_h[i] ** 2)
-                ekf.inflate(slice(5, 7), (y / max(t - last_accepted, 1.0)) ** 2 + 4.0)
-                gate = np.inf
-                notes.append(lockout_note(t, rejected_in_row))
-            rec = ekf.update_gnss(z, float(g.sigma_h[i]), models.lever_arm_m, gate, t)
-            rejected_in_row = 0 if rec.accepted else rejected_in_row + 1
-            if rec.accepted:
-                last_accepted = t
+            sig = float(g.sigma_h[i])
+            y = z - ekf.state()[:2]
+            if reopen.locked_out():
+                P = ekf.covariance()
+                if reopen.decide(t, float(y[0]), float(y[1]), sig, float(P[0, 0]), float(P[1, 1])):
+                    # gate lock-out: the filter drifted away from consistent fixes; re-open position and velocity
+                    ekf.inflate(slice(0, 2), y**2 + sig ** 2)
+                    ekf.inflate(slice(5, 7), (y / max(t - reopen.last_accepted, 1.0)) ** 2 + 4.0)
+                    gate = np.inf
+                    notes.append(lockout_note(t, reopen.rejected))
+            rec = ekf.update_gnss(z, sig, models.lever_arm_m, gate, t)
+            reopen.result(t, rec.accepted, float(y[0]), float(y[1]), sig)
             updates.append(rec)
         elif kind == _WHEEL:
             w = inputs.wheel
@@ -186,6 +187,8 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
         rec_t, rec_x, rec_P, cpp_updates, lockouts = run_events(inputs, events, dict(
             gyro_nd=gyro_nd, accel_nd=accel_nd, x0=x0, p0_diag=p0_diag, t_init=init.t, k0=k0,
             max_dt=cfg.max_dt_s, out_dt=out_dt, max_consecutive_rejections=cfg.max_consecutive_rejections,
+            reopen_consistent_fixes=cfg.reopen_consistent_fixes, reopen_sigma=cfg.reopen_sigma,
+            reopen_velocity_error=cfg.reopen_velocity_error_mps, reopen_accel_error=cfg.reopen_accel_error_mps2,
             gate_gnss=gates["gnss"], gate_wheel=gates["wheel"], gate_nhc=gates["nhc"], gate_vopos=gates["vo_position"],
             lever=models.lever_arm_m, sigma_lateral=sc.nonholonomic.sigma_lateral_mps, sigma_rot=sigma_rot,
             sigma_dir=sigma_dir, min_baseline=sc.vo.min_baseline_m,

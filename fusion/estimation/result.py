@@ -38,6 +38,24 @@ class HealthState(StrEnum):
     LOST = "LOST"  # the position sigma passed health.lost_sigma_m, or the estimator could not go on
 
 
+class SensorState(StrEnum):
+    """What one sensor's measurements are trusted for (docs/architecture.md, "Health")."""
+
+    OK = "OK"  # applied
+    SUSPECT = "SUSPECT"  # applied, but a check fails (stale, mostly refused, NIS high, ...)
+    EXCLUDED = "EXCLUDED"  # not applied by any estimator until re-admitted
+
+
+@dataclass(frozen=True, slots=True)
+class SensorStatus:
+    """One sensor's state, why, and since when."""
+
+    name: str  # the sensor id (gnss0, wheel0, imu0, vo, ...)
+    state: SensorState = SensorState.OK
+    reason: str = ""  # e.g. "position frozen 1.0 s while moving 12 m/s"
+    since: float = float("nan")  # time of the change to this state [s]
+
+
 @dataclass(frozen=True, slots=True)
 class Health:
     """The health of one estimate: a state and why."""
@@ -47,6 +65,9 @@ class Health:
     reasons: tuple[str, ...] = ()  # e.g. "gnss stale 4.2 s", "wheel0 stale", "gnss 6/10 refused"
     since_gnss_s: float = float("nan")  # time since the last accepted GNSS fix [s]
     sigma_h_m: float = float("nan")  # horizontal position 1-sigma (larger axis) [m], NaN when not estimated
+    sensors: tuple[SensorStatus, ...] = ()  # the sensors not OK (SUSPECT or EXCLUDED)
+    events: tuple[str, ...] = ()  # sensor exclusions and re-admissions since the previous record
+    warnings: tuple[str, ...] = ()  # observability warnings current at t (e.g. "heading unobservable: standstill")
 
 
 class EstimateKind(StrEnum):

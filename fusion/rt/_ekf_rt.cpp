@@ -235,6 +235,10 @@ struct PyRunner {
     rp.max_dt = num("max_dt");
     rp.out_dt = num("out_dt");
     rp.max_consecutive_rejections = static_cast<std::int32_t>(num("max_consecutive_rejections"));
+    rp.reopen_consistent_fixes = static_cast<std::int32_t>(num("reopen_consistent_fixes"));
+    rp.reopen_sigma = static_cast<T>(num("reopen_sigma"));
+    rp.reopen_velocity_error = static_cast<T>(num("reopen_velocity_error"));
+    rp.reopen_accel_error = static_cast<T>(num("reopen_accel_error"));
     rp.gate_gnss = static_cast<T>(num("gate_gnss"));
     rp.gate_wheel = static_cast<T>(num("gate_wheel"));
     rp.gate_nhc = static_cast<T>(num("gate_nhc"));

@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "ekf.hpp"
+#include "reopen.hpp"
 
 namespace fusion_rt {
 
@@ -57,6 +58,8 @@ struct RunnerParams {
   std::int64_t k0;  // IMU index of the start (may be -1)
   double max_dt, out_dt;
   std::int32_t max_consecutive_rejections;
+  std::int32_t reopen_consistent_fixes;  // the gate re-open rule (reopen.hpp)
+  T reopen_sigma, reopen_velocity_error, reopen_accel_error;
   T gate_gnss, gate_wheel, gate_nhc, gate_vopos;
   std::array<T, 3> lever;
   T sigma_lateral, sigma_rot, sigma_dir, min_baseline;
@@ -69,7 +72,8 @@ class Runner {
     ekf_.initialization(p.x0.data(), p.p0_diag.data());
     t_now_ = p.t_init;
     k_ = p.k0 > 0 ? p.k0 : 0;
-    last_accepted_ = p.t_init;
+    reopen_ = GnssReopen<T>(p.max_consecutive_rejections, p.reopen_consistent_fixes, p.reopen_sigma,
+                            p.reopen_velocity_error, p.reopen_accel_error, p.t_init);
     const std::int64_t steps = in.n_imu > k_ ? in.n_imu - k_ : 1;
     out_t_.reserve(steps);
     out_x_.reserve(steps * N_STATE);
@@ -135,22 +139,26 @@ class Runner {
         const T* z = in_.gnss_en + 2 * i;
         const T sigma = in_.gnss_sigma[i];
         T gate = p_.gate_gnss;
-        if (rejected_in_row_ >= p_.max_consecutive_rejections) {
-          // gate lock-out: re-open position and velocity to the innovation and accept the next fix
-          const T* x = ekf_.x();
-          const T y[2] = {z[0] - x[PE], z[1] - x[PN]};
-          const T vp[2] = {y[0] * y[0] + sigma * sigma, y[1] * y[1] + sigma * sigma};
-          ekf_.inflate(0, 2, vp);
-          const double span = (t - last_accepted_) > 1.0 ? (t - last_accepted_) : 1.0;
-          const T sp = static_cast<T>(span);
-          const T vv[2] = {(y[0] / sp) * (y[0] / sp) + T(4), (y[1] / sp) * (y[1] / sp) + T(4)};
-          ekf_.inflate(5, 7, vv);
-          gate = std::numeric_limits<T>::infinity();
-          lockouts_.emplace_back(t, rejected_in_row_);
+        const T* x = ekf_.x();
+        const T y[2] = {z[0] - x[PE], z[1] - x[PN]};
+        if (reopen_.locked_out()) {
+          T P[N_STATE * N_STATE];
+          ekf_.covariance(P);
+          if (reopen_.decide(t, y[0], y[1], sigma, P[0], P[N_STATE + 1])) {
+            // gate lock-out: re-open position and velocity to the innovation and accept this fix
+            const T vp[2] = {y[0] * y[0] + sigma * sigma, y[1] * y[1] + sigma * sigma};
+            ekf_.inflate(0, 2, vp);
+            const double since = t - reopen_.last_accepted();
+            const double span = since > 1.0 ? since : 1.0;
+            const T sp = static_cast<T>(span);
+            const T vv[2] = {(y[0] / sp) * (y[0] / sp) + T(4), (y[1] / sp) * (y[1] / sp) + T(4)};
+            ekf_.inflate(5, 7, vv);
+            gate = std::numeric_limits<T>::infinity();
+            lockouts_.emplace_back(t, reopen_.rejected());
+          }
         }
         const UpdateRecord<T> rec = ekf_.update_gnss(z, sigma, p_.lever.data(), gate, t);
-        rejected_in_row_ = rec.accepted ? 0 : rejected_in_row_ + 1;
-        if (rec.accepted) last_accepted_ = t;
+        reopen_.result(t, rec.accepted, y[0], y[1], sigma);
         push(rec);
         return;
       }
@@ -194,10 +202,10 @@ class Runner {
   RunnerInputs<T> in_;
   RunnerParams<T> p_;
   EkfSensorFusion<T> ekf_;
-  double t_now_ = 0.0, last_out_ = -std::numeric_limits<double>::infinity(), last_accepted_ = 0.0, clone_t_ = 0.0;
+  double t_now_ = 0.0, last_out_ = -std::numeric_limits<double>::infinity(), clone_t_ = 0.0;
   bool has_clone_t_ = false;
   std::int64_t k_ = 0, e_ = 0;
-  std::int32_t rejected_in_row_ = 0;
+  GnssReopen<T> reopen_;
   std::vector<double> out_t_;
   std::vector<T> out_x_, out_P_;
   std::vector<UpdateRecord<T>> records_;

@@ -260,6 +260,10 @@ class FaultKind(StrEnum):
     CLOCK_OFFSET = "clock_offset"
     CAMERA_BLANK = "camera_blank"
     CAMERA_BLUR = "camera_blur"
+    # wheel and VO faults (issue 18)
+    WHEEL_STUCK = "wheel_stuck"
+    WHEEL_SLIP = "wheel_slip"
+    VO_LOSS = "vo_loss"
 
 
 class Fault(Interval):
@@ -271,6 +275,8 @@ class Fault(Interval):
     magnitude: float = Field(50.0, description="imu_spike: specific force spike [m/s^2]")
     clock_s: float = Field(0.05, description="clock_jump (forward, > 0) / clock_offset: time error [s]")
     blur_sigma_px: float = Field(6.0, gt=0, description="camera_blur: Gaussian blur sigma [px]")
+    slip_ratio: float = Field(0.3, gt=-1, description="wheel_slip: the wheel speed reads (1 + slip_ratio) times "
+                              "the true one (spinning wheels) [-]")
 
 
 class ScenarioConfig(_Model):

@@ -47,7 +47,9 @@ def _labels(scen: ScenarioConfig, t0: float) -> list[Label]:
         note = {FaultKind.GNSS_JUMP: f"offset {list(f.offset_ned_m)} m", FaultKind.GNSS_FREEZE: "repeated fix",
                 FaultKind.IMU_SPIKE: f"{f.magnitude} m/s^2 on x", FaultKind.CLOCK_JUMP: f"{f.sensor} +{f.clock_s} s",
                 FaultKind.CLOCK_OFFSET: f"{f.sensor} {f.clock_s} s", FaultKind.CAMERA_BLANK: "black frames",
-                FaultKind.CAMERA_BLUR: f"Gaussian blur sigma {f.blur_sigma_px} px"}[f.kind]
+                FaultKind.CAMERA_BLUR: f"Gaussian blur sigma {f.blur_sigma_px} px",
+                FaultKind.WHEEL_STUCK: "wheel speed 0", FaultKind.WHEEL_SLIP: f"wheel speed x{1 + f.slip_ratio:g}",
+                FaultKind.VO_LOSS: "no camera frames"}.get(f.kind, f.kind.value)
         out.append(Label(kind=f"fault:{f.kind.value}", t0_s=t0 + f.t0_s, t1_s=t0 + f.t1_s, note=note))
     return out
 
@@ -118,6 +120,14 @@ def simulate(scen: ScenarioConfig, seed: int = 0, progress: Progress | None = No
     if scen.wheel.enabled:
         say("wheel speed")
         w = simulate_wheel(motion, scen.wheel, rng_wheel, noiseless=scen.noiseless)
+        for f in scen.faults:
+            m = (w.t >= f.t0_s) & (w.t < f.t1_s)
+            if f.kind == FaultKind.WHEEL_STUCK:
+                w.speed_mps[m] = 0.0
+                w.wheels_mps[m] = 0.0
+            elif f.kind == FaultKind.WHEEL_SLIP:
+                w.speed_mps[m] *= 1.0 + f.slip_ratio
+                w.wheels_mps[m] *= 1.0 + f.slip_ratio
         add(Sensor(id="wheel0", kind="wheel_speed", file="wheel0.csv", description="CAN vehicle speed"),
             WheelSpeedStream(t0 + w.t + _clock_error(scen, "wheel0", w.t), w.speed_mps, w.wheels_mps))
 
@@ -167,10 +177,14 @@ def _add_camera(scen: ScenarioConfig, motion: Motion, t0: float, rng: np.random.
     poses = camera_poses(motion, cfg)
     b_R_c, b_p_c = body_T_cam(cfg)
     names = np.array([f"cam0/{i:06d}.png" for i in range(len(poses.t))], dtype=object)
+    keep = np.ones(len(poses.t), bool)  # vo_loss: no frames inside (the images are rendered all the same)
+    for f in scen.faults:
+        if f.kind == FaultKind.VO_LOSS:
+            keep &= ~((poses.t >= f.t0_s) & (poses.t < f.t1_s))
     add(Sensor(id="cam0", kind="camera", file="cam0.csv", calibration="cam0_calibration.yaml", image_dir="cam0",
                body_T_sensor=Transform(translation_m=tuple(b_p_c), quat_wxyz=tuple(rot_to_quat_wxyz(b_R_c))),
                description=f"rendered front camera, {cfg.width}x{cfg.height} at {cfg.rate_hz:g} Hz"),
-        CameraStream(t0 + poses.t + _clock_error(scen, "cam0", poses.t), names, camera_id="cam0"))
+        CameraStream((t0 + poses.t + _clock_error(scen, "cam0", poses.t))[keep], names[keep], camera_id="cam0"))
     texts["cam0_calibration.yaml"] = format_camera_yaml(camera_model(cfg))
     texts["ground_truth_cam0.tum"] = format_tum(t0 + poses.t, poses.world_p_cam, rot_to_quat_wxyz(poses.world_R_cam))
 

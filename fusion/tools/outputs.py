@@ -55,9 +55,17 @@ def health_table(result: RunResult) -> str:
     cols = {"t": np.array([h.t for h in rows]), "state": np.array([h.state.value for h in rows], dtype=object),
             "since_gnss_s": np.array([h.since_gnss_s for h in rows]),
             "sigma_h_m": np.array([h.sigma_h_m for h in rows]),
-            "reasons": np.array(["; ".join(h.reasons) for h in rows], dtype=object)}
+            "reasons": np.array(["; ".join(h.reasons) for h in rows], dtype=object),
+            # the sensors EXCLUDED at the row (names), every sensor not OK with its state and why, the exclusions
+            # and re-admissions since the previous row, the observability warnings
+            "sensor": np.array(["+".join(s.name for s in h.sensors if s.state == "EXCLUDED") for h in rows], dtype=object),
+            "sensors": np.array(["; ".join(f"{s.name} {s.state.value}: {s.reason}" for s in h.sensors) for h in rows],
+                                dtype=object),
+            "events": np.array(["; ".join(h.events) for h in rows], dtype=object),
+            "warnings": np.array(["; ".join(h.warnings) for h in rows], dtype=object)}
     return format_table(cols, list(cols), {"t": ".9f", "state": "s", "reasons": "s", "since_gnss_s": ".4g",
-                                           "sigma_h_m": ".4g"})
+                                           "sigma_h_m": ".4g", "sensor": "s", "sensors": "s", "events": "s",
+                                           "warnings": "s"})
 
 
 def health_share(result: RunResult) -> dict[str, float]:

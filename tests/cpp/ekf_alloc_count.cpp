@@ -128,6 +128,7 @@ int main() {
   p.gyro_nd = 0.017, p.accel_nd = 0.9;
   for (int i = 0; i < 7; ++i) p.x0[i] = x0[i], p.p0_diag[i] = p0[i];
   p.t_init = 0.0, p.k0 = 0, p.max_dt = 0.1, p.out_dt = 0.0, p.max_consecutive_rejections = 10;
+  p.reopen_consistent_fixes = 3, p.reopen_sigma = 3.0, p.reopen_velocity_error = 2.0, p.reopen_accel_error = 0.5;
   p.gate_gnss = 18.4, p.gate_wheel = 10, p.gate_nhc = 15, p.gate_vopos = 18.4, p.sigma_lateral = 0.3;
   Runner<double> r(in, p);
   const long b0 = g_allocs.load();

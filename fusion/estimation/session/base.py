@@ -83,7 +83,13 @@ class SessionBase:
         self.reorder = ReorderBuffer(cfg.sync.reorder_window_s)
         others = tuple(s for s in (setup.wheel_id, setup.vo_position_id, setup.camera_id and "vo",
                                    setup.orientation_id, setup.body_velocity_id) if s)
-        self.monitor = HealthMonitor(cfg.health, setup.gnss_id is not None, others)
+        self.monitor = HealthMonitor(cfg.health, setup.gnss_id is not None, others, setup.gnss_id or "gnss0")
+        # the update records' sensor names -> the sensor ids the monitor knows
+        self._sensor_ids = {"gnss": setup.gnss_id, "wheel": setup.wheel_id, "vo_position": setup.vo_position_id,
+                            "vo": "vo" if setup.camera_id else None, "orientation": setup.orientation_id,
+                            "body_velocity": setup.body_velocity_id}
+        self._updates_seen = 0
+        self._wheel_mps = math.nan  # the last wheel speed applied
         self.health_log = HealthLog(cfg.health.row_interval_s)
         self.updates: list[UpdateRecord] = []
         self.notes: list[str] = []
@@ -160,6 +166,9 @@ class SessionBase:
             if self.init is None:
                 out += self._wait(item)
             else:
+                item = self._screen(item)
+                if item is None:
+                    continue
                 try:
                     out += self._apply(item)
                 except EstimatorError as exc:
@@ -174,6 +183,7 @@ class SessionBase:
         m = self.monitor
         if isinstance(item, ImuReady):
             self._last_imu_t = max(self._last_imu_t, item.t)
+            m.check_imu(self.setup.imu_id, item.t, item.accel, item.gyro)
         elif isinstance(item, GnssReady):
             m.gnss_seen(item.t)
         elif isinstance(item, WheelReady):
@@ -186,6 +196,43 @@ class SessionBase:
             m.sensor_seen(self.setup.body_velocity_id, item.t)
         elif isinstance(item, BodyVo) or isinstance(item, ChainStart):
             m.sensor_seen("vo", ready_time(item))
+
+    def _screen(self, item: Ready) -> Ready | None:
+        """After the start: the monitor's checks of what arrived; ``None`` when it must not be applied (its
+        sensor EXCLUDED, a repeated GNSS position while moving, a wheel speed stuck at zero or inconsistent)."""
+        m, su = self.monitor, self.setup
+        if isinstance(item, GnssReady):
+            if item.reason:
+                return item
+            moving = self._speed_mps()
+            if math.isfinite(self._wheel_mps) and not m.excluded(su.wheel_id):
+                moving = max(moving, abs(self._wheel_mps)) if math.isfinite(moving) else abs(self._wheel_mps)
+            why = m.check_gnss(item.t, (float(item.ned[0]), float(item.ned[1])), item.speed_mps, moving)
+            if why or m.excluded(su.gnss_id):
+                self.updates.append(UpdateRecord(item.t, "gnss", (), math.nan, 2, False, why or "excluded"))
+                m.gnss_verdict(item.t, False)
+                return None
+            return item
+        if isinstance(item, WheelReady):
+            why = m.check_wheel(su.wheel_id, item.t, item.speed_mps, m.reference_speed(item.t, self._speed_mps()))
+            if why:
+                self.updates.append(UpdateRecord(item.t, "wheel", (), math.nan, 1, False, why))
+                return None
+            self._wheel_mps = item.speed_mps
+            return item
+        if isinstance(item, ImuReady):
+            return item  # the IMU's exclusion is the redundant-IMU logic's (it replaces the stream)
+        name = _item_sensor(item, su)
+        if name is not None and m.excluded(name):
+            t = ready_time(item)
+            if not isinstance(item, ChainStart):
+                self.updates.append(UpdateRecord(t, _UPDATE_NAME.get(type(item), "vo"), (), math.nan, 0, False, "excluded"))
+            return None
+        return item
+
+    def _speed_mps(self) -> float:
+        """The newest estimate's horizontal speed [m/s] (NaN before the first)."""
+        return math.nan
 
     def _stop(self, why: str) -> None:
         self.stopped = why
@@ -273,7 +320,13 @@ class SessionBase:
 
     # ------------------------------------------------------------------------------------------ health
     def _assess(self, t: float, sigma_h: float) -> Health:
-        h = self.monitor.assess(t, sigma_h)
+        ups, m, ids = self.updates, self.monitor, self._sensor_ids
+        for u in ups[self._updates_seen:]:  # the refused share and NIS trend of each sensor
+            name = ids.get(u.sensor)
+            if name is not None and u.reason not in ("frozen", "stuck", "inconsistent", "excluded", "late", "duplicate"):
+                m.sensor_update(name, u.accepted, u.nis, u.dof)
+        self._updates_seen = len(ups)
+        h = m.assess(t, sigma_h)
         self._health = h
         self.health_log.add(h)
         return h
@@ -287,6 +340,23 @@ class SessionBase:
 
     def _result(self) -> RunResult:
         raise NotImplementedError
+
+
+_UPDATE_NAME = {VoFixReady: "vo_position", VoDisplacement: "vo_position", OrientationReady: "orientation",
+                BodyVelReady: "body_velocity", BodyVo: "vo"}
+
+
+def _item_sensor(item: Ready, su: SensorSetup) -> str | None:
+    """The sensor id of a non-IMU, non-GNSS, non-wheel item."""
+    if isinstance(item, (VoFixReady, VoDisplacement)) or (isinstance(item, ChainStart) and item.source == "vo_position"):
+        return su.vo_position_id
+    if isinstance(item, OrientationReady):
+        return su.orientation_id
+    if isinstance(item, BodyVelReady):
+        return su.body_velocity_id
+    if isinstance(item, (BodyVo, ChainStart)):
+        return "vo"
+    return None
 
 
 def euler_estimate(t: float, x: np.ndarray, P: np.ndarray | None, down_m: float, health: Health) -> Estimate:

@@ -26,6 +26,7 @@ from fusion.estimation.ekf import N_STATE
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
 from fusion.estimation.models import chi2_gate
+from fusion.estimation.reopen import GnssReopen
 from fusion.estimation.result import Estimate, RunResult, Trajectory, UpdateRecord
 from fusion.estimation.session.base import SessionBase, doc_sigma_h, euler_estimate
 from fusion.estimation.session.preprocess import (BodyVelReady, ChainStart, GnssReady, ImuReady, OrientationReady,
@@ -115,8 +116,7 @@ class EkfSession(SessionBase):
         self.rec_x: list[np.ndarray] = []
         self.rec_P: list[np.ndarray] = []
         self.clone_t: float | None = None
-        self.rejected_in_row = 0
-        self.last_accepted = init.t
+        self.reopen = GnssReopen.from_config(ec, init.t)
 
     # ------------------------------------------------------------------------------------------- input
     def _apply(self, item: Ready) -> list[Estimate]:
@@ -198,17 +198,18 @@ class EkfSession(SessionBase):
                 return
             z = np.array([item.ned[1], item.ned[0]])
             gate = self.gates["gnss"]
-            if self.rejected_in_row >= self.ec.max_consecutive_rejections:
-                # gate lock-out: the filter has drifted away from every fix; re-open position and velocity
-                y = z - ekf.state()[:2]
-                ekf.inflate(slice(0, 2), y**2 + item.sigma_h ** 2)
-                ekf.inflate(slice(5, 7), (y / max(t - self.last_accepted, 1.0)) ** 2 + 4.0)
-                gate = np.inf
-                self.notes.append(f"t={t:.2f}: {self.rejected_in_row} GNSS fixes refused in a row, covariance re-opened")
-            rec = ekf.update_gnss(z, float(item.sigma_h), m.lever_arm_m, gate, t)
-            self.rejected_in_row = 0 if rec.accepted else self.rejected_in_row + 1
-            if rec.accepted:
-                self.last_accepted = t
+            ro, sig = self.reopen, float(item.sigma_h)
+            y = z - ekf.state()[:2]
+            if ro.locked_out():
+                P = ekf.covariance()
+                if ro.decide(t, float(y[0]), float(y[1]), sig, float(P[0, 0]), float(P[1, 1])):
+                    # gate lock-out: the filter drifted away from consistent fixes; re-open position and velocity
+                    ekf.inflate(slice(0, 2), y**2 + sig ** 2)
+                    ekf.inflate(slice(5, 7), (y / max(t - ro.last_accepted, 1.0)) ** 2 + 4.0)
+                    gate = np.inf
+                    self.notes.append(f"t={t:.2f}: {ro.rejected} GNSS fixes refused in a row, covariance re-opened")
+            rec = ekf.update_gnss(z, sig, m.lever_arm_m, gate, t)
+            ro.result(t, rec.accepted, float(y[0]), float(y[1]), sig)
             self.monitor.gnss_verdict(t, rec.accepted)
             up.append(rec)
         elif isinstance(item, WheelReady):
@@ -243,6 +244,10 @@ class EkfSession(SessionBase):
                                         chi2_gate(v.gate_probability, dof), t))
             ekf.clone()  # the next measurement of the chain starts here
             self.clone_t = t
+
+    def _speed_mps(self) -> float:
+        x = self.ekf.state()
+        return float(math.hypot(x[5], x[6]))
 
     # ------------------------------------------------------------------------------------------ result
     def _result(self) -> RunResult:

@@ -44,6 +44,12 @@ class GraphSession(SessionBase):
         self.smoother = GraphSmoother(self.models, self.cfg, init, "isam2" if self.mode == "batch" else self.mode,
                                       self._on_keyframe, keep_graph=self.mode == "batch")
 
+    def _speed_mps(self) -> float:
+        if not self.filtered:
+            return math.nan
+        v = np.asarray(self.filtered[-1].velocity)
+        return float(math.hypot(v[0], v[1]))
+
     def _on_keyframe(self, e: KeyframeEstimate) -> None:
         self._new.append(e)
         self.filtered.append(e)

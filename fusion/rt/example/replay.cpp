@@ -20,6 +20,7 @@
 #include <vector>
 
 #include "../ekf_c.h"
+#include "../reopen.hpp"
 
 namespace {
 
@@ -139,7 +140,10 @@ int main(int argc, char** argv) {
   const double datum[3] = {P.num("datum_lat_deg"), P.num("datum_lon_deg"), P.num("datum_alt_m")};
   const double t_init = P.num("t_init"), max_dt = P.num("max_dt_s");
   const double sigma_h = P.num("gnss_sigma_h"), gate_gnss = P.num("gnss_gate");
-  const int max_rej = static_cast<int>(P.num("max_consecutive_rejections"));
+  fusion_rt::GnssReopen<double> reopen(static_cast<std::int32_t>(P.num("max_consecutive_rejections")),
+                                       static_cast<std::int32_t>(P.num("reopen_consistent_fixes")),
+                                       P.num("reopen_sigma"), P.num("reopen_velocity_error"),
+                                       P.num("reopen_accel_error"), P.num("t_init"));
   const auto lever = P.nums("lever", 3), x0 = P.nums("x0", 7), p0 = P.nums("p0_diag", 7);
   const bool nhc = P.num("nhc_enabled") != 0.0;
   const double nhc_step = 1.0 / P.num("nhc_rate_hz"), nhc_sigma = P.num("nhc_sigma"), nhc_gate = P.num("nhc_gate");
@@ -165,8 +169,7 @@ int main(int argc, char** argv) {
 
   std::size_t k = 0;
   while (k + 1 < imu.size() && imu[k + 1][0] <= t_init) ++k;  // searchsorted(t, t_init, 'right') - 1
-  double t_now = t_init, last_accepted = t_init;
-  int rejected_in_row = 0;
+  double t_now = t_init;
   std::size_t e = 0;
   double gyro[3], acc[3], x[7];
   auto advance = [&](double t_to) {
@@ -190,20 +193,25 @@ int main(int argc, char** argv) {
       double z[2];
       geodetic_to_en(g[1], g[2], g[3], datum, z);
       double gate = gate_gnss;
-      if (rejected_in_row >= max_rej) {  // gate lock-out: re-open position and velocity, accept this fix
-        fusion_ekf_state(f, x);
-        const double y[2] = {z[0] - x[0], z[1] - x[1]};
-        const double span = std::max(ev[e].t - last_accepted, 1.0);
-        const double vp[2] = {y[0] * y[0] + sigma_h * sigma_h, y[1] * y[1] + sigma_h * sigma_h};
-        const double vv[2] = {(y[0] / span) * (y[0] / span) + 4.0, (y[1] / span) * (y[1] / span) + 4.0};
-        fusion_ekf_inflate(f, 0, 2, vp);
-        fusion_ekf_inflate(f, 5, 7, vv);
-        gate = std::numeric_limits<double>::infinity();
-        std::fprintf(stderr, "t=%.2f: %d GNSS fixes refused in a row, covariance re-opened\n", ev[e].t, rejected_in_row);
+      fusion_ekf_state(f, x);
+      const double y[2] = {z[0] - x[0], z[1] - x[1]};
+      if (reopen.locked_out()) {
+        double Pc[49];
+        fusion_ekf_covariance(f, Pc);
+        if (reopen.decide(ev[e].t, y[0], y[1], sigma_h, Pc[0], Pc[8])) {
+          // gate lock-out: re-open position and velocity, accept this fix (fusion/rt/reopen.hpp)
+          const double span = std::max(ev[e].t - reopen.last_accepted(), 1.0);
+          const double vp[2] = {y[0] * y[0] + sigma_h * sigma_h, y[1] * y[1] + sigma_h * sigma_h};
+          const double vv[2] = {(y[0] / span) * (y[0] / span) + 4.0, (y[1] / span) * (y[1] / span) + 4.0};
+          fusion_ekf_inflate(f, 0, 2, vp);
+          fusion_ekf_inflate(f, 5, 7, vv);
+          gate = std::numeric_limits<double>::infinity();
+          std::fprintf(stderr, "t=%.2f: %d GNSS fixes refused in a row, covariance re-opened\n", ev[e].t,
+                       reopen.rejected());
+        }
       }
       const fusion_ekf_record r = fusion_ekf_update_gnss(f, z, sigma_h, lever.data(), gate, ev[e].t);
-      rejected_in_row = r.accepted ? 0 : rejected_in_row + 1;
-      if (r.accepted) last_accepted = ev[e].t;
+      reopen.result(ev[e].t, r.accepted != 0, y[0], y[1], sigma_h);
     }
     advance(t_next);
     fusion_ekf_state(f, x);
