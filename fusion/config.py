@@ -187,6 +187,15 @@ class InitConfig(_Model):
     sigma_tilt_deg: float = Field(1.0, gt=0, description="initial roll/pitch 1-sigma [deg]")
     sigma_accel_bias_mps2: float = Field(0.1, gt=0, description="graph: prior on the accelerometer bias [m/s^2]")
     sigma_gyro_bias_radps: float = Field(1e-3, gt=0, description="graph: prior on the gyroscope bias [rad/s]")
+    standstill_bias: bool = Field(True, description="graph: take the gyro bias prior from a standstill before the "
+                                  "start (speed sensors at rest) instead of sigma_gyro_bias_radps")
+    standstill_speed_mps: float = Field(0.05, gt=0, description="at most this speed (wheel, odometry, GNSS) counts "
+                                        "as standing still [m/s]")
+    standstill_min_s: float = Field(1.0, gt=0, description="shortest standstill to average the gyro over [s]")
+    standstill_max_rate_dps: float = Field(0.5, gt=0, description="a standstill whose mean gyro rate exceeds this on "
+                                           "an axis is a turn on the spot, not a bias [deg/s]")
+    standstill_wait_s: float = Field(10.0, ge=0, description="without GNSS, wait up to this long for a standstill at "
+                                     "the start to end before starting, so its whole length gives the bias [s]")
 
 
 class OrientationModelConfig(_Model):

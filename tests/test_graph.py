@@ -344,3 +344,52 @@ def test_document_state_covariance_matches_the_numeric_jacobian():
     J = np.column_stack([(doc(d) - doc(-d)) / 2e-6 for d in np.eye(9) * 1e-6])
     got = G.doc_covariance(pose.rotation().matrix(), S[:6, :6], S[6:, 6:], S[:6, 6:])
     assert np.allclose(got, J @ S @ J.T, rtol=1e-6, atol=1e-8)
+
+
+def test_standstill_gyro_bias_is_the_mean_rate_over_the_last_standstill():
+    """Analytic case: a gyro of bias b plus white noise of density d at 100 Hz; the wheel shows 5 s at rest,
+    then driving. The estimate lies within 3 of its sigmas of b, its sigma is 2 d / sqrt(5 s) (white noise,
+    doubled for correlation), and a turn on the spot, a too short stop or no speed sensor give none."""
+    from fusion.config import InitConfig
+    from fusion.estimation.init import standstill_gyro_bias
+
+    rng = np.random.default_rng(4)
+    d, rate, b = 1e-4, 100.0, np.array([3e-4, -2e-4, 5e-5])
+    t = np.arange(0.0, 20.0, 1.0 / rate)
+    gyro = b + rng.normal(0.0, d * np.sqrt(rate), (len(t), 3))
+    st = np.arange(0.0, 20.0, 0.05)
+    sp = np.where(st < 5.0, 0.0, 1.0)
+    c = InitConfig()
+    est = standstill_gyro_bias(t, gyro, st, sp, 12.0, d, 0.0, c)
+    assert est is not None and est.t0 == 0.0 and abs(est.t1 - 4.95) < 1e-9
+    np.testing.assert_allclose(est.sigma, 2 * d / np.sqrt(4.95), rtol=0.05)
+    assert np.all(np.abs(est.mean - b) < 3 * est.sigma / 2)
+    turning = gyro + np.array([0.0, 0.0, np.radians(2.0)])  # 2 deg/s on the spot: not a bias
+    assert standstill_gyro_bias(t, turning, st, sp, 12.0, d, 0.0, c) is None
+    assert standstill_gyro_bias(t, gyro, st, np.where(st < 0.5, 0.0, 1.0), 12.0, d, 0.0, c) is None
+    assert standstill_gyro_bias(t, gyro, st[:0], sp[:0], 12.0, d, 0.0, c) is None
+
+
+def test_gnss_free_graph_takes_its_gyro_bias_from_the_start_standstill():
+    """The skid-steer robot without GNSS (IMU + odometry, the true start heading given): with the generic gyro
+    bias prior (1e-3 rad/s) the smoother trades the gyro's z bias against the accelerometer's lateral bias and
+    its heading drifts (2.0 m at the end of 180 s on seed 2, `scripts/bench.py skid_steer`); with the prior
+    from the 5 s standstill at the start it ends within 0.5 % of the distance on this 120 s drive, and at
+    least 2x closer than without."""
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.pipeline import run_dataset
+
+    ds, _ = simulate(load_scenario("skid-steer", {"duration_s": 120.0}), seed=2)
+    gt = ds.recording.ground_truth
+    errs = {}
+    for on in (True, False):
+        cfg = Config.model_validate({"sensors": {"orientation": {"enabled": False},
+                                                 "init": {"heading_deg": 60.0, "standstill_bias": on}}})
+        res = run_dataset(ds, "isam2", cfg, ablation=Ablation(no_gnss=True))
+        tr = res.trajectories["smoothed"]
+        i0, i1 = np.minimum(np.searchsorted(gt.stamp_s, [res.init_t, tr.t[-1]]), len(gt) - 1)
+        dist = float(np.linalg.norm(np.diff(gt.ned_p_body[i0:i1 + 1, :2], axis=0), axis=1).sum())
+        errs[on] = float(np.linalg.norm(tr.p_ned[-1, :2] - (gt.ned_p_body[i1, :2] - gt.ned_p_body[i0, :2])))
+        assert ("gyro bias from the standstill" in res.init_how) == on
+    print(f"GNSS-free isam2 over {dist:.0f} m: {errs[True]:.2f} m with the standstill bias, {errs[False]:.2f} m without")
+    assert errs[True] < 0.005 * dist and errs[True] < 0.5 * errs[False], errs

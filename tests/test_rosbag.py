@@ -224,7 +224,7 @@ def test_gnss_free_imu_odometry_orientation(drive, tmp_path, estimator):
     err = float(np.linalg.norm(traj.p_ned[-1, :2] - true_end))
     assert dist > 10.0
     assert err < 0.01 * dist, (err, dist)  # 1 % of the distance on a 12 s urban drive
-    assert res.init_how == "orientation heading, origin"
+    assert res.init_how.startswith("orientation heading, origin")
     assert {h.state for h in res.health} >= {HealthState.DEAD_RECKONING}
 
 

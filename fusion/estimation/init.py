@@ -9,6 +9,11 @@ exceeds ``sensors.init.min_speed_mps``. Before that there is no estimate.
   then propagated with the gyro to the start time, where the yaw is replaced by the GNSS course (the
   vehicle moves along its heading; side-slip is ignored).
 - Position: the fix minus the rotated lever arm. Velocity: GNSS speed along the course, zero down.
+- Gyro bias (:func:`standstill_gyro_bias`): when a speed sensor shows the vehicle standing still before the
+  start, the mean gyro rate over that standstill is the bias (plus the earth rate, which the estimators do
+  not model separately), known to ``noise density / sqrt(T)``. The graph takes it as its bias prior instead
+  of the generic ``sensors.init.sigma_gyro_bias_radps``: without GNSS the heading drift is then the gyro's
+  own, not a bias the smoother traded against the accelerometer's lateral bias.
 """
 
 from __future__ import annotations
@@ -34,6 +39,8 @@ class InitialState:
     sigma_v: np.ndarray  # (3,) [m/s]
     sigma_att: np.ndarray  # (3,) roll, pitch, yaw [rad]
     how: str
+    gyro_bias: np.ndarray | None = None  # (3,) [rad/s] from a standstill before the start, else None
+    sigma_gyro_bias: np.ndarray | None = None  # (3,) its 1-sigma [rad/s]
 
     @property
     def euler(self) -> np.ndarray:
@@ -44,6 +51,56 @@ def tilt_from_accel(f_mean: np.ndarray) -> tuple[float, float]:
     """Roll, pitch [rad] of a body at rest measuring specific force ``f_mean`` (FRD)."""
     fx, fy, fz = f_mean
     return float(np.arctan2(-fy, -fz)), float(np.arctan2(fx, np.hypot(fy, fz)))
+
+
+@dataclass(frozen=True)
+class GyroBias:
+    mean: np.ndarray  # (3,) [rad/s]
+    sigma: np.ndarray  # (3,) [rad/s]
+    t0: float  # the standstill it was averaged over [s]
+    t1: float
+
+    @property
+    def how(self) -> str:
+        return (f"gyro bias from the standstill {self.t0:.2f}-{self.t1:.2f} s "
+                f"(+-{np.max(self.sigma):.2g} rad/s)")
+
+
+def standstill_gyro_bias(imu_t: np.ndarray, gyro: np.ndarray, speed_t: np.ndarray, speed: np.ndarray,
+                         t_end: float, gyro_density: float, gyro_random_walk: float, c) -> GyroBias | None:
+    """The gyro bias from the last standstill before ``t_end``, or None.
+
+    A standstill is a run of consecutive speed samples (wheel, odometry or GNSS speed, sorted by time) all at
+    most ``c.standstill_speed_mps``, lasting at least ``c.standstill_min_s``, over which the gyro's mean rate
+    stays below ``c.standstill_max_rate_dps`` on every axis (no turn on the spot). Its 1-sigma is the larger of
+    the white-noise ``density / sqrt(T)`` and the samples' ``std / sqrt(N)`` (vibration), doubled for the
+    samples' correlation, plus the bias random walk from the standstill's middle to ``t_end``."""
+    if not len(speed_t) or not len(imu_t):
+        return None
+    o = np.argsort(speed_t, kind="stable")
+    st, sp = np.asarray(speed_t, float)[o], np.abs(np.asarray(speed, float)[o])
+    keep = st <= t_end
+    st, sp = st[keep], sp[keep]
+    still = sp <= c.standstill_speed_mps
+    # runs of consecutive standstill samples, the latest first
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(int), [0]])))
+    for a, b in zip(edges[::2][::-1], edges[1::2][::-1]):
+        t0, t1 = float(st[a]), float(st[b - 1])
+        if t1 - t0 < c.standstill_min_s:
+            continue
+        w = (imu_t >= t0) & (imu_t <= t1)
+        n = int(w.sum())
+        if n < 10:
+            continue
+        g = gyro[w]
+        mean = g.mean(0)
+        if np.any(np.abs(mean) > np.radians(c.standstill_max_rate_dps)):
+            continue
+        span = t1 - t0
+        sigma = 2.0 * np.maximum(gyro_density / np.sqrt(span), g.std(0) / np.sqrt(n))
+        sigma = np.sqrt(sigma**2 + gyro_random_walk**2 * max(t_end - 0.5 * (t0 + t1), 0.0))
+        return GyroBias(mean, sigma, t0, t1)
+    return None
 
 
 def initial_state(inputs: Inputs) -> InitialState:

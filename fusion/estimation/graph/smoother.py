@@ -162,7 +162,9 @@ class GraphSmoother:
         k = len(self.kf_t)
         self.first_kf = k  # keyframes before it belong to an earlier solver (a re-anchor)
         pose = gtsam.Pose3(gtsam.Rot3(init.ned_R_body), init.p_ned)
-        bias = bias or gtsam.imuBias.ConstantBias()
+        gyro_prior = bias is None and init.gyro_bias is not None  # from a standstill before the start
+        if bias is None:
+            bias = gtsam.imuBias.ConstantBias(np.zeros(3), init.gyro_bias) if gyro_prior else gtsam.imuBias.ConstantBias()
         if cov_pose is None:
             R = init.ned_R_body
             sp = R.T @ np.diag(init.sigma_p**2) @ R  # position sigma is NED; Pose3 tangent is body
@@ -172,7 +174,8 @@ class GraphSmoother:
         if cov_vel is None:
             cov_vel = np.diag(init.sigma_v**2)
         if cov_bias is None:
-            cov_bias = np.diag([c.sigma_accel_bias_mps2**2] * 3 + [c.sigma_gyro_bias_radps**2] * 3)
+            sg = init.sigma_gyro_bias if gyro_prior else np.full(3, c.sigma_gyro_bias_radps)
+            cov_bias = np.diag(np.r_[np.full(3, c.sigma_accel_bias_mps2**2), np.asarray(sg, float) ** 2])
         keep = not anchor
         self._add(gtsam.PriorFactorPose3(X(k), pose, gtsam.noiseModel.Gaussian.Covariance(cov_pose)), keep)
         self._add(gtsam.PriorFactorVector(V(k), init.v_ned, gtsam.noiseModel.Gaussian.Covariance(cov_vel)), keep)

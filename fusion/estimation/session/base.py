@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -17,7 +18,7 @@ from fusion.core.geodesy import Datum
 from fusion.core.measurements import ImuStream
 from fusion.core.sync import ReorderBuffer
 from fusion.errors import EstimatorError
-from fusion.estimation.init import InitialState, initial_state_from
+from fusion.estimation.init import InitialState, initial_state_from, standstill_gyro_bias
 from fusion.estimation.inputs import BodyVo, GnssObs, VoDisplacement
 from fusion.estimation.models import SensorModels
 from fusion.estimation.result import Estimate, EstimateKind, Health, HealthState, RunResult, UpdateRecord
@@ -75,6 +76,7 @@ def doc_sigma_h(doc_cov: np.ndarray | None) -> float:
 
 class SessionBase:
     estimator: str = ""
+    gyro_bias_prior = False  # the estimator takes a gyro bias prior from a standstill before the start
 
     def __init__(self, cfg: Config, setup: SensorSetup, datum: Datum | None = None) -> None:
         self.cfg, self.setup = cfg, setup
@@ -220,6 +222,8 @@ class SessionBase:
         if self.setup.gnss_id is None:
             if item.t - self._imu.a[0, 0] <= c.gravity_window_s:
                 return []
+            if self.gyro_bias_prior and c.standstill_bias and self._still_at(item.t) and item.t - self._imu.a[0, 0] <= c.standstill_wait_s:
+                return []  # standing still at the start: the longer the wait, the better the gyro bias
             if self.init_error and not (self._heading is not None and "heading" in self.init_error):
                 return []
         elif not item.t > self._candidate:
@@ -233,7 +237,43 @@ class SessionBase:
             self._candidate = math.inf  # the next fix is the next candidate
             self._prune()
             return []
-        return self._start(init)
+        return self._start(self._with_standstill_bias(init))
+
+    def _speeds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(time, speed) of every speed sample held before the start: wheel, odometry, GNSS."""
+        ts, vs = [], []
+        for b in self._buf:
+            if isinstance(b, WheelReady):
+                ts.append(b.t), vs.append(b.speed_mps)
+            elif isinstance(b, BodyVelReady):
+                ts.append(b.t), vs.append(float(np.linalg.norm(b.v)))
+            elif isinstance(b, GnssReady) and b.reason == "" and math.isfinite(b.speed_mps):
+                ts.append(b.t), vs.append(b.speed_mps)
+        return np.array(ts, float), np.array(vs, float)
+
+    def _still_at(self, t: float) -> bool:
+        """The newest speed sample shows a standstill."""
+        for b in reversed(self._buf):
+            if isinstance(b, WheelReady):
+                return abs(b.speed_mps) <= self.models.cfg.init.standstill_speed_mps
+            if isinstance(b, BodyVelReady):
+                return float(np.linalg.norm(b.v)) <= self.models.cfg.init.standstill_speed_mps
+        return False
+
+    def _with_standstill_bias(self, init: InitialState) -> InitialState:
+        """``init`` with the gyro bias of the last standstill before it (:func:`standstill_gyro_bias`)."""
+        c = self.models.cfg.init
+        if not (self.gyro_bias_prior and c.standstill_bias and self._imu.n):
+            return init
+        st, sp = self._speeds()
+        imu = self._imu.stream()
+        # without GNSS the start is the first IMU sample: the standstill after it (held back) counts too
+        t_end = max(init.t, float(imu.stamp_s[-1])) if self.setup.gnss_id is None else init.t
+        b = standstill_gyro_bias(imu.stamp_s, imu.gyro_radps, st, sp, t_end, self.models.imu.gyro_noise_density,
+                                 self.models.imu.gyro_random_walk, c)
+        if b is None:
+            return init
+        return replace(init, gyro_bias=b.mean, sigma_gyro_bias=b.sigma, how=f"{init.how}; {b.how}")
 
     def _gnss_obs(self) -> GnssObs | None:
         if self.setup.gnss_id is None:

@@ -30,6 +30,7 @@ from fusion.estimation.session.setup import SensorSetup
 
 
 class GraphSession(SessionBase):
+    gyro_bias_prior = True
     def __init__(self, cfg: Config, setup: SensorSetup, mode: str = "isam2", datum: Datum | None = None) -> None:
         super().__init__(cfg, setup, datum)
         self.mode = mode
