@@ -157,7 +157,7 @@ def convert(
     fmt: Annotated[SourceFormat, typer.Argument(metavar="FORMAT", help="source format")],
     src: Annotated[str, typer.Argument(help="source file/folder ('default' for kitti-gtsam: the gtsam wheel's files)")],
     out_dir: Annotated[Path, typer.Argument(help="dataset folder to create")],
-    ground_truth: Annotated[Optional[Path], typer.Option(help="ground-truth folder/file (kitti-gtsam, euroc)")] = None,
+    ground_truth: Annotated[Optional[Path], typer.Option(help="ground-truth folder/file (kitti-gtsam, euroc; nmea: a 4Seasons GNSSPoses.txt, found next to the log by itself)")] = None,
     gnss_file: Annotated[str, typer.Option(help="planetary-rover: GNSS .mat file to use")] = "gnss_planetary.mat",
     strict: Annotated[bool, typer.Option(help="nmea: fail on the first malformed sentence instead of skipping it")] = False,
     rate: Annotated[float, typer.Option(help="imu-rda: sample rate [Hz] (the file has no times)")] = 100.0,

@@ -170,6 +170,46 @@ def test_nmea_reports_the_truncated_first_line(tmp_path):
         nmea.convert(src, strict=True)
 
 
+def test_4seasons_gnss_poses_are_the_nmea_ground_truth(tmp_path):
+    """GNSSPoses.txt through Transformations.txt into the NMEA dataset's NED frame: the RTK-fixed fixes (quality
+    4, an independent measurement at cm level) lie on it. Measured: 0.179 m horizontal RMS, all of it a constant
+    offset across the track (the antenna 0.18 m left of cam0, sd 7 mm), 0.16 m vertical; along the track
+    -0.009 m (the clocks agree to ~1 ms at 17 m/s; the 18 s GPS-UTC offset would give ~100 m)."""
+    src = shared("4seasons_nmea", "septentrio.nmea")
+    from fusion.core.geodesy import Datum, geodetic_to_ned
+    from fusion.tools.readers import nmea
+
+    ds, _ = nmea.convert(src)
+    out = write_dataset(ds, tmp_path / "4s")
+    assert (out / "ground_truth.tum").is_file()
+    back = read_dataset(out)
+    gt, g = back.recording.ground_truth, back.recording.streams["gnss0"]
+    assert len(gt) == 2874 and gt.stamp_s[0] == pytest.approx(1602074877.390449, abs=1e-5)
+    d = back.meta.datum
+    fix = (g.fix_quality == 4) & (g.stamp_s > gt.stamp_s[0]) & (g.stamp_s < gt.stamp_s[-1])
+    assert fix.sum() > 2500
+    t = g.stamp_s[fix]
+    p_fix = geodetic_to_ned(g.lat_deg[fix], g.lon_deg[fix], g.alt_m[fix], Datum(d.lat_deg, d.lon_deg, d.alt_m))
+    ref = np.column_stack([np.interp(t, gt.stamp_s, gt.ned_p_body[:, k]) for k in range(3)])
+    e = p_fix - ref
+    h = np.linalg.norm(e[:, :2], axis=1)
+    assert np.sqrt(np.mean(h**2)) < 0.25 and np.percentile(np.linalg.norm(e, axis=1), 95) < 0.35
+    v = np.gradient(ref, t, axis=0)
+    moving = np.linalg.norm(v[:, :2], axis=1) > 2.0
+    u = v[moving, :2] / np.linalg.norm(v[moving, :2], axis=1)[:, None]
+    along = np.sum(e[moving, :2] * u, axis=1)
+    across = e[moving, 1] * u[:, 0] - e[moving, 0] * u[:, 1]  # positive to the right of the track
+    assert abs(along.mean()) < 0.05 and along.std() < 0.03
+    assert across.std() < 0.03  # the rest is a constant lever arm, not noise or a wrong rotation
+    # the body axes: FRD, x along the direction of travel, level
+    eul = rot_to_euler_zyx(quat_wxyz_to_rot(gt.ned_q_body))
+    vg = gt.ned_v_body
+    mv = np.linalg.norm(vg[:, :2], axis=1) > 2.0
+    dyaw = np.angle(np.exp(1j * (eul[mv, 0] - np.arctan2(vg[mv, 1], vg[mv, 0]))))
+    assert abs(np.degrees(np.median(dyaw))) < 2.0
+    assert np.all(np.abs(np.degrees(eul[:, 1:])) < 10)
+
+
 def test_corrupted_source_files_name_line_and_field(tmp_path):
     import gtsam
 

@@ -44,8 +44,9 @@ def convert(fmt: str, src: str | Path, *, ground_truth: str | Path | None = None
     if fmt == "nmea":
         from fusion.tools.readers import nmea
 
-        ds, report = nmea.convert(src, strict=strict)
-        notes = [f"skipped line {line}: {reason}" for line, reason in report.skipped[:10]]
+        ds, report = nmea.convert(src, strict=strict, ground_truth=ground_truth)
+        notes = [f"ground truth: {ds.meta.notes['ground_truth_source']}"] if ds.recording.ground_truth is not None else []
+        notes += [f"skipped line {line}: {reason}" for line, reason in report.skipped[:10]]
         if len(report.skipped) > 10:
             notes.append(f"... and {len(report.skipped) - 10} more malformed lines")
         return ds, notes

@@ -128,7 +128,15 @@ def _num(v) -> float:
     return float(v)
 
 
-def convert(src: str | Path, *, strict: bool = False) -> tuple[Dataset, NmeaReport]:
+def convert(src: str | Path, *, strict: bool = False, ground_truth: str | Path | None = None,
+            find_ground_truth: bool = True) -> tuple[Dataset, NmeaReport]:
+    """The NMEA log as a GNSS-only dataset (datum: the first fix of non-zero quality). Ground truth: a 4Seasons
+    ``GNSSPoses.txt`` (``ground_truth``: the file or its folder; else, with ``find_ground_truth``, one next to
+    the log) in the dataset's NED frame (:mod:`fusion.tools.readers.four_seasons`)."""
+    from fusion.core.geodesy import Datum
+    from fusion.tools.dataset import GroundTruthMeta
+    from fusion.tools.readers import four_seasons
+
     src = Path(src)
     gnss, report = parse(src, strict=strict)
     ok = np.flatnonzero(gnss.fix_quality > 0)
@@ -137,11 +145,26 @@ def convert(src: str | Path, *, strict: bool = False) -> tuple[Dataset, NmeaRepo
     i = ok[0]
     skipped = f"{len(report.skipped)} malformed lines skipped" + (
         f" (first at line {report.skipped[0][0]}: {report.skipped[0][1]})" if report.skipped else "")
+    gt_path = None
+    if ground_truth is not None:
+        gt_path = four_seasons.find(ground_truth)
+        if gt_path is None:
+            raise DataError.at(ground_truth, None, None, f"expected a 4Seasons {four_seasons.POSES} (or its folder) "
+                               f"with {four_seasons.TRANSFORMS} next to it")
+    elif find_ground_truth:
+        gt_path = four_seasons.find(src)
+    datum = DatumMeta(lat_deg=float(gnss.lat_deg[i]), lon_deg=float(gnss.lon_deg[i]), alt_m=float(gnss.alt_m[i]))
+    gt = four_seasons.read_ground_truth(gt_path, Datum(datum.lat_deg, datum.lon_deg, datum.alt_m)) if gt_path else None
+    notes = {}
+    if gt is not None:
+        notes["ground_truth_source"] = (f"{gt_path} and {four_seasons.TRANSFORMS} (4Seasons reference poses of cam0, "
+                                        "body axes FRD, in this NED frame; no lever arm to the antenna is given)")
     meta = DatasetMeta(
         name=f"nmea-{src.stem}", description="GNSS from an NMEA 0183 log (GGA/RMC/GST)", source=str(src),
-        master_clock="gnss", datum=DatumMeta(lat_deg=float(gnss.lat_deg[i]), lon_deg=float(gnss.lon_deg[i]),
-                                             alt_m=float(gnss.alt_m[i])),
+        master_clock="gnss", datum=datum,
         sensors=[Sensor(id="gnss0", kind="gnss", file="gnss.csv", description="NMEA receiver")],
         notes={"nmea_sentences": ", ".join(f"{k}={v}" for k, v in sorted(report.sentences.items())),
-               "nmea_skipped": skipped, "time": "UTC seconds since 1970 (RMC date) or seconds of day"})
-    return Dataset(meta, Recording({"gnss0": gnss})), report
+               "nmea_skipped": skipped, "time": "UTC seconds since 1970 (RMC date) or seconds of day", **notes},
+        ground_truth=GroundTruthMeta(description="4Seasons GNSSPoses.txt: cam0 reference poses (VIO + RTK GNSS "
+                                                 "fusion), body axes FRD") if gt is not None else None)
+    return Dataset(meta, Recording({"gnss0": gnss}, gt)), report
