@@ -25,6 +25,7 @@ IMU and camera calibration, a simulator with exact ground truth, and comparison 
 \b
 The usual path:
   fusion convert FORMAT SRC DATASET     a recording (KITTI, comma2k19, EuRoC, NMEA, ...) as a dataset folder
+  fusion assemble DATASET --gnss F ...  a dataset from separate files (NMEA, IMU CSV, camera folder, ...)
   fusion validate DATASET               every problem with file, line and field
   fusion info DATASET                   streams, rates, gaps, datum, clock offsets
   fusion vo DATASET --out DATASET-vo    monocular VO (run and compare reuse it)
@@ -194,6 +195,85 @@ def convert(
     counts = ", ".join(f"{k} {len(s)}" for k, s in dataset.recording.streams.items())
     gt = dataset.recording.ground_truth
     typer.echo(f"wrote {out_dir}: {counts}" + (f", ground truth {len(gt)}" if gt is not None else ""))
+
+
+@app.command(epilog=_examples(
+    "fusion assemble out/mydrive --gnss drive.nmea --imu imu.csv --imu-columns t,ax,ay,az,gx,gy,gz "
+    "--imu-units g,deg/s --imu-time-unit ns",
+    "fusion assemble out/mydrive --gnss drive.nmea --imu imu.csv --camera frames/ --camera-calib out/cam.yml "
+    "--camera-times frames.txt --wheel speed.csv --wheel-speed-unit km/h --clock-offset imu=0.012",
+    "fusion assemble out/4s --gnss ../shared/data/4seasons_nmea/septentrio.nmea "
+    "--ground-truth ../shared/data/4seasons_nmea/GNSSPoses.txt"))
+@_handle_errors
+def assemble(
+    out_dir: Annotated[Path, typer.Argument(help="dataset folder to create")],
+    imu: Annotated[Optional[Path], typer.Option(help="IMU text file: comma- or whitespace-separated, header "
+                                                "line optional")] = None,
+    imu_columns: Annotated[Optional[str], typer.Option(help="IMU column names by position: t,ax,ay,az,gx,gy,gz "
+                                                       "in any order, '-' skips a column (default: the header, "
+                                                       "else t,ax,ay,az,gx,gy,gz)")] = None,
+    imu_units: Annotated[str, typer.Option(help="ACCEL,GYRO units: m/s^2 or g, rad/s or deg/s")] = "m/s^2,rad/s",
+    imu_time_unit: Annotated[str, typer.Option(help="unit of the IMU times: s, ms, us or ns")] = "s",
+    imu_extrinsic: Annotated[Optional[str], typer.Option(help="body_T_imu in the FRD body: 'x y z yaw pitch roll' "
+                                                         "[m, rad] or 'x y z qx qy qz qw'; the samples are rotated "
+                                                         "into body axes (an FLU IMU: '0 0 0 0 0 3.141592653589793')"
+                                                         )] = None,
+    gnss: Annotated[Optional[Path], typer.Option(help="GNSS: an NMEA 0183 log (GGA, RMC, GST)")] = None,
+    gnss_lever_arm: Annotated[Optional[str], typer.Option(help="antenna 'x y z' in the FRD body [m]")] = None,
+    camera: Annotated[Optional[Path], typer.Option(help="folder of camera images (sorted by name)")] = None,
+    camera_calib: Annotated[Optional[Path], typer.Option(help="camera calibration, OpenCV FileStorage YAML "
+                                                         "(fusion calibrate camera writes one)")] = None,
+    camera_times: Annotated[Optional[Path], typer.Option(help="image times, one a line in the images' name order "
+                                                         "(first column; default: the file names are the times)")] = None,
+    camera_time_unit: Annotated[str, typer.Option(help="unit of the camera times: s, ms, us or ns")] = "s",
+    camera_extrinsic: Annotated[Optional[str], typer.Option(help="body_T_cam (optical axes) as for --imu-extrinsic "
+                                                            "(default: at the origin, looking along body x)")] = None,
+    wheel: Annotated[Optional[Path], typer.Option(help="wheel-speed text file (columns t,speed by default)")] = None,
+    wheel_columns: Annotated[Optional[str], typer.Option(help="wheel column names by position: t,speed; '-' skips "
+                                                         "a column")] = None,
+    wheel_time_unit: Annotated[str, typer.Option(help="unit of the wheel times: s, ms, us or ns")] = "s",
+    wheel_speed_unit: Annotated[str, typer.Option(help="unit of the speed: m/s, km/h or mph")] = "m/s",
+    ground_truth: Annotated[Optional[Path], typer.Option(help="TUM file (t x y z qx qy qz qw about the datum) or "
+                                                         "a 4Seasons GNSSPoses.txt")] = None,
+    ground_truth_frame: Annotated[str, typer.Option(help="the TUM ground truth's frame: ned (body FRD) or enu "
+                                                        "(body FLU)")] = "ned",
+    ground_truth_time_unit: Annotated[str, typer.Option(help="unit of the ground-truth times: s, ms, us or ns")] = "s",
+    datum: Annotated[Optional[str], typer.Option(help="the NED origin 'lat lon alt' [deg, deg, m ellipsoidal] "
+                                                 "(default: the first GNSS fix of non-zero quality)")] = None,
+    clock_offset: Annotated[Optional[list[str]], typer.Option(metavar="SOURCE=S", help="t_master = t_file + S for "
+                                                              "SOURCE imu, gnss, camera, wheel or ground_truth [s]; "
+                                                              "repeatable")] = None,
+    name: Annotated[Optional[str], typer.Option(help="dataset name (default: the GNSS or IMU file's name)")] = None,
+    config: _CONFIG = None,
+    force: Annotated[bool, typer.Option(help="replace OUT_DIR if it exists")] = False,
+) -> None:
+    """Build a dataset from separate sensor files (NMEA, IMU CSV, camera folder, wheel speed, ground truth):
+    validated as `fusion validate` does, written atomically; no dataset.yaml by hand."""
+    from fusion.config import load_config
+    from fusion.tools.assemble import AssembleOptions, assemble as build, parse_clock_offsets, write_assembled
+    from fusion.tools.dataset import check_dataset_target
+
+    opts = AssembleOptions(imu=imu, imu_columns=imu_columns, imu_units=imu_units, imu_time_unit=imu_time_unit,
+                           imu_extrinsic=imu_extrinsic, gnss=gnss, gnss_lever_arm=gnss_lever_arm, camera=camera,
+                           camera_calib=camera_calib, camera_times=camera_times, camera_time_unit=camera_time_unit,
+                           camera_extrinsic=camera_extrinsic, wheel=wheel, wheel_columns=wheel_columns,
+                           wheel_time_unit=wheel_time_unit, wheel_speed_unit=wheel_speed_unit,
+                           ground_truth=ground_truth, ground_truth_frame=ground_truth_frame,
+                           ground_truth_time_unit=ground_truth_time_unit, datum=datum,
+                           clock_offsets=parse_clock_offsets(clock_offset or []), name=name)
+    cfg = load_config(config)
+    check_dataset_target(out_dir, overwrite=force, protect=opts.inputs())  # before any parsing
+    dataset, messages = build(opts)
+    ds = write_assembled(dataset, out_dir, cfg.validation, overwrite=force, protect=opts.inputs())
+    for m in messages:
+        typer.echo(f"note: {m}")
+    counts = ", ".join(f"{k} {len(s)}" for k, s in ds.recording.streams.items())
+    gt = ds.recording.ground_truth
+    typer.echo(f"wrote {out_dir} (valid): {counts}" + (f", ground truth {len(gt)}" if gt is not None else ""))
+    notes, steps = _dataset_next_steps(out_dir, ds, cfg)
+    for m in notes:
+        typer.echo(f"note: {m}")
+    _next_steps(steps)
 
 
 @app.command(epilog=_examples('fusion validate out/comma',

@@ -579,8 +579,12 @@ def check_dataset_target(out_dir: str | Path, *, overwrite: bool = False, protec
     check_replaceable(out_dir, overwrite, kind="dataset", protect=protect, legacy=is_legacy_dataset)
 
 
-def write_dataset(dataset: Dataset, out_dir: str | Path, *, overwrite: bool = False, protect=()) -> Path:
+def write_dataset(dataset: Dataset, out_dir: str | Path, *, overwrite: bool = False, protect=(),
+                  check: Callable[[Path], None] | None = None) -> Path:
     """Write atomically: the folder appears complete or not at all.
+
+    ``check`` is called with the complete folder before it is moved into place (``fusion assemble`` reads
+    it back with :func:`read_dataset` there): when it raises, nothing is left behind.
 
     ``overwrite`` replaces an existing folder only when this tool wrote it and it holds none of the inputs
     (``protect``, plus the dataset's own source folder and copied files): see
@@ -608,6 +612,8 @@ def write_dataset(dataset: Dataset, out_dir: str | Path, *, overwrite: bool = Fa
         for produce in dataset.producers:
             produce(tmp)
         write_text_atomic(tmp / META_FILE, dump_meta(meta))
+        if check is not None:
+            check(tmp)
     return out_dir
 
 
