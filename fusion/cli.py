@@ -311,8 +311,9 @@ def _dataset_next_steps(path: Path, ds, cfg) -> tuple[list[str], list[str]]:
     gt = ds.recording.ground_truth is not None
     notes, steps = [], []
     if not has_imu:
-        notes.append("no IMU stream: fusion run and fusion compare need one (10 samples or more); add its CSV and "
-                     "its entry in dataset.yaml (docs/dataset-format.md)")
+        notes.append("no IMU stream: fusion run and fusion compare need one (10 samples or more); build the dataset "
+                     "with it by fusion assemble OUT --gnss LOG.nmea --imu IMU.csv ..., or add its CSV and its entry "
+                     "in dataset.yaml (docs/dataset-format.md)")
         if "gnss" in kinds:
             steps.append(f"fusion info {d}  # the GNSS track: fix quality, rate, gaps, extent")
             if gt:
