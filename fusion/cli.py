@@ -424,27 +424,48 @@ _JITTER = Annotated[float, typer.Option(min=0.0, metavar="S", help="simulate tra
                                         "U[0, JITTER) more [s]")]
 _FORCE = Annotated[bool, typer.Option("--force", help="replace the output folder if it exists and is not empty")]
 _RERUN = Annotated[Optional[Path], typer.Option("--rerun", help="also write a Rerun recording (.rrd)")]
-_RERUN_SPAWN = Annotated[bool, typer.Option("--rerun-spawn", help="stream to a Rerun viewer started here")]
+_RERUN_SPAWN = Annotated[bool, typer.Option("--rerun-spawn", help="stream to a Rerun viewer started here, live "
+                                            "as the estimates come")]
+_RERUN_IMAGE_SCALE = Annotated[float, typer.Option("--rerun-image-scale", min=0.01, max=1.0,
+                                                   help="size of the camera frames in the Rerun recording, a "
+                                                        "fraction of the original [-]")]
 
 
-def _log_rerun(path, spawn, ds, inputs, comp, vo_quality) -> None:
-    from fusion.tools.compare import error_series
+def _rerun_logger(stack, path, spawn, image_scale, out: Path | None = None):
+    """The Rerun logger of ``--rerun``/``--rerun-spawn`` (None without them), opened before any work (a
+    missing display is an error before the run) and closed with ``stack`` (the file renamed into place)."""
+    if path is None and not spawn:
+        return None
     from fusion.tools.rerun_log import RerunLogger
 
+    return stack.enter_context(RerunLogger(path, spawn, image_scale=image_scale, outside=out))
+
+
+def _log_rerun(log, p, inputs, comp) -> None:
+    """The finished run(s) into the recording: ground truth, trajectories, errors, GNSS, VO quality; the
+    camera frames (without tracks) when the VO was reused rather than computed while the logger listened."""
+    from fusion.tools.compare import error_series
+    from fusion.tools.rerun_log import camera_frames
+
+    ds = p.ds
     gt = ds.recording.ground_truth
-    with RerunLogger(path, spawn) as log:
-        if gt is not None:
-            log.ground_truth(gt)
-        for k, (name, tr) in enumerate(comp.trajectories().items()):
-            log.trajectory(name, tr, k)
-            m = comp.metrics.get(name)
-            s = error_series(tr, gt, m["alignment"] if m else None) if gt is not None else None
-            if s is not None:
-                log.errors(name, s)
-        if inputs is not None and inputs.gnss is not None and len(inputs.gnss):
-            log.gnss(inputs.gnss)
-        if vo_quality:
-            log.vo_quality(vo_quality)
+    if gt is not None:
+        log.ground_truth(gt)
+    for k, (name, tr) in enumerate(comp.trajectories().items()):
+        log.trajectory(name, tr, k)
+        m = comp.metrics.get(name)
+        s = error_series(tr, gt, m["alignment"] if m else None) if gt is not None else None
+        if s is not None:
+            log.errors(name, s)
+    if inputs is not None and inputs.gnss is not None and len(inputs.gnss):
+        log.gnss(inputs.gnss)
+    if p.vo_quality:
+        log.vo_quality(p.vo_quality)
+    if p.vo and not p.vo_how.startswith("VO: computed"):
+        n = camera_frames(log, ds)
+        if n:
+            typer.echo(f"note: rerun: {n} camera frames without tracks (the VO was reused; `fusion vo --rerun` "
+                       "records its tracks)")
 
 
 def _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss, delay=None, jitter=0.0):
@@ -463,8 +484,9 @@ def _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss, d
     return cfg, ablation, Transport(parse_delays(delay or []), jitter)
 
 
-def _prepare_dataset(dataset: Path, cfg, ablation, vo: Path | None):
-    """Read the dataset and get its VO (with a progress bar when it runs)."""
+def _prepare_dataset(dataset: Path, cfg, ablation, vo: Path | None, log=None):
+    """Read the dataset and get its VO (with a progress bar when it runs; its frames and tracks into the
+    Rerun logger ``log`` when there is one)."""
     from fusion.tools.pipeline import prepare
     from fusion.tools.term import progress as progress_display
 
@@ -474,7 +496,12 @@ def _prepare_dataset(dataset: Path, cfg, ablation, vo: Path | None):
         def progress(f):
             bar.update(task, completed=f, visible=True)
 
-        p = prepare(dataset, cfg, ablation, vo, progress=progress)
+        on_frame = None
+        if log is not None:
+            from fusion.tools.rerun_log import vo_frame_logger
+
+            on_frame = vo_frame_logger(log)
+        p = prepare(dataset, cfg, ablation, vo, progress=progress, on_frame=on_frame)
     if p.vo_how:
         typer.echo(p.vo_how)
     return p
@@ -505,7 +532,9 @@ def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
                    'fusion run out/comma --estimator ekf --out out/comma-ekf --align posyaw',
                    'fusion run out/kitti00 --config data/configs/kitti00.yaml --gnss-decimate 10 --out out/k-isam2',
                    'fusion run out/simcam --vo out/simcam-vo --out out/simcam-isam2',
-                   'fusion run out/sim --estimator ekf --gnss-outage 20:40 --delay gnss=0.3 --out out/sim-ekf'))
+                   'fusion run out/sim --estimator ekf --gnss-outage 20:40 --delay gnss=0.3 --out out/sim-ekf',
+                   'fusion run out/simcam --out out/simcam-isam2 --rerun out/simcam.rrd --rerun-image-scale 0.5',
+                   'fusion run out/kitti00 --estimator ekf --out out/k-ekf --rerun-spawn  # live view'))
 @_handle_errors
 def run(
     dataset: Annotated[Path, typer.Argument(help="dataset folder")],
@@ -524,6 +553,7 @@ def run(
     force: _FORCE = False,
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
+    rerun_image_scale: _RERUN_IMAGE_SCALE = 0.25,
     backend: Annotated[Optional[EkfBackend], typer.Option(
         help="EKF implementation: auto (C++ when built, else Python), cpp, python (overrides ekf.backend)")] = None,
 ) -> None:
@@ -541,22 +571,26 @@ def run(
 
         typer.echo(backend_line(cfg.ekf.backend))  # (an unbuilt cpp backend is a one-line error here)
     check_replaceable(out, force, protect=[dataset, config, vo])
-    p = _prepare_dataset(dataset, cfg, ablation, vo)
-    with progress_display() as bar:
-        task = bar.add_task(f"{estimator.value}", total=1.0)
-        result = run_prepared(p, estimator, transport=transport, align=align,
-                              progress=lambda f: bar.update(task, completed=f))
-    written = result.write(out, force=force)
-    for name, m in (result.metrics or {}).items():
-        typer.echo(f"{name}: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f} m, "
-                   f"{m['align']}-aligned), rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
-    if rerun is not None or rerun_spawn:
-        from fusion.tools.compare import Comparison
+    import contextlib
 
-        comp = Comparison(runs={estimator.value: result}, metrics=result.metrics or {})
-        _log_rerun(rerun, rerun_spawn, p.ds, p.inputs(), comp, p.vo_quality)
-        if rerun is not None:
-            typer.echo(f"wrote {rerun}")
+    with contextlib.ExitStack() as stack:
+        log = _rerun_logger(stack, rerun, rerun_spawn, rerun_image_scale, out)
+        p = _prepare_dataset(dataset, cfg, ablation, vo, log)
+        with progress_display() as bar:
+            task = bar.add_task(f"{estimator.value}", total=1.0)
+            result = run_prepared(p, estimator, transport=transport, align=align,
+                                  progress=lambda f: bar.update(task, completed=f),
+                                  on_estimates=log.live(estimator.value) if log is not None else None)
+        written = result.write(out, force=force)
+        for name, m in (result.metrics or {}).items():
+            typer.echo(f"{name}: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f} m, "
+                       f"{m['align']}-aligned), rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
+        if log is not None:
+            from fusion.tools.compare import Comparison
+
+            _log_rerun(log, p, p.inputs(), Comparison(runs={estimator.value: result}, metrics=result.metrics or {}))
+    if rerun is not None:
+        typer.echo(f"wrote {rerun}")
     for n in result.notes:
         typer.echo(f"note: {n}")
     from fusion.tools.outputs import unaided_s
@@ -589,6 +623,7 @@ def compare(
     force: _FORCE = False,
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
+    rerun_image_scale: _RERUN_IMAGE_SCALE = 0.25,
     plot: Annotated[Optional[str], typer.Option(help="comma-separated trajectories or estimators the report's "
                                                 "figures draw (e.g. ekf,isam2; an estimator draws its filtered "
                                                 "estimate too); default: all")] = None,
@@ -613,18 +648,22 @@ def compare(
             raise ConfigError(f"--plot: unknown {', '.join(x for x in shown if x not in known)} (choose from "
                               f"{', '.join(sorted(known))})")
     check_replaceable(out, force, protect=[dataset, config, vo])
-    p = _prepare_dataset(dataset, cfg, ablation, vo)
-    labelled = [(lab.t0_s, lab.t1_s) for lab in p.ds.meta.labels if lab.kind == "gnss_outage"]
-    windows = labelled + [(p.t_start + a, p.t_start + b) for a, b in ablation.gnss_outages]
-    with progress_display() as bar:
-        tasks = {e: bar.add_task(e, total=1.0) for e in names}
-        comp = run_comparison(p, names, windows, align, progress=lambda e, f: bar.update(tasks[e], completed=f))
-    command = "fusion compare " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else ""
-    inputs = p.inputs()
-    files = write_comparison(out, comp, inputs, cfg, p.ds.recording.ground_truth, f"fusion compare: {p.ds.meta.name}",
-                             p.vo_quality, command, force=force, plot=shown)
-    if rerun is not None or rerun_spawn:
-        _log_rerun(rerun, rerun_spawn, p.ds, inputs, comp, p.vo_quality)
+    import contextlib
+
+    with contextlib.ExitStack() as stack:
+        log = _rerun_logger(stack, rerun, rerun_spawn, rerun_image_scale, out)
+        p = _prepare_dataset(dataset, cfg, ablation, vo, log)
+        labelled = [(lab.t0_s, lab.t1_s) for lab in p.ds.meta.labels if lab.kind == "gnss_outage"]
+        windows = labelled + [(p.t_start + a, p.t_start + b) for a, b in ablation.gnss_outages]
+        with progress_display() as bar:
+            tasks = {e: bar.add_task(e, total=1.0) for e in names}
+            comp = run_comparison(p, names, windows, align, progress=lambda e, f: bar.update(tasks[e], completed=f))
+        command = "fusion compare " + " ".join(sys.argv[2:]) if len(sys.argv) > 2 else ""
+        inputs = p.inputs()
+        files = write_comparison(out, comp, inputs, cfg, p.ds.recording.ground_truth,
+                                 f"fusion compare: {p.ds.meta.name}", p.vo_quality, command, force=force, plot=shown)
+        if log is not None:
+            _log_rerun(log, p, inputs, comp)
     if comp.metrics:
         typer.echo(f"{'trajectory':22s} {'ATE m':>8s} {'horiz m':>8s} {'rot deg':>8s} {'NEES':>7s} {'wall s':>7s}")
         for name, m in comp.metrics.items():
@@ -730,6 +769,7 @@ def visual_odometry(
     matcher: Annotated[Optional[str], typer.Option(help="klt or orb (overrides the config)")] = None,
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
+    rerun_image_scale: _RERUN_IMAGE_SCALE = 0.25,
 ) -> None:
     """Monocular VO: vo_trajectory.tum/.csv, vo_measurements.csv, vo_quality.csv (docs/vo.md)."""
     from collections import Counter
@@ -751,10 +791,10 @@ def visual_odometry(
     ds = read_dataset(dataset, cfg.validation)
     import contextlib
 
-    from fusion.tools.rerun_log import RerunLogger, vo_frame_logger
+    from fusion.tools.rerun_log import vo_frame_logger
 
     with contextlib.ExitStack() as stack:
-        log = stack.enter_context(RerunLogger(rerun, rerun_spawn)) if rerun is not None or rerun_spawn else None
+        log = _rerun_logger(stack, rerun, rerun_spawn, rerun_image_scale, out)
         with progress_display() as bar:
             task = bar.add_task("vo", total=1.0)
             res, sensor = run_vo(ds, vo_cfg, camera, progress=lambda f: bar.update(task, completed=f),
@@ -1059,6 +1099,7 @@ def serve(
 
 
 @app.command(epilog=_examples("fusion stream out/kitti00 --url ws://127.0.0.1:8765 --token $TOKEN --speed 10 --out out/live",
+                             "fusion stream out/kitti00 --url ws://127.0.0.1:8765 --speed 10 --out out/live --rerun-spawn",
                              "fusion stream out/sim --url ws://127.0.0.1:8765 --speed max --estimator isam2 --out out/live-sim"))
 @_handle_errors
 def stream(
@@ -1071,6 +1112,8 @@ def stream(
     final: Annotated[str, typer.Option(help="final smoothing at close: isam2, batch or none")] = "isam2",
     config: _CONFIG = None,
     reconnect_timeout: Annotated[float, typer.Option(help="give up after this long without a connection [s]")] = 60.0,
+    rerun: _RERUN = None,
+    rerun_spawn: _RERUN_SPAWN = False,
 ) -> None:
     """Stream a dataset to `fusion serve`, paced by sensor time; reconnects and resumes; writes the results."""
     import os
@@ -1094,11 +1137,27 @@ def stream(
     overlay = yaml.safe_load(config.read_text()) if config is not None else {}
     load_config(config)  # the same checks as fusion run (one-line errors)
     tok = token or os.environ.get("FUSION_TOKEN")
-    try:
-        summary = stream_dataset(dataset, url, tok, out, speed=pace, estimator=estimator.value, final=final,
-                                 config=overlay, reconnect_timeout_s=reconnect_timeout)
-    except ServiceError as exc:
-        _fail(str(exc))
+    import contextlib
+
+    with contextlib.ExitStack() as stack:
+        log = _rerun_logger(stack, rerun, rerun_spawn, 0.25, out)
+        try:
+            summary = stream_dataset(dataset, url, tok, out, speed=pace, estimator=estimator.value, final=final,
+                                     config=overlay, reconnect_timeout_s=reconnect_timeout,
+                                     on_message=log.live_messages(estimator.value) if log is not None else None)
+        except ServiceError as exc:
+            _fail(str(exc))
+        if log is not None:  # the finished trajectories: the filtered one, the final smoothing, the truth
+            from fusion.tools.dataset import read_dataset
+
+            gt = read_dataset(dataset).recording.ground_truth
+            if gt is not None:
+                log.ground_truth(gt)
+            for k, (name, f) in enumerate(((f"{estimator.value}-filtered", "filtered.tum"), (final, "trajectory.tum"))):
+                if (out / f).is_file() and (out / f).stat().st_size:
+                    log.tum_path(name, out / f, k)
+    if rerun is not None:
+        typer.echo(f"wrote {rerun}")
     p50, p99 = summary["ack_ms_p50"], summary["ack_ms_p99"]
     e99 = summary["estimate_latency_ms_p99"]
     typer.echo(f"session {summary['session_id']}: {summary['acked']}/{summary['frames']} frames acked, "

@@ -133,18 +133,84 @@ def test_rerun_recording_reads_back(compared):
               "/plots/isam2-filtered/sigma3_north_m", "/plots/vo/tracked", "/world/isam2-filtered/sigma3"):
         assert rows.get(e, 0) > 10, (e, rows.get(e))
     assert rows["/plots/vo/tracked"] == 226  # 45 s at 5 fps + the first frame
+    # the camera (the VO ran in this command): every frame at 1/4 size with its features and their tracks
+    assert rows["/camera/image"] == 226 and rows["/camera/image/keypoints"] >= 220
+    assert rows["/camera/image/tracks"] >= 220
+    assert set(_image_sizes(out / "rec.rrd")) == {(160, 120)}  # 640x480 / 4
+    assert max(len(s) for s in _column(out / "rec.rrd", "/camera/image/tracks", "LineStrips2D:strips")) > 0
+    from rerun.chunk import RrdReader
+
+    assert len(list(RrdReader(str(out / "rec.rrd")).blueprints())) == 1
+
+
+def _column(path, entity: str, name: str) -> list:
+    """Every row's value of one component column of one entity in a recording."""
+    from rerun.chunk import RrdReader
+
+    out = []
+    for ch in RrdReader(str(path)).stream():
+        if ch.entity_path == entity:
+            out += ch.to_record_batch().column(name).to_pylist()
+    return out
+
+
+def _image_sizes(path, entity: str = "/camera/image") -> list[tuple[int, int]]:
+    import cv2
+
+    sizes = []
+    for blob in _column(path, entity, "EncodedImage:blob"):
+        img = cv2.imdecode(np.array(blob[0], dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        sizes.append((img.shape[1], img.shape[0]))
+    return sizes
+
+
+def test_rerun_logger_draws_tracks_at_the_reduced_size(tmp_path):
+    """Without a file or a viewer the logger records to memory: a 640x480 frame at 1/4 with 3 features
+    tracked over 12 frames, one lost after 5: keypoints at a quarter of their pixel coordinates, each track
+    line the last TRACK_LENGTH positions, the lost one dropped."""
+    from fusion.tools.rerun_log import TRACK_LENGTH, RerunLogger
+
+    log = RerunLogger(None)
+    img = np.zeros((480, 640), np.uint8)
+    for k in range(12):
+        ids = np.array([1, 2, 3]) if k < 5 else np.array([1, 2])
+        pts = np.array([[100.0 + 4 * k, 200.0], [300.0, 40.0 + 8 * k], [500.0, 400.0]])[: len(ids)]
+        log.frame(0.1 * k, img, pts, ids)
+    rrd = tmp_path / "mem.rrd"
+    rrd.write_bytes(log.memory().drain_as_bytes())
+    rows = count_rows(rrd)
+    assert rows["/camera/image"] == 12 and rows["/camera/image/keypoints"] == 12 and rows["/camera/image/tracks"] == 11
+    assert set(_image_sizes(rrd)) == {(160, 120)}
+    last = _column(rrd, "/camera/image/keypoints", "Points2D:positions")[-1]
+    assert np.allclose(last, [[(100 + 44) / 4, 50], [75, (40 + 88) / 4]])
+    strips = _column(rrd, "/camera/image/tracks", "LineStrips2D:strips")
+    assert [len(s) for s in strips[3]] == [5, 5, 5] and [len(s) for s in strips[-1]] == [TRACK_LENGTH] * 2
+    assert np.allclose(strips[-1][0][-1], [(100 + 44) / 4, 50])
 
 
 def test_vo_rerun_logs_images_with_tracks(tmp_path):
-    scen = load_scenario("urban-loop", {"duration_s": 8.0, "camera": {"enabled": True, "rate_hz": 5.0}})
+    scen = load_scenario("urban-loop", {"duration_s": 14.0, "camera": {"enabled": True, "rate_hz": 5.0}})
     write_dataset(simulate(scen, seed=2)[0], tmp_path / "ds")
     r = _cli("vo", tmp_path / "ds", "--out", tmp_path / "vo", "--rerun", tmp_path / "vo.rrd")
     assert r.returncode == 0, r.stderr
     rows = count_rows(tmp_path / "vo.rrd")
-    assert rows["/camera/image"] == 41 and rows["/camera/image/tracks"] >= 40
+    assert rows["/camera/image"] == 71 and rows["/camera/image/tracks"] >= 69
     from rerun.chunk import RrdReader
 
     assert len(list(RrdReader(str(tmp_path / "vo.rrd")).blueprints())) == 1  # map, time series, camera
+    # run reusing that VO: the frames without tracks at half size, and the estimates as they came
+    r = _cli("run", tmp_path / "ds", "--vo", tmp_path / "vo", "--estimator", "ekf", "--out", tmp_path / "ekf",
+             "--rerun", tmp_path / "run.rrd", "--rerun-image-scale", "0.5")
+    assert r.returncode == 0, r.stderr
+    assert "71 camera frames without tracks" in r.stdout
+    rows = count_rows(tmp_path / "run.rrd")
+    assert rows["/camera/image"] == 71 and "/camera/image/tracks" not in rows
+    assert set(_image_sizes(tmp_path / "run.rrd")) == {(320, 240)}
+    from fusion.tools.rerun_log import live_filter
+
+    keep = live_filter()  # the EKF's estimates (trajectory.tum), one every 0.1 s of data
+    n_live = sum(keep(t) for t in np.loadtxt(tmp_path / "ekf" / "trajectory.tum")[:, 0])
+    assert rows["/world/ekf/live"] == n_live and n_live > 10
 
 
 def test_compare_errors(tmp_path):

@@ -204,11 +204,12 @@ class Prepared:
 
 
 def prepare(dataset: str | Path | object, cfg: Config, ablation: Ablation = Ablation(), vo_path: Path | None = None,
-            progress: Callable[[float], None] | None = None) -> Prepared:
+            progress: Callable[[float], None] | None = None, on_frame=None) -> Prepared:
     """Read the dataset (when given a path) and get its VO: from ``vo_path`` (``fusion vo``'s folder or
     file), else from a ``fusion vo`` output of this dataset in ``<dataset>-vo`` computed from the same frames
     and ``vo`` config (:func:`fusion.tools.vo_run.find_vo_output`), else computed when the dataset has a
-    camera. ``Prepared.vo_how`` says which."""
+    camera. ``Prepared.vo_how`` says which. ``on_frame``: passed to :func:`fusion.tools.vo_run.run_vo` when the
+    VO runs here (a Rerun recording's camera frames and tracks; nothing is collected without it)."""
     from fusion.tools.dataset import SensorKind, read_dataset
 
     ds = read_dataset(dataset, cfg.validation) if isinstance(dataset, (str, Path)) else dataset
@@ -229,7 +230,7 @@ def prepare(dataset: str | Path | object, cfg: Config, ablation: Ablation = Abla
             how = (f"VO: {len(vo)} measurements from {src}" if vo_path is not None else
                    f"VO: reusing {src} ({len(vo)} measurements; fusion vo output of these frames, same vo config)")
         else:
-            res, _ = run_vo(ds, cfg.vo, progress=progress)
+            res, _ = run_vo(ds, cfg.vo, progress=progress, on_frame=on_frame)
             vo, quality = tuple(res.measurements), res.quality
             how = (f"VO: computed on {cam} ({len(quality)} frames, {len(vo)} measurements); {why}"
                    + (f"; `fusion vo {ds.root} --out {default_vo_dir(ds.root)}` once and later runs reuse it"
