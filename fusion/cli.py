@@ -1154,7 +1154,7 @@ def stream(
             if gt is not None:
                 log.ground_truth(gt)
             for k, (name, f) in enumerate(((f"{estimator.value}-filtered", "filtered.tum"), (final, "trajectory.tum"))):
-                if (out / f).is_file() and (out / f).stat().st_size:
+                if name != "none" and (out / f).is_file() and (out / f).stat().st_size:
                     log.tum_path(name, out / f, k)
     if rerun is not None:
         typer.echo(f"wrote {rerun}")

@@ -192,6 +192,23 @@ def test_stream_auth_failure_is_one_line(server, clip, tmp_path):
     assert r.returncode == 1 and "authentication refused" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_stream_logs_the_estimates_live_to_rerun(server, clip, tmp_path):
+    """`fusion stream --rerun FILE` (what --rerun-spawn shows in a viewer): each estimate message as it comes,
+    one every 0.1 s of data (the filtered.tum the server returns has every estimate), then the paths."""
+    from fusion.tools.rerun_log import count_rows, live_filter
+
+    out = tmp_path / "o"
+    r = subprocess.run([sys.executable, "-m", "fusion.cli", "stream", str(clip), "--url", server.url, "--token", TOKEN_A,
+                        "--speed", "max", "--final", "none", "--out", str(out), "--rerun", str(out / "live.rrd")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rows = count_rows(out / "live.rrd")
+    keep = live_filter()
+    t = np.loadtxt(out / "filtered.tum")[:, 0]
+    assert rows["/world/fixed-lag/live"] == sum(keep(x) for x in t) and rows["/world/fixed-lag/live"] > 100
+    assert rows["/world/fixed-lag-filtered/position"] == len(t) and rows["/world/ground_truth/position"] > 100
+
+
 # --------------------------------------------------------------------------------------------- equality
 def test_streamed_filtered_equals_offline_run_of_its_log(server, clip, reference, tmp_path):
     from fusion.client import stream_dataset
