@@ -7,10 +7,13 @@ has two cores), each in the README's order. A command that reads ../shared/data 
 recordings are absent (and so is every later command that reads what it would have written). Each
 command must exit 0 without a traceback and write what it names (`--out`, the converted dataset).
 
-Default-on. The README's commands were made cheaper to keep this near two minutes on two idle cores
-(the simulated drive 120 s instead of 600 s, the camera drive at 10 fps instead of 30); the longest chain
-is comma2k19's (convert, validate, info, two runs, the four-estimator comparison, the plot). Measured on
-the shared machine at a load average of ~18: see docs/benchmarks.md. `-m "not slow"` deselects it.
+Default-on. The README's commands were made cheaper (the simulated drive 120 s instead of 600 s, the
+camera drive at 10 fps instead of 30: 300 frames to render and track instead of 900) and the chains run
+two at a time; the longest chain is comma2k19's (convert, validate, info, two runs, the four-estimator
+comparison, the plot), then KITTI 00's isam2 run over 470 s. Measured on the shared 2-core machine at a
+load average of 18-28 (other sessions' suites running): 495 s (`pytest --durations`); the same commands
+one by one before these changes took about 660 s at a load of ~18 (the 30 fps camera simulation alone
+202 s). The two-minute aim on two idle cores could not be measured here. `-m "not slow"` deselects it.
 """
 
 from __future__ import annotations
