@@ -212,6 +212,8 @@ def validate(
     n = sum(len(s) for s in ds.recording.streams.values())
     typer.echo(f"{dataset}: valid ({len(ds.recording.streams)} streams, {n} samples"
                + (", ground truth" if ds.recording.ground_truth is not None else "") + ")")
+    for w in ds.warnings:
+        typer.echo(f"warning: {w}")
     notes, steps = _dataset_next_steps(dataset, ds, cfg)
     for m in notes:
         typer.echo(f"note: {m}")

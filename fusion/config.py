@@ -32,6 +32,9 @@ class ValidationConfig(_Model):
     min_alt_m: float = Field(-1000.0, description="lowest plausible ellipsoidal height [m]")
     max_alt_m: float = Field(20000.0, description="highest plausible ellipsoidal height [m]")
     max_issues: int = Field(20, ge=1, description="stop listing problems in one file after this many [count]")
+    plausibility: bool = Field(True, description="unit and plausibility checks at load (accelerometer unit from "
+                               "gravity, gyro unit from the GNSS course rate, wheel speed against the GNSS speed; "
+                               "fusion/tools/plausibility.py): a likely unit mistake is an error")
 
 
 class SyncConfig(_Model):
@@ -267,6 +270,10 @@ class GraphConfig(_Model):
     keyframe_rate_hz: float = Field(10.0, ge=0, description="keyframes on a fixed grid (0 = only at measurements) [Hz]")
     keyframe_at_gnss: bool = Field(True, description="a keyframe at each GNSS fix (else attached by preintegration)")
     keyframe_merge_s: float = Field(0.02, ge=0, description="drop a grid keyframe this close to a measurement keyframe [s]")
+    gnss_gate: bool = Field(True, description="gate each GNSS fix against the newest filtered estimate (predicted "
+                            "to the fix, its covariance plus the fix's) at sensors.gnss.gate_probability, with the "
+                            "EKF's re-open rule (ekf.max_consecutive_rejections, ekf.reopen_*): a jump is refused "
+                            "before the robust kernel has to weigh it")
     lag_s: float = Field(5.0, gt=0, description="fixed-lag: window length [s]")
     relinearize_rotation_rad: float = Field(0.1, gt=0, description="iSAM2: relinearise a pose whose rotation moved more [rad]")
     relinearize_position_m: float = Field(3.0, gt=0, description="... or whose position moved more [m]")

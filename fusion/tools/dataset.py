@@ -264,6 +264,7 @@ class Dataset:
     texts: dict[str, str] = field(default_factory=dict)  # extra text files to write (dest rel -> content)
     # files produced while writing (rendered images): each is called with the folder being written
     producers: list[Callable[[Path], None]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)  # the plausibility checks' warnings at load
 
     def records(self, vo=(), ablation=None):
         """Every record (:mod:`fusion.core.measurements`) in arrival order, on the master clock; ``vo``: camera
@@ -346,9 +347,14 @@ def read_dataset(root: str | Path, limits: ValidationConfig | None = None) -> Da
             issues.extend(exc.issues)
     if not issues:
         issues = _check_clocks(root, meta, streams, gt)
+    warnings: list[str] = []
+    if not issues and limits.plausibility:
+        from fusion.tools.plausibility import check_plausibility
+
+        issues, warnings = check_plausibility(root, meta, streams)
     if issues:
         raise DataError(issues)
-    return Dataset(meta, Recording(streams, gt), root)
+    return Dataset(meta, Recording(streams, gt), root, warnings=warnings)
 
 
 # Longest plausible median sample interval per kind [s]: beyond it the times are not seconds.

@@ -251,6 +251,7 @@ def run_prepared(p: Prepared, estimator: Estimator | str, *, transport: Transpor
         speed = p.cfg.graph.online_speed
     result = replay(p.records(), session, speed=speed, transport=transport, progress=progress, total=p.count(),
                     on_estimates=on_estimates)
+    result.notes += [f"plausibility: {w}" for w in getattr(p.ds, "warnings", ())]
     result.info.update({"dataset": p.ds.meta.name, "ablation": vars(p.ablation) | {"gnss_outages": list(p.ablation.gnss_outages)},
                         "vo_measurements": len(p.vo), "transport": {"delays_s": transport.delays_s,
                                                                      "jitter_s": transport.jitter_s},

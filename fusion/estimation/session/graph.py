@@ -22,6 +22,8 @@ from fusion.estimation.graph.smoother import Estimate as KeyframeEstimate
 from fusion.estimation.graph.smoother import GraphSmoother
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
+from fusion.estimation.models import chi2_gate
+from fusion.estimation.reopen import GnssReopen
 from fusion.estimation.result import Estimate, EstimateKind, RunResult, UpdateRecord
 from fusion.estimation.session.base import SessionBase, _Growing, doc_sigma_h, estimate_of
 from fusion.estimation.session.preprocess import (BodyVelReady, ChainStart, GnssReady, ImuReady, OrientationReady, Ready,
@@ -41,8 +43,37 @@ class GraphSession(SessionBase):
         self.filtered: list[KeyframeEstimate] = []
         self._left_seen = 0
         self._logged = 0  # entries of the smoother's factor_log already in self.updates
+        self._last_kf = None  # (t, p, v, R, doc covariance, velocity covariance) of the newest filtered estimate
+        self.reopen = GnssReopen.from_config(self.cfg.ekf, init.t)
+        self._gate = chi2_gate(self.cfg.sensors.gnss.gate_probability, 2)
         self.smoother = GraphSmoother(self.models, self.cfg, init, "isam2" if self.mode == "batch" else self.mode,
                                       self._on_keyframe, keep_graph=self.mode == "batch")
+
+    def _gnss_gate(self, item: GnssReady) -> bool:
+        """``graph.gnss_gate``: whether the fix passes the NIS gate against the newest filtered estimate,
+        predicted to the fix with its velocity (and the EKF's re-open rule after a lock-out). The refused ones
+        become update records (reason ``nis``)."""
+        last = self._last_kf
+        if not self.cfg.graph.gnss_gate or last is None:
+            return True
+        t0, p, v, R, cov, cov_v = last
+        dt = max(item.t - t0, 0.0)
+        ant = p + v * dt + R @ self.models.lever_arm_m
+        y = np.array([item.ned[1] - ant[1], item.ned[0] - ant[0]])  # east, north
+        sig = float(item.sigma_h)
+        var = np.array([cov[0, 0], cov[1, 1]]) + sig ** 2 + (np.array([cov_v[1, 1], cov_v[0, 0]]) + 1.0) * dt * dt
+        nis = float(y[0] ** 2 / var[0] + y[1] ** 2 / var[1])
+        ro = self.reopen
+        ok = nis <= self._gate
+        if not ok and ro.locked_out() and ro.decide(item.t, float(y[0]), float(y[1]), sig, float(cov[0, 0]),
+                                                      float(cov[1, 1])):
+            ok = True
+            self.notes.append(f"t={item.t:.2f}: {ro.rejected} GNSS fixes refused in a row, gate re-opened")
+        ro.result(item.t, ok, float(y[0]), float(y[1]), sig)
+        if not ok:
+            self.updates.append(UpdateRecord(item.t, "gnss", (float(y[0]), float(y[1])), nis, 2, False, "nis"))
+            self.monitor.gnss_verdict(item.t, False)
+        return ok
 
     def _speed_mps(self) -> float:
         if not self.filtered:
@@ -74,8 +105,10 @@ class GraphSession(SessionBase):
                 self.updates.append(UpdateRecord(item.t, "gnss", (), math.nan, 2, False, item.reason))
                 self.monitor.gnss_verdict(item.t, False)
                 return []
+            if not self._gnss_gate(item):
+                return self._estimates()
             sm.add_gnss(item.t, item.ned, item.sigma_h, item.sigma_v, time.perf_counter())
-            self.monitor.gnss_verdict(item.t, True)  # a robust kernel weighs it; no gate refuses it
+            self.monitor.gnss_verdict(item.t, True)  # a robust kernel weighs it
         elif isinstance(item, VoFixReady):
             if item.t > t_init:
                 sm.add_vo_position(item.t, item.ned, item.sigma[:2])
@@ -126,6 +159,9 @@ class GraphSession(SessionBase):
         R = e.pose.rotation().matrix()
         cov = doc_covariance(R, e.cov_pose, e.cov_vel, e.cov_pose_vel)
         h = self._assess(e.t, doc_sigma_h(cov)) if assess else self._health
+        if kind == EstimateKind.FILTERED and cov is not None and e.cov_vel is not None:
+            self._last_kf = (e.t, np.asarray(e.pose.translation(), float), np.asarray(e.velocity, float), R, cov,
+                             np.asarray(e.cov_vel, float))
         return estimate_of(e.t, kind, R, np.asarray(e.pose.translation()), np.asarray(e.velocity), cov, h)
 
     # ------------------------------------------------------------------------------------------ result
