@@ -1578,6 +1578,100 @@ def serve_kill9() -> None:
         print(f"  restart to /healthz (recovery replays the log): median {np.median(recov):.2f} s, max {max(recov):.2f} s")
 
 
+def _truth_errors(r, gt):
+    """Per trajectory: (t, horizontal error vector (N, 2) against the truth, horizontal 1-sigma or None)."""
+    out = {}
+    for k, tr in r.trajectories.items():
+        e = np.column_stack([tr.p_ned[:, i] - np.interp(tr.t, gt.stamp_s, gt.ned_p_body[:, i]) for i in (0, 1)])
+        s = None
+        if tr.doc_cov is not None and np.isfinite(tr.doc_cov[:, 0, 0]).all():
+            s = np.sqrt(np.maximum(tr.doc_cov[:, 0, 0], tr.doc_cov[:, 1, 1]))
+        out[k] = (tr.t, e, s)
+    return out
+
+
+FAULT_CASES = {  # name -> (faults, the sensor the health monitor should name or None, ablation); t0 = 200 s
+    "clean": ([], None, {}),
+    "no wheel": ([], None, {"no_wheel": True}),
+    "gnss_jump 1 km 5 s": ([{"kind": "gnss_jump", "t0_s": 200, "t1_s": 205, "offset_ned_m": [1000, 0, 0]}], None, {}),
+    "gnss_freeze 30 s": ([{"kind": "gnss_freeze", "t0_s": 200, "t1_s": 230}], "gnss0", {}),
+    "wheel_stuck 60 s": ([{"kind": "wheel_stuck", "t0_s": 200, "t1_s": 260}], "wheel0", {}),
+    "wheel_slip +30 % 30 s": ([{"kind": "wheel_slip", "t0_s": 200, "t1_s": 230, "slip_ratio": 0.3}], "wheel0", {}),
+    "imu_spike 50 m/s^2 0.05 s": ([{"kind": "imu_spike", "t0_s": 200, "t1_s": 200.05, "magnitude": 50}], None, {}),
+    "clock_jump gnss0 +0.2 s": ([{"kind": "clock_jump", "t0_s": 200, "t1_s": 600, "sensor": "gnss0", "clock_s": 0.2}],
+                                None, {}),
+    "clock_offset wheel0 0.1 s": ([{"kind": "clock_offset", "t0_s": 0, "t1_s": 600, "sensor": "wheel0",
+                                    "clock_s": 0.1}], None, {}),
+}
+
+
+@case
+def faults() -> None:
+    """Fault table (docs/faults.md): each fault on a simulated urban loop (FAULTS_DURATION_S, default 600 s),
+    EKF and isam2: ATE against the clean run, the largest horizontal error in sigmas, when health.csv named the
+    sensor; comma2k19 with GNSS cut for 20 s: the wheel + IMU drift at the end of the cut."""
+    from fusion.config import Config
+    from fusion.estimation.inputs import Ablation
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.pipeline import run_dataset
+
+    dur = float(os.environ.get("FAULTS_DURATION_S", "600"))
+    only = os.environ.get("FAULTS_ONLY", "")
+    cfg = Config()
+    ref: dict[str, float] = {}
+    print(f"  urban loop {dur:g} s, seed 3, faults at 200 s; ATE = SE(3)-aligned RMSE; max z = largest horizontal "
+          "error / 1-sigma (larger axis) from 195 s on")
+    for name, (faults, sensor, ab) in FAULT_CASES.items():
+        if only and name not in ("clean", "no wheel") and only not in name:
+            continue
+        ds, _ = simulate(load_scenario("urban-loop", {"duration_s": dur, "faults": faults}), 3)
+        gt = ds.recording.ground_truth
+        for est in ("ekf", "isam2"):
+            r = run_dataset(ds, est, cfg, ablation=Ablation(**ab))
+            ates = {k: v["ate"]["rmse"] for k, v in r.metrics.items()}
+            errs = _truth_errors(r, gt)
+            parts = []
+            for k, a in ates.items():
+                tkey = "ekf" if k == "ekf" else ("filtered" if k.endswith("filtered") else "smoothed")
+                t, e, sg = errs[tkey]
+                m = t >= 195.0
+                z = float(np.max(np.hypot(e[m, 0], e[m, 1]) / sg[m])) if sg is not None and m.any() else float("nan")
+                if name == "clean":
+                    ref[k] = a
+                if name == "no wheel":
+                    ref[k + " no wheel"] = a
+                base = ref.get(k + " no wheel" if name.startswith("wheel_stuck") else k, float("nan"))
+                parts.append(f"{k} ATE {a:.3f} m ({a / base:.2f}x {'no-wheel' if name.startswith('wheel_stuck') else 'clean'})"
+                             f", max z {z:.2f}")
+            det = ""
+            if sensor is not None:
+                ev = [h.t for h in r.health if any(x.startswith(f"{sensor} EXCLUDED") for x in h.events) and h.t >= 200]
+                det = f"; {sensor} EXCLUDED after {ev[0] - 200:.2f} s" if ev else f"; {sensor} never EXCLUDED"
+            print(f"  {name:28s} {est:5s}: " + "; ".join(parts) + det, flush=True)
+    comma = _shared() / "comma2k19_example1"
+    if not comma.is_dir():
+        print("  comma2k19: not found")
+        return
+    from fusion.tools.convert import convert
+
+    ds, _ = convert("comma2k19", comma)
+    if True:
+        gt = ds.recording.ground_truth
+        imu0 = float(ds.recording.first("imu").stamp_s[0])
+        for a in (20.0, 30.0):
+            for est in ("ekf", "isam2"):
+                r = run_dataset(ds, est, cfg, ablation=Ablation(gnss_outages=((a, a + 20.0),)))
+                for key, (t, e, _) in _truth_errors(r, gt).items():
+                    if key == "smoothed":
+                        continue  # the smoother uses the fixes after the cut
+                    i0, i1 = np.searchsorted(t, imu0 + a), np.searchsorted(t, imu0 + a + 20.0) - 1
+                    d = e[i1] - e[i0]
+                    print(f"  comma2k19 GNSS cut {a:g}-{a + 20:g} s, {est} {key}: horizontal drift at the end of the "
+                          f"cut {float(np.hypot(*d)):.2f} m (error {float(np.hypot(*e[i0])):.2f} m at its start, "
+                          f"{float(np.hypot(*e[i1])):.2f} m at its end)", flush=True)
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "

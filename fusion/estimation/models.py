@@ -130,7 +130,8 @@ def chi2_gate(probability: float, dof: int) -> float:
     return float(chi2.ppf(probability, dof))
 
 
-def modelling_differences(cfg: SensorsConfig, setup, ekf_wheel_rate_hz: float = 2.0) -> list[dict[str, str]]:
+def modelling_differences(cfg: SensorsConfig, setup, ekf_wheel_rate_hz: float = 2.0,
+                          graph_gnss_gate: bool = True) -> list[dict[str, str]]:
     """How each sensor the run has is modelled by the EKF and by the graph, where the two differ (rows of
     the measurement, gate or robust kernel, rate, clone). Every estimator gets the same records; this is
     what remains different (``fusion compare`` lists it in the report)."""
@@ -140,7 +141,9 @@ def modelling_differences(cfg: SensorsConfig, setup, ekf_wheel_rate_hz: float = 
         down = "down too (altitude)" if g.use_altitude else "north/east (down: 1 km sigma)"
         out.append({"sensor": "gnss", "ekf": f"east/north rows, chi-square gate p={g.gate_probability:g}, "
                     "covariance re-opened after refusals in a row",
-                    "graph": f"{down}, robust kernel {g.robust} k={g.robust_k:g}, no gate"})
+                    "graph": f"{down}, robust kernel {g.robust} k={g.robust_k:g}, "
+                    + (f"chi-square gate p={g.gate_probability:g} against the newest filtered estimate, re-opened "
+                       "as the EKF's" if graph_gnss_gate else "no gate")})
     if setup.wheel_id is not None and cfg.wheel.enabled:
         out.append({"sensor": "wheel speed", "ekf": f"at most {ekf_wheel_rate_hz:g} Hz, scale as extra sigma "
                     f"({cfg.wheel.scale_sigma:g} x speed), gate p={cfg.wheel.gate_probability:g}",

@@ -506,6 +506,24 @@ def _report(comp: Comparison, inputs: Inputs, cfg: Config, gt: GroundTruth | Non
     if any(v > 0 for v in unaided.values()):
         rep.paragraph("Unaided (DEAD_RECKONING, no absolute position): " + ", ".join(
             f"{e} {v:.1f} s of {comp.runs[e].timing.get('data_s', float('nan')):.1f} s" for e, v in unaided.items()))
+    events = [[e, float(rel(h.t)), ev] for e, r in comp.runs.items() for h in r.health for ev in h.events]
+    if events:
+        rep.heading("Sensor exclusions and re-admissions")
+        rep.paragraph("The health monitor excludes a sensor whose measurements fail a check (a position repeated "
+                      "while moving, a wheel speed stuck at zero or inconsistent with the GNSS speed, ...); no "
+                      "estimator applies it until it is re-admitted (health.csv, columns sensor and events).")
+        rep.table(["estimator", "t [s]", "event"], events)
+    warn: dict[str, dict[str, float]] = {}
+    for e, r in comp.runs.items():  # each observability warning: the time it was current (rows hold until the next)
+        rows = r.health
+        for h, nxt in zip(rows, rows[1:] + rows[-1:]):
+            for w in h.warnings:
+                key = w.split(":")[0]
+                warn.setdefault(e, {})[key] = warn.get(e, {}).get(key, 0.0) + max(nxt.t - h.t, 0.0)
+    if warn:
+        rep.heading("Observability warnings")
+        rep.paragraph("What the data leaves unobservable, and for how long (health.csv, column warnings).")
+        rep.table(["estimator", "warning", "time s"], [[e, k, v] for e, d in warn.items() for k, v in d.items()])
     modelling = next((r.info.get("modelling") for r in comp.runs.values() if r.info.get("modelling")), None)
     if modelling:
         rep.heading("How each estimator models the sensors")

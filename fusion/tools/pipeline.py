@@ -255,7 +255,8 @@ def run_prepared(p: Prepared, estimator: Estimator | str, *, transport: Transpor
     result.info.update({"dataset": p.ds.meta.name, "ablation": vars(p.ablation) | {"gnss_outages": list(p.ablation.gnss_outages)},
                         "vo_measurements": len(p.vo), "transport": {"delays_s": transport.delays_s,
                                                                      "jitter_s": transport.jitter_s},
-                        "modelling": modelling_differences(p.cfg.sensors, session.setup)})
+                        "modelling": modelling_differences(p.cfg.sensors, session.setup, p.cfg.ekf.wheel_rate_hz,
+                                                           p.cfg.graph.gnss_gate)})
     gt = p.ds.recording.ground_truth
     if gt is not None:
         from fusion.tools.outputs import evaluate_result

@@ -21,7 +21,7 @@ from fusion.estimation.init import InitialState, initial_state_from
 from fusion.estimation.inputs import BodyVo, GnssObs, VoDisplacement
 from fusion.estimation.models import SensorModels
 from fusion.estimation.result import Estimate, EstimateKind, Health, HealthState, RunResult, UpdateRecord
-from fusion.estimation.session.health import HealthLog, HealthMonitor
+from fusion.estimation.session.health import HealthLog, HealthMonitor, Observability
 from fusion.estimation.session.preprocess import (BodyVelReady, ChainStart, GnssReady, ImuReady, OrientationReady,
                                                   Preprocessor, Ready, VoFixReady, WheelReady, ready_time)
 from fusion.estimation.session.setup import SensorSetup
@@ -89,6 +89,10 @@ class SessionBase:
                             "vo": "vo" if setup.camera_id else None, "orientation": setup.orientation_id,
                             "body_velocity": setup.body_velocity_id}
         self._updates_seen = 0
+        self.obs = Observability(self.monitor, has_vo=setup.camera_id is not None and cfg.sensors.vo.enabled,
+                                 wheel_id=setup.wheel_id,
+                                 has_orientation=setup.orientation_id is not None or setup.body_velocity_id is not None,
+                                 use_altitude=cfg.sensors.gnss.use_altitude)
         self._wheel_mps = math.nan  # the last wheel speed applied
         self.health_log = HealthLog(cfg.health.row_interval_s)
         self.updates: list[UpdateRecord] = []
@@ -184,8 +188,10 @@ class SessionBase:
         if isinstance(item, ImuReady):
             self._last_imu_t = max(self._last_imu_t, item.t)
             m.check_imu(self.setup.imu_id, item.t, item.accel, item.gyro)
+            self.obs.imu(item.t, item.gyro, item.accel)
         elif isinstance(item, GnssReady):
             m.gnss_seen(item.t)
+            self.obs.gnss(not item.course_is_chord and math.isfinite(item.course_rad))
         elif isinstance(item, WheelReady):
             m.sensor_seen(self.setup.wheel_id, item.t)
         elif isinstance(item, (VoDisplacement, VoFixReady)) or (isinstance(item, ChainStart) and item.source == "vo_position"):
@@ -326,6 +332,8 @@ class SessionBase:
             if name is not None and u.reason not in ("frozen", "stuck", "inconsistent", "excluded", "late", "duplicate"):
                 m.sensor_update(name, u.accepted, u.nis, u.dof)
         self._updates_seen = len(ups)
+        self.obs.estimates_height = self.estimator != "ekf"
+        self.obs.update(t, self._speed_mps())
         h = m.assess(t, sigma_h)
         self._health = h
         self.health_log.add(h)

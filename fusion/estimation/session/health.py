@@ -365,7 +365,93 @@ class HealthLog:
 
     def add(self, h: Health) -> None:
         key = (h.state, tuple(_NUMBER.sub("#", r) for r in h.reasons),  # "gnss stale 4.2 s" stays one row
-               tuple((s.name, s.state, _NUMBER.sub("#", s.reason)) for s in h.sensors), h.warnings)
+               tuple((s.name, s.state, _NUMBER.sub("#", s.reason)) for s in h.sensors),
+               tuple(_NUMBER.sub("#", w) for w in h.warnings))
         if key != self._key or h.events or h.t - self.rows[-1].t >= self.every:
             self.rows.append(h)
             self._key = key
+
+
+class Observability:
+    """Observability warnings (no IO), published through :meth:`HealthMonitor.set_warning`:
+
+    - ``heading``: unobservable at standstill (speed below 0.5 m/s for 5 s), weak while driving straight
+      (yaw under 5 deg over the last 20 s) when the GNSS reports no course, unobservable with neither GNSS nor
+      an orientation sensor;
+    - ``accel_bias``: the horizontal accelerometer bias is unobservable without attitude excitation (the
+      heading changed less than 30 deg over the last 60 s: the bias cannot be told from a tilt);
+    - ``scale``: a monocular VO's scale is unobservable with no metric aid current (GNSS, wheel speed,
+      body velocity);
+    - ``vertical``: the height is unobservable without altitude aiding (no GNSS altitude used).
+    """
+
+    _BIN_S = 1.0
+
+    def __init__(self, monitor: HealthMonitor, *, has_vo: bool, wheel_id: str | None, has_orientation: bool,
+                 use_altitude: bool, estimates_height: bool = True) -> None:
+        self.m = monitor
+        self.has_vo, self.wheel_id, self.has_orientation = has_vo, wheel_id, has_orientation
+        self.use_altitude, self.estimates_height = use_altitude, estimates_height
+        self.bins: deque = deque(maxlen=61)  # (bin start, yaw change in the bin [rad])
+        self._bin_t = -math.inf
+        self._yaw = 0.0
+        self._last_imu = -math.inf
+        self.still_since = math.nan
+        self.gnss_course = False  # the GNSS reported a receiver course (not a chord)
+
+    def imu(self, t: float, gyro, accel) -> None:
+        if not math.isfinite(self._last_imu):
+            self._last_imu = t
+            self._bin_t = t
+            return
+        dt = t - self._last_imu
+        self._last_imu = t
+        if not 0 < dt < 1.0:
+            return
+        ax, ay, az = float(accel[0]), float(accel[1]), float(accel[2])
+        n = math.sqrt(ax * ax + ay * ay + az * az) or 1.0
+        self._yaw += (float(gyro[0]) * ax + float(gyro[1]) * ay + float(gyro[2]) * az) / n * dt  # about gravity
+        if t - self._bin_t >= self._BIN_S:
+            self.bins.append((self._bin_t, self._yaw))
+            self._yaw = 0.0
+            self._bin_t = t
+
+    def gnss(self, has_receiver_course: bool) -> None:
+        self.gnss_course = self.gnss_course or has_receiver_course
+
+    def _turned(self, seconds: float) -> float | None:
+        """|yaw change| over the last ``seconds`` [rad]; None before that much data."""
+        if len(self.bins) * self._BIN_S < seconds:
+            return None
+        k = int(seconds / self._BIN_S)
+        return abs(sum(y for _, y in list(self.bins)[-k:]))
+
+    def update(self, t: float, speed_mps: float) -> None:
+        m = self.m
+        gnss_ok = m.has_gnss and t - m.last_gnss_ok <= 2.0
+        if math.isfinite(speed_mps) and speed_mps < 0.5:
+            if not math.isfinite(self.still_since):
+                self.still_since = t
+        else:
+            self.still_since = math.nan
+        heading = None
+        if not m.has_gnss and not self.has_orientation:
+            heading = "heading unobservable: no GNSS and no orientation sensor (from the initial heading only)"
+        elif math.isfinite(self.still_since) and t - self.still_since >= 5.0 and not self.has_orientation:
+            heading = f"heading unobservable: standstill {t - self.still_since:.0f} s"
+        else:
+            turned = self._turned(20.0)
+            if turned is not None and turned < math.radians(5) and not self.gnss_course and not self.has_orientation \
+                    and math.isfinite(speed_mps) and speed_mps >= 0.5:
+                heading = "heading weakly observable: straight driving without GNSS course"
+        m.set_warning("heading", heading)
+        turned = self._turned(60.0)
+        m.set_warning("accel_bias", "accelerometer bias unobservable: heading changed "
+                      f"{math.degrees(turned):.0f} deg in 60 s (no attitude excitation)"
+                      if turned is not None and turned < math.radians(30) else None)
+        metric = gnss_ok or (self.wheel_id is not None and not m.excluded(self.wheel_id))
+        m.set_warning("scale", "monocular VO scale unobservable: no GNSS or wheel speed"
+                      if self.has_vo and not metric else None)
+        m.set_warning("vertical", None if self.use_altitude and gnss_ok else
+                      ("vertical unobservable: no altitude aiding (height held)" if self.estimates_height else
+                       "vertical not estimated: the EKF holds the initial height"))
