@@ -1590,7 +1590,13 @@ def _truth_errors(r, gt):
     return out
 
 
-FAULT_CASES = {  # name -> (faults, the sensor the health monitor should name or None, ablation); t0 = 200 s
+def _fault_cases(t0: float, dur: float) -> dict:
+    """name -> (faults, the sensor the health monitor should name or None, ablation); every fault at ``t0``."""
+    return {k: ([{**f, "t0_s": f["t0_s"] - 200 + t0, "t1_s": min(f["t1_s"] - 200 + t0, dur)}
+                 if f["t0_s"] else {**f, "t1_s": dur} for f in fs], s, ab) for k, (fs, s, ab) in FAULT_CASES.items()}
+
+
+FAULT_CASES = {  # name -> (faults, the sensor the health monitor should name or None, ablation); at 200 s
     "clean": ([], None, {}),
     "no wheel": ([], None, {"no_wheel": True}),
     "gnss_jump 1 km 5 s": ([{"kind": "gnss_jump", "t0_s": 200, "t1_s": 205, "offset_ned_m": [1000, 0, 0]}], None, {}),
@@ -1607,7 +1613,7 @@ FAULT_CASES = {  # name -> (faults, the sensor the health monitor should name or
 
 @case
 def faults() -> None:
-    """Fault table (docs/faults.md): each fault on a simulated urban loop (FAULTS_DURATION_S, default 600 s),
+    """Fault table (docs/faults.md): each fault at mid-drive on a simulated urban loop (FAULTS_DURATION_S, default 600 s),
     EKF and isam2: ATE against the clean run, the largest horizontal error in sigmas, when health.csv named the
     sensor; comma2k19 with GNSS cut for 20 s: the wheel + IMU drift at the end of the cut."""
     from fusion.config import Config
@@ -1617,12 +1623,13 @@ def faults() -> None:
     from fusion.tools.pipeline import run_dataset
 
     dur = float(os.environ.get("FAULTS_DURATION_S", "600"))
+    t0 = 0.5 * dur
     only = os.environ.get("FAULTS_ONLY", "")
     cfg = Config()
     ref: dict[str, float] = {}
-    print(f"  urban loop {dur:g} s, seed 3, faults at 200 s; ATE = SE(3)-aligned RMSE; max z = largest horizontal "
-          "error / 1-sigma (larger axis) from 195 s on")
-    for name, (faults, sensor, ab) in FAULT_CASES.items():
+    print(f"  urban loop {dur:g} s, seed 3, faults at {t0:g} s; ATE = SE(3)-aligned RMSE; max z = largest horizontal "
+          f"error / 1-sigma (larger axis) from {t0 - 5:g} s on")
+    for name, (faults, sensor, ab) in _fault_cases(t0, dur).items():
         if only and name not in ("clean", "no wheel") and only not in name:
             continue
         ds, _ = simulate(load_scenario("urban-loop", {"duration_s": dur, "faults": faults}), 3)
@@ -1635,7 +1642,7 @@ def faults() -> None:
             for k, a in ates.items():
                 tkey = "ekf" if k == "ekf" else ("filtered" if k.endswith("filtered") else "smoothed")
                 t, e, sg = errs[tkey]
-                m = t >= 195.0
+                m = t >= t0 - 5.0
                 z = float(np.max(np.hypot(e[m, 0], e[m, 1]) / sg[m])) if sg is not None and m.any() else float("nan")
                 if name == "clean":
                     ref[k] = a
@@ -1646,8 +1653,8 @@ def faults() -> None:
                              f", max z {z:.2f}")
             det = ""
             if sensor is not None:
-                ev = [h.t for h in r.health if any(x.startswith(f"{sensor} EXCLUDED") for x in h.events) and h.t >= 200]
-                det = f"; {sensor} EXCLUDED after {ev[0] - 200:.2f} s" if ev else f"; {sensor} never EXCLUDED"
+                ev = [h.t for h in r.health if any(x.startswith(f"{sensor} EXCLUDED") for x in h.events) and h.t >= t0]
+                det = f"; {sensor} EXCLUDED after {ev[0] - t0:.2f} s" if ev else f"; {sensor} never EXCLUDED"
             print(f"  {name:28s} {est:5s}: " + "; ".join(parts) + det, flush=True)
     comma = _shared() / "comma2k19_example1"
     if not comma.is_dir():

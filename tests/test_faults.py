@@ -1,0 +1,194 @@
+"""The fault table (docs/faults.md): each fault's bound, on a shared 45 s simulated urban loop, for the EKF
+and isam2 (smoothed and filtered), against the simulator's truth; the per-sensor health API; the gate
+re-open rule; the unit checks at load; comma2k19 with GNSS cut for 20 s."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fusion.config import Config
+from fusion.estimation.inputs import Ablation
+from fusion.estimation.reopen import GnssReopen
+from fusion.estimation.result import SensorState
+from fusion.estimation.session.health import HealthMonitor
+from fusion.sim.config import load_scenario
+from fusion.sim.simulate import simulate
+from fusion.tools.pipeline import run_dataset
+
+DUR, T0 = 45.0, 18.0  # drive length; every fault starts at T0 (the estimators start at about 9.5 s)
+ESTIMATORS = ("ekf", "isam2")
+_CACHE: dict = {}
+
+
+def _drive(name: str, faults: list, ablation: Ablation = Ablation()):
+    """(dataset, {estimator: RunResult}) of the shared drive with ``faults`` (cached per name)."""
+    if name not in _CACHE:
+        ds, _ = simulate(load_scenario("urban-loop", {"duration_s": DUR, "faults": faults}), 1)
+        _CACHE[name] = ds, {e: run_dataset(ds, e, Config(), ablation=ablation) for e in ESTIMATORS}
+    return _CACHE[name]
+
+
+def _ate(runs) -> dict[str, float]:
+    return {k: v["ate"]["rmse"] for r in runs.values() for k, v in r.metrics.items()}
+
+
+def _max_z(r, gt, t_from: float) -> dict[str, float]:
+    """Largest horizontal error (against the truth, no alignment) in 1-sigmas (larger axis) from ``t_from``."""
+    out = {}
+    for k, tr in r.trajectories.items():
+        if tr.doc_cov is None:
+            continue
+        m = tr.t >= t_from
+        e = np.hypot(*[tr.p_ned[m, i] - np.interp(tr.t[m], gt.stamp_s, gt.ned_p_body[:, i]) for i in (0, 1)])
+        s = np.sqrt(np.maximum(tr.doc_cov[m, 0, 0], tr.doc_cov[m, 1, 1]))
+        out[k] = float(np.max(e / s))
+    return out
+
+
+def _excluded_at(r, sensor: str, t_from: float) -> float:
+    ev = [h.t for h in r.health if h.t >= t_from and any(x.startswith(f"{sensor} EXCLUDED") for x in h.events)]
+    return ev[0] if ev else math.inf
+
+
+def test_gnss_jump_of_1_km_for_5_s_is_refused_by_every_estimator():
+    _, clean = _drive("clean", [])
+    ds, runs = _drive("jump", [{"kind": "gnss_jump", "t0_s": T0, "t1_s": T0 + 5, "offset_ned_m": [1000, 0, 0]}])
+    gt = ds.recording.ground_truth
+    a0, a1 = _ate(clean), _ate(runs)
+    for k in a1:  # the refused fixes are a 5 s GNSS gap in 35 s of estimation (docs/faults.md)
+        assert a1[k] <= 1.25 * a0[k], (k, a1[k], a0[k])
+    for e, r in runs.items():
+        for k, z in _max_z(r, gt, T0 - 5).items():
+            assert z <= 3.0, (e, k, z)
+        refused = [u for u in r.updates if u.sensor == "gnss" and T0 <= u.t < T0 + 5 and not u.accepted]
+        assert len(refused) >= 45, e  # every jumped fix (10 Hz) refused, none re-opened to
+
+
+def test_gnss_freeze_is_excluded_within_3_s_and_readmitted():
+    _, clean = _drive("clean", [])
+    ds, runs = _drive("freeze", [{"kind": "gnss_freeze", "t0_s": T0, "t1_s": T0 + 15}])
+    a0, a1 = _ate(clean), _ate(runs)
+    for e, r in runs.items():
+        t_ex = _excluded_at(r, "gnss0", T0)
+        assert t_ex - T0 <= 3.0, (e, t_ex)
+        back = [h.t for h in r.health if any(x.startswith("gnss0 re-admitted") for x in h.events)]
+        assert back and T0 + 15 <= back[0] <= T0 + 16, (e, back)
+        assert not [u for u in r.updates if u.sensor == "gnss" and t_ex <= u.t < T0 + 15 and u.accepted]
+    for k in a1:  # a 15 s outage in effect: bounded, not within 20 % of clean (docs/faults.md)
+        assert a1[k] <= 2.5 * a0[k], (k, a1[k], a0[k])
+
+
+def test_wheel_stuck_at_zero_is_excluded_within_2_s():
+    _, nowheel = _drive("no wheel", [], Ablation(no_wheel=True))
+    ds, runs = _drive("stuck", [{"kind": "wheel_stuck", "t0_s": T0, "t1_s": T0 + 20}])
+    a0, a1 = _ate(nowheel), _ate(runs)
+    for k in a1:
+        assert a1[k] <= 1.10 * a0[k], (k, a1[k], a0[k])
+    for e, r in runs.items():
+        assert _excluded_at(r, "wheel0", T0) - T0 <= 2.0, e
+        applied = [u for u in r.updates if u.sensor == "wheel" and T0 <= u.t < T0 + 20 and u.accepted]
+        assert not applied, e  # a zero while moving is never applied, not even before the exclusion
+        rows = [h for h in r.health if T0 + 2 <= h.t < T0 + 20]
+        assert rows and all("wheel0" in [s.name for s in h.sensors if s.state == SensorState.EXCLUDED] for h in rows)
+
+
+def test_wheel_slip_imu_spike_and_gnss_clock_jump_stay_bounded():
+    _, clean = _drive("clean", [])
+    ds, runs = _drive("mixed", [{"kind": "wheel_slip", "t0_s": T0, "t1_s": T0 + 6, "slip_ratio": 0.3},
+                                {"kind": "imu_spike", "t0_s": T0 + 10, "t1_s": T0 + 10.05, "magnitude": 50.0},
+                                {"kind": "clock_jump", "t0_s": T0 + 15, "t1_s": DUR, "sensor": "gnss0",
+                                 "clock_s": 0.2}])
+    gt = ds.recording.ground_truth
+    a0, a1 = _ate(clean), _ate(runs)
+    for k in a1:
+        assert a1[k] <= 1.5 * a0[k], (k, a1[k], a0[k])
+    for e, r in runs.items():
+        assert _excluded_at(r, "wheel0", T0) - T0 <= 2.0, e
+        for k, z in _max_z(r, gt, T0).items():
+            assert z <= 5.0, (e, k, z)
+
+
+def test_vo_loss_shows_in_the_health_and_the_ekf_goes_on():
+    """Synthetic camera VO (the renderer's stand-in) with a 6 s loss: the VO is SUSPECT (a gap) after it, the
+    estimate goes on with IMU + GNSS (EKF), and the error stays within the clean run's bound."""
+    from fusion.sim.vo import synthetic_vo
+
+    ds, _ = _drive("clean", [])
+    gt = ds.recording.ground_truth
+    rng = np.random.default_rng(0)
+    vo = tuple(synthetic_vo(gt, 10.0, 0.05, 1.0, rng, gaps=((T0, T0 + 6),)))
+    r = run_dataset(ds, "ekf", Config(), vo=vo)
+    assert sum(u.sensor == "vo" and u.accepted for u in r.updates) > 100
+    gap = [h for h in r.health if T0 + 6 <= h.t <= T0 + 10 and any(s.name == "vo" and "gap" in s.reason for s in h.sensors)]
+    assert gap, "the VO gap is not in the health records"
+    assert r.metrics["ekf"]["ate"]["rmse"] <= 1.5 * _ate(_drive("clean", [])[1])["ekf"]
+
+
+def test_health_api_set_sensor_events_and_rows():
+    mon = HealthMonitor(Config().health, True, ("wheel0",))
+    assert mon.sensor_state("imu1") == SensorState.OK and not mon.excluded("imu1")
+    assert mon.set_sensor("imu1", SensorState.EXCLUDED, "chi-square 41", 3.0)
+    assert not mon.set_sensor("imu1", SensorState.EXCLUDED, "chi-square 41", 3.1)  # no change, no event
+    h = mon.assess(3.2)
+    assert h.events == ("imu1 EXCLUDED: chi-square 41",) and mon.excluded("imu1")
+    assert [(s.name, s.state) for s in h.sensors] == [("imu1", SensorState.EXCLUDED)] and "imu1 excluded" in h.reasons
+    mon.set_sensor("imu1", SensorState.OK, "consistent again", 5.0)
+    h = mon.assess(5.1)
+    assert h.events == ("imu1 re-admitted: consistent again",) and not h.sensors
+    assert mon.assess(5.2).events == ()  # an event is in one record only
+
+
+def test_gate_reopen_rule_refuses_a_jump_and_reopens_on_a_consistent_drift():
+    ro = GnssReopen(max_rejections=3, consistent=3, k_sigma=3.0, v_err=2.0, a_err=0.5, t0=0.0)
+    for k in range(3):  # a 1 km jump: consistent with itself, implausible for the dead-reckoned track
+        assert not ro.decide(1.0 + 0.1 * k, 1000.0, 0.0, 1.0, 1.0, 1.0)
+        ro.result(1.0 + 0.1 * k, False, 1000.0, 0.0, 1.0)
+    assert not ro.decide(1.3, 1000.0, 0.0, 1.0, 1.0, 1.0)
+    ro = GnssReopen(3, 3, 3.0, 2.0, 0.5, 0.0)
+    for k in range(3):  # a filter 20 m off after a 20 s outage: plausible and consistent
+        ro.result(20.0 + 0.1 * k, False, 20.0 + 0.05 * k, 0.0, 1.0)
+    assert ro.decide(20.3, 20.2, 0.0, 1.0, 1.0, 1.0)
+    assert not ro.decide(20.3, 35.0, 0.0, 1.0, 1.0, 1.0)  # inconsistent with the previous refused ones
+
+
+def test_validate_names_an_accelerometer_declared_in_g_but_logged_in_m_s2(tmp_path):
+    from fusion.tools.dataset import write_dataset
+
+    ds, _ = _drive("clean", [])
+    root = write_dataset(ds, tmp_path / "ds")
+    meta = root / "dataset.yaml"
+    text = meta.read_text()
+    assert "accel_unit: m/s^2" in text
+    meta.write_text(text.replace("accel_unit: m/s^2", "accel_unit: g", 1))  # the numbers stay m/s^2
+    p = subprocess.run([sys.executable, "-m", "fusion.cli", "validate", str(root)], capture_output=True, text=True)
+    assert p.returncode == 1
+    assert "imu0.csv" in p.stderr and "declared in g" in p.stderr and "set accel_unit: m/s^2" in p.stderr
+
+
+@pytest.mark.realdata
+def test_comma2k19_with_gnss_cut_for_20_s():
+    """comma2k19 Example_1 with GNSS cut 20-40 s: the causal estimates' horizontal drift over the cut (the error
+    at its end minus at its start, against comma's reference): isam2-filtered within 2 m, the EKF within 5 m
+    (docs/faults.md)."""
+    from fusion.tools.convert import convert
+
+    from conftest import shared
+
+    ds, _ = convert("comma2k19", shared("comma2k19_example1"))
+    gt = ds.recording.ground_truth
+    t_imu = float(ds.recording.first("imu").stamp_s[0])
+    bounds = {"ekf": 5.0, "filtered": 2.0}
+    for est in ESTIMATORS:
+        r = run_dataset(ds, est, Config(), ablation=Ablation(gnss_outages=((20.0, 40.0),)))
+        for key, tr in r.trajectories.items():
+            if key not in bounds:
+                continue
+            e = np.column_stack([tr.p_ned[:, i] - np.interp(tr.t, gt.stamp_s, gt.ned_p_body[:, i]) for i in (0, 1)])
+            i0, i1 = np.searchsorted(tr.t, t_imu + 20.0), np.searchsorted(tr.t, t_imu + 40.0) - 1
+            drift = float(np.hypot(*(e[i1] - e[i0])))
+            assert drift <= bounds[key], (est, key, drift)
