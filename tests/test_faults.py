@@ -156,6 +156,11 @@ def test_health_api_set_sensor_events_and_rows():
     h = mon.assess(5.1)
     assert h.events == ("imu1 re-admitted: consistent again",) and not h.sensors
     assert mon.assess(5.2).events == ()  # an event is in one record only
+    for i in range(5):  # an accelerometer axis clipped: SUSPECT for 1 s, not excluded
+        mon.check_imu("imu0", 6.0 + 0.01 * i, [25.0, 0.0, -9.8], [0.0, 0.0, 0.0])
+    st = {s.name: s for s in mon.sensors_now(6.05)}
+    assert st["imu0"].state == SensorState.SUSPECT and "clipped at 25" in st["imu0"].reason
+    assert not mon.excluded("imu0") and "imu0" not in {s.name for s in mon.sensors_now(7.5)}
 
 
 def test_gate_reopen_rule_refuses_a_jump_and_reopens_on_a_consistent_drift():

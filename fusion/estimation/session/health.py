@@ -246,6 +246,12 @@ class HealthMonitor:
         repeating the same value ``health.clip_repeats`` samples in a row) make it SUSPECT for 1 s."""
         c = self.cfg
         tr = self._track(name)
+        a0, a1, a2, g0, g1, g2 = (float(accel[0]), float(accel[1]), float(accel[2]), float(gyro[0]), float(gyro[1]),
+                                  float(gyro[2]))
+        if max(abs(a0), abs(a1), abs(a2)) <= 19.6 and max(abs(g0), abs(g1), abs(g2)) <= 3.0:
+            if tr.clip:
+                tr.clip.clear()  # nothing near a range: the common case, cheap
+            return
         why = ""
         for k, (v, lim, big) in enumerate([(float(a), c.accel_saturation_mps2, 19.6) for a in accel]
                                           + [(float(w), c.gyro_saturation_radps, 3.0) for w in gyro]):
