@@ -990,6 +990,11 @@ def stream(
     final: Annotated[str, typer.Option(help="final smoothing at close: isam2, batch or none")] = "isam2",
     config: _CONFIG = None,
     reconnect_timeout: Annotated[float, typer.Option(help="give up after this long without a connection [s]")] = 60.0,
+    vo: Annotated[Optional[Path], typer.Option(help="send these VO measurements (a fusion vo output folder or its "
+                                                    "vo_measurements.csv); default: the dataset's fusion vo output "
+                                                    "when it has one, as fusion run finds it")] = None,
+    estimates_hz: Annotated[float, typer.Option(help="filtered estimates the server sends per second of sensor time "
+                                                     "(0: every one)")] = 10.0,
 ) -> None:
     """Stream a dataset to `fusion serve`, paced by sensor time; reconnects and resumes; writes the results."""
     import os
@@ -1010,12 +1015,15 @@ def stream(
             _fail(f"--speed {speed}: expected a positive number or 'max'")
     if final not in ("isam2", "batch", "none"):
         _fail(f"--final {final}: expected isam2, batch or none")
+    if not 0 <= estimates_hz <= 1000:
+        _fail(f"--estimates-hz {estimates_hz:g}: expected 0 .. 1000")
     overlay = yaml.safe_load(config.read_text()) if config is not None else {}
     load_config(config)  # the same checks as fusion run (one-line errors)
     tok = token or os.environ.get("FUSION_TOKEN")
     try:
         summary = stream_dataset(dataset, url, tok, out, speed=pace, estimator=estimator.value, final=final,
-                                 config=overlay, reconnect_timeout_s=reconnect_timeout)
+                                 config=overlay, reconnect_timeout_s=reconnect_timeout, vo_path=vo,
+                                 estimates_hz=estimates_hz)
     except ServiceError as exc:
         _fail(str(exc))
     p50, p99 = summary["ack_ms_p50"], summary["ack_ms_p99"]

@@ -84,6 +84,8 @@ def frames_of(records, frame_s: float = 0.1, max_records: int = 500) -> list[tup
 
 def setup_json(setup) -> dict:
     """A :class:`fusion.estimation.session.setup.SensorSetup` as the ``setup`` of ``POST /v1/sessions``."""
+    from fusion.core.frames import FRD_R_CAMOPT, rot_to_quat_wxyz
+
     d = setup.datum
     n = setup.imu_noise
     return {"name": setup.name, "imu_id": setup.imu_id,
@@ -91,7 +93,13 @@ def setup_json(setup) -> dict:
                 "accelerometer_noise_density", "accelerometer_random_walk", "gyroscope_noise_density",
                 "gyroscope_random_walk")},
             "gnss_id": setup.gnss_id, "gnss_lever_arm_m": list(setup.gnss_lever_arm_m), "wheel_id": setup.wheel_id,
-            "vo_position_id": setup.vo_position_id,
+            "vo_position_id": setup.vo_position_id, "camera_id": setup.camera_id,
+            "body_q_camera_wxyz": None if setup.camera_id is None or np.allclose(setup.body_R_cam, FRD_R_CAMOPT)
+            else [float(x) for x in rot_to_quat_wxyz(setup.body_R_cam)],
+            "orientation_id": setup.orientation_id,
+            "orientation_heading_reference": "magnetic" if setup.orientation_magnetic else "true",
+            "orientation_declination_deg": float(np.degrees(setup.declination_rad)),
+            "body_velocity_id": setup.body_velocity_id,
             "datum": None if d is None else {"lat_deg": d.lat_deg, "lon_deg": d.lon_deg, "alt_m": d.alt_m}}
 
 
@@ -130,9 +138,11 @@ class Client:
             raise ServiceError(f"{self.http_url}: cannot connect: {getattr(exc, 'reason', exc)}") from None
         return text if raw else json.loads(text)
 
-    def create_session(self, estimator: str = "fixed-lag", config: dict | None = None, setup: dict | None = None) -> str:
+    def create_session(self, estimator: str = "fixed-lag", config: dict | None = None, setup: dict | None = None,
+                       options: dict | None = None) -> str:
+        """``options``: further fields of the create request (``estimates_hz``)."""
         return self.request("POST", "/v1/sessions", {"estimator": estimator, "config": config or {},
-                                                      "setup": setup or {}})["session_id"]
+                                                      "setup": setup or {}, **(options or {})})["session_id"]
 
     def status(self, sid: str) -> dict:
         return self.request("GET", f"/v1/sessions/{sid}")
@@ -299,11 +309,37 @@ class Client:
         return msgpack.unpackb(raw, raw=False) if isinstance(raw, (bytes, bytearray)) else json.loads(raw)
 
 
+def existing_vo(ds, cfg, vo_path=None) -> tuple:
+    """The VO measurements ``fusion stream`` sends: from ``vo_path``, else the dataset's ``fusion vo`` output
+    (:func:`fusion.tools.vo_run.find_vo_output`, the rule of ``fusion run``), else its own ``vo/`` folder (a
+    session folder); never computed (the service takes no images)."""
+    from fusion.tools.dataset import SensorKind
+    from fusion.tools.pipeline import own_vo_dir
+
+    if not cfg.sensors.vo.enabled:
+        return ()
+    cams = [s for s in ds.meta.sensors if s.kind == SensorKind.CAMERA]
+    src = vo_path
+    if src is None and cams and ds.root is not None:
+        from fusion.tools.vo_run import find_vo_output
+
+        src = find_vo_output(ds, cfg.vo)[0]
+    if src is None and not cams:
+        src = own_vo_dir(ds)
+    if src is None:
+        return ()
+    from fusion.tools.vo_run import read_vo_measurements
+
+    return tuple(read_vo_measurements(src, cams[0].id if cams else "cam0"))
+
+
 def stream_dataset(dataset, url: str, token: str | None, out, *, speed: float | None = 1.0,
                    estimator: str = "fixed-lag", final: str = "isam2", config: dict | None = None,
-                   reconnect_timeout_s: float = 60.0, frame_s: float = 0.1, on_message=None) -> dict:
-    """``fusion stream``: replay ``dataset`` as live sensors, then close the session and write
-    ``filtered.tum``, ``trajectory.tum`` (the final smoothing) and ``stream.json`` into ``out``."""
+                   reconnect_timeout_s: float = 60.0, frame_s: float = 0.1, on_message=None, vo_path=None,
+                   estimates_hz: float = 10.0) -> dict:
+    """``fusion stream``: replay ``dataset`` (and its VO measurements: :func:`existing_vo`) as live sensors,
+    then close the session and write ``filtered.tum``, ``trajectory.tum`` (the final smoothing) and
+    ``stream.json`` into ``out``."""
     from pathlib import Path
 
     from fusion.config import Config
@@ -314,12 +350,11 @@ def stream_dataset(dataset, url: str, token: str | None, out, *, speed: float | 
 
     cfg = Config.model_validate(config or {})
     ds = read_dataset(dataset, cfg.validation)
-    p = Prepared(cfg, ds, (), None, Ablation(), dataset_datum(ds, cfg))  # no camera VO: the service takes no images
+    p = Prepared(cfg, ds, existing_vo(ds, cfg, vo_path), None, Ablation(), dataset_datum(ds, cfg))
     setup = p.setup()
-    frames = frames_of((r for r in p.records() if type(r).__name__ in ("ImuSample", "GnssFix", "WheelSpeed",
-                                                                         "VoPosition")), frame_s)
+    frames = frames_of((r for r in p.records() if type(r).__name__ != "CameraFrame"), frame_s)  # (no images)
     c = Client(url, token)
-    sid = c.create_session(estimator, config, setup_json(setup))
+    sid = c.create_session(estimator, config, setup_json(setup), {"estimates_hz": estimates_hz})
     stats = asyncio.run(c.stream(sid, frames, speed=speed, reconnect_timeout_s=reconnect_timeout_s,
                                  on_message=on_message))
     closed = c.close_session(sid, final)

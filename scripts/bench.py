@@ -1504,6 +1504,71 @@ def serve_load() -> None:
               f"mid-run - idle) / sessions")
 
 
+def _cpu_tree_s(pid: int) -> dict[int, float]:
+    """CPU time (user + system) [s] of a process and each of its descendants, by pid."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out, todo = {}, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            fields = open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()
+            out[p] = (int(fields[11]) + int(fields[12])) / tick
+            for task in os.listdir(f"/proc/{p}/task"):
+                todo += [int(c) for c in open(f"/proc/{p}/task/{task}/children").read().split()]
+        except (FileNotFoundError, ProcessLookupError, PermissionError):
+            continue
+    return out
+
+
+@case
+def serve_cpu() -> None:
+    """fusion serve: CPU-seconds per session-second of the server and of the estimator processes (fixed-lag, real time)."""
+    import json
+    import subprocess
+
+    src = _shared() / "comma2k19_example1"
+    if not src.exists():
+        print(f"  skipped: {src} not found (real IMU 100 Hz + GNSS 10 Hz drive needed)")
+        return
+    seconds = float(os.environ.get("BENCH_SERVE_SECONDS", "20"))
+    sessions = [int(x) for x in os.environ.get("BENCH_SERVE_CPU_SESSIONS", "1,4").split(",")]
+    rates = os.environ.get("BENCH_SERVE_CPU_HZ", "0,10").split(",")  # estimates_hz; 0: every filtered estimate
+    print(f"  data: comma2k19 Example_1 (IMU 104 Hz in 0.1 s frames + GNSS 10 Hz), {seconds:.0f} s per session at "
+          f"1x, fixed-lag, durability process; CPU = user + system time from /proc (meaningful on a loaded machine)"
+          f" between the load generator's first send and its last estimate")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
+                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        print(f"  {'sessions':>8s} {'estimates_hz':>12s} {'server cpu-s/s':>14s} {'worker cpu-s/s':>14s} "
+              f"{'total':>7s} {'est p99 ms':>10s}  (per session-second of data)")
+        for n in sessions:
+            for hz in rates:
+                port = _free_port()
+                proc, _ = _start_server(tmp / f"srv-{n}-{hz}", port)
+                try:
+                    cmd = [sys.executable, "-m", "fusion.service.loadgen", "--url", f"ws://127.0.0.1:{port}",
+                           "--token", _SERVE_TOKEN, "--dataset", str(tmp / "comma"), "--sessions", str(n),
+                           "--seconds", str(seconds), "--json", str(tmp / "load.json")]
+                    if hz != "default":
+                        cmd += ["--estimates-hz", hz]
+                    gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                    snaps = []
+                    for line in gen.stdout:
+                        if line.startswith("loadgen: stream"):
+                            snaps.append(_cpu_tree_s(proc.pid))
+                    gen.wait(600)
+                finally:
+                    _stop_server(proc)
+                res = json.loads((tmp / "load.json").read_text())
+                a, b = snaps[0], snaps[-1]
+                server = b[proc.pid] - a[proc.pid]
+                workers = sum(v - a.get(p, 0.0) for p, v in b.items() if p != proc.pid)
+                sess_s = n * res["data_wall_s"]
+                print(f"  {n:8d} {hz:>12s} {server / sess_s:14.4f} {workers / sess_s:14.4f} "
+                      f"{(server + workers) / sess_s:7.4f} {res['est_ms_p99']:10.1f}")
+
+
 @case
 def serve_kill9() -> None:
     """fusion serve: kill -9 mid-stream and restart, 20 trials: acked records lost, result equal to an uninterrupted run, recovery time."""

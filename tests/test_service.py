@@ -198,7 +198,7 @@ def test_streamed_filtered_equals_offline_run_of_its_log(server, clip, reference
     from fusion.tools.pipeline import run_dataset
 
     live = []
-    summary = stream_dataset(clip, server.url, TOKEN_A, tmp_path / "out", speed=None,
+    summary = stream_dataset(clip, server.url, TOKEN_A, tmp_path / "out", speed=None, estimates_hz=0,
                              on_message=lambda m: live.append(m) if m["type"] == "estimate" else None)
     assert summary["acked"] == summary["frames"] and summary["reconnects"] == 0
     folder = server.data_dir / "sessions" / summary["session_id"]
@@ -224,6 +224,78 @@ def test_streamed_filtered_equals_offline_run_of_its_log(server, clip, reference
         assert k in js
     code, text = _http(f"http://127.0.0.1:{server.port}/metrics", TOKEN_A)
     assert code == 200 and "fusion_fsyncs_total" in text and "fusion_ack_seconds_bucket" in text
+
+
+def test_streamed_session_with_vo_orientation_and_odometry_equals_offline_run_of_its_log(server, tmp_path):
+    """A simulated drive with AHRS orientation, odometry body velocity and relative VO (ideal measurements from
+    the ground truth with a covariance), streamed at 10 estimates/s: the session folder holds vo/ and the two
+    streams, and fusion run of it gives the streamed filtered output byte for byte."""
+    from dataclasses import replace
+
+    from fusion.client import stream_dataset
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.sim.vo import synthetic_vo
+    from fusion.tools.dataset import write_dataset
+    from fusion.tools.pipeline import run_dataset
+    from fusion.tools.vo_run import measurements_table
+
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 12.0, "ahrs": {"enabled": True},
+                                                  "odometry": {"enabled": True}}), 5)
+    root = write_dataset(ds, tmp_path / "sim")
+    cov = tuple(np.diag([np.radians(0.2) ** 2] * 3 + [0.03**2] * 3).ravel())
+    vo = [replace(m, covariance=cov) for m in synthetic_vo(ds.recording.ground_truth, 10.0, 0.1, 2.0,
+                                                           np.random.default_rng(0))]
+    (tmp_path / "vo").mkdir()
+    (tmp_path / "vo" / "vo_measurements.csv").write_text(measurements_table(vo))
+    live = []
+    summary = stream_dataset(root, server.url, TOKEN_A, tmp_path / "out", speed=None, vo_path=tmp_path / "vo",
+                             final="none", on_message=lambda m: live.append(m) if m["type"] == "estimate" else None)
+    assert summary["acked"] == summary["frames"] and summary["errors"] == 0
+    folder = server.data_dir / "sessions" / summary["session_id"]
+    assert {"orientation.csv", "body_velocity.csv"} <= {p.name for p in folder.iterdir()}
+    assert len((folder / "vo" / "vo_measurements.csv").read_text().splitlines()) == len(vo) + 1
+    offline = run_dataset(folder, "fixed-lag")  # finds DIR/vo by itself
+    assert offline.info["vo_measurements"] == len(vo)
+    off = offline.trajectories["filtered"]
+    offline.write(tmp_path / "offline")
+    assert (tmp_path / "out" / "filtered.tum").read_text() == (tmp_path / "offline" / "filtered.tum").read_text()
+    # 10 estimate messages per second of sensor time, each equal to the offline estimate at its time
+    t = np.array([m["t"] for m in live])
+    assert abs(len(t) - 10 * (off.t[-1] - off.t[0])) <= 3 and np.all(np.diff(t) >= 0.1 - 1e-6)
+    i = np.searchsorted(off.t, t)
+    np.testing.assert_array_equal(off.t[i], t)
+    np.testing.assert_allclose(np.array([m["p_ned"] for m in live]), off.p_ned[i], rtol=0, atol=1e-9)
+    # the VO was used: the same drive without it ends elsewhere
+    no_vo = run_dataset(folder, "fixed-lag", vo=())
+    assert np.abs(no_vo.trajectories["filtered"].p_ned[-1] - off.p_ned[-1]).max() > 1e-6
+
+
+def test_bad_records_of_the_new_types_name_the_field():
+    from fusion.config import ValidationConfig
+    from fusion.service.records import RecordError, decode
+
+    sensors = {"imu": "imu0", "camera": "cam0", "orientation": "ahrs0", "body_velocity": "odom0"}
+    lim = ValidationConfig()
+    vo = {"type": "vo", "stamp_from_s": 1.0, "stamp_s": 1.1, "c0_q_c1": [1, 0, 0, 0], "c0_t_c1": [0, 0, 1]}
+    bad = [({**vo, "c0_q_c1": [1, 0, 0]}, "c0_q_c1"), ({**vo, "c0_q_c1": [0.5, 0, 0, 0]}, "c0_q_c1"),
+           ({**vo, "stamp_from_s": 1.2}, "stamp_from_s"), ({**vo, "covariance": [1.0] * 35}, "covariance"),
+           ({**vo, "status": "great"}, "status"), ({**vo, "inlier_ratio": 2.0}, "inlier_ratio"),
+           ({**vo, "camera_id": "cam9"}, "camera_id"), ({"type": "vo_start"}, "stamp_s"),
+           ({"type": "orientation", "stamp_s": 1.0, "ned_q_body": [1, 1, 0, 0]}, "ned_q_body"),
+           ({"type": "orientation", "stamp_s": 1.0, "ned_q_body": [1, 0, 0, 0], "sigma_rpy_rad": [0, 0, -1]},
+            "sigma_rpy_rad"),
+           ({"type": "body_velocity", "stamp_s": 1.0, "body_v_mps": [1, "x", 0]}, "body_v_mps"),
+           ({"type": "body_velocity", "stamp_s": 1.0, "body_v_mps": [1, 0, 0], "sensor_id": "odom7"}, "sensor_id")]
+    for rec, field in bad:
+        with pytest.raises(RecordError) as e:
+            decode(rec, lim, sensors)
+        assert e.value.field == field, (rec, str(e.value))
+    with pytest.raises(RecordError, match="no orientation sensor"):
+        decode({"type": "orientation", "stamp_s": 1.0, "ned_q_body": [1, 0, 0, 0]}, lim, {"imu": "imu0"})
+    # a good one: the covariance is what vo_measurements.csv keeps (isotropic rotation and direction sigmas)
+    m = decode({**vo, "covariance": list(np.diag([1e-4] * 3 + [4e-4] * 3).ravel())}, lim, sensors)
+    assert np.allclose(np.diag(np.reshape(m.covariance, (6, 6))), [1e-4] * 3 + [4e-4] * 3, rtol=1e-8)
 
 
 # ----------------------------------------------------------------------------------------------- kill -9

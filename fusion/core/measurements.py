@@ -113,6 +113,15 @@ class VoMeasurement:
     camera_id: str = "cam0"
 
 
+def vo_covariance(sigma_rot_rad: float, sigma_dir_rad: float, c0_t_c1) -> tuple[float, ...]:
+    """The 6x6 covariance (row-major) that ``vo_measurements.csv`` holds: isotropic rotation ``sigma_rot_rad``
+    and a translation ``sigma_dir_rad`` per unit of ``|c0_t_c1|``; ``()`` (none) when ``sigma_rot_rad`` is NaN."""
+    if not np.isfinite(sigma_rot_rad):
+        return ()
+    n = np.linalg.norm(np.asarray(c0_t_c1, dtype=float))
+    return tuple(map(float, np.diag([sigma_rot_rad**2] * 3 + [(sigma_dir_rad * n) ** 2] * 3).ravel()))
+
+
 @dataclass(frozen=True, slots=True)
 class VoPosition:
     """An absolute position produced by an external visual odometry (as in the planetary-rover data)."""

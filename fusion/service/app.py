@@ -26,11 +26,11 @@ import msgpack
 from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
 from fastapi.responses import PlainTextResponse, Response
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from fusion.choices import Durability, Estimator
 from fusion.service import log as slog
-from fusion.tools.dataset import DatumMeta, ImuNoise
+from fusion.tools.dataset import DatumMeta, HeadingReference, ImuNoise
 from fusion.service.records import RecordError, decode
 
 log = logging.getLogger("fusion.serve")
@@ -104,13 +104,30 @@ class SetupIn(_In):
     gnss_lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     wheel_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]+$")
     vo_position_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]+$")
+    camera_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]+$")  # relative VO (vo, vo_start records)
+    # the camera's rotation to the body (FRD) frame, w x y z; None: a forward-looking optical camera
+    body_q_camera_wxyz: tuple[float, float, float, float] | None = None
+    orientation_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]+$")
+    orientation_heading_reference: HeadingReference = HeadingReference.TRUE
+    orientation_declination_deg: float = Field(0.0, ge=-180, le=180)  # east positive [deg]
+    body_velocity_id: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]+$")
     datum: DatumMeta | None = None
+
+    @field_validator("body_q_camera_wxyz")
+    @classmethod
+    def _unit(cls, q):
+        if q is not None and abs(math.sqrt(sum(x * x for x in q)) - 1.0) > 1e-6:
+            raise ValueError("body_q_camera_wxyz must be a unit quaternion")
+        return q
 
 
 class CreateIn(_In):
     estimator: Estimator = Estimator.FIXED_LAG
     config: dict = {}
     setup: SetupIn = SetupIn()
+    # filtered estimate messages per second of sensor time (each with a 7x7 covariance); 0: every one (an EKF
+    # or fixed-lag session makes one per IMU sample). GET .../trajectory has every estimate either way.
+    estimates_hz: float = Field(10.0, ge=0, le=1000)
 
 
 class CloseIn(_In):
@@ -134,6 +151,7 @@ class Frame:
     records: list
     received: float
     errors: list
+    packed: list | None = None  # the records in the log's list form (what the estimator process gets)
 
 
 @dataclass
@@ -202,7 +220,8 @@ class Session:
             chunks, n = [], 0
             for item in batch:
                 if isinstance(item, Frame):
-                    chunks.append(slog.entry({"k": "f", "seq": item.seq, "r": [slog.pack_record(r) for r in item.records]}))
+                    item.packed = [slog.pack_record(r) for r in item.records]
+                    chunks.append(slog.entry({"k": "f", "seq": item.seq, "r": item.packed}))
                     n += len(item.records)
                 else:
                     chunks.append(slog.entry({"k": item.kind, "pose": item.pose}))
@@ -235,8 +254,8 @@ class Session:
                 batch, self.pending = self.pending, []
                 frames: list[tuple[int, list]] = []
                 for item in batch + [None]:
-                    if isinstance(item, Frame):
-                        frames.append((item.seq, item.records))
+                    if isinstance(item, Frame):  # lists of numbers pickle far cheaper than record objects
+                        frames.append((item.seq, item.packed))
                         continue
                     if frames:
                         await self._push(frames, m)
@@ -333,6 +352,19 @@ class Session:
         self.server.write_meta(self, state="closed")
         return {"session_id": self.id, "state": "closed", "result": out["result"], "final": out["final"],
                 "notes": out["notes"], "durable_seq": self.durable_seq}
+
+
+def vo_rotation(body_q_camera_wxyz) -> "np.ndarray | None":
+    """Camera axes to the axes of a forward-looking optical camera (the extrinsic a session folder's VO is in),
+    or None when the camera is one."""
+    if body_q_camera_wxyz is None:
+        return None
+    import numpy as np
+
+    from fusion.core.frames import FRD_R_CAMOPT, quat_wxyz_to_rot
+
+    R = FRD_R_CAMOPT.T @ quat_wxyz_to_rot(np.asarray(body_q_camera_wxyz, float))
+    return None if np.allclose(R, np.eye(3), rtol=0, atol=1e-12) else R
 
 
 def _current_segment(folder: Path) -> list[dict]:
@@ -478,9 +510,9 @@ class Server:
         folder.mkdir(parents=True)
         meta = {"session_id": sid, "owner": owner, "estimator": req.estimator, "created": time.time(),
                 "setup": req.setup.model_dump(mode="json"), "config_json": cfg.model_dump_json(),
-                "config_yaml": dump_config(cfg), "state": "open", "durable_seq": 0}
+                "config_yaml": dump_config(cfg), "state": "open", "durable_seq": 0, "estimates_hz": req.estimates_hz}
         worker = await asyncio.get_running_loop().run_in_executor(
-            self.io, Worker, req.estimator, meta["config_json"], meta["setup"])
+            self.io, Worker, req.estimator, meta["config_json"], meta["setup"], req.estimates_hz)
         s = Session(self, sid, meta, worker, slog.Log(folder / "log.bin", self.cfg.durability == "power"))
         self.sessions[sid] = s
         self.write_meta(s)
@@ -503,7 +535,7 @@ class Server:
             try:
                 rec = slog.read_log(folder / "log.bin", repair=True)
                 worker = await asyncio.get_running_loop().run_in_executor(
-                    self.io, Worker, meta["estimator"], meta["config_json"], meta["setup"])
+                    self.io, Worker, meta["estimator"], meta["config_json"], meta["setup"], meta.get("estimates_hz", 0.0))
                 seg_i, seg = slog.current_segment(rec.entries)
                 durable = max((e["seq"] for e in rec.entries if e.get("k") == "f"), default=0)
                 meta["durable_seq"] = durable
@@ -514,7 +546,7 @@ class Server:
                 frames = []
                 for e in seg:
                     if e.get("k") == "f":
-                        frames.append((e["seq"], [slog.unpack_record(a) for a in e["r"]]))
+                        frames.append((e["seq"], e["r"]))
                     else:
                         await s.call("reset", e.get("pose"))
                 for i in range(0, len(frames), 200):
@@ -689,8 +721,11 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
     m.connections.inc()
     conn.send({"type": "hello", "session_id": s.id, "durable_seq": s.durable_seq, "estimated_seq": s.estimated_seq,
                "max_records_per_frame": lim.max_records_per_frame, "max_frame_bytes": lim.max_frame_bytes})
-    sensors = {"imu": s.meta["setup"].get("imu_id") or "imu0", "gnss": s.meta["setup"].get("gnss_id"),
-               "wheel_speed": s.meta["setup"].get("wheel_id"), "vo_position": s.meta["setup"].get("vo_position_id")}
+    su = s.meta["setup"]
+    sensors = {"imu": su.get("imu_id") or "imu0", "gnss": su.get("gnss_id"), "wheel_speed": su.get("wheel_id"),
+               "vo_position": su.get("vo_position_id"), "camera": su.get("camera_id"),
+               "orientation": su.get("orientation_id"), "body_velocity": su.get("body_velocity_id")}
+    vo_R = vo_rotation(su.get("body_q_camera_wxyz"))
     from fusion.config import Config
 
     limits_v = Config.model_validate_json(s.meta["config_json"]).validation
@@ -752,7 +787,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
             good, errors = [], []
             for i, r in enumerate(recs):
                 try:
-                    good.append(decode(r, limits_v, sensors))
+                    good.append(decode(r, limits_v, sensors, vo_R))
                 except RecordError as exc:
                     errors.append((i, exc))
             for i, exc in errors[:20]:

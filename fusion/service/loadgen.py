@@ -39,15 +39,18 @@ async def _run(a) -> dict:
     frames = frames_of(recs, a.frame_s)
     c = Client(a.url, a.token)
     loop = asyncio.get_running_loop()
-    sids = [await loop.run_in_executor(None, c.create_session, a.estimator, {}, setup_json(setup))
+    extra = {} if a.estimates_hz is None else {"estimates_hz": a.estimates_hz}
+    sids = [await loop.run_in_executor(None, c.create_session, a.estimator, {}, setup_json(setup), *([extra] if extra else []))
             for _ in range(a.sessions)]
     await asyncio.sleep(0.5)
+    print("loadgen: streaming", flush=True)  # (scripts/bench.py serve_cpu takes its CPU snapshots at these lines)
     wall0 = time.perf_counter()
     # the sessions' frames are spread over one frame period (vehicles do not share a clock phase)
     stats = await asyncio.gather(*[c.stream(s, frames, speed=a.speed, window=10**9, ack_timeout_s=120.0,
                                             start_delay_s=a.frame_s / a.speed * i / max(a.sessions, 1))
                                    for i, s in enumerate(sids)])
     wall = time.perf_counter() - wall0
+    print("loadgen: streamed", flush=True)
     data_s = (frames[-1][0] - frames[0][0]) / a.speed
     ack = np.concatenate([st.ack_sched_ms for st in stats]) if stats else np.array([])
     est = np.concatenate([st.estimate_latency_sched_ms for st in stats]) if stats else np.array([])
@@ -76,6 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="sensor time replayed per session [s]")
     ap.add_argument("--frame-s", type=float, default=0.1)
     ap.add_argument("--estimator", default="fixed-lag")
+    ap.add_argument("--estimates-hz", type=float, default=None,
+                    help="the sessions' estimates_hz (default: the server's default; 0: every filtered estimate)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     res = asyncio.run(_run(a))

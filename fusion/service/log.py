@@ -21,10 +21,12 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from fusion.core.measurements import (FixQuality, GnssFix, GnssStream, ImuSample, ImuStream, Recording, VoPosition,
-                                      VoPositionStream, WheelSpeed, WheelSpeedStream)
+from fusion.core.measurements import (BodyVelocity, BodyVelocityStream, FixQuality, GnssFix, GnssStream, ImuSample,
+                                      ImuStream, OrientationSample, OrientationStream, Recording, VoMeasurement,
+                                      VoPosition, VoPositionStream, VoStart, WheelSpeed, WheelSpeedStream)
 
 MAGIC = b"FUSIONLOG1\n"
+VO_DIR = "vo"  # the session's relative VO measurements, inside its dataset folder
 _HEAD = struct.Struct("<II")
 MAX_ENTRY = 64 << 20
 
@@ -41,6 +43,17 @@ def pack_record(r) -> list:
     if isinstance(r, VoPosition):
         return ["vo_position", r.stamp_s, r.lat_deg, r.lon_deg, r.alt_m, *r.sigma_ned_m, *r.ned_velocity_mps,
                 r.sensor_id]
+    if isinstance(r, VoMeasurement):  # the covariance is the diagonal one records.decode makes: two numbers
+        c = r.covariance
+        return ["vo", r.stamp_from_s, r.stamp_s, *r.c0_q_c1, *r.c0_t_c1, r.unit_direction,
+                c[0] if c else None, c[21] if c else None, r.num_tracked, r.inlier_ratio, r.parallax_px,
+                str(r.status), r.camera_id]
+    if isinstance(r, VoStart):
+        return ["vo_start", r.stamp_s, r.camera_id]
+    if isinstance(r, OrientationSample):
+        return ["orientation", r.stamp_s, *r.ned_q_body, *r.sigma_rpy_rad, r.sensor_id]
+    if isinstance(r, BodyVelocity):
+        return ["body_velocity", r.stamp_s, *r.body_v_mps, *r.sigma_mps, r.sensor_id]
     raise TypeError(type(r).__name__)
 
 
@@ -54,6 +67,15 @@ def unpack_record(a: list):
         return WheelSpeed(a[1], a[2], tuple(a[3:7]), a[7])
     if k == "vo_position":
         return VoPosition(a[1], a[2], a[3], a[4], tuple(a[5:8]), tuple(a[8:11]), a[11])
+    if k == "vo":
+        cov = () if a[11] is None else tuple(map(float, np.diag([a[11]] * 3 + [a[12]] * 3).ravel()))
+        return VoMeasurement(a[1], a[2], tuple(a[3:7]), tuple(a[7:10]), a[10], cov, a[13], a[14], a[15], a[16], a[17])
+    if k == "vo_start":
+        return VoStart(a[1], a[2])
+    if k == "orientation":
+        return OrientationSample(a[1], tuple(a[2:6]), tuple(a[6:9]), a[9])
+    if k == "body_velocity":
+        return BodyVelocity(a[1], tuple(a[2:5]), tuple(a[5:8]), a[8])
     raise ValueError(f"unknown record kind {k!r} in the log")
 
 
@@ -166,7 +188,8 @@ def materialise(folder: Path, entries: list[dict], setup: dict, datum: dict | No
     from fusion.fileio.atomic import write_text_atomic
     from fusion.tools.dataset import META_FILE, DatasetMeta, DatumMeta, ImuNoise, Sensor, dump_meta, stream_table
 
-    by: dict[str, list] = {"imu": [], "gnss": [], "wheel": [], "vo_position": []}
+    by: dict[str, list] = {k: [] for k in ("imu", "gnss", "wheel", "vo_position", "vo", "vo_start", "orientation",
+                                           "body_velocity")}
     for e in entries:
         if e.get("k") == "f":
             for a in e["r"]:
@@ -204,6 +227,25 @@ def materialise(folder: Path, entries: list[dict], setup: dict, datum: dict | No
                                          np.array([r.lon_deg for r in v]), np.array([r.alt_m for r in v]),
                                          np.array([r.sigma_ned_m for r in v]).reshape(-1, 3),
                                          np.array([r.ned_velocity_mps for r in v]).reshape(-1, 3), sensor_id=s.id)
+    if setup.get("orientation_id"):
+        o = _dedup_sorted(by["orientation"])
+        s = Sensor(id=setup["orientation_id"], kind="orientation", file="orientation.csv",
+                   heading_reference=setup.get("orientation_heading_reference") or "true",
+                   declination_deg=setup.get("orientation_declination_deg") or 0.0)
+        sensors.append(s)
+        streams[s.id] = OrientationStream(np.array([r.stamp_s for r in o]), np.array([r.ned_q_body for r in o]).reshape(-1, 4),
+                                          np.array([r.sigma_rpy_rad for r in o]).reshape(-1, 3), sensor_id=s.id)
+    if setup.get("body_velocity_id"):
+        b = _dedup_sorted(by["body_velocity"])
+        s = Sensor(id=setup["body_velocity_id"], kind="body_velocity", file="body_velocity.csv")
+        sensors.append(s)
+        streams[s.id] = BodyVelocityStream(np.array([r.stamp_s for r in b]), np.array([r.body_v_mps for r in b]).reshape(-1, 3),
+                                           np.array([r.sigma_mps for r in b]).reshape(-1, 3), sensor_id=s.id)
+    if setup.get("camera_id"):  # relative VO: vo/vo_measurements.csv, the file fusion vo writes (fusion run finds it)
+        from fusion.tools.vo_run import measurements_table
+
+        (folder / VO_DIR).mkdir(exist_ok=True)
+        write_text_atomic(folder / VO_DIR / "vo_measurements.csv", measurements_table(_dedup_sorted(by["vo"])))
     meta = DatasetMeta(name=name, description="a fusion serve session, materialised from its log",
                        source="fusion serve", master_clock="gnss",
                        datum=DatumMeta(**datum) if datum else None, sensors=sensors,

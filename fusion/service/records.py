@@ -13,11 +13,16 @@ import math
 import numpy as np
 
 from fusion.config import ValidationConfig
-from fusion.core.measurements import FixQuality, GnssFix, ImuSample, VoPosition, WheelSpeed
+from fusion.core.measurements import (BodyVelocity, FixQuality, GnssFix, ImuSample, OrientationSample, VoMeasurement,
+                                      VoPosition, VoStart, VoStatus, WheelSpeed, vo_covariance)
 
-TYPES = {"imu": ImuSample, "gnss": GnssFix, "wheel": WheelSpeed, "vo_position": VoPosition}
-KIND_OF = {"imu": "imu", "gnss": "gnss", "wheel": "wheel_speed", "vo_position": "vo_position"}
+TYPES = {"imu": ImuSample, "gnss": GnssFix, "wheel": WheelSpeed, "vo_position": VoPosition, "vo": VoMeasurement,
+         "vo_start": VoStart, "orientation": OrientationSample, "body_velocity": BodyVelocity}
+NAME_OF = {cls: name for name, cls in TYPES.items()}
+KIND_OF = {"imu": "imu", "gnss": "gnss", "wheel": "wheel_speed", "vo_position": "vo_position", "vo": "camera",
+           "vo_start": "camera", "orientation": "orientation", "body_velocity": "body_velocity"}
 _NAN = float("nan")
+_STATUSES = frozenset(str(s) for s in VoStatus)
 
 
 class RecordError(ValueError):
@@ -40,6 +45,16 @@ def _num(rec: dict, name: str, *, required: bool = False, lo: float = -math.inf,
         if required:
             raise RecordError(name, "missing")
         return default
+    return _check(v, name, required, lo, hi)
+
+
+def _check(v, name: str, required: bool, lo: float, hi: float) -> float:
+    if v.__class__ is float and lo <= v <= hi and v - v == 0.0:  # the common case first (not NaN, not inf)
+        return v
+    if v is None:
+        if required:
+            raise RecordError(name, "missing")
+        return _NAN
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise RecordError(name, f"expected a number, got {type(v).__name__}")
     v = float(v)
@@ -61,7 +76,7 @@ def _vec(rec: dict, name: str, n: int, *, required: bool = False, lo: float = -m
         return (_NAN,) * n
     if not isinstance(v, (list, tuple)) or len(v) != n:
         raise RecordError(name, f"expected {n} numbers")
-    return tuple(_num({name: x}, name, required=required, lo=lo, hi=hi) for x in v)
+    return tuple(_check(x, name, required, lo, hi) for x in v)
 
 
 def _stamp(rec: dict) -> float:
@@ -71,17 +86,77 @@ def _stamp(rec: dict) -> float:
 
 def _sensor(rec: dict, allowed: dict[str, str | None], kind: str) -> str:
     want = allowed.get(kind)
-    sid = rec.get("sensor_id", want)
+    key = "camera_id" if kind == "camera" else "sensor_id"
+    sid = rec.get(key, want)
     if want is None:
         raise RecordError("type", f"this session has no {kind} sensor (declare it when creating the session)")
     if sid != want:
-        raise RecordError("sensor_id", f"'{sid}' is not this session's {kind} sensor '{want}'")
+        raise RecordError(key, f"'{sid}' is not this session's {kind} sensor '{want}'")
     return want
 
 
-def decode(rec, limits: ValidationConfig, sensors: dict[str, str | None]):
+def _int(rec: dict, name: str, default: int, lo: int, hi: int) -> int:
+    v = rec.get(name, default)
+    if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+        raise RecordError(name, f"expected an integer {lo}..{hi}")
+    return v
+
+
+def _unit_quat(rec: dict, name: str, fmt: str = ".12f") -> tuple[float, ...]:
+    """A quaternion as the dataset CSV holds it (each component to ``fmt``), checked to be a unit one."""
+    q = tuple(_q(x, fmt) for x in _vec(rec, name, 4, required=True, lo=-1.000001, hi=1.000001))
+    norm = math.sqrt(sum(x * x for x in q))
+    if abs(norm - 1.0) > 1e-3:
+        raise RecordError(name, f"quaternion norm {norm:.6f} is not 1")
+    return q
+
+
+def _vo(rec: dict, camera: str, vo_R: np.ndarray | None) -> VoMeasurement:
+    """A relative VO measurement as ``vo_measurements.csv`` holds it: the rotation and translation rotated into
+    the forward optical camera's axes when the session's camera has another extrinsic (``vo_R``), then
+    quantised; of the covariance the isotropic rotation and direction sigmas that file keeps."""
+    t0 = float(format(_num(rec, "stamp_from_s", required=True, lo=-1e12, hi=1e12), ".9f"))
+    t1 = _stamp(rec)
+    if not t0 < t1:
+        raise RecordError("stamp_from_s", f"{t0:.9f} is not before stamp_s {t1:.9f}")
+    q = _vec(rec, "c0_q_c1", 4, required=True, lo=-1.000001, hi=1.000001)
+    tr = _vec(rec, "c0_t_c1", 3, required=True, lo=-1e6, hi=1e6)
+    if abs(math.sqrt(sum(x * x for x in q)) - 1.0) > 1e-3:
+        raise RecordError("c0_q_c1", "not a unit quaternion")
+    unit = rec.get("unit_direction", True)
+    if not isinstance(unit, bool):
+        raise RecordError("unit_direction", "expected true or false")
+    cov = rec.get("covariance")
+    sr = sd = _NAN
+    if cov is not None and not (isinstance(cov, (list, tuple)) and len(cov) == 0):  # [] or absent: none
+        c = _vec(rec, "covariance", 36)
+        if not (math.isfinite(c[0]) and math.isfinite(c[21]) and c[0] >= 0 and c[21] >= 0):
+            raise RecordError("covariance", "expected a 6x6 covariance (36 numbers, row-major, rotation first) "
+                                            "with finite non-negative diagonal")
+        n = math.sqrt(sum(x * x for x in tr))
+        sr, sd = math.sqrt(c[0]), math.sqrt(c[21]) / max(n, 1e-12)
+    tracked = _int(rec, "num_tracked", 0, 0, 10**9)
+    inl = _num(rec, "inlier_ratio", lo=0, hi=1)
+    par = _num(rec, "parallax_px", lo=0, hi=1e6)
+    status = rec.get("status", "ok")
+    if status not in _STATUSES:
+        raise RecordError("status", f"unknown VO status {status!r} (expected one of {', '.join(sorted(_STATUSES))})")
+    if vo_R is not None:
+        from fusion.core.frames import quat_wxyz_to_rot, rot_to_quat_wxyz
+
+        q = tuple(rot_to_quat_wxyz(vo_R @ quat_wxyz_to_rot(np.asarray(q, float)) @ vo_R.T))
+        tr = tuple(vo_R @ np.asarray(tr, float))
+    q = tuple(_q(float(x), ".12f") for x in q)
+    tr = tuple(_q(float(x), ".9g") for x in tr)
+    cov_q = vo_covariance(_q(sr, ".9g"), _q(sd, ".9g"), np.array(tr))
+    return VoMeasurement(t0, t1, q, tr, unit, cov_q, tracked, _q(inl, ".9g"), _q(par, ".9g"), status, camera)
+
+
+def decode(rec, limits: ValidationConfig, sensors: dict[str, str | None], vo_R: np.ndarray | None = None):
     """One wire record as its typed record, checked against ``limits`` and quantised to the dataset's
-    precision; ``sensors``: the session's sensor id per kind. Raises :class:`RecordError`."""
+    precision; ``sensors``: the session's sensor id per kind (``camera`` for ``vo`` and ``vo_start``);
+    ``vo_R``: camera axes to forward-optical-camera axes, when the session's camera has another extrinsic.
+    Raises :class:`RecordError`."""
     if not isinstance(rec, dict):
         raise RecordError("type", f"expected a mapping, got {type(rec).__name__}")
     typ = rec.get("type")
@@ -110,6 +185,30 @@ def decode(rec, limits: ValidationConfig, sensors: dict[str, str | None]):
             course = float(np.radians(_q(float(np.degrees(course) % 360.0), ".9g")))
         return GnssFix(t, _q(lat, ".10f"), _q(lon, ".10f"), _q(alt, ".4f"), FixQuality(fq),
                        _q(sats, ".0f"), _q(hdop, ".9g"), tuple(_q(x, ".9g") for x in sig), _q(speed, ".9g"), course, sid)
+    if typ == "vo":
+        return _vo(rec, sid, vo_R)
+    if typ == "vo_start":
+        return VoStart(t, sid)
+    if typ == "orientation":
+        # the dataset reader normalises what the CSV holds: a quaternion whose CSV form (12 decimals) normalises
+        # back to itself, so the live session and fusion run of the session folder see the same numbers
+        qq = _unit_quat(rec, "ned_q_body")
+        for _ in range(10):
+            q = np.array([qq])
+            q = q / np.linalg.norm(q, axis=1)[:, None]
+            again = tuple(_q(float(x), ".12f") for x in q[0])
+            if again == qq:
+                break
+            qq = again
+        else:
+            raise RecordError("ned_q_body", "its 12-decimal form does not settle under normalisation")
+        sig = _vec(rec, "sigma_rpy_rad", 3, lo=0, hi=7)
+        return OrientationSample(t, tuple(map(float, q[0])), tuple(_q(x, ".9g") for x in sig), sid)
+    if typ == "body_velocity":
+        vmax = limits.max_abs_speed_mps
+        v = _vec(rec, "body_v_mps", 3, required=True, lo=-vmax, hi=vmax)
+        sig = _vec(rec, "sigma_mps", 3, lo=0, hi=vmax)
+        return BodyVelocity(t, tuple(_q(x, ".9g") for x in v), tuple(_q(x, ".9g") for x in sig), sid)
     if typ == "wheel":
         vmax = limits.max_abs_speed_mps
         speed = _num(rec, "speed_mps", required=True, lo=-vmax, hi=vmax)
@@ -126,13 +225,19 @@ def decode(rec, limits: ValidationConfig, sensors: dict[str, str | None]):
 
 def encode(record) -> dict:
     """A typed record in its wire form (what the client sends)."""
-    name = {ImuSample: "imu", GnssFix: "gnss", WheelSpeed: "wheel", VoPosition: "vo_position"}.get(type(record))
+    name = NAME_OF.get(type(record))
     if name is None:
         raise TypeError(f"the service does not take {type(record).__name__} records")
     out = {"type": name}
     for f in record.__slots__:
         v = getattr(record, f)
-        if isinstance(v, tuple):
+        if f == "covariance" and not v:
+            continue  # none
+        if isinstance(v, bool):
+            pass
+        elif isinstance(v, str):
+            v = str(v)  # (a VoStatus is a str)
+        elif isinstance(v, tuple):
             v = [float(x) for x in v]
         elif isinstance(v, FixQuality):
             v = int(v)

@@ -48,10 +48,11 @@ def health_msg(h) -> dict:
 
 
 class _State:
-    def __init__(self, estimator: str, cfg_json: str, setup: dict) -> None:
+    def __init__(self, estimator: str, cfg_json: str, setup: dict, estimates_hz: float = 0.0) -> None:
         from fusion.config import Config
 
         self.estimator = estimator
+        self.period_s = 1.0 / estimates_hz if estimates_hz and estimates_hz > 0 else 0.0
         self.cfg = Config.model_validate_json(cfg_json)
         self.setup_d = setup
         self.segment = 0
@@ -63,10 +64,16 @@ class _State:
 
         s = self.setup_d
         d = s.get("datum")
+        # the camera's VO arrives in the axes of a forward optical camera (records.decode rotates it): the
+        # default extrinsic, as for the session folder's dataset (which has no camera sensor)
         return SensorSetup(s.get("name") or "session", s.get("imu_id") or "imu0",
                            ImuNoiseMeta(**s["imu_noise"]) if s.get("imu_noise") else None, s.get("gnss_id"),
                            tuple(s.get("gnss_lever_arm_m") or (0.0, 0.0, 0.0)), s.get("wheel_id"),
-                           s.get("vo_position_id"), None, datum=Datum(**d) if d else None)
+                           s.get("vo_position_id"), s.get("camera_id"), datum=Datum(**d) if d else None,
+                           orientation_id=s.get("orientation_id"),
+                           orientation_magnetic=s.get("orientation_heading_reference") == "magnetic",
+                           declination_rad=float(np.radians(s.get("orientation_declination_deg") or 0.0)),
+                           body_velocity_id=s.get("body_velocity_id"))
 
     def new_session(self, pose: dict | None = None) -> None:
         from fusion.estimation.session import open_session
@@ -78,6 +85,7 @@ class _State:
         self.health = None
         self.records = 0
         self.t_min = -math.inf
+        self.next_msg_t = -math.inf  # the next filtered estimate sent is the first at or after this time
         if pose is not None:
             self._set_pose(pose)
 
@@ -109,10 +117,14 @@ class _State:
 
     # ------------------------------------------------------------------------------------------ commands
     def push(self, frames: list[tuple[int, list]]) -> dict:
-        """Frames of typed records; the estimate messages they produced, and health changes."""
+        """Frames of records in the log's list form (:func:`fusion.service.log.pack_record`); the estimate
+        messages they produced, and health changes."""
+        from fusion.service.log import unpack_record
+
         out: list[dict] = []
-        for seq, recs in frames:
-            for r in recs:
+        for seq, packed in frames:
+            for a in packed:
+                r = unpack_record(a)
                 self.records += 1
                 if self.failed or r.stamp_s < self.t_min:
                     continue
@@ -123,13 +135,16 @@ class _State:
                     out.append({"type": "health", "state": "LOST", "reasons": [f"estimator failed: {self.failed}"]})
                     break
                 for e in est:
-                    if str(e.kind) == "filtered":
-                        self.filtered.append(e)
-                    else:
+                    if str(e.kind) != "filtered":
                         self.smoothed.append(e)
-                    out.append(estimate_msg(e, seq))
-                    if str(e.kind) == "filtered" and (self.health is None or e.health.state != self.health.state
-                                                      or e.health.reasons != self.health.reasons):
+                        out.append(estimate_msg(e, seq))
+                        continue
+                    self.filtered.append(e)
+                    if e.t >= self.next_msg_t:  # at most estimates_hz messages per second of sensor time
+                        out.append(estimate_msg(e, seq))
+                        self.next_msg_t = e.t + self.period_s - 1e-6 if self.period_s else -math.inf
+                    if self.health is None or e.health.state != self.health.state \
+                            or e.health.reasons != self.health.reasons:
                         self.health = e.health
                         out.append({"type": "health", "seq": seq, **health_msg(e.health)})
         return {"messages": out, "failed": self.failed}
@@ -185,7 +200,7 @@ class _State:
         return out
 
 
-def serve(conn, estimator: str, cfg_json: str, setup: dict) -> None:
+def serve(conn, estimator: str, cfg_json: str, setup: dict, estimates_hz: float = 0.0) -> None:
     """The worker's loop: ``(command, args)`` in, ``("ok", value)`` or ``("error", text)`` out."""
     import os
 
@@ -193,10 +208,9 @@ def serve(conn, estimator: str, cfg_json: str, setup: dict) -> None:
         os.nice(_NICE)
     except OSError:
         pass
-    from fusion.core.measurements import ImuSample  # noqa: F401  (unpickling records)
 
     try:
-        state = _State(estimator, cfg_json, setup)
+        state = _State(estimator, cfg_json, setup, estimates_hz)
     except Exception as exc:  # noqa: BLE001
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
@@ -232,10 +246,10 @@ def serve(conn, estimator: str, cfg_json: str, setup: dict) -> None:
 class Worker:
     """The parent's handle on one worker process (blocking calls: run them in the session's thread)."""
 
-    def __init__(self, estimator: str, cfg_json: str, setup: dict) -> None:
+    def __init__(self, estimator: str, cfg_json: str, setup: dict, estimates_hz: float = 0.0) -> None:
         ctx = context()
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=serve, args=(child, estimator, cfg_json, setup), daemon=True)
+        self.proc = ctx.Process(target=serve, args=(child, estimator, cfg_json, setup, estimates_hz), daemon=True)
         self.proc.start()
         child.close()
         self.call_reply()

@@ -188,6 +188,8 @@ class Prepared:
         s = SensorSetup.from_dataset(self.ds, no_gnss=a.no_gnss, no_wheel=a.no_wheel, no_vo=a.no_vo, datum=self.datum)
         if not self.vo:  # a camera without VO measurements is no VO source
             s = replace(s, camera_id=None)
+        elif s.camera_id is None and not self.ablation.no_vo:  # VO measurements without a camera in the dataset
+            s = replace(s, camera_id=self.vo[0].camera_id)  # (--vo, or a service session's own vo/ folder)
         return s
 
     def records(self) -> Iterator:
@@ -203,12 +205,26 @@ class Prepared:
         return float(imu.stamp_s[0]) if imu is not None and len(imu) else 0.0
 
 
+OWN_VO_DIR = "vo"
+"""A dataset folder's own relative VO measurements (``vo/vo_measurements.csv``, the format ``fusion vo``
+writes), used when the dataset has no camera and no ``--vo`` is given: a ``fusion serve`` session's folder."""
+
+
+def own_vo_dir(ds) -> Path | None:
+    """The dataset's own ``vo/`` folder (:data:`OWN_VO_DIR`), or None."""
+    root = getattr(ds, "root", None)
+    if root is None or not (Path(root) / OWN_VO_DIR / "vo_measurements.csv").is_file():
+        return None
+    return Path(root) / OWN_VO_DIR
+
+
 def prepare(dataset: str | Path | object, cfg: Config, ablation: Ablation = Ablation(), vo_path: Path | None = None,
             progress: Callable[[float], None] | None = None) -> Prepared:
     """Read the dataset (when given a path) and get its VO: from ``vo_path`` (``fusion vo``'s folder or
     file), else from a ``fusion vo`` output of this dataset in ``<dataset>-vo`` computed from the same frames
     and ``vo`` config (:func:`fusion.tools.vo_run.find_vo_output`), else computed when the dataset has a
-    camera. ``Prepared.vo_how`` says which."""
+    camera; a dataset without a camera uses its own ``vo/`` folder when it has one (:func:`own_vo_dir`).
+    ``Prepared.vo_how`` says which."""
     from fusion.tools.dataset import SensorKind, read_dataset
 
     ds = read_dataset(dataset, cfg.validation) if isinstance(dataset, (str, Path)) else dataset
@@ -218,6 +234,9 @@ def prepare(dataset: str | Path | object, cfg: Config, ablation: Ablation = Abla
         raise DataError.at(ds.root or ds.meta.name, None, "sensors", "an IMU stream is required (10 samples or more)")
     vo, quality, how = (), None, ""
     cams = [s for s in ds.meta.sensors if s.kind == SensorKind.CAMERA]
+    own = own_vo_dir(ds)
+    if vo_path is None and own is not None and not cams:
+        vo_path = own
     if not ablation.no_vo and (vo_path is not None or cams) and cfg.sensors.vo.enabled:
         from fusion.tools.vo_run import default_vo_dir, find_vo_output, read_vo_measurements, read_vo_quality, run_vo
 

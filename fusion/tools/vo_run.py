@@ -22,7 +22,7 @@ import numpy as np
 
 from calibration.camera_model import read_camera_yaml
 from fusion.core.frames import FRD_R_CAMOPT, quat_wxyz_to_rot, rot_to_euler_zyx, rot_to_quat_wxyz
-from fusion.core.measurements import CameraStream, VoMeasurement
+from fusion.core.measurements import CameraStream, VoMeasurement, vo_covariance
 from fusion.errors import DataError
 from fusion.fileio.atomic import write_text_atomic
 from fusion.tools.dataset import Dataset, SensorKind
@@ -121,11 +121,10 @@ def read_vo_measurements(path: str | Path, camera_id: str = "cam0") -> list[VoMe
     out = []
     for i in range(len(tab)):
         t = np.array([tab["tx"][i], tab["ty"][i], tab["tz"][i]])
-        sr, sd = tab["sigma_rot_rad"][i], tab["sigma_dir_rad"][i]
-        cov = np.diag([sr**2] * 3 + [(sd * np.linalg.norm(t)) ** 2] * 3) if np.isfinite(sr) else None
+        cov = vo_covariance(float(tab["sigma_rot_rad"][i]), float(tab["sigma_dir_rad"][i]), t)
         out.append(VoMeasurement(float(tab["t0"][i]), float(tab["t1"][i]),
                                  tuple(float(tab[f"q{c}"][i]) for c in "wxyz"), tuple(map(float, t)),
-                                 bool(tab["unit_direction"][i]), tuple(map(float, cov.ravel())) if cov is not None else (),
+                                 bool(tab["unit_direction"][i]), cov,
                                  int(tab["tracked"][i]), float(tab["inlier_ratio"][i]), float(tab["parallax_px"][i]),
                                  str(tab["status"][i]), camera_id))
     return out
