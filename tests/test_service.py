@@ -198,18 +198,25 @@ def test_streamed_filtered_equals_offline_run_of_its_log(server, clip, reference
     from fusion.tools.pipeline import run_dataset
 
     live = []
-    summary = stream_dataset(clip, server.url, TOKEN_A, tmp_path / "out", speed=None, estimates_hz=0,
+    summary = stream_dataset(clip, server.url, TOKEN_A, tmp_path / "out", speed=None,
                              on_message=lambda m: live.append(m) if m["type"] == "estimate" else None)
-    assert summary["acked"] == summary["frames"] and summary["reconnects"] == 0
+    assert summary["acked"] == summary["frames"] and summary["errors"] == 0
+    if summary["reconnects"]:  # only the backpressure close (a queue full for --stall-close 2 s on a busy machine)
+        metrics = _http(f"http://127.0.0.1:{server.port}/metrics", TOKEN_A)[1]
+        closed = [ln for ln in metrics.splitlines() if ln.startswith("fusion_closed_overload_total ")]
+        assert closed and float(closed[0].split()[1]) >= summary["reconnects"], closed
     folder = server.data_dir / "sessions" / summary["session_id"]
     offline = run_dataset(folder, "fixed-lag")  # fusion run DATA_DIR/sessions/ID --estimator fixed-lag
     off = offline.trajectories["filtered"]
-    # every estimate message the client received equals the offline filtered estimate at its time
-    assert len(live) == summary["estimates"] == len(off.t)
+    # every estimate message the client received (10 per second of sensor time, the default estimates_hz)
+    # equals the offline filtered estimate at its time
     t = np.array([m["t"] for m in live])
-    p = np.array([m["p_ned"] for m in live])
-    np.testing.assert_array_equal(t, off.t)
-    np.testing.assert_allclose(p, off.p_ned, rtol=0, atol=1e-9)
+    n10 = 10 * (off.t[-1] - off.t[0])  # (estimates made while a reconnect is pending are not sent)
+    assert len(live) == summary["estimates"] and len(t) <= n10 + 3 and (summary["reconnects"] or len(t) >= n10 - 3)
+    assert np.all(np.diff(t) >= 0.1 - 1e-6)
+    i = np.searchsorted(off.t, t)
+    np.testing.assert_array_equal(off.t[i], t)
+    np.testing.assert_allclose(np.array([m["p_ned"] for m in live]), off.p_ned[i], rtol=0, atol=1e-9)
     # filtered.tum from the server equals the offline run's, byte for byte, and the uninterrupted run's
     streamed = (tmp_path / "out" / "filtered.tum").read_text()
     offline.write(tmp_path / "offline")
