@@ -203,7 +203,7 @@ class Client:
 
         while not done.is_set():
             try:
-                async with connect(url, additional_headers=self._headers(), max_size=1 << 24,
+                async with connect(url, additional_headers=self._headers(), max_size=1 << 24, compression=None,
                                    open_timeout=10, ping_interval=20, close_timeout=2) as ws:
                     hello = self._decode(await asyncio.wait_for(ws.recv(), 10))
                     if hello.get("type") != "hello":
@@ -238,11 +238,11 @@ class Client:
                             msg = self._decode(raw)
                             typ = msg.get("type")
                             now = last_ok = time.perf_counter()  # the reconnect timeout runs from here
-                            if typ == "ack":
-                                on_ack(int(msg["durable_seq"]))
-                            elif typ == "estimated":
+                            if "estimated_seq" in msg:  # an "estimated" message, or the last of a batch
                                 estimated = max(estimated, int(msg["estimated_seq"]))
                                 check_done()
+                            if typ == "ack":
+                                on_ack(int(msg["durable_seq"]))
                             elif typ in ("estimate", "smoothed"):
                                 if typ == "estimate":
                                     st.estimates += 1

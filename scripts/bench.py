@@ -1531,42 +1531,44 @@ def serve_cpu() -> None:
         print(f"  skipped: {src} not found (real IMU 100 Hz + GNSS 10 Hz drive needed)")
         return
     seconds = float(os.environ.get("BENCH_SERVE_SECONDS", "20"))
-    sessions = [int(x) for x in os.environ.get("BENCH_SERVE_CPU_SESSIONS", "1,4").split(",")]
-    rates = os.environ.get("BENCH_SERVE_CPU_HZ", "0,10").split(",")  # estimates_hz; 0: every filtered estimate
+    # ESTIMATOR:SESSIONS:ESTIMATES_HZ (0: every filtered estimate; "default": the server's, no option sent)
+    points = os.environ.get("BENCH_SERVE_CPU_POINTS", "fixed-lag:1:0,fixed-lag:1:10,fixed-lag:4:0,fixed-lag:4:10,"
+                                                      "ekf:1:0,ekf:1:10").split(",")
     print(f"  data: comma2k19 Example_1 (IMU 104 Hz in 0.1 s frames + GNSS 10 Hz), {seconds:.0f} s per session at "
-          f"1x, fixed-lag, durability process; CPU = user + system time from /proc (meaningful on a loaded machine)"
-          f" between the load generator's first send and its last estimate")
+          f"1x, durability process; CPU = user + system time from /proc (meaningful on a loaded machine) between "
+          f"the load generator's first send and its last estimate")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
                        check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
-        print(f"  {'sessions':>8s} {'estimates_hz':>12s} {'server cpu-s/s':>14s} {'worker cpu-s/s':>14s} "
-              f"{'total':>7s} {'est p99 ms':>10s}  (per session-second of data)")
-        for n in sessions:
-            for hz in rates:
-                port = _free_port()
-                proc, _ = _start_server(tmp / f"srv-{n}-{hz}", port)
-                try:
-                    cmd = [sys.executable, "-m", "fusion.service.loadgen", "--url", f"ws://127.0.0.1:{port}",
-                           "--token", _SERVE_TOKEN, "--dataset", str(tmp / "comma"), "--sessions", str(n),
-                           "--seconds", str(seconds), "--json", str(tmp / "load.json")]
-                    if hz != "default":
-                        cmd += ["--estimates-hz", hz]
-                    gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
-                    snaps = []
-                    for line in gen.stdout:
-                        if line.startswith("loadgen: stream"):
-                            snaps.append(_cpu_tree_s(proc.pid))
-                    gen.wait(600)
-                finally:
-                    _stop_server(proc)
-                res = json.loads((tmp / "load.json").read_text())
-                a, b = snaps[0], snaps[-1]
-                server = b[proc.pid] - a[proc.pid]
-                workers = sum(v - a.get(p, 0.0) for p, v in b.items() if p != proc.pid)
-                sess_s = n * res["data_wall_s"]
-                print(f"  {n:8d} {hz:>12s} {server / sess_s:14.4f} {workers / sess_s:14.4f} "
-                      f"{(server + workers) / sess_s:7.4f} {res['est_ms_p99']:10.1f}")
+        print(f"  {'estimator':9s} {'sessions':>8s} {'estimates_hz':>12s} {'server cpu-s/s':>14s} {'worker cpu-s/s':>14s} "
+              f"{'total':>7s} {'msgs/s':>7s} {'est p99 ms':>10s}  (per session-second of data)")
+        for point in points:
+            est, n, hz = point.split(":")
+            n = int(n)
+            port = _free_port()
+            proc, _ = _start_server(tmp / f"srv-{est}-{n}-{hz}", port)
+            try:
+                cmd = [sys.executable, "-m", "fusion.service.loadgen", "--url", f"ws://127.0.0.1:{port}",
+                       "--token", _SERVE_TOKEN, "--dataset", str(tmp / "comma"), "--sessions", str(n),
+                       "--seconds", str(seconds), "--estimator", est, "--json", str(tmp / "load.json")]
+                if hz != "default":
+                    cmd += ["--estimates-hz", hz]
+                gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                snaps = []
+                for line in gen.stdout:
+                    if line.startswith("loadgen: stream"):
+                        snaps.append(_cpu_tree_s(proc.pid))
+                gen.wait(600)
+            finally:
+                _stop_server(proc)
+            res = json.loads((tmp / "load.json").read_text())
+            a, b = snaps[0], snaps[-1]
+            server = b[proc.pid] - a[proc.pid]
+            workers = sum(v - a.get(p, 0.0) for p, v in b.items() if p != proc.pid)
+            sess_s = n * res["data_wall_s"]
+            print(f"  {est:9s} {n:8d} {hz:>12s} {server / sess_s:14.4f} {workers / sess_s:14.4f} "
+                  f"{(server + workers) / sess_s:7.4f} {res['estimates'] / sess_s:7.1f} {res['est_ms_p99']:10.1f}")
 
 
 @case

@@ -78,6 +78,7 @@ class Metrics:
         self.queue = Gauge("fusion_queue_records", "records queued (not yet estimated), all sessions", registry=r)
         self.queue_max = Gauge("fusion_queue_records_max", "records queued in the fullest session", registry=r)
         self.estimates = Counter("fusion_estimates", "estimates sent", ["kind"], registry=r)
+        self.estimates_of = {k: self.estimates.labels(k) for k in ("filtered", "smoothed")}
         self.errors = Counter("fusion_record_errors", "records refused", registry=r)
         self.closed_1013 = Counter("fusion_closed_overload", "sockets closed with 1013", registry=r)
         self._hist: list[tuple[float, float]] = []
@@ -283,17 +284,22 @@ class Session:
                 log.warning("session %s: %s", self.id, exc)
             if res["failed"]:
                 self.failed = res["failed"]
-            conn = self.conn
-            for msg in res["messages"]:
+            msgs = res["messages"]
+            for msg in msgs:
                 if msg["type"] in ("filtered", "smoothed"):
-                    m.estimates.labels(msg["type"]).inc()
+                    m.estimates_of[msg["type"]].inc()
                     self.estimates_sent += 1
-                    msg = {**msg, "type": "estimate" if msg["type"] == "filtered" else "smoothed"}
-                if conn is not None:
-                    conn.send(msg)
+                    msg["type"] = "estimate" if msg["type"] == "filtered" else "smoothed"
+        else:
+            msgs = []
         self.estimated_seq = max(self.estimated_seq, frames[-1][0])
         if self.conn is not None:
-            self.conn.send({"type": "estimated", "estimated_seq": self.estimated_seq})
+            if msgs:  # the last message carries estimated_seq (one WebSocket message less per batch)
+                msgs[-1]["estimated_seq"] = self.estimated_seq
+            else:
+                msgs = [{"type": "estimated", "estimated_seq": self.estimated_seq}]
+            for msg in msgs:
+                self.conn.send(msg)
         self.queued -= n
         if self.queued < self.server.cfg.limits.max_queued_records:
             self.space.set()
@@ -849,6 +855,7 @@ def run_server(data_dir: Path, host: str, port: int, durability: str, tokens: tu
                           "(--token-file or FUSION_TOKENS)")
     cfg = ServerConfig(Path(data_dir), tokens, durability, limits)
     app = create_app(cfg)
-    uvicorn.run(app, host=host, port=port, ws_max_size=limits.max_frame_bytes, ws_ping_interval=20.0,
+    uvicorn.run(app, host=host, port=port, ws_max_size=limits.max_frame_bytes, ws_per_message_deflate=False,
+                ws_ping_interval=20.0,
                 ws_ping_timeout=20.0, log_level="warning", lifespan="on", **uvicorn_kw)
 

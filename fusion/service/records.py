@@ -163,6 +163,19 @@ def decode(rec, limits: ValidationConfig, sensors: dict[str, str | None], vo_R: 
     if typ not in TYPES:
         raise RecordError("type", f"unknown record type {typ!r} (expected one of {', '.join(TYPES)})")
     sid = _sensor(rec, sensors, KIND_OF[typ])
+    if typ == "imu":  # the bulk of the records: plain floats in range take a short path (the same result)
+        t, a, g = rec.get("stamp_s"), rec.get("accel_mps2"), rec.get("gyro_radps")
+        am, gm = limits.max_abs_accel_mps2, limits.max_abs_gyro_radps
+        if t.__class__ is float and -1e12 <= t <= 1e12 and a.__class__ is list and g.__class__ is list \
+                and len(a) == 3 and len(g) == 3 and rec.get("temperature_c") is None:
+            a0, a1, a2 = a
+            g0, g1, g2 = g
+            if (a0.__class__ is a1.__class__ is a2.__class__ is g0.__class__ is g1.__class__ is g2.__class__ is float
+                    and -am <= a0 <= am and -am <= a1 <= am and -am <= a2 <= am
+                    and -gm <= g0 <= gm and -gm <= g1 <= gm and -gm <= g2 <= gm):
+                return ImuSample(float(format(t, ".9f")), (float(format(a0, ".9g")), float(format(a1, ".9g")),
+                                 float(format(a2, ".9g"))), (float(format(g0, ".9g")), float(format(g1, ".9g")),
+                                 float(format(g2, ".9g"))), _NAN, sid)
     t = _stamp(rec)
     if typ == "imu":
         a = _vec(rec, "accel_mps2", 3, required=True, lo=-limits.max_abs_accel_mps2, hi=limits.max_abs_accel_mps2)
