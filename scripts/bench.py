@@ -1478,7 +1478,7 @@ def serve_load() -> None:
                        "--seconds", str(seconds), "--estimator", est, "--json", str(tmp / "load.json")]
                 if gen_core is not None:
                     cmd = ["taskset", "-c", str(gen_core), *cmd]
-                gen = subprocess.Popen(cmd, cwd=ROOT)
+                gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
                 time.sleep(3.0 + seconds / speed / 2)
                 mid = _pss_tree_mb(_server_pid(proc))
                 gen.wait(600)
