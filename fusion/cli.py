@@ -993,7 +993,7 @@ def stream(
     vo: Annotated[Optional[Path], typer.Option(help="send these VO measurements (a fusion vo output folder or its "
                                                     "vo_measurements.csv); default: the dataset's fusion vo output "
                                                     "when it has one, as fusion run finds it")] = None,
-    estimates_hz: Annotated[float, typer.Option(help="filtered estimates the server sends per second of sensor time "
+    estimates_hz: Annotated[float, typer.Option(help="filtered estimates the server sends per second of sensor time [Hz] "
                                                      "(0: every one)")] = 10.0,
 ) -> None:
     """Stream a dataset to `fusion serve`, paced by sensor time; reconnects and resumes; writes the results."""
