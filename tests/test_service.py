@@ -149,6 +149,17 @@ def _ws_frame(payload: bytes) -> bytes:
     return head + b"\0\0\0\0" + payload
 
 
+def _every(t: np.ndarray, period_s: float) -> np.ndarray:
+    """The estimate times a session with ``estimates_hz = 1 / period_s`` sends: the first at or after each
+    step of ``period_s`` from the previous one sent."""
+    out, nxt = [], -np.inf
+    for x in t:
+        if x >= nxt:
+            out.append(x)
+            nxt = x + period_s - 1e-6
+    return np.array(out)
+
+
 def _imu(t: float) -> dict:
     return {"type": "imu", "stamp_s": t, "accel_mps2": [0.0, 0.0, -9.81], "gyro_radps": [0.0, 0.0, 0.0]}
 
@@ -211,9 +222,9 @@ def test_streamed_filtered_equals_offline_run_of_its_log(server, clip, reference
     # every estimate message the client received (10 per second of sensor time, the default estimates_hz)
     # equals the offline filtered estimate at its time
     t = np.array([m["t"] for m in live])
-    n10 = 10 * (off.t[-1] - off.t[0])  # (estimates made while a reconnect is pending are not sent)
-    assert len(live) == summary["estimates"] and len(t) <= n10 + 3 and (summary["reconnects"] or len(t) >= n10 - 3)
-    assert np.all(np.diff(t) >= 0.1 - 1e-6)
+    assert len(live) == summary["estimates"] and np.all(np.diff(t) >= 0.1 - 1e-6)
+    if not summary["reconnects"]:  # (estimates made while a reconnect is pending are not sent)
+        np.testing.assert_array_equal(t, _every(off.t, 0.1))
     i = np.searchsorted(off.t, t)
     np.testing.assert_array_equal(off.t[i], t)
     np.testing.assert_allclose(np.array([m["p_ned"] for m in live]), off.p_ned[i], rtol=0, atol=1e-9)
@@ -269,7 +280,7 @@ def test_streamed_session_with_vo_orientation_and_odometry_equals_offline_run_of
     assert (tmp_path / "out" / "filtered.tum").read_text() == (tmp_path / "offline" / "filtered.tum").read_text()
     # 10 estimate messages per second of sensor time, each equal to the offline estimate at its time
     t = np.array([m["t"] for m in live])
-    assert abs(len(t) - 10 * (off.t[-1] - off.t[0])) <= 3 and np.all(np.diff(t) >= 0.1 - 1e-6)
+    assert summary["reconnects"] or np.array_equal(t, _every(off.t, 0.1))
     i = np.searchsorted(off.t, t)
     np.testing.assert_array_equal(off.t[i], t)
     np.testing.assert_allclose(np.array([m["p_ned"] for m in live]), off.p_ned[i], rtol=0, atol=1e-9)
