@@ -1116,6 +1116,11 @@ def stream(
     reconnect_timeout: Annotated[float, typer.Option(help="give up after this long without a connection [s]")] = 60.0,
     rerun: _RERUN = None,
     rerun_spawn: _RERUN_SPAWN = False,
+    vo: Annotated[Optional[Path], typer.Option(help="send these VO measurements (a fusion vo output folder or its "
+                                                    "vo_measurements.csv); default: the dataset's fusion vo output "
+                                                    "when it has one, as fusion run finds it")] = None,
+    estimates_hz: Annotated[float, typer.Option(help="filtered estimates the server sends per second of sensor time [Hz] "
+                                                     "(0: every one)")] = 10.0,
 ) -> None:
     """Stream a dataset to `fusion serve`, paced by sensor time; reconnects and resumes; writes the results."""
     import os
@@ -1136,6 +1141,8 @@ def stream(
             _fail(f"--speed {speed}: expected a positive number or 'max'")
     if final not in ("isam2", "batch", "none"):
         _fail(f"--final {final}: expected isam2, batch or none")
+    if not 0 <= estimates_hz <= 1000:
+        _fail(f"--estimates-hz {estimates_hz:g}: expected 0 .. 1000")
     overlay = yaml.safe_load(config.read_text()) if config is not None else {}
     load_config(config)  # the same checks as fusion run (one-line errors)
     tok = token or os.environ.get("FUSION_TOKEN")
@@ -1145,7 +1152,8 @@ def stream(
         log = _rerun_logger(stack, rerun, rerun_spawn, 0.25, out)
         try:
             summary = stream_dataset(dataset, url, tok, out, speed=pace, estimator=estimator.value, final=final,
-                                     config=overlay, reconnect_timeout_s=reconnect_timeout,
+                                     config=overlay, reconnect_timeout_s=reconnect_timeout, vo_path=vo,
+                                     estimates_hz=estimates_hz,
                                      on_message=log.live_messages(estimator.value) if log is not None else None)
         except ServiceError as exc:
             _fail(str(exc))

@@ -1478,7 +1478,7 @@ def serve_load() -> None:
                        "--seconds", str(seconds), "--estimator", est, "--json", str(tmp / "load.json")]
                 if gen_core is not None:
                     cmd = ["taskset", "-c", str(gen_core), *cmd]
-                gen = subprocess.Popen(cmd, cwd=ROOT)
+                gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
                 time.sleep(3.0 + seconds / speed / 2)
                 mid = _pss_tree_mb(_server_pid(proc))
                 gen.wait(600)
@@ -1502,6 +1502,73 @@ def serve_load() -> None:
         print(f"  knee (process, 1x): fixed-lag {max(ok) if ok else 0}, ekf {max(ok_ekf) if ok_ekf else 0} sessions all real time with filtered-estimate p99 <= 50 ms"
               f" (goal >= 16); latencies from the scheduled send time [ms]; MB/sess = (PSS of server + workers "
               f"mid-run - idle) / sessions")
+
+
+def _cpu_tree_s(pid: int) -> dict[int, float]:
+    """CPU time (user + system) [s] of a process and each of its descendants, by pid."""
+    tick = os.sysconf("SC_CLK_TCK")
+    out, todo = {}, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            fields = open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()
+            out[p] = (int(fields[11]) + int(fields[12])) / tick
+            for task in os.listdir(f"/proc/{p}/task"):
+                todo += [int(c) for c in open(f"/proc/{p}/task/{task}/children").read().split()]
+        except (FileNotFoundError, ProcessLookupError, PermissionError):
+            continue
+    return out
+
+
+@case
+def serve_cpu() -> None:
+    """fusion serve: CPU-seconds per session-second of the server and of the estimator processes (fixed-lag, real time)."""
+    import json
+    import subprocess
+
+    src = _shared() / "comma2k19_example1"
+    if not src.exists():
+        print(f"  skipped: {src} not found (real IMU 100 Hz + GNSS 10 Hz drive needed)")
+        return
+    seconds = float(os.environ.get("BENCH_SERVE_SECONDS", "20"))
+    # ESTIMATOR:SESSIONS:ESTIMATES_HZ (0: every filtered estimate; "default": the server's, no option sent)
+    points = os.environ.get("BENCH_SERVE_CPU_POINTS", "fixed-lag:1:0,fixed-lag:1:10,fixed-lag:4:0,fixed-lag:4:10,"
+                                                      "ekf:1:0,ekf:1:10").split(",")
+    print(f"  data: comma2k19 Example_1 (IMU 104 Hz in 0.1 s frames + GNSS 10 Hz), {seconds:.0f} s per session at "
+          f"1x, durability process; CPU = user + system time from /proc (meaningful on a loaded machine) between "
+          f"the load generator's first send and its last estimate")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
+                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        print(f"  {'estimator':9s} {'sessions':>8s} {'estimates_hz':>12s} {'server cpu-s/s':>14s} {'worker cpu-s/s':>14s} "
+              f"{'total':>7s} {'msgs/s':>7s} {'est p99 ms':>10s}  (per session-second of data)")
+        for point in points:
+            est, n, hz = point.split(":")
+            n = int(n)
+            port = _free_port()
+            proc, _ = _start_server(tmp / f"srv-{est}-{n}-{hz}", port)
+            try:
+                cmd = [sys.executable, "-m", "fusion.service.loadgen", "--url", f"ws://127.0.0.1:{port}",
+                       "--token", _SERVE_TOKEN, "--dataset", str(tmp / "comma"), "--sessions", str(n),
+                       "--seconds", str(seconds), "--estimator", est, "--json", str(tmp / "load.json")]
+                if hz != "default":
+                    cmd += ["--estimates-hz", hz]
+                gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                snaps = []
+                for line in gen.stdout:
+                    if line.startswith("loadgen: stream"):
+                        snaps.append(_cpu_tree_s(proc.pid))
+                gen.wait(600)
+            finally:
+                _stop_server(proc)
+            res = json.loads((tmp / "load.json").read_text())
+            a, b = snaps[0], snaps[-1]
+            server = b[proc.pid] - a[proc.pid]
+            workers = sum(v - a.get(p, 0.0) for p, v in b.items() if p != proc.pid)
+            sess_s = n * res["data_wall_s"]
+            print(f"  {est:9s} {n:8d} {hz:>12s} {server / sess_s:14.4f} {workers / sess_s:14.4f} "
+                  f"{(server + workers) / sess_s:7.4f} {res['estimates'] / sess_s:7.1f} {res['est_ms_p99']:10.1f}")
 
 
 @case
