@@ -11,8 +11,8 @@ Default-on. The README's commands were made cheaper (the simulated drive 120 s i
 camera drive at 10 fps instead of 30: 300 frames to render and track instead of 900) and the chains run
 two at a time; the longest chain is comma2k19's (convert, validate, info, two runs, the four-estimator
 comparison, the plot), then KITTI 00's isam2 run over 470 s. Measured on the shared 2-core machine at a
-load average of 14-28 (other sessions' suites running): 495 s alone, 387 s inside the full suite (`pytest --durations`); the same commands
-one by one before these changes took about 660 s at a load of ~18 (the 30 fps camera simulation alone
+load average of 14-28 (other sessions' suites running): 495 s alone, 387 s inside the full suite
+(`pytest --durations`); the same commands one by one before these changes took about 660 s at a load of ~18 (the 30 fps camera simulation alone
 202 s). The two-minute aim on two idle cores could not be measured here. `-m "not slow"` deselects it.
 """
 

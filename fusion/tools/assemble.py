@@ -146,7 +146,8 @@ def read_columns(path: Path, spec: str | None, required: tuple[str, ...], option
         raise DataError.at(option + "-columns", None, None, f"unknown column {unknown[0]!r} (known: "
                            f"{', '.join(required)}; '-' skips a column)")
     if len(names) != len(fields):
-        raise DataError.at(path, line + (1 if header else 0), None, f"{len(fields)} fields a line, {where} names {len(names)} ({','.join(names)})")
+        raise DataError.at(path, line + (1 if header else 0), None,
+                           f"{len(fields)} fields a line, {where} names {len(names)} ({','.join(names)})")
     label = tuple(n if n not in SKIP else f"column {k + 1}" for k, n in enumerate(names))
     a = read_numeric_rows(path, label, sep=sep, header=header, strictly_increasing=names.index("t"))
     return {n: a[:, k] for k, n in enumerate(names) if n not in SKIP}
