@@ -445,6 +445,9 @@ def run(
     rerun_spawn: _RERUN_SPAWN = False,
     backend: Annotated[Optional[EkfBackend], typer.Option(
         help="EKF implementation: auto (C++ when built, else Python), cpp, python (overrides ekf.backend)")] = None,
+    auto_tune: Annotated[bool, typer.Option("--auto-tune", help="first estimate the noise from the data "
+                                            "(fusion tune) and run with it; the run folder gets tuned.yaml and "
+                                            "tune_report.json")] = False,
 ) -> None:
     """Estimate the trajectory of a dataset: trajectory, filtered, updates, health, config, run and metrics files."""
     from fusion.tools.term import progress as progress_display
@@ -461,11 +464,22 @@ def run(
         typer.echo(backend_line(cfg.ekf.backend))  # (an unbuilt cpp backend is a one-line error here)
     check_replaceable(out, force, protect=[dataset, config, vo])
     p = _prepare_dataset(dataset, cfg, ablation, vo)
+    extra = {}
+    if auto_tune:
+        from dataclasses import replace
+
+        from fusion.config import dump_config
+        from fusion.tools.tune import header, report_json, table
+
+        tuned = _tune_with_progress(p)
+        typer.echo(table(tuned))
+        p = replace(p, cfg=tuned.config)
+        extra = {"tuned.yaml": header(tuned) + dump_config(tuned.config), "tune_report.json": report_json(tuned)}
     with progress_display() as bar:
         task = bar.add_task(f"{estimator.value}", total=1.0)
         result = run_prepared(p, estimator, transport=transport, align=align,
                               progress=lambda f: bar.update(task, completed=f))
-    written = result.write(out, force=force)
+    written = result.write(out, force=force, extra=extra)
     for name, m in (result.metrics or {}).items():
         typer.echo(f"{name}: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f} m, "
                    f"{m['align']}-aligned), rotation {m['ate']['rotation_deg']['rmse']:.2f} deg")
@@ -487,6 +501,52 @@ def run(
     rt = result.timing
     typer.echo(f"{estimator.value}: {rt['data_s']:.1f} s of data in {rt['wall_s']:.2f} s "
                f"({rt['realtime_factor']:.0f}x real time); wrote {len(written)} files to {out}")
+
+
+def _tune_with_progress(p):
+    from fusion.tools.term import progress as progress_display
+    from fusion.tools.tune import tune_prepared
+
+    with progress_display() as bar:
+        task = bar.add_task("tune", total=1.0)
+        return tune_prepared(p, progress=lambda f: bar.update(task, completed=f))
+
+
+@app.command(epilog=_examples('fusion tune out/kitti00 --gnss-decimate 10 --out out/kitti00-tuned.yaml',
+                   'fusion run out/kitti00 --config out/kitti00-tuned.yaml --gnss-decimate 10 --out out/k-isam2',
+                   'fusion tune out/comma --config my.yaml --out out/comma-tuned.yaml',
+                   'fusion run out/sim --auto-tune --out out/sim-isam2'))
+@_handle_errors
+def tune(
+    dataset: Annotated[Path, typer.Argument(help="dataset folder")],
+    out: Annotated[Path, typer.Option(help="tuned config to write (YAML; tune_report.json is written beside it)")],
+    config: Annotated[Optional[Path], typer.Option(help="base YAML config: the values not tuned come from it")] = None,
+    gnss_decimate: _GNSS_DECIMATE = 1,
+    gnss_outage: _GNSS_OUTAGE = None,
+    no_vo: _NO_VO = False,
+    vo: _VO = None,
+    no_wheel: _NO_WHEEL = False,
+    no_gnss: _NO_GNSS = False,
+    force: _FORCE = False,
+) -> None:
+    """Estimate the sensor noise from the data alone (no ground truth): IMU densities, GNSS, wheel, VO sigmas,
+    the EKF's process noise; writes a complete config for `fusion run --config` (docs/tuning.md)."""
+    from fusion.errors import ConfigError
+    from fusion.tools.tune import table, write_tuned
+
+    if out.exists() and not force:
+        raise ConfigError(f"--out {out}: exists (use --force to replace it)")
+    if out.exists() and out.is_dir():
+        raise ConfigError(f"--out {out}: is a folder; give the YAML file to write")
+    cfg, ablation, _ = _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss)
+    p = _prepare_dataset(dataset, cfg, ablation, vo)
+    result = _tune_with_progress(p)
+    typer.echo(table(result))
+    written = write_tuned(out, result)
+    typer.echo(f"wrote {', '.join(str(w) for w in written)}")
+    opts = (f" --gnss-decimate {gnss_decimate}" if gnss_decimate > 1 else "") + (" --no-vo" if no_vo else "") + \
+        (f" --vo {vo}" if vo else "") + (" --no-wheel" if no_wheel else "") + (" --no-gnss" if no_gnss else "")
+    _next_steps([f"fusion run {dataset} --config {out}{opts} --out OUT"])
 
 
 @app.command(epilog=_examples('fusion compare out/comma --align posyaw --out out/comma-compare',

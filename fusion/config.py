@@ -101,6 +101,9 @@ class GnssModelConfig(_Model):
 
     sigma_horizontal_m: float | None = Field(None, gt=0, description="1-sigma per horizontal axis [m]; none = the "
                                              "fix's reported sigma, else by fix quality (1.5 m GPS, 0.7 DGPS, 0.3 float, 0.02 fixed RTK)")
+    sigma_vertical_m: float | None = Field(None, gt=0, description="1-sigma of the down component (with "
+                                           "use_altitude) [m]; none = the fix's reported vertical sigma, else 2x "
+                                           "the horizontal one (`fusion tune` estimates it)")
     sigma_floor_m: float = Field(0.05, gt=0, description="lower bound on the sigma used [m]")
     sigma_scale: float = Field(1.0, gt=0, description="multiplies the sigma (receivers are often optimistic) [-]")
     max_sigma_m: float = Field(1000.0, gt=0, description="refuse fixes whose sigma exceeds this: they carry no "
@@ -144,6 +147,8 @@ class VoPositionModelConfig(_Model):
                                   "VO may have lost track) [s]")
     sigma_floor_m: float = Field(0.05, gt=0, description="lower bound on the sigma used [m]")
     sigma_default_m: float = Field(1.0, gt=0, description="sigma when the file has none [m]")
+    sigma_scale: float = Field(1.0, gt=0, description="multiplies every sigma, the file's or the default "
+                               "(`fusion tune` estimates it) [-]")
     gate_probability: float = Field(0.9999, gt=0, lt=1)
     robust: str = Field("huber", pattern="^(none|huber|cauchy)$", description="graph: robust kernel")
     robust_k: float = Field(2.0, gt=0, description="graph: kernel width in sigmas [-]")

@@ -210,8 +210,9 @@ class EkfSensorFusion:
         S = 0.5 * (S + S.T)
         sol = np.linalg.solve(S, np.column_stack([y, PHt.T]))  # S^-1 [y, H P] in one factorisation
         nis = float(y @ sol[:, 0])
+        log_det = float(np.linalg.slogdet(S)[1])
         if not np.isfinite(nis) or nis > gate:
-            return UpdateRecord(t, sensor, tuple(y.tolist()), nis, len(y), False, "nis")
+            return UpdateRecord(t, sensor, tuple(y.tolist()), nis, len(y), False, "nis", log_det)
         K = sol[:, 1:].T  # K = P H^T S^-1 (S symmetric)
         self.x = self.x + K @ y
         self.x[IDX_PSI] = wrap_angle(self.x[IDX_PSI])
@@ -220,7 +221,7 @@ class EkfSensorFusion:
         IKH = self._eye[n] - K @ H
         self.P = IKH @ self.P @ IKH.T + K @ R @ K.T  # Joseph form
         self.P = 0.5 * (self.P + self.P.T)
-        return UpdateRecord(t, sensor, tuple(y.tolist()), nis, len(y), True, "")
+        return UpdateRecord(t, sensor, tuple(y.tolist()), nis, len(y), True, "", log_det)
 
     def inflate(self, rows: slice, variance: np.ndarray) -> None:
         """Reset the covariance of some states to ``variance`` (decorrelated): recovery after gate lock-out."""

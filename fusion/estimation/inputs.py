@@ -178,7 +178,7 @@ def prepare_inputs(dataset, cfg: Config, ablation: Ablation = Ablation(),
         g = gnss_stream.select(keep)
         ned = geodetic_to_ned(g.lat_deg, g.lon_deg, g.alt_m, datum)
         sig_h = models.gnss_sigma_h(g.sigma_ned_m[:, :2], g.fix_quality)
-        sig_v = np.where(np.isfinite(g.sigma_ned_m[:, 2]), g.sigma_ned_m[:, 2], 2 * sig_h)
+        sig_v = models.gnss_sigma_v(g.sigma_ned_m[:, 2], sig_h)
         reason = models.gnss_condition(g.fix_quality, g.hdop, g.num_sats, sig_h)
         speed, course = g.speed_mps, g.course_rad
         chord = not np.isfinite(course).any()
@@ -190,7 +190,7 @@ def prepare_inputs(dataset, cfg: Config, ablation: Ablation = Ablation(),
                 noise = ~(moved > 3.0 * np.sqrt(2.0) * sig_h)
             speed, course = np.where(noise, np.nan, speed), np.where(noise, np.nan, course)
             notes.append("GNSS has no course: speed and course taken from position differences")
-        gnss = GnssObs(g.stamp_s, ned, sig_h, np.maximum(sig_v, models.cfg.gnss.sigma_floor_m), reason,
+        gnss = GnssObs(g.stamp_s, ned, sig_h, sig_v, reason,
                        speed, course, chord)
         if ablation.gnss_decimate > 1 or ablation.gnss_outages:
             notes.append(f"GNSS ablation: kept {len(g)} of {len(gnss_stream)} fixes")
@@ -203,8 +203,7 @@ def prepare_inputs(dataset, cfg: Config, ablation: Ablation = Ablation(),
     if vps is not None and cfg.sensors.vo_position.enabled and not ablation.no_vo:
         c = cfg.sensors.vo_position
         ned = geodetic_to_ned(vps.lat_deg, vps.lon_deg, vps.alt_m, datum)
-        sig = np.where(np.isfinite(vps.sigma_ned_m), vps.sigma_ned_m, c.sigma_default_m)
-        vop = VoPositionObs(vps.stamp_s, ned, np.maximum(sig, c.sigma_floor_m))
+        vop = VoPositionObs(vps.stamp_s, ned, models.vo_position_sigma(vps.sigma_ned_m))
         if c.mode == "relative":
             vod = vo_displacements(vop, c.interval_s, c.max_interval_s)
             vop = None

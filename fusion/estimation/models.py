@@ -71,6 +71,24 @@ class SensorModels:
             s = np.where(np.isfinite(rep) & (rep > 0), rep, table)
         return np.maximum(s * g.sigma_scale, g.sigma_floor_m)
 
+    def gnss_sigma_v(self, reported_sigma_d: np.ndarray, sigma_h: np.ndarray) -> np.ndarray:
+        """Down 1-sigma of each fix [m]: config (``sensors.gnss.sigma_vertical_m``), else reported, else twice
+        the horizontal one; floored."""
+        g = self.cfg.gnss
+        h = np.asarray(sigma_h, float)
+        if g.sigma_vertical_m is not None:
+            s = np.full(len(h), g.sigma_vertical_m)
+        else:
+            rep = np.asarray(reported_sigma_d, float)
+            s = np.where(np.isfinite(rep), rep, 2.0 * h)
+        return np.maximum(s, g.sigma_floor_m)
+
+    def vo_position_sigma(self, reported_ned: np.ndarray) -> np.ndarray:
+        """1-sigma per axis of each metric VO position [m]: reported, else the default; scaled, floored."""
+        c = self.cfg.vo_position
+        rep = np.asarray(reported_ned, float)
+        return np.maximum(np.where(np.isfinite(rep), rep, c.sigma_default_m) * c.sigma_scale, c.sigma_floor_m)
+
     def gnss_condition(self, quality: np.ndarray, hdop: np.ndarray, num_sats: np.ndarray,
                        sigma_h: np.ndarray | None = None) -> np.ndarray:
         """The document's condition evaluator: reason a fix is refused (``""`` = accepted). A fix whose model

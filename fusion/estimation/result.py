@@ -26,6 +26,7 @@ class UpdateRecord:
     dof: int
     accepted: bool
     reason: str  # "" when accepted; "nis", "fix_quality", "hdop", "late", ...
+    log_det_s: float = float("nan")  # ln det of the innovation covariance S (EKF; the likelihood of `fusion tune`)
 
 
 class HealthState(StrEnum):
@@ -127,11 +128,12 @@ class RunResult:
     metrics: dict | None = None  # against ground truth, when the pipeline had it (fusion.core.metrics)
     info: dict = field(default_factory=dict)  # dataset name, inputs, modelling differences (for run.json)
 
-    def write(self, out_dir: str | Path, *, force: bool = False) -> list[Path]:
-        """Write the run into ``out_dir`` as ``fusion run`` does (one atomic folder swap)."""
+    def write(self, out_dir: str | Path, *, force: bool = False, extra: dict[str, str] | None = None) -> list[Path]:
+        """Write the run into ``out_dir`` as ``fusion run`` does (one atomic folder swap); ``extra``: more
+        files (name: text)."""
         from fusion.tools.outputs import write_run
 
-        return write_run(self, Path(out_dir), force=force)
+        return write_run(self, Path(out_dir), force=force, extra=extra)
 
     def named_trajectories(self) -> dict[str, "Trajectory"]:
         """Trajectories under their report names: the main one as the estimator (``isam2``), the others as

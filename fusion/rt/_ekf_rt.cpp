@@ -54,7 +54,8 @@ nb::object to_record(const UpdateRecord<T>& r, nb::handle external = nb::handle(
   nb::object innov = nb::steal(PyTuple_New(r.m));
   for (int i = 0; i < r.m; ++i) PyTuple_SET_ITEM(innov.ptr(), i, PyFloat_FromDouble(static_cast<double>(r.innovation[i])));
   return G().record_cls(r.t, G().sensor_names.at(static_cast<std::size_t>(r.sensor)), innov, static_cast<double>(r.nis), r.dof,
-                      r.accepted, reason_name(r.reason, external.is_valid() ? external : G().no_external));
+                      r.accepted, reason_name(r.reason, external.is_valid() ? external : G().no_external),
+                      static_cast<double>(r.log_det_s));
 }
 
 template <typename T, std::size_t N>

@@ -35,6 +35,7 @@ struct UpdateRecord {
   std::int32_t m;  // number of innovation elements (0 when refused before the innovation was formed)
   std::array<T, M_MAX> innovation;
   T nis;
+  T log_det_s;  // ln det S (NaN when refused before the innovation was formed)
   std::int32_t dof;
   bool accepted;
   std::int32_t reason;
@@ -350,6 +351,7 @@ class EkfSensorFusion {
     r.sensor = sensor;
     r.m = 0;
     r.nis = std::numeric_limits<T>::quiet_NaN();
+    r.log_det_s = std::numeric_limits<T>::quiet_NaN();
     r.dof = dof;
     r.accepted = false;
     r.reason = reason;
@@ -417,9 +419,11 @@ class EkfSensorFusion {
       for (int i = 0; i < n; ++i) B[a][1 + i] = PHt[i][a];
     }
     lu_solve(S, B, m, n + 1);
-    T nis = T(0);
+    T nis = T(0), log_det = T(0);
     for (int a = 0; a < m; ++a) nis += y[a] * B[a][0];
+    for (int a = 0; a < m; ++a) log_det += std::log(std::fabs(S[a][a]));  // S is now U of the LU: det = prod U_aa
     rec.nis = nis;
+    rec.log_det_s = log_det;
     if (!std::isfinite(nis) || nis > gate) {
       rec.accepted = false;
       rec.reason = REASON_NIS;

@@ -95,7 +95,7 @@ def run_summary(result: RunResult) -> dict:
             "unaided_s": unaided_s(result), **result.info}
 
 
-def write_run(result: RunResult, out: Path, *, force: bool = False) -> list[Path]:
+def write_run(result: RunResult, out: Path, *, force: bool = False, extra: dict[str, str] | None = None) -> list[Path]:
     """Everything ``fusion run`` writes, built in a temporary sibling of ``out`` and swapped in at once:
     ``trajectory.tum/.csv`` (smoothed, or the EKF's), ``filtered.tum/.csv`` (graph modes), ``updates.csv``,
     ``health.csv``, ``config.yaml``, ``run.json`` and ``metrics.json`` (with ground truth). An existing
@@ -114,6 +114,8 @@ def write_run(result: RunResult, out: Path, *, force: bool = False) -> list[Path
         if result.metrics is not None:
             names.append(write_json(tmp / "metrics.json", result.metrics).name)
         names.append(write_json(tmp / "run.json", run_summary(result)).name)
+        for name, text in (extra or {}).items():  # e.g. --auto-tune's tuned.yaml and tune_report.json
+            names.append(write_text_atomic(tmp / name, text).name)
     return [out / n for n in names]
 
 

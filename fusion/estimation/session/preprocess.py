@@ -211,8 +211,7 @@ class Preprocessor:
         ned = geodetic_to_ned(np.array([f.lat_deg]), np.array([f.lon_deg]), np.array([f.alt_m]), self.datum)[0]
         sig = np.asarray(f.sigma_ned_m, float)
         sigma_h = float(m.gnss_sigma_h(sig[None, :2], np.array([q]))[0])
-        sigma_v = float(sig[2]) if math.isfinite(sig[2]) else 2.0 * sigma_h
-        sigma_v = max(sigma_v, m.cfg.gnss.sigma_floor_m)
+        sigma_v = float(m.gnss_sigma_v(sig[None, 2], np.array([sigma_h]))[0])
         reason = str(m.gnss_condition(np.array([q]), np.array([f.hdop]), np.array([f.num_sats]),
                                       np.array([sigma_h]))[0])
         speed, course, chord = float(f.speed_mps), float(f.course_rad), False
@@ -235,8 +234,7 @@ class Preprocessor:
             return []
         c = self.cfg.sensors.vo_position
         ned = geodetic_to_ned(np.array([r.lat_deg]), np.array([r.lon_deg]), np.array([r.alt_m]), self.datum)[0]
-        sig = np.asarray(r.sigma_ned_m, float)
-        sig = np.maximum(np.where(np.isfinite(sig), sig, c.sigma_default_m), c.sigma_floor_m)
+        sig = self.models.vo_position_sigma(np.asarray(r.sigma_ned_m, float))
         t = float(r.stamp_s)
         if c.mode != "relative":
             return [VoFixReady(t, ned, sig)]

@@ -1,0 +1,392 @@
+"""Noise parameters estimated from the data alone (no IO, no ground truth): ``fusion tune`` (docs/tuning.md).
+
+Three estimators, each on what identifies its parameters:
+
+- **IMU white noise** (``sensors.imu.*_noise_density``): from the IMU samples themselves. The second
+  difference ``x[k+1] - 2 x[k] + x[k-1]`` of white noise of standard deviation ``s`` has variance ``6 s^2``;
+  a vehicle's motion contributes ``(x'' dt^2)^2``, negligible at IMU rates. ``s`` is taken robustly (median
+  absolute deviation) per axis and the density is ``s / sqrt(rate)``. The random walks cannot be told apart
+  from the motion on a drive: they keep their ratio to the density (they are scaled with it).
+- **Measurement and process noise of the EKF** (GNSS horizontal sigma, wheel-speed sigma, VO and VO-position
+  sigma scales, the EKF's residual accelerometer and gyro bias): maximum marginal likelihood of the EKF's
+  innovations, the prediction-error decomposition (Schweppe 1965, Mehra 1970; Harvey 1989, ch. 3.4):
+  ``-ln L = 1/2 sum_k (ln det S_k + y_k' S_k^-1 y_k)`` over every update of the run, minimised over the
+  logarithms of the parameters by Nelder-Mead (scipy), each evaluation one run of the C++ batch EKF. The
+  gates are widened during tuning and a large NIS enters through Huber's rho (quadratic to 3 sigma, then
+  linear in the Mahalanobis distance): a refused update would otherwise leave the sum and bias it towards
+  small sigmas. The uncertainty of each estimate is that of the curvature of ``-ln L`` at the optimum
+  (the inverse Hessian in log-parameters, by central differences).
+- **GNSS vertical sigma**: the EKF has no vertical channel. Its ratio to the horizontal sigma is taken from
+  the second differences of the fixes (as for the IMU), and applied to the horizontal maximum-likelihood
+  value: a time correlation of the GNSS errors, which biases the differences, then cancels if the vertical
+  and horizontal errors share it.
+
+The values written are physical noise values in the shared sensor models (``fusion.estimation.models``), so
+the EKF and the graph read the same ones.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.optimize import minimize
+
+from fusion.config import Config
+from fusion.estimation.inputs import GnssObs, Inputs
+from fusion.estimation.models import ImuNoiseModel, SensorModels
+
+HUBER_K = 3.0  # [sigma] Huber rho on the Mahalanobis distance sqrt(NIS)
+TUNE_GATE_PROBABILITY = 1.0 - 1e-9  # gates during tuning (chi-square 2 dof: 41)
+MAD_TO_SIGMA = 1.4826  # sigma of a normal per median absolute deviation
+MAD_EFFICIENCY = 1.36  # asymptotic variance of the MAD sigma estimate, per sigma^2 / n (normal data)
+BOUNDS_LN = 6.0  # each parameter within exp(+-6) of its starting value
+
+
+@dataclass(frozen=True)
+class Estimate:
+    key: str  # dotted config key
+    before: float
+    value: float
+    rel_sigma: float  # 1-sigma of ln(value): the relative uncertainty [-]
+    method: str
+
+    def as_dict(self) -> dict:
+        return {"key": self.key, "before": self.before, "value": self.value, "rel_sigma": self.rel_sigma,
+                "sigma": self.value * self.rel_sigma, "method": self.method}
+
+
+@dataclass
+class TuneResult:
+    config: Config
+    estimates: list[Estimate]
+    nis_before: dict[str, dict]
+    nis_after: dict[str, dict]
+    neg_log_likelihood: dict[str, float]  # before, after
+    evaluations: int
+    wall_s: float
+    notes: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict:
+        return {"estimates": [e.as_dict() for e in self.estimates], "nis_before": self.nis_before,
+                "nis_after": self.nis_after, "neg_log_likelihood": self.neg_log_likelihood,
+                "likelihood_evaluations": self.evaluations, "wall_s": self.wall_s, "notes": self.notes,
+                "method": "docs/tuning.md"}
+
+
+# ------------------------------------------------------------------------------------ second differences
+def second_difference_sigma(t: np.ndarray, x: np.ndarray, max_gap_ratio: float = 0.1) -> tuple[float, int]:
+    """White-noise 1-sigma of the samples ``x`` (N or N x axes) from their second differences over evenly
+    spaced triples (intervals within ``max_gap_ratio`` of each other): ``(sigma, triples used)``; the RMS over
+    the axes. NaN with fewer than 10 triples."""
+    t = np.asarray(t, float)
+    x = np.asarray(x, float).reshape(len(t), -1)
+    if len(t) < 12:
+        return math.nan, 0
+    d1, d2 = np.diff(t)[:-1], np.diff(t)[1:]
+    even = (d1 > 0) & (np.abs(d1 - d2) <= max_gap_ratio * np.maximum(d1, d2))
+    dd = x[2:] - 2.0 * x[1:-1] + x[:-2]
+    dd = dd[even]
+    dd = dd[np.isfinite(dd).all(axis=1)]
+    if len(dd) < 10:
+        return math.nan, 0
+    mad = np.median(np.abs(dd - np.median(dd, axis=0)), axis=0)
+    var = (MAD_TO_SIGMA * mad) ** 2 / 6.0
+    return float(np.sqrt(var.mean())), len(dd)
+
+
+def _rel_sigma_mad(n: int, axes: int) -> float:
+    """Relative 1-sigma of a MAD-based sigma from ``n`` second differences per axis (consecutive ones are
+    correlated: about n / 3 independent)."""
+    return math.sqrt(MAD_EFFICIENCY / 4.0 * 3.0 / max(n * axes, 1)) if n else math.inf
+
+
+def imu_white_noise(inputs: Inputs) -> dict[str, tuple[float, float, int]]:
+    """``{"accel"|"gyro": (density, rel_sigma, triples)}`` from the (pre-processed) IMU samples."""
+    imu = inputs.imu
+    rate = 1.0 / float(np.median(np.diff(imu.stamp_s)))
+    out = {}
+    for name, x in (("accel", imu.accel_mps2), ("gyro", imu.gyro_radps)):
+        s, n = second_difference_sigma(imu.stamp_s, x)
+        out[name] = (s / math.sqrt(rate), _rel_sigma_mad(n, 3), n)
+    return out
+
+
+def gnss_vertical_ratio(g: GnssObs) -> tuple[float, float]:
+    """Down over horizontal white-noise sigma of the usable fixes, by second differences: ``(ratio,
+    rel_sigma)``; NaN when altitude is missing or there are too few fixes."""
+    ok = (g.reason == "") & np.isfinite(g.ned).all(axis=1)
+    if ok.sum() < 12:
+        return math.nan, math.inf
+    t, ned = g.t[ok], g.ned[ok]
+    sh, nh = second_difference_sigma(t, ned[:, :2])
+    sv, nv = second_difference_sigma(t, ned[:, 2])
+    if not (sh > 0 and sv > 0):
+        return math.nan, math.inf
+    return sv / sh, math.hypot(_rel_sigma_mad(nh, 2), _rel_sigma_mad(nv, 1))
+
+
+# --------------------------------------------------------------------------------------- the likelihood
+@dataclass(frozen=True)
+class _Param:
+    key: str  # dotted config key written
+    kind: str  # "gnss", "wheel", "vo", "vo_position", "accel_res", "gyro_res"
+    start: float  # physical value at theta = 0
+
+
+def _robust_nll(updates) -> float:
+    """1/2 sum (ln det S + rho(NIS)) over every update with an innovation (Huber's rho on sqrt(NIS))."""
+    total = 0.0
+    for u in updates:
+        nis, ld = u.nis, u.log_det_s
+        if not (math.isfinite(nis) and math.isfinite(ld)):
+            continue
+        r = HUBER_K * (2.0 * math.sqrt(max(nis, 0.0)) - HUBER_K) if nis > HUBER_K**2 else nis
+        total += 0.5 * (ld + r)
+    return total
+
+
+def nis_statistics(updates) -> dict[str, dict]:
+    """Per sensor: mean NIS of the accepted updates, their degrees of freedom, counts and refused share."""
+    by: dict[str, list] = {}
+    for u in updates:
+        if math.isfinite(u.nis):
+            by.setdefault(u.sensor, []).append(u)
+    out = {}
+    for s, us in sorted(by.items()):
+        acc = [u for u in us if u.accepted]
+        out[s] = {"mean_nis": float(np.mean([u.nis for u in acc])) if acc else math.nan,
+                  "dof": float(np.mean([u.dof for u in acc])) if acc else math.nan,
+                  "accepted": len(acc), "refused_by_gate": len(us) - len(acc)}
+    return out
+
+
+class _Problem:
+    """The EKF's negative log-likelihood as a function of the log-parameters (one C++ batch run each)."""
+
+    def __init__(self, inputs: Inputs, cfg: Config, params: list[_Param]):
+        self.inputs, self.cfg, self.params = inputs, cfg, params
+        wide = TUNE_GATE_PROBABILITY
+        s = cfg.sensors
+        self.wide_sensors = s.model_copy(update={
+            "gnss": s.gnss.model_copy(update={"gate_probability": wide}),
+            "wheel": s.wheel.model_copy(update={"gate_probability": wide}),
+            "vo": s.vo.model_copy(update={"gate_probability": wide}),
+            "vo_position": s.vo_position.model_copy(update={"gate_probability": wide})})
+        self.ekf_cfg = cfg.ekf.model_copy(update={"output_rate_hz": 1.0})
+        self.evaluations = 0
+        self.cache: dict[tuple, float] = {}
+
+    def values(self, theta: np.ndarray) -> dict[str, float]:
+        return {p.kind: p.start * math.exp(float(th)) for p, th in zip(self.params, theta)}
+
+    def run(self, theta: np.ndarray, wide: bool = True):
+        from fusion.estimation.ekf_runner import run_ekf
+
+        v = self.values(theta)
+        inp = self.inputs
+        sens = self.wide_sensors if wide else self.cfg.sensors
+        upd = {}
+        if "wheel" in v:
+            upd["wheel"] = sens.wheel.model_copy(update={"sigma_mps": v["wheel"]})
+        if "vo" in v:
+            k = v["vo"]
+            upd["vo"] = sens.vo.model_copy(update={"sigma_rotation_deg": self.cfg.sensors.vo.sigma_rotation_deg * k,
+                                                   "sigma_direction_deg": self.cfg.sensors.vo.sigma_direction_deg * k})
+        sens = sens.model_copy(update=upd)
+        models = replace(inp.models, cfg=sens)
+        changes = {"models": models}
+        if "gnss" in v and inp.gnss is not None:
+            changes["gnss"] = replace(inp.gnss, sigma_h=inp.gnss.sigma_h * v["gnss"])
+        if "vo_position" in v:
+            k = v["vo_position"]
+            if inp.vo_position is not None:
+                changes["vo_position"] = replace(inp.vo_position, sigma=inp.vo_position.sigma * k)
+            changes["vo_displacement"] = tuple(replace(d, sigma_ne=d.sigma_ne * k) for d in inp.vo_displacement)
+        ekf = self.ekf_cfg.model_copy(update={
+            "residual_accel_bias_mps2": v.get("accel_res", self.cfg.ekf.residual_accel_bias_mps2),
+            "residual_gyro_bias_radps": v.get("gyro_res", self.cfg.ekf.residual_gyro_bias_radps)})
+        return run_ekf(replace(inp, **changes), ekf)
+
+    def __call__(self, theta: np.ndarray) -> float:
+        key = tuple(np.round(theta, 10))
+        if key not in self.cache:
+            theta = np.clip(theta, -BOUNDS_LN, BOUNDS_LN)
+            self.evaluations += 1
+            self.cache[key] = _robust_nll(self.run(theta).updates)
+        return self.cache[key]
+
+
+def _hessian(f, x: np.ndarray, h: float = 0.1) -> np.ndarray:
+    n = len(x)
+    H = np.zeros((n, n))
+    f0 = f(x)
+    e = np.eye(n) * h
+    fp = [f(x + e[i]) for i in range(n)]
+    fm = [f(x - e[i]) for i in range(n)]
+    for i in range(n):
+        H[i, i] = (fp[i] - 2 * f0 + fm[i]) / h**2
+        for j in range(i + 1, n):
+            H[i, j] = H[j, i] = (f(x + e[i] + e[j]) - f(x + e[i] - e[j]) - f(x - e[i] + e[j])
+                                 + f(x - e[i] - e[j])) / (4 * h**2)
+    return H
+
+
+def _param_set(inputs: Inputs, cfg: Config) -> list[_Param]:
+    s = cfg.sensors
+    out = []
+    g = inputs.gnss
+    if g is not None and int((g.reason == "").sum()) >= 10:
+        out.append(_Param("sensors.gnss.sigma_horizontal_m", "gnss", 1.0))
+    if inputs.wheel is not None and s.wheel.enabled and len(inputs.wheel.stamp_s) >= 10:
+        out.append(_Param("sensors.wheel.sigma_mps", "wheel", s.wheel.sigma_mps))
+    if inputs.vo and s.vo.enabled and sum(1 for m in inputs.vo if not m.reason) >= 10:
+        out.append(_Param("sensors.vo.sigma_*_deg", "vo", 1.0))
+    elif (inputs.vo_position is not None or len(inputs.vo_displacement) >= 10) and s.vo_position.enabled:
+        out.append(_Param("sensors.vo_position.sigma_scale", "vo_position", 1.0))
+    if g is not None or out:
+        out.append(_Param("ekf.residual_accel_bias_mps2", "accel_res", max(cfg.ekf.residual_accel_bias_mps2, 1e-4)))
+        out.append(_Param("ekf.residual_gyro_bias_radps", "gyro_res", max(cfg.ekf.residual_gyro_bias_radps, 1e-6)))
+    return out
+
+
+def _with_imu(cfg: Config, inputs: Inputs, imu: dict) -> tuple[Config, Inputs, list[Estimate], list[str]]:
+    """The config with the IMU densities measured from the samples (random walks scaled alike)."""
+    m = inputs.models.imu
+    notes = []
+    vals = {"accelerometer_noise_density": m.accel_noise_density, "gyroscope_noise_density": m.gyro_noise_density,
+            "accelerometer_random_walk": m.accel_random_walk, "gyroscope_random_walk": m.gyro_random_walk}
+    new = dict(vals)
+    ests = []
+    for name, nd_key, rw_key in (("accel", "accelerometer_noise_density", "accelerometer_random_walk"),
+                                 ("gyro", "gyroscope_noise_density", "gyroscope_random_walk")):
+        density, rel, n = imu[name]
+        if not (density > 0 and math.isfinite(density)):
+            notes.append(f"IMU {name}: too few evenly spaced samples to measure the noise; kept")
+            continue
+        k = density / vals[nd_key]
+        new[nd_key], new[rw_key] = density, vals[rw_key] * k
+        ests.append(Estimate(f"sensors.imu.{nd_key}", vals[nd_key], density, rel,
+                             f"second differences of {n} IMU samples per axis (MAD)"))
+        ests.append(Estimate(f"sensors.imu.{rw_key}", vals[rw_key], new[rw_key], rel,
+                             "scaled with the density (not identifiable on a drive)"))
+    imu_cfg = cfg.sensors.imu.model_copy(update={**new, "noise_scale": 1.0})
+    cfg = cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={"imu": imu_cfg})})
+    model = ImuNoiseModel(new["accelerometer_noise_density"], new["gyroscope_noise_density"],
+                          new["accelerometer_random_walk"], new["gyroscope_random_walk"], "config")
+    inputs = replace(inputs, models=SensorModels(cfg.sensors, model, inputs.models.lever_arm_m))
+    return cfg, inputs, ests, notes
+
+
+def tune(inputs: Inputs, cfg: Config, *, max_evaluations: int = 300, progress=None) -> TuneResult:
+    """Estimate the noise parameters of ``cfg`` from ``inputs`` (prepared with ``cfg``); returns the tuned
+    config (every other value as in ``cfg``), each estimate with its uncertainty and the NIS statistics."""
+    wall0 = time.perf_counter()
+    base_cfg = cfg
+    before_prob = _Problem(inputs, cfg, [])
+    base_run = before_prob.run(np.zeros(0), wide=False)
+    nis_before = nis_statistics(base_run.updates)
+    nll_before = _robust_nll(base_run.updates)
+
+    cfg, inputs, estimates, notes = _with_imu(cfg, inputs, imu_white_noise(inputs))
+    params = _param_set(inputs, cfg)
+    prob = _Problem(inputs, cfg, params)
+    theta = np.zeros(len(params))
+    cov = np.zeros((0, 0))
+    if params:
+        # a coarse look along each axis first (the start can be off by 50x), then Nelder-Mead
+        for i in range(len(params)):
+            grid = np.array([-4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0])
+            vals = []
+            for gval in grid:
+                th = theta.copy()
+                th[i] = gval
+                vals.append(prob(th))
+            theta[i] = grid[int(np.argmin(vals))]
+            if progress is not None:
+                progress(0.3 * (i + 1) / len(params))
+        simplex = np.vstack([theta] + [theta + 0.5 * e for e in np.eye(len(params))])
+        res = minimize(prob, theta, method="Nelder-Mead",
+                       options={"initial_simplex": simplex, "xatol": 0.01, "fatol": 0.05,
+                                "maxfev": max_evaluations})
+        theta = np.clip(res.x, -BOUNDS_LN, BOUNDS_LN)
+        if not res.success:
+            notes.append(f"Nelder-Mead: {res.message}")
+        if progress is not None:
+            progress(0.8)
+        H = _hessian(prob, theta)
+        try:
+            cov = np.linalg.inv(H)
+            if not (np.diag(cov) > 0).all():
+                raise np.linalg.LinAlgError
+        except np.linalg.LinAlgError:
+            cov = np.diag([1.0 / h if h > 0 else np.inf for h in np.diag(H)])
+            notes.append("the log-likelihood's Hessian is not positive definite: uncertainties from its diagonal")
+    values = prob.values(theta)
+    rel = {p.kind: float(math.sqrt(cov[i, i])) if np.isfinite(cov[i, i]) else math.inf
+           for i, p in enumerate(params)}
+    cfg, more = _write_values(cfg, base_cfg, inputs, values, rel)
+    estimates += more
+    after = prob.run(theta, wide=False)
+    result = TuneResult(cfg, estimates, nis_before, nis_statistics(after.updates),
+                        {"before": nll_before, "after": _robust_nll(after.updates)},
+                        prob.evaluations, time.perf_counter() - wall0, notes)
+    if progress is not None:
+        progress(1.0)
+    return result
+
+
+def _update(cfg: Config, section: str, sub: str | None, **values) -> Config:
+    if section == "ekf":
+        return cfg.model_copy(update={"ekf": cfg.ekf.model_copy(update=values)})
+    s = getattr(cfg.sensors, sub)
+    return cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={sub: s.model_copy(update=values)})})
+
+
+def _write_values(cfg: Config, base: Config, inputs: Inputs, v: dict, rel: dict) -> tuple[Config, list[Estimate]]:
+    """Put the likelihood's values into the config as physical values (and the GNSS vertical sigma)."""
+    ests = []
+    ml = "maximum likelihood of the EKF innovations"
+    g = inputs.gnss
+    if "gnss" in v and g is not None:
+        usable = g.sigma_h[g.reason == ""]
+        k = v["gnss"]
+        gc = cfg.sensors.gnss
+        if np.ptp(usable) <= 1e-9 * max(float(usable[0]), 1e-12):  # one sigma for every fix: write it
+            h = float(usable[0]) * k
+            cfg = _update(cfg, "sensors", "gnss", sigma_horizontal_m=h, sigma_scale=1.0)
+            ests.append(Estimate("sensors.gnss.sigma_horizontal_m", float(usable[0]), h, rel["gnss"], ml))
+        else:  # the receiver's per-fix sigmas: scale them
+            h = float(np.median(usable)) * k
+            cfg = _update(cfg, "sensors", "gnss", sigma_scale=gc.sigma_scale * k)
+            ests.append(Estimate("sensors.gnss.sigma_scale", gc.sigma_scale, gc.sigma_scale * k, rel["gnss"], ml))
+        ratio, rel_ratio = gnss_vertical_ratio(g)
+        if math.isfinite(ratio):
+            before = float(np.median(g.sigma_v[g.reason == ""]))
+            cfg = _update(cfg, "sensors", "gnss", sigma_vertical_m=h * ratio)
+            ests.append(Estimate("sensors.gnss.sigma_vertical_m", before, h * ratio,
+                                 math.hypot(rel["gnss"], rel_ratio),
+                                 "horizontal ML value x the down/horizontal ratio of the fixes' second differences"))
+    if "wheel" in v:
+        cfg = _update(cfg, "sensors", "wheel", sigma_mps=v["wheel"])
+        ests.append(Estimate("sensors.wheel.sigma_mps", base.sensors.wheel.sigma_mps, v["wheel"], rel["wheel"], ml))
+    if "vo" in v:
+        b = base.sensors.vo
+        cfg = _update(cfg, "sensors", "vo", sigma_rotation_deg=b.sigma_rotation_deg * v["vo"],
+                      sigma_direction_deg=b.sigma_direction_deg * v["vo"])
+        ests.append(Estimate("sensors.vo.sigma_rotation_deg", b.sigma_rotation_deg, b.sigma_rotation_deg * v["vo"],
+                             rel["vo"], ml + " (one scale for rotation and direction)"))
+        ests.append(Estimate("sensors.vo.sigma_direction_deg", b.sigma_direction_deg,
+                             b.sigma_direction_deg * v["vo"], rel["vo"], ml + " (one scale for rotation and direction)"))
+    if "vo_position" in v:
+        b = base.sensors.vo_position.sigma_scale
+        cfg = _update(cfg, "sensors", "vo_position", sigma_scale=b * v["vo_position"])
+        ests.append(Estimate("sensors.vo_position.sigma_scale", b, b * v["vo_position"], rel["vo_position"], ml))
+    for kind, key, field_ in (("accel_res", "ekf.residual_accel_bias_mps2", "residual_accel_bias_mps2"),
+                              ("gyro_res", "ekf.residual_gyro_bias_radps", "residual_gyro_bias_radps")):
+        if kind in v:
+            cfg = _update(cfg, "ekf", None, **{field_: v[kind]})
+            ests.append(Estimate(key, getattr(base.ekf, field_), v[kind], rel[kind], ml + " (EKF process noise)"))
+    return cfg, ests

@@ -1,0 +1,60 @@
+"""``fusion tune``: run :func:`fusion.estimation.tune.tune` on a prepared dataset, write the tuned config and
+its report (atomic), format the table (docs/tuning.md). Reads no ground truth."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from fusion.config import dump_config
+from fusion.estimation.tune import TuneResult, tune
+from fusion.fileio.atomic import write_text_atomic
+
+
+def tune_prepared(p, progress=None) -> TuneResult:
+    """Tune the noise of a :class:`fusion.tools.pipeline.Prepared` (its config, ablation and VO)."""
+    return tune(p.inputs(), p.cfg, progress=progress)
+
+
+def report_json(result: TuneResult) -> str:
+    return json.dumps(result.as_dict(), indent=2, allow_nan=True) + "\n"
+
+
+def write_tuned(out: Path, result: TuneResult) -> list[Path]:
+    """``out`` (the complete tuned config) and ``tune_report.json`` beside it, each written atomically."""
+    out = Path(out)
+    report = out.with_name("tune_report.json")
+    return [write_text_atomic(out, header(result) + dump_config(result.config)),
+            write_text_atomic(report, report_json(result))]
+
+
+def header(result: TuneResult) -> str:
+    return ("# written by `fusion tune` from the data alone (docs/tuning.md); estimates and their uncertainty:\n"
+            + "".join(f"#   {e.key} = {e.value:.4g} (+-{100 * e.rel_sigma:.0f} %, was {e.before:.4g})\n"
+                      for e in result.estimates))
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:.1f} %" if math.isfinite(x) else "inf"
+
+
+def table(result: TuneResult) -> str:
+    """The estimates and the NIS statistics before and after, as text."""
+    lines = [f"{'parameter':40s} {'before':>10s} {'tuned':>10s} {'1-sigma':>8s}  method"]
+    for e in result.estimates:
+        lines.append(f"{e.key:40s} {e.before:10.4g} {e.value:10.4g} {_pct(e.rel_sigma):>8s}  {e.method}")
+    lines.append("")
+    lines.append(f"{'NIS (EKF, accepted)':22s} {'dof':>4s} {'before':>8s} {'after':>8s} {'n':>7s} {'gated before/after':>19s}")
+    for s in sorted(set(result.nis_before) | set(result.nis_after)):
+        b, a = result.nis_before.get(s, {}), result.nis_after.get(s, {})
+        nan = float("nan")
+        lines.append(f"{s:22s} {a.get('dof', b.get('dof', nan)):4.1f} {b.get('mean_nis', nan):8.3f} "
+                     f"{a.get('mean_nis', nan):8.3f} {a.get('accepted', 0):7d} "
+                     f"{b.get('refused_by_gate', 0):>9d}/{a.get('refused_by_gate', 0):<9d}")
+    nll = result.neg_log_likelihood
+    lines.append("")
+    lines.append(f"-ln L (robust, up to a constant): {nll['before']:.1f} -> {nll['after']:.1f}; "
+                 f"{result.evaluations} EKF runs in {result.wall_s:.1f} s")
+    lines += [f"note: {n}" for n in result.notes]
+    return "\n".join(lines)
