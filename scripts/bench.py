@@ -1578,6 +1578,52 @@ def serve_kill9() -> None:
         print(f"  restart to /healthz (recovery replays the log): median {np.median(recov):.2f} s, max {max(recov):.2f} s")
 
 
+@case
+def tune_real() -> None:
+    """`fusion tune` (noise from the data alone) + `fusion compare` with the tuned config, default config and NO
+    data/configs, on KITTI 00 (1 fix in 10, every fix), comma2k19 and the rover: docs/tuning.md's table and cost."""
+    import json
+    import subprocess
+
+    def fusion(*args) -> float:
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "fusion.cli", *map(str, args)], check=True, cwd=ROOT,
+                       stdout=subprocess.DEVNULL)
+        return time.perf_counter() - t0
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        fusion("convert", "kitti-gtsam", "default", tmp / "k00", "--ground-truth", ROOT / "data" / "kitti00_groundtruth")
+        runs = [("KITTI 00, 1 fix in 10", "k00", ["--gnss-decimate", "10"], []),
+                ("KITTI 00, every fix", "k00", [], [])]
+        for fmt, src, name, align in (("comma2k19", "comma2k19_example1", "comma", ["--align", "posyaw"]),
+                                      ("planetary-rover", "planetary_rover", "rover", [])):
+            if (_shared() / src).exists():
+                fusion("convert", fmt, _shared() / src, tmp / name)
+                runs.append((name, name, [], align))
+        for k, (title, ds, inputs, align) in enumerate(runs):
+            tuned = tmp / f"t{k}.yaml"
+            wall = fusion("tune", tmp / ds, "--out", tuned, *inputs)
+            rep = json.loads(tuned.with_name("tune_report.json").read_text())
+            out = tmp / f"c{k}"
+            fusion("compare", tmp / ds, "--config", tuned, "--out", out, *inputs, *align)
+            print(f"  {title}: tune {wall:.1f} s wall ({rep['likelihood_evaluations']} EKF runs, "
+                  f"{rep['wall_s']:.1f} s in the tuner)")
+            for e in rep["estimates"]:
+                print(f"    {e['key']:40s} {e['before']:10.4g} -> {e['value']:10.4g} (+-{100 * e['rel_sigma']:.0f} %)")
+            for s_, b in rep["nis_before"].items():
+                a = rep["nis_after"].get(s_, {})
+                print(f"    NIS {s_:14s} {b['mean_nis']:.3f} -> {a.get('mean_nis', float('nan')):.3f} (dof {b['dof']:.0f})")
+            metrics = json.loads((out / "metrics.json").read_text())
+            for name, m in metrics.items():
+                if name == "summary":
+                    continue
+                c = m.get("consistency", {}).get("position_horizontal", {})
+                print(f"    {name:20s} ATE {m['ate']['rmse']:6.2f} ({m['ate']['horizontal']['rmse']:.2f}) m, NEES "
+                      f"{c.get('mean', float('nan')):.2f}, covered {m.get('coverage', {}).get('share', float('nan'))}, "
+                      f"{m['timing']['wall_s']:.1f} s wall")
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "

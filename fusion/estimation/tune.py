@@ -16,10 +16,10 @@ Three estimators, each on what identifies its parameters:
   linear in the Mahalanobis distance): a refused update would otherwise leave the sum and bias it towards
   small sigmas. The uncertainty of each estimate is that of the curvature of ``-ln L`` at the optimum
   (the inverse Hessian in log-parameters, by central differences).
-- **GNSS vertical sigma**: the EKF has no vertical channel. Its ratio to the horizontal sigma is taken from
-  the second differences of the fixes (as for the IMU), and applied to the horizontal maximum-likelihood
-  value: a time correlation of the GNSS errors, which biases the differences, then cancels if the vertical
-  and horizontal errors share it.
+- **GNSS vertical sigma**: the EKF has no vertical channel. When the second differences of the fixes see
+  their noise (their horizontal value agrees with the maximum-likelihood one within 25 %: the motion between
+  fixes is negligible), the vertical is the horizontal ML value times their down/horizontal ratio; else the
+  model's vertical sigma (the receiver's, or twice the horizontal) times the horizontal ML factor.
 
 The values written are physical noise values in the shared sensor models (``fusion.estimation.models``), so
 the EKF and the graph read the same ones.
@@ -43,6 +43,7 @@ TUNE_GATE_PROBABILITY = 1.0 - 1e-9  # gates during tuning (chi-square 2 dof: 41)
 MAD_TO_SIGMA = 1.4826  # sigma of a normal per median absolute deviation
 MAD_EFFICIENCY = 1.36  # asymptotic variance of the MAD sigma estimate, per sigma^2 / n (normal data)
 BOUNDS_LN = 6.0  # each parameter within exp(+-6) of its starting value
+MAX_REL_SIGMA = 1.0  # a likelihood estimate less certain than a factor e (1-sigma of its log) is not used
 
 
 @dataclass(frozen=True)
@@ -114,18 +115,16 @@ def imu_white_noise(inputs: Inputs) -> dict[str, tuple[float, float, int]]:
     return out
 
 
-def gnss_vertical_ratio(g: GnssObs) -> tuple[float, float]:
-    """Down over horizontal white-noise sigma of the usable fixes, by second differences: ``(ratio,
-    rel_sigma)``; NaN when altitude is missing or there are too few fixes."""
+def gnss_difference_sigmas(g: GnssObs) -> tuple[float, float, float]:
+    """Horizontal (per axis) and down white-noise sigma of the usable fixes by second differences, and the
+    relative 1-sigma of their ratio; NaN when altitude is missing or there are too few fixes."""
     ok = (g.reason == "") & np.isfinite(g.ned).all(axis=1)
     if ok.sum() < 12:
-        return math.nan, math.inf
+        return math.nan, math.nan, math.inf
     t, ned = g.t[ok], g.ned[ok]
     sh, nh = second_difference_sigma(t, ned[:, :2])
     sv, nv = second_difference_sigma(t, ned[:, 2])
-    if not (sh > 0 and sv > 0):
-        return math.nan, math.inf
-    return sv / sh, math.hypot(_rel_sigma_mad(nh, 2), _rel_sigma_mad(nv, 1))
+    return sh, sv, math.hypot(_rel_sigma_mad(nh, 2), _rel_sigma_mad(nv, 1))
 
 
 # --------------------------------------------------------------------------------------- the likelihood
@@ -136,12 +135,13 @@ class _Param:
     start: float  # physical value at theta = 0
 
 
-def _robust_nll(updates) -> float:
-    """1/2 sum (ln det S + rho(NIS)) over every update with an innovation (Huber's rho on sqrt(NIS))."""
+def _robust_nll(updates, skip_wheel: frozenset = frozenset()) -> float:
+    """1/2 sum (ln det S + rho(NIS)) over every update with an innovation (Huber's rho on sqrt(NIS)); the
+    wheel updates at ``skip_wheel`` times are left out."""
     total = 0.0
     for u in updates:
         nis, ld = u.nis, u.log_det_s
-        if not (math.isfinite(nis) and math.isfinite(ld)):
+        if not (math.isfinite(nis) and math.isfinite(ld)) or (u.sensor == "wheel" and u.t in skip_wheel):
             continue
         r = HUBER_K * (2.0 * math.sqrt(max(nis, 0.0)) - HUBER_K) if nis > HUBER_K**2 else nis
         total += 0.5 * (ld + r)
@@ -178,6 +178,14 @@ class _Problem:
         self.ekf_cfg = cfg.ekf.model_copy(update={"output_rate_hz": 1.0})
         self.evaluations = 0
         self.cache: dict[tuple, float] = {}
+        # a wheel speed of exactly 0 (standstill) is a discrete reading, not a Gaussian one: it would drive the
+        # wheel sigma to 0 (the graph then trusts the wheel absolutely)
+        w = inputs.wheel
+        self.skip_wheel = frozenset(float(t) for t, v in zip(w.stamp_s, w.speed_mps) if v == 0.0) \
+            if w is not None else frozenset()
+
+    def nll(self, updates) -> float:
+        return _robust_nll(updates, self.skip_wheel)
 
     def values(self, theta: np.ndarray) -> dict[str, float]:
         return {p.kind: p.start * math.exp(float(th)) for p, th in zip(self.params, theta)}
@@ -215,7 +223,7 @@ class _Problem:
         if key not in self.cache:
             theta = np.clip(theta, -BOUNDS_LN, BOUNDS_LN)
             self.evaluations += 1
-            self.cache[key] = _robust_nll(self.run(theta).updates)
+            self.cache[key] = self.nll(self.run(theta).updates)
         return self.cache[key]
 
 
@@ -288,7 +296,7 @@ def tune(inputs: Inputs, cfg: Config, *, max_evaluations: int = 300, progress=No
     before_prob = _Problem(inputs, cfg, [])
     base_run = before_prob.run(np.zeros(0), wide=False)
     nis_before = nis_statistics(base_run.updates)
-    nll_before = _robust_nll(base_run.updates)
+    nll_before = before_prob.nll(base_run.updates)
 
     cfg, inputs, estimates, notes = _with_imu(cfg, inputs, imu_white_noise(inputs))
     params = _param_set(inputs, cfg)
@@ -298,7 +306,7 @@ def tune(inputs: Inputs, cfg: Config, *, max_evaluations: int = 300, progress=No
     if params:
         # a coarse look along each axis first (the start can be off by 50x), then Nelder-Mead
         for i in range(len(params)):
-            grid = np.array([-4.0, -2.0, -1.0, 0.0, 1.0, 2.0, 4.0])
+            grid = np.array([-4.0, -2.0, 0.0, 2.0, 4.0])
             vals = []
             for gval in grid:
                 th = theta.copy()
@@ -307,9 +315,9 @@ def tune(inputs: Inputs, cfg: Config, *, max_evaluations: int = 300, progress=No
             theta[i] = grid[int(np.argmin(vals))]
             if progress is not None:
                 progress(0.3 * (i + 1) / len(params))
-        simplex = np.vstack([theta] + [theta + 0.5 * e for e in np.eye(len(params))])
-        res = minimize(prob, theta, method="Nelder-Mead",
-                       options={"initial_simplex": simplex, "xatol": 0.01, "fatol": 0.05,
+        simplex = np.vstack([theta] + [theta + 0.7 * e for e in np.eye(len(params))])
+        res = minimize(prob, theta, method="Nelder-Mead",  # -ln L to 0.05 (its 1-sigma change is 0.5)
+                       options={"initial_simplex": simplex, "xatol": 0.02, "fatol": 0.05,
                                 "maxfev": max_evaluations})
         theta = np.clip(res.x, -BOUNDS_LN, BOUNDS_LN)
         if not res.success:
@@ -324,14 +332,19 @@ def tune(inputs: Inputs, cfg: Config, *, max_evaluations: int = 300, progress=No
         except np.linalg.LinAlgError:
             cov = np.diag([1.0 / h if h > 0 else np.inf for h in np.diag(H)])
             notes.append("the log-likelihood's Hessian is not positive definite: uncertainties from its diagonal")
-    values = prob.values(theta)
     rel = {p.kind: float(math.sqrt(cov[i, i])) if np.isfinite(cov[i, i]) else math.inf
            for i, p in enumerate(params)}
+    for i, p in enumerate(params):  # a flat likelihood does not determine the value: keep the configured one
+        if not rel[p.kind] <= MAX_REL_SIGMA:
+            notes.append(f"{p.key}: not identified by the data (1-sigma of its log {rel[p.kind]:.1f} > "
+                         f"{MAX_REL_SIGMA:g}): kept at {p.start:.4g}" + (" x the configured sigma" if p.start == 1.0 else ""))
+            theta[i] = 0.0
+    values = prob.values(theta)
     cfg, more = _write_values(cfg, base_cfg, inputs, values, rel)
     estimates += more
     after = prob.run(theta, wide=False)
     result = TuneResult(cfg, estimates, nis_before, nis_statistics(after.updates),
-                        {"before": nll_before, "after": _robust_nll(after.updates)},
+                        {"before": nll_before, "after": prob.nll(after.updates)},
                         prob.evaluations, time.perf_counter() - wall0, notes)
     if progress is not None:
         progress(1.0)
@@ -349,6 +362,7 @@ def _write_values(cfg: Config, base: Config, inputs: Inputs, v: dict, rel: dict)
     """Put the likelihood's values into the config as physical values (and the GNSS vertical sigma)."""
     ests = []
     ml = "maximum likelihood of the EKF innovations"
+    v = {k: x for k, x in v.items() if rel.get(k, 0.0) <= MAX_REL_SIGMA}  # the others: left as configured
     g = inputs.gnss
     if "gnss" in v and g is not None:
         usable = g.sigma_h[g.reason == ""]
@@ -362,13 +376,20 @@ def _write_values(cfg: Config, base: Config, inputs: Inputs, v: dict, rel: dict)
             h = float(np.median(usable)) * k
             cfg = _update(cfg, "sensors", "gnss", sigma_scale=gc.sigma_scale * k)
             ests.append(Estimate("sensors.gnss.sigma_scale", gc.sigma_scale, gc.sigma_scale * k, rel["gnss"], ml))
-        ratio, rel_ratio = gnss_vertical_ratio(g)
-        if math.isfinite(ratio):
-            before = float(np.median(g.sigma_v[g.reason == ""]))
-            cfg = _update(cfg, "sensors", "gnss", sigma_vertical_m=h * ratio)
-            ests.append(Estimate("sensors.gnss.sigma_vertical_m", before, h * ratio,
-                                 math.hypot(rel["gnss"], rel_ratio),
-                                 "horizontal ML value x the down/horizontal ratio of the fixes' second differences"))
+        # the vertical: from the fixes' second differences when those see the noise (their horizontal value
+        # agrees with the ML one: the motion between fixes is negligible), else the model's vertical (the
+        # receiver's or 2x horizontal) scaled by the horizontal factor
+        sh_d, sv_d, rel_d = gnss_difference_sigmas(g)
+        before = float(np.median(g.sigma_v[g.reason == ""]))
+        if math.isfinite(sh_d) and math.isfinite(sv_d) and sv_d > 0 and abs(math.log(sh_d / h)) < math.log(1.25):
+            vert, rel_v = h * sv_d / sh_d, math.hypot(rel["gnss"], rel_d)
+            how = "horizontal ML value x the down/horizontal ratio of the fixes' second differences"
+        else:
+            vert, rel_v = before * k, rel["gnss"]
+            how = ("the model's vertical sigma x the horizontal ML factor (the fixes' second differences see the "
+                   "motion, not the noise)")
+        cfg = _update(cfg, "sensors", "gnss", sigma_vertical_m=vert)
+        ests.append(Estimate("sensors.gnss.sigma_vertical_m", before, vert, rel_v, how))
     if "wheel" in v:
         cfg = _update(cfg, "sensors", "wheel", sigma_mps=v["wheel"])
         ests.append(Estimate("sensors.wheel.sigma_mps", base.sensors.wheel.sigma_mps, v["wheel"], rel["wheel"], ml))

@@ -1,0 +1,155 @@
+"""`fusion tune`: noise estimated from the data alone recovers the simulator's true noise from a config 50x
+too small (IMU) and 0.3x (GNSS), and from one 20x too large; the tuned run is as good as the run with the true
+noise; the tuning reads no ground truth (docs/tuning.md)."""
+
+from __future__ import annotations
+
+import math
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from fusion.cli import app
+from fusion.config import Config, load_config
+from fusion.estimation.models import SensorModels
+from fusion.estimation.tune import gnss_difference_sigmas, second_difference_sigma
+from fusion.sim.config import load_scenario
+from fusion.tools.pipeline import prepare, run_prepared
+from fusion.tools.tune import tune_prepared
+
+SEED, DURATION_S = 3, 60.0
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune") / "sim"
+    r = CliRunner().invoke(app, ["simulate", "urban-loop", str(out), "--duration", str(DURATION_S), "--seed", str(SEED)])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+@pytest.fixture(scope="module")
+def truth():
+    """The simulator's true noise (its scenario config): IMU densities, GNSS 1-sigma of the fix quality used,
+    the wheel speed's white noise and CAN quantisation."""
+    s = load_scenario("urban-loop", {"duration_s": DURATION_S})
+    q = s.gnss.quality_noise[s.gnss.fix_quality]
+    return {"accel": s.imu.accelerometer_noise_density, "gyro": s.imu.gyroscope_noise_density,
+            "accel_rw": s.imu.accelerometer_random_walk, "gyro_rw": s.imu.gyroscope_random_walk,
+            "gnss_h": q.sigma_horizontal_m, "gnss_v": q.sigma_vertical_m,
+            "wheel": math.hypot(s.wheel.sigma_mps, s.wheel.resolution_mps / math.sqrt(12))}
+
+
+def _cfg(d: dict) -> Config:
+    return Config.model_validate(d)
+
+
+def _tuned(sim, cfg: Config):
+    p = prepare(sim, cfg)
+    return p, tune_prepared(p)
+
+
+def _resolved_imu(sim, cfg: Config):
+    p = prepare(sim, cfg)
+    return p.inputs().models.imu
+
+
+def _wrong(truth, imu_factor: float, gnss_factor: float) -> Config:
+    return _cfg({"sensors": {"imu": {"noise_scale": imu_factor},
+                             "gnss": {"sigma_horizontal_m": truth["gnss_h"] * gnss_factor}}})
+
+
+@pytest.fixture(scope="module")
+def tuned_small(sim, truth):
+    """Tuned from a config with the IMU noise 50x too small and the GNSS sigma 0.3x the truth."""
+    return _tuned(sim, _wrong(truth, 0.02, 0.3))[1]
+
+
+@pytest.mark.parametrize("imu_factor, gnss_factor", [(0.02, 0.3), (20.0, 3.0)])
+def test_tuned_noise_recovers_the_truth(sim, truth, tuned_small, imu_factor, gnss_factor):
+    res = tuned_small if imu_factor < 1 else _tuned(sim, _wrong(truth, imu_factor, gnss_factor))[1]
+    imu = _resolved_imu(sim, res.config)
+    assert imu.accel_noise_density == pytest.approx(truth["accel"], rel=0.25)
+    assert imu.gyro_noise_density == pytest.approx(truth["gyro"], rel=0.25)
+    assert imu.accel_random_walk == pytest.approx(truth["accel_rw"], rel=0.25)
+    assert imu.gyro_random_walk == pytest.approx(truth["gyro_rw"], rel=0.25)
+    g = res.config.sensors.gnss
+    assert g.sigma_horizontal_m == pytest.approx(truth["gnss_h"], rel=0.25)
+    assert g.sigma_vertical_m == pytest.approx(truth["gnss_v"], rel=0.25)
+    # every estimate carries a finite uncertainty; the truth is within 4 of them for the ML values
+    est = {e.key: e for e in res.estimates}
+    h = est["sensors.gnss.sigma_horizontal_m"]
+    assert 0 < h.rel_sigma < 0.2 and abs(math.log(h.value / truth["gnss_h"])) < 4 * h.rel_sigma + 0.02
+    # the innovations are consistent after tuning: GNSS NIS mean near its 2 dof (it was far before)
+    before, after = res.nis_before["gnss"]["mean_nis"], res.nis_after["gnss"]["mean_nis"]
+    assert after == pytest.approx(2.0, rel=0.2)
+    assert abs(math.log(before / 2.0)) > abs(math.log(after / 2.0)) + 0.5
+    assert res.neg_log_likelihood["after"] < res.neg_log_likelihood["before"]
+
+
+def test_tuned_run_is_as_good_as_the_true_noise(sim, truth, tuned_small):
+    """Smoothed (isam2) ATE of the tuned config within 10 % of the config holding the true noise; the EKF's
+    too (its process noise is tuned, the true-noise config keeps the default), and better than untuned."""
+    true_cfg = _cfg({"sensors": {"wheel": {"sigma_mps": truth["wheel"]}}})  # IMU, GNSS: the dataset's (true)
+    ate = {}
+    for name, cfg, ests in (("true", true_cfg, ("isam2", "ekf")), ("tuned", tuned_small.config, ("isam2", "ekf")),
+                            ("wrong", _wrong(truth, 0.02, 0.3), ("ekf",))):
+        p = prepare(sim, cfg)
+        for est in ests:
+            ate[name, est] = run_prepared(p, est).metrics[est]["ate"]["rmse"]
+    assert ate["tuned", "isam2"] <= 1.10 * ate["true", "isam2"], ate
+    assert ate["tuned", "ekf"] <= 1.10 * ate["true", "ekf"], ate
+    assert ate["tuned", "ekf"] < ate["wrong", "ekf"], ate
+
+
+def test_tuning_reads_no_ground_truth(sim, tmp_path):
+    """The same tuned.yaml with the ground truth removed; `fusion run --config` takes it."""
+    bare = tmp_path / "bare"
+    shutil.copytree(sim, bare)
+    for f in bare.glob("ground_truth*"):
+        f.unlink()
+    meta = yaml.safe_load((bare / "dataset.yaml").read_text())
+    del meta["ground_truth"]
+    (bare / "dataset.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    outs = []
+    for ds, name in ((sim, "a.yaml"), (bare, "b.yaml")):
+        r = CliRunner().invoke(app, ["tune", str(ds), "--gnss-decimate", "5", "--out", str(tmp_path / name)])
+        assert r.exit_code == 0, r.output
+        outs.append((tmp_path / name).read_bytes())
+    assert outs[0] == outs[1]
+    report = yaml.safe_load((tmp_path / "tune_report.json").read_text())
+    assert {"estimates", "nis_before", "nis_after"} <= set(report)
+    cfg = load_config(tmp_path / "a.yaml")  # a complete config
+    assert cfg.sensors.gnss.sigma_horizontal_m is not None and cfg.sensors.imu.noise_scale == 1.0
+    r = CliRunner().invoke(app, ["run", str(sim), "--config", str(tmp_path / "a.yaml"), "--estimator", "ekf",
+                                 "--gnss-decimate", "5", "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["tune", str(sim), "--out", str(tmp_path / "a.yaml")])
+    assert r.exit_code == 1 and "exists" in r.output
+
+
+def test_second_difference_sigma_of_white_noise():
+    """Analytic: white noise of sigma s on a smooth signal gives s back (MAD of the second difference / sqrt 6);
+    an uneven sample (a gap) is left out."""
+    rng = np.random.default_rng(0)
+    t = np.arange(20000) * 0.01
+    t[5000:] += 0.5  # one gap
+    x = np.column_stack([np.sin(0.3 * t), 0.2 * t**2 / 100]) + 0.03 * rng.standard_normal((len(t), 2))
+    s, n = second_difference_sigma(t, x)
+    assert s == pytest.approx(0.03, rel=0.03) and n == len(t) - 2 - 2
+
+
+def test_vertical_ratio_of_gnss(sim):
+    p = prepare(sim, Config())
+    sh, sv, rel = gnss_difference_sigmas(p.inputs().gnss)  # urban-loop: horizontal 1.5 m, vertical 3.0 m
+    assert sh == pytest.approx(1.5, rel=0.15) and sv == pytest.approx(3.0, rel=0.15) and rel < 0.1
+
+
+def test_models_vertical_sigma_field():
+    m = SensorModels.resolve(Config.model_validate({"sensors": {"gnss": {"sigma_vertical_m": 0.8}}}).sensors)
+    assert m.gnss_sigma_v(np.array([np.nan, 5.0]), np.array([1.0, 1.0])).tolist() == [0.8, 0.8]
+    m = SensorModels.resolve(Config().sensors)
+    assert m.gnss_sigma_v(np.array([np.nan, 5.0]), np.array([1.0, 1.0])).tolist() == [2.0, 5.0]
