@@ -28,6 +28,7 @@ The usual path:
   fusion validate DATASET               every problem with file, line and field
   fusion info DATASET                   streams, rates, gaps, datum, clock offsets
   fusion vo DATASET --out DATASET-vo    monocular VO (run and compare reuse it)
+  fusion tune DATASET --out T.yaml      the sensor noise estimated from the data (no ground truth)
   fusion run DATASET --out DIR          one estimator: trajectory.tum/.csv, health, metrics
   fusion compare DATASET --out DIR      every estimator: report.html with the verdict, metrics.json
   fusion plot DIR... --ref GT.tum       trajectories, errors and speeds of runs, like evo_traj
@@ -503,13 +504,18 @@ def run(
                f"({rt['realtime_factor']:.0f}x real time); wrote {len(written)} files to {out}")
 
 
-def _tune_with_progress(p):
+class ImuNoiseSource(StrEnum):
+    SAMPLES = "samples"
+    LIKELIHOOD = "likelihood"
+
+
+def _tune_with_progress(p, imu_noise: str = "samples"):
     from fusion.tools.term import progress as progress_display
     from fusion.tools.tune import tune_prepared
 
     with progress_display() as bar:
         task = bar.add_task("tune", total=1.0)
-        return tune_prepared(p, progress=lambda f: bar.update(task, completed=f))
+        return tune_prepared(p, progress=lambda f: bar.update(task, completed=f), imu_noise=imu_noise)
 
 
 @app.command(epilog=_examples('fusion tune out/kitti00 --gnss-decimate 10 --out out/kitti00-tuned.yaml',
@@ -527,6 +533,9 @@ def tune(
     vo: _VO = None,
     no_wheel: _NO_WHEEL = False,
     no_gnss: _NO_GNSS = False,
+    imu_noise: Annotated[ImuNoiseSource, typer.Option(
+        help="IMU densities: the sensor's white noise from its samples, or the EKF's maximum-likelihood process "
+             "noise (it also carries the model errors; docs/tuning.md)")] = ImuNoiseSource.SAMPLES,
     force: _FORCE = False,
 ) -> None:
     """Estimate the sensor noise from the data alone (no ground truth): IMU densities, GNSS, wheel, VO sigmas,
@@ -540,7 +549,7 @@ def tune(
         raise ConfigError(f"--out {out}: is a folder; give the YAML file to write")
     cfg, ablation, _ = _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss)
     p = _prepare_dataset(dataset, cfg, ablation, vo)
-    result = _tune_with_progress(p)
+    result = _tune_with_progress(p, imu_noise.value)
     typer.echo(table(result))
     written = write_tuned(out, result)
     typer.echo(f"wrote {', '.join(str(w) for w in written)}")

@@ -43,7 +43,9 @@ TUNE_GATE_PROBABILITY = 1.0 - 1e-9  # gates during tuning (chi-square 2 dof: 41)
 MAD_TO_SIGMA = 1.4826  # sigma of a normal per median absolute deviation
 MAD_EFFICIENCY = 1.36  # asymptotic variance of the MAD sigma estimate, per sigma^2 / n (normal data)
 BOUNDS_LN = 6.0  # each parameter within exp(+-6) of its starting value
-MAX_REL_SIGMA = 1.0  # a likelihood estimate less certain than a factor e (1-sigma of its log) is not used
+MAX_REL_SIGMA = 1.0  # a likelihood estimate less certain than a factor e (1-sigma of its log) is not identified
+PROCESS_NOISE = ("accel_res", "gyro_res")
+LR_KEEP = 1.92  # ... and then the configured value is kept unless -ln L is worse there by this (chi2(1) 95 % / 2)
 
 
 @dataclass(frozen=True)
@@ -190,11 +192,15 @@ class _Problem:
     def values(self, theta: np.ndarray) -> dict[str, float]:
         return {p.kind: p.start * math.exp(float(th)) for p, th in zip(self.params, theta)}
 
-    def run(self, theta: np.ndarray, wide: bool = True):
+    def run(self, theta: np.ndarray, wide: bool = True, imu: ImuNoiseModel | None = None):
+        """One EKF run at ``theta``; ``imu``: other IMU densities, with the residual-bias terms 0."""
         from fusion.estimation.ekf_runner import run_ekf
 
         v = self.values(theta)
         inp = self.inputs
+        if imu is not None:
+            inp = replace(inp, models=replace(inp.models, imu=imu))
+            v.update(accel_res=0.0, gyro_res=0.0)
         sens = self.wide_sensors if wide else self.cfg.sensors
         upd = {}
         if "wheel" in v:
@@ -288,9 +294,17 @@ def _with_imu(cfg: Config, inputs: Inputs, imu: dict) -> tuple[Config, Inputs, l
     return cfg, inputs, ests, notes
 
 
-def tune(inputs: Inputs, cfg: Config, *, max_evaluations: int = 300, progress=None) -> TuneResult:
+def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluations: int = 300,
+         progress=None) -> TuneResult:
     """Estimate the noise parameters of ``cfg`` from ``inputs`` (prepared with ``cfg``); returns the tuned
-    config (every other value as in ``cfg``), each estimate with its uncertainty and the NIS statistics."""
+    config (every other value as in ``cfg``), each estimate with its uncertainty and the NIS statistics.
+
+    ``imu_noise``: ``samples`` (the IMU densities are the sensor's white noise, from its samples) or
+    ``likelihood`` (they are the EKF's maximum-likelihood process noise: white noise and residual biases
+    folded into one density, which then also carries the model errors the EKF cannot represent; the EKF's
+    residual-bias terms are set to 0, so the EKF runs as tuned and the graph reads the same densities)."""
+    if imu_noise not in ("samples", "likelihood"):
+        raise ValueError(f"imu_noise: {imu_noise!r} (samples or likelihood)")
     wall0 = time.perf_counter()
     base_cfg = cfg
     before_prob = _Problem(inputs, cfg, [])
@@ -334,21 +348,61 @@ def tune(inputs: Inputs, cfg: Config, *, max_evaluations: int = 300, progress=No
             notes.append("the log-likelihood's Hessian is not positive definite: uncertainties from its diagonal")
     rel = {p.kind: float(math.sqrt(cov[i, i])) if np.isfinite(cov[i, i]) else math.inf
            for i, p in enumerate(params)}
-    for i, p in enumerate(params):  # a flat likelihood does not determine the value: keep the configured one
+    bounded = set()
+    for i, p in enumerate(params):  # a flat likelihood does not determine the value
         if not rel[p.kind] <= MAX_REL_SIGMA:
-            notes.append(f"{p.key}: not identified by the data (1-sigma of its log {rel[p.kind]:.1f} > "
-                         f"{MAX_REL_SIGMA:g}): kept at {p.start:.4g}" + (" x the configured sigma" if p.start == 1.0 else ""))
-            theta[i] = 0.0
+            back = theta.copy()
+            back[i] = 0.0
+            if p.kind not in PROCESS_NOISE or prob(back) - prob(theta) < LR_KEEP:
+                # the configured value is as likely, or a measurement sigma sits on a plateau (a measurement
+                # trusted more than the data show is the dangerous error, for the graph above all): keep it
+                notes.append(f"{p.key}: not identified by the data (1-sigma of its log {rel[p.kind]:.1f} > "
+                             f"{MAX_REL_SIGMA:g}): kept at {p.start:.4g}"
+                             + (" x the configured sigma" if p.start == 1.0 else ""))
+                theta = back
+            else:  # a plateau away from the configured value: the data bound it on one side only
+                bounded.add(p.kind)
+                notes.append(f"{p.key}: the likelihood is flat about its optimum (a one-sided bound: the "
+                             "data say only that it is this small or large); the optimum is used")
     values = prob.values(theta)
-    cfg, more = _write_values(cfg, base_cfg, inputs, values, rel)
+    cfg, more = _write_values(cfg, base_cfg, inputs, values, {k: (0.0 if k in bounded else r) for k, r in rel.items()})
+    more = [replace(e, rel_sigma=math.inf) if any(e.key == p.key for p in params if p.kind in bounded) else e
+            for e in more]
     estimates += more
-    after = prob.run(theta, wide=False)
+    if imu_noise == "likelihood":
+        cfg, estimates = _imu_from_likelihood(cfg, base_cfg, estimates)
+    after = prob.run(theta, wide=False, imu=SensorModels.resolve(cfg.sensors).imu if imu_noise == "likelihood" else None)
     result = TuneResult(cfg, estimates, nis_before, nis_statistics(after.updates),
                         {"before": nll_before, "after": prob.nll(after.updates)},
                         prob.evaluations, time.perf_counter() - wall0, notes)
     if progress is not None:
         progress(1.0)
     return result
+
+
+def _imu_from_likelihood(cfg: Config, base: Config, estimates: list[Estimate]) -> tuple[Config, list[Estimate]]:
+    """The EKF's effective white noise (``ekf_runner.noise_densities``) as the IMU densities of both
+    estimators, the random walks scaled alike, the residual-bias terms 0."""
+    from fusion.estimation.ekf_runner import noise_densities
+
+    models = SensorModels.resolve(cfg.sensors)
+    gyro, accel = noise_densities(models, cfg.ekf)
+    imu = cfg.sensors.imu
+    rel = {e.key: e.rel_sigma for e in estimates}
+    new = {"accelerometer_noise_density": accel, "gyroscope_noise_density": gyro,
+           "accelerometer_random_walk": imu.accelerometer_random_walk * accel / imu.accelerometer_noise_density,
+           "gyroscope_random_walk": imu.gyroscope_random_walk * gyro / imu.gyroscope_noise_density}
+    how = "the EKF's maximum-likelihood process noise (white noise and residual bias in one density)"
+    out = [e for e in estimates if not e.key.startswith(("sensors.imu.", "ekf.residual_"))]
+    for key, val in new.items():
+        src = "ekf.residual_accel_bias_mps2" if key.startswith("acc") else "ekf.residual_gyro_bias_radps"
+        before = getattr(SensorModels.resolve(base.sensors).imu, {"accelerometer_noise_density": "accel_noise_density",
+                         "gyroscope_noise_density": "gyro_noise_density", "accelerometer_random_walk":
+                         "accel_random_walk", "gyroscope_random_walk": "gyro_random_walk"}[key])
+        out.append(Estimate(f"sensors.imu.{key}", before, val, rel.get(src, math.inf), how))
+    cfg = _update(cfg, "sensors", "imu", **new)
+    cfg = _update(cfg, "ekf", None, residual_accel_bias_mps2=0.0, residual_gyro_bias_radps=0.0)
+    return cfg, out
 
 
 def _update(cfg: Config, section: str, sub: str | None, **values) -> Config:

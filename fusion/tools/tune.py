@@ -12,9 +12,9 @@ from fusion.estimation.tune import TuneResult, tune
 from fusion.fileio.atomic import write_text_atomic
 
 
-def tune_prepared(p, progress=None) -> TuneResult:
+def tune_prepared(p, progress=None, imu_noise: str = "samples") -> TuneResult:
     """Tune the noise of a :class:`fusion.tools.pipeline.Prepared` (its config, ablation and VO)."""
-    return tune(p.inputs(), p.cfg, progress=progress)
+    return tune(p.inputs(), p.cfg, imu_noise=imu_noise, progress=progress)
 
 
 def report_json(result: TuneResult) -> str:
