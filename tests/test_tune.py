@@ -105,8 +105,18 @@ def test_tuned_run_is_as_good_as_the_true_noise(sim, truth, tuned_small):
     assert ate["tuned", "ekf"] < ate["wrong", "ekf"], ate
 
 
-def test_tuning_reads_no_ground_truth(sim, tmp_path):
-    """The same tuned.yaml with the ground truth removed; `fusion run --config` takes it."""
+@pytest.fixture(scope="module")
+def short_sim(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tune-short") / "sim"
+    r = CliRunner().invoke(app, ["simulate", "urban-loop", str(out), "--duration", "30", "--seed", "4"])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_tuning_reads_no_ground_truth(short_sim, tmp_path):
+    """The same tuned.yaml with the ground truth removed; `fusion run --auto-tune` writes the same one into its
+    run folder and runs with it."""
+    sim = short_sim
     bare = tmp_path / "bare"
     shutil.copytree(sim, bare)
     for f in bare.glob("ground_truth*"):
@@ -124,9 +134,12 @@ def test_tuning_reads_no_ground_truth(sim, tmp_path):
     assert {"estimates", "nis_before", "nis_after"} <= set(report)
     cfg = load_config(tmp_path / "a.yaml")  # a complete config
     assert cfg.sensors.gnss.sigma_horizontal_m is not None and cfg.sensors.imu.noise_scale == 1.0
-    r = CliRunner().invoke(app, ["run", str(sim), "--config", str(tmp_path / "a.yaml"), "--estimator", "ekf",
-                                 "--gnss-decimate", "5", "--out", str(tmp_path / "run")])
+    r = CliRunner().invoke(app, ["run", str(sim), "--auto-tune", "--estimator", "ekf", "--gnss-decimate", "5",
+                                 "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
+    assert (tmp_path / "run" / "tuned.yaml").read_bytes() == outs[0]
+    assert load_config(tmp_path / "run" / "config.yaml") == cfg  # the run used it
+    assert (tmp_path / "run" / "tune_report.json").is_file()
     r = CliRunner().invoke(app, ["tune", str(sim), "--out", str(tmp_path / "a.yaml")])
     assert r.exit_code == 1 and "exists" in r.output
 
@@ -153,3 +166,23 @@ def test_models_vertical_sigma_field():
     assert m.gnss_sigma_v(np.array([np.nan, 5.0]), np.array([1.0, 1.0])).tolist() == [0.8, 0.8]
     m = SensorModels.resolve(Config().sensors)
     assert m.gnss_sigma_v(np.array([np.nan, 5.0]), np.array([1.0, 1.0])).tolist() == [2.0, 5.0]
+
+
+def test_imu_noise_from_the_likelihood_keeps_the_ekf_as_tuned():
+    """--imu-noise likelihood: the IMU densities become the EKF's effective process noise (white noise and
+    residual bias in one), the residual terms 0, the random walks scaled alike: the EKF's noise is unchanged."""
+    from fusion.estimation.ekf_runner import noise_densities
+    from fusion.estimation.tune import Estimate, _imu_from_likelihood
+
+    cfg = _cfg({"sensors": {"imu": {"accelerometer_noise_density": 2e-3, "gyroscope_noise_density": 1e-4,
+                                    "accelerometer_random_walk": 4e-4, "gyroscope_random_walk": 2e-6}},
+                "ekf": {"residual_accel_bias_mps2": 0.01, "residual_gyro_bias_radps": 2e-4}})
+    before = noise_densities(SensorModels.resolve(cfg.sensors), cfg.ekf)
+    new, ests = _imu_from_likelihood(cfg, cfg, [Estimate("ekf.residual_gyro_bias_radps", 1e-3, 2e-4, 0.1, "")])
+    assert noise_densities(SensorModels.resolve(new.sensors), new.ekf) == pytest.approx(before, rel=1e-12)
+    assert new.ekf.residual_accel_bias_mps2 == 0.0 and new.ekf.residual_gyro_bias_radps == 0.0
+    imu = new.sensors.imu
+    assert imu.accelerometer_noise_density == pytest.approx(math.hypot(2e-3, 0.01 * math.sqrt(200)))
+    assert imu.accelerometer_random_walk / imu.accelerometer_noise_density == pytest.approx(4e-4 / 2e-3)
+    assert imu.gyroscope_random_walk / imu.gyroscope_noise_density == pytest.approx(2e-6 / 1e-4)
+    assert {e.key for e in ests} >= {"sensors.imu.gyroscope_noise_density"}
