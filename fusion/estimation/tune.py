@@ -394,11 +394,13 @@ def _imu_from_likelihood(cfg: Config, base: Config, estimates: list[Estimate]) -
            "gyroscope_random_walk": imu.gyroscope_random_walk * gyro / imu.gyroscope_noise_density}
     how = "the EKF's maximum-likelihood process noise (white noise and residual bias in one density)"
     out = [e for e in estimates if not e.key.startswith(("sensors.imu.", "ekf.residual_"))]
+    was = {e.key: e.before for e in estimates}  # the samples' estimates know the dataset's values
+    fallback = SensorModels.resolve(base.sensors).imu
     for key, val in new.items():
         src = "ekf.residual_accel_bias_mps2" if key.startswith("acc") else "ekf.residual_gyro_bias_radps"
-        before = getattr(SensorModels.resolve(base.sensors).imu, {"accelerometer_noise_density": "accel_noise_density",
-                         "gyroscope_noise_density": "gyro_noise_density", "accelerometer_random_walk":
-                         "accel_random_walk", "gyroscope_random_walk": "gyro_random_walk"}[key])
+        before = was.get(f"sensors.imu.{key}", getattr(fallback, {
+            "accelerometer_noise_density": "accel_noise_density", "gyroscope_noise_density": "gyro_noise_density",
+            "accelerometer_random_walk": "accel_random_walk", "gyroscope_random_walk": "gyro_random_walk"}[key]))
         out.append(Estimate(f"sensors.imu.{key}", before, val, rel.get(src, math.inf), how))
     cfg = _update(cfg, "sensors", "imu", **new)
     cfg = _update(cfg, "ekf", None, residual_accel_bias_mps2=0.0, residual_gyro_bias_radps=0.0)
