@@ -67,7 +67,8 @@ class GnssPreprocessConfig(_Model):
     datum_lat_deg: float | None = Field(None, ge=-90, le=90, description="NED datum latitude [deg]; none = first valid fix")
     datum_lon_deg: float | None = Field(None, ge=-180, le=360, description="NED datum longitude [deg]")
     datum_alt_m: float | None = Field(None, description="NED datum ellipsoidal height [m]; none = that of the first valid fix")
-    use_altitude: bool = Field(False, description="keep the down component (the document ignores altitude)")
+    use_altitude: bool = Field(True, description="keep the down component of the fixes (`fusion info`'s summary; "
+                               "the estimators follow sensors.gnss.use_altitude)")
     min_fix_quality: int = Field(1, ge=0, le=8, description="fixes below this NMEA quality are dropped [0-8]")
 
 
@@ -112,7 +113,10 @@ class GnssModelConfig(_Model):
     gate_probability: float = Field(0.9999, gt=0, lt=1, description="chi-square NIS gate, 2 dof [-]; 0.9999 = 18.4")
     robust: str = Field("huber", pattern="^(none|huber|cauchy)$", description="graph: robust kernel on GNSS factors")
     robust_k: float = Field(2.0, gt=0, description="graph: kernel width in sigmas [-]")
-    use_altitude: bool = Field(False, description="also use the down component (sigma x2) [-]")
+    use_altitude: bool = Field(True, description="graph: also use the down component when the fix carries an "
+                               "altitude (the document ignores altitude; false = north/east only) [-]")
+    vertical_sigma_ratio: float = Field(2.0, gt=0, description="down 1-sigma = this x the horizontal one when the "
+                                        "fix states no vertical sigma (NMEA: VDOP is about 2x HDOP) [-]")
 
 
 class VoModelConfig(_Model):
@@ -180,7 +184,10 @@ class InitConfig(_Model):
     min_speed_mps: float = Field(3.0, gt=0, description="start once GNSS speed exceeds this (course is then reliable) [m/s]")
     gravity_window_s: float = Field(1.0, gt=0, description="IMU averaging window for roll/pitch [s]")
     max_course_change_deg: float = Field(5.0, gt=0, description="start only when the gyro shows less heading change "
-                                         "over the interval the course describes (driving straight) [deg]")
+                                         "over the window before a receiver's course (driving straight) [deg]")
+    max_chord_turn_deg: float = Field(60.0, gt=0, description="a course from two fixes (no receiver course) is "
+                                      "corrected by the gyro's heading profile between them; start from it only "
+                                      "when the turn over the interval is below this [deg]")
     sigma_position_m: float = Field(2.0, gt=0, description="initial position 1-sigma per axis [m]")
     sigma_velocity_mps: float = Field(0.5, gt=0, description="initial velocity 1-sigma per axis [m/s]")
     sigma_yaw_deg: float = Field(5.0, gt=0, description="initial yaw 1-sigma [deg]")

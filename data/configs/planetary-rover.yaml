@@ -1,4 +1,6 @@
-# The planetary rover drives slowly (~0.3 m/s): start the heading from the course above 0.2 m/s.
+# Every value here has a source other than the ground truth: the rover's own GNSS speed (it drives at ~0.37 m/s,
+# `fusion info`), and the clock-offset search the converter runs on the data.
+# The planetary rover drives slowly: start the heading from the course above 0.2 m/s.
 sensors:
   init:
     min_speed_mps: 0.2

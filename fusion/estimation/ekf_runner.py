@@ -11,7 +11,7 @@ from fusion.config import EkfConfig
 from fusion.estimation.ekf import N_STATE, UpdateRecord
 from fusion.estimation.init import initial_state
 from fusion.estimation.inputs import Inputs
-from fusion.estimation.models import chi2_gate
+from fusion.estimation.models import EKF_DOWN_NOTE, chi2_gate
 from fusion.estimation.result import RunResult, Trajectory
 
 NHC_GATE_PROBABILITY = 0.9999
@@ -217,4 +217,4 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     return RunResult("ekf", {"ekf": traj}, updates,
                      {"wall_s": wall, "data_s": span, "realtime_factor": span / wall if wall > 0 else float("inf"),
                       "imu_steps": n_imu - 1 - max(k0, 0)},
-                     notes, init.how)
+                     notes + [EKF_DOWN_NOTE], init.how)

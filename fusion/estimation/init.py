@@ -13,6 +13,7 @@ exceeds ``sensors.init.min_speed_mps``. Before that there is no estimate.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,36 @@ def tilt_from_accel(f_mean: np.ndarray) -> tuple[float, float]:
     return float(np.arctan2(-fy, -fz)), float(np.arctan2(fx, np.hypot(fy, fz)))
 
 
+CHORD_TURN_SIGMA_SHARE = 0.1  # yaw 1-sigma added per radian of turn a chord course was corrected for [-]
+
+
+def chord_heading(imu, t_a: float, t_b: float, chord_course: float, chord_speed: float
+                  ) -> tuple[float, float, float] | None:
+    """Heading and speed at ``t_b`` from the chord between two fixes (``t_a``, ``t_b``) and the gyro between them.
+
+    The vehicle moves along its heading (no side-slip) at a speed taken as constant over the interval; the gyro
+    gives the heading relative to the one at ``t_b``, ``dpsi(t)``. The chord is then
+    ``d = s T exp(i psi_b) m`` with ``m`` the mean of ``exp(i dpsi(t))`` over the interval, so
+    ``psi_b = arg d - arg m`` and ``s = |d| / (T |m|)``. Exact on a circular arc at constant speed; a speed that
+    changes during a turn leaves an error of a fraction of the turn. Returns (heading [rad], speed [m/s],
+    turn over the interval [rad]), or None without the course or the IMU samples to do it.
+    """
+    if not (math.isfinite(chord_course) and math.isfinite(chord_speed)) or t_b <= t_a:
+        return None
+    w = np.flatnonzero((imu.stamp_s >= t_a) & (imu.stamp_s <= t_b))
+    if len(w) < 3:
+        return None
+    ts, gz = imu.stamp_s[w], imu.gyro_radps[w, 2]
+    dpsi = np.concatenate([[0.0], np.cumsum(0.5 * (gz[1:] + gz[:-1]) * np.diff(ts))])
+    dpsi -= dpsi[-1]  # relative to the heading at t_b (the last sample; the rest of the window is < 1 IMU step)
+    e = np.exp(1j * dpsi)
+    m = np.sum(0.5 * (e[1:] + e[:-1]) * np.diff(ts)) / (ts[-1] - ts[0])
+    if abs(m) < 0.2:  # turned most of a circle: the chord says little
+        return None
+    return (float(np.angle(np.exp(1j * (chord_course - np.angle(m))))), float(chord_speed / abs(m)),
+            float(-dpsi[0]))
+
+
 def initial_state(inputs: Inputs) -> InitialState:
     return initial_state_from(inputs.imu, inputs.gnss, inputs.models)
 
@@ -73,6 +104,7 @@ def initial_state_from(imu, gnss, models, first_candidate: int = 0, heading_rad:
                             np.full(3, c.sigma_velocity_mps),
                             np.radians([c.sigma_tilt_deg, c.sigma_tilt_deg, c.sigma_yaw_deg]), how)
     usable = (gnss.reason == "") & (gnss.t >= t0 + c.gravity_window_s)
+    chord_fix: dict[int, tuple[float, float, float]] = {}  # fix -> gyro-corrected (course, speed, turn)
     usable[:first_candidate] = False
     if c.heading_deg is None:
         usable &= np.isfinite(gnss.course_rad) & (gnss.speed_mps >= c.min_speed_mps)
@@ -84,10 +116,18 @@ def initial_state_from(imu, gnss, models, first_candidate: int = 0, heading_rad:
             has_prev[j] = back.any()
         if len(gnss) > 1 and np.median(np.diff(gnss.t)) <= 3.0:  # sparse fixes cannot resolve it anyway
             usable &= has_prev
-        # driving straight: no heading change (gyro) over the interval the course describes
+        # driving straight: no heading change (gyro) over the interval the course describes; a chord course
+        # (from the previous fix) is corrected by the gyro's heading profile instead, up to max_chord_turn_deg
         for j in np.flatnonzero(usable):
-            t_from = gnss.t[j - 1] if (gnss.course_is_chord and j > 0) else gnss.t[j] - c.gravity_window_s
-            w = (imu.stamp_s >= min(t_from, gnss.t[j] - c.gravity_window_s)) & (imu.stamp_s <= gnss.t[j])
+            if gnss.course_is_chord and j > 0:
+                got = chord_heading(imu, float(gnss.t[j - 1]), float(gnss.t[j]), float(gnss.course_rad[j]),
+                                    float(gnss.speed_mps[j]))
+                if got is not None and abs(got[2]) <= c.max_chord_turn_deg:
+                    chord_fix[j] = got
+                    break
+                usable[j] = False
+                continue
+            w = (imu.stamp_s >= gnss.t[j] - c.gravity_window_s) & (imu.stamp_s <= gnss.t[j])
             turn = np.degrees(abs(np.sum(imu.gyro_radps[w, 2][:-1] * np.diff(imu.stamp_s[w])))) if w.sum() > 1 else np.inf
             if turn > c.max_course_change_deg:
                 usable[j] = False
@@ -104,11 +144,18 @@ def initial_state_from(imu, gnss, models, first_candidate: int = 0, heading_rad:
                              "the heading cannot be initialised (set sensors.init.heading_deg)")
     i = int(idx[0])
     t_init = float(gnss.t[i])
+    sigma_yaw = math.radians(c.sigma_yaw_deg)
     if c.heading_deg is not None:
         yaw, how = np.radians(c.heading_deg), "configured heading"
         speed, course = 0.0, yaw
         if np.isfinite(gnss.course_rad[i]) and np.isfinite(gnss.speed_mps[i]):
             speed, course = float(gnss.speed_mps[i]), float(gnss.course_rad[i])
+    elif i in chord_fix:
+        yaw = course = chord_fix[i][0]
+        speed = chord_fix[i][1]
+        turn = chord_fix[i][2]
+        how = f"chord course at {speed:.1f} m/s, corrected by the gyro's {np.degrees(turn):+.1f} deg turn"
+        sigma_yaw = math.hypot(sigma_yaw, CHORD_TURN_SIGMA_SHARE * turn)
     else:
         yaw = course = float(gnss.course_rad[i])
         speed = float(gnss.speed_mps[i])
@@ -123,7 +170,7 @@ def initial_state_from(imu, gnss, models, first_candidate: int = 0, heading_rad:
     sp = max(float(gnss.sigma_h[i]), c.sigma_position_m)
     return InitialState(t_init, p, v, R, np.array([sp, sp, max(sp, float(gnss.sigma_v[i]))]),
                         np.full(3, c.sigma_velocity_mps),
-                        np.radians([c.sigma_tilt_deg, c.sigma_tilt_deg, c.sigma_yaw_deg]),
+                        np.array([math.radians(c.sigma_tilt_deg), math.radians(c.sigma_tilt_deg), sigma_yaw]),
                         f"{how}; {tilt_how}; start t={t_init:.3f}")
 
 

@@ -124,6 +124,10 @@ class SensorModels:
         return ""
 
 
+EKF_DOWN_NOTE = ("EKF: no vertical state (the document's filter): down is held at the start fix's altitude, so "
+                 "its 3-D figures carry the whole vertical motion; the graph uses the GNSS altitude")
+
+
 @lru_cache(maxsize=64)
 def chi2_gate(probability: float, dof: int) -> float:
     """NIS threshold: the ``probability`` quantile of chi-square with ``dof`` degrees of freedom."""

@@ -25,7 +25,7 @@ from fusion.core.geodesy import Datum
 from fusion.estimation.ekf import N_STATE
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
-from fusion.estimation.models import chi2_gate
+from fusion.estimation.models import EKF_DOWN_NOTE, chi2_gate
 from fusion.estimation.result import Estimate, RunResult, Trajectory, UpdateRecord
 from fusion.estimation.session.base import SessionBase, doc_sigma_h, euler_estimate
 from fusion.estimation.session.preprocess import (BodyVelReady, ChainStart, GnssReady, ImuReady, OrientationReady,
@@ -250,7 +250,7 @@ class EkfSession(SessionBase):
         X = np.asarray(self.rec_x).reshape(-1, N_STATE)
         P = np.asarray(self.rec_P).reshape(-1, N_STATE, N_STATE)
         traj = Trajectory.from_doc_state("ekf", t, X, np.full(len(t), self.down), P, causal=True)
-        return RunResult("ekf", {"ekf": traj}, self.updates, {"imu_steps": len(t)})
+        return RunResult("ekf", {"ekf": traj}, self.updates, {"imu_steps": len(t)}, [EKF_DOWN_NOTE])
 
 
 def _sensor(item) -> str:

@@ -43,7 +43,7 @@ class ImuReady:
 @dataclass(frozen=True, slots=True)
 class GnssReady:
     t: float
-    ned: np.ndarray  # antenna position [m]; down NaN unless preprocess.gnss.use_altitude
+    ned: np.ndarray  # antenna position [m]; down NaN when the fix has no altitude
     sigma_h: float  # per horizontal axis [m]
     sigma_v: float  # [m]
     reason: str  # "" = usable, else why the condition evaluator refused it
@@ -211,7 +211,7 @@ class Preprocessor:
         ned = geodetic_to_ned(np.array([f.lat_deg]), np.array([f.lon_deg]), np.array([f.alt_m]), self.datum)[0]
         sig = np.asarray(f.sigma_ned_m, float)
         sigma_h = float(m.gnss_sigma_h(sig[None, :2], np.array([q]))[0])
-        sigma_v = float(sig[2]) if math.isfinite(sig[2]) else 2.0 * sigma_h
+        sigma_v = float(sig[2]) if math.isfinite(sig[2]) else m.cfg.gnss.vertical_sigma_ratio * sigma_h
         sigma_v = max(sigma_v, m.cfg.gnss.sigma_floor_m)
         reason = str(m.gnss_condition(np.array([q]), np.array([f.hdop]), np.array([f.num_sats]),
                                       np.array([sigma_h]))[0])
