@@ -422,7 +422,7 @@ def _parse_outages(values: list[str]) -> tuple[tuple[float, float], ...]:
 
 @app.command(epilog=_examples('fusion run out/comma --out out/comma-isam2',
                    'fusion run out/comma --estimator ekf --out out/comma-ekf --align posyaw',
-                   'fusion run out/kitti00 --config data/configs/kitti00.yaml --gnss-decimate 10 --out out/k-isam2',
+                   'fusion run out/kitti00 --gnss-decimate 10 --out out/k-isam2',
                    'fusion run out/simcam --vo out/simcam-vo --out out/simcam-isam2',
                    'fusion run out/sim --estimator ekf --gnss-outage 20:40 --delay gnss=0.3 --out out/sim-ekf'))
 @_handle_errors
@@ -490,7 +490,7 @@ def run(
 
 
 @app.command(epilog=_examples('fusion compare out/comma --align posyaw --out out/comma-compare',
-                   'fusion compare out/kitti00 --config data/configs/kitti00.yaml --gnss-decimate 10 --out out/k-cmp',
+                   'fusion compare out/kitti00 --gnss-decimate 10 --out out/k-cmp',
                    'fusion compare out/simcam --vo out/simcam-vo --estimators ekf,isam2 --plot isam2 --out out/simcam-cmp'))
 @_handle_errors
 def compare(
@@ -787,7 +787,7 @@ def plot_runs(
 
 
 @app.command("config", epilog=_examples('fusion config',
-                   'fusion config data/configs/kitti00.yaml'))
+                   'fusion config data/configs/planetary-rover.yaml'))
 @_handle_errors
 def show_config(config: Annotated[Optional[Path], typer.Argument(help="YAML config to resolve")] = None) -> None:
     """Print the resolved configuration (defaults filled in) as YAML."""

@@ -113,8 +113,9 @@ class GnssModelConfig(_Model):
     gate_probability: float = Field(0.9999, gt=0, lt=1, description="chi-square NIS gate, 2 dof [-]; 0.9999 = 18.4")
     robust: str = Field("huber", pattern="^(none|huber|cauchy)$", description="graph: robust kernel on GNSS factors")
     robust_k: float = Field(2.0, gt=0, description="graph: kernel width in sigmas [-]")
-    use_altitude: bool = Field(True, description="graph: also use the down component when the fix carries an "
-                               "altitude (the document ignores altitude; false = north/east only) [-]")
+    use_altitude: bool = Field(True, description="use the down component when the fix carries an altitude (the "
+                               "graph: a 3-D factor; the EKF, with no vertical state: it reports the last accepted "
+                               "fix's down); false = north/east only, as the document [-]")
     vertical_sigma_ratio: float = Field(2.0, gt=0, description="down 1-sigma = this x the horizontal one when the "
                                         "fix states no vertical sigma (NMEA: VDOP is about 2x HDOP) [-]")
 

@@ -18,6 +18,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+# KITTI 00's config tuned against its ground truth: the accuracy upper bound, and the configuration the speed
+# cases were measured with (docs/benchmarks.md); the default-config accuracy is in compare_real
+ORACLE_KITTI00 = ROOT / "data" / "configs" / "oracle" / "kitti00.yaml"
 sys.path.insert(0, str(ROOT))
 CASES: dict[str, Callable[[], None]] = {}
 
@@ -79,7 +82,7 @@ def _kitti(tmp: str):
 
     out = Path(tmp) / "k00"
     write_dataset(kitti_gtsam.convert("default", ROOT / "data" / "kitti00_groundtruth"), out)
-    return read_dataset(out), load_config(ROOT / "data" / "configs" / "kitti00.yaml")
+    return read_dataset(out), load_config(ORACLE_KITTI00)
 
 
 class _NumpyEkf:
@@ -964,8 +967,9 @@ def wheel_scale() -> None:
 
 @case
 def compare_real() -> None:
-    """`fusion compare` on every real dataset with ground truth (KITTI 00 every fix and 1 in 10, comma2k19, the
-    rover): the tables of docs/accuracy.md. About 4 minutes (the rover's graph runs with QR)."""
+    """`fusion compare` on every real dataset with ground truth (KITTI 00 every fix and 1 in 10, default and
+    oracle config; comma2k19, the rover): the tables of docs/accuracy.md. About 30 minutes on the loaded
+    2-core machine (the default config's graph is slow on KITTI 00: its metadata IMU noise is far too small)."""
     import json
     import subprocess
 
@@ -975,9 +979,11 @@ def compare_real() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        runs = [("KITTI 00, every fix", "k00", ["--config", ROOT / "data" / "configs" / "kitti00.yaml"]),
-                ("KITTI 00, 1 fix in 10", "k00", ["--config", ROOT / "data" / "configs" / "kitti00.yaml",
-                                                  "--gnss-decimate", "10"])]
+        oracle = ["--config", ORACLE_KITTI00]  # the upper-bound rows only (tuned on this truth)
+        runs = [("KITTI 00, every fix, default config", "k00", []),
+                ("KITTI 00, 1 fix in 10, default config", "k00", ["--gnss-decimate", "10"]),
+                ("KITTI 00, every fix, ORACLE config (upper bound)", "k00", oracle),
+                ("KITTI 00, 1 fix in 10, ORACLE config (upper bound)", "k00", [*oracle, "--gnss-decimate", "10"])]
         fusion("convert", "kitti-gtsam", "default", tmp / "k00", "--ground-truth", ROOT / "data" / "kitti00_groundtruth")
         for fmt, src, name, extra in (("comma2k19", "comma2k19_example1", "comma", ["--align", "posyaw"]),
                                       ("planetary-rover", "planetary_rover", "rover",
@@ -1214,7 +1220,7 @@ def cost_per_recording() -> None:
     print(f"  load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        runs = [("KITTI 00 (car, IMU 100 Hz + GPS 1 Hz)", "k00", ["--config", ROOT / "data" / "configs" / "kitti00.yaml"])]
+        runs = [("KITTI 00 (car, IMU 100 Hz + GPS 1 Hz; oracle config)", "k00", ["--config", ORACLE_KITTI00])]
         _fusion_cli("convert", "kitti-gtsam", "default", tmp / "src" / "k00", "--ground-truth",
                     ROOT / "data" / "kitti00_groundtruth")
         for title, fmt, src, name, extra in (
@@ -1288,7 +1294,7 @@ def session_core() -> None:
                                   capture_output=True).returncode == 0
         if not have_old:
             print(f"  (no git worktree of {BEFORE_SESSION_CORE}: the previous design is not measured)")
-        conf = str(ROOT / "data" / "configs" / "kitti00.yaml")
+        conf = str(ORACLE_KITTI00)
         try:
             for dec in (1, 10):
                 print(f"  KITTI 00 --gnss-decimate {dec}")

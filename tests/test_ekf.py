@@ -213,9 +213,10 @@ def test_kitti00_full_length(kitti00_dataset):
 
     from fusion.config import load_config
     from fusion.core.metrics import evaluate
+    from fusion.estimation.inputs import Ablation
     from fusion.tools.dataset import read_dataset
 
-    cfg = load_config(ROOT / "data" / "configs" / "kitti00.yaml")
+    cfg = load_config(None)  # the default config (no value tuned on this truth)
     ds = read_dataset(kitti00_dataset)
     r = run_dataset(ds, "ekf", cfg)
     tr, gt = r.trajectories["ekf"], ds.recording.ground_truth
@@ -223,7 +224,16 @@ def test_kitti00_full_length(kitti00_dataset):
     print(f"KITTI 00 EKF: ATE {m['ate']['rmse']:.3f} m (horizontal {m['ate']['horizontal']['rmse']:.3f}) over "
           f"{m['duration_s']:.0f} s, {sum(u.accepted for u in r.updates if u.sensor == 'gnss')} fixes used")
     assert m["duration_s"] > 460
-    assert m["ate"]["horizontal"]["rmse"] < 1.0  # measured 0.39 m; the GPS itself is 0.67 m from the truth
+    # default config: measured 0.57 m (0.39 m with the oracle config tuned on this truth); the GPS itself is
+    # 0.67 m from the truth
+    assert m["ate"]["horizontal"]["rmse"] < 1.0
+    assert m["ate"]["rmse"] < 1.0  # the reported down is the fixes' altitude (measured 0.57 m 3-D)
+    # 1 fix in 10: the course from two fixes 10 s apart, corrected by the gyro, starts it within one fix
+    # interval of the first (the car drives from the start); before, it waited for a straight 10 s (92 s in)
+    r10 = run_dataset(ds, "ekf", cfg, ablation=Ablation(gnss_decimate=10))
+    t_fix = ds.recording.first("gnss").stamp_s[::10]
+    print(f"KITTI 00 EKF, 1 fix in 10: start {r10.init_t - t_fix[0]:.1f} s after the first fix ({r10.init_how})")
+    assert r10.init_t == pytest.approx(t_fix[1], abs=1e-6)
 
 
 def test_wheel_speed_with_a_scale_error_keeps_the_ekf_consistent():

@@ -63,7 +63,7 @@ def _assert_equal(runs) -> None:
 def kitti00_runs(kitti00_dataset):
     from fusion.tools.dataset import read_dataset
 
-    cfg = load_config(ROOT / "data" / "configs" / "kitti00.yaml")
+    cfg = Config()  # the default config: C++ against Python
     inputs = prepare_inputs(read_dataset(kitti00_dataset, cfg.validation), cfg)
     if WHY:
         return {"python": run_ekf(inputs, cfg.ekf.model_copy(update={"backend": EkfBackend.PYTHON}))}
@@ -234,9 +234,8 @@ def test_example_replay_equals_python_on_kitti00(kitti00_dataset, kitti00_runs, 
     rt = ROOT / "fusion" / "rt"
     subprocess.run(["g++", "-std=c++17", "-O2", str(rt / "example" / "replay.cpp"), str(rt / "ekf_c.cpp"), "-o", str(exe)],
                    check=True, capture_output=True, text=True)
-    conf = ROOT / "data" / "configs" / "kitti00.yaml"
     params = tmp_path / "params.txt"
-    assert main([str(kitti00_dataset), str(params), "--config", str(conf)]) == 0
+    assert main([str(kitti00_dataset), str(params)]) == 0  # the default config, as kitti00_runs
     res = subprocess.run([str(exe), str(params)], check=True, capture_output=True, text=True)
     got = np.loadtxt(res.stdout.splitlines()[1:], delimiter=",")
     ref = kitti00_runs["python"].trajectories["ekf"]

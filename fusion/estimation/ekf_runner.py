@@ -11,7 +11,7 @@ from fusion.config import EkfConfig
 from fusion.estimation.ekf import N_STATE, UpdateRecord
 from fusion.estimation.init import initial_state
 from fusion.estimation.inputs import Inputs
-from fusion.estimation.models import EKF_DOWN_NOTE, chi2_gate
+from fusion.estimation.models import EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, chi2_gate, ekf_down
 from fusion.estimation.result import RunResult, Trajectory
 
 NHC_GATE_PROBABILITY = 0.9999
@@ -211,10 +211,18 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     t_arr = np.asarray(rec_t)
     X = np.asarray(rec_x).reshape(-1, N_STATE)
     n_imu = len(ts)
-    traj = Trajectory.from_doc_state("ekf", t_arr, X, np.full(len(t_arr), down), np.asarray(rec_P), causal=True)
+    fix_t, fix_down = np.zeros(0), np.zeros(0)
+    if sc.gnss.use_altitude and inputs.gnss is not None and len(inputs.gnss):
+        acc_t = np.array([u.t for u in updates if u.sensor == "gnss" and u.accepted])
+        i = np.searchsorted(inputs.gnss.t, acc_t) if len(acc_t) else np.zeros(0, int)
+        fix_t, fix_down = acc_t, inputs.gnss.ned[i, 2] - models.lever_arm_m[2] if len(i) else np.zeros(0)
+        order = np.argsort(fix_t, kind="stable")
+        fix_t, fix_down = fix_t[order], fix_down[order]
+    traj = Trajectory.from_doc_state("ekf", t_arr, X, ekf_down(t_arr, fix_t, fix_down, down), np.asarray(rec_P),
+                                     causal=True)
     wall = time.perf_counter() - wall0
     span = float(ts[-1] - init.t)
     return RunResult("ekf", {"ekf": traj}, updates,
                      {"wall_s": wall, "data_s": span, "realtime_factor": span / wall if wall > 0 else float("inf"),
                       "imu_steps": n_imu - 1 - max(k0, 0)},
-                     notes + [EKF_DOWN_NOTE], init.how)
+                     notes + [EKF_DOWN_NOTE if sc.gnss.use_altitude else EKF_DOWN_NOTE_OFF], init.how)

@@ -124,8 +124,21 @@ class SensorModels:
         return ""
 
 
-EKF_DOWN_NOTE = ("EKF: no vertical state (the document's filter): down is held at the start fix's altitude, so "
-                 "its 3-D figures carry the whole vertical motion; the graph uses the GNSS altitude")
+EKF_DOWN_NOTE = ("EKF: no vertical state (the document's filter): its down is the last accepted fix's altitude "
+                 "(less the lever arm's down), held between fixes, unfiltered")
+EKF_DOWN_NOTE_OFF = ("EKF: no vertical state (the document's filter) and sensors.gnss.use_altitude is off: down is "
+                     "held at the start fix's altitude, so its 3-D figures carry the whole vertical motion")
+
+
+def ekf_down(t_out: np.ndarray, fix_t: np.ndarray, fix_down: np.ndarray, down0: float) -> np.ndarray:
+    """The EKF's reported down at ``t_out``: the down of the last accepted fix at or before each time (times
+    ``fix_t``, sorted; NaN downs skipped), ``down0`` before the first. The document's EKF has no vertical state;
+    this is what it reports for the third axis when the fixes carry an altitude."""
+    t_out = np.asarray(t_out, float)
+    ok = np.isfinite(fix_down)
+    ft, fd = np.asarray(fix_t, float)[ok], np.asarray(fix_down, float)[ok]
+    k = np.searchsorted(ft, t_out, side="right") - 1
+    return np.where(k >= 0, fd[np.maximum(k, 0)] if len(fd) else down0, down0)
 
 
 @lru_cache(maxsize=64)

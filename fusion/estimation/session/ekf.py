@@ -25,7 +25,7 @@ from fusion.core.geodesy import Datum
 from fusion.estimation.ekf import N_STATE
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
-from fusion.estimation.models import EKF_DOWN_NOTE, chi2_gate
+from fusion.estimation.models import EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, chi2_gate, ekf_down
 from fusion.estimation.result import Estimate, RunResult, Trajectory, UpdateRecord
 from fusion.estimation.session.base import SessionBase, doc_sigma_h, euler_estimate
 from fusion.estimation.session.preprocess import (BodyVelReady, ChainStart, GnssReady, ImuReady, OrientationReady,
@@ -97,6 +97,9 @@ class EkfSession(SessionBase):
         sp, sv, sa = init.sigma_p, init.sigma_v, init.sigma_att
         self.ekf.initialization(x0, np.array([sp[1], sp[0], sa[2], sa[1], sa[0], sv[1], sv[0]]) ** 2)
         self.down = float(init.p_ned[2])
+        self.down0 = self.down
+        self.fix_t: list[float] = []  # accepted fixes' times and downs (the reported down, models.ekf_down)
+        self.fix_down: list[float] = []
         self.gates = {"gnss": chi2_gate(sc.gnss.gate_probability, 2), "wheel": chi2_gate(sc.wheel.gate_probability, 1),
                       "nhc": chi2_gate(0.9999, 1), "vo_position": chi2_gate(sc.vo_position.gate_probability, 2)}
         self.t_now = init.t
@@ -209,6 +212,10 @@ class EkfSession(SessionBase):
             self.rejected_in_row = 0 if rec.accepted else self.rejected_in_row + 1
             if rec.accepted:
                 self.last_accepted = t
+                if sc.gnss.use_altitude and math.isfinite(item.ned[2]):
+                    self.down = float(item.ned[2] - m.lever_arm_m[2])
+                    self.fix_t.append(t)
+                    self.fix_down.append(self.down)
             self.monitor.gnss_verdict(t, rec.accepted)
             up.append(rec)
         elif isinstance(item, WheelReady):
@@ -249,8 +256,10 @@ class EkfSession(SessionBase):
         t = np.asarray(self.rec_t)
         X = np.asarray(self.rec_x).reshape(-1, N_STATE)
         P = np.asarray(self.rec_P).reshape(-1, N_STATE, N_STATE)
-        traj = Trajectory.from_doc_state("ekf", t, X, np.full(len(t), self.down), P, causal=True)
-        return RunResult("ekf", {"ekf": traj}, self.updates, {"imu_steps": len(t)}, [EKF_DOWN_NOTE])
+        down = ekf_down(t, np.asarray(self.fix_t), np.asarray(self.fix_down), self.down0)
+        traj = Trajectory.from_doc_state("ekf", t, X, down, P, causal=True)
+        note = EKF_DOWN_NOTE if self.models.cfg.gnss.use_altitude else EKF_DOWN_NOTE_OFF
+        return RunResult("ekf", {"ekf": traj}, self.updates, {"imu_steps": len(t)}, [note])
 
 
 def _sensor(item) -> str:
