@@ -49,7 +49,8 @@ def main(argv: list[str]) -> int:
     run("convert", "kitti-gtsam", "default", str(kitti), "--ground-truth", str(ROOT / "data" / "kitti00_groundtruth"),
         "--force")
     run("validate", str(kitti))
-    run("compare", str(kitti), "--config", str(ROOT / "data" / "configs" / "kitti00.yaml"), "--gnss-decimate", "10",
+    # the default config: the dataset's metadata IMU noise, the NMEA default GNSS sigma (nothing tuned on the truth)
+    run("compare", str(kitti), "--gnss-decimate", "10",
         "--estimators", estimators, "--out", str(out / "kitti00-compare"), "--rerun", str(out / "kitti00.rrd"),
         "--force")
 

@@ -173,8 +173,10 @@ def test_consistency_helpers_against_analytic_values():
 
 
 def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
-    """The README's first command, reduced (`--quick`: two estimators, a 25 s drive): both reports exist and
-    the graph beats the EKF on KITTI 00 with 1 fix in 10."""
+    """The README's first command, reduced (`--quick`: two estimators, a 25 s drive): both reports exist; the
+    graph beats the EKF on the simulated drive (true noise models). KITTI 00 runs on the default config: with
+    its metadata IMU noise the graph is far worse than the EKF there (docs/accuracy.md; with the oracle config,
+    tuned on the truth, it was 8x better, which this test asserted before the config was moved)."""
     root = Path(__file__).resolve().parents[1]
     r = subprocess.run([sys.executable, str(root / "scripts" / "demo.py"), "--quick", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=600)
@@ -182,7 +184,10 @@ def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
     for sub in ("kitti00-compare", "sim-drive-compare"):
         assert (tmp_path / sub / "report.html").is_file()
     m = json.loads((tmp_path / "kitti00-compare" / "metrics.json").read_text())
-    assert m["isam2"]["ate"]["rmse"] < 0.3 * m["ekf"]["ate"]["rmse"]
+    assert m["ekf"]["ate"]["horizontal"]["rmse"] < 6.0  # default config: measured 4.7 m
+    assert m["summary"]["covered_s"] > 0.95 * m["summary"]["truth_s"]  # the start 12 s in (was 92 s)
+    s = json.loads((tmp_path / "sim-drive-compare" / "metrics.json").read_text())
+    assert s["isam2"]["ate"]["horizontal"]["rmse"] < s["ekf"]["ate"]["horizontal"]["rmse"]
     assert "reports:" in r.stdout and (tmp_path / "sim-drive.rrd").is_file()
 
 
