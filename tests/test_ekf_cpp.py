@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fusion.config import Config, EkfBackend, load_config
+from fusion.config import Config, EkfBackend
 from fusion.errors import ConfigError
 from fusion.estimation import ekf_cpp
 from fusion.estimation.ekf import EkfSensorFusion
