@@ -44,6 +44,9 @@ def main(argv: list[str]) -> int:
     a = ap.parse_args(argv)
     out = a.out
     estimators = "ekf,isam2" if a.quick else "ekf,isam2,fixed-lag,batch"
+    # KITTI 00 on the default config: its graph runs take minutes (the metadata IMU noise is far too small for
+    # this data, docs/accuracy.md), so the reduced demo runs only the EKF there
+    kitti_estimators = "ekf" if a.quick else estimators
 
     kitti = out / "kitti00"
     run("convert", "kitti-gtsam", "default", str(kitti), "--ground-truth", str(ROOT / "data" / "kitti00_groundtruth"),
@@ -51,7 +54,7 @@ def main(argv: list[str]) -> int:
     run("validate", str(kitti))
     # the default config: the dataset's metadata IMU noise, the NMEA default GNSS sigma (nothing tuned on the truth)
     run("compare", str(kitti), "--gnss-decimate", "10",
-        "--estimators", estimators, "--out", str(out / "kitti00-compare"), "--rerun", str(out / "kitti00.rrd"),
+        "--estimators", kitti_estimators, "--out", str(out / "kitti00-compare"), "--rerun", str(out / "kitti00.rrd"),
         "--force")
 
     sim = out / "sim-drive"

@@ -173,10 +173,11 @@ def test_consistency_helpers_against_analytic_values():
 
 
 def test_demo_runs_end_to_end_on_reduced_settings(tmp_path):
-    """The README's first command, reduced (`--quick`: two estimators, a 25 s drive): both reports exist; the
-    graph beats the EKF on the simulated drive (true noise models). KITTI 00 runs on the default config: with
-    its metadata IMU noise the graph is far worse than the EKF there (docs/accuracy.md; with the oracle config,
-    tuned on the truth, it was 8x better, which this test asserted before the config was moved)."""
+    """The README's first command, reduced (`--quick`: two estimators, a 25 s drive; on KITTI 00 the EKF only):
+    both reports exist; the graph beats the EKF on the simulated drive (true noise models). KITTI 00 runs on
+    the default config: with its metadata IMU noise the graph is far worse and far slower than the EKF there
+    (docs/accuracy.md; with the oracle config, tuned on the truth, it was 8x better, which this test asserted
+    before that config was moved to data/configs/oracle/)."""
     root = Path(__file__).resolve().parents[1]
     r = subprocess.run([sys.executable, str(root / "scripts" / "demo.py"), "--quick", "--out", str(tmp_path)],
                        capture_output=True, text=True, timeout=600)
