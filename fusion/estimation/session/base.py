@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -17,7 +18,7 @@ from fusion.core.geodesy import Datum
 from fusion.core.measurements import ImuStream
 from fusion.core.sync import ReorderBuffer
 from fusion.errors import EstimatorError
-from fusion.estimation.init import InitialState, initial_state_from
+from fusion.estimation.init import InitialState, initial_state_from, standstill_gyro_bias
 from fusion.estimation.inputs import BodyVo, GnssObs, VoDisplacement
 from fusion.estimation.models import SensorModels
 from fusion.estimation.result import Estimate, EstimateKind, Health, HealthState, RunResult, UpdateRecord
@@ -75,6 +76,7 @@ def doc_sigma_h(doc_cov: np.ndarray | None) -> float:
 
 class SessionBase:
     estimator: str = ""
+    gyro_bias_prior = False  # the estimator takes a gyro bias prior from a standstill before the start
 
     def __init__(self, cfg: Config, setup: SensorSetup, datum: Datum | None = None) -> None:
         self.cfg, self.setup = cfg, setup
@@ -83,7 +85,13 @@ class SessionBase:
         self.reorder = ReorderBuffer(cfg.sync.reorder_window_s)
         others = tuple(s for s in (setup.wheel_id, setup.vo_position_id, setup.camera_id and "vo",
                                    setup.orientation_id, setup.body_velocity_id) if s)
-        self.monitor = HealthMonitor(cfg.health, setup.gnss_id is not None, others)
+        self.monitor = HealthMonitor(cfg.health, setup.gnss_id is not None, others, setup.gnss_id or "gnss0")
+        # the update records' sensor names -> the sensor ids the monitor knows
+        self._sensor_ids = {"gnss": setup.gnss_id, "wheel": setup.wheel_id, "vo_position": setup.vo_position_id,
+                            "vo": "vo" if setup.camera_id else None, "orientation": setup.orientation_id,
+                            "body_velocity": setup.body_velocity_id}
+        self._updates_seen = 0
+        self._wheel_mps = math.nan  # the last wheel speed applied
         self.health_log = HealthLog(cfg.health.row_interval_s)
         self.updates: list[UpdateRecord] = []
         self.notes: list[str] = []
@@ -119,6 +127,13 @@ class SessionBase:
 
     def health(self) -> Health:
         return self._health
+
+    def start_at(self, init: InitialState) -> list[Estimate]:
+        """Start from a given state (the service's ``set_pose``) instead of initialising from the data.
+        Only before the start: a running session is reset by opening a new one."""
+        if self.init is not None:
+            raise EstimatorError(f"{self.estimator}: already started at t={self.init.t:.3f}; open a new session")
+        return self._start(init)
 
     def finish(self) -> RunResult:
         """Flush what the reorder buffer holds and build the result of the whole session."""
@@ -160,6 +175,9 @@ class SessionBase:
             if self.init is None:
                 out += self._wait(item)
             else:
+                item = self._screen(item)
+                if item is None:
+                    continue
                 try:
                     out += self._apply(item)
                 except EstimatorError as exc:
@@ -174,6 +192,7 @@ class SessionBase:
         m = self.monitor
         if isinstance(item, ImuReady):
             self._last_imu_t = max(self._last_imu_t, item.t)
+            m.check_imu(self.setup.imu_id, item.t, item.accel, item.gyro)
         elif isinstance(item, GnssReady):
             m.gnss_seen(item.t)
         elif isinstance(item, WheelReady):
@@ -186,6 +205,43 @@ class SessionBase:
             m.sensor_seen(self.setup.body_velocity_id, item.t)
         elif isinstance(item, BodyVo) or isinstance(item, ChainStart):
             m.sensor_seen("vo", ready_time(item))
+
+    def _screen(self, item: Ready) -> Ready | None:
+        """After the start: the monitor's checks of what arrived; ``None`` when it must not be applied (its
+        sensor EXCLUDED, a repeated GNSS position while moving, a wheel speed stuck at zero or inconsistent)."""
+        m, su = self.monitor, self.setup
+        if isinstance(item, GnssReady):
+            if item.reason:
+                return item
+            moving = self._speed_mps()
+            if math.isfinite(self._wheel_mps) and not m.excluded(su.wheel_id):
+                moving = max(moving, abs(self._wheel_mps)) if math.isfinite(moving) else abs(self._wheel_mps)
+            why = m.check_gnss(item.t, (float(item.ned[0]), float(item.ned[1])), item.speed_mps, moving)
+            if why or m.excluded(su.gnss_id):
+                self.updates.append(UpdateRecord(item.t, "gnss", (), math.nan, 2, False, why or "excluded"))
+                m.gnss_verdict(item.t, False)
+                return None
+            return item
+        if isinstance(item, WheelReady):
+            why = m.check_wheel(su.wheel_id, item.t, item.speed_mps, m.reference_speed(item.t, self._speed_mps()))
+            if why:
+                self.updates.append(UpdateRecord(item.t, "wheel", (), math.nan, 1, False, why))
+                return None
+            self._wheel_mps = item.speed_mps
+            return item
+        if isinstance(item, ImuReady):
+            return item  # the IMU's exclusion is the redundant-IMU logic's (it replaces the stream)
+        name = _item_sensor(item, su)
+        if name is not None and m.excluded(name):
+            t = ready_time(item)
+            if not isinstance(item, ChainStart):
+                self.updates.append(UpdateRecord(t, _UPDATE_NAME.get(type(item), "vo"), (), math.nan, 0, False, "excluded"))
+            return None
+        return item
+
+    def _speed_mps(self) -> float:
+        """The newest estimate's horizontal speed [m/s] (NaN before the first)."""
+        return math.nan
 
     def _stop(self, why: str) -> None:
         self.stopped = why
@@ -213,6 +269,8 @@ class SessionBase:
         if self.setup.gnss_id is None:
             if item.t - self._imu.a[0, 0] <= c.gravity_window_s:
                 return []
+            if self.gyro_bias_prior and c.standstill_bias and self._still_at(item.t) and item.t - self._imu.a[0, 0] <= c.standstill_wait_s:
+                return []  # standing still at the start: the longer the wait, the better the gyro bias
             if self.init_error and not (self._heading is not None and "heading" in self.init_error):
                 return []
         elif not item.t > self._candidate:
@@ -226,7 +284,43 @@ class SessionBase:
             self._candidate = math.inf  # the next fix is the next candidate
             self._prune()
             return []
-        return self._start(init)
+        return self._start(self._with_standstill_bias(init))
+
+    def _speeds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(time, speed) of every speed sample held before the start: wheel, odometry, GNSS."""
+        ts, vs = [], []
+        for b in self._buf:
+            if isinstance(b, WheelReady):
+                ts.append(b.t), vs.append(b.speed_mps)
+            elif isinstance(b, BodyVelReady):
+                ts.append(b.t), vs.append(float(np.linalg.norm(b.v)))
+            elif isinstance(b, GnssReady) and b.reason == "" and math.isfinite(b.speed_mps):
+                ts.append(b.t), vs.append(b.speed_mps)
+        return np.array(ts, float), np.array(vs, float)
+
+    def _still_at(self, t: float) -> bool:
+        """The newest speed sample shows a standstill."""
+        for b in reversed(self._buf):
+            if isinstance(b, WheelReady):
+                return abs(b.speed_mps) <= self.models.cfg.init.standstill_speed_mps
+            if isinstance(b, BodyVelReady):
+                return float(np.linalg.norm(b.v)) <= self.models.cfg.init.standstill_speed_mps
+        return False
+
+    def _with_standstill_bias(self, init: InitialState) -> InitialState:
+        """``init`` with the gyro bias of the last standstill before it (:func:`standstill_gyro_bias`)."""
+        c = self.models.cfg.init
+        if not (self.gyro_bias_prior and c.standstill_bias and self._imu.n):
+            return init
+        st, sp = self._speeds()
+        imu = self._imu.stream()
+        # without GNSS the start is the first IMU sample: the standstill after it (held back) counts too
+        t_end = max(init.t, float(imu.stamp_s[-1])) if self.setup.gnss_id is None else init.t
+        b = standstill_gyro_bias(imu.stamp_s, imu.gyro_radps, st, sp, t_end, self.models.imu.gyro_noise_density,
+                                 self.models.imu.gyro_random_walk, c)
+        if b is None:
+            return init
+        return replace(init, gyro_bias=b.mean, sigma_gyro_bias=b.sigma, how=f"{init.how}; {b.how}")
 
     def _gnss_obs(self) -> GnssObs | None:
         if self.setup.gnss_id is None:
@@ -273,7 +367,13 @@ class SessionBase:
 
     # ------------------------------------------------------------------------------------------ health
     def _assess(self, t: float, sigma_h: float) -> Health:
-        h = self.monitor.assess(t, sigma_h)
+        ups, m, ids = self.updates, self.monitor, self._sensor_ids
+        for u in ups[self._updates_seen:]:  # the refused share and NIS trend of each sensor
+            name = ids.get(u.sensor)
+            if name is not None and u.reason not in ("frozen", "stuck", "inconsistent", "excluded", "late", "duplicate"):
+                m.sensor_update(name, u.accepted, u.nis, u.dof)
+        self._updates_seen = len(ups)
+        h = m.assess(t, sigma_h)
         self._health = h
         self.health_log.add(h)
         return h
@@ -287,6 +387,23 @@ class SessionBase:
 
     def _result(self) -> RunResult:
         raise NotImplementedError
+
+
+_UPDATE_NAME = {VoFixReady: "vo_position", VoDisplacement: "vo_position", OrientationReady: "orientation",
+                BodyVelReady: "body_velocity", BodyVo: "vo"}
+
+
+def _item_sensor(item: Ready, su: SensorSetup) -> str | None:
+    """The sensor id of a non-IMU, non-GNSS, non-wheel item."""
+    if isinstance(item, (VoFixReady, VoDisplacement)) or (isinstance(item, ChainStart) and item.source == "vo_position"):
+        return su.vo_position_id
+    if isinstance(item, OrientationReady):
+        return su.orientation_id
+    if isinstance(item, BodyVelReady):
+        return su.body_velocity_id
+    if isinstance(item, (BodyVo, ChainStart)):
+        return "vo"
+    return None
 
 
 def euler_estimate(t: float, x: np.ndarray, P: np.ndarray | None, down_m: float, health: Health) -> Estimate:

@@ -30,6 +30,7 @@ from fusion.estimation.session.setup import SensorSetup
 
 
 class GraphSession(SessionBase):
+    gyro_bias_prior = True
     def __init__(self, cfg: Config, setup: SensorSetup, mode: str = "isam2", datum: Datum | None = None) -> None:
         super().__init__(cfg, setup, datum)
         self.mode = mode
@@ -43,6 +44,12 @@ class GraphSession(SessionBase):
         self._logged = 0  # entries of the smoother's factor_log already in self.updates
         self.smoother = GraphSmoother(self.models, self.cfg, init, "isam2" if self.mode == "batch" else self.mode,
                                       self._on_keyframe, keep_graph=self.mode == "batch")
+
+    def _speed_mps(self) -> float:
+        if not self.filtered:
+            return math.nan
+        v = np.asarray(self.filtered[-1].velocity)
+        return float(math.hypot(v[0], v[1]))
 
     def _on_keyframe(self, e: KeyframeEstimate) -> None:
         self._new.append(e)
