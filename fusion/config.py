@@ -114,8 +114,8 @@ class GnssModelConfig(_Model):
     robust: str = Field("huber", pattern="^(none|huber|cauchy)$", description="graph: robust kernel on GNSS factors")
     robust_k: float = Field(2.0, gt=0, description="graph: kernel width in sigmas [-]")
     use_altitude: bool = Field(True, description="use the down component when the fix carries an altitude (the "
-                               "graph: a 3-D factor; the EKF, with no vertical state: it reports the last accepted "
-                               "fix's down); false = north/east only, as the document [-]")
+                               "graph: a 3-D factor; the EKF, with no vertical state: it reports a 1-D filter of the "
+                               "fixes' down, ekf.down_rate_sigma_mps); false = north/east only, as the document [-]")
     vertical_sigma_ratio: float = Field(2.0, gt=0, description="down 1-sigma = this x the horizontal one when the "
                                         "fix states no vertical sigma (NMEA: VDOP is about 2x HDOP) [-]")
 
@@ -260,6 +260,9 @@ class EkfConfig(_Model):
                                             "(no bias state: modelled as Gauss-Markov-equivalent white noise) [rad/s]")
     residual_accel_bias_mps2: float = Field(0.05, ge=0, description="same for the accelerometer [m/s^2]")
     residual_bias_tau_s: float = Field(100.0, gt=0, description="correlation time of the residual biases [s]")
+    down_rate_sigma_mps: float = Field(1.0, gt=0, description="the reported down (no vertical state): a 1-D filter of "
+                                       "the accepted fixes' down, a random walk of this 1-sigma vertical speed (a 10 "
+                                       "% grade at 36 km/h) [m/s]")
     max_consecutive_rejections: int = Field(10, ge=1, description="after this many GNSS fixes refused in a row by "
                                             "the NIS gate, the gate may re-open (inflate the covariance and accept a "
                                             "fix) when the re-open rule below holds [count]")

@@ -13,7 +13,7 @@ from fusion.core.measurements import ImuStream
 from fusion.core.metrics import evaluate
 from fusion.estimation.init import chord_heading
 from fusion.estimation.inputs import Ablation
-from fusion.estimation.models import ekf_down
+from fusion.estimation.models import DownFilter, ekf_down
 from fusion.sim.config import load_scenario
 from fusion.sim.simulate import simulate
 from fusion.tools.pipeline import run_dataset
@@ -69,6 +69,21 @@ def test_ekf_down_holds_the_last_accepted_fix():
     np.testing.assert_allclose(ekf_down(np.array([0.0, 9.0]), np.zeros(0), np.zeros(0), -1.0), [-1.0, -1.0])
 
 
+def test_down_filter_is_the_kalman_filter_of_a_random_walk():
+    """Constant down, fixes with 5 m noise at 20 Hz for 60 s: the filtered down is within 3x its analytic
+    steady-state sigma, sqrt(q R)^(1/2)-ish, of the truth, and a step of 10 m is followed (no lag beyond ~tau)."""
+    rng = np.random.default_rng(0)
+    f = DownFilter(0.0, 0.0, 5.0, rate_sigma=1.0)
+    t = np.arange(1, 1201) * 0.05
+    est = np.array([f.update(tt, -3.0 + rng.normal(0, 5.0), 5.0) for tt in t])
+    q, R = (1.0 * 0.05) ** 2, 25.0
+    P_ss = (q + math.sqrt(q * q + 4 * q * R)) / 2  # predicted variance at steady state: P = (P - K P) + q
+    sig_ss = math.sqrt(P_ss * R / (P_ss + R))
+    tail = est[600:]
+    assert abs(tail.mean() + 3.0) < 3 * sig_ss and tail.std() < 2 * sig_ss
+    assert f.update(t[-1] + 0.05, -3.0, 5.0) == pytest.approx(est[-1] + (-3.0 - est[-1]) * (f.P / 25.0), rel=1e-9)
+
+
 def test_the_gnss_altitude_is_used_by_default_and_off_stays_available():
     """60 s urban loop: with the default config the graph's vertical error is bounded by the fixes' altitude
     and the EKF reports the fixes' down; with sensors.gnss.use_altitude off both leave the vertical free."""
@@ -94,7 +109,7 @@ def test_the_gnss_altitude_is_used_by_default_and_off_stays_available():
     sigma_v = 2.0 * 1.5  # the simulated NMEA fixes: quality-1 sigma 1.5 m, vertical ratio 2
     assert g_on < sigma_v and g_on < g_off
     assert e_on < 1.5 * sigma_v
-    assert any("last accepted fix's altitude" in n for n in notes_on)
+    assert any("1-D filter of the accepted fixes' down" in n for n in notes_on)
     assert any("held at the start fix's altitude" in n for n in notes_off)
 
 

@@ -11,7 +11,7 @@ from fusion.config import EkfConfig
 from fusion.estimation.ekf import N_STATE, UpdateRecord
 from fusion.estimation.init import initial_state
 from fusion.estimation.inputs import Inputs
-from fusion.estimation.models import EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, chi2_gate, ekf_down
+from fusion.estimation.models import EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, DownFilter, chi2_gate, ekf_down
 from fusion.estimation.reopen import GnssReopen
 from fusion.estimation.result import RunResult, Trajectory
 
@@ -218,9 +218,12 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     if sc.gnss.use_altitude and inputs.gnss is not None and len(inputs.gnss):
         acc_t = np.array([u.t for u in updates if u.sensor == "gnss" and u.accepted])
         i = np.searchsorted(inputs.gnss.t, acc_t) if len(acc_t) else np.zeros(0, int)
-        fix_t, fix_down = acc_t, inputs.gnss.ned[i, 2] - models.lever_arm_m[2] if len(i) else np.zeros(0)
-        order = np.argsort(fix_t, kind="stable")
-        fix_t, fix_down = fix_t[order], fix_down[order]
+        order = np.argsort(acc_t, kind="stable")
+        fix_t, i = acc_t[order], i[order]
+        filt = DownFilter(init.t, down, float(init.sigma_p[2]), cfg.down_rate_sigma_mps)
+        fix_down = np.array([filt.update(float(t), float(inputs.gnss.ned[j, 2] - models.lever_arm_m[2]),
+                                         float(inputs.gnss.sigma_v[j])) if np.isfinite(inputs.gnss.ned[j, 2])
+                             else np.nan for t, j in zip(fix_t, i)])
     traj = Trajectory.from_doc_state("ekf", t_arr, X, ekf_down(t_arr, fix_t, fix_down, down), np.asarray(rec_P),
                                      causal=True)
     wall = time.perf_counter() - wall0

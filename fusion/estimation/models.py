@@ -124,16 +124,32 @@ class SensorModels:
         return ""
 
 
-EKF_DOWN_NOTE = ("EKF: no vertical state (the document's filter): its down is the last accepted fix's altitude "
-                 "(less the lever arm's down), held between fixes, unfiltered")
+EKF_DOWN_NOTE = ("EKF: no vertical state (the document's filter): its down is a 1-D filter of the accepted fixes' "
+                 "down (less the lever arm's; ekf.down_rate_sigma_mps), held between fixes")
 EKF_DOWN_NOTE_OFF = ("EKF: no vertical state (the document's filter) and sensors.gnss.use_altitude is off: down is "
                      "held at the start fix's altitude, so its 3-D figures carry the whole vertical motion")
 
 
+class DownFilter:
+    """What the EKF reports for down (it has no vertical state): a 1-D Kalman filter of the accepted fixes' down
+    with a random-walk model, ``P += (rate_sigma dt)^2`` between fixes, each fix with its vertical sigma. Starts
+    at the initial state's down and sigma."""
+
+    def __init__(self, t0: float, down0: float, sigma0: float, rate_sigma: float) -> None:
+        self.t, self.d, self.P, self.q = t0, down0, sigma0**2, rate_sigma
+
+    def update(self, t: float, z: float, sigma: float) -> float:
+        dt = max(t - self.t, 0.0)
+        P = self.P + (self.q * dt) ** 2
+        K = P / (P + sigma**2)
+        self.d += K * (z - self.d)
+        self.P, self.t = (1.0 - K) * P, t
+        return self.d
+
+
 def ekf_down(t_out: np.ndarray, fix_t: np.ndarray, fix_down: np.ndarray, down0: float) -> np.ndarray:
-    """The EKF's reported down at ``t_out``: the down of the last accepted fix at or before each time (times
-    ``fix_t``, sorted; NaN downs skipped), ``down0`` before the first. The document's EKF has no vertical state;
-    this is what it reports for the third axis when the fixes carry an altitude."""
+    """The EKF's reported down at ``t_out``: the filtered down after the last accepted fix at or before each time
+    (times ``fix_t``, sorted; values ``fix_down`` from :class:`DownFilter`), ``down0`` before the first."""
     t_out = np.asarray(t_out, float)
     ok = np.isfinite(fix_down)
     ft, fd = np.asarray(fix_t, float)[ok], np.asarray(fix_down, float)[ok]

@@ -25,7 +25,7 @@ from fusion.core.geodesy import Datum
 from fusion.estimation.ekf import N_STATE
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
-from fusion.estimation.models import EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, chi2_gate, ekf_down
+from fusion.estimation.models import EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, DownFilter, chi2_gate, ekf_down
 from fusion.estimation.reopen import GnssReopen
 from fusion.estimation.result import Estimate, RunResult, Trajectory, UpdateRecord
 from fusion.estimation.session.base import SessionBase, doc_sigma_h, euler_estimate
@@ -99,6 +99,7 @@ class EkfSession(SessionBase):
         self.ekf.initialization(x0, np.array([sp[1], sp[0], sa[2], sa[1], sa[0], sv[1], sv[0]]) ** 2)
         self.down = float(init.p_ned[2])
         self.down0 = self.down
+        self.down_filter = DownFilter(init.t, self.down, float(init.sigma_p[2]), ec.down_rate_sigma_mps)
         self.fix_t: list[float] = []  # accepted fixes' times and downs (the reported down, models.ekf_down)
         self.fix_down: list[float] = []
         self.gates = {"gnss": chi2_gate(sc.gnss.gate_probability, 2), "wheel": chi2_gate(sc.wheel.gate_probability, 1),
@@ -214,7 +215,7 @@ class EkfSession(SessionBase):
             rec = ekf.update_gnss(z, sig, m.lever_arm_m, gate, t)
             ro.result(t, rec.accepted, float(y[0]), float(y[1]), sig)
             if rec.accepted and sc.gnss.use_altitude and math.isfinite(item.ned[2]):
-                self.down = float(item.ned[2] - m.lever_arm_m[2])
+                self.down = self.down_filter.update(t, float(item.ned[2] - m.lever_arm_m[2]), float(item.sigma_v))
                 self.fix_t.append(t)
                 self.fix_down.append(self.down)
             self.monitor.gnss_verdict(t, rec.accepted)
