@@ -968,8 +968,9 @@ def wheel_scale() -> None:
 @case
 def compare_real() -> None:
     """`fusion compare` on every real dataset with ground truth (KITTI 00 every fix and 1 in 10, default and
-    oracle config; comma2k19, the rover): the tables of docs/accuracy.md. About 30 minutes on the loaded
-    2-core machine (the default config's graph is slow on KITTI 00: its metadata IMU noise is far too small)."""
+    oracle config, EKF and iSAM2; comma2k19, the rover): the tables of docs/accuracy.md. About an hour on the
+    loaded 2-core machine (the default config's graph is slow on KITTI 00: its metadata IMU noise is far too
+    small for the data)."""
     import json
     import subprocess
 
@@ -980,10 +981,11 @@ def compare_real() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         oracle = ["--config", ORACLE_KITTI00]  # the upper-bound rows only (tuned on this truth)
-        runs = [("KITTI 00, every fix, default config", "k00", []),
-                ("KITTI 00, 1 fix in 10, default config", "k00", ["--gnss-decimate", "10"]),
-                ("KITTI 00, every fix, ORACLE config (upper bound)", "k00", oracle),
-                ("KITTI 00, 1 fix in 10, ORACLE config (upper bound)", "k00", [*oracle, "--gnss-decimate", "10"])]
+        two = ["--estimators", "ekf,isam2"]  # the default config's graph is slow on KITTI 00
+        runs = [("KITTI 00, every fix, default config", "k00", two),
+                ("KITTI 00, 1 fix in 10, default config", "k00", [*two, "--gnss-decimate", "10"]),
+                ("KITTI 00, every fix, ORACLE config (upper bound)", "k00", [*two, *oracle]),
+                ("KITTI 00, 1 fix in 10, ORACLE config (upper bound)", "k00", [*two, *oracle, "--gnss-decimate", "10"])]
         fusion("convert", "kitti-gtsam", "default", tmp / "k00", "--ground-truth", ROOT / "data" / "kitti00_groundtruth")
         for fmt, src, name, extra in (("comma2k19", "comma2k19_example1", "comma", ["--align", "posyaw"]),
                                       ("planetary-rover", "planetary_rover", "rover",
