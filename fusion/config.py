@@ -70,7 +70,8 @@ class GnssPreprocessConfig(_Model):
     datum_lat_deg: float | None = Field(None, ge=-90, le=90, description="NED datum latitude [deg]; none = first valid fix")
     datum_lon_deg: float | None = Field(None, ge=-180, le=360, description="NED datum longitude [deg]")
     datum_alt_m: float | None = Field(None, description="NED datum ellipsoidal height [m]; none = that of the first valid fix")
-    use_altitude: bool = Field(False, description="keep the down component (the document ignores altitude)")
+    use_altitude: bool = Field(True, description="keep the down component of the fixes (`fusion info`'s summary; "
+                               "the estimators follow sensors.gnss.use_altitude)")
     min_fix_quality: int = Field(1, ge=0, le=8, description="fixes below this NMEA quality are dropped [0-8]")
 
 
@@ -105,8 +106,8 @@ class GnssModelConfig(_Model):
     sigma_horizontal_m: float | None = Field(None, gt=0, description="1-sigma per horizontal axis [m]; none = the "
                                              "fix's reported sigma, else by fix quality (1.5 m GPS, 0.7 DGPS, 0.3 float, 0.02 fixed RTK)")
     sigma_vertical_m: float | None = Field(None, gt=0, description="1-sigma of the down component (with "
-                                           "use_altitude) [m]; none = the fix's reported vertical sigma, else 2x "
-                                           "the horizontal one (`fusion tune` estimates it)")
+                                           "use_altitude) [m]; none = the fix's reported vertical sigma, else "
+                                           "vertical_sigma_ratio x the horizontal one (`fusion tune` estimates it)")
     sigma_floor_m: float = Field(0.05, gt=0, description="lower bound on the sigma used [m]")
     sigma_scale: float = Field(1.0, gt=0, description="multiplies the sigma (receivers are often optimistic) [-]")
     max_sigma_m: float = Field(1000.0, gt=0, description="refuse fixes whose sigma exceeds this: they carry no "
@@ -118,7 +119,11 @@ class GnssModelConfig(_Model):
     gate_probability: float = Field(0.9999, gt=0, lt=1, description="chi-square NIS gate, 2 dof [-]; 0.9999 = 18.4")
     robust: str = Field("huber", pattern="^(none|huber|cauchy)$", description="graph: robust kernel on GNSS factors")
     robust_k: float = Field(2.0, gt=0, description="graph: kernel width in sigmas [-]")
-    use_altitude: bool = Field(False, description="also use the down component (sigma x2) [-]")
+    use_altitude: bool = Field(True, description="use the down component when the fix carries an altitude (the "
+                               "graph: a 3-D factor; the EKF, with no vertical state: it reports a 1-D filter of the "
+                               "fixes' down, ekf.down_rate_sigma_mps); false = north/east only, as the document [-]")
+    vertical_sigma_ratio: float = Field(2.0, gt=0, description="down 1-sigma = this x the horizontal one when the "
+                                        "fix states no vertical sigma (NMEA: VDOP is about 2x HDOP) [-]")
 
 
 class VoModelConfig(_Model):
@@ -188,7 +193,10 @@ class InitConfig(_Model):
     min_speed_mps: float = Field(3.0, gt=0, description="start once GNSS speed exceeds this (course is then reliable) [m/s]")
     gravity_window_s: float = Field(1.0, gt=0, description="IMU averaging window for roll/pitch [s]")
     max_course_change_deg: float = Field(5.0, gt=0, description="start only when the gyro shows less heading change "
-                                         "over the interval the course describes (driving straight) [deg]")
+                                         "over the window before a receiver's course (driving straight) [deg]")
+    max_chord_turn_deg: float = Field(60.0, gt=0, description="a course from two fixes (no receiver course) is "
+                                      "corrected by the gyro's heading profile between them; start from it only "
+                                      "when the turn over the interval is below this [deg]")
     sigma_position_m: float = Field(2.0, gt=0, description="initial position 1-sigma per axis [m]")
     sigma_velocity_mps: float = Field(0.5, gt=0, description="initial velocity 1-sigma per axis [m/s]")
     sigma_yaw_deg: float = Field(5.0, gt=0, description="initial yaw 1-sigma [deg]")
@@ -260,6 +268,9 @@ class EkfConfig(_Model):
                                             "(no bias state: modelled as Gauss-Markov-equivalent white noise) [rad/s]")
     residual_accel_bias_mps2: float = Field(0.05, ge=0, description="same for the accelerometer [m/s^2]")
     residual_bias_tau_s: float = Field(100.0, gt=0, description="correlation time of the residual biases [s]")
+    down_rate_sigma_mps: float = Field(1.0, gt=0, description="the reported down (no vertical state): a 1-D filter of "
+                                       "the accepted fixes' down, a random walk of this 1-sigma vertical speed (a 10 "
+                                       "% grade at 36 km/h) [m/s]")
     max_consecutive_rejections: int = Field(10, ge=1, description="after this many GNSS fixes refused in a row by "
                                             "the NIS gate, the gate may re-open (inflate the covariance and accept a "
                                             "fix) when the re-open rule below holds [count]")

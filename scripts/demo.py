@@ -44,13 +44,17 @@ def main(argv: list[str]) -> int:
     a = ap.parse_args(argv)
     out = a.out
     estimators = "ekf,isam2" if a.quick else "ekf,isam2,fixed-lag,batch"
+    # KITTI 00 on the default config: its graph runs take minutes (the metadata IMU noise is far too small for
+    # this data, docs/accuracy.md), so the reduced demo runs only the EKF there
+    kitti_estimators = "ekf" if a.quick else estimators
 
     kitti = out / "kitti00"
     run("convert", "kitti-gtsam", "default", str(kitti), "--ground-truth", str(ROOT / "data" / "kitti00_groundtruth"),
         "--force")
     run("validate", str(kitti))
-    run("compare", str(kitti), "--config", str(ROOT / "data" / "configs" / "kitti00.yaml"), "--gnss-decimate", "10",
-        "--estimators", estimators, "--out", str(out / "kitti00-compare"), "--rerun", str(out / "kitti00.rrd"),
+    # the default config: the dataset's metadata IMU noise, the NMEA default GNSS sigma (nothing tuned on the truth)
+    run("compare", str(kitti), "--gnss-decimate", "10",
+        "--estimators", kitti_estimators, "--out", str(out / "kitti00-compare"), "--rerun", str(out / "kitti00.rrd"),
         "--force")
 
     sim = out / "sim-drive"

@@ -72,15 +72,15 @@ class SensorModels:
         return np.maximum(s * g.sigma_scale, g.sigma_floor_m)
 
     def gnss_sigma_v(self, reported_sigma_d: np.ndarray, sigma_h: np.ndarray) -> np.ndarray:
-        """Down 1-sigma of each fix [m]: config (``sensors.gnss.sigma_vertical_m``), else reported, else twice
-        the horizontal one; floored."""
+        """Down 1-sigma of each fix [m]: config (``sensors.gnss.sigma_vertical_m``), else reported, else
+        ``sensors.gnss.vertical_sigma_ratio`` times the horizontal one; floored."""
         g = self.cfg.gnss
         h = np.asarray(sigma_h, float)
         if g.sigma_vertical_m is not None:
             s = np.full(len(h), g.sigma_vertical_m)
         else:
             rep = np.asarray(reported_sigma_d, float)
-            s = np.where(np.isfinite(rep), rep, 2.0 * h)
+            s = np.where(np.isfinite(rep), rep, g.vertical_sigma_ratio * h)
         return np.maximum(s, g.sigma_floor_m)
 
     def vo_position_sigma(self, reported_ned: np.ndarray) -> np.ndarray:
@@ -140,6 +140,39 @@ class SensorModels:
         if np.isfinite(m.inlier_ratio) and m.inlier_ratio < v.min_inlier_ratio:
             return "inlier_ratio"
         return ""
+
+
+EKF_DOWN_NOTE = ("EKF: no vertical state (the document's filter): its down is a 1-D filter of the accepted fixes' "
+                 "down (less the lever arm's; ekf.down_rate_sigma_mps), held between fixes")
+EKF_DOWN_NOTE_OFF = ("EKF: no vertical state (the document's filter) and sensors.gnss.use_altitude is off: down is "
+                     "held at the start fix's altitude, so its 3-D figures carry the whole vertical motion")
+
+
+class DownFilter:
+    """What the EKF reports for down (it has no vertical state): a 1-D Kalman filter of the accepted fixes' down
+    with a random-walk model, ``P += (rate_sigma dt)^2`` between fixes, each fix with its vertical sigma. Starts
+    at the initial state's down and sigma."""
+
+    def __init__(self, t0: float, down0: float, sigma0: float, rate_sigma: float) -> None:
+        self.t, self.d, self.P, self.q = t0, down0, sigma0**2, rate_sigma
+
+    def update(self, t: float, z: float, sigma: float) -> float:
+        dt = max(t - self.t, 0.0)
+        P = self.P + (self.q * dt) ** 2
+        K = P / (P + sigma**2)
+        self.d += K * (z - self.d)
+        self.P, self.t = (1.0 - K) * P, t
+        return self.d
+
+
+def ekf_down(t_out: np.ndarray, fix_t: np.ndarray, fix_down: np.ndarray, down0: float) -> np.ndarray:
+    """The EKF's reported down at ``t_out``: the filtered down after the last accepted fix at or before each time
+    (times ``fix_t``, sorted; values ``fix_down`` from :class:`DownFilter`), ``down0`` before the first."""
+    t_out = np.asarray(t_out, float)
+    ok = np.isfinite(fix_down)
+    ft, fd = np.asarray(fix_t, float)[ok], np.asarray(fix_down, float)[ok]
+    k = np.searchsorted(ft, t_out, side="right") - 1
+    return np.where(k >= 0, fd[np.maximum(k, 0)] if len(fd) else down0, down0)
 
 
 @lru_cache(maxsize=64)

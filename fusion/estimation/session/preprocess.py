@@ -43,7 +43,7 @@ class ImuReady:
 @dataclass(frozen=True, slots=True)
 class GnssReady:
     t: float
-    ned: np.ndarray  # antenna position [m]; down NaN unless preprocess.gnss.use_altitude
+    ned: np.ndarray  # antenna position [m]; down NaN when the fix has no altitude
     sigma_h: float  # per horizontal axis [m]
     sigma_v: float  # [m]
     reason: str  # "" = usable, else why the condition evaluator refused it
