@@ -299,6 +299,10 @@ class GraphConfig(_Model):
                             "to the fix, its covariance plus the fix's) at sensors.gnss.gate_probability, with the "
                             "EKF's re-open rule (ekf.max_consecutive_rejections, ekf.reopen_*): a jump is refused "
                             "before the robust kernel has to weigh it")
+    gnss_gate_max_lockout_s: float = Field(10.0, gt=0, description="a fix this long after the last one taken passes "
+                                           "the gate whatever its NIS, and the robust kernel weighs it: after sparse "
+                                           "fixes, an outage or a drift the prediction, not the fix, is in doubt (a "
+                                           "GNSS jump lasting longer is indistinguishable from that drift) [s]")
     lag_s: float = Field(5.0, gt=0, description="fixed-lag: window length [s]")
     relinearize_rotation_rad: float = Field(0.1, gt=0, description="iSAM2: relinearise a pose whose rotation moved more [rad]")
     relinearize_position_m: float = Field(3.0, gt=0, description="... or whose position moved more [m]")

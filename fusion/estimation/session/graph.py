@@ -70,6 +70,11 @@ class GraphSession(SessionBase):
                                                       float(cov[1, 1])):
             ok = True
             self.notes.append(f"t={item.t:.2f}: {ro.rejected} GNSS fixes refused in a row, gate re-opened")
+        elif not ok and item.t - ro.last_accepted >= self.cfg.graph.gnss_gate_max_lockout_s:
+            ok = True  # no fix taken for this long (sparse fixes, an outage, a drift): the robust kernel weighs it
+            if ro.rejected:
+                self.notes.append(f"t={item.t:.2f}: {ro.rejected} GNSS fixes refused over "
+                                  f"{item.t - ro.last_accepted:.1f} s, taken again (graph.gnss_gate_max_lockout_s)")
         ro.result(item.t, ok, float(y[0]), float(y[1]), sig)
         if not ok:
             self.updates.append(UpdateRecord(item.t, "gnss", (float(y[0]), float(y[1])), nis, 2, False, "nis"))
