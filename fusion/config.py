@@ -58,8 +58,40 @@ class LowPassConfig(_Model):
     init_with_first_sample: bool = Field(True, description="start from y_0 = x_0 instead of 0 (no start-up transient)")
 
 
+class ImuRedundancyConfig(_Model):
+    """Several IMUs (``imu0`` + ``imu1``): one virtual IMU at the primary's position, their consistency test,
+    the isolation of a faulty unit, and the wheel-speed fallback when no IMU is left
+    (``docs/faults.md``, "Redundant IMU")."""
+
+    use_all_imus: bool = Field(True, description="fuse every IMU of the dataset (false = the first IMU only)")
+    window_s: float = Field(0.2, gt=0, description="consistency test window: the chi-square is on the window means "
+                            "of the lever-arm compensated difference [s]")
+    probability: float = Field(0.9999, gt=0, lt=1, description="chi-square quantile of the test (3 dof each for "
+                               "accelerometer and gyroscope) [-]")
+    accel_floor_mps2: float = Field(0.03, ge=0, description="1-sigma added to the difference's white-noise sigma: "
+                                    "bias drift and lever-arm modelling between the units [m/s^2]")
+    gyro_floor_radps: float = Field(0.003, ge=0, description="the same for the gyroscopes [rad/s]")
+    learn_s: float = Field(2.0, ge=0, description="the mean difference (the units' bias difference) is learnt over "
+                           "this long before the test is armed [s]")
+    difference_tau_s: float = Field(60.0, gt=0, description="time constant of the mean difference's update while "
+                                    "consistent [s]")
+    stuck_samples: int = Field(10, ge=2, description="this many identical consecutive samples (all six channels): "
+                               "the unit is stuck [count]")
+    dropout_s: float = Field(0.1, gt=0, description="a unit without a sample for this long is lost [s]")
+    fallback_after_s: float = Field(0.5, gt=0, description="no IMU sample for this long: the fallback starts "
+                                    "(shorter gaps hold the last sample, as with one IMU) [s]")
+    wait_s: float = Field(0.05, ge=0, description="the virtual IMU waits this long for the other unit's sample [s]")
+    isolate_after_s: float = Field(0.4, gt=0, description="after a disagreement, the wheel-speed evidence collected "
+                                   "this long decides which unit is faulty [s]")
+    readmit_s: float = Field(5.0, gt=0, description="an excluded unit returns after this long consistent [s]")
+    fallback: bool = Field(True, description="no IMU left: synthesise the IMU stream from wheel speed (per-wheel "
+                           "speeds give the yaw rate) and the last gravity direction, so the estimate never stops")
+    fallback_rate_hz: float = Field(100.0, gt=0, description="rate of the synthesised IMU samples [Hz]")
+
+
 class ImuPreprocessConfig(_Model):
     lowpass: LowPassConfig = LowPassConfig()
+    redundancy: ImuRedundancyConfig = ImuRedundancyConfig()
     calibration_file: Path | None = Field(None, description="IMU calibration YAML (static bias, aging, L(T)); none = no correction")
 
 

@@ -109,6 +109,8 @@ class ImuSimConfig(_Model):
     accel_saturation_mps2: float | None = Field(None, gt=0, description="clip specific force at this bound [m/s^2]")
     gyro_saturation_radps: float | None = Field(None, gt=0, description="clip angular rate at this bound [rad/s]")
     second_imu: bool = Field(False, description="also simulate imu1 with independent errors (biases scaled by 1.5)")
+    second_imu_position_m: Vec3 = Field((0.6, -0.4, 0.2), description="imu1's position in the body frame (FRD); "
+                                        "it measures the specific force there [m]")
 
 
 class GnssQualityNoise(_Model):
@@ -260,15 +262,24 @@ class FaultKind(StrEnum):
     CLOCK_OFFSET = "clock_offset"
     CAMERA_BLANK = "camera_blank"
     CAMERA_BLUR = "camera_blur"
+    # IMU faults (on the IMU named in ``sensor``: imu0 or imu1)
+    IMU_STUCK = "imu_stuck"
+    IMU_DROPOUT = "imu_dropout"
+    IMU_BIAS_STEP = "imu_bias_step"
+
+
+IMU_FAULTS = frozenset({FaultKind.IMU_STUCK, FaultKind.IMU_DROPOUT, FaultKind.IMU_BIAS_STEP})
 
 
 class Fault(Interval):
     """One injected fault; recorded in ``dataset.yaml`` labels as ``fault:<kind>`` over [t0, t1]."""
 
     kind: FaultKind
-    sensor: str = Field("gnss0", description="clock faults: the sensor whose clock is wrong")
+    sensor: str = Field("gnss0", description="clock faults: the sensor whose clock is wrong; imu_stuck, imu_dropout, "
+                        "imu_bias_step: the IMU (imu0 or imu1)")
     offset_ned_m: Vec3 = Field((15.0, -10.0, 0.0), description="gnss_jump: position offset [m]")
-    magnitude: float = Field(50.0, description="imu_spike: specific force spike [m/s^2]")
+    magnitude: float = Field(50.0, description="imu_spike: specific force spike; imu_bias_step: the accelerometer "
+                             "bias step on x [m/s^2]")
     clock_s: float = Field(0.05, description="clock_jump (forward, > 0) / clock_offset: time error [s]")
     blur_sigma_px: float = Field(6.0, gt=0, description="camera_blur: Gaussian blur sigma [px]")
 
@@ -292,6 +303,16 @@ class ScenarioConfig(_Model):
     static_imu: StaticImuCaptureConfig = StaticImuCaptureConfig()
     faults: list[Fault] = Field(default_factory=list)
     noiseless: bool = Field(False, description="all random errors zero (deterministic errors stay)")
+
+    @model_validator(mode="after")
+    def _imu_fault_sensors(self):
+        for i, f in enumerate(self.faults):
+            if f.kind in IMU_FAULTS and f.sensor not in ("imu0", "imu1"):
+                raise ValueError(f"faults[{i}] ({f.kind.value}): sensor must be imu0 or imu1, not {f.sensor!r}")
+            if f.kind in IMU_FAULTS and f.sensor == "imu1" and not self.imu.second_imu:
+                raise ValueError(f"faults[{i}] ({f.kind.value}) on imu1: the scenario has no second IMU "
+                                 "(imu.second_imu: true)")
+        return self
 
 
 # ------------------------------------------------------------------------------------------------ loading

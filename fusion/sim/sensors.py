@@ -50,8 +50,18 @@ def error_models(cfg: ImuSimConfig, scale: float = 1.0) -> tuple[SensorErrorMode
     return acc, gyr
 
 
+def specific_force_at(motion: Motion, r_m) -> np.ndarray:
+    """The specific force (body frame) at the body-frame point ``r``: the rigid-body relation
+    ``f_r = f_0 + dw/dt x r + w x (w x r)`` (``w`` the body rate)."""
+    r = np.asarray(r_m, float)
+    w = motion.gyro
+    dw = np.gradient(w, motion.t, axis=0)
+    return motion.specific_force + np.cross(dw, r) + np.cross(w, np.cross(w, r))
+
+
 def simulate_imu(motion: Motion, cfg: ImuSimConfig, rng: np.random.Generator, *, noiseless: bool,
-                 bias_scale: float = 1.0) -> ImuOutput:
+                 bias_scale: float = 1.0, position_m=(0.0, 0.0, 0.0)) -> ImuOutput:
+    """One IMU at ``position_m`` in the body frame (axes aligned with the body)."""
     t = motion.t
     n = len(t)
     dt = 1.0 / cfg.rate_hz
@@ -64,13 +74,34 @@ def simulate_imu(motion: Motion, cfg: ImuSimConfig, rng: np.random.Generator, *,
     # random walks: b_k+1 = b_k + sigma_rw sqrt(dt) w_k, starting at 0
     ba = ba + np.cumsum(noise[0] * cfg.accelerometer_random_walk * np.sqrt(dt), axis=0)
     bg = bg + np.cumsum(noise[1] * cfg.gyroscope_random_walk * np.sqrt(dt), axis=0)
-    acc = motion.specific_force + ba + noise[2] * cfg.accelerometer_noise_density / np.sqrt(dt)
+    f = motion.specific_force if not np.any(position_m) else specific_force_at(motion, position_m)
+    acc = f + ba + noise[2] * cfg.accelerometer_noise_density / np.sqrt(dt)
     gyr = motion.gyro + bg + noise[3] * cfg.gyroscope_noise_density / np.sqrt(dt)
     if cfg.accel_saturation_mps2:
         acc = np.clip(acc, -cfg.accel_saturation_mps2, cfg.accel_saturation_mps2)
     if cfg.gyro_saturation_radps:
         gyr = np.clip(gyr, -cfg.gyro_saturation_radps, cfg.gyro_saturation_radps)
     return ImuOutput(t, acc, gyr, temp, ba, bg)
+
+
+def apply_imu_faults(out: ImuOutput, faults, sensor_id: str) -> ImuOutput:
+    """The IMU faults of ``sensor_id`` over [t0, t1) (times from the start): ``imu_stuck`` repeats the last
+    sample before t0, ``imu_dropout`` removes the samples, ``imu_bias_step`` adds ``magnitude`` to the
+    accelerometer x axis."""
+    t, acc, gyr = out.t, out.accel.copy(), out.gyro.copy()
+    keep = np.ones(len(t), bool)
+    for f in faults:
+        if f.sensor != sensor_id:
+            continue
+        m = (t >= f.t0_s) & (t < f.t1_s)
+        if f.kind == FaultKind.IMU_STUCK and m.any():
+            k = max(int(np.flatnonzero(m)[0]) - 1, 0)
+            acc[m], gyr[m] = acc[k], gyr[k]
+        elif f.kind == FaultKind.IMU_DROPOUT:
+            keep &= ~m
+        elif f.kind == FaultKind.IMU_BIAS_STEP:
+            acc[m, 0] += f.magnitude
+    return ImuOutput(t[keep], acc[keep], gyr[keep], out.temperature_c[keep], out.accel_bias[keep], out.gyro_bias[keep])
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from fusion.core.measurements import CameraStream, GnssStream, GroundTruth, ImuS
 from fusion.sim.config import FaultKind, ScenarioConfig
 from fusion.sim.camera import body_T_cam, camera_model, camera_poses, render_frames
 from fusion.sim.motion import Motion, simulate_motion
-from fusion.sim.sensors import ImuOutput, simulate_gnss, simulate_imu, simulate_wheel
+from fusion.sim.sensors import ImuOutput, apply_imu_faults, simulate_gnss, simulate_imu, simulate_wheel
 from fusion.tools.dataset import (Dataset, DatasetMeta, DatumMeta, GroundTruthMeta, ImuNoise, Label, Sensor,
                                   Transform)
 from fusion.tools.table import format_table
@@ -47,7 +47,9 @@ def _labels(scen: ScenarioConfig, t0: float) -> list[Label]:
         note = {FaultKind.GNSS_JUMP: f"offset {list(f.offset_ned_m)} m", FaultKind.GNSS_FREEZE: "repeated fix",
                 FaultKind.IMU_SPIKE: f"{f.magnitude} m/s^2 on x", FaultKind.CLOCK_JUMP: f"{f.sensor} +{f.clock_s} s",
                 FaultKind.CLOCK_OFFSET: f"{f.sensor} {f.clock_s} s", FaultKind.CAMERA_BLANK: "black frames",
-                FaultKind.CAMERA_BLUR: f"Gaussian blur sigma {f.blur_sigma_px} px"}[f.kind]
+                FaultKind.CAMERA_BLUR: f"Gaussian blur sigma {f.blur_sigma_px} px",
+                FaultKind.IMU_STUCK: f"{f.sensor} output frozen", FaultKind.IMU_DROPOUT: f"{f.sensor} no samples",
+                FaultKind.IMU_BIAS_STEP: f"{f.sensor} accelerometer x bias +{f.magnitude} m/s^2"}[f.kind]
         out.append(Label(kind=f"fault:{f.kind.value}", t0_s=t0 + f.t0_s, t1_s=t0 + f.t1_s, note=note))
     return out
 
@@ -99,14 +101,18 @@ def simulate(scen: ScenarioConfig, seed: int = 0, progress: Progress | None = No
         streams[sensor.id] = stream
 
     def imu_stream(out: ImuOutput, sid: str) -> ImuStream:
+        out = apply_imu_faults(out, scen.faults, sid)
         t = t0 + out.t
         return ImuStream(t + _clock_error(scen, sid, out.t), out.accel, out.gyro, out.temperature_c, sensor_id=sid)
 
     add(Sensor(id="imu0", kind="imu", file="imu0.csv", noise=noise, description="simulated IMU at the body origin"),
         imu_stream(imu, "imu0"))
     if ic.second_imu:
-        imu1 = simulate_imu(motion, ic, rng_imu1, noiseless=scen.noiseless, bias_scale=1.5)
-        add(Sensor(id="imu1", kind="imu", file="imu1.csv", noise=noise, description="second IMU, biases x1.5"),
+        imu1 = simulate_imu(motion, ic, rng_imu1, noiseless=scen.noiseless, bias_scale=1.5,
+                            position_m=ic.second_imu_position_m)
+        add(Sensor(id="imu1", kind="imu", file="imu1.csv", noise=noise,
+                   body_T_sensor=Transform(translation_m=tuple(ic.second_imu_position_m)),
+                   description=f"second IMU at {list(ic.second_imu_position_m)} m in the body frame, biases x1.5"),
             imu_stream(imu1, "imu1"))
 
     say("gnss")

@@ -84,6 +84,10 @@ class SessionBase:
         others = tuple(s for s in (setup.wheel_id, setup.vo_position_id, setup.camera_id and "vo",
                                    setup.orientation_id, setup.body_velocity_id) if s)
         self.monitor = HealthMonitor(cfg.health, setup.gnss_id is not None, others)
+        self.monitor.imus = self.pre.imus
+        self.pre.imus.expected_drift = (f"about {100 * cfg.sensors.wheel.scale_sigma:.2g} % of the distance "
+                                        "(sensors.wheel.scale_sigma) plus the heading error")
+        self.monitor.drift_note = _gnss_lost_mode(cfg, setup)
         self.health_log = HealthLog(cfg.health.row_interval_s)
         self.updates: list[UpdateRecord] = []
         self.notes: list[str] = []
@@ -141,7 +145,9 @@ class SessionBase:
         span = max(self._last_imu_t - self.init.t, 0.0)
         res.timing.update({"wall_s": wall, "data_s": span, "realtime_factor": span / wall if wall > 0 else math.inf,
                            "records": self.records_pushed})
-        res.notes = self.notes + res.notes
+        res.notes = self.notes + self.pre.imus.notes + res.notes
+        for t, sid, state, why in self.pre.imus.events:
+            res.notes.append(f"t={t:.2f}: {sid} {state}{': ' + why if why else ''}")
         if self.pre.ignored:
             res.notes.append("records of sensors this run does not use: "
                              + ", ".join(f"{k} {v}" for k, v in sorted(self.pre.ignored.items())))
@@ -287,6 +293,22 @@ class SessionBase:
 
     def _result(self) -> RunResult:
         raise NotImplementedError
+
+
+def _gnss_lost_mode(cfg: Config, setup: SensorSetup) -> str:
+    """The health reason of the GNSS-lost mode: the aiding left and its expected drift."""
+    aids = ["imu"]
+    if setup.wheel_id and cfg.sensors.wheel.enabled or setup.body_velocity_id and cfg.sensors.body_velocity.enabled:
+        aids.append("wheel")
+    if setup.camera_id and cfg.sensors.vo.enabled or setup.vo_position_id and cfg.sensors.vo_position.enabled:
+        aids.append("vo")
+    if "wheel" in aids:
+        drift = f"about {100 * cfg.sensors.wheel.scale_sigma:.2g} % of the distance plus the heading error"
+    elif "vo" in aids:
+        drift = "the VO's scale and heading error (monocular: the scale is the IMU's)"
+    else:
+        drift = "growing with the square of the time (accelerometer bias)"
+    return f"mode {'+'.join(aids)}: expected drift {drift}"
 
 
 def euler_estimate(t: float, x: np.ndarray, P: np.ndarray | None, down_m: float, health: Health) -> Estimate:

@@ -56,6 +56,8 @@ class HealthMonitor:
         self.last_gnss_ok = -math.inf
         self.gnss_verdicts: deque = deque(maxlen=cfg.gnss_refused_window)
         self.stopped: str = ""  # why the estimator cannot go on (LOST from then)
+        self.imus = None  # the pre-processor's IMU set (session.imus.ImuSet): its units' states and mode
+        self.drift_note = ""  # the expected drift of the aiding left when GNSS is lost (set by the session)
 
     # ------------------------------------------------------------------------------------------ inputs
     def sensor_seen(self, name: str, t: float) -> None:
@@ -99,6 +101,14 @@ class HealthMonitor:
         for name, r in self.rates.items():
             if math.isfinite(r.last_t) and t - r.last_t > self._stale_after(r, c.sensor_stale_factor, c.sensor_stale_min_s):
                 reasons.append(f"{name} stale")
+        if dead and self.drift_note:
+            reasons.append(self.drift_note)
+        if self.imus is not None:
+            from fusion.estimation.session.imus import health_reasons
+
+            imu_r, imu_dead = health_reasons(self.imus)
+            reasons += imu_r
+            dead = dead or imu_dead
         refused = sum(1 for ok in self.gnss_verdicts if not ok)
         if self.has_gnss and len(self.gnss_verdicts) >= 3 and refused > c.gnss_refused_share * len(self.gnss_verdicts):
             reasons.append(f"gnss {refused}/{len(self.gnss_verdicts)} refused")

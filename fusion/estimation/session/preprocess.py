@@ -28,6 +28,7 @@ from fusion.core.measurements import (BodyVelocity, CameraFrame, FixQuality, Gns
                                       VoMeasurement, VoPosition, VoStart, WheelSpeed)
 from fusion.estimation.inputs import BodyVo, VoDisplacement, vo_to_body
 from fusion.estimation.models import SensorModels
+from fusion.estimation.session.imus import ImuSet, ImuUnitSpec
 from fusion.estimation.session.setup import SensorSetup
 
 COURSE_MAX_INTERVAL_S = 15.0  # a course from two fixes further apart than this is not a course
@@ -123,14 +124,33 @@ class Preprocessor:
         self._anchor: tuple[float, np.ndarray, np.ndarray] | None = None  # VO-position chain
         self._vp_last_t = -math.inf
         self.ignored: dict[str, int] = {}  # records of sensors the session does not use, by id
+        self.imus = ImuSet(_imu_units(cfg, setup, models), cfg.preprocess.imu.redundancy)
+        self._temp_c = math.nan
 
     # ------------------------------------------------------------------------------------------ dispatch
     def push(self, record) -> list[Ready]:
-        """The model-ready items of one raw record (none, one, or a displacement plus a chain start)."""
+        """The model-ready items of one raw record (none, one, or a displacement plus a chain start); the
+        virtual IMU's samples come first (the IMU set's fallback runs on every record's time)."""
         if isinstance(record, ImuSample):
-            if record.sensor_id != self.setup.imu_id:
+            if record.sensor_id not in self.imus.by_id:
                 return self._ignore(record.sensor_id)
-            return [self.imu(record)]
+            if record.sensor_id == self.setup.imu_id:
+                self._temp_c = record.temperature_c
+            return [self.imu(*x) for x in self.imus.push(record.sensor_id, float(record.stamp_s), record.accel_mps2,
+                                                         record.gyro_radps)]
+        if isinstance(record, WheelSpeed) and record.sensor_id == self.setup.wheel_id:
+            imu = self.imus.wheel_speed(float(record.stamp_s), float(record.speed_mps) * self.cfg.sensors.wheel.scale,
+                                        record.wheels_mps)
+        elif isinstance(record, BodyVelocity) and record.sensor_id == self.setup.body_velocity_id \
+                and self.setup.wheel_id is None:
+            imu = self.imus.wheel_speed(float(record.stamp_s), float(record.body_v_mps[0]))
+        else:
+            stamp = getattr(record, "stamp_s", None)
+            imu = self.imus.tick(float(stamp)) if stamp is not None else []
+        items = self._push(record)
+        return [self.imu(*x) for x in imu] + items if imu else items
+
+    def _push(self, record) -> list[Ready]:
         if isinstance(record, GnssFix):
             if record.sensor_id != self.setup.gnss_id:
                 return self._ignore(record.sensor_id)
@@ -171,8 +191,9 @@ class Preprocessor:
         return []
 
     # ----------------------------------------------------------------------------------------------- IMU
-    def imu(self, s: ImuSample) -> ImuReady:
-        x = [*s.accel_mps2, *s.gyro_radps]
+    def imu(self, t: float, accel, gyro) -> ImuReady:
+        """One sample of the virtual IMU (the primary's axes and position) through the LPF and the calibration."""
+        x = [*accel, *gyro]
         a = self._alpha
         if a > 0.0:
             if self._y is None:
@@ -185,11 +206,11 @@ class Preprocessor:
         acc, gyr = np.array(x[:3]), np.array(x[3:])
         if self._calib is not None:
             c = self._calib
-            t = np.array([s.stamp_s])
-            temp = np.array([s.temperature_c])
-            acc = acc - c.accelerometer.bias(t, c.calibration_time_s, temp)[0]
-            gyr = gyr - c.gyroscope.bias(t, c.calibration_time_s, temp)[0]
-        return ImuReady(float(s.stamp_s), acc, gyr)
+            tt = np.array([t])
+            temp = np.array([self._temp_c])
+            acc = acc - c.accelerometer.bias(tt, c.calibration_time_s, temp)[0]
+            gyr = gyr - c.gyroscope.bias(tt, c.calibration_time_s, temp)[0]
+        return ImuReady(float(t), acc, gyr)
 
     def orientation(self, r: OrientationSample) -> OrientationReady:
         R = quat_wxyz_to_rot(np.asarray(r.ned_q_body, float))
@@ -250,6 +271,29 @@ class Preprocessor:
             self._anchor = (t, ned, sig)
         self._vp_last_t = t
         return out
+
+
+def _imu_units(cfg: Config, setup: SensorSetup, models: SensorModels) -> list[ImuUnitSpec]:
+    """The primary (the estimators' body origin and axes) and, with ``use_all_imus``, every other IMU of the
+    setup relative to it; a unit without declared noise has the primary's."""
+    nd_a, nd_g = models.imu.accel_noise_density, models.imu.gyro_noise_density
+    units = [ImuUnitSpec(setup.imu_id, accel_nd=nd_a, gyro_nd=nd_g)]
+    metas = {m.sensor_id: m for m in setup.imus}
+    prim = metas.get(setup.imu_id)
+    if prim is None or not cfg.preprocess.imu.redundancy.use_all_imus:
+        return units
+    b_R_p = quat_wxyz_to_rot(np.asarray(prim.quat_wxyz, float))
+    for m in setup.imus:
+        if m.sensor_id == setup.imu_id:
+            continue
+        b_R_u = quat_wxyz_to_rot(np.asarray(m.quat_wxyz, float))
+        r = b_R_p.T @ (np.asarray(m.position_m, float) - np.asarray(prim.position_m, float))
+        n = m.noise
+        scale = cfg.sensors.imu.noise_scale
+        units.append(ImuUnitSpec(m.sensor_id, b_R_p.T @ b_R_u, r,
+                                 n.accelerometer_noise_density * scale if n else nd_a,
+                                 n.gyroscope_noise_density * scale if n else nd_g))
+    return units
 
 
 def is_usable_fix(quality: int, cfg: Config) -> bool:

@@ -25,6 +25,16 @@ class ImuNoiseMeta:
 
 
 @dataclass(frozen=True)
+class ImuMeta:
+    """One IMU of the dataset: its pose in the body frame (``body_T_sensor``) and its declared noise."""
+
+    sensor_id: str
+    position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    quat_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    noise: ImuNoiseMeta | None = None
+
+
+@dataclass(frozen=True)
 class SensorSetup:
     name: str = "session"
     imu_id: str = "imu0"
@@ -40,6 +50,7 @@ class SensorSetup:
     orientation_magnetic: bool = False  # its yaw is magnetic (declination_rad turns it into true)
     declination_rad: float = 0.0
     body_velocity_id: str | None = None  # wheel odometry's body velocity
+    imus: tuple[ImuMeta, ...] = ()  # every IMU, the primary (imu_id) first; empty = the primary alone
 
     @classmethod
     def from_dataset(cls, ds, *, no_gnss: bool = False, no_wheel: bool = False, no_vo: bool = False,
@@ -57,11 +68,16 @@ class SensorSetup:
         imu, gnss, wheel = first("imu"), first("gnss"), first("wheel_speed")
         vop, cam = first("vo_position"), first("camera")
         ori, bvel = first("orientation"), first("body_velocity")
-        noise = None
-        if imu is not None and imu.noise is not None:
-            n = imu.noise
-            noise = ImuNoiseMeta(n.accelerometer_noise_density, n.accelerometer_random_walk,
-                                 n.gyroscope_noise_density, n.gyroscope_random_walk)
+        def noise_of(sensor):
+            if sensor is None or sensor.noise is None:
+                return None
+            n = sensor.noise
+            return ImuNoiseMeta(n.accelerometer_noise_density, n.accelerometer_random_walk,
+                                n.gyroscope_noise_density, n.gyroscope_random_walk)
+
+        noise = noise_of(imu)
+        imus = tuple(ImuMeta(s.id, tuple(s.body_T_sensor.translation_m), tuple(s.body_T_sensor.quat_wxyz), noise_of(s))
+                     for s in by_kind.get("imu", []))
         if datum is None and meta.datum is not None:
             datum = Datum(meta.datum.lat_deg, meta.datum.lon_deg, meta.datum.alt_m)
         body_R_cam = FRD_R_CAMOPT.copy()  # an identity extrinsic means "not given": a forward optical camera
@@ -77,4 +93,4 @@ class SensorSetup:
                    ori.id if ori is not None else None,
                    ori is not None and str(ori.heading_reference) == "magnetic",
                    float(np.radians(ori.declination_deg)) if ori is not None else 0.0,
-                   bvel.id if bvel is not None and not no_wheel else None)
+                   bvel.id if bvel is not None and not no_wheel else None, imus)
