@@ -87,6 +87,12 @@ class ImuRedundancyConfig(_Model):
     fallback: bool = Field(True, description="no IMU left: synthesise the IMU stream from wheel speed (per-wheel "
                            "speeds give the yaw rate) and the last gravity direction, so the estimate never stops")
     fallback_rate_hz: float = Field(100.0, gt=0, description="rate of the synthesised IMU samples [Hz]")
+    fallback_accel_noise_density: float = Field(0.3, gt=0, description="graph: the synthesised specific force's "
+                                                "white-noise density (grade changes, dv/dt from the wheel speed); "
+                                                "the EKF keeps its process noise [m/s^2/sqrt(Hz)]")
+    fallback_gyro_noise_density: float = Field(0.01, gt=0, description="graph: the same for the synthesised "
+                                               "body rate (wheel yaw rate; roll and pitch rates taken as zero) "
+                                               "[rad/s/sqrt(Hz)]")
 
 
 class ImuPreprocessConfig(_Model):

@@ -47,15 +47,17 @@ def _robust(kind: str, k: float, base):
     return base
 
 
-def imu_params(models: SensorModels, integration_sigma: float) -> gtsam.PreintegrationCombinedParams:
+def imu_params(models: SensorModels, integration_sigma: float, accel_nd: float | None = None,
+               gyro_nd: float | None = None) -> gtsam.PreintegrationCombinedParams:
     """NED preintegration parameters. ``integration_sigma`` decorrelates the preintegrated position from the
     velocity: below ~3e-3 iSAM2's Cholesky declares even a two-keyframe IMU graph indeterminate (measured on
-    the simulator; ``graph.integration_sigma``)."""
+    the simulator; ``graph.integration_sigma``). ``accel_nd``/``gyro_nd`` replace the white-noise densities
+    (the synthesised IMU of the wheel-speed fallback)."""
     n = models.imu
     p = gtsam.PreintegrationCombinedParams.MakeSharedD(GRAVITY_MPS2)
     I3 = np.eye(3)
-    p.setAccelerometerCovariance(I3 * n.accel_noise_density**2)
-    p.setGyroscopeCovariance(I3 * n.gyro_noise_density**2)
+    p.setAccelerometerCovariance(I3 * (accel_nd or n.accel_noise_density)**2)
+    p.setGyroscopeCovariance(I3 * (gyro_nd or n.gyro_noise_density)**2)
     p.setIntegrationCovariance(I3 * integration_sigma**2)
     p.setBiasAccCovariance(I3 * n.accel_random_walk**2)
     p.setBiasOmegaCovariance(I3 * n.gyro_random_walk**2)

@@ -598,6 +598,15 @@ class GraphSmoother:
                 t += step
             i += 1
 
+    def set_imu_noise(self, accel_nd: float | None = None, gyro_nd: float | None = None) -> None:
+        """White-noise densities of the IMU samples from now on (None: the model's); the running
+        preintegration is redone with them (the wheel-speed fallback's synthesised IMU is far noisier)."""
+        self.params = imu_params(self.m, self.gc.integration_sigma, accel_nd, gyro_nd)
+        if self.kf_t:
+            pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.pim.biasHat())
+            self._integrate_range(pim, self.kf_t[-1], self.t_last)
+            self.pim = pim
+
     def add_imu(self, t: float, accel: np.ndarray, gyro: np.ndarray, wall_in: float | None = None) -> None:
         """One IMU sample (specific force, body rate) at ``t``: integrates from the previous sample's time to
         ``t`` with the previous sample (zero-order hold), creating every keyframe passed on the way."""

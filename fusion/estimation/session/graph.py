@@ -35,6 +35,7 @@ class GraphSession(SessionBase):
         self.mode = mode
         self.estimator = mode
         self._imu_all = _Growing() if cfg.graph.export_imu_rate else None  # the IMU-rate export needs them all
+        self._synthetic = False  # the IMU samples are the wheel-speed fallback's
 
     def _begin(self, init: InitialState) -> None:
         self._new: list[KeyframeEstimate] = []
@@ -54,6 +55,11 @@ class GraphSession(SessionBase):
         if isinstance(item, ImuReady):
             if self._imu_all is not None:
                 self._imu_all.append(item.t, item.accel, item.gyro)
+            if item.synthetic != self._synthetic:  # the wheel-speed fallback starts or ends
+                self._synthetic = item.synthetic
+                rc = self.cfg.preprocess.imu.redundancy
+                sm.set_imu_noise(*((rc.fallback_accel_noise_density, rc.fallback_gyro_noise_density)
+                                   if item.synthetic else (None, None)))
             sm.add_imu(item.t, item.accel, item.gyro, time.perf_counter())
         elif isinstance(item, WheelReady):
             sm.add_wheel(item.t, item.speed_mps)

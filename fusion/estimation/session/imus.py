@@ -141,7 +141,7 @@ class _Window:
 
 class ImuSet:
     """The IMUs of a session: push their samples (and the wheel speeds, and a clock tick for every other
-    record); get the virtual IMU's samples ``(t, accel, gyro)``, in time order."""
+    record); get the virtual IMU's samples ``(t, accel, gyro, synthetic)``, in time order."""
 
     def __init__(self, units: list[ImuUnitSpec], cfg: ImuRedundancyConfig) -> None:
         self.cfg = cfg
@@ -311,7 +311,7 @@ class ImuSet:
         if self.dead_reckoning:
             self.notes.append(f"t={t:.2f}: IMU back after {t - self.fallback_since:.3g} s of wheel-speed dead reckoning")
             self.fallback_since = math.nan
-        return t, acc, gyr
+        return t, acc, gyr, False
 
     # ---------------------------------------------------------------------------------- consistency
     def _consistency(self, t: float, vals: dict) -> None:
@@ -496,7 +496,7 @@ class ImuSet:
             kin = np.array([dvdt if math.isfinite(dvdt) else 0.0, v * yaw, 0.0])
             acc = g + kin
             gyr = self.b_gyr + np.array([0.0, 0.0, yaw])
-            out.append((t, acc, gyr))
+            out.append((t, acc, gyr, True))
             self.last_out_t = t
             t += dt
         return out

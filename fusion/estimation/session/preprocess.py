@@ -39,6 +39,7 @@ class ImuReady:
     t: float
     accel: np.ndarray  # specific force, body frame (FRD) [m/s^2]
     gyro: np.ndarray  # body rate [rad/s]
+    synthetic: bool = False  # synthesised by the wheel-speed fallback (no IMU left)
 
 
 @dataclass(frozen=True, slots=True)
@@ -191,7 +192,7 @@ class Preprocessor:
         return []
 
     # ----------------------------------------------------------------------------------------------- IMU
-    def imu(self, t: float, accel, gyro) -> ImuReady:
+    def imu(self, t: float, accel, gyro, synthetic: bool = False) -> ImuReady:
         """One sample of the virtual IMU (the primary's axes and position) through the LPF and the calibration."""
         x = [*accel, *gyro]
         a = self._alpha
@@ -210,7 +211,7 @@ class Preprocessor:
             temp = np.array([self._temp_c])
             acc = acc - c.accelerometer.bias(tt, c.calibration_time_s, temp)[0]
             gyr = gyr - c.gyroscope.bias(tt, c.calibration_time_s, temp)[0]
-        return ImuReady(float(t), acc, gyr)
+        return ImuReady(float(t), acc, gyr, synthetic)
 
     def orientation(self, r: OrientationSample) -> OrientationReady:
         R = quat_wxyz_to_rot(np.asarray(r.ned_q_body, float))
