@@ -1578,6 +1578,73 @@ def serve_kill9() -> None:
         print(f"  restart to /healthz (recovery replays the log): median {np.median(recov):.2f} s, max {max(recov):.2f} s")
 
 
+@case
+def imu_faults() -> None:
+    """Redundant IMU (docs/faults.md): simulated 10-min urban loop with imu0 + imu1, seed 1: imu0 stuck 100 s,
+    a 0.5 m/s^2 accelerometer bias step on imu0, both IMUs lost 10 s (with and without a GNSS outage then);
+    ATE against the clean run and the time until health.csv names the unit."""
+    from fusion.config import Config
+    from fusion.core.metrics import evaluate
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.pipeline import run_dataset
+
+    def ate_h(tr, gt):
+        return evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body,
+                        align="se3")["ate"]["horizontal"]["rmse"]
+
+    def named_after(r, unit: str, t0: float) -> float:
+        rows = [h.t for h in r.health if h.t >= t0 - 1e-6 and any(x.startswith(unit + " ") for x in h.reasons)]
+        return rows[0] - t0 if rows else math.nan
+
+    def err_at(tr, gt, t):
+        i = int(np.argmin(np.abs(tr.t - t)))
+        j = int(np.argmin(np.abs(gt.stamp_s - tr.t[i])))
+        return float(np.linalg.norm(tr.p_ned[i, :2] - gt.ned_p_body[j, :2]))
+
+    import math
+
+    base = {"imu": {"second_imu": True}}
+    gap = (300.0, 310.0)
+    cases = [("clean", {}, None),
+             ("imu0 stuck 100 s", {"faults": [{"kind": "imu_stuck", "sensor": "imu0", "t0_s": 200, "t1_s": 300}]}, 200.0),
+             ("imu0 accel bias step 0.5 m/s^2", {"faults": [{"kind": "imu_bias_step", "sensor": "imu0", "t0_s": 200,
+                                                              "t1_s": 600, "magnitude": 0.5}]}, 200.0),
+             ("both IMUs lost 10 s", {"faults": [{"kind": "imu_dropout", "sensor": u, "t0_s": gap[0], "t1_s": gap[1]}
+                                                  for u in ("imu0", "imu1")]}, None),
+             ("both IMUs lost 10 s + GNSS outage", {"faults": [{"kind": "imu_dropout", "sensor": u, "t0_s": gap[0],
+                                                                "t1_s": gap[1]} for u in ("imu0", "imu1")],
+                                                    "gnss": {"outages": [{"t0_s": gap[0], "t1_s": gap[1]}]}}, None)]
+    clean: dict[str, float] = {}
+    for label, over, t_fault in cases:
+        ds, m = simulate(load_scenario("urban-loop", {**base, **over}), 1)
+        gt = ds.recording.ground_truth
+        t0 = float(gt.stamp_s[0])
+        print(f"  {label}")
+        runs = [("ekf", "ekf", True), ("isam2", "smoothed", True)]
+        if label == "clean":
+            runs += [("ekf", "ekf", False), ("isam2", "smoothed", False)]
+        for est, key, use_all in runs:
+            cfg = Config.model_validate({"preprocess": {"imu": {"redundancy": {"use_all_imus": use_all}}}})
+            r = run_dataset(ds, est, cfg)
+            a = ate_h(r.trajectories[key], gt)
+            line = f"    {est:5s} {key:8s} {'imu0+imu1' if use_all else 'imu0 only'}: ATE h {a:.3f} m"
+            if label == "clean" and use_all:
+                clean[est] = a
+            elif use_all:
+                line += f" ({100 * (a / clean[est] - 1):+.1f} % against clean)"
+            if t_fault is not None:
+                line += f"; health.csv names imu0 after {named_after(r, 'imu0', t0 + t_fault):.2f} s"
+            if "lost" in label:
+                driven = float(np.diff(np.interp(gap, m.t, m.distance))[0])
+                tr = r.trajectories["ekf" if est == "ekf" else "filtered"]
+                e0, e1 = err_at(tr, gt, t0 + gap[0]), err_at(tr, gt, t0 + gap[1])
+                dr = [h for h in r.health if t0 + gap[0] <= h.t <= t0 + gap[1] and h.state == "DEAD_RECKONING"]
+                line += (f"; causal error {e0:.2f} -> {e1:.2f} m over {driven:.0f} m = {100 * (e1 - e0) / driven:.2f} % "
+                         f"of the distance; ends at {tr.t[-1] - t0:.0f} s; DEAD_RECKONING rows in the gap: {len(dr)}")
+            print(line + f"; {r.timing['wall_s']:.0f} s wall", flush=True)
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "
