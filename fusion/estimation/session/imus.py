@@ -378,19 +378,21 @@ class ImuSet:
             if t - self.alarm_t >= c.isolate_after_s:
                 self._isolate(p, u, t, what)
 
-    def _speed_at(self, t: float) -> float:
-        """Wheel speed at ``t`` (linear between the samples around it; the newest when t is newer)."""
+    def _speed_at(self, t: float, span: float = 0.2) -> float:
+        """Wheel speed at ``t``: the least-squares line through the samples of the last ``span`` before t,
+        evaluated at t (causal; about 0.6x the noise of one sample)."""
         wh = self.wheel
         if not wh or t - wh[-1][0] > 0.5:
             return math.nan
-        for k in range(len(wh) - 1, 0, -1):
-            if wh[k - 1][0] <= t:
-                t0, v0, _ = wh[k - 1]
-                t1, v1, _ = wh[k]
-                if t1 <= t:
-                    return v1
-                return v0 + (t - t0) / (t1 - t0) * (v1 - v0)
-        return math.nan
+        pts = [(tt, v) for (tt, v, _) in wh if t - span <= tt <= t + 1e-9]
+        if len(pts) < 3:
+            return float(wh[-1][1]) if len(pts) else math.nan
+        a = np.array(pts)
+        tm = a[:, 0].mean()
+        dt = a[:, 0] - tm
+        d = float(dt @ dt)
+        slope = float(dt @ (a[:, 1] - a[:, 1].mean()) / d) if d > 0 else 0.0
+        return float(a[:, 1].mean() + slope * (t - tm))
 
     def _wheel_residuals(self, w: _Window, t1: float) -> dict:
         """Each unit's window-mean horizontal specific force minus the wheel kinematics ``[dv/dt, v w_z]``."""
@@ -407,7 +409,7 @@ class ImuSet:
 
     def _isolate(self, p: _Unit, u: _Unit, t: float, what: str) -> None:
         """Which unit moved away from the wheel kinematics: its residual after the alarm against before."""
-        before = [r for (t0, t1, r) in self.win_hist if t1 <= self.alarm_t - 1e-9 and t1 > self.alarm_t - 3.0 and r]
+        before = [r for (t0, t1, r) in self.win_hist if t1 <= self.alarm_t + 1e-9 and t1 > self.alarm_t - 1.5 and r]
         after = [r for r in self.alarm_windows if r]
         ids = (p.spec.sensor_id, u.spec.sensor_id)
         if len(before) < 3 or not after or not all(i in r for r in before + after for i in ids):

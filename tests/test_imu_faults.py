@@ -1,0 +1,170 @@
+"""Redundant IMU (docs/faults-imu.md): the simulator's IMU faults and imu1's lever arm, the virtual IMU, the
+isolation of a faulty unit within 1 s, and the wheel-speed fallback when no IMU is left (both estimators)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fusion.config import Config
+from fusion.errors import ConfigError
+from fusion.estimation.models import SensorModels
+from fusion.estimation.session.imus import EXCLUDED
+from fusion.estimation.session.preprocess import ImuReady, Preprocessor
+from fusion.estimation.session.setup import SensorSetup
+from fusion.sim.config import load_scenario
+from fusion.sim.sensors import specific_force_at
+from fusion.sim.simulate import simulate
+from fusion.tools.pipeline import dataset_records, run_dataset
+
+
+def _scenario(duration: float, faults=(), **over):
+    return load_scenario("urban-loop", {"duration_s": duration, "imu": {"second_imu": True, **over.pop("imu", {})},
+                                        "faults": list(faults), **over})
+
+
+def _pre(ds, cfg: Config | None = None):
+    """The streaming pre-processor over the whole dataset: the IMU items and the pre-processor."""
+    cfg = cfg or Config()
+    setup = SensorSetup.from_dataset(ds)
+    pre = Preprocessor(cfg, setup, SensorModels.resolve(cfg.sensors, setup.imu_noise, setup.gnss_lever_arm_m))
+    imu = [x for r in dataset_records(ds) for x in pre.push(r) if isinstance(x, ImuReady)]
+    return imu, pre
+
+
+def _truth(motion, t0: float, items):
+    """The true specific force and body rate at the items' times (the body origin = imu0)."""
+    t = np.array([x.t for x in items]) - t0
+    f = np.column_stack([np.interp(t, motion.t, motion.specific_force[:, i]) for i in range(3)])
+    w = np.column_stack([np.interp(t, motion.t, motion.gyro[:, i]) for i in range(3)])
+    return t, f, w
+
+
+def test_simulated_imu_faults_and_second_imu_lever_arm():
+    """imu1 measures the rigid-body specific force at its position (noiseless, no bias: to 1e-9); stuck
+    repeats the last sample, dropout removes samples, the bias step adds `magnitude` on x."""
+    faults = [{"kind": "imu_dropout", "sensor": "imu1", "t0_s": 5, "t1_s": 6},
+              {"kind": "imu_stuck", "sensor": "imu0", "t0_s": 8, "t1_s": 9},
+              {"kind": "imu_bias_step", "sensor": "imu0", "t0_s": 10, "t1_s": 12, "magnitude": 0.5}]
+    zero = {"accel_static_bias": [0, 0, 0], "gyro_static_bias": [0, 0, 0]}
+    scen = _scenario(40.0, faults, noiseless=True, imu=zero)
+    ds, m = simulate(scen, 0)
+    s0, s1 = ds.recording.streams["imu0"], ds.recording.streams["imu1"]
+    r = np.asarray(scen.imu.second_imu_position_m)
+    meta = {s.id: s for s in ds.meta.sensors}
+    assert tuple(meta["imu1"].body_T_sensor.translation_m) == tuple(r)
+    t1 = s1.stamp_s - scen.start_time_s
+    assert not np.any((t1 >= 5) & (t1 < 6)) and len(t1) == len(m.t) - 100
+    k1 = np.searchsorted(m.t, t1 - 1e-9)
+    assert np.abs(s1.accel_mps2 - specific_force_at(m, r)[k1]).max() < 1e-9
+    assert np.abs(s1.accel_mps2 - m.specific_force[k1]).max() > 0.02  # the lever arm shows (w^2 r in the turn)
+    t0 = s0.stamp_s - scen.start_time_s
+    stuck = (t0 >= 8) & (t0 < 9)
+    k = np.flatnonzero(stuck)[0] - 1
+    assert np.all(s0.accel_mps2[stuck] == s0.accel_mps2[k]) and np.all(s0.gyro_radps[stuck] == s0.gyro_radps[k])
+    step = (t0 >= 10) & (t0 < 12)
+    assert np.allclose(s0.accel_mps2[step, 0] - m.specific_force[step, 0], 0.5, atol=1e-9)
+    assert np.allclose(s0.accel_mps2[~step & ~stuck] - m.specific_force[~step & ~stuck], 0, atol=1e-9)
+    with pytest.raises(ConfigError, match="sensor must be imu0 or imu1"):
+        load_scenario("urban-loop", {"faults": [{"kind": "imu_stuck", "t0_s": 1, "t1_s": 2}]})
+    with pytest.raises(ConfigError, match="no second IMU"):
+        load_scenario("urban-loop", {"faults": [{"kind": "imu_stuck", "sensor": "imu1", "t0_s": 1, "t1_s": 2}]})
+
+
+def test_virtual_imu_is_quieter_than_one_unit_and_raises_no_alarm():
+    """Clean two-IMU drive: no unit changes state; the virtual IMU's specific-force error (about its mean,
+    the bias) is below imu0's alone (the average of two; imu1's lever-arm compensation adds dw/dt noise);
+    with use_all_imus false the pre-processor passes imu0 through and ignores imu1."""
+    ds, m = simulate(_scenario(60.0), 3)
+    t0 = float(ds.recording.ground_truth.stamp_s[0])
+    fused, pre = _pre(ds)
+    assert pre.imus.events == []
+    _, f, _ = _truth(m, t0, fused)
+    e_fused = np.array([x.accel for x in fused]) - f
+    single, pre1 = _pre(ds, Config.model_validate({"preprocess": {"imu": {"redundancy": {"use_all_imus": False}}}}))
+    assert pre1.ignored == {"imu1": len(ds.recording.streams["imu1"])}
+    raw = ds.recording.streams["imu0"]
+    assert np.array_equal(np.array([x.accel for x in single]), raw.accel_mps2)
+    e_one = raw.accel_mps2 - f
+    ratio = e_fused.std(axis=0) / e_one.std(axis=0)
+    print("virtual / one IMU error std per axis", ratio)
+    assert np.all(ratio < 0.9) and np.all(ratio > 0.6)
+
+
+@pytest.mark.parametrize("kind,unit", [("imu_bias_step", "imu0"), ("imu_bias_step", "imu1"),
+                                       ("imu_stuck", "imu0"), ("imu_dropout", "imu0")])
+def test_faulty_unit_is_isolated_within_one_second(kind, unit):
+    """The faulty unit (and only it) is EXCLUDED within 1 s; afterwards the virtual IMU carries none of the
+    fault: its x specific-force error stays within 0.05 m/s^2 of the clean bias, and its stream has no gap."""
+    t_f = 25.0
+    fault = {"kind": kind, "sensor": unit, "t0_s": t_f, "t1_s": 40.0, "magnitude": 0.5}
+    ds, m = simulate(_scenario(40.0, [fault]), 1)
+    t0 = float(ds.recording.ground_truth.stamp_s[0])
+    items, pre = _pre(ds)
+    ex = [(t - t0, sid) for t, sid, state, _ in pre.imus.events if state == EXCLUDED]
+    print(kind, unit, pre.imus.events)
+    assert ex and ex[0][1] == unit and t_f <= ex[0][0] <= t_f + 1.0
+    assert all(sid == unit for _, sid in ex)
+    t, f, _ = _truth(m, t0, items)
+    err = np.array([x.accel[0] for x in items]) - f[:, 0]
+    before, after = (t > 15) & (t < t_f), (t > t_f + 1.0)
+    assert abs(err[after].mean() - err[before].mean()) < 0.05
+    assert np.diff(t[t > 10]).max() < 0.0105
+
+
+def test_both_imus_lost_10s_without_gnss_drift_within_2_percent():
+    """Both IMUs lost for 10 s (with a turn) while GNSS is out too: the synthesised IMU follows the true yaw
+    rate (per-wheel speeds, factor learnt against the gyro before); both estimators run to the end, report
+    DEAD_RECKONING with the expected drift, and drift at most 2 % of the distance driven in the gap."""
+    gap = (97.0, 107.0)
+    faults = [{"kind": "imu_dropout", "sensor": u, "t0_s": gap[0], "t1_s": gap[1]} for u in ("imu0", "imu1")]
+    ds, m = simulate(_scenario(115.0, faults, gnss={"outages": [{"t0_s": gap[0], "t1_s": gap[1]}]}), 0)
+    gt = ds.recording.ground_truth
+    t0 = float(gt.stamp_s[0])
+    items, pre = _pre(ds)
+    syn = [x for x in items if x.synthetic]
+    t, f, w = _truth(m, t0, syn)
+    assert gap[0] <= t[0] <= gap[0] + 0.6 and t[-1] >= gap[1] - 0.02 and np.diff(t).max() < 0.0105
+    yaw_err = np.array([x.gyro[2] for x in syn]) - w[:, 2]
+    assert np.abs(w[:, 2]).max() > 0.1  # the gap has a turn
+    assert np.sqrt(np.mean(yaw_err**2)) < 0.02
+    driven = float(np.diff(np.interp(gap, m.t, m.distance))[0])
+    for est, key in (("ekf", "ekf"), ("isam2", "filtered")):
+        r = run_dataset(ds, est, Config())
+        tr = r.trajectories[key]
+        assert tr.t[-1] > t0 + 114.0
+
+        def err(tt):
+            i = int(np.argmin(np.abs(tr.t - tt)))
+            return float(np.linalg.norm(tr.p_ned[i, :2] - gt.ned_p_body[np.argmin(np.abs(gt.stamp_s - tr.t[i])), :2]))
+
+        drift = err(t0 + gap[1]) - err(t0 + gap[0])
+        print(f"{est}: drift {drift:.2f} m over {driven:.0f} m = {100 * drift / driven:.2f} %")
+        assert drift <= 0.02 * driven
+        dr = [h for h in r.health if t0 + gap[0] + 1 <= h.t <= t0 + gap[1] - 0.1]
+        assert dr and all(h.state == "DEAD_RECKONING" for h in dr)
+        assert any("imu fallback" in x and "expected drift" in x for x in dr[0].reasons)
+
+
+def test_bias_step_on_the_primary_ekf_within_25_percent():
+    """0.5 m/s^2 accelerometer bias step on imu0 for the last 30 s of a 60 s drive: the EKF's ATE stays within
+    25 % of the clean two-IMU run, and health.csv names imu0 within 1 s of the step."""
+    from fusion.core.metrics import evaluate
+
+    def ate(r, gt):
+        tr = r.trajectories["ekf"]
+        return evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body,
+                        align="se3")["ate"]["horizontal"]["rmse"]
+
+    step = {"kind": "imu_bias_step", "sensor": "imu0", "t0_s": 30.0, "t1_s": 60.0, "magnitude": 0.5}
+    clean_ds, _ = simulate(_scenario(60.0), 2)
+    fault_ds, _ = simulate(_scenario(60.0, [step]), 2)
+    gt = clean_ds.recording.ground_truth
+    t0 = float(gt.stamp_s[0])
+    clean, fault = run_dataset(clean_ds, "ekf", Config()), run_dataset(fault_ds, "ekf", Config())
+    a_c, a_f = ate(clean, gt), ate(fault, gt)
+    print(f"EKF ATE clean {a_c:.3f} m, imu0 bias step {a_f:.3f} m")
+    assert a_f <= 1.25 * a_c
+    named = [h.t - t0 for h in fault.health if h.t >= t0 + 30.0 and any(x.startswith("imu0 ") for x in h.reasons)]
+    assert named and named[0] <= 31.0
+    assert any("imu0 EXCLUDED" in n for n in fault.notes)
