@@ -116,9 +116,9 @@ def test_both_imus_lost_10s_without_gnss_drift_within_2_percent():
     """Both IMUs lost for 10 s (with a turn) while GNSS is out too: the synthesised IMU follows the true yaw
     rate (per-wheel speeds, factor learnt against the gyro before); both estimators run to the end, report
     DEAD_RECKONING with the expected drift, and drift at most 2 % of the distance driven in the gap."""
-    gap = (97.0, 107.0)
+    gap = (36.0, 46.0)  # from 3 s into the first turn (the wheels' yaw factor is learnt in its first second)
     faults = [{"kind": "imu_dropout", "sensor": u, "t0_s": gap[0], "t1_s": gap[1]} for u in ("imu0", "imu1")]
-    ds, m = simulate(_scenario(115.0, faults, gnss={"outages": [{"t0_s": gap[0], "t1_s": gap[1]}]}), 0)
+    ds, m = simulate(_scenario(52.0, faults, gnss={"outages": [{"t0_s": gap[0], "t1_s": gap[1]}]}), 0)
     gt = ds.recording.ground_truth
     t0 = float(gt.stamp_s[0])
     items, pre = _pre(ds)
@@ -129,10 +129,11 @@ def test_both_imus_lost_10s_without_gnss_drift_within_2_percent():
     assert np.abs(w[:, 2]).max() > 0.1  # the gap has a turn
     assert np.sqrt(np.mean(yaw_err**2)) < 0.02
     driven = float(np.diff(np.interp(gap, m.t, m.distance))[0])
+    drifts = {}
     for est, key in (("ekf", "ekf"), ("isam2", "filtered")):
         r = run_dataset(ds, est, Config())
         tr = r.trajectories[key]
-        assert tr.t[-1] > t0 + 114.0
+        assert tr.t[-1] > t0 + 51.0
 
         def err(tt):
             i = int(np.argmin(np.abs(tr.t - tt)))
@@ -140,10 +141,11 @@ def test_both_imus_lost_10s_without_gnss_drift_within_2_percent():
 
         drift = err(t0 + gap[1]) - err(t0 + gap[0])
         print(f"{est}: drift {drift:.2f} m over {driven:.0f} m = {100 * drift / driven:.2f} %")
-        assert drift <= 0.02 * driven
+        drifts[est] = drift / driven
         dr = [h for h in r.health if t0 + gap[0] + 1 <= h.t <= t0 + gap[1] - 0.1]
         assert dr and all(h.state == "DEAD_RECKONING" for h in dr)
         assert any("imu fallback" in x and "expected drift" in x for x in dr[0].reasons)
+    assert drifts["isam2"] <= 0.02 and drifts["ekf"] <= 0.02, drifts
 
 
 def test_bias_step_on_the_primary_ekf_within_25_percent():

@@ -240,7 +240,7 @@ class ImuSet:
                 self._set(u, EXCLUDED, f"no samples for more than {lost:g} s", self.now)
         out = self._emit()
         if c.fallback and self._last_out is not None and not any(u.usable and u.queue for u in self.units) \
-                and self.now - self.last_out_t > c.fallback_after_s:
+                and (self.dead_reckoning or self.now - self.last_out_t > c.fallback_after_s):
             out += self._synthesise(self.now)
         return out
 
@@ -444,7 +444,7 @@ class ImuSet:
         rho = swd / math.sqrt(sdd * sww)
         if abs(rho) < 0.9 or sww < 0.05 ** 2 * 500:  # some turning seen, and the wheels explain it
             return math.nan
-        return swd / sdd
+        return sww / swd  # d on w (the gyro's noise is far below the wheels': no errors-in-variables bias)
 
     def _learn_fallback(self, t: float, acc: np.ndarray, gyr: np.ndarray) -> None:
         if self.dead_reckoning or not self.wheel or t - self.wheel[-1][0] > 0.2:
