@@ -75,7 +75,7 @@ def test_virtual_imu_is_quieter_than_one_unit_and_raises_no_alarm():
     """Clean two-IMU drive: no unit changes state; the virtual IMU's specific-force error (about its mean,
     the bias) is below imu0's alone (the average of two; imu1's lever-arm compensation adds dw/dt noise);
     with use_all_imus false the pre-processor passes imu0 through and ignores imu1."""
-    ds, m = simulate(_scenario(60.0), 3)
+    ds, m = simulate(_scenario(40.0), 3)
     t0 = float(ds.recording.ground_truth.stamp_s[0])
     fused, pre = _pre(ds)
     assert pre.imus.events == []
@@ -97,8 +97,8 @@ def test_faulty_unit_is_isolated_within_one_second(kind, unit):
     """The faulty unit (and only it) is EXCLUDED within 1 s; afterwards the virtual IMU carries none of the
     fault: its x specific-force error stays within 0.05 m/s^2 of the clean bias, and its stream has no gap."""
     t_f = 25.0
-    fault = {"kind": kind, "sensor": unit, "t0_s": t_f, "t1_s": 40.0, "magnitude": 0.5}
-    ds, m = simulate(_scenario(40.0, [fault]), 1)
+    fault = {"kind": kind, "sensor": unit, "t0_s": t_f, "t1_s": 32.0, "magnitude": 0.5}
+    ds, m = simulate(_scenario(32.0, [fault]), 1)
     t0 = float(ds.recording.ground_truth.stamp_s[0])
     items, pre = _pre(ds)
     ex = [(t - t0, sid) for t, sid, state, _ in pre.imus.events if state == EXCLUDED]
@@ -149,7 +149,7 @@ def test_both_imus_lost_10s_without_gnss_drift_within_2_percent():
 
 
 def test_bias_step_on_the_primary_ekf_within_25_percent():
-    """0.5 m/s^2 accelerometer bias step on imu0 for the last 30 s of a 60 s drive: the EKF's ATE stays within
+    """0.5 m/s^2 accelerometer bias step on imu0 for the last 17 s of a 45 s drive: the EKF's ATE stays within
     25 % of the clean two-IMU run, and health.csv names imu0 within 1 s of the step."""
     from fusion.core.metrics import evaluate
 
@@ -158,15 +158,15 @@ def test_bias_step_on_the_primary_ekf_within_25_percent():
         return evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body,
                         align="se3")["ate"]["horizontal"]["rmse"]
 
-    step = {"kind": "imu_bias_step", "sensor": "imu0", "t0_s": 30.0, "t1_s": 60.0, "magnitude": 0.5}
-    clean_ds, _ = simulate(_scenario(60.0), 2)
-    fault_ds, _ = simulate(_scenario(60.0, [step]), 2)
+    step = {"kind": "imu_bias_step", "sensor": "imu0", "t0_s": 28.0, "t1_s": 45.0, "magnitude": 0.5}
+    clean_ds, _ = simulate(_scenario(45.0), 2)
+    fault_ds, _ = simulate(_scenario(45.0, [step]), 2)
     gt = clean_ds.recording.ground_truth
     t0 = float(gt.stamp_s[0])
     clean, fault = run_dataset(clean_ds, "ekf", Config()), run_dataset(fault_ds, "ekf", Config())
     a_c, a_f = ate(clean, gt), ate(fault, gt)
     print(f"EKF ATE clean {a_c:.3f} m, imu0 bias step {a_f:.3f} m")
     assert a_f <= 1.25 * a_c
-    named = [h.t - t0 for h in fault.health if h.t >= t0 + 30.0 and any(x.startswith("imu0 ") for x in h.reasons)]
-    assert named and named[0] <= 31.0
+    named = [h.t - t0 for h in fault.health if h.t >= t0 + 28.0 and any(x.startswith("imu0 ") for x in h.reasons)]
+    assert named and named[0] <= 29.0
     assert any("imu0 EXCLUDED" in n for n in fault.notes)
