@@ -262,6 +262,10 @@ class FaultKind(StrEnum):
     CLOCK_OFFSET = "clock_offset"
     CAMERA_BLANK = "camera_blank"
     CAMERA_BLUR = "camera_blur"
+    # wheel and VO faults (issue 18)
+    WHEEL_STUCK = "wheel_stuck"
+    WHEEL_SLIP = "wheel_slip"
+    VO_LOSS = "vo_loss"
     # IMU faults (on the IMU named in ``sensor``: imu0 or imu1)
     IMU_STUCK = "imu_stuck"
     IMU_DROPOUT = "imu_dropout"
@@ -282,6 +286,8 @@ class Fault(Interval):
                              "bias step on x [m/s^2]")
     clock_s: float = Field(0.05, description="clock_jump (forward, > 0) / clock_offset: time error [s]")
     blur_sigma_px: float = Field(6.0, gt=0, description="camera_blur: Gaussian blur sigma [px]")
+    slip_ratio: float = Field(0.3, gt=-1, description="wheel_slip: the wheel speed reads (1 + slip_ratio) times "
+                              "the true one (spinning wheels) [-]")
 
 
 class ScenarioConfig(_Model):

@@ -429,7 +429,7 @@ class ImuSet:
                     self._set(x, SUSPECT, f"disagree: {ids[0]} vs {ids[1]} {what}; not isolated "
                               f"(wheel evidence {move[ids[0]]:.3g} vs {move[ids[1]]:.3g} m/s^2)", t)
             return
-        self._set(self.by_id[bad], EXCLUDED, f"disagrees with {good} and the wheel speed ({what}, moved "
+        self._set(self.by_id[bad], EXCLUDED, f"disagrees with {good} and the wheel speed ({what}; moved "
                   f"{move[bad]:.3g} m/s^2 from the wheel kinematics)", t)
         self._set(self.by_id[good], OK, "", t)
         self.alarm_t = math.nan
@@ -480,9 +480,9 @@ class ImuSet:
             if not has_wheel:
                 self.fallback_reason = "no IMU and no wheel speed: velocity and heading held"
             elif math.isfinite(k) and math.isfinite(self.wheel[-1][2]):
-                self.fallback_reason = "no IMU: wheel speed, yaw rate from the per-wheel speeds"
+                self.fallback_reason = "no IMU: wheel speed and the yaw rate of the per-wheel speeds"
             else:
-                self.fallback_reason = "no IMU: wheel speed, no yaw rate: heading held"
+                self.fallback_reason = "no IMU: wheel speed without a yaw rate: heading held"
             self.notes.append(f"t={self.last_out_t:.2f}: {self.fallback_reason}")
         out = []
         t = self.last_out_t + dt
@@ -505,9 +505,9 @@ class ImuSet:
 
 
 def health_reasons(imus: ImuSet) -> tuple[list[str], bool]:
-    """The health reasons of an IMU set (each unit not OK, by name; the fallback with its expected drift) and
-    whether the estimate is dead reckoning on the wheels."""
-    out = [f"{u.sensor_id} {u.state.lower()}: {u.reason}" for u in imus.statuses() if u.state != OK]
+    """The health reasons of an IMU set (the fallback with its expected drift; the units' states go to the
+    monitor's per-sensor states) and whether the estimate is dead reckoning on the wheels."""
+    out = []
     if imus.dead_reckoning:
         out.append(f"imu fallback: {imus.fallback_reason}; expected drift {imus.expected_drift}")
     return out, imus.dead_reckoning
