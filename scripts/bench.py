@@ -1610,11 +1610,15 @@ def imu_faults() -> None:
              ("imu0 stuck 100 s", {"faults": [{"kind": "imu_stuck", "sensor": "imu0", "t0_s": 200, "t1_s": 300}]}, 200.0),
              ("imu0 accel bias step 0.5 m/s^2", {"faults": [{"kind": "imu_bias_step", "sensor": "imu0", "t0_s": 200,
                                                               "t1_s": 600, "magnitude": 0.5}]}, 200.0),
-             ("both IMUs lost 10 s", {"faults": [{"kind": "imu_dropout", "sensor": u, "t0_s": gap[0], "t1_s": gap[1]}
-                                                  for u in ("imu0", "imu1")]}, None),
              ("both IMUs lost 10 s + GNSS outage", {"faults": [{"kind": "imu_dropout", "sensor": u, "t0_s": gap[0],
                                                                 "t1_s": gap[1]} for u in ("imu0", "imu1")],
-                                                    "gnss": {"outages": [{"t0_s": gap[0], "t1_s": gap[1]}]}}, None)]
+                                                    "gnss": {"outages": [{"t0_s": gap[0], "t1_s": gap[1]}]}}, None),
+             ("both IMUs lost 10 s", {"faults": [{"kind": "imu_dropout", "sensor": u, "t0_s": gap[0], "t1_s": gap[1]}
+                                                  for u in ("imu0", "imu1")]}, None)]
+    # IMU_FAULTS_CASES=0,1 runs only those cases (two processes on a loaded machine)
+    pick = os.environ.get("IMU_FAULTS_CASES")
+    if pick:
+        cases = [c for i, c in enumerate(cases) if str(i) in pick.split(",")]
     clean: dict[str, float] = {}
     for label, over, t_fault in cases:
         ds, m = simulate(load_scenario("urban-loop", {**base, **over}), 1)
@@ -1622,7 +1626,7 @@ def imu_faults() -> None:
         t0 = float(gt.stamp_s[0])
         print(f"  {label}")
         runs = [("ekf", "ekf", True), ("isam2", "smoothed", True)]
-        if label == "clean":
+        if label == "clean" and os.environ.get("IMU_FAULTS_SINGLE"):
             runs += [("ekf", "ekf", False), ("isam2", "smoothed", False)]
         for est, key, use_all in runs:
             cfg = Config.model_validate({"preprocess": {"imu": {"redundancy": {"use_all_imus": use_all}}}})
@@ -1631,7 +1635,7 @@ def imu_faults() -> None:
             line = f"    {est:5s} {key:8s} {'imu0+imu1' if use_all else 'imu0 only'}: ATE h {a:.3f} m"
             if label == "clean" and use_all:
                 clean[est] = a
-            elif use_all:
+            elif use_all and est in clean:
                 line += f" ({100 * (a / clean[est] - 1):+.1f} % against clean)"
             if t_fault is not None:
                 line += f"; health.csv names imu0 after {named_after(r, 'imu0', t0 + t_fault):.2f} s"
