@@ -1605,7 +1605,7 @@ def imu_faults() -> None:
     import math
 
     base = {"imu": {"second_imu": True}}
-    gap = (300.0, 310.0)
+    gap = (324.0, 334.0)  # driving into a turn
     cases = [("clean", {}, None),
              ("imu0 stuck 100 s", {"faults": [{"kind": "imu_stuck", "sensor": "imu0", "t0_s": 200, "t1_s": 300}]}, 200.0),
              ("imu0 accel bias step 0.5 m/s^2", {"faults": [{"kind": "imu_bias_step", "sensor": "imu0", "t0_s": 200,
