@@ -168,7 +168,7 @@ def test_a_gtsam_failure_is_recovered_and_reported(urban60, monkeypatch):
 def test_kitti00_full_length_with_decimated_gnss(kitti00_dataset):
     from fusion.tools.dataset import read_dataset
 
-    cfg = load_config(ROOT / "data" / "configs" / "kitti00.yaml")
+    cfg = load_config(ROOT / "data" / "configs" / "oracle" / "kitti00.yaml")  # the upper-bound row's config
     ds = read_dataset(kitti00_dataset)
     r = run_dataset(ds, "isam2", cfg, ablation=Ablation(gnss_decimate=10))
     gt = ds.recording.ground_truth
@@ -177,7 +177,7 @@ def test_kitti00_full_length_with_decimated_gnss(kitti00_dataset):
     print(f"KITTI 00 --gnss-decimate 10 isam2: smoothed ATE {sm['ate']['rmse']:.3f} m "
           f"(horizontal {sm['ate']['horizontal']['rmse']:.3f}), {sm['duration_s']:.0f} s")
     assert sm["duration_s"] > 370
-    assert sm["ate"]["rmse"] < 1.5  # measured 0.97 m
+    assert sm["ate"]["rmse"] < 1.5  # measured 1.18 m (0.97 m when the start was 92 s in: docs/accuracy.md)
 
 
 def test_smoothed_and_filtered_nees_over_seeds_are_inside_the_95_percent_interval():

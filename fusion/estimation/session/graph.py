@@ -59,7 +59,9 @@ class GraphSession(SessionBase):
         if not self.cfg.graph.gnss_gate or last is None:
             return True
         t0, p, v, R, cov, cov_v = last
-        dt = max(item.t - t0, 0.0)
+        if item.t < t0:
+            return True  # a late fix: the newest estimate is not its prediction; the robust kernel weighs it
+        dt = item.t - t0
         ant = p + v * dt + R @ self.models.lever_arm_m
         y = np.array([item.ned[1] - ant[1], item.ned[0] - ant[0]])  # east, north
         sig = float(item.sigma_h)

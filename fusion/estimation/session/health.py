@@ -104,6 +104,8 @@ class HealthMonitor:
         self.event_log: list[tuple[float, str, SensorState, str]] = []  # every change of state: (t, name, state, why)
         self.warnings: dict[str, str] = {}  # observability warnings by topic
         self.gnss_speed: tuple[float, float] = (-math.inf, math.nan)  # (t, speed) of the last fix reporting one
+        self.imus = None  # the pre-processor's IMU set (session.imus.ImuSet): its units' states and mode
+        self.drift_note = ""  # the expected drift of the aiding left when GNSS is lost (set by the session)
 
     # ------------------------------------------------------------------------------------- per sensor
     def _track(self, name: str) -> _Track:
@@ -155,8 +157,6 @@ class HealthMonitor:
             self.warnings[topic] = text
         else:
             self.warnings.pop(topic, None)
-        self.imus = None  # the pre-processor's IMU set (session.imus.ImuSet): its units' states and mode
-        self.drift_note = ""  # the expected drift of the aiding left when GNSS is lost (set by the session)
 
     # ------------------------------------------------------------------------------------------ inputs
     def sensor_seen(self, name: str, t: float) -> None:
