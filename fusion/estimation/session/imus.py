@@ -150,6 +150,7 @@ class ImuSet:
         self.gate = chi2_gate(cfg.probability, 3)
         self.now = -math.inf
         self.last_out_t = -math.inf
+        self.first_out_t = math.inf  # the first sample emitted: the fallback bridges gaps only after the IMU ran
         self.events: list[tuple[float, str, str, str]] = []  # (t, sensor, state, reason): the log
         self.notes: list[str] = []
         w = np.array([1.0 / max(u.spec.accel_nd, 1e-12) ** 2 for u in self.units])
@@ -240,6 +241,7 @@ class ImuSet:
                 self._set(u, EXCLUDED, f"no samples for more than {lost:g} s", self.now)
         out = self._emit()
         if c.fallback and self._last_out is not None and not any(u.usable and u.queue for u in self.units) \
+                and self.last_out_t - self.first_out_t >= c.fallback_after_s \
                 and (self.dead_reckoning or self.now - self.last_out_t > c.fallback_after_s):
             out += self._synthesise(self.now)
         return out
@@ -306,6 +308,7 @@ class ImuSet:
         acc = acc + sum(self.wa[k] * self.d_acc[k] for k in range(len(self.units)))
         gyr = gyr + sum(self.wg[k] * self.d_gyr[k] for k in range(len(self.units)))
         self._learn_fallback(t, acc, gyr)
+        self.first_out_t = min(self.first_out_t, t)
         self.last_out_t = t
         self._last_out = (t, acc, gyr)
         if self.dead_reckoning:
