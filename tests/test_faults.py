@@ -59,9 +59,12 @@ def test_gnss_jump_of_1_km_for_5_s_is_refused_by_every_estimator():
     _, clean = _drive("clean", [])
     ds, runs = _drive("jump", [{"kind": "gnss_jump", "t0_s": T0, "t1_s": T0 + 5, "offset_ned_m": [1000, 0, 0]}])
     gt = ds.recording.ground_truth
-    a0, a1 = _ate(clean), _ate(runs)
-    for k in a1:  # the refused fixes are a 5 s GNSS gap in 35 s of estimation (docs/faults.md)
-        assert a1[k] <= 1.25 * a0[k], (k, a1[k], a0[k])
+    t_data0 = float(ds.recording.first("imu").stamp_s[0])
+    # the best any estimator can do with the jumped fixes is to drop them: the same drive with those 5 s cut
+    _, cut = _drive("cut", [], Ablation(gnss_outages=((T0 - t_data0, T0 - t_data0 + 5.0),)))
+    a_cut, a1 = _ate(cut), _ate(runs)
+    for k in a1:  # the refused fixes cost no more than a 5 s GNSS outage (docs/faults.md)
+        assert a1[k] <= 1.10 * a_cut[k], (k, a1[k], a_cut[k], _ate(clean)[k])
     for e, r in runs.items():  # no further from the truth, in sigmas, than 3 or the clean run (its own spread)
         z0 = _max_z(clean[e], gt, T0 - 5)
         for k, z in _max_z(r, gt, T0 - 5).items():
