@@ -82,7 +82,7 @@ class ImuRedundancyConfig(_Model):
                                "the unit is stuck [count]")
     dropout_s: float = Field(0.1, gt=0, description="a unit without a sample for this long is lost [s]")
     fallback_after_s: float = Field(0.5, gt=0, description="no IMU sample for this long: the fallback starts "
-                                    "(shorter gaps hold the last sample, as with one IMU) [s]")
+                                    "(shorter gaps, and gaps before the IMU ran this long, hold the last sample) [s]")
     wait_s: float = Field(0.05, ge=0, description="the virtual IMU waits this long for the other unit's sample [s]")
     isolate_after_s: float = Field(0.4, gt=0, description="after a disagreement, the wheel-speed evidence collected "
                                    "this long decides which unit is faulty [s]")
