@@ -12,7 +12,7 @@ from fusion.estimation.ekf import N_STATE, UpdateRecord
 from fusion.estimation.init import initial_state
 from fusion.estimation.inputs import Inputs
 from fusion.estimation.models import EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, DownFilter, chi2_gate, ekf_down
-from fusion.estimation.reopen import GnssReopen
+from fusion.estimation.reopen import GnssReopen, lockout_note, update_gnss
 from fusion.estimation.result import RunResult, Trajectory
 
 NHC_GATE_PROBABILITY = 0.9999
@@ -77,10 +77,6 @@ def initial_doc_state(init) -> tuple[np.ndarray, np.ndarray]:
     return x0, np.array([sp[1], sp[0], sa[2], sa[1], sa[0], sv[1], sv[0]]) ** 2
 
 
-def lockout_note(t: float, count: int) -> str:
-    return f"t={t:.2f}: {count} GNSS fixes refused in a row, covariance re-opened"
-
-
 def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | None = None, *,
             batch: bool = True, dtype=np.float64) -> RunResult:
     """``cfg.backend`` picks the filter (fusion.estimation.ekf_cpp); with the C++ one, ``batch`` runs the whole
@@ -136,19 +132,9 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
                 updates.append(UpdateRecord(t, "gnss", (), float("nan"), 2, False, str(g.reason[i])))
                 return
             z = np.array([g.ned[i, 1], g.ned[i, 0]])
-            gate = gates["gnss"]
-            sig = float(g.sigma_h[i])
-            y = z - ekf.state()[:2]
-            if reopen.locked_out():
-                P = ekf.covariance()
-                if reopen.decide(t, float(y[0]), float(y[1]), sig, float(P[0, 0]), float(P[1, 1])):
-                    # gate lock-out: the filter drifted away from consistent fixes; re-open position and velocity
-                    ekf.inflate(slice(0, 2), y**2 + sig ** 2)
-                    ekf.inflate(slice(5, 7), (y / max(t - reopen.last_accepted, 1.0)) ** 2 + 4.0)
-                    gate = np.inf
-                    notes.append(lockout_note(t, reopen.rejected))
-            rec = ekf.update_gnss(z, sig, models.lever_arm_m, gate, t)
-            reopen.result(t, rec.accepted, float(y[0]), float(y[1]), sig)
+            rec, note = update_gnss(ekf, reopen, z, float(g.sigma_h[i]), models.lever_arm_m, gates["gnss"], t)
+            if note:
+                notes.append(note)
             updates.append(rec)
         elif kind == _WHEEL:
             w = inputs.wheel

@@ -19,6 +19,8 @@ from __future__ import annotations
 import math
 from collections import deque
 
+import numpy as np
+
 
 class GnssReopen:
     def __init__(self, max_rejections: int, consistent: int, k_sigma: float, v_err: float, a_err: float,
@@ -62,3 +64,26 @@ class GnssReopen:
             self.rejected += 1
             if self.need:
                 self.refused.append((t, y_e, y_n, sigma))
+
+
+def lockout_note(t: float, count: int) -> str:
+    return f"t={t:.2f}: {count} GNSS fixes refused in a row, covariance re-opened"
+
+
+def update_gnss(ekf, reopen: GnssReopen, z: np.ndarray, sigma: float, lever, gate: float, t: float):
+    """One GNSS update of the EKF under the re-open rule: after a lock-out, a fix that :meth:`GnssReopen.decide`
+    admits re-opens the position and velocity covariance to its innovation and is applied ungated.
+    Returns the update record and the lock-out note ("" when the gate did not re-open)."""
+    y = z - ekf.state()[:2]
+    note = ""
+    if reopen.locked_out():
+        P = ekf.covariance()
+        if reopen.decide(t, float(y[0]), float(y[1]), sigma, float(P[0, 0]), float(P[1, 1])):
+            # gate lock-out: the filter drifted away from consistent fixes; re-open position and velocity
+            ekf.inflate(slice(0, 2), y**2 + sigma**2)
+            ekf.inflate(slice(5, 7), (y / max(t - reopen.last_accepted, 1.0)) ** 2 + 4.0)
+            gate = np.inf
+            note = lockout_note(t, reopen.rejected)
+    rec = ekf.update_gnss(z, sigma, lever, gate, t)
+    reopen.result(t, rec.accepted, float(y[0]), float(y[1]), sigma)
+    return rec, note

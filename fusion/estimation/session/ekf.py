@@ -26,7 +26,7 @@ from fusion.estimation.ekf import N_STATE
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
 from fusion.estimation.models import EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, DownFilter, chi2_gate, ekf_down
-from fusion.estimation.reopen import GnssReopen
+from fusion.estimation.reopen import GnssReopen, update_gnss
 from fusion.estimation.result import Estimate, RunResult, Trajectory, UpdateRecord
 from fusion.estimation.session.base import SessionBase, doc_sigma_h, euler_estimate
 from fusion.estimation.session.preprocess import (BodyVelReady, ChainStart, GnssReady, ImuReady, OrientationReady,
@@ -201,19 +201,9 @@ class EkfSession(SessionBase):
                 self.monitor.gnss_verdict(t, False)
                 return
             z = np.array([item.ned[1], item.ned[0]])
-            gate = self.gates["gnss"]
-            ro, sig = self.reopen, float(item.sigma_h)
-            y = z - ekf.state()[:2]
-            if ro.locked_out():
-                P = ekf.covariance()
-                if ro.decide(t, float(y[0]), float(y[1]), sig, float(P[0, 0]), float(P[1, 1])):
-                    # gate lock-out: the filter drifted away from consistent fixes; re-open position and velocity
-                    ekf.inflate(slice(0, 2), y**2 + sig ** 2)
-                    ekf.inflate(slice(5, 7), (y / max(t - ro.last_accepted, 1.0)) ** 2 + 4.0)
-                    gate = np.inf
-                    self.notes.append(f"t={t:.2f}: {ro.rejected} GNSS fixes refused in a row, covariance re-opened")
-            rec = ekf.update_gnss(z, sig, m.lever_arm_m, gate, t)
-            ro.result(t, rec.accepted, float(y[0]), float(y[1]), sig)
+            rec, note = update_gnss(ekf, self.reopen, z, float(item.sigma_h), m.lever_arm_m, self.gates["gnss"], t)
+            if note:
+                self.notes.append(note)
             if rec.accepted and sc.gnss.use_altitude and math.isfinite(item.ned[2]):
                 self.down = self.down_filter.update(t, float(item.ned[2] - m.lever_arm_m[2]), float(item.sigma_v))
                 self.fix_t.append(t)
