@@ -167,6 +167,7 @@ class ImuSet:
         self.alarm_windows: list = []
         # wheel state
         self.wheel: deque = deque(maxlen=200)  # (t, speed, yaw-rate difference dw or nan)
+        self._wheel_sorted = True  # the wheel samples came in time order (the slope scans back from the newest)
         self.k_sums = np.zeros(3)  # sum w*dw, dw^2, w^2 (yaw rate against the wheel speed difference)
         self.g_body = None  # EMA of f - kinematics: gravity (and the bias) in body axes
         self.b_gyr = np.zeros(3)  # EMA of gyro - [0, 0, wheel yaw rate]
@@ -200,6 +201,8 @@ class ImuSet:
             w = np.asarray(wheels, float)
             if w.shape == (4,) and np.all(np.isfinite(w)):
                 dw = 0.5 * ((w[1] - w[0]) + (w[3] - w[2]))  # right minus left, front and rear axles
+        if self.wheel and t < self.wheel[-1][0]:
+            self._wheel_sorted = False
         self.wheel.append((t, float(speed), dw))
         return self._tick(t)
 
@@ -465,7 +468,17 @@ class ImuSet:
             self.k_sums += np.array([gyr[2] * dw, dw * dw, gyr[2] ** 2])
 
     def _wheel_slope(self, t: float, span: float = 0.5) -> float:
-        pts = [(tt, v) for (tt, v, _) in self.wheel if t - span <= tt <= t + 1e-9]
+        lo, hi = t - span, t + 1e-9
+        if self._wheel_sorted:  # (the same points in the same order as the scan of them all, below)
+            pts = []
+            for tt, v, _ in reversed(self.wheel):
+                if tt < lo:
+                    break
+                if tt <= hi:
+                    pts.append((tt, v))
+            pts.reverse()
+        else:
+            pts = [(tt, v) for (tt, v, _) in self.wheel if lo <= tt <= hi]
         if len(pts) < 3:
             return math.nan
         a = np.array(pts)
