@@ -104,6 +104,8 @@ class GraphSmoother:
         self.kf_est: dict[int, Estimate] = {}  # latest (filtered) estimate of each key at insertion time
         self.left_window: dict[int, Estimate] = {}
         self.left_order: list[int] = []  # keys of left_window in the order they were added
+        self._kf_keys: list[int] = []  # the keys of kf_est in insertion order
+        self._leave_i = 0  # fixed-lag: _kf_keys before this index have left the window
         self._cov_t = -np.inf  # fixed-lag: time of the last leaving keyframe given a covariance
         self.imu_t: list[float] = []
         self.imu_a: list[np.ndarray] = []
@@ -224,19 +226,27 @@ class GraphSmoother:
         """Fixed-lag: keep the smoothed estimate of each keyframe about to be marginalised (older than the
         window), as it stands with all the data up to now, and (``graph.smoothed_covariance``) its marginal
         covariance, which is gone once it has left."""
-        for k in list(self.kf_est):
-            if k in self.left_window or self.kf_t[k] >= threshold:
-                continue
-            e = Estimate(self.kf_t[k], k, self._estimate("X", k), np.asarray(self._estimate("V", k)),
-                         self._estimate("B", k))
-            if self.gc.smoothed_covariance and self.mode == "fixed-lag" \
-                    and self.kf_t[k] - self._cov_t >= self.gc.fixed_lag_covariance_interval_s:  # (online: none)
-                try:
-                    e.cov_pose, e.cov_vel, e.cov_pose_vel = self._joint_covariance(k)
-                    self._cov_t = self.kf_t[k]
-                except (RuntimeError, IndexError):  # a near-singular marginal: the estimate without one
-                    pass
-            self._leave(k, e)
+        keys = self._kf_keys  # kf_est's keys in insertion order: keyframe order, so their times increase
+        while self._leave_i < len(keys):
+            k = keys[self._leave_i]
+            if k not in self.left_window:
+                if self.kf_t[k] >= threshold:
+                    break  # (this one and every later one stay in the window)
+                self._leave(k, self._leaving_estimate(k))
+            self._leave_i += 1
+
+    def _leaving_estimate(self, k: int) -> "Estimate":
+        """Keyframe k's smoothed estimate as it leaves the window (and its marginal, see above)."""
+        e = Estimate(self.kf_t[k], k, self._estimate("X", k), np.asarray(self._estimate("V", k)),
+                     self._estimate("B", k))
+        if self.gc.smoothed_covariance and self.mode == "fixed-lag" \
+                and self.kf_t[k] - self._cov_t >= self.gc.fixed_lag_covariance_interval_s:  # (online: none)
+            try:
+                e.cov_pose, e.cov_vel, e.cov_pose_vel = self._joint_covariance(k)
+                self._cov_t = self.kf_t[k]
+            except (RuntimeError, IndexError):  # a near-singular marginal: the estimate without one
+                pass
+        return e
 
     def _leave(self, k: int, e: "Estimate") -> None:
         """Keyframe k's final estimate: it left the window (fixed-lag) or the solver (a re-anchor)."""
@@ -272,6 +282,8 @@ class GraphSmoother:
         self.stats.update_s.append(dt)
         self.stats.updates += 1
         est.latency_s = time.perf_counter() - wall_in
+        if k not in self.kf_est:
+            self._kf_keys.append(k)
         self.kf_est[k] = est
         self._solved_log = len(self.factor_log)
         if not self._recovering:
