@@ -1350,6 +1350,95 @@ def session_core() -> None:
                   f" {n_imu} IMU), {w / n_imu * 1e6:6.2f} us per IMU record")
 
 
+GRAPH_SPEED_BEFORE = "be50bdc"  # main before the graph speed work (issues 15 and 17)
+
+
+def _child_cpu_s() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+@case
+def graph_speed() -> None:
+    """The factor graph's cost per keyframe (issues 15, 17): `fusion run` of today's tree and of GRAPH_SPEED_BEFORE
+    side by side on KITTI 00 (1 fix in 10, oracle and default config, keyframe rates), comma2k19 and the simulator:
+    CPU of the whole process, in-process real-time factor, update p50/p99, ATE."""
+    import json
+    import subprocess
+
+    import yaml
+
+    before = os.environ.get("BENCH_GRAPH_BEFORE", GRAPH_SPEED_BEFORE)
+    pick = os.environ.get("BENCH_GRAPH_POINTS")  # comma-separated labels (below) to run only those
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        _kitti(str(tmp))
+        data = {"k00": tmp / "k00"}
+        comma_src = _shared() / "comma2k19_example1"
+        if comma_src.exists():
+            subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(comma_src), str(tmp / "comma")],
+                           check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+            data["comma"] = tmp / "comma"
+        subprocess.run([sys.executable, "-m", "fusion.cli", "simulate", "urban-loop", str(tmp / "sim"), "--duration", "120"],
+                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        data["sim"] = tmp / "sim"
+
+        def conf(name: str, base: Path | None, graph: dict) -> str | None:
+            if base is None and not graph:
+                return None
+            d = yaml.safe_load(base.read_text()) if base is not None else {}
+            if graph:
+                d.setdefault("graph", {}).update(graph)
+            out = tmp / f"{name}.yaml"
+            out.write_text(yaml.safe_dump(d))
+            return str(out)
+
+        points = [  # label, dataset, estimator, config, --gnss-decimate
+            ("kitti-oracle-isam2", "k00", "isam2", conf("o", ORACLE_KITTI00, {}), 10),
+            ("kitti-oracle-isam2-kf5", "k00", "isam2", conf("o5", ORACLE_KITTI00, {"keyframe_rate_hz": 5.0}), 10),
+            ("kitti-oracle-isam2-kf2", "k00", "isam2", conf("o2", ORACLE_KITTI00, {"keyframe_rate_hz": 2.0}), 10),
+            ("kitti-default-isam2", "k00", "isam2", None, 10),
+            ("kitti-default-isam2-kf2", "k00", "isam2", conf("d2", None, {"keyframe_rate_hz": 2.0}), 10),
+            ("kitti-oracle-fixed-lag", "k00", "fixed-lag", conf("o", ORACLE_KITTI00, {}), 10),
+            ("comma-fixed-lag", "comma", "fixed-lag", None, 1),
+            ("comma-isam2", "comma", "isam2", None, 1),
+            ("sim-fixed-lag", "sim", "fixed-lag", None, 1),
+            ("sim-isam2", "sim", "isam2", None, 1),
+        ]
+        old = tmp / "before"
+        have_old = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), before],
+                                  capture_output=True).returncode == 0
+        if not have_old:
+            print(f"  (no git worktree of {before}: only today's tree is measured)")
+        print(f"  before = {before}; CPU = user + system of the whole `fusion run` process (start-up included, about"
+              f" 3 s); x rt = data seconds / in-process wall (run.json)")
+        try:
+            for label, ds, est, cfg_path, dec in points:
+                if pick and label not in pick.split(",") or ds not in data:
+                    continue
+                for tree, root in (("now", ROOT), ("before", old if have_old else None)):
+                    if root is None:
+                        continue
+                    out = tmp / f"{tree}-{label}"
+                    cmd = [sys.executable, "-c", _RUN_FROM.format(root=str(root)), "run", str(data[ds]), "--estimator", est,
+                           "--gnss-decimate", str(dec), "--out", str(out)] + (["--config", cfg_path] if cfg_path else [])
+                    c0 = _child_cpu_s()
+                    subprocess.run(cmd, check=True, capture_output=True, cwd=root)
+                    cpu = _child_cpu_s() - c0
+                    t = json.loads((out / "run.json").read_text())["timing"]
+                    met = json.loads((out / "metrics.json").read_text())
+                    ate = {k: v["ate"]["rmse"] for k, v in met.items() if isinstance(v, dict) and "ate" in v}
+                    print(f"  {label:24s} {tree:6s}: CPU {cpu:6.1f} s for {t['data_s']:5.0f} s of data "
+                          f"({t['data_s'] / cpu:5.1f}x), {t['realtime_factor']:5.1f}x rt in process, update p50 "
+                          f"{t['update_ms_p50']:6.2f} / p99 {t['update_ms_p99']:7.1f} ms, {t['keyframes']} keyframes, ATE "
+                          + ", ".join(f"{k} {v:.4f}" for k, v in ate.items()), flush=True)
+        finally:
+            if have_old:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
+
+
 @case
 def fuzz() -> None:
     """Bad input (issue 21): the named cases + random corruptions of each real dataset through validate, info

@@ -106,6 +106,7 @@ class GraphSmoother:
         self.left_order: list[int] = []  # keys of left_window in the order they were added
         self._kf_keys: list[int] = []  # the keys of kf_est in insertion order
         self._leave_i = 0  # fixed-lag: _kf_keys before this index have left the window
+        self._newest_key = -1  # the largest key of kf_est
         self._cov_t = -np.inf  # fixed-lag: time of the last leaving keyframe given a covariance
         self.imu_t: list[float] = []
         self.imu_a: list[np.ndarray] = []
@@ -284,6 +285,7 @@ class GraphSmoother:
         est.latency_s = time.perf_counter() - wall_in
         if k not in self.kf_est:
             self._kf_keys.append(k)
+            self._newest_key = max(self._newest_key, k)  # (= max(self.kf_est): keys are only ever added)
         self.kf_est[k] = est
         self._solved_log = len(self.factor_log)
         if not self._recovering:
@@ -569,7 +571,8 @@ class GraphSmoother:
             if p.kind == "gnss":
                 z, sh, sv = p.data
                 self._gnss_factor(k, z, sh, sv, p.t)
-                self._update(max(self.kf_est), self.kf_t[max(self.kf_est)], wall_in or time.perf_counter())
+                newest = self._newest_key
+                self._update(newest, self.kf_t[newest], wall_in or time.perf_counter())
             elif p.kind != "keyframe":
                 self._log(p.t, _SENSOR[p.kind], False, "late")
             return
@@ -582,7 +585,7 @@ class GraphSmoother:
             self._log(p.t, "gnss", False, "late_beyond_imu_history")
             return
         self._attach_preintegrated(i, p)
-        newest = max(self.kf_est)
+        newest = self._newest_key
         self._update(newest, self.kf_t[newest], wall_in or time.perf_counter())
 
     def _attach_preintegrated(self, i: int, p: _Pending) -> None:
@@ -659,7 +662,7 @@ class GraphSmoother:
                     self._attach_preintegrated(i, p)
                 else:
                     self._log(p.t, "gnss", False, "no_keyframe_before")
-            newest = max(self.kf_est)
+            newest = self._newest_key
             self._update(newest, self.kf_t[newest], wall_in or time.perf_counter())
 
     def _next_keyframe_time(self, t: float) -> tuple[float | None, list[_Pending]]:
