@@ -1372,6 +1372,7 @@ def graph_speed() -> None:
 
     before = os.environ.get("BENCH_GRAPH_BEFORE", GRAPH_SPEED_BEFORE)
     pick = os.environ.get("BENCH_GRAPH_POINTS")  # comma-separated labels (below) to run only those
+    pick_before = os.environ.get("BENCH_GRAPH_BEFORE_POINTS")  # ... and those the earlier tree runs too
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         _kitti(str(tmp))
@@ -1396,16 +1397,16 @@ def graph_speed() -> None:
             return str(out)
 
         points = [  # label, dataset, estimator, config, --gnss-decimate
+            ("comma-fixed-lag", "comma", "fixed-lag", None, 1),
+            ("comma-isam2", "comma", "isam2", None, 1),
+            ("sim-fixed-lag", "sim", "fixed-lag", None, 1),
+            ("sim-isam2", "sim", "isam2", None, 1),
             ("kitti-oracle-isam2", "k00", "isam2", conf("o", ORACLE_KITTI00, {}), 10),
             ("kitti-oracle-isam2-kf5", "k00", "isam2", conf("o5", ORACLE_KITTI00, {"keyframe_rate_hz": 5.0}), 10),
             ("kitti-oracle-isam2-kf2", "k00", "isam2", conf("o2", ORACLE_KITTI00, {"keyframe_rate_hz": 2.0}), 10),
             ("kitti-default-isam2", "k00", "isam2", None, 10),
             ("kitti-default-isam2-kf2", "k00", "isam2", conf("d2", None, {"keyframe_rate_hz": 2.0}), 10),
             ("kitti-oracle-fixed-lag", "k00", "fixed-lag", conf("o", ORACLE_KITTI00, {}), 10),
-            ("comma-fixed-lag", "comma", "fixed-lag", None, 1),
-            ("comma-isam2", "comma", "isam2", None, 1),
-            ("sim-fixed-lag", "sim", "fixed-lag", None, 1),
-            ("sim-isam2", "sim", "isam2", None, 1),
         ]
         old = tmp / "before"
         have_old = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), before],
@@ -1419,7 +1420,7 @@ def graph_speed() -> None:
                 if pick and label not in pick.split(",") or ds not in data:
                     continue
                 for tree, root in (("now", ROOT), ("before", old if have_old else None)):
-                    if root is None:
+                    if root is None or tree == "before" and pick_before is not None and label not in pick_before.split(","):
                         continue
                     out = tmp / f"{tree}-{label}"
                     cmd = [sys.executable, "-c", _RUN_FROM.format(root=str(root)), "run", str(data[ds]), "--estimator", est,

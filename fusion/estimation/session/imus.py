@@ -468,23 +468,27 @@ class ImuSet:
             self.k_sums += np.array([gyr[2] * dw, dw * dw, gyr[2] ** 2])
 
     def _wheel_slope(self, t: float, span: float = 0.5) -> float:
+        """Least-squares slope of the wheel speed over the last ``span`` seconds up to ``t`` (NaN: < 3 samples)."""
         lo, hi = t - span, t + 1e-9
         if self._wheel_sorted:  # (the same points in the same order as the scan of them all, below)
-            pts = []
+            ts, vs = [], []
             for tt, v, _ in reversed(self.wheel):
                 if tt < lo:
                     break
                 if tt <= hi:
-                    pts.append((tt, v))
-            pts.reverse()
+                    ts.append(tt)
+                    vs.append(v)
+            ts.reverse()
+            vs.reverse()
         else:
-            pts = [(tt, v) for (tt, v, _) in self.wheel if lo <= tt <= hi]
-        if len(pts) < 3:
+            ts = [tt for (tt, _, _) in self.wheel if lo <= tt <= hi]
+            vs = [v for (tt, v, _) in self.wheel if lo <= tt <= hi]
+        if len(ts) < 3:
             return math.nan
-        a = np.array(pts)
-        tt = a[:, 0] - a[:, 0].mean()
+        ta, va = np.array(ts), np.array(vs)  # (two arrays, not one of pairs: the same sums, bit for bit)
+        tt = ta - ta.mean()
         d = float(tt @ tt)
-        return float(tt @ (a[:, 1] - a[:, 1].mean()) / d) if d > 0 else math.nan
+        return float(tt @ (va - va.mean()) / d) if d > 0 else math.nan
 
     def _synthesise(self, t_to: float) -> list:
         c = self.cfg
