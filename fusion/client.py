@@ -24,6 +24,16 @@ import msgpack
 import numpy as np
 
 
+def run_async(coro):
+    """``asyncio.run`` on uvloop's event loop when it is installed (it is a dependency on Linux and macOS: a
+    cheaper event loop lowers the client's share of the measured latencies), else on the standard one."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.run(coro)
+    return uvloop.run(coro)
+
+
 class ServiceError(RuntimeError):
     """A one-line reason (auth refused, session unknown, records left unacked, ...)."""
 
@@ -355,8 +365,8 @@ def stream_dataset(dataset, url: str, token: str | None, out, *, speed: float | 
     frames = frames_of((r for r in p.records() if type(r).__name__ != "CameraFrame"), frame_s)  # (no images)
     c = Client(url, token)
     sid = c.create_session(estimator, config, setup_json(setup), {"estimates_hz": estimates_hz})
-    stats = asyncio.run(c.stream(sid, frames, speed=speed, reconnect_timeout_s=reconnect_timeout_s,
-                                 on_message=on_message))
+    stats = run_async(c.stream(sid, frames, speed=speed, reconnect_timeout_s=reconnect_timeout_s,
+                               on_message=on_message))
     closed = c.close_session(sid, final)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -7,6 +7,7 @@ ratio measured side by side in the same run. Record results in docs/benchmarks.m
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 import sys
@@ -1440,6 +1441,29 @@ def _metric(text: str, name: str) -> float:
     return float("nan")
 
 
+def _hist_quantile(text: str, name: str, q: float) -> float:
+    """The ``q`` quantile of a Prometheus histogram in ``text``, linear inside its bucket (as PromQL's
+    ``histogram_quantile``)."""
+    import re
+
+    buckets = []
+    for line in text.splitlines():
+        m = re.match(rf'{name}_bucket{{le="([^"]+)"}} (\S+)', line)
+        if m:
+            buckets.append((float(m.group(1)), float(m.group(2))))
+    if not buckets or buckets[-1][1] == 0:
+        return float("nan")
+    rank = q * buckets[-1][1]
+    lo_le, lo_n = 0.0, 0.0
+    for le, n in buckets:
+        if n >= rank:
+            if math.isinf(le):
+                return lo_le
+            return lo_le + (le - lo_le) * (rank - lo_n) / max(n - lo_n, 1e-12)
+        lo_le, lo_n = le, n
+    return float("nan")
+
+
 def _server_pid(proc) -> int:
     """The Python server under taskset (taskset execs, so it is the same pid)."""
     return proc.pid
@@ -1475,7 +1499,8 @@ def serve_load() -> None:
                        check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
         rows = []
         print(f"  {'estim.':9s} {'durab.':7s} {'rate':>4s} {'sess':>4s} {'ack p50':>8s} {'ack p99':>8s} {'est p50':>8s} "
-              f"{'est p99':>8s} {'worst p99':>9s} {'rec/write':>9s} {'MB/sess':>7s} {'real time':>9s}")
+              f"{'est p99':>8s} {'worst p99':>9s} {'rec/write':>9s} {'MB/sess':>7s} {'real time':>9s} "
+              f"{'srv ack p50':>11s} {'srv ack p99':>11s}")
         for durability, speed, n, est in points:
             port = _free_port()
             proc, _ = _start_server(tmp / f"srv-{durability}-{speed}-{n}", port, durability, server_core)
@@ -1503,12 +1528,15 @@ def serve_load() -> None:
             rows.append((durability, speed, n, est, res, rt))
             print(f"  {est:9s} {durability:7s} {speed:4.0f} {n:4d} {res['ack_ms_p50']:8.2f} {res['ack_ms_p99']:8.2f} "
                   f"{res['est_ms_p50']:8.1f} {res['est_ms_p99']:8.1f} {res['worst_session_est_p99_ms']:9.1f} "
-                  f"{per_write:9.1f} {(mid - idle) / n:7.1f} {'yes' if rt else 'NO':>9s}"
+                  f"{per_write:9.1f} {(mid - idle) / n:7.1f} {'yes' if rt else 'NO':>9s} "
+                  f"{_hist_quantile(text, 'fusion_ack_seconds', 0.5) * 1e3:11.2f} "
+                  f"{_hist_quantile(text, 'fusion_ack_seconds', 0.99) * 1e3:11.2f}"
                   + (f"  (records per fsync {per_fsync:.1f})" if durability == "power" else ""))
         ok = [n for d, s, n, e, r, rt in rows if d == "process" and s == 1.0 and e == fl and rt]
         ok_ekf = [n for d, s, n, e, r, rt in rows if d == "process" and s == 1.0 and e == ekf and rt]
         print(f"  knee (process, 1x): fixed-lag {max(ok) if ok else 0}, ekf {max(ok_ekf) if ok_ekf else 0} sessions all real time with filtered-estimate p99 <= 50 ms"
-              f" (goal >= 16); latencies from the scheduled send time [ms]; MB/sess = (PSS of server + workers "
+              f" (goal >= 16); latencies from the scheduled send time [ms]; srv ack = the server's own part, frame "
+              f"received to its ack written to the socket (its /metrics histogram, interpolated in the bucket); MB/sess = (PSS of server + workers "
               f"mid-run - idle) / sessions")
 
 

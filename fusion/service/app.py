@@ -69,8 +69,9 @@ class Metrics:
         self.records = Counter("fusion_records", "records received and logged", registry=r)
         self.records_rate = Gauge("fusion_records_per_second", "records logged per second (last 10 s)", registry=r)
         self.frames = Counter("fusion_frames", "frames received", ["outcome"], registry=r)
-        self.ack = Histogram("fusion_ack_seconds", "frame received to its ack sent", registry=r,
-                             buckets=(.0002, .0005, .001, .002, .005, .01, .02, .05, .1, .5, 1.0))
+        self.ack = Histogram("fusion_ack_seconds", "frame received to its ack written to the socket", registry=r,
+                             buckets=(.0001, .0002, .0003, .0005, .00075, .001, .0015, .002, .003, .005, .0075,
+                                      .01, .02, .05, .1, .5, 1.0))
         self.commit_records = Histogram("fusion_commit_records", "records per log write (group commit)",
                                         registry=r, buckets=(1, 10, 20, 50, 100, 200, 500, 1000, 5000))
         self.writes = Counter("fusion_log_writes", "log writes", registry=r)
@@ -237,12 +238,9 @@ class Session:
             seqs = [i.seq for i in batch if isinstance(i, Frame)]
             if seqs:
                 self.durable_seq = max(self.durable_seq, max(seqs))
-                now = time.perf_counter()
-                if self.conn is not None:
-                    self.conn.send({"type": "ack", "durable_seq": self.durable_seq})
-                for i in batch:
-                    if isinstance(i, Frame):
-                        m.ack.observe(now - i.received)
+                if self.conn is not None:  # the ack latency is observed once the ack is on the socket
+                    self.conn.send({"type": "ack", "durable_seq": self.durable_seq},
+                                   received=[i.received for i in batch if isinstance(i, Frame)])
             self.pending += batch
             self.wake_estimate.set()
 
@@ -401,7 +399,8 @@ class Connection:
                 log.warning("a client did not read for %.0f s: closing with 1013", self.limits.stall_close_s)
                 await self.close(1013, "client is not reading; reconnect")
 
-    def send(self, msg: dict) -> None:
+    def send(self, msg: dict, received: list[float] | None = None) -> None:
+        """Queue ``msg``; ``received``: the receive times of the frames it acknowledges (the ack histogram)."""
         if self.closed.is_set():
             return
         if self.outbox.empty():
@@ -413,17 +412,21 @@ class Connection:
             self.metrics.closed_1013.inc()
             asyncio.get_running_loop().create_task(self.close(1013, "client is not reading; reconnect"))
             return
-        self.outbox.put_nowait(msg)
+        self.outbox.put_nowait((msg, received))
 
     async def _send_loop(self) -> None:
         try:
             while True:
-                msg = await self.outbox.get()
+                msg, received = await self.outbox.get()
                 if self.binary:
                     await self.ws.send_bytes(msgpack.packb(msg, use_bin_type=True))
                 else:
                     await self.ws.send_text(json.dumps(msg, allow_nan=True))
                 self.last_sent = time.monotonic()
+                if received:
+                    now = time.perf_counter()
+                    for r in received:
+                        self.metrics.ack.observe(now - r)
         except asyncio.CancelledError:
             raise
         except Exception:  # noqa: BLE001 - the peer went away

@@ -83,7 +83,9 @@ def main(argv=None) -> int:
                     help="the sessions' estimates_hz (default: the server's default; 0: every filtered estimate)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
-    res = asyncio.run(_run(a))
+    from fusion.client import run_async
+
+    res = run_async(_run(a))
     text = json.dumps(res, indent=1)
     if a.json:
         with open(a.json, "w") as f:
