@@ -360,6 +360,9 @@ class GraphConfig(_Model):
                                                    "the window (each costs a marginal; 0 = every keyframe) [s]")
     imu_history_s: float = Field(3.0, gt=0, description="IMU kept to attach late measurements by preintegration [s]")
     batch_max_iterations: int = Field(100, ge=1, description="batch: Levenberg-Marquardt iterations")
+    smooth_before_start: bool = Field(True, description="isam2 and batch: smooth back over the IMU and GNSS "
+                                      "before the start, so the smoothed trajectory begins at the first IMU sample "
+                                      "(fusion/estimation/graph/backfill.py)")
     export_imu_rate: bool = Field(False, description="export both estimates at every IMU sample (each keyframe's "
                                   "state propagated with the IMU and its bias) instead of at keyframes")
     online_speed: float = Field(0.0, ge=0, description="online: replay speed x real time (0 = as fast as possible)")

@@ -393,3 +393,33 @@ def test_gnss_free_graph_takes_its_gyro_bias_from_the_start_standstill():
         assert ("gyro bias from the standstill" in res.init_how) == on
     print(f"GNSS-free isam2 over {dist:.0f} m: {errs[True]:.2f} m with the standstill bias, {errs[False]:.2f} m without")
     assert errs[True] < 0.005 * dist and errs[True] < 0.5 * errs[False], errs
+
+
+@pytest.mark.parametrize("mode", ["isam2", "batch"])
+def test_smoothed_trajectory_covers_the_stretch_before_the_start(urban60, mode):
+    """graph.smooth_before_start: the offline modes smooth back from the first keyframe over the IMU and the
+    fixes before the start, so the smoothed trajectory begins at the first IMU sample. The stretch is as
+    accurate as the rest (no alignment, against the truth), carries covariances, and leaves the drive after
+    the start unchanged; the filtered (causal) estimate still begins at the start."""
+    base = Config()
+    off = base.model_copy(update={"graph": base.graph.model_copy(update={"smooth_before_start": False})})
+    r, r_off = run_dataset(urban60, mode, base), run_dataset(urban60, mode, off)
+    sm, sm_off = r.trajectories["smoothed"], r_off.trajectories["smoothed"]
+    t_imu0 = float(urban60.recording.first("imu").stamp_s[0])
+    assert r.init_t - t_imu0 > 3.0  # the start comes seconds into the drive
+    assert sm.t[0] - t_imu0 < 0.05 and abs(sm_off.t[0] - r.init_t) < 0.15
+    assert any("smoothed back over" in n for n in r.notes)
+    gt = urban60.recording.ground_truth
+    before = sm.t < sm_off.t[0] - 1e-9
+    p_gt = np.column_stack([np.interp(sm.t, gt.stamp_s, gt.ned_p_body[:, i]) for i in range(2)])
+    e = np.linalg.norm(sm.p_ned[:, :2] - p_gt, axis=1)
+    rms_before, rms_after = np.sqrt(np.mean(e[before] ** 2)), np.sqrt(np.mean(e[~before] ** 2))
+    print(f"{mode}: {before.sum()} estimates before the start, horizontal error (no alignment) "
+          f"{rms_before:.3f} m before, {rms_after:.3f} m after")
+    assert rms_before <= max(1.5 * rms_after, 0.3)
+    assert sm.doc_cov is not None and np.all(np.isfinite(sm.doc_cov[before][:, :2, :2]))
+    assert np.all(np.diff(sm.t) > 0)
+    after = sm.t >= sm_off.t[0] - 1e-9
+    np.testing.assert_allclose(sm.p_ned[after], sm_off.p_ned, atol=1e-9)
+    if "filtered" in r.trajectories:
+        assert r.trajectories["filtered"].t[0] >= r.init_t - 1e-9

@@ -77,6 +77,7 @@ def doc_sigma_h(doc_cov: np.ndarray | None) -> float:
 class SessionBase:
     estimator: str = ""
     gyro_bias_prior = False  # the estimator takes a gyro bias prior from a standstill before the start
+    keeps_before_start = False  # the IMU samples and fixes before the start are kept (the offline graph modes)
 
     def __init__(self, cfg: Config, setup: SensorSetup, datum: Datum | None = None) -> None:
         self.cfg, self.setup = cfg, setup
@@ -118,6 +119,7 @@ class SessionBase:
         self.records_pushed = 0
         self.init_error = ""
         self._heading: float | None = None  # the first orientation sample's yaw (GNSS-free start)
+        self.before_start: list[Ready] = []  # with keeps_before_start: the IMU and GNSS items before the start
 
     # ----------------------------------------------------------------------------------------- protocol
     def push(self, record) -> list[Estimate]:
@@ -362,6 +364,8 @@ class SessionBase:
             drop = len(self._fixes) - len(keep)
             self._fixes = self._fixes[drop:]
             self._tried = max(self._tried - drop, 0)
+            if self.keeps_before_start:
+                self.before_start += [b for b in self._buf if ready_time(b) < horizon and isinstance(b, (ImuReady, GnssReady))]
             self._buf = [b for b in self._buf if ready_time(b) >= horizon]
 
     def _start(self, init: InitialState) -> list[Estimate]:
@@ -370,6 +374,8 @@ class SessionBase:
         self._begin(init)
         buf, self._buf, self._fixes = self._buf, [], []
         self._imu = _Growing()
+        if self.keeps_before_start:
+            self.before_start += [b for b in buf if isinstance(b, (ImuReady, GnssReady)) and b.t <= init.t]
         # the IMU sample at or before the start holds over the first interval; the rest replays in order
         before = [b for b in buf if isinstance(b, ImuReady) and b.t <= init.t]
         out: list[Estimate] = []

@@ -16,6 +16,8 @@ import numpy as np
 
 from fusion.config import Config
 from fusion.core.geodesy import Datum
+from fusion.core.measurements import ImuStream
+from fusion.estimation.graph.backfill import Before, smooth_before
 from fusion.estimation.graph.batch import optimize_batch
 from fusion.estimation.graph.export import at_imu_rate, doc_covariance, first_per_keyframe, trajectory_of
 from fusion.estimation.graph.smoother import Estimate as KeyframeEstimate
@@ -39,6 +41,7 @@ class GraphSession(SessionBase):
         self.estimator = mode
         self._imu_all = _Growing() if cfg.graph.export_imu_rate else None  # the IMU-rate export needs them all
         self._synthetic = False  # the IMU samples are the wheel-speed fallback's
+        self.keeps_before_start = mode in ("isam2", "batch") and cfg.graph.smooth_before_start
 
     def _begin(self, init: InitialState) -> None:
         self._new: list[KeyframeEstimate] = []
@@ -179,6 +182,38 @@ class GraphSession(SessionBase):
         return estimate_of(e.t, kind, R, np.asarray(e.pose.translation()), np.asarray(e.velocity), cov, h)
 
     # ------------------------------------------------------------------------------------------ result
+    def _with_before_start(self, ests: list[KeyframeEstimate], covs: dict | None,
+                           notes: list[str]) -> tuple[list[KeyframeEstimate], dict | None]:
+        """``ests`` (smoothed, from the start on) preceded by the stretch before the start, smoothed back
+        from the first of them (:func:`fusion.estimation.graph.backfill.smooth_before`)."""
+        self._imu_before = None
+        if not self.keeps_before_start or not ests or not self.before_start:
+            return ests, covs
+        items, self.before_start = self.before_start, []
+        imu = [b for b in items if isinstance(b, ImuReady) and b.t < ests[0].t]
+        fixes = [b for b in items if isinstance(b, GnssReady) and not b.reason and b.t < ests[0].t]
+        if not imu:
+            return ests, covs
+        before = self._imu_before = Before(np.array([b.t for b in imu]), np.array([b.accel for b in imu]), np.array([b.gyro for b in imu]),
+                        np.array([b.t for b in fixes]), np.array([b.ned for b in fixes]).reshape(-1, 3),
+                        np.array([b.sigma_h for b in fixes]), np.array([b.sigma_v for b in fixes]))
+        first = ests[0]
+        cov = covs.get(first.key) if covs is not None else None
+        if cov is None and first.cov_pose is None:
+            try:
+                cov = self.smoother.smoothed_covariances([first.key]).get(first.key)
+            except RuntimeError:
+                cov = None
+        elif cov is None:
+            cov = (first.cov_pose, first.cov_vel, first.cov_pose_vel)
+        back, back_covs, back_notes = smooth_before(self.models, self.cfg, self.smoother.params, first, cov, before)
+        notes += back_notes
+        if not back:
+            return ests, covs
+        if covs is not None:
+            covs = {**back_covs, **covs}
+        return back + ests, covs
+
     def _result(self) -> RunResult:
         sm, cfg, mode = self.smoother, self.cfg, self.mode
         self._drain_factor_log()
@@ -192,6 +227,7 @@ class GraphSession(SessionBase):
         if mode == "batch":
             ests, covs, batch_notes = optimize_batch(sm, cfg)
             notes += [f"batch: {n}" for n in batch_notes]
+            ests, covs = self._with_before_start(ests, covs, notes)
             trajectories["smoothed"] = trajectory_of("batch", ests, False, covs)
         else:
             smoothed = sm.smoothed()
@@ -205,8 +241,14 @@ class GraphSession(SessionBase):
                             if e.cov_pose is not None}
                     covs.update(sm.smoothed_covariances([k for k in smoothed if k not in sm.left_window]))
             filt = first_per_keyframe(self.filtered)
+            n_after = len(ests)
+            ests, covs = self._with_before_start(ests, covs, notes)
             if self._imu_all is not None:  # covariances stay at keyframes: the propagated rows carry none
                 imu = self._imu_all.stream()
+                before = self._imu_before
+                if len(ests) > n_after and before is not None:  # the stretch before the start too
+                    imu = ImuStream(np.r_[before.imu_t, imu.stamp_s], np.r_[before.imu_a, imu.accel_mps2],
+                                    np.r_[before.imu_w, imu.gyro_radps])
                 ests, filt, covs = at_imu_rate(ests, imu, sm.params), at_imu_rate(filt, imu, sm.params), None
             trajectories["smoothed"] = trajectory_of(f"{mode}-smoothed", ests, False, covs)
             trajectories["filtered"] = trajectory_of(f"{mode}-filtered", filt, True)
