@@ -64,9 +64,11 @@ class _Rate:
 
     def recent_interval_s(self) -> float:
         """The median of the last 10 intervals [s]."""
-        if len(self.intervals) < 10:
+        n = len(self.intervals)
+        if n < 10:
             return math.nan
-        return float(np.median(list(self.intervals)[-10:]))
+        s = sorted(self.intervals[i] for i in range(n - 10, n))
+        return (s[4] + s[5]) / 2  # (np.median of 10 values, bit for bit, without the array)
 
     @property
     def interval_s(self) -> float:
