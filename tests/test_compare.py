@@ -63,9 +63,14 @@ def test_metrics_json_is_keyed_by_estimator(compared):
     assert summary["best"] == min(horiz, key=horiz.get)
     assert summary["ratio_to_ekf"] == pytest.approx(horiz["ekf"] / horiz[summary["best"]], rel=1e-9)
     assert summary["covered_s"] == pytest.approx(m[summary["best"]]["duration_s"])
-    assert summary["data_s"] == pytest.approx(45.0, abs=0.02) and summary["covered_s"] < summary["data_s"]
+    assert summary["data_s"] == pytest.approx(45.0, abs=0.02)
     assert 0 < summary["init_delay_s"] < 20
-    assert summary["covered_s"] + summary["init_delay_s"] == pytest.approx(45.0, abs=0.2)
+    per = summary["trajectories"]
+    # the causal estimates begin at the start; the offline smoothers smooth back over the stretch before it
+    for name in ("ekf", "isam2-filtered"):
+        assert per[name]["covered_s"] + per[name]["init_delay_s"] == pytest.approx(45.0, abs=0.2)
+    for name in ("isam2", "batch"):
+        assert per[name]["covered_s"] == pytest.approx(45.0, abs=0.2) and per[name]["init_delay_s"] > 1.0
     assert summary["alignment"]["used"] == "se3" and summary["alignment"]["why"]
     for name, v in summary["trajectories"].items():
         w = v["worst_interval"]

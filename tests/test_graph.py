@@ -125,7 +125,9 @@ def test_isam2_matches_batch_and_filtered_beats_ekf(urban60):
 
 
 def test_late_gnss_is_inserted_at_its_true_time(urban60):
-    """Every third fix arrives 300 ms late: the smoothed trajectory equals the in-order one within 3 cm."""
+    """Every third fix arrives 300 ms late: the smoothed trajectory equals the in-order one within 3 cm from
+    the start on; before it (smoothed back from the first keyframe, graph.smooth_before_start) within 6 cm,
+    the first keyframe's difference carried back over 9.5 s."""
     cfg = Config()
     ref = run_dataset(urban60, "isam2", cfg)
     records, _ = _late(urban60, 3, 0.3, cfg)
@@ -133,7 +135,9 @@ def test_late_gnss_is_inserted_at_its_true_time(urban60):
     assert r.timing["late_measurements"] >= 150  # the fixes after the start (t > 9.5 s)
     a, b = ref.trajectories["smoothed"], r.trajectories["smoothed"]
     assert len(a) == len(b)
-    assert np.abs(a.p_ned[:, :2] - b.p_ned[:, :2]).max() < 0.03
+    d = np.abs(a.p_ned[:, :2] - b.p_ned[:, :2]).max(axis=1)
+    after = a.t >= ref.init_t - 1e-9
+    assert after.sum() < len(a) and d[after].max() < 0.03 and d[~after].max() < 0.06
 
 
 def test_fixed_lag_takes_out_of_order_input_and_stays_bounded(urban60):

@@ -303,6 +303,8 @@ def _verdict(rep: HtmlReport, comp: Comparison) -> None:
         lines.append("others: " + ", ".join(f"{n} {sig3(per[n]['horizontal_m'])} m" for n in others))
     lines.append(f"covered: {sig3(b['covered_s'])} s of the {sig3(s['truth_s'])} s with ground truth "
                  f"({sig3(s['data_s'])} s of data); initialisation after {sig3(b['init_delay_s'])} s"
+                 + (" (smoothed back over the stretch before it)"
+                    if b["covered_s"] > s["data_s"] - b["init_delay_s"] + 0.5 else "")
                  + "".join(f"; {e} after {sig3(per[e]['init_delay_s'])} s" for e in comp.runs
                            if e in per and e != best and abs(per[e]['init_delay_s'] - b['init_delay_s']) > 0.05))
     a = s["alignment"]

@@ -116,7 +116,9 @@ class GraphSession(SessionBase):
         elif isinstance(item, BodyVelReady):
             sm.add_body_velocity(item.t, item.v, item.sigma)
         elif isinstance(item, GnssReady):
-            if item.t <= t_init:
+            if item.t <= t_init:  # (a fix from before the start, arriving late: for the stretch before it)
+                if self.keeps_before_start:
+                    self.before_start.append(item)
                 return []
             if item.reason:
                 self.updates.append(UpdateRecord(item.t, "gnss", (), math.nan, 2, False, item.reason))
