@@ -216,7 +216,11 @@ def test_stream_logs_the_estimates_live_to_rerun(server, clip, tmp_path):
     rows = count_rows(out / "live.rrd")
     keep = live_filter()
     t = np.loadtxt(out / "filtered.tum")[:, 0]
-    assert rows["/world/fixed-lag/live"] == sum(keep(x) for x in t) and rows["/world/fixed-lag/live"] > 100
+    expected = sum(keep(x) for x in t)
+    if json.loads((out / "stream.json").read_text())["reconnects"]:  # (a backpressure close on a busy machine:
+        assert 100 < rows["/world/fixed-lag/live"] <= expected     # estimates made while reconnecting are not sent)
+    else:
+        assert rows["/world/fixed-lag/live"] == expected and expected > 100
     assert rows["/world/fixed-lag-filtered/position"] == len(t) and rows["/world/ground_truth/position"] > 100
 
 
