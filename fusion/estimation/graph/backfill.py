@@ -7,7 +7,8 @@ batch): once the drive is smoothed, a second, small graph runs over them, backwa
 first keyframe:
 
 - keyframes on the graph's grid (``graph.keyframe_rate_hz``) from the start back to the first IMU sample,
-  plus one at each usable fix;
+  plus one at each usable fix (back to the first sample after the last IMU gap longer than
+  ``preprocess.imu.redundancy.fallback_after_s``: a gap is not bridged);
 - an IMU factor (``gtsam.ImuFactor``) between each pair, with the first keyframe's smoothed bias, held
   fixed (a few seconds do not identify a bias the rest of the drive did not);
 - a GNSS factor at each fix (the same lever arm, sigmas, altitude rule and robust kernel as the main graph);
@@ -83,8 +84,16 @@ def smooth_before(models: SensorModels, cfg: Config, params: gtsam.Preintegratio
     """The estimates before ``anchor`` (the smoothed first keyframe), their marginals by key (negative keys:
     -1 is the keyframe just before the start) and notes. Empty when there is nothing before the start or the
     small problem fails (the note says why)."""
+    gap_s = cfg.preprocess.imu.redundancy.fallback_after_s
+    gaps = np.flatnonzero(np.diff(before.imu_t) > gap_s)
+    first = int(gaps[-1]) + 1 if len(gaps) else 0  # only the IMU's last uninterrupted run before the start
+    cut = first > 0
+    if cut:
+        before = Before(before.imu_t[first:], before.imu_a[first:], before.imu_w[first:], before.fix_t,
+                        before.fix_ned, before.fix_sigma_h, before.fix_sigma_v)
     if len(before.imu_t) == 0 or anchor.t - float(before.imu_t[0]) < MIN_STRETCH_S:
-        return [], {}, []
+        return [], {}, ([f"not smoothed back before t={float(before.imu_t[0]) if len(before.imu_t) else anchor.t:.2f}:"
+                         f" an IMU gap over {gap_s:g} s (preprocess.imu.redundancy.fallback_after_s)"] if cut else [])
     g = cfg.sensors.gnss
     ts = _grid(float(before.imu_t[0]), anchor.t, cfg.graph.keyframe_rate_hz, before.fix_t, cfg.graph.keyframe_merge_s)
     n = len(ts) - 1  # keyframe n is the anchor
@@ -141,5 +150,6 @@ def smooth_before(models: SensorModels, cfg: Config, params: gtsam.Preintegratio
         except RuntimeError:
             covs = {}
     note = (f"smoothed back over the {anchor.t - ts[0]:.1f} s before the start (t={ts[0]:.2f} to {anchor.t:.2f}): "
-            f"{n} keyframes, IMU with the first keyframe's bias, {used} GNSS fixes")
+            f"{n} keyframes, IMU with the first keyframe's bias, {used} GNSS fixes"
+            + (f"; not before t={ts[0]:.2f}: an IMU gap over {gap_s:g} s" if cut else ""))
     return ests, covs, [note]
