@@ -98,9 +98,26 @@ class ImuRedundancyConfig(_Model):
                                                "[rad/s/sqrt(Hz)]")
 
 
+class ImuScreenConfig(_Model):
+    """IMU spike screening, per unit, before the units are fused (``docs/faults.md``, "IMU spike screening"):
+    a sample whose jump from the last good sample is far outside what the recent sample-to-sample changes
+    (robust: their median absolute deviation) and the unit's declared white noise allow is replaced by the
+    last good sample, and the unit is SUSPECT for ``hold_s``."""
+
+    enabled: bool = Field(True, description="screen every IMU unit's samples for spikes")
+    window_s: float = Field(0.5, gt=0, description="the recent sample-to-sample changes the robust scale is taken "
+                            "over [s]")
+    k_sigma: float = Field(60.0, gt=0, description="a jump from the last good sample beyond this many robust "
+                           "sigmas (on any axis) is a spike [-]")
+    max_spike_s: float = Field(0.2, gt=0, description="a run of flagged samples longer than this is a level change, "
+                               "not a spike: the samples are taken and the screening restarts from them [s]")
+    hold_s: float = Field(1.0, ge=0, description="the unit stays SUSPECT this long after its last flagged sample [s]")
+
+
 class ImuPreprocessConfig(_Model):
     lowpass: LowPassConfig = LowPassConfig()
     redundancy: ImuRedundancyConfig = ImuRedundancyConfig()
+    screen: ImuScreenConfig = ImuScreenConfig()
     calibration_file: Path | None = Field(None, description="IMU calibration YAML (static bias, aging, L(T)); none = no correction")
 
 

@@ -18,6 +18,11 @@ Design (``docs/faults.md``, "Redundant IMU"):
   wheel-speed kinematics (``[dv/dt, v w_z]`` against its own trend before the disagreement) is excluded,
   decided ``isolate_after_s`` after the first failed window. Without wheel speed the disagreement cannot be
   attributed: both units become SUSPECT and the virtual IMU goes on.
+- **Spike screening** (:class:`SpikeScreen`), per unit and before anything else: a sample whose jump from
+  the last good one is beyond ``k_sigma`` robust sigmas of the recent sample-to-sample changes (their median
+  absolute deviation, floored by the unit's declared white noise) is replaced by the last good sample and the
+  unit is SUSPECT for ``hold_s``; a run of flagged samples longer than ``max_spike_s`` is a level change and
+  is taken. Samples that are not flagged pass unchanged (bit for bit).
 - **Fallback**: with no unit usable for ``dropout_s``, IMU samples are synthesised from the wheel speed
   (``dv/dt``), the yaw rate from the per-wheel speeds (their difference's factor learnt against the gyro
   while an IMU was healthy), and the gravity direction and biases seen last. Without a yaw rate the heading
@@ -32,7 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fusion.config import ImuRedundancyConfig
+from fusion.config import ImuRedundancyConfig, ImuScreenConfig
 from fusion.estimation.models import chi2_gate
 
 OK, SUSPECT, EXCLUDED = "OK", "SUSPECT", "EXCLUDED"
@@ -59,9 +64,80 @@ class ImuStatus:
     since_t: float = math.nan
 
 
+class SpikeScreen:
+    """Causal spike screening of one IMU unit's raw samples (accelerometer and gyroscope, six axes).
+
+    The scale of each axis is robust and from the data: ``1.4826 x`` the median absolute sample-to-sample
+    change over the last ``window_s`` (vehicle dynamics, vibration and noise as they are now), combined with
+    the change the declared white noise alone gives (``sqrt(2) x density x sqrt(rate)``, a floor when the
+    recent changes are quantised to zero). A sample further than ``k_sigma`` of it from the last good sample
+    on any axis is flagged and replaced by that sample (zero-order hold). Only unflagged changes enter the
+    scale, so a spike does not widen its own test. A run of flagged samples longer than ``max_spike_s`` is no
+    spike but a level change: the sample is taken and the scale is learnt again from there."""
+
+    def __init__(self, cfg: ImuScreenConfig, accel_nd: float, gyro_nd: float) -> None:
+        self.cfg = cfg
+        self.nd = np.array([accel_nd] * 3 + [gyro_nd] * 3, float)
+        self.good: np.ndarray | None = None  # the last good sample (6,)
+        self.good_t = math.nan
+        self.hist: deque = deque()  # (t, |change| (6,)) of the unflagged samples in the window
+        self.run_t0 = math.nan  # the first flagged sample of the current run
+        self.run_n = 0
+        self.flagged = 0  # samples replaced, in total
+        self.last_flag_t = -math.inf
+        self.reason = ""  # why the newest sample was flagged ("" = not flagged)
+        self.max_ratio = 0.0  # the largest jump seen, in robust sigmas (flagged or not)
+
+    def check(self, t: float, x: np.ndarray) -> np.ndarray:
+        """The sample to use at ``t``: ``x`` itself, or the last good sample when ``x`` is a spike."""
+        self.reason = ""
+        c = self.cfg
+        if not c.enabled:
+            return x
+        if self.good is None or not np.all(np.isfinite(x)):
+            if np.all(np.isfinite(x)):
+                self.good, self.good_t = x, t
+            return x
+        d = np.abs(x - self.good)
+        h = self.hist
+        while h and h[0][0] < t - c.window_s:
+            h.popleft()
+        if len(h) >= 10 and h[-1][0] - h[0][0] >= 0.5 * c.window_s:
+            ts = np.array([e[0] for e in h])
+            rate = (len(ts) - 1) / (ts[-1] - ts[0])
+            mad = 1.4826 * np.median(np.array([e[1] for e in h]), axis=0)
+            scale = np.sqrt(mad ** 2 + 2.0 * self.nd ** 2 * rate)
+            ratio = d / scale
+            self.max_ratio = max(self.max_ratio, float(ratio.max()))
+            over = ratio > c.k_sigma
+            if np.any(over):
+                if not math.isfinite(self.run_t0):
+                    self.run_t0, self.run_n = t, 0
+                self.run_n += 1
+                if t - self.run_t0 <= c.max_spike_s:
+                    i = int(np.argmax(d / scale))
+                    axis = ("accel x", "accel y", "accel z", "gyro x", "gyro y", "gyro z")[i]
+                    unit = "m/s^2" if i < 3 else "rad/s"
+                    self.reason = (f"spike: {axis} jumped {d[i]:.3g} {unit} = {d[i] / scale[i]:.0f} robust sigmas "
+                                   f"(k_sigma {c.k_sigma:g}); held")
+                    self.flagged += 1
+                    self.last_flag_t = t
+                    return self.good
+                h.clear()  # a level change, not a spike: taken, and the scale learnt again from here
+                self.run_t0 = math.nan
+                self.good, self.good_t = x, t
+                return x
+        self.run_t0 = math.nan
+        h.append((t, d))
+        self.good, self.good_t = x, t
+        return x
+
+
 class _Unit:
-    def __init__(self, spec: ImuUnitSpec) -> None:
+    def __init__(self, spec: ImuUnitSpec, screen: ImuScreenConfig | None = None) -> None:
         self.spec = spec
+        self.screen = SpikeScreen(screen or ImuScreenConfig(), spec.accel_nd, spec.gyro_nd)
+        self.spike_reported = False  # the unit is SUSPECT for a spike (until screen.hold_s after the last)
         self.hist: deque = deque(maxlen=64)  # (t, f at the primary's position, gyro), primary axes
         self.queue: deque = deque()  # samples not yet emitted (the reference unit's timeline)
         self.last_t = -math.inf
@@ -85,6 +161,10 @@ class _Unit:
             d = t - self.last_t
             self.dt = d if not math.isfinite(self.dt) else 0.95 * self.dt + 0.05 * d
         self.last_t = t
+        x6 = np.concatenate([np.asarray(acc, float), np.asarray(gyr, float)])
+        y6 = self.screen.check(t, x6)
+        if y6 is not x6:  # a spike: the last good sample instead
+            acc, gyr = y6[:3], y6[3:]
         s = self.spec
         a = s.R @ np.asarray(acc, float)
         w = s.R @ np.asarray(gyr, float)
@@ -143,9 +223,11 @@ class ImuSet:
     """The IMUs of a session: push their samples (and the wheel speeds, and a clock tick for every other
     record); get the virtual IMU's samples ``(t, accel, gyro, synthetic)``, in time order."""
 
-    def __init__(self, units: list[ImuUnitSpec], cfg: ImuRedundancyConfig) -> None:
+    def __init__(self, units: list[ImuUnitSpec], cfg: ImuRedundancyConfig,
+                 screen: ImuScreenConfig | None = None) -> None:
         self.cfg = cfg
-        self.units = [_Unit(u) for u in units]
+        self.screen_cfg = screen or ImuScreenConfig()
+        self.units = [_Unit(u, self.screen_cfg) for u in units]
         self.by_id = {u.spec.sensor_id: u for u in self.units}
         self.gate = chi2_gate(cfg.probability, 3)
         self.now = -math.inf
@@ -182,6 +264,9 @@ class ImuSet:
             return []
         out = self._tick(t)
         x = u.add(t, acc, gyr)
+        if u.screen.reason and u.status.state == OK and not u.spike_reported:
+            u.spike_reported = True  # the monitor's state only: the unit stays in the fusion, its spike held
+            self.events.append((t, u.spec.sensor_id, SUSPECT, u.screen.reason))
         if len(self.units) > 1 and u.repeats + 1 >= self.cfg.stuck_samples and u.status.state != EXCLUDED:
             self._set(u, EXCLUDED, f"stuck: {u.repeats + 1} identical samples", t)
         elif u.status.state == EXCLUDED and u.status.reason.startswith("no samples") and x is not None:
@@ -237,6 +322,11 @@ class ImuSet:
         c = self.cfg
         lost = c.dropout_s if len(self.units) > 1 else c.fallback_after_s
         for u in self.units:
+            if u.spike_reported and self.now - u.screen.last_flag_t > self.screen_cfg.hold_s:
+                u.spike_reported = False
+                if u.status.state == OK:
+                    self.events.append((self.now, u.spec.sensor_id, OK,
+                                        f"no spike for {self.screen_cfg.hold_s:g} s ({u.screen.flagged} samples held)"))
             if u.status.state != EXCLUDED and math.isfinite(u.last_t) and self.now - u.last_t > lost:
                 self._set(u, EXCLUDED, f"no samples for more than {lost:g} s", self.now)
         out = self._emit()

@@ -125,7 +125,8 @@ class Preprocessor:
         self._anchor: tuple[float, np.ndarray, np.ndarray] | None = None  # VO-position chain
         self._vp_last_t = -math.inf
         self.ignored: dict[str, int] = {}  # records of sensors the session does not use, by id
-        self.imus = ImuSet(_imu_units(cfg, setup, models), cfg.preprocess.imu.redundancy)
+        self.imus = ImuSet(_imu_units(cfg, setup, models), cfg.preprocess.imu.redundancy,
+                           cfg.preprocess.imu.screen)
         self._temp_c = math.nan
 
     # ------------------------------------------------------------------------------------------ dispatch
