@@ -147,6 +147,27 @@ def test_vo_loss_leaves_no_frames_and_the_vo_gap_shows_in_the_health():
     assert "vo" not in {s.name for s in mon.sensors_now(float(t[-1]))}
 
 
+def test_imu_spike_is_held_and_costs_at_most_25_percent():
+    """A 50 m/s^2 accelerometer spike for 0.05 s: the pre-processor's screening holds the five spiked samples
+    (the IMU set's SpikeScreen), imu0 is SUSPECT with the spike as reason from the spike on for
+    preprocess.imu.screen.hold_s (1 s), and every estimate's ATE stays within 1.25x the clean run's
+    (docs/faults.md; without the screening isam2's smoothed ATE is 6.3x clean on this drive)."""
+    _, clean = _drive("clean", [])
+    ds, runs = _drive("spike", [{"kind": "imu_spike", "t0_s": T0, "t1_s": T0 + 0.05, "magnitude": 50}])
+    a0, a1 = _ate(clean), _ate(runs)
+    for k in a1:
+        assert a1[k] <= 1.25 * a0[k], (k, a1[k], a0[k])
+    for e, r in runs.items():
+        def spike(h):
+            return any(s.name == "imu0" and s.state == SensorState.SUSPECT and s.reason.startswith("spike")
+                       for s in h.sensors)
+        rows = [h for h in r.health if T0 <= h.t <= T0 + 0.9]
+        assert rows and all(spike(h) for h in rows), e
+        assert not any(spike(h) for h in r.health if h.t < T0 or h.t > T0 + 1.3), e
+        assert any("imu0 SUSPECT: spike: accel x" in n and "held" in n for n in r.notes), e
+        assert any("imu0 OK: no spike for 1 s (5 samples held)" in n for n in r.notes), e
+
+
 def test_health_api_set_sensor_events_and_rows():
     mon = HealthMonitor(Config().health, True, ("wheel0",))
     assert mon.sensor_state("imu1") == SensorState.OK and not mon.excluded("imu1")

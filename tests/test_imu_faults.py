@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fusion.config import Config
+from fusion.config import Config, ImuScreenConfig
 from fusion.errors import ConfigError
 from fusion.estimation.models import SensorModels
-from fusion.estimation.session.imus import EXCLUDED
+from fusion.estimation.session.imus import EXCLUDED, SpikeScreen
 from fusion.estimation.session.preprocess import ImuReady, Preprocessor
 from fusion.estimation.session.setup import SensorSetup
 from fusion.sim.config import load_scenario
@@ -170,3 +170,35 @@ def test_bias_step_on_the_primary_ekf_within_25_percent():
     named = [h.t - t0 for h in fault.health if h.t >= t0 + 28.0 and any(x.startswith("imu0 ") for x in h.reasons)]
     assert named and named[0] <= 29.0
     assert any("imu0 EXCLUDED" in n for n in fault.notes)
+
+
+def test_spike_screening_passes_a_clean_drive_bit_for_bit_and_holds_a_spike():
+    """The screening (preprocess.imu.screen) changes nothing on a clean drive: with it on and off the virtual
+    IMU's stream is identical and no unit changes state. On a synthetic stream (white noise at the declared
+    density) a 5-sample jump of 50 m/s^2 is held at the last good sample; a level change (a step
+    lasting longer than max_spike_s) is held only for max_spike_s and then taken."""
+    ds, _ = simulate(_scenario(20.0), 2)
+    on, pre_on = _pre(ds)
+    off, _ = _pre(ds, Config.model_validate({"preprocess": {"imu": {"screen": {"enabled": False}}}}))
+    assert pre_on.imus.events == [] and len(on) == len(off)
+    assert np.array_equal(np.array([x.accel for x in on]), np.array([x.accel for x in off]))
+    assert np.array_equal(np.array([x.gyro for x in on]), np.array([x.gyro for x in off]))
+    assert all(u.screen.flagged == 0 for u in pre_on.imus.units)
+
+    rng = np.random.default_rng(0)
+    cfg = ImuScreenConfig()
+    nd_a, nd_g, rate = 2e-3, 1.7e-4, 100.0
+    t = np.arange(300) / rate
+    x = np.column_stack([rng.normal(0, nd_a * np.sqrt(rate), (300, 3)), rng.normal(0, nd_g * np.sqrt(rate), (300, 3))])
+    x[:, 2] -= 9.81
+    spiked = x.copy()
+    spiked[100:105, 0] += 50.0  # a spike: 0.05 s
+    spiked[200:, 1] += 10.0  # a level change: lasts
+    sc = SpikeScreen(cfg, nd_a, nd_g)
+    out = np.array([sc.check(ti, xi) for ti, xi in zip(t, spiked)])
+    assert np.array_equal(out[100:105], np.repeat(x[99:100], 5, axis=0))  # held at the last good sample
+    assert np.array_equal(out[:100], x[:100]) and np.array_equal(out[105:200], x[105:200])
+    n_held = int(np.argmax(out[200:, 1] != out[199, 1]))  # held for max_spike_s (one sample either way: stamps)
+    assert abs(n_held - cfg.max_spike_s * rate) <= 1 and np.all(out[200:200 + n_held] == out[199])
+    assert np.array_equal(out[200 + n_held:], spiked[200 + n_held:])
+    assert sc.flagged == 5 + n_held

@@ -40,6 +40,13 @@ class Estimate:
     latency_s: float = float("nan")
 
 
+# Two times within this are the same time. The keyframe grid (``next_grid += 1 / rate``) and the sample stamps
+# (the fallback's ``t += 1 / rate``, a simulator's ``t0 + k dt``) are sums of floats that drift apart by more
+# than 1e-12 s within minutes: compared exactly, a grid time a few 1e-12 s after a sample waited for the next
+# sample and was then found "already passed" and dropped, and with no GNSS keyframes (an outage) no keyframe,
+# and so no wheel-speed factor, was made at all.
+SAME_TIME_S = 1e-6
+
 MAX_CONSECUTIVE_FAILURES = 20  # numerical failures at consecutive keyframes before the smoother gives up
 
 
@@ -94,6 +101,7 @@ class GraphSmoother:
         self.mode = mode
         self.on_estimate = on_estimate
         self.stats = SmootherStats()
+        self._imu_nd: tuple[float | None, float | None] = (None, None)  # set_imu_noise's densities (None: the model's)
         self.params = imu_params(models, self.gc.integration_sigma)
         self.keep_graph = keep_graph
         self.full_graph = gtsam.NonlinearFactorGraph()
@@ -372,7 +380,7 @@ class GraphSmoother:
 
     def _short_params(self, dt: float) -> gtsam.PreintegrationCombinedParams:
         scale = self._nominal_dt / max(dt, 1e-6)
-        p = imu_params(self.m, self.gc.integration_sigma)
+        p = imu_params(self.m, self.gc.integration_sigma, *self._imu_nd)  # (the fallback's noise while it runs)
         p.setBiasAccCovariance(p.getBiasAccCovariance() * scale)
         p.setBiasOmegaCovariance(p.getBiasOmegaCovariance() * scale)
         return p
@@ -604,6 +612,7 @@ class GraphSmoother:
     def set_imu_noise(self, accel_nd: float | None = None, gyro_nd: float | None = None) -> None:
         """White-noise densities of the IMU samples from now on (None: the model's); the running
         preintegration is redone with them (the wheel-speed fallback's synthesised IMU is far noisier)."""
+        self._imu_nd = (accel_nd, gyro_nd)
         self.params = imu_params(self.m, self.gc.integration_sigma, accel_nd, gyro_nd)
         if self.kf_t:
             pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.pim.biasHat())
@@ -653,11 +662,11 @@ class GraphSmoother:
     def _next_keyframe_time(self, t: float) -> tuple[float | None, list[_Pending]]:
         """The next keyframe time in (t_last, t] and the pending measurements due at it."""
         cand = self.next_grid
-        if self.pending and self.pending[0].t <= min(cand, t) + 1e-12:
+        if self.pending and self.pending[0].t <= min(cand, t) + SAME_TIME_S:
             cand = self.pending[0].t
             if self.next_grid - cand < self.gc.keyframe_merge_s:  # the grid keyframe is too close: skip it
                 self.next_grid += 1.0 / self.gc.keyframe_rate_hz
-        if cand > t + 1e-12:
+        if cand > t + SAME_TIME_S:
             return None, []
         if abs(cand - self.next_grid) < 1e-12:
             self.next_grid += 1.0 / self.gc.keyframe_rate_hz if self.gc.keyframe_rate_hz > 0 else np.inf
@@ -678,12 +687,12 @@ class GraphSmoother:
             for p in due:
                 self._attach_preintegrated(len(self.kf_t) - 1, p)
             return self._next_keyframe_time(t)
-        if cand <= self.t_last + 1e-9 and not due:
+        if cand < self.t_last - SAME_TIME_S and not due:  # a grid time already integrated past
             return None, []
         return cand, due
 
     def _close_keyframe(self, t: float, due: list[_Pending], wall_in: float) -> None:
-        if t - self.kf_t[-1] < 1e-6:  # measurement at the newest keyframe's time
+        if t - self.kf_t[-1] < SAME_TIME_S:  # measurement at the newest keyframe's time
             k = len(self.kf_t) - 1
             for p in due:
                 self._attach(k, p)
