@@ -202,3 +202,24 @@ def test_spike_screening_passes_a_clean_drive_bit_for_bit_and_holds_a_spike():
     assert abs(n_held - cfg.max_spike_s * rate) <= 1 and np.all(out[200:200 + n_held] == out[199])
     assert np.array_equal(out[200 + n_held:], spiked[200 + n_held:])
     assert sc.flagged == 5 + n_held
+
+
+@pytest.mark.parametrize("t0", [324.0, 1.0e5, 1.4e9])
+def test_graph_keyframe_grid_is_kept_when_the_stamps_are_float_sums(t0):
+    """Without GNSS the graph's keyframes come from its grid (graph.keyframe_rate_hz, 10 Hz) alone. Sample
+    stamps made as the fallback makes them (``t += 1 / rate``) drift from the grid's own float sums by more
+    than 1e-12 s; compared exactly, every grid keyframe after ~1 s at t0 = 324 s was dropped (10 of 31 in 3 s,
+    the 10-minute loop's 7.5 % fallback drift). With a 1 us tolerance: one keyframe every 0.1 s."""
+    from fusion.estimation.graph.smoother import GraphSmoother
+    from fusion.estimation.init import InitialState
+
+    cfg = Config()
+    init = InitialState(t0, np.zeros(3), np.array([10.0, 0, 0]), np.eye(3), np.ones(3), np.ones(3), np.full(3, 0.01), "test")
+    sm = GraphSmoother(SensorModels.resolve(cfg.sensors), cfg, init, "isam2")
+    t = t0
+    for _ in range(300):
+        t += 0.01
+        sm.add_wheel(t, 10.0)
+        sm.add_imu(t, np.array([0.0, 0.0, -9.80665]), np.zeros(3))
+    dt = np.diff(np.array(sm.kf_t) - t0)
+    assert len(sm.kf_t) == 31 and np.allclose(dt, 0.1, atol=2e-6), (len(sm.kf_t), dt.max())
