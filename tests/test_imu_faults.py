@@ -202,6 +202,9 @@ def test_spike_screening_passes_a_clean_drive_bit_for_bit_and_holds_a_spike():
     assert abs(n_held - cfg.max_spike_s * rate) <= 1 and np.all(out[200:200 + n_held] == out[199])
     assert np.array_equal(out[200 + n_held:], spiked[200 + n_held:])
     assert sc.flagged == 5 + n_held
+    sc2 = SpikeScreen(cfg, nd_a, nd_g)  # after a 2 s gap the vehicle has moved on: no spike, armed again
+    out2 = [sc2.check(ti, xi) for ti, xi in zip(np.r_[t[:100], t[100:] + 2.0], np.r_[x[:100], x[100:] + 10.0])]
+    assert sc2.flagged == 0 and np.array_equal(out2[100], x[100] + 10.0)
 
 
 @pytest.mark.parametrize("t0", [324.0, 1.0e5, 1.4e9])

@@ -73,13 +73,15 @@ class SpikeScreen:
     recent changes are quantised to zero). A sample further than ``k_sigma`` of it from the last good sample
     on any axis is flagged and replaced by that sample (zero-order hold). Only unflagged changes enter the
     scale, so a spike does not widen its own test. A run of flagged samples longer than ``max_spike_s`` is no
-    spike but a level change: the sample is taken and the scale is learnt again from there."""
+    spike but a level change: the sample is taken and the scale is learnt again from there. After a gap in
+    the samples (more than 5 mean intervals) the last good sample is stale: the test is armed again."""
 
     def __init__(self, cfg: ImuScreenConfig, accel_nd: float, gyro_nd: float) -> None:
         self.cfg = cfg
         self.nd = np.array([accel_nd] * 3 + [gyro_nd] * 3, float)
         self.good: np.ndarray | None = None  # the last good sample (6,)
         self.good_t = math.nan
+        self.last_t = -math.inf  # the newest sample's time (flagged or not)
         self.hist: deque = deque()  # (t, |change| (6,)) of the unflagged samples in the window
         self.run_t0 = math.nan  # the first flagged sample of the current run
         self.run_n = 0
@@ -94,12 +96,17 @@ class SpikeScreen:
         c = self.cfg
         if not c.enabled:
             return x
+        h = self.hist
+        last_t, self.last_t = self.last_t, t
+        if h and len(h) >= 2 and t - last_t > 5.0 * (h[-1][0] - h[0][0]) / (len(h) - 1):
+            h.clear()  # after a gap the last good sample is stale: armed again from here
+            self.good = None
+            self.run_t0 = math.nan
         if self.good is None or not np.all(np.isfinite(x)):
             if np.all(np.isfinite(x)):
                 self.good, self.good_t = x, t
             return x
         d = np.abs(x - self.good)
-        h = self.hist
         while h and h[0][0] < t - c.window_s:
             h.popleft()
         if len(h) >= 10 and h[-1][0] - h[0][0] >= 0.5 * c.window_s:
