@@ -80,11 +80,9 @@ class SpikeScreen:
         self.cfg = cfg
         self.nd = np.array([accel_nd] * 3 + [gyro_nd] * 3, float)
         self.good: np.ndarray | None = None  # the last good sample (6,)
-        self.good_t = math.nan
         self.last_t = -math.inf  # the newest sample's time (flagged or not)
         self.hist: deque = deque()  # (t, |change| (6,)) of the unflagged samples in the window
         self.run_t0 = math.nan  # the first flagged sample of the current run
-        self.run_n = 0
         self.flagged = 0  # samples replaced, in total
         self.last_flag_t = -math.inf
         self.reason = ""  # why the newest sample was flagged ("" = not flagged)
@@ -104,7 +102,7 @@ class SpikeScreen:
             self.run_t0 = math.nan
         if self.good is None or not np.all(np.isfinite(x)):
             if np.all(np.isfinite(x)):
-                self.good, self.good_t = x, t
+                self.good = x
             return x
         d = np.abs(x - self.good)
         while h and h[0][0] < t - c.window_s:
@@ -119,10 +117,9 @@ class SpikeScreen:
             over = ratio > c.k_sigma
             if np.any(over):
                 if not math.isfinite(self.run_t0):
-                    self.run_t0, self.run_n = t, 0
-                self.run_n += 1
+                    self.run_t0 = t
                 if t - self.run_t0 <= c.max_spike_s:
-                    i = int(np.argmax(d / scale))
+                    i = int(np.argmax(ratio))
                     axis = ("accel x", "accel y", "accel z", "gyro x", "gyro y", "gyro z")[i]
                     unit = "m/s^2" if i < 3 else "rad/s"
                     self.reason = (f"spike: {axis} jumped {d[i]:.3g} {unit} = {d[i] / scale[i]:.0f} robust sigmas "
@@ -132,11 +129,11 @@ class SpikeScreen:
                     return self.good
                 h.clear()  # a level change, not a spike: taken, and the scale learnt again from here
                 self.run_t0 = math.nan
-                self.good, self.good_t = x, t
+                self.good = x
                 return x
         self.run_t0 = math.nan
         h.append((t, d))
-        self.good, self.good_t = x, t
+        self.good = x
         return x
 
 
