@@ -161,9 +161,9 @@ def test_imu_spike_is_held_and_costs_at_most_25_percent():
         def spike(h):
             return any(s.name == "imu0" and s.state == SensorState.SUSPECT and s.reason.startswith("spike")
                        for s in h.sensors)
-        rows = [h for h in r.health if T0 <= h.t <= T0 + 0.9]
+        rows = [h for h in r.health if T0 - 0.02 <= h.t <= T0 + 0.9]  # (a row at the spike's sample: 18 s - 1e-9)
         assert rows and all(spike(h) for h in rows), e
-        assert not any(spike(h) for h in r.health if h.t < T0 or h.t > T0 + 1.3), e
+        assert not any(spike(h) for h in r.health if h.t < T0 - 0.02 or h.t > T0 + 1.3), e
         assert any("imu0 SUSPECT: spike: accel x" in n and "held" in n for n in r.notes), e
         assert any("imu0 OK: no spike for 1 s (5 samples held)" in n for n in r.notes), e
 
