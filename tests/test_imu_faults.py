@@ -212,7 +212,8 @@ def test_graph_keyframe_grid_is_kept_when_the_stamps_are_float_sums(t0):
     """Without GNSS the graph's keyframes come from its grid (graph.keyframe_rate_hz, 10 Hz) alone. Sample
     stamps made as the fallback makes them (``t += 1 / rate``) drift from the grid's own float sums by more
     than 1e-12 s; compared exactly, every grid keyframe after ~1 s at t0 = 324 s was dropped (10 of 31 in 3 s,
-    the 10-minute loop's 7.5 % fallback drift). With a 1 us tolerance: one keyframe every 0.1 s."""
+    the 10-minute loop's 7.5 % fallback drift). Now a grid time is dropped only when it lies more than 1 us
+    behind the integration: one keyframe every 0.1 s."""
     from fusion.estimation.graph.smoother import GraphSmoother
     from fusion.estimation.init import InitialState
 
@@ -225,4 +226,5 @@ def test_graph_keyframe_grid_is_kept_when_the_stamps_are_float_sums(t0):
         sm.add_wheel(t, 10.0)
         sm.add_imu(t, np.array([0.0, 0.0, -9.80665]), np.zeros(3))
     dt = np.diff(np.array(sm.kf_t) - t0)
-    assert len(sm.kf_t) == 31 and np.allclose(dt, 0.1, atol=2e-6), (len(sm.kf_t), dt.max())
+    # 31 grid times in [t0, t0 + 3 s]; the last may wait for the next sample (it lies 1e-12 s after this one)
+    assert len(sm.kf_t) >= 30 and np.allclose(dt, 0.1, atol=2e-6), (len(sm.kf_t), dt.max())

@@ -40,11 +40,12 @@ class Estimate:
     latency_s: float = float("nan")
 
 
-# Two times within this are the same time. The keyframe grid (``next_grid += 1 / rate``) and the sample stamps
-# (the fallback's ``t += 1 / rate``, a simulator's ``t0 + k dt``) are sums of floats that drift apart by more
-# than 1e-12 s within minutes: compared exactly, a grid time a few 1e-12 s after a sample waited for the next
-# sample and was then found "already passed" and dropped, and with no GNSS keyframes (an outage) no keyframe,
-# and so no wheel-speed factor, was made at all.
+# A grid keyframe time counts as already passed only when it lies more than this behind the integration. The
+# keyframe grid (``next_grid += 1 / rate``) and the sample stamps (the fallback's ``t += 1 / rate``, a
+# simulator's ``t0 + k dt``) are sums of floats that drift apart by more than 1e-12 s within minutes: a grid
+# time a few 1e-12 s after a sample waits for the next sample and was then taken for passed ("<= t_last +
+# 1e-9") and dropped, every time, so with no GNSS keyframes (an outage) no keyframe, and no wheel-speed
+# factor, was made at all.
 SAME_TIME_S = 1e-6
 
 MAX_CONSECUTIVE_FAILURES = 20  # numerical failures at consecutive keyframes before the smoother gives up
@@ -662,11 +663,11 @@ class GraphSmoother:
     def _next_keyframe_time(self, t: float) -> tuple[float | None, list[_Pending]]:
         """The next keyframe time in (t_last, t] and the pending measurements due at it."""
         cand = self.next_grid
-        if self.pending and self.pending[0].t <= min(cand, t) + SAME_TIME_S:
+        if self.pending and self.pending[0].t <= min(cand, t) + 1e-12:
             cand = self.pending[0].t
             if self.next_grid - cand < self.gc.keyframe_merge_s:  # the grid keyframe is too close: skip it
                 self.next_grid += 1.0 / self.gc.keyframe_rate_hz
-        if cand > t + SAME_TIME_S:
+        if cand > t + 1e-12:
             return None, []
         if abs(cand - self.next_grid) < 1e-12:
             self.next_grid += 1.0 / self.gc.keyframe_rate_hz if self.gc.keyframe_rate_hz > 0 else np.inf
@@ -692,7 +693,7 @@ class GraphSmoother:
         return cand, due
 
     def _close_keyframe(self, t: float, due: list[_Pending], wall_in: float) -> None:
-        if t - self.kf_t[-1] < SAME_TIME_S:  # measurement at the newest keyframe's time
+        if t - self.kf_t[-1] < 1e-6:  # measurement at the newest keyframe's time
             k = len(self.kf_t) - 1
             for p in due:
                 self._attach(k, p)
