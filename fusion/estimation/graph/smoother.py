@@ -40,6 +40,14 @@ class Estimate:
     latency_s: float = float("nan")
 
 
+# A grid keyframe time counts as already passed only when it lies more than this behind the integration. The
+# keyframe grid (``next_grid += 1 / rate``) and the sample stamps (the fallback's ``t += 1 / rate``, a
+# simulator's ``t0 + k dt``) are sums of floats that drift apart by more than 1e-12 s within minutes: a grid
+# time a few 1e-12 s after a sample waits for the next sample and was then taken for passed ("<= t_last +
+# 1e-9") and dropped, every time, so with no GNSS keyframes (an outage) no keyframe, and no wheel-speed
+# factor, was made at all.
+SAME_TIME_S = 1e-6
+
 MAX_CONSECUTIVE_FAILURES = 20  # numerical failures at consecutive keyframes before the smoother gives up
 
 
@@ -94,6 +102,7 @@ class GraphSmoother:
         self.mode = mode
         self.on_estimate = on_estimate
         self.stats = SmootherStats()
+        self._imu_nd: tuple[float | None, float | None] = (None, None)  # set_imu_noise's densities (None: the model's)
         self.params = imu_params(models, self.gc.integration_sigma)
         self.keep_graph = keep_graph
         self.full_graph = gtsam.NonlinearFactorGraph()
@@ -386,7 +395,7 @@ class GraphSmoother:
 
     def _short_params(self, dt: float) -> gtsam.PreintegrationCombinedParams:
         scale = self._nominal_dt / max(dt, 1e-6)
-        p = imu_params(self.m, self.gc.integration_sigma)
+        p = imu_params(self.m, self.gc.integration_sigma, *self._imu_nd)  # (the fallback's noise while it runs)
         p.setBiasAccCovariance(p.getBiasAccCovariance() * scale)
         p.setBiasOmegaCovariance(p.getBiasOmegaCovariance() * scale)
         return p
@@ -619,6 +628,7 @@ class GraphSmoother:
     def set_imu_noise(self, accel_nd: float | None = None, gyro_nd: float | None = None) -> None:
         """White-noise densities of the IMU samples from now on (None: the model's); the running
         preintegration is redone with them (the wheel-speed fallback's synthesised IMU is far noisier)."""
+        self._imu_nd = (accel_nd, gyro_nd)
         self.params = imu_params(self.m, self.gc.integration_sigma, accel_nd, gyro_nd)
         if self.kf_t:
             pim = gtsam.PreintegratedCombinedMeasurements(self.params, self.pim.biasHat())
@@ -693,7 +703,7 @@ class GraphSmoother:
             for p in due:
                 self._attach_preintegrated(len(self.kf_t) - 1, p)
             return self._next_keyframe_time(t)
-        if cand <= self.t_last + 1e-9 and not due:
+        if cand < self.t_last - SAME_TIME_S and not due:  # a grid time already integrated past
             return None, []
         return cand, due
 
