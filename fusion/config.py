@@ -325,6 +325,21 @@ class EkfConfig(_Model):
     wheel_rate_hz: float = Field(2.0, gt=0, description="use wheel speed at most this often: its errors (scale, "
                                  "slip) are correlated, and at the CAN rate the EKF would count them as independent "
                                  "[Hz]")
+    learn_wheel_scale: bool = Field(True, description="learn the wheel-speed scale against the speed of the accepted "
+                                    "GNSS fixes (a scalar filter, prior 1 +- sensors.wheel.scale_sigma, random walk "
+                                    "sensors.wheel.scale_random_walk) and use it with its remaining uncertainty "
+                                    "(fusion/estimation/ekf_learn.py) [-]")
+    wheel_scale_gnss_speed_sigma_mps: float = Field(0.1, gt=0, description="1-sigma of a GNSS speed paired with a "
+                                                    "wheel speed for the scale [m/s]")
+    wheel_scale_max_accel_mps2: float = Field(0.5, gt=0, description="pair only GNSS speeds that changed at most "
+                                              "this fast since the previous fix (the sensors' latencies are unknown: "
+                                              "a pair taken while accelerating is biased) [m/s^2]")
+    learn_gyro_bias: bool = Field(True, description="learn the gyro z bias from the heading corrections of the "
+                                  "updates while GNSS is accepted, and remove it from the body z rate [-]")
+    gyro_bias_tau_s: float = Field(10.0, gt=0, description="time constant of the gyro z bias estimate (an "
+                                   "integral of the heading corrections divided by this) [s]")
+    gyro_bias_aided_s: float = Field(2.0, gt=0, description="the heading corrections count for the bias until this "
+                                     "long after an accepted GNSS fix [s]")
 
 
 class GraphConfig(_Model):

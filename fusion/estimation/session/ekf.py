@@ -21,8 +21,10 @@ import math
 import numpy as np
 
 from fusion.config import Config
+from fusion.core.frames import wrap_angle
 from fusion.core.geodesy import Datum
 from fusion.estimation.ekf import N_STATE
+from fusion.estimation.ekf_learn import EkfLearning
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
 from fusion.estimation.models import EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, DownFilter, chi2_gate, ekf_down
@@ -121,6 +123,7 @@ class EkfSession(SessionBase):
         self.rec_P: list[np.ndarray] = []
         self.clone_t: float | None = None
         self.reopen = GnssReopen.from_config(ec, init.t)
+        self.learn = EkfLearning(ec, sc.wheel)
 
     # ------------------------------------------------------------------------------------------- input
     def _apply(self, item: Ready) -> list[Estimate]:
@@ -167,7 +170,7 @@ class EkfSession(SessionBase):
         k = self.cur
         while self.t_now < t_to - 1e-12:
             dt = min(t_to - self.t_now, self.ec.max_dt_s)
-            self.ekf.predict(k.gyro, k.accel, dt)
+            self.ekf.predict(self.learn.gyro(k.gyro), k.accel, dt)
             self.t_now += dt
 
     def _output(self) -> list[Estimate]:
@@ -185,6 +188,16 @@ class EkfSession(SessionBase):
 
     # ------------------------------------------------------------------------------------------ update
     def _update(self, item, t: float) -> None:
+        """One update; its heading correction feeds the gyro z bias estimate (``ekf_learn``)."""
+        n, learn = len(self.updates), self.learn
+        psi0 = float(self.ekf.state()[2]) if learn.bias_on else 0.0
+        self._reopened = False
+        self._update_one(item, t)
+        if learn.bias_on and len(self.updates) > n and self.updates[-1].accepted and not self._reopened:
+            x = self.ekf.state()
+            learn.correction(t, wrap_angle(float(x[2]) - psi0), math.hypot(x[5], x[6]))
+
+    def _update_one(self, item, t: float) -> None:
         ekf, m, sc, up = self.ekf, self.models, self.models.cfg, self.updates
         if item is _NHC:
             if self.setup.body_velocity_id is None:  # the odometry's lateral row replaces it
@@ -204,6 +217,8 @@ class EkfSession(SessionBase):
             rec, note = update_gnss(ekf, self.reopen, z, float(item.sigma_h), m.lever_arm_m, self.gates["gnss"], t)
             if note:
                 self.notes.append(note)
+                self._reopened = True
+            self.learn.gnss(t, rec.accepted, float(item.speed_mps))
             if rec.accepted and sc.gnss.use_altitude and math.isfinite(item.ned[2]):
                 self.down = self.down_filter.update(t, float(item.ned[2] - m.lever_arm_m[2]), float(item.sigma_v))
                 self.fix_t.append(t)
@@ -211,7 +226,8 @@ class EkfSession(SessionBase):
             self.monitor.gnss_verdict(t, rec.accepted)
             up.append(rec)
         elif isinstance(item, WheelReady):
-            up.append(ekf.update_speed(item.speed_mps, m.wheel_sigma(item.speed_mps), self.gates["wheel"], t))
+            v, sigma = self.learn.wheel(t, item.speed_mps, m.wheel_sigma(item.speed_mps))
+            up.append(ekf.update_speed(v, sigma, self.gates["wheel"], t))
         elif isinstance(item, VoFixReady):
             up.append(ekf.update_position(np.array([item.ned[1], item.ned[0]]), item.sigma[[1, 0]],
                                           self.gates["vo_position"], t))
@@ -255,7 +271,8 @@ class EkfSession(SessionBase):
         down = ekf_down(t, np.asarray(self.fix_t), np.asarray(self.fix_down), self.down0)
         traj = Trajectory.from_doc_state("ekf", t, X, down, P, causal=True)
         note = EKF_DOWN_NOTE if self.models.cfg.gnss.use_altitude else EKF_DOWN_NOTE_OFF
-        return RunResult("ekf", {"ekf": traj}, self.updates, {"imu_steps": len(t)}, [note])
+        learnt = self.learn.note()
+        return RunResult("ekf", {"ekf": traj}, self.updates, {"imu_steps": len(t)}, [note] + ([learnt] if learnt else []))
 
 
 def _sensor(item) -> str:
