@@ -179,6 +179,9 @@ def ekf_step() -> None:
 
 def _runner_arrays(n: int, gnss_every_step: bool):
     """Synthetic input of the C++ batch runner: n IMU samples at 100 Hz, a GNSS fix at each or none."""
+    from fusion.config import EkfConfig, WheelModelConfig
+    from fusion.estimation.ekf_learn import EkfLearning
+
     rng = np.random.default_rng(0)
     t = np.arange(n) * 0.01
     f = rng.normal(0, 1, (n, 3)) + np.array([0, 0, -9.81])
@@ -194,7 +197,10 @@ def _runner_arrays(n: int, gnss_every_step: bool):
     p = {"gyro_nd": 1e-3, "accel_nd": 1e-2, "x0": np.array([0, 0, 0.3, 0.01, 0.02, 5, 3.0]), "p0_diag": np.ones(7),
          "t_init": 0.0, "k0": 0, "max_dt": 0.1, "out_dt": 0.0, "max_consecutive_rejections": 10 ** 9,
          "gate_gnss": np.inf, "gate_wheel": np.inf, "gate_nhc": np.inf, "gate_vopos": np.inf, "lever": np.zeros(3),
-         "sigma_lateral": 0.3, "sigma_rot": 0.01, "sigma_dir": 0.05, "min_baseline": 0.5}
+         "sigma_lateral": 0.3, "sigma_rot": 0.01, "sigma_dir": 0.05, "min_baseline": 0.5,
+         "reopen_consistent_fixes": 3, "reopen_sigma": 3.0, "reopen_velocity_error": 2.0, "reopen_accel_error": 0.5}
+    a["gnss_speed"] = np.full(ng, np.nan)
+    p.update(EkfLearning(EkfConfig(learn_wheel_scale=False, learn_gyro_bias=False), WheelModelConfig()).cpp_params())
     return a, p
 
 

@@ -115,9 +115,10 @@ def run_events(inputs, events: list[tuple[float, int, int]], params: dict, progr
 
     ``params``: ``gyro_nd, accel_nd, x0, p0_diag, t_init, k0, max_dt, out_dt, max_consecutive_rejections,
     gate_gnss, gate_wheel, gate_nhc, gate_vopos, lever, sigma_lateral, sigma_rot, sigma_dir, min_baseline`` and
-    ``vo_gate`` (a function of the VO measurement's degrees of freedom). Returns ``(t, X, P, updates, lockouts)``:
-    recorded times, states (N x 7), covariances (N x 7 x 7), the update records and the ``(t, count)`` of each
-    gate lock-out recovery.
+    ``vo_gate`` (a function of the VO measurement's degrees of freedom), and the ``learn_*`` parameters
+    (``EkfLearning.cpp_params``). Returns ``(t, X, P, updates, lockouts, learnt)``: recorded times, states
+    (N x 7), covariances (N x 7 x 7), the update records, the ``(t, count)`` of each gate lock-out recovery and
+    what was learnt (``(scale, its variance, pairs used, gyro z bias)``, fusion/rt/learn.hpp).
     """
     if _ekf_rt is None:
         raise ConfigError(f"ekf.backend cpp: {unavailable_reason()}")
@@ -137,8 +138,10 @@ def run_events(inputs, events: list[tuple[float, int, int]], params: dict, progr
         a["gnss_en"] = np.ascontiguousarray(g.ned[:, [1, 0]], f)
         a["gnss_sigma"] = np.ascontiguousarray(g.sigma_h, f)
         a["gnss_reason"] = _codes(g.reason, ext)
+        a["gnss_speed"] = np.ascontiguousarray(g.speed_mps, f)
     else:
         a["gnss_en"], a["gnss_sigma"], a["gnss_reason"] = np.zeros((0, 2), f), np.zeros(0, f), np.zeros(0, np.int32)
+        a["gnss_speed"] = np.zeros(0, f)
     w = inputs.wheel
     if w is not None:
         a["wheel_speed"] = np.ascontiguousarray(w.speed_mps, f)
@@ -174,4 +177,4 @@ def run_events(inputs, events: list[tuple[float, int, int]], params: dict, progr
         if progress is not None:
             progress((k - k_begin) / max(n_imu - 1 - k_begin, 1))
     t, X, P = runner.outputs()
-    return t, X.astype(float), P.astype(float), runner.records(), runner.lockouts()
+    return t, X.astype(float), P.astype(float), runner.records(), runner.lockouts(), runner.learning()

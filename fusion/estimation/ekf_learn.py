@@ -115,6 +115,17 @@ class EkfLearning:
         g[2] -= self.bias
         return g
 
+    def cpp_params(self) -> dict[str, float]:
+        """The parameters of ``fusion/rt/learn.hpp`` (``LearnParams``), as the C++ runner reads them."""
+        return {"learn_scale_on": float(self.scale_on), "learn_bias_on": float(self.bias_on),
+                "learn_sigma_w": self.sigma_w, "learn_sigma_g": self.sigma_g, "learn_q": self.q,
+                "learn_scale_sigma": math.sqrt(self.var), "learn_max_accel": self.max_accel, "learn_gate": self.gate,
+                "learn_tau": self.tau, "learn_aided_s": self.aided_s, "learn_bias_max": self.bias_max}
+
+    def set_learnt(self, scale: float, var: float, updates: int, bias: float) -> None:
+        """Take the state the C++ runner learnt (for the run note)."""
+        self.scale, self.var, self.scale_updates, self.bias = float(scale), float(var), int(updates), float(bias)
+
     def note(self) -> str:
         parts = []
         if self.scale_on:

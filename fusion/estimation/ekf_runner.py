@@ -8,7 +8,9 @@ from collections.abc import Callable
 import numpy as np
 
 from fusion.config import EkfConfig
+from fusion.core.frames import wrap_angle
 from fusion.estimation.ekf import N_STATE, UpdateRecord
+from fusion.estimation.ekf_learn import EkfLearning
 from fusion.estimation.init import initial_state
 from fusion.estimation.inputs import Inputs
 from fusion.estimation.models import EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, DownFilter, chi2_gate, ekf_down
@@ -119,12 +121,22 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
         nonlocal t_now
         while t_now < t_to - 1e-12:
             dt = min(t_to - t_now, cfg.max_dt_s)
-            ekf.predict(gyr[k], acc[k], dt)
+            ekf.predict(learn.gyro(gyr[k]), acc[k], dt)
             t_now += dt
 
     reopen = GnssReopen.from_config(cfg, init.t)
+    learn = EkfLearning(cfg, sc.wheel)
 
     def apply(kind: int, i: int, t: float) -> None:
+        """One event; an accepted update's heading correction feeds the gyro z bias estimate (``ekf_learn``)."""
+        n = len(updates)
+        psi0 = float(ekf.state()[2]) if learn.bias_on else 0.0
+        if apply_one(kind, i, t) is not False and learn.bias_on and len(updates) > n and updates[-1].accepted:
+            x = ekf.state()
+            learn.correction(t, wrap_angle(float(x[2]) - psi0), float(np.hypot(x[5], x[6])))
+
+    def apply_one(kind: int, i: int, t: float) -> bool:
+        """Apply one event; False when it was the update that re-opened the gate (not a bias correction)."""
         nonlocal clone_t
         if kind == _GNSS:
             g = inputs.gnss
@@ -133,13 +145,16 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
                 return
             z = np.array([g.ned[i, 1], g.ned[i, 0]])
             rec, note = update_gnss(ekf, reopen, z, float(g.sigma_h[i]), models.lever_arm_m, gates["gnss"], t)
+            learn.gnss(t, rec.accepted, float(g.speed_mps[i]))
+            updates.append(rec)
             if note:
                 notes.append(note)
-            updates.append(rec)
+                return False
         elif kind == _WHEEL:
             w = inputs.wheel
             v = float(w.speed_mps[i])
-            updates.append(ekf.update_speed(v, models.wheel_sigma(v), gates["wheel"], t))
+            v, sigma = learn.wheel(t, v, models.wheel_sigma(v))
+            updates.append(ekf.update_speed(v, sigma, gates["wheel"], t))
         elif kind == _NHC:
             updates.append(ekf.update_lateral(sc.nonholonomic.sigma_lateral_mps, gates["nhc"], t))
         elif kind == _VOPOS:
@@ -170,7 +185,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     n_imu = len(ts)
     report_every = max(1, (n_imu - k0) // 200)
     if backend == "cpp" and batch:  # the same loop in C++, one call per progress step
-        rec_t, rec_x, rec_P, cpp_updates, lockouts = run_events(inputs, events, dict(
+        rec_t, rec_x, rec_P, cpp_updates, lockouts, learnt_cpp = run_events(inputs, events, dict(
             gyro_nd=gyro_nd, accel_nd=accel_nd, x0=x0, p0_diag=p0_diag, t_init=init.t, k0=k0,
             max_dt=cfg.max_dt_s, out_dt=out_dt, max_consecutive_rejections=cfg.max_consecutive_rejections,
             reopen_consistent_fixes=cfg.reopen_consistent_fixes, reopen_sigma=cfg.reopen_sigma,
@@ -178,9 +193,10 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
             gate_gnss=gates["gnss"], gate_wheel=gates["wheel"], gate_nhc=gates["nhc"], gate_vopos=gates["vo_position"],
             lever=models.lever_arm_m, sigma_lateral=sc.nonholonomic.sigma_lateral_mps, sigma_rot=sigma_rot,
             sigma_dir=sigma_dir, min_baseline=sc.vo.min_baseline_m,
-            vo_gate=lambda dof: chi2_gate(sc.vo.gate_probability, dof)), progress, dtype)
+            vo_gate=lambda dof: chi2_gate(sc.vo.gate_probability, dof), **learn.cpp_params()), progress, dtype)
         updates += cpp_updates
         notes += [lockout_note(t, c) for t, c in lockouts]
+        learn.set_learnt(*learnt_cpp)
         n_imu = 0  # the loop below has nothing left to do
     for k in range(max(k0, 0), n_imu - 1):
         t_next = ts[k + 1]
@@ -212,9 +228,10 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
                              else np.nan for t, j in zip(fix_t, i)])
     traj = Trajectory.from_doc_state("ekf", t_arr, X, ekf_down(t_arr, fix_t, fix_down, down), np.asarray(rec_P),
                                      causal=True)
+    learnt = [learn.note()] if learn.note() else []
     wall = time.perf_counter() - wall0
     span = float(ts[-1] - init.t)
     return RunResult("ekf", {"ekf": traj}, updates,
                      {"wall_s": wall, "data_s": span, "realtime_factor": span / wall if wall > 0 else float("inf"),
                       "imu_steps": n_imu - 1 - max(k0, 0)},
-                     notes + [EKF_DOWN_NOTE if sc.gnss.use_altitude else EKF_DOWN_NOTE_OFF], init.how)
+                     notes + [EKF_DOWN_NOTE if sc.gnss.use_altitude else EKF_DOWN_NOTE_OFF] + learnt, init.how)

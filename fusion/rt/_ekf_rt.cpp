@@ -191,6 +191,7 @@ struct PyRunner {
     in.gnss_en = arr<T>(a, "gnss_en", n_g, 2);
     in.gnss_sigma = arr<T>(a, "gnss_sigma", n_g, 1);
     in.gnss_reason = arr<std::int32_t>(a, "gnss_reason", n_g, 1);
+    in.gnss_speed = arr<T>(a, "gnss_speed", n_g, 1);
     in.wheel_speed = arr<T>(a, "wheel_speed", n_w, 1);
     in.wheel_sigma = arr<T>(a, "wheel_sigma", n_w, 1);
     in.vopos_en = arr<T>(a, "vopos_en", n_vp, 2);
@@ -248,6 +249,17 @@ struct PyRunner {
     rp.sigma_rot = static_cast<T>(num("sigma_rot"));
     rp.sigma_dir = static_cast<T>(num("sigma_dir"));
     rp.min_baseline = static_cast<T>(num("min_baseline"));
+    rp.learn.scale_on = num("learn_scale_on") != 0.0;
+    rp.learn.bias_on = num("learn_bias_on") != 0.0;
+    rp.learn.sigma_w = num("learn_sigma_w");
+    rp.learn.sigma_g = num("learn_sigma_g");
+    rp.learn.q = num("learn_q");
+    rp.learn.scale_sigma = num("learn_scale_sigma");
+    rp.learn.max_accel = num("learn_max_accel");
+    rp.learn.gate = num("learn_gate");
+    rp.learn.tau = num("learn_tau");
+    rp.learn.aided_s = num("learn_aided_s");
+    rp.learn.bias_max = num("learn_bias_max");
     runner = std::make_unique<Runner<T>>(in, rp);
   }
 };
@@ -279,6 +291,10 @@ void bind_runner(nb::module_& m, const char* name) {
         for (const auto& lo : r.runner->lockouts()) out.append(nb::make_tuple(lo.first, lo.second));
         return out;
       }, "(t, fixes refused in a row) of each gate lock-out recovery")
+      .def("learning", [](const R& r) {
+        const EkfLearning& l = r.runner->learning();
+        return nb::make_tuple(l.scale(), l.scale_var(), l.scale_updates(), l.bias());
+      }, "(wheel-speed scale, its variance, GNSS speed pairs used, gyro z bias [rad/s]) learnt so far (learn.hpp)")
       .def("state", [](const R& r) { return to_numpy(r.runner->ekf().x(), {N_STATE}); });
 }
 

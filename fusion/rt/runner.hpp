@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "ekf.hpp"
+#include "learn.hpp"
 #include "reopen.hpp"
 
 namespace fusion_rt {
@@ -31,6 +32,7 @@ struct RunnerInputs {
   const T* gnss_en = nullptr;
   const T* gnss_sigma = nullptr;
   const std::int32_t* gnss_reason = nullptr;
+  const T* gnss_speed = nullptr;  // horizontal speed (NaN = none): the wheel-scale learning (learn.hpp)
   // wheel: speed and its sigma per sample
   const T* wheel_speed = nullptr;
   const T* wheel_sigma = nullptr;
@@ -63,6 +65,7 @@ struct RunnerParams {
   T gate_gnss, gate_wheel, gate_nhc, gate_vopos;
   std::array<T, 3> lever;
   T sigma_lateral, sigma_rot, sigma_dir, min_baseline;
+  LearnParams learn;  // the wheel-speed scale and gyro z bias (learn.hpp)
 };
 
 template <typename T>
@@ -72,6 +75,7 @@ class Runner {
     ekf_.initialization(p.x0.data(), p.p0_diag.data());
     t_now_ = p.t_init;
     k_ = p.k0 > 0 ? p.k0 : 0;
+    learn_ = EkfLearning(p.learn);
     reopen_ = GnssReopen<T>(p.max_consecutive_rejections, p.reopen_consistent_fixes, p.reopen_sigma,
                             p.reopen_velocity_error, p.reopen_accel_error, p.t_init);
     const std::int64_t steps = in.n_imu > k_ ? in.n_imu - k_ : 1;
@@ -111,6 +115,7 @@ class Runner {
   std::int64_t k() const { return k_; }
   std::int64_t k_begin() const { return p_.k0 > 0 ? p_.k0 : 0; }
   const EkfSensorFusion<T>& ekf() const { return ekf_; }
+  const EkfLearning& learning() const { return learn_; }
   const std::vector<double>& out_t() const { return out_t_; }
   const std::vector<T>& out_x() const { return out_x_; }
   const std::vector<T>& out_P() const { return out_P_; }
@@ -122,14 +127,30 @@ class Runner {
   void advance(double t_to, std::int64_t k) {
     while (t_now_ < t_to - 1e-12) {
       const double dt = (t_to - t_now_) < p_.max_dt ? (t_to - t_now_) : p_.max_dt;
-      ekf_.predict(in_.gyro + 3 * k, in_.accel + 3 * k, static_cast<T>(dt));
+      const T* g = in_.gyro + 3 * k;
+      const double b = learn_.bias();
+      const T gyro[3] = {g[0], g[1], b == 0.0 ? g[2] : static_cast<T>(static_cast<double>(g[2]) - b)};
+      ekf_.predict(gyro, in_.accel + 3 * k, static_cast<T>(dt));
       t_now_ += dt;
     }
   }
 
   void push(const UpdateRecord<T>& r) { records_.push_back(r); }
 
+  // one event; an accepted update's heading correction feeds the gyro z bias estimate (learn.hpp)
   void apply(std::int32_t kind, std::int32_t i, double t) {
+    const std::size_t n = records_.size();
+    const double psi0 = learn_.bias_on() ? static_cast<double>(ekf_.x()[PSI]) : 0.0;
+    reopened_ = false;
+    apply_one(kind, i, t);
+    if (learn_.bias_on() && records_.size() > n && records_.back().accepted && !reopened_) {
+      const T* x = ekf_.x();
+      learn_.correction(t, wrap_angle<double>(static_cast<double>(x[PSI]) - psi0),
+                        std::hypot(static_cast<double>(x[VE]), static_cast<double>(x[VN])));
+    }
+  }
+
+  void apply_one(std::int32_t kind, std::int32_t i, double t) {
     switch (kind) {
       case EV_GNSS: {
         if (in_.gnss_reason[i] != 0) {
@@ -155,16 +176,21 @@ class Runner {
             ekf_.inflate(5, 7, vv);
             gate = std::numeric_limits<T>::infinity();
             lockouts_.emplace_back(t, reopen_.rejected());
+            reopened_ = true;
           }
         }
         const UpdateRecord<T> rec = ekf_.update_gnss(z, sigma, p_.lever.data(), gate, t);
         reopen_.result(t, rec.accepted, y[0], y[1], sigma);
+        learn_.gnss(t, rec.accepted, static_cast<double>(in_.gnss_speed[i]));
         push(rec);
         return;
       }
-      case EV_WHEEL:
-        push(ekf_.update_speed(in_.wheel_speed[i], in_.wheel_sigma[i], p_.gate_wheel, t));
+      case EV_WHEEL: {
+        double v, sigma;
+        learn_.wheel(t, static_cast<double>(in_.wheel_speed[i]), static_cast<double>(in_.wheel_sigma[i]), v, sigma);
+        push(ekf_.update_speed(static_cast<T>(v), static_cast<T>(sigma), p_.gate_wheel, t));
         return;
+      }
       case EV_NHC:
         push(ekf_.update_lateral(p_.sigma_lateral, p_.gate_nhc, t));
         return;
@@ -203,7 +229,8 @@ class Runner {
   RunnerParams<T> p_;
   EkfSensorFusion<T> ekf_;
   double t_now_ = 0.0, last_out_ = -std::numeric_limits<double>::infinity(), clone_t_ = 0.0;
-  bool has_clone_t_ = false;
+  bool has_clone_t_ = false, reopened_ = false;
+  EkfLearning learn_;
   std::int64_t k_ = 0, e_ = 0;
   GnssReopen<T> reopen_;
   std::vector<double> out_t_;
