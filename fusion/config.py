@@ -339,7 +339,8 @@ class EkfConfig(_Model):
     gyro_bias_tau_s: float = Field(10.0, gt=0, description="time constant of the gyro z bias estimate (an "
                                    "integral of the heading corrections divided by this) [s]")
     gyro_bias_aided_s: float = Field(2.0, gt=0, description="the heading corrections count for the bias until this "
-                                     "long after an accepted GNSS fix [s]")
+                                     "long after an accepted GNSS fix that came within this long of the one before "
+                                     "(sparser fixes teach nothing) [s]")
 
 
 class GraphConfig(_Model):

@@ -1706,6 +1706,7 @@ def faults() -> None:
     dur = float(os.environ.get("FAULTS_DURATION_S", "600"))
     t0 = 0.5 * dur
     only = os.environ.get("FAULTS_ONLY", "")
+    estimators = os.environ.get("FAULTS_ESTIMATORS", "ekf,isam2").split(",")  # e.g. ekf: the EKF rows only
     cfg = Config()
     ref: dict[str, float] = {}
     print(f"  urban loop {dur:g} s, seed 3, faults at {t0:g} s; ATE = SE(3)-aligned RMSE; max z = largest horizontal "
@@ -1715,7 +1716,7 @@ def faults() -> None:
             continue
         ds, _ = simulate(load_scenario("urban-loop", {"duration_s": dur, "faults": faults}), 3)
         gt = ds.recording.ground_truth
-        for est in ("ekf", "isam2"):
+        for est in estimators:
             r = run_dataset(ds, est, cfg, ablation=Ablation(**ab))
             ates = {k: v["ate"]["rmse"] for k, v in r.metrics.items()}
             errs = _truth_errors(r, gt)
@@ -1748,7 +1749,7 @@ def faults() -> None:
         gt = ds.recording.ground_truth
         imu0 = float(ds.recording.first("imu").stamp_s[0])
         for a in (20.0, 30.0):
-            for est in ("ekf", "isam2"):
+            for est in estimators:
                 r = run_dataset(ds, est, cfg, ablation=Ablation(gnss_outages=((a, a + 20.0),)))
                 for key, (t, e, _) in _truth_errors(r, gt).items():
                     if key == "smoothed":

@@ -20,7 +20,9 @@ with GNSS cut 20-40 s: 3.0 m along and 2.8 m across at the end of the cut (330 m
   remaining uncertainty in place of the prior's.
 - **Gyro z bias** (``ekf.learn_gyro_bias``): the heading the updates have to add, while GNSS holds the
   heading, is what the gyro's bias took away. Each accepted update (GNSS, wheel, non-holonomic, ...) within
-  ``ekf.gyro_bias_aided_s`` of an accepted fix, at a speed of at least ``LEARN_MIN_SPEED_MPS`` (the heading is
+  ``ekf.gyro_bias_aided_s`` of an accepted fix that itself came within ``ekf.gyro_bias_aided_s`` of the one before
+  (the heading held continuously: after a longer gap the correction at a fix mixes the bias with everything
+  else that drifted over the gap; KITTI 00 with 1 fix in 10 s learns nothing), at a speed of at least ``LEARN_MIN_SPEED_MPS`` (the heading is
   observable from GNSS only when moving), moves the estimate by ``-dpsi / ekf.gyro_bias_tau_s`` (an integral
   term, a first-order response of that time constant to a constant bias), kept within ``3 x
   ekf.residual_gyro_bias_radps`` (the EKF's own model of the bias). The update that re-opens the gate after a
@@ -58,6 +60,7 @@ class EkfLearning:
         self.t_var = math.nan  # time of the scale variance
         self.bias = 0.0
         self.aided_until = -math.inf
+        self._last_fix = -math.inf  # the last accepted fix
         self._prev = (math.nan, math.nan)  # (t, speed) of the last accepted fix with a speed
         self._pair = (math.nan, math.nan)  # (t, speed) of a steady fix not yet paired
         self.scale_updates = 0
@@ -67,7 +70,9 @@ class EkfLearning:
         """A GNSS fix was accepted (or refused) by the EKF; ``speed`` its horizontal speed (NaN = none)."""
         if not accepted:
             return
-        self.aided_until = t + self.aided_s
+        if t - self._last_fix <= self.aided_s:  # fixes held the heading continuously since the last one
+            self.aided_until = t + self.aided_s
+        self._last_fix = t
         if not math.isfinite(speed):
             return
         tp, vp = self._prev

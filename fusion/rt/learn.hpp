@@ -38,7 +38,8 @@ class EkfLearning {
   // a GNSS fix was accepted (or refused) by the EKF; speed its horizontal speed (NaN = none)
   void gnss(double t, bool accepted, double speed) {
     if (!accepted) return;
-    aided_until_ = t + p_.aided_s;
+    if (t - last_fix_ <= p_.aided_s) aided_until_ = t + p_.aided_s;  // the heading held continuously
+    last_fix_ = t;
     if (!std::isfinite(speed)) return;
     const double dt = t - prev_t_;
     const bool steady = dt > 0.0 && dt <= LEARN_STEADY_MAX_GAP_S && std::fabs(speed - prev_v_) <= p_.max_accel * dt;
@@ -85,6 +86,7 @@ class EkfLearning {
   LearnParams p_{};
   double scale_ = 1.0, var_ = 0.0, t_var_ = kNaN, bias_ = 0.0;
   double aided_until_ = -std::numeric_limits<double>::infinity();
+  double last_fix_ = -std::numeric_limits<double>::infinity();
   double prev_t_ = kNaN, prev_v_ = kNaN, pair_t_ = kNaN, pair_v_ = kNaN;
   long updates_ = 0;
 };

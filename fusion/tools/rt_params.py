@@ -20,6 +20,7 @@ from fusion.errors import ConfigError, FusionError
 
 def params_text(dataset_dir: Path, config: Path | None = None) -> str:
     from fusion.config import load_config
+    from fusion.estimation.ekf_learn import EkfLearning
     from fusion.estimation.ekf_runner import NHC_GATE_PROBABILITY, initial_doc_state, noise_densities
     from fusion.estimation.init import initial_state
     from fusion.estimation.inputs import prepare_inputs
@@ -57,6 +58,8 @@ def params_text(dataset_dir: Path, config: Path | None = None) -> str:
         "nhc_enabled": int(sc.nonholonomic.enabled), "nhc_rate_hz": sc.nonholonomic.rate_hz,
         "nhc_sigma": sc.nonholonomic.sigma_lateral_mps, "nhc_gate": chi2_gate(NHC_GATE_PROBABILITY, 1),
     }
+    learn = EkfLearning(cfg.ekf, sc.wheel).cpp_params()  # the gyro z bias (the example has no wheel speed)
+    vals.update({k: learn[k] for k in ("learn_bias_on", "learn_tau", "learn_aided_s", "learn_bias_max")})
 
     def fmt(v) -> str:
         if isinstance(v, Path):

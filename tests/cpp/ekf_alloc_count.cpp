@@ -106,7 +106,7 @@ int main() {
   }
   std::vector<double> ev_t;
   std::vector<std::int32_t> ev_kind, ev_index;
-  std::vector<double> gnss_en, gnss_sigma;
+  std::vector<double> gnss_en, gnss_sigma, gnss_speed;
   std::vector<std::int32_t> gnss_reason;
   for (int i = 0; i < 49; ++i) {
     ev_t.push_back(0.5 + i);
@@ -115,6 +115,7 @@ int main() {
     gnss_en.push_back(1.0 + 5 * i);
     gnss_en.push_back(2.0 + 8 * i);
     gnss_sigma.push_back(0.5);
+    gnss_speed.push_back(9.4);
     gnss_reason.push_back(i % 7 == 3 ? REASON_EXTERNAL : 0);
     ev_t.push_back(0.5 + i);
     ev_kind.push_back(EV_NHC);
@@ -124,12 +125,14 @@ int main() {
   in.imu_t = t.data(), in.gyro = gy.data(), in.accel = ac.data(), in.n_imu = n;
   in.ev_t = ev_t.data(), in.ev_kind = ev_kind.data(), in.ev_index = ev_index.data(), in.n_ev = (std::int64_t)ev_t.size();
   in.gnss_en = gnss_en.data(), in.gnss_sigma = gnss_sigma.data(), in.gnss_reason = gnss_reason.data();
+  in.gnss_speed = gnss_speed.data();
   RunnerParams<double> p{};
   p.gyro_nd = 0.017, p.accel_nd = 0.9;
   for (int i = 0; i < 7; ++i) p.x0[i] = x0[i], p.p0_diag[i] = p0[i];
   p.t_init = 0.0, p.k0 = 0, p.max_dt = 0.1, p.out_dt = 0.0, p.max_consecutive_rejections = 10;
   p.reopen_consistent_fixes = 3, p.reopen_sigma = 3.0, p.reopen_velocity_error = 2.0, p.reopen_accel_error = 0.5;
   p.gate_gnss = 18.4, p.gate_wheel = 10, p.gate_nhc = 15, p.gate_vopos = 18.4, p.sigma_lateral = 0.3;
+  p.learn.scale_on = p.learn.bias_on = true, p.learn.scale_sigma = 0.02, p.learn.gate = 15;  // learn.hpp too
   Runner<double> r(in, p);
   const long b0 = g_allocs.load();
   bool done = false;

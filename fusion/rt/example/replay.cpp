@@ -20,6 +20,7 @@
 #include <vector>
 
 #include "../ekf_c.h"
+#include "../learn.hpp"
 #include "../reopen.hpp"
 
 namespace {
@@ -145,6 +146,13 @@ int main(int argc, char** argv) {
                                        P.num("reopen_sigma"), P.num("reopen_velocity_error"),
                                        P.num("reopen_accel_error"), P.num("t_init"));
   const auto lever = P.nums("lever", 3), x0 = P.nums("x0", 7), p0 = P.nums("p0_diag", 7);
+  // the gyro z bias learnt from the heading corrections (fusion/rt/learn.hpp; no wheel speed here, so no scale)
+  fusion_rt::LearnParams lp;
+  lp.bias_on = P.num("learn_bias_on") != 0.0;
+  lp.tau = P.num("learn_tau");
+  lp.aided_s = P.num("learn_aided_s");
+  lp.bias_max = P.num("learn_bias_max");
+  fusion_rt::EkfLearning learn(lp);
   const bool nhc = P.num("nhc_enabled") != 0.0;
   const double nhc_step = 1.0 / P.num("nhc_rate_hz"), nhc_sigma = P.num("nhc_sigma"), nhc_gate = P.num("nhc_gate");
 
@@ -175,7 +183,8 @@ int main(int argc, char** argv) {
   auto advance = [&](double t_to) {
     while (t_now < t_to - 1e-12) {
       const double dt = std::min(t_to - t_now, max_dt);
-      fusion_ekf_predict(f, gyro, acc, dt);
+      const double g[3] = {gyro[0], gyro[1], learn.bias() == 0.0 ? gyro[2] : gyro[2] - learn.bias()};
+      fusion_ekf_predict(f, g, acc, dt);
       t_now += dt;
     }
   };
@@ -185,15 +194,23 @@ int main(int argc, char** argv) {
     const double t_next = imu[k + 1][0];
     for (; e < ev.size() && ev[e].t <= t_next; ++e) {
       advance(ev[e].t);
+      fusion_ekf_state(f, x);
+      const double psi0 = x[2];
+      // an accepted update's heading correction feeds the gyro z bias (not the update that re-opens the gate)
+      auto learn_from = [&](const fusion_ekf_record& r, bool reopened) {
+        if (!learn.bias_on() || r.accepted == 0 || reopened) return;
+        fusion_ekf_state(f, x);
+        learn.correction(ev[e].t, fusion_ekf_wrap_angle(x[2] - psi0), std::hypot(x[5], x[6]));
+      };
       if (ev[e].kind == 2) {
-        fusion_ekf_update_lateral(f, nhc_sigma, nhc_gate, ev[e].t);
+        learn_from(fusion_ekf_update_lateral(f, nhc_sigma, nhc_gate, ev[e].t), false);
         continue;
       }
       const auto& g = gnss[ev[e].i];
       double z[2];
       geodetic_to_en(g[1], g[2], g[3], datum, z);
       double gate = gate_gnss;
-      fusion_ekf_state(f, x);
+      bool reopened = false;
       const double y[2] = {z[0] - x[0], z[1] - x[1]};
       if (reopen.locked_out()) {
         double Pc[49];
@@ -206,12 +223,15 @@ int main(int argc, char** argv) {
           fusion_ekf_inflate(f, 0, 2, vp);
           fusion_ekf_inflate(f, 5, 7, vv);
           gate = std::numeric_limits<double>::infinity();
+          reopened = true;
           std::fprintf(stderr, "t=%.2f: %d GNSS fixes refused in a row, covariance re-opened\n", ev[e].t,
                        reopen.rejected());
         }
       }
       const fusion_ekf_record r = fusion_ekf_update_gnss(f, z, sigma_h, lever.data(), gate, ev[e].t);
       reopen.result(ev[e].t, r.accepted != 0, y[0], y[1], sigma_h);
+      learn.gnss(ev[e].t, r.accepted != 0, std::numeric_limits<double>::quiet_NaN());
+      learn_from(r, reopened);
     }
     advance(t_next);
     fusion_ekf_state(f, x);
