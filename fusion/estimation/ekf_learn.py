@@ -23,7 +23,10 @@ with GNSS cut 20-40 s: 3.0 m along and 2.8 m across at the end of the cut (330 m
   ``ekf.gyro_bias_aided_s`` of an accepted fix that itself came within ``ekf.gyro_bias_aided_s`` of the one before
   (the heading held continuously: after a longer gap the correction at a fix mixes the bias with everything
   else that drifted over the gap; KITTI 00 with 1 fix in 10 s learns nothing), at a speed of at least ``LEARN_MIN_SPEED_MPS`` (the heading is
-  observable from GNSS only when moving), moves the estimate by ``-dpsi / ekf.gyro_bias_tau_s`` (an integral
+  observable from GNSS only when moving) and a body z rate of at most ``BIAS_MAX_YAW_RATE_RADPS`` (in a turn
+  the corrections carry other model errors: the non-holonomic constraint at an IMU off the rear axle, the
+  gyro's scale factor; on a simulated urban loop, learning in the turns too gave -2.0 mrad/s for a 0.3 mrad/s
+  bias), moves the estimate by ``-dpsi / ekf.gyro_bias_tau_s`` (an integral
   term, a first-order response of that time constant to a constant bias), kept within ``3 x
   ekf.residual_gyro_bias_radps`` (the EKF's own model of the bias). The update that re-opens the gate after a
   lock-out is not counted (its correction is the lock-out's, not the bias's). The estimate is subtracted from
@@ -42,6 +45,7 @@ from fusion.estimation.models import chi2_gate
 PAIR_MAX_S = 0.2  # the GNSS fix paired with a wheel sample is at most this much older [s]
 STEADY_MAX_GAP_S = 1.0  # the steadiness of the GNSS speed is judged from fixes at most this far apart [s]
 LEARN_MIN_SPEED_MPS = 2.0  # neither estimate learns below this speed [m/s]
+BIAS_MAX_YAW_RATE_RADPS = 0.02  # the gyro z bias learns only when turning slower than this (1.1 deg/s) [rad/s]
 
 
 class EkfLearning:
@@ -106,9 +110,11 @@ class EkfLearning:
         return self.scale * v, math.hypot(self.sigma_w, math.sqrt(self.var) * self.scale * av)
 
     # ----------------------------------------------------------------------------------- gyro z bias
-    def correction(self, t: float, dpsi: float, speed: float) -> None:
-        """An accepted update moved the heading by ``dpsi`` [rad] at ``t``; ``speed`` the filter's horizontal speed."""
-        if self.bias_on and t <= self.aided_until and speed >= LEARN_MIN_SPEED_MPS:
+    def correction(self, t: float, dpsi: float, speed: float, yaw_rate: float) -> None:
+        """An accepted update moved the heading by ``dpsi`` [rad] at ``t``; ``speed`` the filter's horizontal speed,
+        ``yaw_rate`` the body z rate measured [rad/s]."""
+        if self.bias_on and t <= self.aided_until and speed >= LEARN_MIN_SPEED_MPS \
+                and abs(yaw_rate) <= BIAS_MAX_YAW_RATE_RADPS:
             b = self.bias - dpsi / self.tau
             self.bias = min(max(b, -self.bias_max), self.bias_max)
 

@@ -127,13 +127,13 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
     reopen = GnssReopen.from_config(cfg, init.t)
     learn = EkfLearning(cfg, sc.wheel)
 
-    def apply(kind: int, i: int, t: float) -> None:
+    def apply(kind: int, i: int, t: float, k: int) -> None:
         """One event; an accepted update's heading correction feeds the gyro z bias estimate (``ekf_learn``)."""
         n = len(updates)
         psi0 = float(ekf.state()[2]) if learn.bias_on else 0.0
         if apply_one(kind, i, t) is not False and learn.bias_on and len(updates) > n and updates[-1].accepted:
             x = ekf.state()
-            learn.correction(t, wrap_angle(float(x[2]) - psi0), float(np.hypot(x[5], x[6])))
+            learn.correction(t, wrap_angle(float(x[2]) - psi0), float(np.hypot(x[5], x[6])), float(gyr[k][2]))
 
     def apply_one(kind: int, i: int, t: float) -> bool:
         """Apply one event; False when it was the update that re-opened the gate (not a bias correction)."""
@@ -203,7 +203,7 @@ def run_ekf(inputs: Inputs, cfg: EkfConfig, progress: Callable[[float], None] | 
         while e < n_ev and events[e][0] <= t_next:
             t_ev, kind, i = events[e]
             advance(t_ev, k)
-            apply(kind, i, t_ev)
+            apply(kind, i, t_ev, k)
             e += 1
         advance(t_next, k)
         if t_now - last_out >= out_dt - 1e-9:

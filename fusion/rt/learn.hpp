@@ -13,6 +13,7 @@ namespace fusion_rt {
 constexpr double LEARN_PAIR_MAX_S = 0.2;        // ekf_learn.PAIR_MAX_S
 constexpr double LEARN_STEADY_MAX_GAP_S = 1.0;  // ekf_learn.STEADY_MAX_GAP_S
 constexpr double LEARN_MIN_SPEED_MPS = 2.0;     // ekf_learn.LEARN_MIN_SPEED_MPS
+constexpr double BIAS_MAX_YAW_RATE_RADPS = 0.02;  // ekf_learn.BIAS_MAX_YAW_RATE_RADPS
 
 struct LearnParams {
   bool scale_on = false, bias_on = false;
@@ -75,9 +76,10 @@ class EkfLearning {
     sigma_out = std::hypot(p_.sigma_w, std::sqrt(var_) * scale_ * av);
   }
 
-  // an accepted update moved the heading by dpsi [rad] at t; speed the filter's horizontal speed
-  void correction(double t, double dpsi, double speed) {
-    if (p_.bias_on && t <= aided_until_ && speed >= LEARN_MIN_SPEED_MPS)
+  // an accepted update moved the heading by dpsi [rad] at t; speed the filter's horizontal speed, yaw_rate the
+  // body z rate measured [rad/s]
+  void correction(double t, double dpsi, double speed, double yaw_rate) {
+    if (p_.bias_on && t <= aided_until_ && speed >= LEARN_MIN_SPEED_MPS && std::fabs(yaw_rate) <= BIAS_MAX_YAW_RATE_RADPS)
       bias_ = std::min(std::max(bias_ - dpsi / p_.tau, -p_.bias_max), p_.bias_max);
   }
 

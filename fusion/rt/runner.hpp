@@ -146,7 +146,8 @@ class Runner {
     if (learn_.bias_on() && records_.size() > n && records_.back().accepted && !reopened_) {
       const T* x = ekf_.x();
       learn_.correction(t, wrap_angle<double>(static_cast<double>(x[PSI]) - psi0),
-                        std::hypot(static_cast<double>(x[VE]), static_cast<double>(x[VN])));
+                        std::hypot(static_cast<double>(x[VE]), static_cast<double>(x[VN])),
+                        static_cast<double>(in_.gyro[3 * k_ + 2]));
     }
   }
 

@@ -200,7 +200,7 @@ int main(int argc, char** argv) {
       auto learn_from = [&](const fusion_ekf_record& r, bool reopened) {
         if (!learn.bias_on() || r.accepted == 0 || reopened) return;
         fusion_ekf_state(f, x);
-        learn.correction(ev[e].t, fusion_ekf_wrap_angle(x[2] - psi0), std::hypot(x[5], x[6]));
+        learn.correction(ev[e].t, fusion_ekf_wrap_angle(x[2] - psi0), std::hypot(x[5], x[6]), gyro[2]);
       };
       if (ev[e].kind == 2) {
         learn_from(fusion_ekf_update_lateral(f, nhc_sigma, nhc_gate, ev[e].t), false);
