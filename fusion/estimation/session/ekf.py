@@ -195,7 +195,7 @@ class EkfSession(SessionBase):
         self._update_one(item, t)
         if learn.bias_on and len(self.updates) > n and self.updates[-1].accepted and not self._reopened:
             x = self.ekf.state()
-            learn.correction(t, wrap_angle(float(x[2]) - psi0), math.hypot(x[5], x[6]))
+            learn.correction(t, wrap_angle(float(x[2]) - psi0), math.hypot(x[5], x[6]), float(self.cur.gyro[2]))
 
     def _update_one(self, item, t: float) -> None:
         ekf, m, sc, up = self.ekf, self.models, self.models.cfg, self.updates
