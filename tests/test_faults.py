@@ -196,8 +196,9 @@ def test_validate_names_an_accelerometer_declared_in_g_but_logged_in_m_s2(tmp_pa
 @pytest.mark.realdata
 def test_comma2k19_with_gnss_cut_for_20_s():
     """comma2k19 Example_1 with GNSS cut 20-40 s: the causal estimates' horizontal drift over the cut (the error
-    at its end minus at its start, against comma's reference): isam2-filtered within 2 m, the EKF within 5 m
-    (docs/faults.md)."""
+    at its end minus at its start, against comma's reference): isam2-filtered and the EKF within 2 m, the issue's
+    goal (docs/faults.md; measured 0.61 m and 0.38 m, the EKF with its learnt wheel-speed scale and gyro z bias,
+    4.15 m without)."""
     from fusion.tools.convert import convert
 
     from conftest import shared
@@ -205,7 +206,7 @@ def test_comma2k19_with_gnss_cut_for_20_s():
     ds, _ = convert("comma2k19", shared("comma2k19_example1"))
     gt = ds.recording.ground_truth
     t_imu = float(ds.recording.first("imu").stamp_s[0])
-    bounds = {"ekf": 5.0, "filtered": 2.0}
+    bounds = {"ekf": 2.0, "filtered": 2.0}
     for est in ESTIMATORS:
         r = run_dataset(ds, est, Config(), ablation=Ablation(gnss_outages=((20.0, 40.0),)))
         for key, tr in r.trajectories.items():
