@@ -335,7 +335,9 @@ class EkfConfig(_Model):
                                               "this fast since the previous fix (the sensors' latencies are unknown: "
                                               "a pair taken while accelerating is biased) [m/s^2]")
     learn_gyro_bias: bool = Field(True, description="learn the gyro z bias from the heading corrections of the "
-                                  "updates while GNSS is accepted, and remove it from the body z rate [-]")
+                                  "updates while GNSS fixes are accepted (driving straight, above 2 m/s) and remove "
+                                  "it from the body z rate; kept within 3 x residual_gyro_bias_radps "
+                                  "(fusion/estimation/ekf_learn.py) [-]")
     gyro_bias_tau_s: float = Field(10.0, gt=0, description="time constant of the gyro z bias estimate (an "
                                    "integral of the heading corrections divided by this) [s]")
     gyro_bias_aided_s: float = Field(2.0, gt=0, description="the heading corrections count for the bias until this "
