@@ -338,8 +338,9 @@ class EkfConfig(_Model):
                                   "updates while GNSS fixes are accepted (driving straight, above 2 m/s) and remove "
                                   "it from the body z rate; kept within 3 x residual_gyro_bias_radps "
                                   "(fusion/estimation/ekf_learn.py) [-]")
-    gyro_bias_tau_s: float = Field(10.0, gt=0, description="time constant of the gyro z bias estimate (an "
-                                   "integral of the heading corrections divided by this) [s]")
+    gyro_bias_tau_s: float = Field(10.0, gt=0, description="the gyro z bias learns once the fixes have held the "
+                                   "heading this long (the heading converges first); then each heading correction "
+                                   "moves it by -correction / (the time held, at most residual_bias_tau_s) [s]")
     gyro_bias_aided_s: float = Field(2.0, gt=0, description="the heading corrections count for the bias until this "
                                      "long after an accepted GNSS fix that came within this long of the one before "
                                      "(sparser fixes teach nothing) [s]")

@@ -22,12 +22,17 @@ with GNSS cut 20-40 s: 3.0 m along and 2.8 m across at the end of the cut (330 m
   heading, is what the gyro's bias took away. Each accepted update (GNSS, wheel, non-holonomic, ...) within
   ``ekf.gyro_bias_aided_s`` of an accepted fix that itself came within ``ekf.gyro_bias_aided_s`` of the one before
   (the heading held continuously: after a longer gap the correction at a fix mixes the bias with everything
-  else that drifted over the gap; KITTI 00 with 1 fix in 10 s learns nothing), at a speed of at least ``LEARN_MIN_SPEED_MPS`` (the heading is
+  else that drifted over the gap; KITTI 00 with 1 fix in 10 s learns nothing), once that stretch of fixes
+  has lasted ``ekf.gyro_bias_tau_s`` (its first corrections are the heading converging from its prior, or from
+  an outage's drift, not the bias: on a simulated urban loop they swung the estimate to the 3 mrad/s limit),
+  at a speed of at least ``LEARN_MIN_SPEED_MPS`` (the heading is
   observable from GNSS only when moving) and a body z rate of at most ``BIAS_MAX_YAW_RATE_RADPS`` (in a turn
   the corrections carry other model errors: the non-holonomic constraint at an IMU off the rear axle, the
   gyro's scale factor; on a simulated urban loop, learning in the turns too gave -2.0 mrad/s for a 0.3 mrad/s
-  bias), moves the estimate by ``-dpsi / ekf.gyro_bias_tau_s`` (an integral
-  term, a first-order response of that time constant to a constant bias), kept within ``3 x
+  bias), moves the estimate by ``-dpsi / T`` with ``T`` the time the fixes have held the heading, at most
+  ``ekf.residual_bias_tau_s`` (a running mean of the corrections' rate, a Robbins-Monro step: the heading's
+  noise averages out as ``T`` grows, and corrections older than the bias's correlation time are forgotten;
+  with ``T`` fixed at 10 s the estimate swung by +-1 mrad/s on a simulated highway), kept within ``3 x
   ekf.residual_gyro_bias_radps`` (the EKF's own model of the bias). The update that re-opens the gate after a
   lock-out is not counted (its correction is the lock-out's, not the bias's). The estimate is subtracted from
   the body z rate before every prediction; it is frozen when the fixes stop (the outage is what it is for).
@@ -59,12 +64,14 @@ class EkfLearning:
         self.max_accel = ec.wheel_scale_max_accel_mps2
         self.gate = chi2_gate(wheel.gate_probability, 1)
         self.tau, self.aided_s = ec.gyro_bias_tau_s, ec.gyro_bias_aided_s
+        self.tau_max = max(ec.residual_bias_tau_s, ec.gyro_bias_tau_s)
         self.bias_max = 3.0 * ec.residual_gyro_bias_radps
         self.scale, self.var = 1.0, wheel.scale_sigma ** 2
         self.t_var = math.nan  # time of the scale variance
         self.bias = 0.0
         self.aided_until = -math.inf
         self._last_fix = -math.inf  # the last accepted fix
+        self._aided_since = math.inf  # the first fix of the current stretch of continuous fixes
         self._prev = (math.nan, math.nan)  # (t, speed) of the last accepted fix with a speed
         self._pair = (math.nan, math.nan)  # (t, speed) of a steady fix not yet paired
         self.scale_updates = 0
@@ -76,6 +83,8 @@ class EkfLearning:
             return
         if t - self._last_fix <= self.aided_s:  # fixes held the heading continuously since the last one
             self.aided_until = t + self.aided_s
+        else:
+            self._aided_since = t  # a new stretch of fixes: the heading converges first
         self._last_fix = t
         if not math.isfinite(speed):
             return
@@ -113,9 +122,10 @@ class EkfLearning:
     def correction(self, t: float, dpsi: float, speed: float, yaw_rate: float) -> None:
         """An accepted update moved the heading by ``dpsi`` [rad] at ``t``; ``speed`` the filter's horizontal speed,
         ``yaw_rate`` the body z rate measured [rad/s]."""
-        if self.bias_on and t <= self.aided_until and speed >= LEARN_MIN_SPEED_MPS \
+        held = t - self._aided_since
+        if self.bias_on and t <= self.aided_until and held >= self.tau and speed >= LEARN_MIN_SPEED_MPS \
                 and abs(yaw_rate) <= BIAS_MAX_YAW_RATE_RADPS:
-            b = self.bias - dpsi / self.tau
+            b = self.bias - dpsi / min(held, self.tau_max)
             self.bias = min(max(b, -self.bias_max), self.bias_max)
 
     def gyro(self, gyro: np.ndarray) -> np.ndarray:
@@ -131,7 +141,7 @@ class EkfLearning:
         return {"learn_scale_on": float(self.scale_on), "learn_bias_on": float(self.bias_on),
                 "learn_sigma_w": self.sigma_w, "learn_sigma_g": self.sigma_g, "learn_q": self.q,
                 "learn_scale_sigma": math.sqrt(self.var), "learn_max_accel": self.max_accel, "learn_gate": self.gate,
-                "learn_tau": self.tau, "learn_aided_s": self.aided_s, "learn_bias_max": self.bias_max}
+                "learn_tau": self.tau, "learn_tau_max": self.tau_max, "learn_aided_s": self.aided_s, "learn_bias_max": self.bias_max}
 
     def set_learnt(self, scale: float, var: float, updates: int, bias: float) -> None:
         """Take the state the C++ runner learnt (for the run note)."""

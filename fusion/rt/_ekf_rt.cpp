@@ -258,6 +258,7 @@ struct PyRunner {
     rp.learn.max_accel = num("learn_max_accel");
     rp.learn.gate = num("learn_gate");
     rp.learn.tau = num("learn_tau");
+    rp.learn.tau_max = num("learn_tau_max");
     rp.learn.aided_s = num("learn_aided_s");
     rp.learn.bias_max = num("learn_bias_max");
     runner = std::make_unique<Runner<T>>(in, rp);

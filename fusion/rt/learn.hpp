@@ -22,7 +22,7 @@ struct LearnParams {
   double scale_sigma = 0.0;             // prior 1-sigma of the scale
   double max_accel = 0.5;               // [m/s^2]
   double gate = 0.0;                    // chi-square, 1 dof
-  double tau = 10.0, aided_s = 2.0, bias_max = 3e-3;
+  double tau = 10.0, tau_max = 100.0, aided_s = 2.0, bias_max = 3e-3;
 };
 
 class EkfLearning {
@@ -39,7 +39,10 @@ class EkfLearning {
   // a GNSS fix was accepted (or refused) by the EKF; speed its horizontal speed (NaN = none)
   void gnss(double t, bool accepted, double speed) {
     if (!accepted) return;
-    if (t - last_fix_ <= p_.aided_s) aided_until_ = t + p_.aided_s;  // the heading held continuously
+    if (t - last_fix_ <= p_.aided_s)
+      aided_until_ = t + p_.aided_s;  // the heading held continuously
+    else
+      aided_since_ = t;  // a new stretch of fixes: the heading converges first
     last_fix_ = t;
     if (!std::isfinite(speed)) return;
     const double dt = t - prev_t_;
@@ -79,8 +82,10 @@ class EkfLearning {
   // an accepted update moved the heading by dpsi [rad] at t; speed the filter's horizontal speed, yaw_rate the
   // body z rate measured [rad/s]
   void correction(double t, double dpsi, double speed, double yaw_rate) {
-    if (p_.bias_on && t <= aided_until_ && speed >= LEARN_MIN_SPEED_MPS && std::fabs(yaw_rate) <= BIAS_MAX_YAW_RATE_RADPS)
-      bias_ = std::min(std::max(bias_ - dpsi / p_.tau, -p_.bias_max), p_.bias_max);
+    const double held = t - aided_since_;
+    if (p_.bias_on && t <= aided_until_ && held >= p_.tau && speed >= LEARN_MIN_SPEED_MPS &&
+        std::fabs(yaw_rate) <= BIAS_MAX_YAW_RATE_RADPS)
+      bias_ = std::min(std::max(bias_ - dpsi / std::min(held, p_.tau_max), -p_.bias_max), p_.bias_max);
   }
 
  private:
@@ -89,6 +94,7 @@ class EkfLearning {
   double scale_ = 1.0, var_ = 0.0, t_var_ = kNaN, bias_ = 0.0;
   double aided_until_ = -std::numeric_limits<double>::infinity();
   double last_fix_ = -std::numeric_limits<double>::infinity();
+  double aided_since_ = std::numeric_limits<double>::infinity();
   double prev_t_ = kNaN, prev_v_ = kNaN, pair_t_ = kNaN, pair_v_ = kNaN;
   long updates_ = 0;
 };

@@ -59,7 +59,7 @@ def params_text(dataset_dir: Path, config: Path | None = None) -> str:
         "nhc_sigma": sc.nonholonomic.sigma_lateral_mps, "nhc_gate": chi2_gate(NHC_GATE_PROBABILITY, 1),
     }
     learn = EkfLearning(cfg.ekf, sc.wheel).cpp_params()  # the gyro z bias (the example has no wheel speed)
-    vals.update({k: learn[k] for k in ("learn_bias_on", "learn_tau", "learn_aided_s", "learn_bias_max")})
+    vals.update({k: learn[k] for k in ("learn_bias_on", "learn_tau", "learn_tau_max", "learn_aided_s", "learn_bias_max")})
 
     def fmt(v) -> str:
         if isinstance(v, Path):

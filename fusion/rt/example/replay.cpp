@@ -150,6 +150,7 @@ int main(int argc, char** argv) {
   fusion_rt::LearnParams lp;
   lp.bias_on = P.num("learn_bias_on") != 0.0;
   lp.tau = P.num("learn_tau");
+  lp.tau_max = P.num("learn_tau_max");
   lp.aided_s = P.num("learn_aided_s");
   lp.bias_max = P.num("learn_bias_max");
   fusion_rt::EkfLearning learn(lp);
