@@ -197,7 +197,7 @@ def test_validate_names_an_accelerometer_declared_in_g_but_logged_in_m_s2(tmp_pa
 def test_comma2k19_with_gnss_cut_for_20_s():
     """comma2k19 Example_1 with GNSS cut 20-40 s: the causal estimates' horizontal drift over the cut (the error
     at its end minus at its start, against comma's reference): isam2-filtered and the EKF within 2 m, the issue's
-    goal (docs/faults.md; measured 0.61 m and 0.38 m, the EKF with its learnt wheel-speed scale and gyro z bias,
+    goal (docs/faults.md; measured 0.61 m and 1.53 m, the EKF with its learnt wheel-speed scale and gyro z bias,
     4.15 m without)."""
     from fusion.tools.convert import convert
 
