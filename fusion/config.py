@@ -327,7 +327,7 @@ class EkfConfig(_Model):
                                  "[Hz]")
     learn_wheel_scale: bool = Field(True, description="learn the wheel-speed scale against the speed of the accepted "
                                     "GNSS fixes (a scalar filter, prior 1 +- sensors.wheel.scale_sigma, random walk "
-                                    "sensors.wheel.scale_random_walk) and use it with its remaining uncertainty "
+                                    "sensors.wheel.scale_random_walk) and use it, with the speed sigma unchanged "
                                     "(fusion/estimation/ekf_learn.py) [-]")
     wheel_scale_gnss_speed_sigma_mps: float = Field(0.1, gt=0, description="1-sigma of a GNSS speed paired with a "
                                                     "wheel speed for the scale [m/s]")

@@ -58,7 +58,7 @@ def _learner(**ekf) -> EkfLearning:
 def test_the_scale_filter_pairs_steady_fixes_once_and_skips_accelerations():
     """At steady 10 m/s with the wheel reading 2 % low, the scale converges to 1.02 and its sigma shrinks; each
     fix is paired once; a fix whose speed changed faster than wheel_scale_max_accel_mps2, a pair older than
-    PAIR_MAX_S and a refused fix teach nothing; the speed used is scale x wheel."""
+    PAIR_MAX_S and a refused fix teach nothing; the speed used is scale x wheel, its sigma the unchanged inflation."""
     lr = _learner(learn_gyro_bias=False)
     lr.gnss(0.0, True, 10.0)
     for k in range(1, 41):
@@ -68,7 +68,8 @@ def test_the_scale_filter_pairs_steady_fixes_once_and_skips_accelerations():
         lr.wheel(t + 0.1, 9.8, 0.3)  # the same fix: not paired again
     assert lr.scale_updates == 40
     assert lr.scale == pytest.approx(10.0 / 9.8, abs=1e-3)
-    assert math.sqrt(lr.var) < 0.005 and v == pytest.approx(lr.scale * 9.8) and sigma < 0.3
+    assert math.sqrt(lr.var) < 0.005 and v == pytest.approx(lr.scale * 9.8)
+    assert sigma == pytest.approx(math.hypot(0.1, 0.02 * lr.scale * 9.8))  # the inflation kept
     n = lr.scale_updates
     lr.gnss(20.5, True, 11.0)  # +1 m/s in 0.5 s: accelerating
     lr.wheel(20.55, 9.8, 0.3)

@@ -15,9 +15,11 @@ with GNSS cut 20-40 s: 3.0 m along and 2.8 m across at the end of the cut (330 m
   least ``LEARN_MIN_SPEED_MPS``, the GNSS speed steady (changed by at most ``ekf.wheel_scale_max_accel_mps2`` x
   the interval since the fix before, itself at most ``STEADY_MAX_GAP_S`` earlier: the two sensors' latencies
   are unknown, so a pair taken while accelerating is biased) and inside the wheel's chi-square gate. Each fix
-  is paired once. The EKF then uses ``s`` x the wheel speed with 1-sigma ``hypot(sigma_mps, sqrt(P_s) x speed)``:
-  the same consider-style inflation as without learning (``SensorModels.wheel_sigma``), with the scale's
-  remaining uncertainty in place of the prior's.
+  is paired once. The EKF then uses ``s`` x the wheel speed with the same 1-sigma as without learning,
+  ``hypot(sigma_mps, scale_sigma x speed)`` (``SensorModels.wheel_sigma``): the filter's variance treats the
+  pairs as independent, which at 2 Hz they are not, and the inflation also covers the wheel's other correlated
+  errors (latency, slip). With ``sqrt(P_s)`` in its place (0.002 after 20 s) comma2k19's clean horizontal ATE
+  rose from 0.29 to 0.46 m; with the inflation kept, 0.37 m.
 - **Gyro z bias** (``ekf.learn_gyro_bias``): the heading the updates have to add, while GNSS holds the
   heading, is what the gyro's bias took away. Each accepted update (GNSS, wheel, non-holonomic, ...) within
   ``ekf.gyro_bias_aided_s`` of an accepted fix that itself came within ``ekf.gyro_bias_aided_s`` of the one before
@@ -67,6 +69,7 @@ class EkfLearning:
         self.tau_max = max(ec.residual_bias_tau_s, ec.gyro_bias_tau_s)
         self.bias_max = 3.0 * ec.residual_gyro_bias_radps
         self.scale, self.var = 1.0, wheel.scale_sigma ** 2
+        self.scale_sigma = wheel.scale_sigma
         self.t_var = math.nan  # time of the scale variance
         self.bias = 0.0
         self.aided_until = -math.inf
@@ -116,7 +119,7 @@ class EkfLearning:
                 self.scale += k * y
                 self.var *= 1.0 - k
                 self.scale_updates += 1
-        return self.scale * v, math.hypot(self.sigma_w, math.sqrt(self.var) * self.scale * av)
+        return self.scale * v, math.hypot(self.sigma_w, self.scale_sigma * self.scale * av)
 
     # ----------------------------------------------------------------------------------- gyro z bias
     def correction(self, t: float, dpsi: float, speed: float, yaw_rate: float) -> None:

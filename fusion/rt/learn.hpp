@@ -76,7 +76,7 @@ class EkfLearning {
       }
     }
     v_out = scale_ * v;
-    sigma_out = std::hypot(p_.sigma_w, std::sqrt(var_) * scale_ * av);
+    sigma_out = std::hypot(p_.sigma_w, p_.scale_sigma * scale_ * av);
   }
 
   // an accepted update moved the heading by dpsi [rad] at t; speed the filter's horizontal speed, yaw_rate the
