@@ -39,7 +39,7 @@ def _drift(ds, cfg: Config):
 def test_the_learnt_scale_and_bias_match_the_simulation_and_cut_the_outage_drift(highway):
     """Highway, 30 m/s, wheel scale error +1 %, gyro z bias 1 mrad/s, GNSS cut for 20 s (600 m) after 75 s: the
     scale within 0.002 of 1/1.01 and the bias within 0.3 mrad/s of the truth (measured 0.9902 and 1.00 mrad/s);
-    the drift over the cut at most 0.5x that without learning and at most 1.2 m (measured 0.79 against 2.37 m)."""
+    the drift over the cut at most 0.5x that without learning and at most 1.2 m (measured 0.88 against 2.37 m)."""
     ds, sc = highway
     off, _ = _drift(ds, Config.model_validate({"ekf": {"learn_wheel_scale": False, "learn_gyro_bias": False}}))
     on, notes = _drift(ds, Config())
