@@ -180,6 +180,9 @@ def ekf_step() -> None:
 
 def _runner_arrays(n: int, gnss_every_step: bool):
     """Synthetic input of the C++ batch runner: n IMU samples at 100 Hz, a GNSS fix at each or none."""
+    from fusion.config import EkfConfig, WheelModelConfig
+    from fusion.estimation.ekf_learn import EkfLearning
+
     rng = np.random.default_rng(0)
     t = np.arange(n) * 0.01
     f = rng.normal(0, 1, (n, 3)) + np.array([0, 0, -9.81])
@@ -195,7 +198,10 @@ def _runner_arrays(n: int, gnss_every_step: bool):
     p = {"gyro_nd": 1e-3, "accel_nd": 1e-2, "x0": np.array([0, 0, 0.3, 0.01, 0.02, 5, 3.0]), "p0_diag": np.ones(7),
          "t_init": 0.0, "k0": 0, "max_dt": 0.1, "out_dt": 0.0, "max_consecutive_rejections": 10 ** 9,
          "gate_gnss": np.inf, "gate_wheel": np.inf, "gate_nhc": np.inf, "gate_vopos": np.inf, "lever": np.zeros(3),
-         "sigma_lateral": 0.3, "sigma_rot": 0.01, "sigma_dir": 0.05, "min_baseline": 0.5}
+         "sigma_lateral": 0.3, "sigma_rot": 0.01, "sigma_dir": 0.05, "min_baseline": 0.5,
+         "reopen_consistent_fixes": 3, "reopen_sigma": 3.0, "reopen_velocity_error": 2.0, "reopen_accel_error": 0.5}
+    a["gnss_speed"] = np.full(ng, np.nan)
+    p.update(EkfLearning(EkfConfig(learn_wheel_scale=False, learn_gyro_bias=False), WheelModelConfig()).cpp_params())
     return a, p
 
 
@@ -1818,6 +1824,7 @@ def faults() -> None:
     dur = float(os.environ.get("FAULTS_DURATION_S", "600"))
     t0 = 0.5 * dur
     only = os.environ.get("FAULTS_ONLY", "")
+    estimators = os.environ.get("FAULTS_ESTIMATORS", "ekf,isam2").split(",")  # e.g. ekf: the EKF rows only
     cfg = Config()
     ref: dict[str, float] = {}
     print(f"  urban loop {dur:g} s, seed 3, faults at {t0:g} s; ATE = SE(3)-aligned RMSE; max z = largest horizontal "
@@ -1827,7 +1834,7 @@ def faults() -> None:
             continue
         ds, _ = simulate(load_scenario("urban-loop", {"duration_s": dur, "faults": faults}), 3)
         gt = ds.recording.ground_truth
-        for est in ("ekf", "isam2"):
+        for est in estimators:
             r = run_dataset(ds, est, cfg, ablation=Ablation(**ab))
             ates = {k: v["ate"]["rmse"] for k, v in r.metrics.items()}
             errs = _truth_errors(r, gt)
@@ -1860,7 +1867,7 @@ def faults() -> None:
         gt = ds.recording.ground_truth
         imu0 = float(ds.recording.first("imu").stamp_s[0])
         for a in (20.0, 30.0):
-            for est in ("ekf", "isam2"):
+            for est in estimators:
                 r = run_dataset(ds, est, cfg, ablation=Ablation(gnss_outages=((a, a + 20.0),)))
                 for key, (t, e, _) in _truth_errors(r, gt).items():
                     if key == "smoothed":
