@@ -279,6 +279,10 @@ class BodyVelocityModelConfig(_Model):
                                "(x speed) in quadrature to the forward sigma [-]")
     rate_hz: float = Field(5.0, gt=0, description="EKF: at most this rate [Hz]")
     gate_probability: float = Field(0.9999, gt=0, lt=1)
+    graph_mode: str = Field("displacement", pattern="^(displacement|keyframe)$",
+                            description="graph: `displacement` integrates every twist sample between two keyframes "
+                            "into one body-frame displacement factor; `keyframe` uses the sample nearest each "
+                            "keyframe as a velocity factor (the others unused)")
 
 
 class SensorsConfig(_Model):

@@ -167,6 +167,10 @@ class BodyVelocity:
     body_v_mps: tuple[float, float, float]
     sigma_mps: tuple[float, float, float] = (float("nan"),) * 3
     sensor_id: str = "odom0"
+    # the odometry's pose (``nav_msgs/Odometry.pose``) in its own ``odom`` frame, NED-ified (origin and yaw
+    # arbitrary): position [m] and ``odom_R_body`` (w, x, y, z); NaN when the source gives none
+    odom_p_m: tuple[float, float, float] = (float("nan"),) * 3
+    odom_q_wxyz: tuple[float, float, float, float] = (float("nan"),) * 4
 
 
 # The one ordering rule for records with equal timestamps (docs/architecture.md): measurements first, GNSS
@@ -392,12 +396,15 @@ class BodyVelocityStream(Stream):
     body_v_mps: np.ndarray  # (N, 3) FRD
     sigma_mps: np.ndarray = None  # (N, 3) NaN when absent
     sensor_id: str = "odom0"
+    odom_p_m: np.ndarray = None  # (N, 3) the odometry's pose in its odom frame (NED-ified), NaN when absent
+    odom_q_wxyz: np.ndarray = None  # (N, 4) odom_R_body (FRD), NaN when absent
     record: ClassVar[type] = BodyVelocity
     kind: ClassVar[str] = "body_velocity"
 
     def __post_init__(self) -> None:
-        if self.sigma_mps is None:
-            object.__setattr__(self, "sigma_mps", np.full((len(self.stamp_s), 3), np.nan))
+        for name, w in (("sigma_mps", 3), ("odom_p_m", 3), ("odom_q_wxyz", 4)):
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, np.full((len(self.stamp_s), w), np.nan))
         super().__post_init__()
 
 

@@ -221,3 +221,86 @@ def modelling_differences(cfg: SensorsConfig, setup, ekf_wheel_rate_hz: float = 
                     "(no vertical velocity state), replaces the non-holonomic row",
                     "graph": "x, y, z rows at every keyframe (replaces the non-holonomic factor there), no gate"})
     return out
+
+
+# ------------------------------------------------------------------- odometry as body-frame displacements
+def _skew3(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def body_displacement(R_i: np.ndarray, p_i: np.ndarray, p_j: np.ndarray):
+    """The odometry displacement model shared by the graph and the EKF: the position of pose j in the body
+    frame of the earlier pose i, ``h = R_i^T (p_j - p_i)`` (the translation of ``inv(T_i) T_j``; it does not
+    depend on the odometry's world frame, so an ``odom`` frame with an arbitrary origin and yaw needs no
+    offset state: robot_localization's "differential" mode). Returns ``h`` and its Jacobians: by the right
+    rotation perturbation of ``R_i`` (``R_i Exp(w)``: ``[h]x``), by ``p_i`` (``-R_i^T``) and by ``p_j``
+    (``R_i^T``). The graph uses it in 3-D (Pose3), the EKF with ``R_i = Rz(psi_clone)`` (heading frame)."""
+    R_i = np.asarray(R_i, float)
+    h = R_i.T @ (np.asarray(p_j, float) - np.asarray(p_i, float))
+    return h, _skew3(h), -R_i.T, R_i.T
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    K = _skew3(w)
+    if th < 1e-9:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(th) / th * K + (1.0 - np.cos(th)) / th**2 * K @ K
+
+
+def integrate_body_velocity(ts: np.ndarray, v: np.ndarray, sigma: np.ndarray, t0: float, t1: float,
+                            imu_t: np.ndarray, gyro: np.ndarray):
+    """The odometry twist samples between two keyframes as one body-frame displacement (every sample used,
+    not the one nearest a keyframe): ``d = int_{t0}^{t1} R_0^T R(t) v_b(t) dt`` with ``v_b`` linearly
+    interpolated between samples (trapezoid; samples at or beyond both ends are needed) and ``R_0^T R(t)``
+    from the bias-corrected ``gyro`` samples (``imu_t``, zero-order hold, as the preintegration). The
+    samples' errors are taken as independent: ``cov = sum_s w_s^2 R_s diag(sigma_s^2) R_s^T`` (``w_s`` the
+    sample's trapezoid weight inside [t0, t1]). Returns ``(d, cov)`` or ``None`` when the samples do not
+    cover [t0, t1] or a gap between two samples exceeds 0.5 s."""
+    ts = np.asarray(ts, float)
+    if len(ts) < 2 or ts[0] > t0 + 1e-9 or ts[-1] < t1 - 1e-9 or t1 <= t0:
+        return None
+    i0 = max(int(np.searchsorted(ts, t0, side="right")) - 1, 0)
+    i1 = min(int(np.searchsorted(ts, t1, side="left")), len(ts) - 1)
+    seg_t = ts[i0:i1 + 1]
+    if len(seg_t) < 2 or np.max(np.diff(seg_t)) > 0.5:
+        return None
+    # nodes: t0, the samples strictly inside, t1; the velocity at a node by linear interpolation; the weight
+    # of each *sample* (for the covariance) from the hat functions' integral over each piece
+    inner = seg_t[(seg_t > t0) & (seg_t < t1)]
+    nodes = np.concatenate([[t0], inner, [t1]])
+    imu_t = np.asarray(imu_t, float)
+
+    def rot_at(t: float) -> np.ndarray:  # R_0^T R(t) from the gyro, zero-order hold
+        R = np.eye(3)
+        k = max(int(np.searchsorted(imu_t, t0, side="right")) - 1, 0)
+        tt = t0
+        while tt < t - 1e-12 and k < len(imu_t):
+            t_next = imu_t[k + 1] if k + 1 < len(imu_t) else t
+            step = min(t_next, t) - tt
+            if step > 0:
+                R = R @ _exp_so3(np.asarray(gyro[k], float) * step)
+                tt += step
+            k += 1
+        return R
+
+    rots = [rot_at(t) for t in nodes]
+    d = np.zeros(3)
+    w = np.zeros(i1 - i0 + 1)  # per sample, in the body frame of t0 (each sample's own rotation: its node's)
+    cov = np.zeros((3, 3))
+    wv = [np.zeros(3) for _ in range(i1 - i0 + 1)]
+    for a in range(len(nodes) - 1):
+        ta, tb = nodes[a], nodes[a + 1]
+        dt = tb - ta
+        for tn, Rn in ((ta, rots[a]), (tb, rots[a + 1])):  # trapezoid: half the piece at each end node
+            s = min(max(int(np.searchsorted(seg_t, tn, side="right")) - 1, 0), len(seg_t) - 2)
+            f = (tn - seg_t[s]) / (seg_t[s + 1] - seg_t[s])
+            for idx, wt in ((s, 1.0 - f), (s + 1, f)):
+                d += 0.5 * dt * wt * (Rn @ v[i0 + idx])
+                w[idx] += 0.5 * dt * wt
+                wv[idx] = Rn  # the sample's rotation (its nearest node's, to first order)
+    for idx in range(len(w)):
+        if w[idx] > 0:
+            Rn = wv[idx]
+            cov += w[idx] ** 2 * (Rn * np.asarray(sigma[i0 + idx], float) ** 2) @ Rn.T
+    return d, cov

@@ -243,7 +243,11 @@ def schema(kind: SensorKind | str, limits: ValidationConfig, sensor: Sensor | No
         return [t, *[Column(f"v{ax}_mps", lo=-vmax, hi=vmax, unit="m/s", doc=f"body velocity along {ax} (FRD)")
                      for ax in "xyz"],
                 *[Column(f"sigma_v{ax}_mps", present=False, nullable=True, lo=0, hi=vmax, unit="m/s")
-                  for ax in "xyz"]]
+                  for ax in "xyz"],
+                *[Column(f"odom_p{ax}_m", present=False, nullable=True, lo=-1e7, hi=1e7, unit="m",
+                         doc=f"odometry pose {ax} in its odom frame (NED-ified)") for ax in "ned"],
+                *[Column(f"odom_q{c}", present=False, nullable=True, lo=-1.0001, hi=1.0001,
+                         doc="odometry pose odom_R_body (FRD), quaternion") for c in "wxyz"]]
     if kind == "ground_truth":
         vmax = limits.max_abs_speed_mps
         return [t, *[Column(f"{ax}_m", unit="m") for ax in ("north", "east", "down")],
@@ -464,8 +468,17 @@ def _read_stream(root: Path, sensor: Sensor, limits: ValidationConfig) -> Stream
                                  np.column_stack([tab[f"sigma_{a}_rad"] for a in ("roll", "pitch", "yaw")]),
                                  sensor_id=sensor.id)
     if sensor.kind == SensorKind.BODY_VELOCITY:
+        oq = np.column_stack([tab[f"odom_q{c}"] for c in "wxyz"])
+        has = np.all(np.isfinite(oq), axis=1)
+        norm = np.linalg.norm(oq, axis=1)
+        bad = np.flatnonzero(has & (np.abs(norm - 1.0) > 1e-3))
+        if len(bad):
+            raise DataError([Issue(str(path), i + 2, "odom_qw", f"quaternion norm {norm[i]:.6f} is not 1")
+                             for i in bad[:5]])
         return BodyVelocityStream(t, np.column_stack([tab[f"v{c}_mps"] for c in "xyz"]),
-                                  np.column_stack([tab[f"sigma_v{c}_mps"] for c in "xyz"]), sensor_id=sensor.id)
+                                  np.column_stack([tab[f"sigma_v{c}_mps"] for c in "xyz"]), sensor_id=sensor.id,
+                                  odom_p_m=np.column_stack([tab[f"odom_p{c}_m"] for c in "ned"]),
+                                  odom_q_wxyz=np.where(has[:, None], oq / np.where(has, norm, 1.0)[:, None], np.nan))
     if sensor.kind == SensorKind.CAMERA:
         issues = []
         calib = root / sensor.calibration
@@ -540,9 +553,12 @@ def stream_table(stream: Stream, sensor: Sensor) -> str:
         return format_table(cols, order, {"t": ".9f", **{f"q{c}": ".12f" for c in "wxyz"}})
     if isinstance(stream, BodyVelocityStream):
         cols = {"t": t, **{f"v{c}_mps": stream.body_v_mps[:, i] for i, c in enumerate("xyz")},
-                **{f"sigma_v{c}_mps": stream.sigma_mps[:, i] for i, c in enumerate("xyz")}}
-        order = [k for k, v in cols.items() if not k.startswith("sigma") or np.isfinite(v).any()]
-        return format_table(cols, order, {"t": ".9f"})
+                **{f"sigma_v{c}_mps": stream.sigma_mps[:, i] for i, c in enumerate("xyz")},
+                **{f"odom_p{c}_m": stream.odom_p_m[:, i] for i, c in enumerate("ned")},
+                **{f"odom_q{c}": stream.odom_q_wxyz[:, i] for i, c in enumerate("wxyz")}}
+        order = [k for k, v in cols.items() if not k.startswith(("sigma", "odom")) or np.isfinite(v).any()]
+        return format_table(cols, order, {"t": ".9f", **{f"odom_q{c}": ".12f" for c in "wxyz"},
+                                          **{f"odom_p{c}_m": ".6f" for c in "ned"}})
     if isinstance(stream, CameraStream):
         return format_table({"t": t, "image": stream.image_path}, ["t", "image"], {"t": ".9f", "image": "s"})
     raise TypeError(type(stream))

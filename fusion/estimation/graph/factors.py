@@ -11,7 +11,7 @@ import numpy as np
 
 from fusion.core.frames import GRAVITY_MPS2
 from fusion.estimation.inputs import BodyVo
-from fusion.estimation.models import SensorModels
+from fusion.estimation.models import SensorModels, body_displacement
 
 
 def S(k: int) -> int:
@@ -112,6 +112,26 @@ def measured_body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.n
     point.insert(kv, np.asarray(vel, float))
     lin = gtsam.JacobianFactor(kx, Hp, kv, R.T, -r0, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, float)))
     return gtsam.LinearContainerFactor(lin, point)
+
+
+def body_displacement_factor(ki: int, kj: int, pose_i: gtsam.Pose3, pose_j: gtsam.Pose3, d_body: np.ndarray,
+                             cov: np.ndarray) -> gtsam.LinearContainerFactor:
+    """Odometry displacement ``R_i^T (p_j - p_i) = d_body`` (:func:`fusion.estimation.models.body_displacement`,
+    the model the EKF's clone update shares) between keyframes i and j, with covariance ``cov`` (3 x 3, body
+    frame of i). Linearised once at the given (filtered) poses like :func:`body_velocity_factor`. Pose3
+    tangents ``[w, v]`` (``R Exp(w)``, ``t + R v``): ``dh/dw_i = [h]x``, ``dh/dv_i = -R_i^T R_i = -I``,
+    ``dh/dv_j = R_i^T R_j``."""
+    Ri, Rj = pose_i.rotation().matrix(), pose_j.rotation().matrix()
+    h, J_rot, J_pi, J_pj = body_displacement(Ri, pose_i.translation(), pose_j.translation())
+    Hi = np.hstack([J_rot, J_pi @ Ri])
+    Hj = np.hstack([np.zeros((3, 3)), J_pj @ Rj])
+    r0 = h - np.asarray(d_body, float)
+    W = np.linalg.inv(np.linalg.cholesky(np.asarray(cov, float) + 1e-12 * np.eye(3)))  # whitened by hand
+    point = gtsam.Values()
+    point.insert(ki, pose_i)
+    point.insert(kj, pose_j)
+    return gtsam.LinearContainerFactor(gtsam.JacobianFactor(ki, W @ Hi, kj, W @ Hj, -W @ r0,
+                                                            gtsam.noiseModel.Unit.Create(3)), point)
 
 
 def displacement_factor(ki: int, kj: int, d_ne: np.ndarray, model) -> gtsam.CustomFactor:

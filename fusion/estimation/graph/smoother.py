@@ -14,12 +14,13 @@ from gtsam.symbol_shorthand import B, V, X
 
 from fusion.config import Config
 from fusion.errors import EstimatorError
-from fusion.estimation.graph.factors import (DOWN_SIGMA_UNUSED_M, S, _robust, body_velocity_factor,
+from fusion.estimation.graph.factors import (DOWN_SIGMA_UNUSED_M, S, _robust, body_displacement_factor,
+                                             body_velocity_factor,
                                              displacement_factor, imu_params, late_position_factor,
                                              measured_body_velocity_factor, position_measurement, vo_factors)
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
-from fusion.estimation.models import SensorModels
+from fusion.estimation.models import SensorModels, integrate_body_velocity
 
 
 def _estimate_in(values: gtsam.Values, k: int, t: float) -> "Estimate":
@@ -384,17 +385,60 @@ class GraphSmoother:
         best = min((j for j in (i - 1, i) if 0 <= j < len(ts)), key=lambda j: abs(ts[j] - t), default=None)
         return vals[best] if best is not None and abs(ts[best] - t) <= tol else None
 
-    def _absolute_factors(self, k: int, t: float) -> bool:
-        """Orientation prior and measured body velocity at keyframe k (True when the body velocity replaced
-        the wheel-speed and non-holonomic factors)."""
-        pose = self.new_values.atPose3(X(k))
+    def _orientation_factor(self, k: int, t: float) -> None:
+        """Orientation prior at keyframe k (the sample nearest within 0.1 s)."""
         o = self._nearest(self.ori, t)
         if o is not None:
+            pose = self.new_values.atPose3(X(k))
             R, sig = o
             c = self.sc.orientation
             rot_sig = sig if c.use_tilt else np.array([1e3, 1e3, sig[2]])
             model = _robust(c.robust, c.robust_k, gtsam.noiseModel.Diagonal.Sigmas(np.r_[rot_sig, [1e4] * 3]))
             self._add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(gtsam.Rot3(R), pose.translation()), model))
+
+    def _state_of(self, k: int):
+        """Pose, velocity and bias of keyframe k as last estimated (or as inserted, before its update)."""
+        e = self.kf_est.get(k)
+        if e is not None:
+            return e.pose, e.velocity, e.bias
+        if self.new_values.exists(X(k)):
+            return self.new_values.atPose3(X(k)), self.new_values.atVector(V(k)), self.new_values.atConstantBias(B(k))
+        return None
+
+    def _odometry_displacement(self, k: int) -> None:
+        """``sensors.body_velocity.graph_mode: displacement``: when keyframe k is made, the odometry twist
+        samples of the interval before the previous keyframe (k-2 -> k-1, so that samples beyond both ends
+        exist) become one body-frame displacement factor (:func:`integrate_body_velocity`,
+        :func:`body_displacement`), instead of the sample nearest each keyframe as a velocity factor."""
+        i, j = k - 2, k - 1
+        if i < 0:
+            return
+        si, sj = self._state_of(i), self._state_of(j)
+        if si is None or sj is None:
+            return
+        t0, t1 = self.kf_t[i], self.kf_t[j]
+        ts, vals = self.bvel
+        lo = max(bisect_right(ts, t0) - 2, 0)
+        hi = bisect_right(ts, t1) + 1
+        if hi - lo < 2:
+            return
+        a = max(bisect_right(self.imu_t, t0) - 1, 0)
+        b = bisect_right(self.imu_t, t1)
+        gyro = np.asarray(self.imu_w[a:b + 1]) - np.asarray(si[2].gyroscope())
+        out = integrate_body_velocity(np.asarray(ts[lo:hi]), np.array([q[0] for q in vals[lo:hi]]),
+                                      np.array([q[1] for q in vals[lo:hi]]), t0, t1, np.asarray(self.imu_t[a:b + 1]),
+                                      gyro)
+        if out is None:
+            return
+        d, cov = out
+        self._add(body_displacement_factor(X(i), X(j), si[0], sj[0], d, cov))
+        self._log(t1, "body_velocity", True)
+
+    def _absolute_factors(self, k: int, t: float) -> bool:
+        """Orientation prior and measured body velocity at keyframe k (True when the body velocity replaced
+        the wheel-speed and non-holonomic factors)."""
+        pose = self.new_values.atPose3(X(k))
+        self._orientation_factor(k, t)
         b = self._nearest(self.bvel, t)
         if b is None:
             return False
@@ -403,6 +447,10 @@ class GraphSmoother:
         return True
 
     def _vehicle_factors(self, k: int, t: float) -> None:
+        if self.bvel[0] and self.sc.body_velocity.graph_mode == "displacement":
+            self._orientation_factor(k, t)
+            self._odometry_displacement(k)
+            return
         if (self.ori[0] or self.bvel[0]) and self._absolute_factors(k, t):
             return
         nh = self.sc.nonholonomic

@@ -323,19 +323,29 @@ def convert(src: str | Path, opts: RosbagOptions | None = None) -> tuple[Dataset
     odom_topic = chosen["odom"][0]
     if rows["odom"]:
         t, keep = _times([r[0] for r in rows["odom"]], "odom", notes)
-        v, s = [], []
+        v, s, op, oq = [], [], [], []
         for i in keep:
             _, typ, m = rows["odom"][i]
             tw = m.twist.twist if typ == "nav_msgs/msg/Odometry" else m.twist
             v.append([tw.linear.x, tw.linear.y, tw.linear.z])
+            op.append(np.full(3, np.nan))
+            oq.append(np.full(4, np.nan))
             if typ == "nav_msgs/msg/Odometry":
                 d = np.asarray(m.twist.covariance, float).reshape(6, 6).diagonal()[:3]
                 s.append(np.where(d > 0, np.sqrt(np.abs(d)), np.nan))
+                # the pose in the odom frame (REP-105: ENU-like, arbitrary origin and yaw) -> NED / FRD
+                pp, qq = m.pose.pose.position, m.pose.pose.orientation
+                q = np.array([qq.w, qq.x, qq.y, qq.z], float)
+                if np.linalg.norm(q) > 0.5:
+                    op[-1] = NED_R_ENU @ np.array([pp.x, pp.y, pp.z], float)
+                    oq[-1] = rot_to_quat_wxyz(NED_R_ENU @ quat_wxyz_to_rot(q / np.linalg.norm(q)) @ FRD_R_FLU)
             else:
                 s.append(np.full(3, np.nan))
-        streams["odom0"] = BodyVelocityStream(t, np.array(v) @ FRD_R_FLU.T, np.array(s), sensor_id="odom0")
+        streams["odom0"] = BodyVelocityStream(t, np.array(v) @ FRD_R_FLU.T, np.array(s), sensor_id="odom0",
+                                              odom_p_m=np.array(op), odom_q_wxyz=np.array(oq))
         sensors.append(Sensor(id="odom0", kind="body_velocity", file="body_velocity.csv",
-                              description=f"{odom_topic} twist (child frame = {opts.base_frame}), FLU -> FRD"))
+                              description=f"{odom_topic} twist (child frame = {opts.base_frame}), FLU -> FRD; "
+                              "pose (odom frame) ENU/FLU -> NED/FRD"))
     texts, producers = {}, []
     if rows["camera"]:
         if info is None:
