@@ -283,6 +283,12 @@ class BodyVelocityModelConfig(_Model):
                             description="graph: `displacement` integrates every twist sample between two keyframes "
                             "into one body-frame displacement factor; `keyframe` uses the sample nearest each "
                             "keyframe as a velocity factor (the others unused)")
+    use_pose: bool = Field(False, description="use the odometry's pose (nav_msgs/Odometry.pose, when the stream has "
+                           "it) as body-frame displacements instead of its twist (one or the other: both carry the "
+                           "same motion); graph: between keyframes, EKF: through its clone at rate_hz")
+    pose_sigma_sqrt_m: float = Field(0.02, gt=0, description="1-sigma per axis of a pose displacement per square root "
+                                     "of the distance it spans (a random walk in the distance driven) [m/sqrt(m)]")
+    pose_sigma_floor_m: float = Field(0.002, gt=0, description="no pose-displacement sigma below this per axis [m]")
 
 
 class SensorsConfig(_Model):

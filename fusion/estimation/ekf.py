@@ -23,6 +23,7 @@ import math
 import numpy as np
 
 from fusion.core.frames import euler_zyx_to_rot, rot_to_euler_zyx, wrap_angle
+from fusion.estimation.models import body_displacement
 from fusion.estimation.result import UpdateRecord
 
 N_STATE = 7
@@ -289,6 +290,22 @@ class EkfSensorFusion:
         H[0, 0], H[0, N_STATE], H[1, 1], H[1, N_STATE + 1] = 1.0, -1.0, 1.0, -1.0
         return self._update(np.asarray(d_en, float), H @ self.x, H, np.diag(np.asarray(sigma_en, float) ** 2), gate,
                             t=t, sensor="vo_position")
+
+    def update_odometry_displacement(self, d_fl: np.ndarray, sigma: np.ndarray, gate: float, t=0.0) -> UpdateRecord:
+        """The odometry pose's displacement since the clone in the clone's heading frame (forward, right):
+        :func:`fusion.estimation.models.body_displacement` with ``R = Rz(psi_clone)`` (the model the graph's
+        between factor uses in 3-D). Needs :meth:`clone` at the interval's start."""
+        if not self.has_clone:
+            return UpdateRecord(t, "body_velocity", (), float("nan"), 0, False, "no_clone")
+        x = self.x
+        h, J_rot, J_pi, J_pj = body_displacement(euler_zyx_to_rot(x[9], 0.0, 0.0), np.array([x[8], x[7], 0.0]),
+                                                 np.array([x[1], x[0], 0.0]))
+        H = np.zeros((2, len(x)))
+        H[:, IDX_PN], H[:, IDX_PE] = J_pj[:2, 0], J_pj[:2, 1]
+        H[:, N_STATE + 1], H[:, N_STATE] = J_pi[:2, 0], J_pi[:2, 1]
+        H[:, N_STATE + 2] = J_rot[:2, 2]  # d/dpsi_clone: the right perturbation of Rz(psi) about z
+        return self._update(np.asarray(d_fl, float)[:2], h[:2], H, np.diag(np.asarray(sigma, float)[:2] ** 2), gate,
+                            t=t, sensor="body_velocity")
 
     def update_vo(self, body_dR: np.ndarray, body_dir: np.ndarray | None, sigma_rot: float, sigma_dir: float,
                   min_baseline_m: float, gate: float, t=0.0) -> UpdateRecord:

@@ -18,6 +18,7 @@ from fusion.core.measurements import VoMeasurement, VoStatus
 
 DEFAULT_IMU_NOISE = {"accelerometer_noise_density": 2e-3, "accelerometer_random_walk": 3e-4,
                      "gyroscope_noise_density": 1.7e-4, "gyroscope_random_walk": 2e-6}
+SPEED_FOR_SIGMA_SAMPLES = 10  # odometry samples whose mean forward speed sets the scale term of each one's sigma
 # 1-sigma horizontal per axis by NMEA quality when the receiver reports none: GPS, DGPS, PPS, RTK, float RTK
 SIGMA_BY_QUALITY_M = {1: 1.5, 2: 0.7, 3: 1.5, 4: 0.02, 5: 0.3, 6: 5.0}
 
@@ -122,14 +123,27 @@ class SensorModels:
             s[2] = max(s[2], np.radians(c.magnetic_sigma_yaw_deg))
         return s
 
-    def body_velocity_sigmas(self, v: np.ndarray, reported: np.ndarray) -> np.ndarray:
+    def body_velocity_sigmas(self, v: np.ndarray, reported: np.ndarray, speed: float | None = None) -> np.ndarray:
         """Body x, y, z velocity 1-sigma [m/s]: reported, else configured; floored; the forward one with the
-        odometry's scale uncertainty (``scale_sigma x |v_x|``) in quadrature."""
+        odometry's scale uncertainty (``scale_sigma x speed``) in quadrature. ``speed``: the forward speed the
+        scale term is taken at, e.g. the mean of the last samples (:data:`SPEED_FOR_SIGMA_SAMPLES`); the
+        sample's own ``|v_x|`` by default. A sigma grown with the sample's own scale error weighs the samples
+        that read high less than those that read low, and biases the distance short (by about
+        ``scale_sigma^2``, 0.25 % at 5 %)."""
         c = self.cfg.body_velocity
         rep = np.asarray(reported, float)
         s = np.maximum(np.where(np.isfinite(rep) & (rep > 0), rep, c.sigma_mps), c.sigma_floor_mps)
-        s[0] = float(np.hypot(s[0], c.scale_sigma * abs(float(v[0]))))
+        sp = abs(float(v[0])) if speed is None else abs(float(speed))
+        s[0] = float(np.hypot(s[0], c.scale_sigma * sp))
         return s
+
+    def pose_displacement_sigma(self, d: np.ndarray) -> np.ndarray:
+        """Per-axis 1-sigma of one odometry-pose displacement ``d`` [m]: a random walk in the distance it spans,
+        ``pose_sigma_sqrt_m sqrt(|d|)``, floored at ``pose_sigma_floor_m`` (the same for the EKF and the graph,
+        and independent of how finely the poses are differenced)."""
+        c = self.cfg.body_velocity
+        s = max(c.pose_sigma_sqrt_m * float(np.sqrt(np.linalg.norm(d))), c.pose_sigma_floor_m)
+        return np.full(len(d), s)
 
     def vo_condition(self, m: VoMeasurement) -> str:
         v = self.cfg.vo
@@ -238,6 +252,38 @@ def body_displacement(R_i: np.ndarray, p_i: np.ndarray, p_j: np.ndarray):
     R_i = np.asarray(R_i, float)
     h = R_i.T @ (np.asarray(p_j, float) - np.asarray(p_i, float))
     return h, _skew3(h), -R_i.T, R_i.T
+
+
+def odometry_pose_displacement(q_a: np.ndarray, p_a: np.ndarray, p_b: np.ndarray, level: bool = False) -> np.ndarray:
+    """The displacement between two odometry poses (odom frame, ``odom_R_body`` as w, x, y, z) in the body frame
+    of the earlier one (:func:`body_displacement`); ``level``: in its heading frame (yaw only), as the EKF's
+    state (no vertical position) wants it."""
+    from fusion.core.frames import euler_zyx_to_rot, quat_wxyz_to_rot, rot_to_euler_zyx
+
+    R = quat_wxyz_to_rot(np.asarray(q_a, float))
+    if level:
+        R = euler_zyx_to_rot(float(rot_to_euler_zyx(R)[0]), 0.0, 0.0)
+    return body_displacement(R, p_a, p_b)[0]
+
+
+def interpolate_pose(ts: np.ndarray, ps: np.ndarray, qs: np.ndarray, t: float):
+    """Position (linear) and ``w, x, y, z`` quaternion (normalised linear, sign-aligned) at ``t`` between the
+    two samples around it; None outside the samples or across a gap over 0.5 s."""
+    ts = np.asarray(ts, float)
+    if not len(ts) or t < ts[0] - 1e-9 or t > ts[-1] + 1e-9:
+        return None
+    j = int(np.clip(np.searchsorted(ts, t), 1, len(ts) - 1)) if len(ts) > 1 else 0
+    if len(ts) == 1:
+        return np.asarray(ps[0], float), np.asarray(qs[0], float)
+    t0, t1 = ts[j - 1], ts[j]
+    if t1 - t0 > 0.5:
+        return None
+    f = float(np.clip((t - t0) / (t1 - t0), 0.0, 1.0))
+    q0, q1 = np.asarray(qs[j - 1], float), np.asarray(qs[j], float)
+    if q0 @ q1 < 0:
+        q1 = -q1
+    q = (1 - f) * q0 + f * q1
+    return (1 - f) * np.asarray(ps[j - 1], float) + f * np.asarray(ps[j], float), q / np.linalg.norm(q)
 
 
 def _exp_so3(w: np.ndarray) -> np.ndarray:

@@ -558,7 +558,7 @@ def stream_table(stream: Stream, sensor: Sensor) -> str:
                 **{f"odom_q{c}": stream.odom_q_wxyz[:, i] for i, c in enumerate("wxyz")}}
         order = [k for k, v in cols.items() if not k.startswith(("sigma", "odom")) or np.isfinite(v).any()]
         return format_table(cols, order, {"t": ".9f", **{f"odom_q{c}": ".12f" for c in "wxyz"},
-                                          **{f"odom_p{c}_m": ".6f" for c in "ned"}})
+                                          **{f"odom_p{c}_m": ".10f" for c in "ned"}})
     if isinstance(stream, CameraStream):
         return format_table({"t": t, "image": stream.image_path}, ["t", "image"], {"t": ".9f", "image": "s"})
     raise TypeError(type(stream))

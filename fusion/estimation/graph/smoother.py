@@ -20,7 +20,8 @@ from fusion.estimation.graph.factors import (DOWN_SIGMA_UNUSED_M, S, _robust, bo
                                              measured_body_velocity_factor, position_measurement, vo_factors)
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
-from fusion.estimation.models import SensorModels, integrate_body_velocity
+from fusion.estimation.models import (SensorModels, integrate_body_velocity, interpolate_pose,
+                                     odometry_pose_displacement)
 
 
 def _estimate_in(values: gtsam.Values, k: int, t: float) -> "Estimate":
@@ -116,6 +117,7 @@ class GraphSmoother:
         self.scale_est = 1.0  # wheel-speed scale, the newest estimate
         self.ori: tuple[list[float], list] = ([], [])  # orientation samples (t, (R, sigma_rpy))
         self.bvel: tuple[list[float], list] = ([], [])  # body-velocity samples (t, (v, sigma))
+        self.opose: tuple[list[float], list, list] = ([], [], [])  # odometry poses (t, p, q) (use_pose)
         self._scale_k: int | None = None  # keyframe of the newest scale variable in the solver
         self._scale_t = -np.inf
         self.next_grid = init.t
@@ -398,8 +400,16 @@ class GraphSmoother:
 
     def _state_of(self, k: int):
         """Pose, velocity and bias of keyframe k as last estimated (or as inserted, before its update)."""
-        e = self.kf_est.get(k)
-        if e is not None:
+        if k in self.kf_est:
+            # the solver's linearisation point: a LinearContainerFactor linearised anywhere else is re-based by
+            # iSAM2 with the Pose3 chart's first-order error, which the tight odometry factors do not forgive
+            try:
+                lp = self.solver.getLinearizationPoint()
+                if lp.exists(X(k)):
+                    return lp.atPose3(X(k)), lp.atVector(V(k)), self.kf_est[k].bias
+            except RuntimeError:
+                pass
+            e = self.kf_est[k]
             return e.pose, e.velocity, e.bias
         if self.new_values.exists(X(k)):
             return self.new_values.atPose3(X(k)), self.new_values.atVector(V(k)), self.new_values.atConstantBias(B(k))
@@ -417,6 +427,17 @@ class GraphSmoother:
         if si is None or sj is None:
             return
         t0, t1 = self.kf_t[i], self.kf_t[j]
+        if self.opose[0]:  # the odometry's pose: inv(T(t0)) T(t1), interpolated at the keyframes
+            ts, ps, qs = self.opose
+            lo = max(bisect_right(ts, t0) - 2, 0)
+            a, b = (interpolate_pose(ts[lo:], ps[lo:], qs[lo:], tt) for tt in (t0, t1))
+            if a is None or b is None:
+                return
+            d = odometry_pose_displacement(a[1], a[0], b[0])
+            self._add(body_displacement_factor(X(i), X(j), si[0], sj[0], d,
+                                               np.diag(self.m.pose_displacement_sigma(d) ** 2)))
+            self._log(t1, "body_velocity", True)
+            return
         ts, vals = self.bvel
         lo = max(bisect_right(ts, t0) - 2, 0)
         hi = bisect_right(ts, t1) + 1
@@ -447,7 +468,7 @@ class GraphSmoother:
         return True
 
     def _vehicle_factors(self, k: int, t: float) -> None:
-        if self.bvel[0] and self.sc.body_velocity.graph_mode == "displacement":
+        if self.opose[0] or self.bvel[0] and self.sc.body_velocity.graph_mode == "displacement":
             self._orientation_factor(k, t)
             self._odometry_displacement(k)
             return
@@ -564,7 +585,15 @@ class GraphSmoother:
         self.ori[0].append(t)
         self.ori[1].append((np.asarray(R, float), np.asarray(sigma_rpy, float)))
 
-    def add_body_velocity(self, t: float, v: np.ndarray, sigma: np.ndarray) -> None:
+    def add_body_velocity(self, t: float, v: np.ndarray, sigma: np.ndarray, odom_p: np.ndarray | None = None,
+                          odom_q: np.ndarray | None = None) -> None:
+        """An odometry sample: its twist, and (``sensors.body_velocity.use_pose``) its pose, which is then used
+        instead of the twist."""
+        if odom_p is not None and odom_q is not None:
+            self.opose[0].append(t)
+            self.opose[1].append(np.asarray(odom_p, float))
+            self.opose[2].append(np.asarray(odom_q, float))
+            return
         self.bvel[0].append(t)
         self.bvel[1].append((np.asarray(v, float), np.asarray(sigma, float)))
 

@@ -25,7 +25,8 @@ from fusion.core.geodesy import Datum
 from fusion.estimation.ekf import N_STATE
 from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
-from fusion.estimation.models import EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, DownFilter, chi2_gate, ekf_down
+from fusion.estimation.models import (EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, DownFilter, chi2_gate, ekf_down,
+                                     odometry_pose_displacement)
 from fusion.estimation.reopen import GnssReopen, update_gnss
 from fusion.estimation.result import Estimate, RunResult, Trajectory, UpdateRecord
 from fusion.estimation.session.base import SessionBase, doc_sigma_h, euler_estimate
@@ -71,6 +72,13 @@ class EkfSession(SessionBase):
         if self._camera_vo and setup.vo_position_id is not None and cfg.sensors.vo_position.enabled \
                 and cfg.sensors.vo_position.mode == "relative":
             self.notes.append("EKF: the VO-position displacements are not used (its one clone serves the camera VO)")
+        vo_rel = setup.vo_position_id is not None and cfg.sensors.vo_position.enabled \
+            and cfg.sensors.vo_position.mode == "relative"
+        # the odometry pose's displacements use the one clone when neither VO stream does
+        self._pose_clone = not self._camera_vo and not vo_rel
+        self._odom_prev = None
+        if cfg.sensors.body_velocity.use_pose and setup.body_velocity_id is not None and not self._pose_clone:
+            self.notes.append("EKF: the odometry pose is not used (its one clone serves the VO): the twist is")
 
     # ------------------------------------------------------------------------------------------ set-up
     def _arrive(self, item: Ready) -> Ready | None:
@@ -194,7 +202,19 @@ class EkfSession(SessionBase):
             up.append(ekf.update_orientation(item.euler, item.sigma_rpy, c.use_tilt,
                                              chi2_gate(c.gate_probability, 3 if c.use_tilt else 1), t))
         elif isinstance(item, BodyVelReady):
-            up.append(ekf.update_body_velocity(item.v, item.sigma, chi2_gate(sc.body_velocity.gate_probability, 2), t))
+            gate = chi2_gate(sc.body_velocity.gate_probability, 2)
+            if item.odom_p is None or not self._pose_clone:
+                up.append(ekf.update_body_velocity(item.v, item.sigma, gate, t))
+                return
+            # the odometry's pose (sensors.body_velocity.use_pose): the displacement since the previous
+            # (decimated) pose, in that pose's heading frame, through the clone, instead of the twist
+            prev = self._odom_prev
+            if prev is not None and self.clone_t is not None and abs(self.clone_t - prev[0]) <= 1e-9:
+                d = odometry_pose_displacement(prev[2], prev[1], item.odom_p, level=True)
+                up.append(ekf.update_odometry_displacement(d, m.pose_displacement_sigma(d[:2]), gate, t))
+            ekf.clone()
+            self.clone_t = t
+            self._odom_prev = (t, item.odom_p, item.odom_q)
         elif isinstance(item, GnssReady):
             if item.reason:
                 up.append(UpdateRecord(t, "gnss", (), math.nan, 2, False, item.reason))

@@ -111,7 +111,7 @@ class GraphSession(SessionBase):
         elif isinstance(item, OrientationReady):
             sm.add_orientation(item.t, item.R, item.sigma_rpy)
         elif isinstance(item, BodyVelReady):
-            sm.add_body_velocity(item.t, item.v, item.sigma)
+            sm.add_body_velocity(item.t, item.v, item.sigma, item.odom_p, item.odom_q)
         elif isinstance(item, GnssReady):
             if item.t <= t_init:
                 return []

@@ -17,6 +17,7 @@ the two equal.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +28,7 @@ from fusion.core.frames import quat_wxyz_to_rot, rot_to_euler_zyx, rot_z, wrap_a
 from fusion.core.measurements import (BodyVelocity, CameraFrame, FixQuality, GnssFix, ImuSample, OrientationSample,
                                       VoMeasurement, VoPosition, VoStart, WheelSpeed)
 from fusion.estimation.inputs import BodyVo, VoDisplacement, vo_to_body
-from fusion.estimation.models import SensorModels
+from fusion.estimation.models import SPEED_FOR_SIGMA_SAMPLES, SensorModels
 from fusion.estimation.session.imus import ImuSet, ImuUnitSpec
 from fusion.estimation.session.setup import SensorSetup
 
@@ -75,6 +76,8 @@ class BodyVelReady:
     t: float
     v: np.ndarray  # body (FRD) velocity [m/s]
     sigma: np.ndarray  # (3,) [m/s] (shared sensor models)
+    odom_p: np.ndarray | None = None  # the odometry's pose in its odom frame [m], None when absent or unused
+    odom_q: np.ndarray | None = None  # its odom_R_body (w, x, y, z)
 
 
 @dataclass(frozen=True, slots=True)
@@ -110,6 +113,7 @@ class Preprocessor:
         from calibration.imu_model import load_imu_calibration
 
         self.cfg, self.setup, self.models = cfg, setup, models
+        self._odom_speeds: deque[float] = deque(maxlen=SPEED_FOR_SIGMA_SAMPLES)  # the odometry's last |v_x|
         lp = cfg.preprocess.imu.lowpass
         self._alpha = lp.alpha if lp.enabled and lp.alpha > 0 else 0.0
         self._zero_start = lp.enabled and not lp.init_with_first_sample
@@ -182,7 +186,12 @@ class Preprocessor:
             if record.sensor_id != self.setup.body_velocity_id or not self.cfg.sensors.body_velocity.enabled:
                 return self._ignore(record.sensor_id)
             v = np.asarray(record.body_v_mps, float)
-            return [BodyVelReady(float(record.stamp_s), v, self.models.body_velocity_sigmas(v, record.sigma_mps))]
+            self._odom_speeds.append(abs(float(v[0])))
+            sig = self.models.body_velocity_sigmas(v, record.sigma_mps, sum(self._odom_speeds) / len(self._odom_speeds))
+            op, oq = np.asarray(record.odom_p_m, float), np.asarray(record.odom_q_wxyz, float)
+            if self.cfg.sensors.body_velocity.use_pose and np.all(np.isfinite(op)) and np.all(np.isfinite(oq)):
+                return [BodyVelReady(float(record.stamp_s), v, sig, op, oq)]
+            return [BodyVelReady(float(record.stamp_s), v, sig)]
         if isinstance(record, CameraFrame):  # the images feed the VO upstream, not the estimators
             return [] if self.setup.camera_id is not None else self._ignore(f"{record.camera_id} (images)")
         raise TypeError(f"not a measurement record: {type(record).__name__}")
