@@ -1052,29 +1052,67 @@ def rosbag_convert() -> None:
 
 @case
 def skid_steer() -> None:
-    """GNSS-free drift of the simulated skid-steer robot (180 s, 3 seeds): IMU + odometry, and + orientation."""
+    """GNSS-free drift of the simulated skid-steer robot (180 s, 3 seeds): IMU + odometry (twist; the graph with
+    every sample as displacements, and with the sample nearest each keyframe), the odometry pose as
+    displacements, + orientation; and what the start standstill's gyro bias implies for the heading."""
+    from dataclasses import replace
+
     from fusion.config import Config
+    from fusion.core.frames import euler_zyx_to_rot, quat_wxyz_to_rot, rot_to_quat_wxyz
+    from fusion.core.measurements import Recording
     from fusion.estimation.inputs import Ablation
     from fusion.sim.config import load_scenario
     from fusion.sim.simulate import simulate
     from fusion.tools.pipeline import run_dataset
 
+    def with_pose(ds):  # the noisy twist integrated with the true attitude, in a turned and moved odom frame
+        rec = ds.recording
+        od, gt = rec.streams["odom0"], rec.ground_truth
+        j = np.minimum(np.searchsorted(gt.stamp_s, od.stamp_s), len(gt) - 1)
+        R = np.stack([quat_wxyz_to_rot(q) for q in gt.ned_q_body[j]])
+        M = euler_zyx_to_rot(1.0, 0.0, 0.0)
+        vw = np.einsum("nij,nj->ni", R, od.body_v_mps)
+        p = np.cumsum(np.r_[[np.zeros(3)], 0.5 * (vw[1:] + vw[:-1]) * np.diff(od.stamp_s)[:, None]], axis=0) @ M.T
+        streams = dict(rec.streams)
+        streams["odom0"] = replace(od, odom_p_m=p + [5.0, -3.0, 0.2],
+                                   odom_q_wxyz=np.stack([rot_to_quat_wxyz(M @ r) for r in R]))
+        return replace(ds, recording=Recording(streams, gt))
+
     for seed in (1, 2, 3):
-        ds, _ = simulate(load_scenario("skid-steer"), seed=seed)
-        gt = ds.recording.ground_truth
-        for ori in (False, True):
+        ds0, _ = simulate(load_scenario("skid-steer"), seed=seed)
+        gt = ds0.recording.ground_truth
+        # the heading's floor: the start standstill's mean yaw rate against the simulated bias (2e-5 rad/s), and
+        # the position error a yaw-rate error e makes over this drive: |int e (t - t0) (v rotated 90 deg) dt|
+        imu, od = ds0.recording.streams["imu0"], ds0.recording.streams["odom0"]
+        moving = od.stamp_s[np.abs(od.body_v_mps[:, 0]) > 0.05]
+        t_still = float(moving[0] - od.stamp_s[0]) if len(moving) else 0.0
+        b_err = float(imu.gyro_radps[imu.stamp_s < od.stamp_s[0] + t_still, 2].mean() - 2e-5)
+        t, vv = gt.stamp_s, gt.ned_v_body[:, :2]
+        lever = float(np.linalg.norm(np.sum((t[1:, None] - t[0]) * np.c_[-vv[1:, 1], vv[1:, 0]] * np.diff(t)[:, None],
+                                            axis=0)))
+        cases = [("IMU + odometry twist", ds0, {}, ("ekf", "isam2")),
+                 ("IMU + odometry twist, graph nearest sample per keyframe", ds0, {"body_velocity": {"graph_mode": "keyframe"}},
+                  ("isam2",)),
+                 ("IMU + odometry pose (displacements)", with_pose(ds0), {"body_velocity": {"use_pose": True}},
+                  ("ekf", "isam2")),
+                 ("IMU + odometry twist + orientation", ds0, None, ("ekf", "isam2"))]
+        for title, ds, extra, ests in cases:
+            ori = extra is None
             # without the orientation stream the start heading is given (the true 60 deg)
             cfg = Config.model_validate({"sensors": {"orientation": {"enabled": ori},
-                                                     "init": {"heading_deg": None if ori else 60.0}}})
+                                                     "init": {"heading_deg": None if ori else 60.0}, **(extra or {})}})
             line = []
-            for est in ("ekf", "isam2"):
+            for est in ests:
                 res = run_dataset(ds, est, cfg, ablation=Ablation(no_gnss=True))
                 tr = res.trajectories["ekf" if est == "ekf" else "smoothed"]
                 i0, i1 = np.minimum(np.searchsorted(gt.stamp_s, [res.init_t, tr.t[-1]]), len(gt) - 1)
                 dist = float(np.linalg.norm(np.diff(gt.ned_p_body[i0:i1 + 1, :2], axis=0), axis=1).sum())
                 err = float(np.linalg.norm(tr.p_ned[-1, :2] - (gt.ned_p_body[i1, :2] - gt.ned_p_body[i0, :2])))
                 line.append(f"{est} {err:.2f} m = {100 * err / dist:.2f} %")
-            print(f"  seed {seed}, IMU + odometry{' + orientation' if ori else ''} over {dist:.0f} m: " + ", ".join(line))
+            print(f"  seed {seed}, {title} over {dist:.0f} m: " + ", ".join(line))
+        print(f"  seed {seed}: start standstill {t_still:.1f} s, its mean yaw rate - true bias = {b_err:+.1e} rad/s "
+              f"(1-sigma {1e-4 / np.sqrt(max(t_still, 1e-9)):.1e}): {lever * abs(b_err):.2f} m = "
+              f"{100 * lever * abs(b_err) / dist:.2f} % from the heading alone", flush=True)
 
 
 @case

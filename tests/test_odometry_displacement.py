@@ -172,3 +172,51 @@ def test_odometry_pose_dataset_round_trip(tmp_path):
     np.testing.assert_allclose(b.body_v_mps, a.body_v_mps, atol=1e-9, rtol=0)
     c = read_dataset(write_dataset(ds0, tmp_path / "n")).recording.streams["odom0"]
     assert np.isnan(c.odom_p_m).all() and np.isnan(c.odom_q_wxyz).all()
+
+
+@pytest.fixture(scope="module")
+def skid60():
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+
+    ds, _ = simulate(load_scenario("skid-steer", {"duration_s": 60.0}), seed=1)
+    return ds
+
+
+def _drift(ds, est: str, body_velocity: dict) -> float:
+    """Final horizontal position error as a fraction of the distance driven, IMU + odometry only (the start
+    heading given: there is no orientation stream)."""
+    from fusion.config import Config
+    from fusion.estimation.inputs import Ablation
+    from fusion.tools.pipeline import run_dataset
+
+    cfg = Config.model_validate({"sensors": {"orientation": {"enabled": False}, "init": {"heading_deg": 60.0},
+                                             "body_velocity": body_velocity}})
+    res = run_dataset(ds, est, cfg, ablation=Ablation(no_gnss=True))
+    tr, gt = res.trajectories["ekf" if est == "ekf" else "smoothed"], ds.recording.ground_truth
+    i0, i1 = np.minimum(np.searchsorted(gt.stamp_s, [res.init_t, tr.t[-1]]), len(gt) - 1)
+    dist = float(np.linalg.norm(np.diff(gt.ned_p_body[i0:i1 + 1, :2], axis=0), axis=1).sum())
+    assert dist > 40.0
+    return float(np.linalg.norm(tr.p_ned[-1, :2] - (gt.ned_p_body[i1, :2] - gt.ned_p_body[i0, :2]))) / dist
+
+
+def test_skid_steer_drift_twist_displacements(skid60):
+    """The simulated skid-steer robot, 60 s (45 m), seed 1, no GNSS: the graph with every twist sample
+    integrated between keyframes ends within 0.3 % of the distance (measured 0.155 %), and better than with the
+    sample nearest each keyframe only (measured 0.254 %)."""
+    every = _drift(skid60, "isam2", {})
+    nearest = _drift(skid60, "isam2", {"graph_mode": "keyframe"})
+    print(f"isam2 drift: every sample {100 * every:.3f} %, nearest sample {100 * nearest:.3f} %")
+    assert every < 0.003
+    assert every < nearest
+
+
+def test_skid_steer_drift_odometry_pose(skid60):
+    """The same drive with an odometry pose (the noisy twist integrated in a turned, moved odom frame) used as
+    displacements instead of the twist: the EKF (through its clone) and the graph end within 0.3 % of the
+    distance (measured 0.161 % and 0.231 %)."""
+    ds = with_odometry_pose(skid60)
+    for est in ("ekf", "isam2"):
+        e = _drift(ds, est, {"use_pose": True})
+        print(f"{est} drift with the odometry pose: {100 * e:.3f} %")
+        assert e < 0.003, (est, e)

@@ -101,6 +101,11 @@ def test_round_trip(drive, tmp_path, ros1, tf):
     R = np.stack([quat_wxyz_to_rot(q) for q in gt.ned_q_body[::5]])
     np.testing.assert_allclose(v.body_v_mps, np.einsum("nji,nj->ni", R, gt.ned_v_body[::5]), atol=1e-9, rtol=0)
     np.testing.assert_allclose(v.sigma_mps[0], np.sqrt([0.01, 0.02, 0.03]), rtol=1e-12)
+    # odometry pose (odom frame ENU/FLU -> NED/FRD): the body's pose back, for the displacement model
+    np.testing.assert_allclose(v.odom_p_m, gt.ned_p_body[::5], atol=1e-9, rtol=0)
+    for k in range(0, len(v), 13):
+        dR = quat_wxyz_to_rot(v.odom_q_wxyz[k]).T @ R[k]
+        assert np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)) < 1e-7
 
 
 def test_stamp_record(tmp_path):
