@@ -231,9 +231,15 @@ def modelling_differences(cfg: SensorsConfig, setup, ekf_wheel_rate_hz: float = 
                     f"gate p={cfg.orientation.gate_probability:g}",
                     "graph": f"rotation prior at every keyframe (body-axis tangent), robust kernel {cfg.orientation.robust}"})
     if getattr(setup, "body_velocity_id", None) is not None and cfg.body_velocity.enabled:
-        out.append({"sensor": "body velocity", "ekf": f"forward + lateral rows at most {cfg.body_velocity.rate_hz:g} Hz "
-                    "(no vertical velocity state), replaces the non-holonomic row",
-                    "graph": "x, y, z rows at every keyframe (replaces the non-holonomic factor there), no gate"})
+        bv = cfg.body_velocity
+        if bv.use_pose:
+            ekf = f"odometry pose: forward/right displacement since the clone at most {bv.rate_hz:g} Hz (the twist when the clone serves VO)"
+            graph = "odometry pose: body-frame displacement between keyframes (3-D between factor), no gate"
+        else:
+            ekf = f"forward + lateral rows at most {bv.rate_hz:g} Hz (no vertical velocity state), replaces the non-holonomic row"
+            graph = ("every twist sample integrated into a body-frame displacement between keyframes" if bv.graph_mode == "displacement"
+                     else "x, y, z rows with the sample nearest each keyframe") + " (replaces the non-holonomic factor), no gate"
+        out.append({"sensor": "body velocity", "ekf": ekf, "graph": graph})
     return out
 
 
