@@ -18,6 +18,7 @@ from fusion.core.measurements import VoMeasurement, VoStatus
 
 DEFAULT_IMU_NOISE = {"accelerometer_noise_density": 2e-3, "accelerometer_random_walk": 3e-4,
                      "gyroscope_noise_density": 1.7e-4, "gyroscope_random_walk": 2e-6}
+SPEED_FOR_SIGMA_SAMPLES = 10  # odometry samples whose mean forward speed sets the scale term of each one's sigma
 # 1-sigma horizontal per axis by NMEA quality when the receiver reports none: GPS, DGPS, PPS, RTK, float RTK
 SIGMA_BY_QUALITY_M = {1: 1.5, 2: 0.7, 3: 1.5, 4: 0.02, 5: 0.3, 6: 5.0}
 
@@ -122,14 +123,27 @@ class SensorModels:
             s[2] = max(s[2], np.radians(c.magnetic_sigma_yaw_deg))
         return s
 
-    def body_velocity_sigmas(self, v: np.ndarray, reported: np.ndarray) -> np.ndarray:
+    def body_velocity_sigmas(self, v: np.ndarray, reported: np.ndarray, speed: float | None = None) -> np.ndarray:
         """Body x, y, z velocity 1-sigma [m/s]: reported, else configured; floored; the forward one with the
-        odometry's scale uncertainty (``scale_sigma x |v_x|``) in quadrature."""
+        odometry's scale uncertainty (``scale_sigma x speed``) in quadrature. ``speed``: the forward speed the
+        scale term is taken at, e.g. the mean of the last samples (:data:`SPEED_FOR_SIGMA_SAMPLES`); the
+        sample's own ``|v_x|`` by default. A sigma grown with the sample's own scale error weighs the samples
+        that read high less than those that read low, and biases the distance short (by about
+        ``scale_sigma^2``, 0.25 % at 5 %)."""
         c = self.cfg.body_velocity
         rep = np.asarray(reported, float)
         s = np.maximum(np.where(np.isfinite(rep) & (rep > 0), rep, c.sigma_mps), c.sigma_floor_mps)
-        s[0] = float(np.hypot(s[0], c.scale_sigma * abs(float(v[0]))))
+        sp = abs(float(v[0])) if speed is None else abs(float(speed))
+        s[0] = float(np.hypot(s[0], c.scale_sigma * sp))
         return s
+
+    def pose_displacement_sigma(self, d: np.ndarray) -> np.ndarray:
+        """Per-axis 1-sigma of one odometry-pose displacement ``d`` [m]: a random walk in the distance it spans,
+        ``pose_sigma_sqrt_m sqrt(|d|)``, floored at ``pose_sigma_floor_m`` (the same for the EKF and the graph,
+        and independent of how finely the poses are differenced)."""
+        c = self.cfg.body_velocity
+        s = max(c.pose_sigma_sqrt_m * float(np.sqrt(np.linalg.norm(d))), c.pose_sigma_floor_m)
+        return np.full(len(d), s)
 
     def vo_condition(self, m: VoMeasurement) -> str:
         v = self.cfg.vo
@@ -217,7 +231,128 @@ def modelling_differences(cfg: SensorsConfig, setup, ekf_wheel_rate_hz: float = 
                     f"gate p={cfg.orientation.gate_probability:g}",
                     "graph": f"rotation prior at every keyframe (body-axis tangent), robust kernel {cfg.orientation.robust}"})
     if getattr(setup, "body_velocity_id", None) is not None and cfg.body_velocity.enabled:
-        out.append({"sensor": "body velocity", "ekf": f"forward + lateral rows at most {cfg.body_velocity.rate_hz:g} Hz "
-                    "(no vertical velocity state), replaces the non-holonomic row",
-                    "graph": "x, y, z rows at every keyframe (replaces the non-holonomic factor there), no gate"})
+        bv = cfg.body_velocity
+        if bv.use_pose:
+            ekf = f"odometry pose: forward/right displacement since the clone at most {bv.rate_hz:g} Hz (the twist when the clone serves VO)"
+            graph = "odometry pose: body-frame displacement between keyframes (3-D between factor), no gate"
+        else:
+            ekf = f"forward + lateral rows at most {bv.rate_hz:g} Hz (no vertical velocity state), replaces the non-holonomic row"
+            graph = ("every twist sample integrated into a body-frame displacement between keyframes" if bv.graph_mode == "displacement"
+                     else "x, y, z rows with the sample nearest each keyframe") + " (replaces the non-holonomic factor), no gate"
+        out.append({"sensor": "body velocity", "ekf": ekf, "graph": graph})
     return out
+
+
+# ------------------------------------------------------------------- odometry as body-frame displacements
+def _skew3(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def body_displacement(R_i: np.ndarray, p_i: np.ndarray, p_j: np.ndarray):
+    """The odometry displacement model shared by the graph and the EKF: the position of pose j in the body
+    frame of the earlier pose i, ``h = R_i^T (p_j - p_i)`` (the translation of ``inv(T_i) T_j``; it does not
+    depend on the odometry's world frame, so an ``odom`` frame with an arbitrary origin and yaw needs no
+    offset state: robot_localization's "differential" mode). Returns ``h`` and its Jacobians: by the right
+    rotation perturbation of ``R_i`` (``R_i Exp(w)``: ``[h]x``), by ``p_i`` (``-R_i^T``) and by ``p_j``
+    (``R_i^T``). The graph uses it in 3-D (Pose3), the EKF with ``R_i = Rz(psi_clone)`` (heading frame)."""
+    R_i = np.asarray(R_i, float)
+    h = R_i.T @ (np.asarray(p_j, float) - np.asarray(p_i, float))
+    return h, _skew3(h), -R_i.T, R_i.T
+
+
+def odometry_pose_displacement(q_a: np.ndarray, p_a: np.ndarray, p_b: np.ndarray, level: bool = False) -> np.ndarray:
+    """The displacement between two odometry poses (odom frame, ``odom_R_body`` as w, x, y, z) in the body frame
+    of the earlier one (:func:`body_displacement`); ``level``: in its heading frame (yaw only), as the EKF's
+    state (no vertical position) wants it."""
+    from fusion.core.frames import euler_zyx_to_rot, quat_wxyz_to_rot, rot_to_euler_zyx
+
+    R = quat_wxyz_to_rot(np.asarray(q_a, float))
+    if level:
+        R = euler_zyx_to_rot(float(rot_to_euler_zyx(R)[0]), 0.0, 0.0)
+    return body_displacement(R, p_a, p_b)[0]
+
+
+def interpolate_pose(ts: np.ndarray, ps: np.ndarray, qs: np.ndarray, t: float):
+    """Position (linear) and ``w, x, y, z`` quaternion (normalised linear, sign-aligned) at ``t`` between the
+    two samples around it; None outside the samples or across a gap over 0.5 s."""
+    ts = np.asarray(ts, float)
+    if not len(ts) or t < ts[0] - 1e-9 or t > ts[-1] + 1e-9:
+        return None
+    j = int(np.clip(np.searchsorted(ts, t), 1, len(ts) - 1)) if len(ts) > 1 else 0
+    if len(ts) == 1:
+        return np.asarray(ps[0], float), np.asarray(qs[0], float)
+    t0, t1 = ts[j - 1], ts[j]
+    if t1 - t0 > 0.5:
+        return None
+    f = float(np.clip((t - t0) / (t1 - t0), 0.0, 1.0))
+    q0, q1 = np.asarray(qs[j - 1], float), np.asarray(qs[j], float)
+    if q0 @ q1 < 0:
+        q1 = -q1
+    q = (1 - f) * q0 + f * q1
+    return (1 - f) * np.asarray(ps[j - 1], float) + f * np.asarray(ps[j], float), q / np.linalg.norm(q)
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    K = _skew3(w)
+    if th < 1e-9:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(th) / th * K + (1.0 - np.cos(th)) / th**2 * K @ K
+
+
+def integrate_body_velocity(ts: np.ndarray, v: np.ndarray, sigma: np.ndarray, t0: float, t1: float,
+                            imu_t: np.ndarray, gyro: np.ndarray):
+    """The odometry twist samples between two keyframes as one body-frame displacement (every sample used,
+    not the one nearest a keyframe): ``d = int_{t0}^{t1} R_0^T R(t) v_b(t) dt`` with ``v_b`` linearly
+    interpolated between samples (trapezoid; samples at or beyond both ends are needed) and ``R_0^T R(t)``
+    from the bias-corrected ``gyro`` samples (``imu_t``, zero-order hold, as the preintegration). The
+    samples' errors are taken as independent: ``cov = sum_s w_s^2 R_s diag(sigma_s^2) R_s^T`` (``w_s`` the
+    sample's trapezoid weight inside [t0, t1]). Returns ``(d, cov)`` or ``None`` when the samples do not
+    cover [t0, t1] or a gap between two samples exceeds 0.5 s."""
+    ts = np.asarray(ts, float)
+    if len(ts) < 2 or ts[0] > t0 + 1e-9 or ts[-1] < t1 - 1e-9 or t1 <= t0:
+        return None
+    i0 = max(int(np.searchsorted(ts, t0, side="right")) - 1, 0)
+    i1 = min(int(np.searchsorted(ts, t1, side="left")), len(ts) - 1)
+    seg_t = ts[i0:i1 + 1]
+    if len(seg_t) < 2 or np.max(np.diff(seg_t)) > 0.5:
+        return None
+    # nodes: t0, the samples strictly inside, t1; the velocity at a node by linear interpolation; the weight
+    # of each *sample* (for the covariance) from the hat functions' integral over each piece
+    inner = seg_t[(seg_t > t0) & (seg_t < t1)]
+    nodes = np.concatenate([[t0], inner, [t1]])
+    imu_t = np.asarray(imu_t, float)
+
+    def rot_at(t: float) -> np.ndarray:  # R_0^T R(t) from the gyro, zero-order hold
+        R = np.eye(3)
+        k = max(int(np.searchsorted(imu_t, t0, side="right")) - 1, 0)
+        tt = t0
+        while tt < t - 1e-12 and k < len(imu_t):
+            t_next = imu_t[k + 1] if k + 1 < len(imu_t) else t
+            step = min(t_next, t) - tt
+            if step > 0:
+                R = R @ _exp_so3(np.asarray(gyro[k], float) * step)
+                tt += step
+            k += 1
+        return R
+
+    rots = [rot_at(t) for t in nodes]
+    d = np.zeros(3)
+    w = np.zeros(i1 - i0 + 1)  # per sample, in the body frame of t0 (each sample's own rotation: its node's)
+    cov = np.zeros((3, 3))
+    wv = [np.zeros(3) for _ in range(i1 - i0 + 1)]
+    for a in range(len(nodes) - 1):
+        ta, tb = nodes[a], nodes[a + 1]
+        dt = tb - ta
+        for tn, Rn in ((ta, rots[a]), (tb, rots[a + 1])):  # trapezoid: half the piece at each end node
+            s = min(max(int(np.searchsorted(seg_t, tn, side="right")) - 1, 0), len(seg_t) - 2)
+            f = (tn - seg_t[s]) / (seg_t[s + 1] - seg_t[s])
+            for idx, wt in ((s, 1.0 - f), (s + 1, f)):
+                d += 0.5 * dt * wt * (Rn @ v[i0 + idx])
+                w[idx] += 0.5 * dt * wt
+                wv[idx] = Rn  # the sample's rotation (its nearest node's, to first order)
+    for idx in range(len(w)):
+        if w[idx] > 0:
+            Rn = wv[idx]
+            cov += w[idx] ** 2 * (Rn * np.asarray(sigma[i0 + idx], float) ** 2) @ Rn.T
+    return d, cov
