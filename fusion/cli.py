@@ -624,15 +624,17 @@ def run(
 class ImuNoiseSource(StrEnum):
     SAMPLES = "samples"
     LIKELIHOOD = "likelihood"
+    GRAPH = "graph"
 
 
-def _tune_with_progress(p, imu_noise: str = "samples"):
+def _tune_with_progress(p, imu_noise: str = "samples", graph_span_s: float | None = None):
     from fusion.tools.term import progress as progress_display
     from fusion.tools.tune import tune_prepared
 
     with progress_display() as bar:
         task = bar.add_task("tune", total=1.0)
-        return tune_prepared(p, progress=lambda f: bar.update(task, completed=f), imu_noise=imu_noise)
+        return tune_prepared(p, progress=lambda f: bar.update(task, completed=f), imu_noise=imu_noise,
+                             graph_span_s=graph_span_s)
 
 
 @app.command(epilog=_examples('fusion tune out/kitti00 --gnss-decimate 10 --out out/kitti00-tuned.yaml',
@@ -651,8 +653,13 @@ def tune(
     no_wheel: _NO_WHEEL = False,
     no_gnss: _NO_GNSS = False,
     imu_noise: Annotated[ImuNoiseSource, typer.Option(
-        help="IMU densities: the sensor's white noise from its samples, or the EKF's maximum-likelihood process "
-             "noise (it also carries the model errors; docs/tuning.md)")] = ImuNoiseSource.SAMPLES,
+        help="IMU densities: the sensor's white noise from its samples, the EKF's maximum-likelihood process "
+             "noise (it also carries the model errors), or the samples' values scaled by the graph's own maximum "
+             "likelihood of its filtered GNSS predictions (a graph run per evaluation; docs/tuning.md)")
+    ] = ImuNoiseSource.SAMPLES,
+    graph_span: Annotated[Optional[float], typer.Option(
+        help="--imu-noise graph: run the graph over the first this many seconds of the drive only (cost) [s]",
+        min=1.0)] = None,
     force: _FORCE = False,
 ) -> None:
     """Estimate the sensor noise from the data alone (no ground truth): IMU densities, GNSS, wheel, VO sigmas,
@@ -666,7 +673,7 @@ def tune(
         raise ConfigError(f"--out {out}: is a folder; give the YAML file to write")
     cfg, ablation, _ = _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss)
     p = _prepare_dataset(dataset, cfg, ablation, vo)
-    result = _tune_with_progress(p, imu_noise.value)
+    result = _tune_with_progress(p, imu_noise.value, graph_span)
     typer.echo(table(result))
     written = write_tuned(out, result)
     typer.echo(f"wrote {', '.join(str(w) for w in written)}")

@@ -186,3 +186,52 @@ def test_imu_noise_from_the_likelihood_keeps_the_ekf_as_tuned():
     assert imu.accelerometer_random_walk / imu.accelerometer_noise_density == pytest.approx(4e-4 / 2e-3)
     assert imu.gyroscope_random_walk / imu.gyroscope_noise_density == pytest.approx(2e-6 / 1e-4)
     assert {e.key for e in ests} >= {"sensors.imu.gyroscope_noise_density"}
+
+
+# ------------------------------------------------------------------------------ --imu-noise graph
+def test_graph_nll_is_the_gaussian_prediction_error_decomposition():
+    """Analytic: -ln L of one 2-D innovation is 1/2 (ln det S + y' S^-1 y) below 3 sigma; Huber's rho above."""
+    from fusion.estimation.tune import HUBER_K, graph_nll
+
+    S = np.array([[2.0, 0.5], [0.5, 1.0]])
+    y = np.array([0.3, -0.2])
+    nis = float(y @ np.linalg.solve(S, y))
+    assert graph_nll([(0.0, y, S)]) == (pytest.approx(0.5 * (math.log(1.75) + nis)), 1)
+    big = 10 * y / math.sqrt(nis)  # NIS 100: linear in the Mahalanobis distance 10
+    assert graph_nll([(0.0, big, S)])[0] == pytest.approx(0.5 * (math.log(1.75) + HUBER_K * (20 - HUBER_K)))
+
+
+def test_graph_scale_finds_the_optimum_of_a_known_likelihood():
+    """The scan and Brent search find the minimum of a likelihood whose optimum is known (innovations of
+    variance s^2 = 30^2 x the base: the ML scale is 30), with the curvature's uncertainty; a flat one keeps 1."""
+    from fusion.estimation.tune import graph_imu_scale
+
+    rng = np.random.default_rng(1)
+    y = rng.standard_normal((400, 2)) * 0.3  # 1-sigma 0.3 = 0.01 x the scale 30
+    true_k = float(np.sqrt(np.mean(y**2)) / 0.01)
+
+    def run(cfg):
+        k = cfg.sensors.imu.noise_scale
+        return [(float(i), yi, np.eye(2) * (0.01 * k) ** 2) for i, yi in enumerate(y)]
+
+    gs = graph_imu_scale(run, Config())
+    assert gs.scale == pytest.approx(true_k, rel=0.1) and 0 < gs.rel_sigma < 0.1 and gs.evaluations <= 15
+    flat = graph_imu_scale(lambda cfg: [(0.0, np.zeros(2), np.eye(2))], Config())
+    assert flat.scale == 1.0 and any("kept at 1" in n for n in flat.notes)
+
+
+def test_graph_tune_keeps_the_true_imu_noise(sim, truth, tuned_small):
+    """--imu-noise graph from the 50x-too-small config: the graph's likelihood (over the first 30 s) does not
+    move the samples' IMU densities and random walks off the simulator's truth (within 25 %)."""
+    from fusion.estimation.tune import _graph_stage
+    from fusion.tools.tune import graph_runner
+
+    p = prepare(sim, tuned_small.config)
+    res = _graph_stage(tuned_small, graph_runner(p, span_s=30.0))
+    imu = _resolved_imu(sim, res.config)
+    assert imu.accel_noise_density == pytest.approx(truth["accel"], rel=0.25)
+    assert imu.gyro_noise_density == pytest.approx(truth["gyro"], rel=0.25)
+    assert imu.accel_random_walk == pytest.approx(truth["accel_rw"], rel=0.25)
+    assert imu.gyro_random_walk == pytest.approx(truth["gyro_rw"], rel=0.25)
+    assert res.graph_evaluations >= len(res.graph_curve) > 0
+    assert all(n > 15 for _, _, n in res.graph_curve)  # each run predicted the fixes of the 30 s

@@ -16,6 +16,11 @@ Three estimators, each on what identifies its parameters:
   linear in the Mahalanobis distance): a refused update would otherwise leave the sum and bias it towards
   small sigmas. The uncertainty of each estimate is that of the curvature of ``-ln L`` at the optimum
   (the inverse Hessian in log-parameters, by central differences).
+- **IMU noise for the graph** (``imu_noise="graph"``): one scale of the IMU densities and random walks
+  together, by the graph's own maximum marginal likelihood: the same prediction-error decomposition over the
+  graph's *filtered* (causal) prediction of each GNSS fix (its newest filtered estimate, predicted to the fix
+  as its GNSS gate does: ``y = z - h(x_pred)``, ``S = H P_pred H' + R``), minimised over the log of the scale
+  by a coarse scan and a bounded Brent search, each evaluation one graph run (:func:`graph_imu_scale`).
 - **GNSS vertical sigma**: the EKF has no vertical channel. When the second differences of the fixes see
   their noise (their horizontal value agrees with the maximum-likelihood one within 25 %: the motion between
   fixes is negligible), the vertical is the horizontal ML value times their down/horizontal ratio; else the
@@ -32,7 +37,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.optimize import minimize
+from scipy.optimize import minimize, minimize_scalar
 
 from fusion.config import Config
 from fusion.estimation.inputs import GnssObs, Inputs
@@ -71,12 +76,19 @@ class TuneResult:
     evaluations: int
     wall_s: float
     notes: list[str] = field(default_factory=list)
+    graph_evaluations: int = 0  # graph runs (imu_noise="graph")
+    graph_curve: list = field(default_factory=list)  # (ln scale, -ln L, fixes) of each graph run
 
     def as_dict(self) -> dict:
-        return {"estimates": [e.as_dict() for e in self.estimates], "nis_before": self.nis_before,
-                "nis_after": self.nis_after, "neg_log_likelihood": self.neg_log_likelihood,
-                "likelihood_evaluations": self.evaluations, "wall_s": self.wall_s, "notes": self.notes,
-                "method": "docs/tuning.md"}
+        d = {"estimates": [e.as_dict() for e in self.estimates], "nis_before": self.nis_before,
+             "nis_after": self.nis_after, "neg_log_likelihood": self.neg_log_likelihood,
+             "likelihood_evaluations": self.evaluations, "wall_s": self.wall_s, "notes": self.notes,
+             "method": "docs/tuning.md"}
+        if self.graph_evaluations:
+            d["graph_runs"] = self.graph_evaluations
+            d["graph_curve"] = [{"scale": math.exp(x), "neg_log_likelihood": v, "fixes": n}
+                                for x, v, n in self.graph_curve]
+        return d
 
 
 # ------------------------------------------------------------------------------------ second differences
@@ -127,6 +139,101 @@ def gnss_difference_sigmas(g: GnssObs) -> tuple[float, float, float]:
     sh, nh = second_difference_sigma(t, ned[:, :2])
     sv, nv = second_difference_sigma(t, ned[:, 2])
     return sh, sv, math.hypot(_rel_sigma_mad(nh, 2), _rel_sigma_mad(nv, 1))
+
+
+# ------------------------------------------------------------------------- the graph's own likelihood
+GRAPH_SCALE_GRID = (-2.0, 0.0, 2.0, 4.0, 6.0)  # ln of the IMU noise scale, the coarse scan (x 0.14 .. 400)
+GRAPH_SCALE_XTOL = 0.1  # the search stops at this width in ln(scale) (10 %; its 1-sigma is wider)
+
+
+def graph_nll(predictions) -> tuple[float, int]:
+    """``1/2 sum (ln det S + rho(y' S^-1 y))`` over the graph's GNSS predictions ``(t, y, S)`` (Huber's rho on
+    the Mahalanobis distance, as for the EKF) and their number."""
+    total, n = 0.0, 0
+    for _, y, S in predictions:
+        y, S = np.asarray(y, float), np.asarray(S, float)
+        sign, ld = np.linalg.slogdet(S)
+        if sign <= 0 or not np.isfinite(y).all():
+            continue
+        nis = float(y @ np.linalg.solve(S, y))
+        r = HUBER_K * (2.0 * math.sqrt(max(nis, 0.0)) - HUBER_K) if nis > HUBER_K**2 else nis
+        total += 0.5 * (float(ld) + r)
+        n += 1
+    return total, n
+
+
+@dataclass
+class GraphScale:
+    scale: float  # the IMU noise scale found (densities and random walks together) [-]
+    rel_sigma: float  # 1-sigma of ln(scale), from the curvature of -ln L [-]
+    evaluations: int  # graph runs
+    curve: list[tuple[float, float, int]]  # (ln scale, -ln L, fixes) of every run
+    notes: list[str]
+
+
+def graph_imu_scale(run_graph, cfg: Config, grid=GRAPH_SCALE_GRID, xtol: float = GRAPH_SCALE_XTOL) -> GraphScale:
+    """The IMU noise scale (``sensors.imu.noise_scale`` on top of ``cfg``'s densities) of maximum marginal
+    likelihood of the graph's filtered GNSS predictions. ``run_graph(cfg)`` runs the graph with a config and
+    returns its predictions ``(t, y, S)`` (``GraphSession.gnss_predictions``). A coarse scan of ``ln scale``
+    over ``grid``, then a bounded Brent search between the best point's neighbours to ``xtol``; the
+    uncertainty from a parabola fitted to the runs within 1.5 of the optimum."""
+    base = cfg.sensors.imu.noise_scale
+    cache: dict[float, tuple[float, int]] = {}
+    notes: list[str] = []
+
+    def f(x: float) -> float:
+        x = round(float(x), 6)
+        if x not in cache:
+            c = _update(cfg, "sensors", "imu", noise_scale=base * math.exp(x))
+            cache[x] = graph_nll(run_graph(c))
+        return cache[x][0]
+
+    vals = [f(x) for x in grid]
+    n_max = max(n for _, n in cache.values())
+    if any(n < n_max for _, n in cache.values()):
+        notes.append("graph tune: some runs predicted fewer fixes than others (" +
+                     ", ".join(f"scale {math.exp(x):.3g}: {n}" for x, (_, n) in sorted(cache.items())) + ")")
+    i = int(np.argmin(vals))
+    if i in (0, len(grid) - 1):
+        x_best = grid[i]
+        notes.append(f"graph tune: the optimum is at the end of the scan (scale {math.exp(x_best):.3g})")
+    else:
+        res = minimize_scalar(f, bounds=(grid[i - 1], grid[i + 1]), method="bounded", options={"xatol": xtol})
+        x_best = float(res.x) if f(res.x) <= vals[i] else grid[i]
+    if 0.0 in grid and f(0.0) - f(x_best) < LR_KEEP:  # the samples' value is as likely: keep it
+        notes.append(f"graph tune: -ln L at scale {math.exp(x_best):.3g} is better than at the samples' value by "
+                     f"{f(0.0) - f(x_best):.2f} < {LR_KEEP} (the 95 % likelihood-ratio bound): kept at 1")
+        x_best = 0.0
+    pts = np.array([(x, v) for x, (v, _) in cache.items() if abs(x - x_best) <= 1.5])
+    rel = math.inf
+    if len(pts) >= 3:
+        a = np.polyfit(pts[:, 0], pts[:, 1], 2)[0]
+        if a > 0:
+            rel = 1.0 / math.sqrt(2.0 * a)
+    curve = [(x, v, n) for x, (v, n) in sorted(cache.items())]
+    return GraphScale(base * math.exp(x_best), rel, len(cache), curve, notes)
+
+
+def _graph_stage(result: "TuneResult", run_graph) -> "TuneResult":
+    """Scale the IMU densities and random walks of ``result`` (the samples' values) by the graph's
+    maximum-likelihood scale."""
+    t0 = time.perf_counter()
+    cfg = result.config
+    gs = graph_imu_scale(run_graph, cfg)
+    imu = cfg.sensors.imu
+    k = gs.scale / imu.noise_scale
+    keys = ("accelerometer_noise_density", "gyroscope_noise_density", "accelerometer_random_walk",
+            "gyroscope_random_walk")
+    new = {key: getattr(imu, key) * k for key in keys}
+    cfg = _update(cfg, "sensors", "imu", **new)
+    how = (f"the IMU samples' value x {k:.3g}: the graph's maximum marginal likelihood of its filtered GNSS "
+           f"predictions ({gs.evaluations} graph runs; one scale for densities and random walks)")
+    ests = [replace(e, value=new[e.key.split(".")[-1]], rel_sigma=gs.rel_sigma, method=how)
+            if e.key.startswith("sensors.imu.") and e.key.split(".")[-1] in new else e for e in result.estimates]
+    notes = result.notes + gs.notes + ["graph tune: -ln L by ln(scale): " + ", ".join(
+        f"{math.exp(x):.3g}: {v:.1f} ({n} fixes)" for x, v, n in gs.curve)]
+    return replace(result, config=cfg, estimates=ests, notes=notes, graph_evaluations=gs.evaluations,
+                   graph_curve=gs.curve, wall_s=result.wall_s + time.perf_counter() - t0)
 
 
 # --------------------------------------------------------------------------------------- the likelihood
@@ -295,16 +402,27 @@ def _with_imu(cfg: Config, inputs: Inputs, imu: dict) -> tuple[Config, Inputs, l
 
 
 def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluations: int = 300,
-         progress=None) -> TuneResult:
+         progress=None, run_graph=None) -> TuneResult:
     """Estimate the noise parameters of ``cfg`` from ``inputs`` (prepared with ``cfg``); returns the tuned
     config (every other value as in ``cfg``), each estimate with its uncertainty and the NIS statistics.
 
     ``imu_noise``: ``samples`` (the IMU densities are the sensor's white noise, from its samples) or
     ``likelihood`` (they are the EKF's maximum-likelihood process noise: white noise and residual biases
     folded into one density, which then also carries the model errors the EKF cannot represent; the EKF's
-    residual-bias terms are set to 0, so the EKF runs as tuned and the graph reads the same densities)."""
-    if imu_noise not in ("samples", "likelihood"):
-        raise ValueError(f"imu_noise: {imu_noise!r} (samples or likelihood)")
+    residual-bias terms are set to 0, so the EKF runs as tuned and the graph reads the same densities) or
+    ``graph`` (the samples' values scaled by the graph's maximum-likelihood scale, :func:`graph_imu_scale`;
+    ``run_graph(cfg)`` runs the graph and returns its GNSS predictions)."""
+    if imu_noise not in ("samples", "likelihood", "graph"):
+        raise ValueError(f"imu_noise: {imu_noise!r} (samples, likelihood or graph)")
+    if imu_noise == "graph":
+        if run_graph is None:
+            raise ValueError("imu_noise='graph' needs run_graph")
+        res = tune(inputs, cfg, imu_noise="samples", max_evaluations=max_evaluations,
+                   progress=None if progress is None else (lambda f: progress(0.3 * f)))
+        res = _graph_stage(res, run_graph)
+        if progress is not None:
+            progress(1.0)
+        return res
     wall0 = time.perf_counter()
     base_cfg = cfg
     before_prob = _Problem(inputs, cfg, [])

@@ -12,9 +12,36 @@ from fusion.estimation.tune import TuneResult, tune
 from fusion.fileio.atomic import write_text_atomic
 
 
-def tune_prepared(p, progress=None, imu_noise: str = "samples") -> TuneResult:
-    """Tune the noise of a :class:`fusion.tools.pipeline.Prepared` (its config, ablation and VO)."""
-    return tune(p.inputs(), p.cfg, imu_noise=imu_noise, progress=progress)
+GRAPH_TUNE_MODE = "fixed-lag"  # the cheapest graph mode with the filtered (causal) estimate
+
+
+def graph_runner(p, span_s: float | None = None, mode: str = GRAPH_TUNE_MODE):
+    """``run_graph(cfg)`` for :func:`fusion.estimation.tune.graph_imu_scale`: one graph session over the
+    records of ``p`` (the first ``span_s`` seconds after the first IMU sample, or all), without the smoothed
+    covariances (not used), returning its GNSS predictions. No ground truth is read (no metrics)."""
+    from dataclasses import replace as dc_replace
+
+    from fusion.estimation.session import open_session
+    from fusion.tools.pipeline import replay
+
+    t_end = p.t_start + span_s if span_s else math.inf
+
+    def run(cfg):
+        cfg = cfg.model_copy(update={"graph": cfg.graph.model_copy(update={
+            "smoothed_covariance": False, "export_imu_rate": False})})
+        q = dc_replace(p, cfg=cfg)
+        session = open_session(mode, cfg, setup=q.setup(), datum=q.datum)
+        replay((r for r in q.records() if float(r.stamp_s) <= t_end), session)
+        return session.gnss_predictions
+
+    return run
+
+
+def tune_prepared(p, progress=None, imu_noise: str = "samples", graph_span_s: float | None = None) -> TuneResult:
+    """Tune the noise of a :class:`fusion.tools.pipeline.Prepared` (its config, ablation and VO);
+    ``graph_span_s``: the graph's runs (``imu_noise="graph"``) over the first this many seconds only."""
+    run_graph = graph_runner(p, graph_span_s) if imu_noise == "graph" else None
+    return tune(p.inputs(), p.cfg, imu_noise=imu_noise, progress=progress, run_graph=run_graph)
 
 
 def report_json(result: TuneResult) -> str:
@@ -55,6 +82,8 @@ def table(result: TuneResult) -> str:
     nll = result.neg_log_likelihood
     lines.append("")
     lines.append(f"-ln L (robust, up to a constant): {nll['before']:.1f} -> {nll['after']:.1f}; "
-                 f"{result.evaluations} EKF runs in {result.wall_s:.1f} s")
+                 f"{result.evaluations} EKF runs" + (f" and {result.graph_evaluations} graph runs"
+                                                     if result.graph_evaluations else "")
+                 + f" in {result.wall_s:.1f} s")
     lines += [f"note: {n}" for n in result.notes]
     return "\n".join(lines)

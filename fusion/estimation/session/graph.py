@@ -46,10 +46,28 @@ class GraphSession(SessionBase):
         self._left_seen = 0
         self._logged = 0  # entries of the smoother's factor_log already in self.updates
         self._last_kf = None  # (t, p, v, R, doc covariance, velocity covariance) of the newest filtered estimate
+        # every usable fix's causal prediction by the graph (t, innovation east/north, its covariance S): the
+        # graph's own likelihood of its noise (fusion tune --imu-noise graph, docs/tuning.md)
+        self.gnss_predictions: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.reopen = GnssReopen.from_config(self.cfg.ekf, init.t)
         self._gate = chi2_gate(self.cfg.sensors.gnss.gate_probability, 2)
         self.smoother = GraphSmoother(self.models, self.cfg, init, "isam2" if self.mode == "batch" else self.mode,
                                       self._on_keyframe, keep_graph=self.mode == "batch")
+
+    def _predict_gnss(self, item: GnssReady) -> None:
+        """The fix's innovation against the newest filtered estimate predicted to it with its velocity (as the
+        gate forms it), ``S`` = the horizontal position covariance (full 2x2), the velocity's times dt^2 and
+        the fix's sigma: one entry of :attr:`gnss_predictions`."""
+        last = self._last_kf
+        if last is None or item.t < last[0]:
+            return
+        t0, p, v, R, cov, cov_v = last
+        dt = item.t - t0
+        ant = p + v * dt + R @ self.models.lever_arm_m
+        y = np.array([item.ned[1] - ant[1], item.ned[0] - ant[0]])  # east, north
+        S = (np.asarray(cov, float)[:2, :2] + float(item.sigma_h) ** 2 * np.eye(2)
+             + np.diag([cov_v[1, 1], cov_v[0, 0]]) * dt * dt)
+        self.gnss_predictions.append((float(item.t), y, S))
 
     def _gnss_gate(self, item: GnssReady) -> bool:
         """``graph.gnss_gate``: whether the fix passes the NIS gate against the newest filtered estimate,
@@ -119,6 +137,7 @@ class GraphSession(SessionBase):
                 self.updates.append(UpdateRecord(item.t, "gnss", (), math.nan, 2, False, item.reason))
                 self.monitor.gnss_verdict(item.t, False)
                 return []
+            self._predict_gnss(item)
             if not self._gnss_gate(item):
                 return self._estimates()
             sm.add_gnss(item.t, item.ned, item.sigma_h, item.sigma_v, time.perf_counter())
