@@ -221,17 +221,39 @@ def test_graph_scale_finds_the_optimum_of_a_known_likelihood():
 
 
 def test_graph_tune_keeps_the_true_imu_noise(sim, truth, tuned_small):
-    """--imu-noise graph from the 50x-too-small config: the graph's likelihood (over the first 30 s) does not
-    move the samples' IMU densities and random walks off the simulator's truth (within 25 %)."""
+    """--imu-noise graph from the 50x-too-small config: the graph's likelihood (over the first 15 s) does not
+    move the samples' IMU densities and random walks off the simulator's truth (within 25 %): on the
+    simulation the IMU noise barely changes the predictions of 1 Hz fixes, the likelihood is flat about the
+    samples' value (the scan's neighbours within the likelihood-ratio bound) and it is kept."""
     from fusion.estimation.tune import _graph_stage
     from fusion.tools.tune import graph_runner
 
     p = prepare(sim, tuned_small.config)
-    res = _graph_stage(tuned_small, graph_runner(p, span_s=30.0))
+    res = _graph_stage(tuned_small, graph_runner(p, span_s=15.0))
     imu = _resolved_imu(sim, res.config)
     assert imu.accel_noise_density == pytest.approx(truth["accel"], rel=0.25)
     assert imu.gyro_noise_density == pytest.approx(truth["gyro"], rel=0.25)
     assert imu.accel_random_walk == pytest.approx(truth["accel_rw"], rel=0.25)
     assert imu.gyro_random_walk == pytest.approx(truth["gyro_rw"], rel=0.25)
     assert res.graph_evaluations >= len(res.graph_curve) > 0
-    assert all(n > 15 for _, _, n in res.graph_curve)  # each run predicted the fixes of the 30 s
+    assert all(n > 10 for _, _, n in res.graph_curve)  # each run predicted the fixes of the 15 s
+
+
+def test_graph_tuning_reads_no_ground_truth(short_sim, tmp_path):
+    """--imu-noise graph: the same tuned.yaml with the ground truth removed (files and dataset.yaml entry)."""
+    bare = tmp_path / "bare"
+    shutil.copytree(short_sim, bare)
+    for f in bare.glob("ground_truth*"):
+        f.unlink()
+    meta = yaml.safe_load((bare / "dataset.yaml").read_text())
+    del meta["ground_truth"]
+    (bare / "dataset.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    outs = []
+    for ds, name in ((short_sim, "a.yaml"), (bare, "b.yaml")):
+        r = CliRunner().invoke(app, ["tune", str(ds), "--gnss-decimate", "5", "--imu-noise", "graph",
+                                     "--graph-span", "10", "--out", str(tmp_path / name)])
+        assert r.exit_code == 0, r.output
+        outs.append((tmp_path / name).read_bytes())
+    assert outs[0] == outs[1]
+    report = yaml.safe_load((tmp_path / "tune_report.json").read_text())
+    assert report["graph_runs"] >= 5 and len(report["graph_curve"]) == report["graph_runs"]

@@ -169,23 +169,31 @@ class GraphScale:
     evaluations: int  # graph runs
     curve: list[tuple[float, float, int]]  # (ln scale, -ln L, fixes) of every run
     notes: list[str]
+    wall_s: float = 0.0  # in the graph runs
 
 
-def graph_imu_scale(run_graph, cfg: Config, grid=GRAPH_SCALE_GRID, xtol: float = GRAPH_SCALE_XTOL) -> GraphScale:
+def graph_imu_scale(run_graph, cfg: Config, grid=GRAPH_SCALE_GRID, xtol: float = GRAPH_SCALE_XTOL,
+                    progress=None) -> GraphScale:
     """The IMU noise scale (``sensors.imu.noise_scale`` on top of ``cfg``'s densities) of maximum marginal
     likelihood of the graph's filtered GNSS predictions. ``run_graph(cfg)`` runs the graph with a config and
     returns its predictions ``(t, y, S)`` (``GraphSession.gnss_predictions``). A coarse scan of ``ln scale``
     over ``grid``, then a bounded Brent search between the best point's neighbours to ``xtol``; the
-    uncertainty from a parabola fitted to the runs within 1.5 of the optimum."""
+    uncertainty from a parabola fitted to the runs within 1.5 of the optimum. ``progress(runs, scale, -ln L,
+    fixes)`` after each run."""
     base = cfg.sensors.imu.noise_scale
     cache: dict[float, tuple[float, int]] = {}
     notes: list[str] = []
+    walls: list[float] = []
 
     def f(x: float) -> float:
         x = round(float(x), 6)
         if x not in cache:
             c = _update(cfg, "sensors", "imu", noise_scale=base * math.exp(x))
+            w0 = time.perf_counter()
             cache[x] = graph_nll(run_graph(c))
+            walls.append(time.perf_counter() - w0)
+            if progress is not None:
+                progress(len(cache), math.exp(x), *cache[x])
         return cache[x][0]
 
     vals = [f(x) for x in grid]
@@ -194,7 +202,9 @@ def graph_imu_scale(run_graph, cfg: Config, grid=GRAPH_SCALE_GRID, xtol: float =
         notes.append("graph tune: some runs predicted fewer fixes than others (" +
                      ", ".join(f"scale {math.exp(x):.3g}: {n}" for x, (_, n) in sorted(cache.items())) + ")")
     i = int(np.argmin(vals))
-    if i in (0, len(grid) - 1):
+    if grid[i] == 0.0 and all(vals[j] - vals[i] < LR_KEEP for j in (i - 1, i + 1) if 0 <= j < len(grid)):
+        x_best = 0.0  # the samples' value is best and its neighbours as likely: no search (kept below)
+    elif i in (0, len(grid) - 1):
         x_best = grid[i]
         notes.append(f"graph tune: the optimum is at the end of the scan (scale {math.exp(x_best):.3g})")
     else:
@@ -211,15 +221,15 @@ def graph_imu_scale(run_graph, cfg: Config, grid=GRAPH_SCALE_GRID, xtol: float =
         if a > 0:
             rel = 1.0 / math.sqrt(2.0 * a)
     curve = [(x, v, n) for x, (v, n) in sorted(cache.items())]
-    return GraphScale(base * math.exp(x_best), rel, len(cache), curve, notes)
+    return GraphScale(base * math.exp(x_best), rel, len(cache), curve, notes, float(np.sum(walls)))
 
 
-def _graph_stage(result: "TuneResult", run_graph) -> "TuneResult":
+def _graph_stage(result: "TuneResult", run_graph, progress=None) -> "TuneResult":
     """Scale the IMU densities and random walks of ``result`` (the samples' values) by the graph's
     maximum-likelihood scale."""
     t0 = time.perf_counter()
     cfg = result.config
-    gs = graph_imu_scale(run_graph, cfg)
+    gs = graph_imu_scale(run_graph, cfg, progress=progress)
     imu = cfg.sensors.imu
     k = gs.scale / imu.noise_scale
     keys = ("accelerometer_noise_density", "gyroscope_noise_density", "accelerometer_random_walk",
@@ -231,7 +241,8 @@ def _graph_stage(result: "TuneResult", run_graph) -> "TuneResult":
     ests = [replace(e, value=new[e.key.split(".")[-1]], rel_sigma=gs.rel_sigma, method=how)
             if e.key.startswith("sensors.imu.") and e.key.split(".")[-1] in new else e for e in result.estimates]
     notes = result.notes + gs.notes + ["graph tune: -ln L by ln(scale): " + ", ".join(
-        f"{math.exp(x):.3g}: {v:.1f} ({n} fixes)" for x, v, n in gs.curve)]
+        f"{math.exp(x):.3g}: {v:.1f} ({n} fixes)" for x, v, n in gs.curve)
+        + f"; {gs.evaluations} graph runs, {gs.wall_s:.0f} s"]
     return replace(result, config=cfg, estimates=ests, notes=notes, graph_evaluations=gs.evaluations,
                    graph_curve=gs.curve, wall_s=result.wall_s + time.perf_counter() - t0)
 
