@@ -1758,6 +1758,19 @@ def faults() -> None:
 def tune_real() -> None:
     """`fusion tune` (noise from the data alone) + `fusion compare` with the tuned config, default config and NO
     data/configs, on KITTI 00 (1 fix in 10, every fix), comma2k19 and the rover: docs/tuning.md's table and cost."""
+    _tune_real([])
+
+
+@case
+def tune_real_graph() -> None:
+    """`tune_real` with `fusion tune --imu-noise graph` (the IMU noise scale by the graph's own likelihood;
+    KITTI 00's graph runs over its first 120 s, `--graph-span 120`); the rover with its data/configs file
+    (its speed, not tuned on the truth). docs/tuning.md."""
+    _tune_real(["--imu-noise", "graph"], {"k00": ["--graph-span", "120"]}, {"rover": ROOT / "data" / "configs" /
+                                                                         "planetary-rover.yaml"})
+
+
+def _tune_real(tune_args: list, per_dataset: dict | None = None, base: dict | None = None) -> None:
     import json
     import subprocess
 
@@ -1779,12 +1792,17 @@ def tune_real() -> None:
                 runs.append((name, name, [], align))
         for k, (title, ds, inputs, align) in enumerate(runs):
             tuned = tmp / f"t{k}.yaml"
-            wall = fusion("tune", tmp / ds, "--out", tuned, *inputs)
+            cfg = ["--config", base[ds]] if base and ds in base else []
+            wall = fusion("tune", tmp / ds, "--out", tuned, *inputs, *cfg, *tune_args,
+                          *(per_dataset or {}).get(ds, []))
             rep = json.loads(tuned.with_name("tune_report.json").read_text())
             out = tmp / f"c{k}"
             fusion("compare", tmp / ds, "--config", tuned, "--out", out, *inputs, *align)
             print(f"  {title}: tune {wall:.1f} s wall ({rep['likelihood_evaluations']} EKF runs, "
-                  f"{rep['wall_s']:.1f} s in the tuner)")
+                  f"{rep.get('graph_runs', 0)} graph runs, {rep['wall_s']:.1f} s in the tuner)")
+            for c in rep.get("graph_curve", []):
+                print(f"    graph -ln L, {c['parameter']} x {c['scale']:8.3g}: {c['neg_log_likelihood']:.1f} "
+                      f"({c['fixes']} fixes)")
             for e in rep["estimates"]:
                 print(f"    {e['key']:40s} {e['before']:10.4g} -> {e['value']:10.4g} (+-{100 * e['rel_sigma']:.0f} %)")
             for s_, b in rep["nis_before"].items():

@@ -222,7 +222,8 @@ def test_graph_scale_finds_the_optimum_of_a_known_likelihood():
 
 def test_graph_tune_keeps_the_true_imu_noise(sim, truth, tuned_small):
     """--imu-noise graph from the 50x-too-small config: the graph's likelihood (over the first 15 s) does not
-    move the samples' IMU densities and random walks off the simulator's truth (within 25 %): on the
+    move the samples' IMU densities and random walks, nor the EKF's GNSS sigmas, off the simulator's truth
+    (within 25 %): on the
     simulation the IMU noise barely changes the predictions of 1 Hz fixes, the likelihood is flat about the
     samples' value (the scan's neighbours within the likelihood-ratio bound) and it is kept."""
     from fusion.estimation.tune import _graph_stage
@@ -235,8 +236,11 @@ def test_graph_tune_keeps_the_true_imu_noise(sim, truth, tuned_small):
     assert imu.gyro_noise_density == pytest.approx(truth["gyro"], rel=0.25)
     assert imu.accel_random_walk == pytest.approx(truth["accel_rw"], rel=0.25)
     assert imu.gyro_random_walk == pytest.approx(truth["gyro_rw"], rel=0.25)
+    g = res.config.sensors.gnss  # the GNSS stage (after the IMU's) keeps them within 25 % as well
+    assert g.sigma_horizontal_m == pytest.approx(truth["gnss_h"], rel=0.25)
+    assert g.sigma_vertical_m == pytest.approx(truth["gnss_v"], rel=0.25)
     assert res.graph_evaluations >= len(res.graph_curve) > 0
-    assert all(n > 10 for _, _, n in res.graph_curve)  # each run predicted the fixes of the 15 s
+    assert all(n > 10 for _, _, _, n in res.graph_curve)  # each run predicted the fixes of the 15 s
 
 
 def test_graph_tuning_reads_no_ground_truth(short_sim, tmp_path):

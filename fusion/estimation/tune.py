@@ -77,7 +77,7 @@ class TuneResult:
     wall_s: float
     notes: list[str] = field(default_factory=list)
     graph_evaluations: int = 0  # graph runs (imu_noise="graph")
-    graph_curve: list = field(default_factory=list)  # (ln scale, -ln L, fixes) of each graph run
+    graph_curve: list = field(default_factory=list)  # (what, ln scale, -ln L, fixes) of each graph run
 
     def as_dict(self) -> dict:
         d = {"estimates": [e.as_dict() for e in self.estimates], "nis_before": self.nis_before,
@@ -86,8 +86,8 @@ class TuneResult:
              "method": "docs/tuning.md"}
         if self.graph_evaluations:
             d["graph_runs"] = self.graph_evaluations
-            d["graph_curve"] = [{"scale": math.exp(x), "neg_log_likelihood": v, "fixes": n}
-                                for x, v, n in self.graph_curve]
+            d["graph_curve"] = [{"parameter": w, "scale": math.exp(x), "neg_log_likelihood": v, "fixes": n}
+                                for w, x, v, n in self.graph_curve]
         return d
 
 
@@ -142,7 +142,8 @@ def gnss_difference_sigmas(g: GnssObs) -> tuple[float, float, float]:
 
 
 # ------------------------------------------------------------------------- the graph's own likelihood
-GRAPH_SCALE_GRID = (-2.0, 0.0, 2.0, 4.0, 6.0)  # ln of the IMU noise scale, the coarse scan (x 0.14 .. 400)
+GRAPH_SCALE_GRID = (-2.0, 0.0, 2.0, 4.0, 6.0)  # ln of a noise scale, the coarse scan (x 0.14 .. 400)
+GRAPH_SCALE_BOUND = 8.0  # the scan extends past its end (a step at a time) up to exp(+-8)
 GRAPH_SCALE_XTOL = 0.1  # the search stops at this width in ln(scale) (10 %; its 1-sigma is wider)
 
 
@@ -164,7 +165,7 @@ def graph_nll(predictions) -> tuple[float, int]:
 
 @dataclass
 class GraphScale:
-    scale: float  # the IMU noise scale found (densities and random walks together) [-]
+    scale: float  # the scale found, on top of the configured values [-]
     rel_sigma: float  # 1-sigma of ln(scale), from the curvature of -ln L [-]
     evaluations: int  # graph runs
     curve: list[tuple[float, float, int]]  # (ln scale, -ln L, fixes) of every run
@@ -172,15 +173,31 @@ class GraphScale:
     wall_s: float = 0.0  # in the graph runs
 
 
-def graph_imu_scale(run_graph, cfg: Config, grid=GRAPH_SCALE_GRID, xtol: float = GRAPH_SCALE_XTOL,
-                    progress=None) -> GraphScale:
-    """The IMU noise scale (``sensors.imu.noise_scale`` on top of ``cfg``'s densities) of maximum marginal
-    likelihood of the graph's filtered GNSS predictions. ``run_graph(cfg)`` runs the graph with a config and
-    returns its predictions ``(t, y, S)`` (``GraphSession.gnss_predictions``). A coarse scan of ``ln scale``
-    over ``grid``, then a bounded Brent search between the best point's neighbours to ``xtol``; the
-    uncertainty from a parabola fitted to the runs within 1.5 of the optimum. ``progress(runs, scale, -ln L,
-    fixes)`` after each run."""
-    base = cfg.sensors.imu.noise_scale
+def scale_imu(cfg: Config, k: float) -> Config:
+    """Every IMU density and random walk of ``cfg`` times ``k`` (``sensors.imu.noise_scale``)."""
+    return _update(cfg, "sensors", "imu", noise_scale=cfg.sensors.imu.noise_scale * k)
+
+
+def scale_gnss(cfg: Config, k: float) -> Config:
+    """The GNSS sigmas of ``cfg``, horizontal (the configured one or the receiver's, ``sigma_scale``) and
+    vertical, times ``k``."""
+    g = cfg.sensors.gnss
+    upd = {"sigma_horizontal_m": g.sigma_horizontal_m * k} if g.sigma_horizontal_m is not None \
+        else {"sigma_scale": g.sigma_scale * k}
+    if g.sigma_vertical_m is not None:
+        upd["sigma_vertical_m"] = g.sigma_vertical_m * k
+    return _update(cfg, "sensors", "gnss", **upd)
+
+
+def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, xtol: float = GRAPH_SCALE_XTOL,
+                progress=None, what: str = "IMU noise") -> GraphScale:
+    """The scale ``k`` (``apply(cfg, k)``: the IMU noise by default) of maximum marginal likelihood of the
+    graph's filtered GNSS predictions. ``run_graph(cfg)`` runs the graph with a config and returns its
+    predictions ``(t, y, S)`` (``GraphSession.gnss_predictions``). A coarse scan of ``ln k`` over ``grid``
+    (extended a step at a time while the best point is at its end, to ``GRAPH_SCALE_BOUND``), then a bounded
+    Brent search between the best point's neighbours to ``xtol``. ``k`` = 1 (``cfg`` as it is) is kept unless
+    another is more likely by the 95 % likelihood-ratio bound. The uncertainty from a parabola fitted to the
+    runs within 1.5 of the optimum. ``progress(runs, k, -ln L, fixes)`` after each run."""
     cache: dict[float, tuple[float, int]] = {}
     notes: list[str] = []
     walls: list[float] = []
@@ -188,31 +205,44 @@ def graph_imu_scale(run_graph, cfg: Config, grid=GRAPH_SCALE_GRID, xtol: float =
     def f(x: float) -> float:
         x = round(float(x), 6)
         if x not in cache:
-            c = _update(cfg, "sensors", "imu", noise_scale=base * math.exp(x))
             w0 = time.perf_counter()
-            cache[x] = graph_nll(run_graph(c))
+            cache[x] = graph_nll(run_graph(apply(cfg, math.exp(x))))
             walls.append(time.perf_counter() - w0)
             if progress is not None:
                 progress(len(cache), math.exp(x), *cache[x])
         return cache[x][0]
 
+    grid = list(grid)
     vals = [f(x) for x in grid]
+    i = int(np.argmin(vals))
+    step = grid[1] - grid[0]
+    while i == 0 and grid[0] - step >= -GRAPH_SCALE_BOUND - 1e-9:
+        grid.insert(0, grid[0] - step)
+        vals.insert(0, f(grid[0]))
+        i = int(np.argmin(vals))
+    while i == len(grid) - 1 and grid[-1] + step <= GRAPH_SCALE_BOUND + 1e-9:
+        grid.append(grid[-1] + step)
+        vals.append(f(grid[-1]))
+        i = int(np.argmin(vals))
     n_max = max(n for _, n in cache.values())
     if any(n < n_max for _, n in cache.values()):
-        notes.append("graph tune: some runs predicted fewer fixes than others (" +
-                     ", ".join(f"scale {math.exp(x):.3g}: {n}" for x, (_, n) in sorted(cache.items())) + ")")
-    i = int(np.argmin(vals))
+        notes.append(f"graph tune ({what}): some runs predicted fewer fixes than others (" +
+                     ", ".join(f"x {math.exp(x):.3g}: {n}" for x, (_, n) in sorted(cache.items())) + ")")
     if grid[i] == 0.0 and all(vals[j] - vals[i] < LR_KEEP for j in (i - 1, i + 1) if 0 <= j < len(grid)):
-        x_best = 0.0  # the samples' value is best and its neighbours as likely: no search (kept below)
+        x_best = 0.0  # the configured value is best and its neighbours as likely: no search (kept below)
     elif i in (0, len(grid) - 1):
         x_best = grid[i]
-        notes.append(f"graph tune: the optimum is at the end of the scan (scale {math.exp(x_best):.3g})")
+        notes.append(f"graph tune ({what}): the optimum is at the bound of the scan (x {math.exp(x_best):.3g})")
     else:
         res = minimize_scalar(f, bounds=(grid[i - 1], grid[i + 1]), method="bounded", options={"xatol": xtol})
         x_best = float(res.x) if f(res.x) <= vals[i] else grid[i]
-    if 0.0 in grid and f(0.0) - f(x_best) < LR_KEEP:  # the samples' value is as likely: keep it
-        notes.append(f"graph tune: -ln L at scale {math.exp(x_best):.3g} is better than at the samples' value by "
-                     f"{f(0.0) - f(x_best):.2f} < {LR_KEEP} (the 95 % likelihood-ratio bound): kept at 1")
+    if 0.0 in grid and f(0.0) - f(x_best) < LR_KEEP:  # the configured value is as likely: keep it
+        if x_best != 0.0:
+            notes.append(f"graph tune ({what}): -ln L at x {math.exp(x_best):.3g} is better than at x 1 by "
+                         f"{f(0.0) - f(x_best):.2f} < {LR_KEEP} (the 95 % likelihood-ratio bound): kept at 1")
+        else:
+            notes.append(f"graph tune ({what}): the scan is flat about x 1 (its neighbours within {LR_KEEP} in "
+                         "-ln L): kept at 1")
         x_best = 0.0
     pts = np.array([(x, v) for x, (v, _) in cache.items() if abs(x - x_best) <= 1.5])
     rel = math.inf
@@ -221,30 +251,53 @@ def graph_imu_scale(run_graph, cfg: Config, grid=GRAPH_SCALE_GRID, xtol: float =
         if a > 0:
             rel = 1.0 / math.sqrt(2.0 * a)
     curve = [(x, v, n) for x, (v, n) in sorted(cache.items())]
-    return GraphScale(base * math.exp(x_best), rel, len(cache), curve, notes, float(np.sum(walls)))
+    return GraphScale(math.exp(x_best), rel, len(cache), curve, notes, float(np.sum(walls)))
 
 
-def _graph_stage(result: "TuneResult", run_graph, progress=None) -> "TuneResult":
+def graph_imu_scale(run_graph, cfg: Config, **kw) -> GraphScale:
+    """:func:`graph_scale` of the IMU noise (densities and random walks together)."""
+    return graph_scale(run_graph, cfg, scale_imu, **kw)
+
+
+def _graph_stage(result: "TuneResult", run_graph, progress=None, gnss: bool = True) -> "TuneResult":
     """Scale the IMU densities and random walks of ``result`` (the samples' values) by the graph's
-    maximum-likelihood scale."""
+    maximum-likelihood scale, then (``gnss``) the GNSS sigmas (the EKF's maximum-likelihood values) by theirs
+    with the IMU noise found: one pass of coordinate descent."""
     t0 = time.perf_counter()
     cfg = result.config
-    gs = graph_imu_scale(run_graph, cfg, progress=progress)
-    imu = cfg.sensors.imu
-    k = gs.scale / imu.noise_scale
-    keys = ("accelerometer_noise_density", "gyroscope_noise_density", "accelerometer_random_walk",
-            "gyroscope_random_walk")
-    new = {key: getattr(imu, key) * k for key in keys}
-    cfg = _update(cfg, "sensors", "imu", **new)
-    how = (f"the IMU samples' value x {k:.3g}: the graph's maximum marginal likelihood of its filtered GNSS "
-           f"predictions ({gs.evaluations} graph runs; one scale for densities and random walks)")
-    ests = [replace(e, value=new[e.key.split(".")[-1]], rel_sigma=gs.rel_sigma, method=how)
-            if e.key.startswith("sensors.imu.") and e.key.split(".")[-1] in new else e for e in result.estimates]
-    notes = result.notes + gs.notes + ["graph tune: -ln L by ln(scale): " + ", ".join(
-        f"{math.exp(x):.3g}: {v:.1f} ({n} fixes)" for x, v, n in gs.curve)
-        + f"; {gs.evaluations} graph runs, {gs.wall_s:.0f} s"]
-    return replace(result, config=cfg, estimates=ests, notes=notes, graph_evaluations=gs.evaluations,
-                   graph_curve=gs.curve, wall_s=result.wall_s + time.perf_counter() - t0)
+    imu_keys = ("accelerometer_noise_density", "gyroscope_noise_density", "accelerometer_random_walk",
+                "gyroscope_random_walk")
+    stages = [("IMU noise", scale_imu)] + ([("GNSS sigma", scale_gnss)] if gnss else [])
+    found: dict[str, GraphScale] = {}
+    notes = list(result.notes)
+    for what, apply in stages:
+        gs = graph_scale(run_graph, cfg, apply, progress=progress, what=what)
+        found[what] = gs
+        cfg = apply(cfg, gs.scale)
+        notes += gs.notes + [f"graph tune ({what}): -ln L by scale: " + ", ".join(
+            f"{math.exp(x):.3g}: {v:.1f} ({n} fixes)" for x, v, n in gs.curve)
+            + f"; {gs.evaluations} graph runs, {gs.wall_s:.0f} s"]
+    imu = cfg.sensors.imu  # the scale into the densities themselves
+    cfg = _update(cfg, "sensors", "imu", noise_scale=1.0, **{k: getattr(imu, k) * imu.noise_scale for k in imu_keys})
+    ests = []
+    for e in result.estimates:
+        field_ = e.key.split(".")[-1]
+        if e.key.startswith("sensors.imu.") and field_ in imu_keys:
+            gs = found["IMU noise"]
+            e = replace(e, value=getattr(cfg.sensors.imu, field_), rel_sigma=gs.rel_sigma,
+                        method=f"the IMU samples' value x {gs.scale:.3g}: the graph's maximum marginal likelihood of "
+                               f"its filtered GNSS predictions ({gs.evaluations} graph runs; one scale for the "
+                               "densities and random walks)")
+        elif e.key.startswith("sensors.gnss.") and "GNSS sigma" in found and found["GNSS sigma"].scale != 1.0:
+            gs = found["GNSS sigma"]
+            e = replace(e, value=float(getattr(cfg.sensors.gnss, field_)), rel_sigma=gs.rel_sigma,
+                        method=e.method + f", x {gs.scale:.3g} by the graph's maximum marginal likelihood "
+                                          f"({gs.evaluations} graph runs)")
+        ests.append(e)
+    runs = sum(g.evaluations for g in found.values())
+    curve = [(what, x, v, n) for what, g in found.items() for x, v, n in g.curve]
+    return replace(result, config=cfg, estimates=ests, notes=notes, graph_evaluations=runs,
+                   graph_curve=curve, wall_s=result.wall_s + time.perf_counter() - t0)
 
 
 # --------------------------------------------------------------------------------------- the likelihood
