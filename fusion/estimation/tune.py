@@ -206,29 +206,41 @@ def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, 
         x = round(float(x), 6)
         if x not in cache:
             w0 = time.perf_counter()
-            cache[x] = graph_nll(run_graph(apply(cfg, math.exp(x))))
+            pred = run_graph(apply(cfg, math.exp(x)))
+            cache[x] = graph_nll(pred) if pred is not None else (math.inf, 0)
+            if cache[x][1] == 0:
+                cache[x] = (math.inf, 0)  # the graph did not run or predicted no fix: not a candidate
+            n_max[0] = max(n_max[0], cache[x][1])
             walls.append(time.perf_counter() - w0)
             if progress is not None:
                 progress(len(cache), math.exp(x), *cache[x])
-        return cache[x][0]
+        v, n = cache[x]
+        if n == 0:
+            return math.inf
+        return v if n >= n_max[0] else v * n_max[0] / n  # a run with fewer fixes: its mean per fix counts
 
+    n_max = [0]
     grid = list(grid)
     vals = [f(x) for x in grid]
     i = int(np.argmin(vals))
     step = grid[1] - grid[0]
     while i == 0 and grid[0] - step >= -GRAPH_SCALE_BOUND - 1e-9:
         grid.insert(0, grid[0] - step)
-        vals.insert(0, f(grid[0]))
+        vals = [f(x) for x in grid]
         i = int(np.argmin(vals))
     while i == len(grid) - 1 and grid[-1] + step <= GRAPH_SCALE_BOUND + 1e-9:
         grid.append(grid[-1] + step)
-        vals.append(f(grid[-1]))
+        vals = [f(x) for x in grid]
         i = int(np.argmin(vals))
-    n_max = max(n for _, n in cache.values())
-    if any(n < n_max for _, n in cache.values()):
+    vals = [f(x) for x in grid]  # (against the largest number of fixes)
+    i = int(np.argmin(vals))
+    if not np.isfinite(vals[i]):
+        raise ValueError(f"graph tune ({what}): the graph ran with none of the scales tried")
+    if any(n < n_max[0] for _, n in cache.values()):
         notes.append(f"graph tune ({what}): some runs predicted fewer fixes than others (" +
                      ", ".join(f"x {math.exp(x):.3g}: {n}" for x, (_, n) in sorted(cache.items())) + ")")
-    if grid[i] == 0.0 and all(vals[j] - vals[i] < LR_KEEP for j in (i - 1, i + 1) if 0 <= j < len(grid)):
+    flat = grid[i] == 0.0 and all(vals[j] - vals[i] < LR_KEEP for j in (i - 1, i + 1) if 0 <= j < len(grid))
+    if flat:
         x_best = 0.0  # the configured value is best and its neighbours as likely: no search (kept below)
     elif i in (0, len(grid) - 1):
         x_best = grid[i]
@@ -240,7 +252,7 @@ def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, 
         if x_best != 0.0:
             notes.append(f"graph tune ({what}): -ln L at x {math.exp(x_best):.3g} is better than at x 1 by "
                          f"{f(0.0) - f(x_best):.2f} < {LR_KEEP} (the 95 % likelihood-ratio bound): kept at 1")
-        else:
+        elif flat:
             notes.append(f"graph tune ({what}): the scan is flat about x 1 (its neighbours within {LR_KEEP} in "
                          "-ln L): kept at 1")
         x_best = 0.0

@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 
 from fusion.config import dump_config
+from fusion.errors import EstimatorError
 from fusion.estimation.tune import TuneResult, tune
 from fusion.fileio.atomic import write_text_atomic
 
@@ -31,7 +32,10 @@ def graph_runner(p, span_s: float | None = None, mode: str = GRAPH_TUNE_MODE):
             "smoothed_covariance": False, "export_imu_rate": False})})
         q = dc_replace(p, cfg=cfg)
         session = open_session(mode, cfg, setup=q.setup(), datum=q.datum)
-        replay((r for r in q.records() if float(r.stamp_s) <= t_end), session)
+        try:
+            replay((r for r in q.records() if float(r.stamp_s) <= t_end), session)
+        except EstimatorError:  # e.g. no start with these sigmas: this value is not a candidate
+            return None
         return session.gnss_predictions
 
     return run
