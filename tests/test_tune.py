@@ -220,6 +220,27 @@ def test_graph_scale_finds_the_optimum_of_a_known_likelihood():
     assert flat.scale == 1.0 and any("kept at 1" in n for n in flat.notes)
 
 
+def test_graph_scale_of_a_sigma_the_predictions_do_not_resolve_is_bounded_above():
+    """One-sided (a GNSS sigma r below the prediction's own spread P, S = P + r^2): -ln L falls to a plateau
+    towards r = 0; the largest r within the 95 % likelihood-ratio bound of that plateau is taken (analytic:
+    10 fixes, 1/2 sum (ln S + y'y / S))."""
+    from fusion.estimation.tune import LR_KEEP, graph_scale, scale_gnss
+
+    y = np.random.default_rng(0).standard_normal((10, 2)) * 5.0  # P = 25 m^2
+
+    def nll(r):
+        S = 25.0 + r * r
+        return 0.5 * sum(2 * math.log(S) + float(yi @ yi) / S for yi in y)
+
+    cfg = _cfg({"sensors": {"gnss": {"sigma_horizontal_m": 10.0}}})
+    gs = graph_scale(lambda c: [(0.0, yi, np.eye(2) * (25.0 + c.sensors.gnss.sigma_horizontal_m ** 2)) for yi in y],
+                     cfg, scale_gnss, one_sided=True)
+    r = 10.0 * gs.scale
+    plateau = nll(0.0)
+    assert nll(r) - plateau <= LR_KEEP + 1e-9 and nll(r * math.exp(0.25)) - plateau > LR_KEEP
+    assert gs.rel_sigma == math.inf and "one-sided" in gs.notes[-1]
+
+
 def test_graph_tune_keeps_the_true_imu_noise(sim, truth, tuned_small):
     """--imu-noise graph from the 50x-too-small config: the graph's likelihood (over the first 15 s) does not
     move the samples' IMU densities and random walks, nor the EKF's GNSS sigmas, off the simulator's truth

@@ -190,14 +190,16 @@ def scale_gnss(cfg: Config, k: float) -> Config:
 
 
 def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, xtol: float = GRAPH_SCALE_XTOL,
-                progress=None, what: str = "IMU noise") -> GraphScale:
+                progress=None, what: str = "IMU noise", one_sided: bool = False) -> GraphScale:
     """The scale ``k`` (``apply(cfg, k)``: the IMU noise by default) of maximum marginal likelihood of the
     graph's filtered GNSS predictions. ``run_graph(cfg)`` runs the graph with a config and returns its
     predictions ``(t, y, S)`` (``GraphSession.gnss_predictions``). A coarse scan of ``ln k`` over ``grid``
     (extended a step at a time while the best point is at its end, to ``GRAPH_SCALE_BOUND``), then a bounded
     Brent search between the best point's neighbours to ``xtol``. ``k`` = 1 (``cfg`` as it is) is kept unless
     another is more likely by the 95 % likelihood-ratio bound. The uncertainty from a parabola fitted to the
-    runs within 1.5 of the optimum. ``progress(runs, k, -ln L, fixes)`` after each run."""
+    runs within 1.5 of the optimum. ``one_sided`` (a measurement sigma): when ``-ln L`` falls all the way to
+    the lower end of the scan, the largest ``k`` within the likelihood-ratio bound of the minimum (uncertainty
+    ``inf``). ``progress(runs, k, -ln L, fixes)`` after each run."""
     cache: dict[float, tuple[float, int]] = {}
     notes: list[str] = []
     walls: list[float] = []
@@ -242,6 +244,20 @@ def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, 
     flat = grid[i] == 0.0 and all(vals[j] - vals[i] < LR_KEEP for j in (i - 1, i + 1) if 0 <= j < len(grid))
     if flat:
         x_best = 0.0  # the configured value is best and its neighbours as likely: no search (kept below)
+    elif i == 0 and one_sided:
+        # flat towards 0 (a measurement sigma below what the predictions resolve): the data bound it from above
+        # only; the largest value the 95 % likelihood-ratio test does not reject (bisection to xtol), since a
+        # measurement trusted more than the data show is the dangerous error
+        f_min = vals[0]
+        j = max(k for k in range(len(grid)) if vals[k] - f_min <= LR_KEEP and all(
+            vals[m] - f_min <= LR_KEEP for m in range(k + 1)))
+        lo, hi = grid[j], grid[j + 1] if j + 1 < len(grid) else grid[j]
+        while hi - lo > 2 * xtol:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if f(mid) - f_min <= LR_KEEP else (lo, mid)
+        x_best = lo
+        notes.append(f"graph tune ({what}): -ln L is flat towards 0 (a one-sided bound): the largest value within "
+                     f"{LR_KEEP} of its minimum is used (x {math.exp(x_best):.3g})")
     elif i in (0, len(grid) - 1):
         x_best = grid[i]
         notes.append(f"graph tune ({what}): the optimum is at the bound of the scan (x {math.exp(x_best):.3g})")
@@ -258,7 +274,7 @@ def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, 
         x_best = 0.0
     pts = np.array([(x, v) for x, (v, _) in cache.items() if abs(x - x_best) <= 1.5])
     rel = math.inf
-    if len(pts) >= 3:
+    if len(pts) >= 3 and not (one_sided and i == 0 and not flat):
         a = np.polyfit(pts[:, 0], pts[:, 1], 2)[0]
         if a > 0:
             rel = 1.0 / math.sqrt(2.0 * a)
@@ -279,11 +295,11 @@ def _graph_stage(result: "TuneResult", run_graph, progress=None, gnss: bool = Tr
     cfg = result.config
     imu_keys = ("accelerometer_noise_density", "gyroscope_noise_density", "accelerometer_random_walk",
                 "gyroscope_random_walk")
-    stages = [("IMU noise", scale_imu)] + ([("GNSS sigma", scale_gnss)] if gnss else [])
+    stages = [("IMU noise", scale_imu, False)] + ([("GNSS sigma", scale_gnss, True)] if gnss else [])
     found: dict[str, GraphScale] = {}
     notes = list(result.notes)
-    for what, apply in stages:
-        gs = graph_scale(run_graph, cfg, apply, progress=progress, what=what)
+    for what, apply, one_sided in stages:
+        gs = graph_scale(run_graph, cfg, apply, progress=progress, what=what, one_sided=one_sided)
         found[what] = gs
         cfg = apply(cfg, gs.scale)
         notes += gs.notes + [f"graph tune ({what}): -ln L by scale: " + ", ".join(
