@@ -265,7 +265,7 @@ def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, 
         res = minimize_scalar(f, bounds=(grid[i - 1], grid[i + 1]), method="bounded", options={"xatol": xtol})
         x_best = float(res.x) if f(res.x) <= vals[i] else grid[i]
     if 0.0 in grid and f(0.0) - f(x_best) < LR_KEEP:  # the configured value is as likely: keep it
-        if x_best != 0.0:
+        if abs(x_best) > 1e-3:
             notes.append(f"graph tune ({what}): -ln L at x {math.exp(x_best):.3g} is better than at x 1 by "
                          f"{f(0.0) - f(x_best):.2f} < {LR_KEEP} (the 95 % likelihood-ratio bound): kept at 1")
         elif flat:
