@@ -1764,10 +1764,10 @@ def tune_real() -> None:
 @case
 def tune_real_graph() -> None:
     """`tune_real` with `fusion tune --imu-noise graph` (the IMU noise scale by the graph's own likelihood;
-    KITTI 00's graph runs over its first 120 s, `--graph-span 120`); the rover with its data/configs file
+    KITTI 00's graph runs over its first 120 s, `--graph-span 120`, the rover's over 30 s); the rover with its data/configs file
     (its speed, not tuned on the truth). docs/tuning.md."""
-    _tune_real(["--imu-noise", "graph"], {"k00": ["--graph-span", "120"]}, {"rover": ROOT / "data" / "configs" /
-                                                                         "planetary-rover.yaml"})
+    _tune_real(["--imu-noise", "graph"], {"k00": ["--graph-span", "120"], "rover": ["--graph-span", "30"]},
+               {"rover": ROOT / "data" / "configs" / "planetary-rover.yaml"})
 
 
 def _tune_real(tune_args: list, per_dataset: dict | None = None, base: dict | None = None) -> None:
