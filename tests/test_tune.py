@@ -186,3 +186,99 @@ def test_imu_noise_from_the_likelihood_keeps_the_ekf_as_tuned():
     assert imu.accelerometer_random_walk / imu.accelerometer_noise_density == pytest.approx(4e-4 / 2e-3)
     assert imu.gyroscope_random_walk / imu.gyroscope_noise_density == pytest.approx(2e-6 / 1e-4)
     assert {e.key for e in ests} >= {"sensors.imu.gyroscope_noise_density"}
+
+
+# ------------------------------------------------------------------------------ --imu-noise graph
+def test_graph_nll_is_the_gaussian_prediction_error_decomposition():
+    """Analytic: -ln L of one 2-D innovation is 1/2 (ln det S + y' S^-1 y) below 3 sigma; Huber's rho above."""
+    from fusion.estimation.tune import HUBER_K, graph_nll
+
+    S = np.array([[2.0, 0.5], [0.5, 1.0]])
+    y = np.array([0.3, -0.2])
+    nis = float(y @ np.linalg.solve(S, y))
+    assert graph_nll([(0.0, y, S)]) == (pytest.approx(0.5 * (math.log(1.75) + nis)), 1)
+    big = 10 * y / math.sqrt(nis)  # NIS 100: linear in the Mahalanobis distance 10
+    assert graph_nll([(0.0, big, S)])[0] == pytest.approx(0.5 * (math.log(1.75) + HUBER_K * (20 - HUBER_K)))
+
+
+def test_graph_scale_finds_the_optimum_of_a_known_likelihood():
+    """The scan and Brent search find the minimum of a likelihood whose optimum is known (innovations of
+    variance s^2 = 30^2 x the base: the ML scale is 30), with the curvature's uncertainty; a flat one keeps 1."""
+    from fusion.estimation.tune import graph_imu_scale
+
+    rng = np.random.default_rng(1)
+    y = rng.standard_normal((400, 2)) * 0.3  # 1-sigma 0.3 = 0.01 x the scale 30
+    true_k = float(np.sqrt(np.mean(y**2)) / 0.01)
+
+    def run(cfg):
+        k = cfg.sensors.imu.noise_scale
+        return [(float(i), yi, np.eye(2) * (0.01 * k) ** 2) for i, yi in enumerate(y)]
+
+    gs = graph_imu_scale(run, Config())
+    assert gs.scale == pytest.approx(true_k, rel=0.1) and 0 < gs.rel_sigma < 0.1 and gs.evaluations <= 15
+    flat = graph_imu_scale(lambda cfg: [(0.0, np.zeros(2), np.eye(2))], Config())
+    assert flat.scale == 1.0 and any("kept at 1" in n for n in flat.notes)
+
+
+def test_graph_scale_of_a_sigma_the_predictions_do_not_resolve_is_bounded_above():
+    """One-sided (a GNSS sigma r below the prediction's own spread P, S = P + r^2): -ln L falls to a plateau
+    towards r = 0; the largest r within the 95 % likelihood-ratio bound of that plateau is taken (analytic:
+    10 fixes, 1/2 sum (ln S + y'y / S))."""
+    from fusion.estimation.tune import LR_KEEP, graph_scale, scale_gnss
+
+    y = np.random.default_rng(0).standard_normal((10, 2)) * 5.0  # P = 25 m^2
+
+    def nll(r):
+        S = 25.0 + r * r
+        return 0.5 * sum(2 * math.log(S) + float(yi @ yi) / S for yi in y)
+
+    cfg = _cfg({"sensors": {"gnss": {"sigma_horizontal_m": 10.0}}})
+    gs = graph_scale(lambda c: [(0.0, yi, np.eye(2) * (25.0 + c.sensors.gnss.sigma_horizontal_m ** 2)) for yi in y],
+                     cfg, scale_gnss, one_sided=True)
+    r = 10.0 * gs.scale
+    plateau = nll(0.0)
+    assert nll(r) - plateau <= LR_KEEP + 1e-9 and nll(r * math.exp(0.25)) - plateau > LR_KEEP
+    assert gs.rel_sigma == math.inf and "one-sided" in gs.notes[-1]
+
+
+def test_graph_tune_keeps_the_true_imu_noise(sim, truth, tuned_small):
+    """--imu-noise graph from the 50x-too-small config: the graph's likelihood (over the first 15 s) does not
+    move the samples' IMU densities and random walks, nor the EKF's GNSS sigmas, off the simulator's truth
+    (within 25 %): on the
+    simulation the IMU noise barely changes the predictions of 1 Hz fixes, the likelihood is flat about the
+    samples' value (the scan's neighbours within the likelihood-ratio bound) and it is kept."""
+    from fusion.estimation.tune import _graph_stage
+    from fusion.tools.tune import graph_runner
+
+    p = prepare(sim, tuned_small.config)
+    res = _graph_stage(tuned_small, graph_runner(p, span_s=15.0))
+    imu = _resolved_imu(sim, res.config)
+    assert imu.accel_noise_density == pytest.approx(truth["accel"], rel=0.25)
+    assert imu.gyro_noise_density == pytest.approx(truth["gyro"], rel=0.25)
+    assert imu.accel_random_walk == pytest.approx(truth["accel_rw"], rel=0.25)
+    assert imu.gyro_random_walk == pytest.approx(truth["gyro_rw"], rel=0.25)
+    g = res.config.sensors.gnss  # the GNSS stage (after the IMU's) keeps them within 25 % as well
+    assert g.sigma_horizontal_m == pytest.approx(truth["gnss_h"], rel=0.25)
+    assert g.sigma_vertical_m == pytest.approx(truth["gnss_v"], rel=0.25)
+    assert res.graph_evaluations >= len(res.graph_curve) > 0
+    assert all(n > 10 for _, _, _, n in res.graph_curve)  # each run predicted the fixes of the 15 s
+
+
+def test_graph_tuning_reads_no_ground_truth(short_sim, tmp_path):
+    """--imu-noise graph: the same tuned.yaml with the ground truth removed (files and dataset.yaml entry)."""
+    bare = tmp_path / "bare"
+    shutil.copytree(short_sim, bare)
+    for f in bare.glob("ground_truth*"):
+        f.unlink()
+    meta = yaml.safe_load((bare / "dataset.yaml").read_text())
+    del meta["ground_truth"]
+    (bare / "dataset.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    outs = []
+    for ds, name in ((short_sim, "a.yaml"), (bare, "b.yaml")):
+        r = CliRunner().invoke(app, ["tune", str(ds), "--gnss-decimate", "5", "--imu-noise", "graph",
+                                     "--graph-span", "10", "--out", str(tmp_path / name)])
+        assert r.exit_code == 0, r.output
+        outs.append((tmp_path / name).read_bytes())
+    assert outs[0] == outs[1]
+    report = yaml.safe_load((tmp_path / "tune_report.json").read_text())
+    assert report["graph_runs"] >= 5 and len(report["graph_curve"]) == report["graph_runs"]

@@ -16,6 +16,11 @@ Three estimators, each on what identifies its parameters:
   linear in the Mahalanobis distance): a refused update would otherwise leave the sum and bias it towards
   small sigmas. The uncertainty of each estimate is that of the curvature of ``-ln L`` at the optimum
   (the inverse Hessian in log-parameters, by central differences).
+- **IMU noise for the graph** (``imu_noise="graph"``): one scale of the IMU densities and random walks
+  together, by the graph's own maximum marginal likelihood: the same prediction-error decomposition over the
+  graph's *filtered* (causal) prediction of each GNSS fix (its newest filtered estimate, predicted to the fix
+  as its GNSS gate does: ``y = z - h(x_pred)``, ``S = H P_pred H' + R``), minimised over the log of the scale
+  by a coarse scan and a bounded Brent search, each evaluation one graph run (:func:`graph_imu_scale`).
 - **GNSS vertical sigma**: the EKF has no vertical channel. When the second differences of the fixes see
   their noise (their horizontal value agrees with the maximum-likelihood one within 25 %: the motion between
   fixes is negligible), the vertical is the horizontal ML value times their down/horizontal ratio; else the
@@ -32,7 +37,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.optimize import minimize
+from scipy.optimize import minimize, minimize_scalar
 
 from fusion.config import Config
 from fusion.estimation.inputs import GnssObs, Inputs
@@ -71,12 +76,19 @@ class TuneResult:
     evaluations: int
     wall_s: float
     notes: list[str] = field(default_factory=list)
+    graph_evaluations: int = 0  # graph runs (imu_noise="graph")
+    graph_curve: list = field(default_factory=list)  # (what, ln scale, -ln L, fixes) of each graph run
 
     def as_dict(self) -> dict:
-        return {"estimates": [e.as_dict() for e in self.estimates], "nis_before": self.nis_before,
-                "nis_after": self.nis_after, "neg_log_likelihood": self.neg_log_likelihood,
-                "likelihood_evaluations": self.evaluations, "wall_s": self.wall_s, "notes": self.notes,
-                "method": "docs/tuning.md"}
+        d = {"estimates": [e.as_dict() for e in self.estimates], "nis_before": self.nis_before,
+             "nis_after": self.nis_after, "neg_log_likelihood": self.neg_log_likelihood,
+             "likelihood_evaluations": self.evaluations, "wall_s": self.wall_s, "notes": self.notes,
+             "method": "docs/tuning.md"}
+        if self.graph_evaluations:
+            d["graph_runs"] = self.graph_evaluations
+            d["graph_curve"] = [{"parameter": w, "scale": math.exp(x), "neg_log_likelihood": v, "fixes": n}
+                                for w, x, v, n in self.graph_curve]
+        return d
 
 
 # ------------------------------------------------------------------------------------ second differences
@@ -127,6 +139,193 @@ def gnss_difference_sigmas(g: GnssObs) -> tuple[float, float, float]:
     sh, nh = second_difference_sigma(t, ned[:, :2])
     sv, nv = second_difference_sigma(t, ned[:, 2])
     return sh, sv, math.hypot(_rel_sigma_mad(nh, 2), _rel_sigma_mad(nv, 1))
+
+
+# ------------------------------------------------------------------------- the graph's own likelihood
+GRAPH_SCALE_GRID = (-2.0, 0.0, 2.0, 4.0, 6.0)  # ln of a noise scale, the coarse scan (x 0.14 .. 400)
+GRAPH_SCALE_BOUND = 8.0  # the scan extends past its end (a step at a time) up to exp(+-8)
+GRAPH_SCALE_XTOL = 0.1  # the search stops at this width in ln(scale) (10 %; its 1-sigma is wider)
+
+
+def graph_nll(predictions) -> tuple[float, int]:
+    """``1/2 sum (ln det S + rho(y' S^-1 y))`` over the graph's GNSS predictions ``(t, y, S)`` (Huber's rho on
+    the Mahalanobis distance, as for the EKF) and their number."""
+    total, n = 0.0, 0
+    for _, y, S in predictions:
+        y, S = np.asarray(y, float), np.asarray(S, float)
+        sign, ld = np.linalg.slogdet(S)
+        if sign <= 0 or not np.isfinite(y).all():
+            continue
+        nis = float(y @ np.linalg.solve(S, y))
+        r = HUBER_K * (2.0 * math.sqrt(max(nis, 0.0)) - HUBER_K) if nis > HUBER_K**2 else nis
+        total += 0.5 * (float(ld) + r)
+        n += 1
+    return total, n
+
+
+@dataclass
+class GraphScale:
+    scale: float  # the scale found, on top of the configured values [-]
+    rel_sigma: float  # 1-sigma of ln(scale), from the curvature of -ln L [-]
+    evaluations: int  # graph runs
+    curve: list[tuple[float, float, int]]  # (ln scale, -ln L, fixes) of every run
+    notes: list[str]
+    wall_s: float = 0.0  # in the graph runs
+
+
+def scale_imu(cfg: Config, k: float) -> Config:
+    """Every IMU density and random walk of ``cfg`` times ``k`` (``sensors.imu.noise_scale``)."""
+    return _update(cfg, "sensors", "imu", noise_scale=cfg.sensors.imu.noise_scale * k)
+
+
+def scale_gnss(cfg: Config, k: float) -> Config:
+    """The GNSS sigmas of ``cfg``, horizontal (the configured one or the receiver's, ``sigma_scale``) and
+    vertical, times ``k``."""
+    g = cfg.sensors.gnss
+    upd = {"sigma_horizontal_m": g.sigma_horizontal_m * k} if g.sigma_horizontal_m is not None \
+        else {"sigma_scale": g.sigma_scale * k}
+    if g.sigma_vertical_m is not None:
+        upd["sigma_vertical_m"] = g.sigma_vertical_m * k
+    return _update(cfg, "sensors", "gnss", **upd)
+
+
+def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, xtol: float = GRAPH_SCALE_XTOL,
+                progress=None, what: str = "IMU noise", one_sided: bool = False) -> GraphScale:
+    """The scale ``k`` (``apply(cfg, k)``: the IMU noise by default) of maximum marginal likelihood of the
+    graph's filtered GNSS predictions. ``run_graph(cfg)`` runs the graph with a config and returns its
+    predictions ``(t, y, S)`` (``GraphSession.gnss_predictions``). A coarse scan of ``ln k`` over ``grid``
+    (extended a step at a time while the best point is at its end, to ``GRAPH_SCALE_BOUND``), then a bounded
+    Brent search between the best point's neighbours to ``xtol``. ``k`` = 1 (``cfg`` as it is) is kept unless
+    another is more likely by the 95 % likelihood-ratio bound. The uncertainty from a parabola fitted to the
+    runs within 1.5 of the optimum. ``one_sided`` (a measurement sigma): when ``-ln L`` falls all the way to
+    the lower end of the scan, the largest ``k`` within the likelihood-ratio bound of the minimum (uncertainty
+    ``inf``). ``progress(runs, k, -ln L, fixes)`` after each run."""
+    cache: dict[float, tuple[float, int]] = {}
+    notes: list[str] = []
+    walls: list[float] = []
+
+    def f(x: float) -> float:
+        x = round(float(x), 6)
+        if x not in cache:
+            w0 = time.perf_counter()
+            pred = run_graph(apply(cfg, math.exp(x)))
+            cache[x] = graph_nll(pred) if pred is not None else (math.inf, 0)
+            if cache[x][1] == 0:
+                cache[x] = (math.inf, 0)  # the graph did not run or predicted no fix: not a candidate
+            n_max[0] = max(n_max[0], cache[x][1])
+            walls.append(time.perf_counter() - w0)
+            if progress is not None:
+                progress(len(cache), math.exp(x), *cache[x])
+        v, n = cache[x]
+        if n == 0:
+            return math.inf
+        return v if n >= n_max[0] else v * n_max[0] / n  # a run with fewer fixes: its mean per fix counts
+
+    n_max = [0]
+    grid = list(grid)
+    vals = [f(x) for x in grid]
+    i = int(np.argmin(vals))
+    step = grid[1] - grid[0]
+    while i == 0 and grid[0] - step >= -GRAPH_SCALE_BOUND - 1e-9:
+        grid.insert(0, grid[0] - step)
+        vals = [f(x) for x in grid]
+        i = int(np.argmin(vals))
+    while i == len(grid) - 1 and grid[-1] + step <= GRAPH_SCALE_BOUND + 1e-9:
+        grid.append(grid[-1] + step)
+        vals = [f(x) for x in grid]
+        i = int(np.argmin(vals))
+    vals = [f(x) for x in grid]  # (against the largest number of fixes)
+    i = int(np.argmin(vals))
+    if not np.isfinite(vals[i]):
+        raise ValueError(f"graph tune ({what}): the graph ran with none of the scales tried")
+    if any(n < n_max[0] for _, n in cache.values()):
+        notes.append(f"graph tune ({what}): some runs predicted fewer fixes than others (" +
+                     ", ".join(f"x {math.exp(x):.3g}: {n}" for x, (_, n) in sorted(cache.items())) + ")")
+    flat = grid[i] == 0.0 and all(vals[j] - vals[i] < LR_KEEP for j in (i - 1, i + 1) if 0 <= j < len(grid))
+    if flat:
+        x_best = 0.0  # the configured value is best and its neighbours as likely: no search (kept below)
+    elif i == 0 and one_sided:
+        # flat towards 0 (a measurement sigma below what the predictions resolve): the data bound it from above
+        # only; the largest value the 95 % likelihood-ratio test does not reject (bisection to xtol), since a
+        # measurement trusted more than the data show is the dangerous error
+        f_min = vals[0]
+        j = max(k for k in range(len(grid)) if vals[k] - f_min <= LR_KEEP and all(
+            vals[m] - f_min <= LR_KEEP for m in range(k + 1)))
+        lo, hi = grid[j], grid[j + 1] if j + 1 < len(grid) else grid[j]
+        while hi - lo > 2 * xtol:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if f(mid) - f_min <= LR_KEEP else (lo, mid)
+        x_best = lo
+        notes.append(f"graph tune ({what}): -ln L is flat towards 0 (a one-sided bound): the largest value within "
+                     f"{LR_KEEP} of its minimum is used (x {math.exp(x_best):.3g})")
+    elif i in (0, len(grid) - 1):
+        x_best = grid[i]
+        notes.append(f"graph tune ({what}): the optimum is at the bound of the scan (x {math.exp(x_best):.3g})")
+    else:
+        res = minimize_scalar(f, bounds=(grid[i - 1], grid[i + 1]), method="bounded", options={"xatol": xtol})
+        x_best = float(res.x) if f(res.x) <= vals[i] else grid[i]
+    if 0.0 in grid and f(0.0) - f(x_best) < LR_KEEP:  # the configured value is as likely: keep it
+        if abs(x_best) > 1e-3:
+            notes.append(f"graph tune ({what}): -ln L at x {math.exp(x_best):.3g} is better than at x 1 by "
+                         f"{f(0.0) - f(x_best):.2f} < {LR_KEEP} (the 95 % likelihood-ratio bound): kept at 1")
+        elif flat:
+            notes.append(f"graph tune ({what}): the scan is flat about x 1 (its neighbours within {LR_KEEP} in "
+                         "-ln L): kept at 1")
+        x_best = 0.0
+    pts = np.array([(x, v) for x, (v, _) in cache.items() if abs(x - x_best) <= 1.5])
+    rel = math.inf
+    if len(pts) >= 3 and not (one_sided and i == 0 and not flat):
+        a = np.polyfit(pts[:, 0], pts[:, 1], 2)[0]
+        if a > 0:
+            rel = 1.0 / math.sqrt(2.0 * a)
+    curve = [(x, v, n) for x, (v, n) in sorted(cache.items())]
+    return GraphScale(math.exp(x_best), rel, len(cache), curve, notes, float(np.sum(walls)))
+
+
+def graph_imu_scale(run_graph, cfg: Config, **kw) -> GraphScale:
+    """:func:`graph_scale` of the IMU noise (densities and random walks together)."""
+    return graph_scale(run_graph, cfg, scale_imu, **kw)
+
+
+def _graph_stage(result: "TuneResult", run_graph, progress=None, gnss: bool = True) -> "TuneResult":
+    """Scale the IMU densities and random walks of ``result`` (the samples' values) by the graph's
+    maximum-likelihood scale, then (``gnss``) the GNSS sigmas (the EKF's maximum-likelihood values) by theirs
+    with the IMU noise found: one pass of coordinate descent."""
+    t0 = time.perf_counter()
+    cfg = result.config
+    imu_keys = ("accelerometer_noise_density", "gyroscope_noise_density", "accelerometer_random_walk",
+                "gyroscope_random_walk")
+    stages = [("IMU noise", scale_imu, False)] + ([("GNSS sigma", scale_gnss, True)] if gnss else [])
+    found: dict[str, GraphScale] = {}
+    notes = list(result.notes)
+    for what, apply, one_sided in stages:
+        gs = graph_scale(run_graph, cfg, apply, progress=progress, what=what, one_sided=one_sided)
+        found[what] = gs
+        cfg = apply(cfg, gs.scale)
+        notes += gs.notes + [f"graph tune ({what}): -ln L by scale: " + ", ".join(
+            f"{math.exp(x):.3g}: {v:.1f} ({n} fixes)" for x, v, n in gs.curve)
+            + f"; {gs.evaluations} graph runs, {gs.wall_s:.0f} s"]
+    imu = cfg.sensors.imu  # the scale into the densities themselves
+    cfg = _update(cfg, "sensors", "imu", noise_scale=1.0, **{k: getattr(imu, k) * imu.noise_scale for k in imu_keys})
+    ests = []
+    for e in result.estimates:
+        field_ = e.key.split(".")[-1]
+        if e.key.startswith("sensors.imu.") and field_ in imu_keys:
+            gs = found["IMU noise"]
+            e = replace(e, value=getattr(cfg.sensors.imu, field_), rel_sigma=gs.rel_sigma,
+                        method=f"the IMU samples' value x {gs.scale:.3g}: the graph's maximum marginal likelihood of "
+                               f"its filtered GNSS predictions ({gs.evaluations} graph runs; one scale for the "
+                               "densities and random walks)")
+        elif e.key.startswith("sensors.gnss.") and "GNSS sigma" in found and found["GNSS sigma"].scale != 1.0:
+            gs = found["GNSS sigma"]
+            e = replace(e, value=float(getattr(cfg.sensors.gnss, field_)), rel_sigma=gs.rel_sigma,
+                        method=e.method + f", x {gs.scale:.3g} by the graph's maximum marginal likelihood "
+                                          f"({gs.evaluations} graph runs)")
+        ests.append(e)
+    runs = sum(g.evaluations for g in found.values())
+    curve = [(what, x, v, n) for what, g in found.items() for x, v, n in g.curve]
+    return replace(result, config=cfg, estimates=ests, notes=notes, graph_evaluations=runs,
+                   graph_curve=curve, wall_s=result.wall_s + time.perf_counter() - t0)
 
 
 # --------------------------------------------------------------------------------------- the likelihood
@@ -295,16 +494,27 @@ def _with_imu(cfg: Config, inputs: Inputs, imu: dict) -> tuple[Config, Inputs, l
 
 
 def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluations: int = 300,
-         progress=None) -> TuneResult:
+         progress=None, run_graph=None) -> TuneResult:
     """Estimate the noise parameters of ``cfg`` from ``inputs`` (prepared with ``cfg``); returns the tuned
     config (every other value as in ``cfg``), each estimate with its uncertainty and the NIS statistics.
 
     ``imu_noise``: ``samples`` (the IMU densities are the sensor's white noise, from its samples) or
     ``likelihood`` (they are the EKF's maximum-likelihood process noise: white noise and residual biases
     folded into one density, which then also carries the model errors the EKF cannot represent; the EKF's
-    residual-bias terms are set to 0, so the EKF runs as tuned and the graph reads the same densities)."""
-    if imu_noise not in ("samples", "likelihood"):
-        raise ValueError(f"imu_noise: {imu_noise!r} (samples or likelihood)")
+    residual-bias terms are set to 0, so the EKF runs as tuned and the graph reads the same densities) or
+    ``graph`` (the samples' values scaled by the graph's maximum-likelihood scale, :func:`graph_imu_scale`;
+    ``run_graph(cfg)`` runs the graph and returns its GNSS predictions)."""
+    if imu_noise not in ("samples", "likelihood", "graph"):
+        raise ValueError(f"imu_noise: {imu_noise!r} (samples, likelihood or graph)")
+    if imu_noise == "graph":
+        if run_graph is None:
+            raise ValueError("imu_noise='graph' needs run_graph")
+        res = tune(inputs, cfg, imu_noise="samples", max_evaluations=max_evaluations,
+                   progress=None if progress is None else (lambda f: progress(0.3 * f)))
+        res = _graph_stage(res, run_graph)
+        if progress is not None:
+            progress(1.0)
+        return res
     wall0 = time.perf_counter()
     base_cfg = cfg
     before_prob = _Problem(inputs, cfg, [])
