@@ -409,6 +409,8 @@ class GraphConfig(_Model):
     smooth_before_start: bool = Field(True, description="isam2 and batch: smooth back over the IMU and GNSS "
                                       "before the start, so the smoothed trajectory begins at the first IMU sample "
                                       "(fusion/estimation/graph/backfill.py)")
+    before_start_unaided_s: float = Field(1.0, ge=0, description="... but IMU alone (no fix) at most this far back "
+                                          "beyond the earliest fix before the start [s]")
     export_imu_rate: bool = Field(False, description="export both estimates at every IMU sample (each keyframe's "
                                   "state propagated with the IMU and its bias) instead of at keyframes")
     online_speed: float = Field(0.0, ge=0, description="online: replay speed x real time (0 = as fast as possible)")

@@ -8,7 +8,9 @@ first keyframe:
 
 - keyframes on the graph's grid (``graph.keyframe_rate_hz``) from the start back to the first IMU sample,
   plus one at each usable fix (back to the first sample after the last IMU gap longer than
-  ``preprocess.imu.redundancy.fallback_after_s``: a gap is not bridged);
+  ``preprocess.imu.redundancy.fallback_after_s``: a gap is not bridged), and IMU alone at most
+  ``graph.before_start_unaided_s`` beyond the earliest fix of the stretch (with sparse fixes the start is
+  the second fix, and dead reckoning backwards over the whole interval would be worse than no estimate);
 - an IMU factor (``gtsam.ImuFactor``) between each pair, with the first keyframe's smoothed bias, held
   fixed (a few seconds do not identify a bias the rest of the drive did not);
 - a GNSS factor at each fix (the same lever arm, sigmas, altitude rule and robust kernel as the main graph);
@@ -94,8 +96,22 @@ def smooth_before(models: SensorModels, cfg: Config, params: gtsam.Preintegratio
     if len(before.imu_t) == 0 or anchor.t - float(before.imu_t[0]) < MIN_STRETCH_S:
         return [], {}, ([f"not smoothed back before t={float(before.imu_t[0]) if len(before.imu_t) else anchor.t:.2f}:"
                          f" an IMU gap over {gap_s:g} s (preprocess.imu.redundancy.fallback_after_s)"] if cut else [])
+    # IMU alone (no fix) is trusted only graph.before_start_unaided_s beyond the earliest fix of the stretch
+    tol = cfg.graph.keyframe_merge_s
+    t_imu0 = float(before.imu_t[0])
+    in_stretch = before.fix_t[(before.fix_t >= t_imu0 - tol) & (before.fix_t < anchor.t - 1e-6)]
+    t_aided = float(in_stretch.min()) if len(in_stretch) else anchor.t
+    t_lo = max(t_imu0, t_aided - cfg.graph.before_start_unaided_s)
+    unaided_cut = t_lo > t_imu0 + 1e-9
+    if unaided_cut:
+        keep = before.imu_t >= t_lo - 1e-9
+        j = max(int(np.argmax(keep)) - 1, 0)  # (the sample before t_lo holds over it)
+        before = Before(before.imu_t[j:], before.imu_a[j:], before.imu_w[j:], before.fix_t, before.fix_ned,
+                        before.fix_sigma_h, before.fix_sigma_v)
+    if anchor.t - t_lo < MIN_STRETCH_S:
+        return [], {}, []
     g = cfg.sensors.gnss
-    ts = _grid(float(before.imu_t[0]), anchor.t, cfg.graph.keyframe_rate_hz, before.fix_t, cfg.graph.keyframe_merge_s)
+    ts = _grid(t_lo, anchor.t, cfg.graph.keyframe_rate_hz, before.fix_t, cfg.graph.keyframe_merge_s)
     n = len(ts) - 1  # keyframe n is the anchor
     bias = anchor.bias
     graph = gtsam.NonlinearFactorGraph()
@@ -125,7 +141,7 @@ def smooth_before(models: SensorModels, cfg: Config, params: gtsam.Preintegratio
     graph.add(gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
     used = 0
     for t, z, sh, sv in zip(before.fix_t, before.fix_ned, before.fix_sigma_h, before.fix_sigma_v):
-        if not ts[0] <= t < anchor.t - 1e-6:
+        if not ts[0] - tol <= t < anchor.t - 1e-6:
             continue
         k = int(np.argmin(np.abs(ts - t)))
         down = values.atPose3(X(k)).translation()[2]
@@ -151,5 +167,7 @@ def smooth_before(models: SensorModels, cfg: Config, params: gtsam.Preintegratio
             covs = {}
     note = (f"smoothed back over the {anchor.t - ts[0]:.1f} s before the start (t={ts[0]:.2f} to {anchor.t:.2f}): "
             f"{n} keyframes, IMU with the first keyframe's bias, {used} GNSS fixes"
-            + (f"; not before t={ts[0]:.2f}: an IMU gap over {gap_s:g} s" if cut else ""))
+            + (f"; not before t={ts[0]:.2f}: an IMU gap over {gap_s:g} s" if cut and not unaided_cut else "")
+            + (f"; not before t={ts[0]:.2f}: IMU alone is used at most {cfg.graph.before_start_unaided_s:g} s beyond "
+               f"the earliest fix (graph.before_start_unaided_s)" if unaided_cut else ""))
     return ests, covs, [note]
