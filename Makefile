@@ -26,7 +26,7 @@ chromium:
 	  || echo "note: chromium not installed; the report-rendering test will skip"; }
 
 test: $(STAMP) chromium
-	$(BIN)/python -m pytest -q -n auto --dist loadscope
+	$(BIN)/python -m pytest -q -n auto --dist worksteal
 
 bench: $(STAMP)
 	$(BIN)/python scripts/bench.py

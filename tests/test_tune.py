@@ -113,17 +113,22 @@ def short_sim(tmp_path_factory):
     return out
 
 
+def _without_ground_truth(src, dst):
+    """A copy of the dataset ``src`` at ``dst`` with its ground truth removed (files and dataset.yaml entry)."""
+    shutil.copytree(src, dst)
+    for f in dst.glob("ground_truth*"):
+        f.unlink()
+    meta = yaml.safe_load((dst / "dataset.yaml").read_text())
+    del meta["ground_truth"]
+    (dst / "dataset.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    return dst
+
+
 def test_tuning_reads_no_ground_truth(short_sim, tmp_path):
     """The same tuned.yaml with the ground truth removed; `fusion run --auto-tune` writes the same one into its
     run folder and runs with it."""
     sim = short_sim
-    bare = tmp_path / "bare"
-    shutil.copytree(sim, bare)
-    for f in bare.glob("ground_truth*"):
-        f.unlink()
-    meta = yaml.safe_load((bare / "dataset.yaml").read_text())
-    del meta["ground_truth"]
-    (bare / "dataset.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    bare = _without_ground_truth(sim, tmp_path / "bare")
     outs = []
     for ds, name in ((sim, "a.yaml"), (bare, "b.yaml")):
         r = CliRunner().invoke(app, ["tune", str(ds), "--gnss-decimate", "5", "--out", str(tmp_path / name)])
@@ -266,13 +271,7 @@ def test_graph_tune_keeps_the_true_imu_noise(sim, truth, tuned_small):
 
 def test_graph_tuning_reads_no_ground_truth(short_sim, tmp_path):
     """--imu-noise graph: the same tuned.yaml with the ground truth removed (files and dataset.yaml entry)."""
-    bare = tmp_path / "bare"
-    shutil.copytree(short_sim, bare)
-    for f in bare.glob("ground_truth*"):
-        f.unlink()
-    meta = yaml.safe_load((bare / "dataset.yaml").read_text())
-    del meta["ground_truth"]
-    (bare / "dataset.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    bare = _without_ground_truth(short_sim, tmp_path / "bare")
     outs = []
     for ds, name in ((short_sim, "a.yaml"), (bare, "b.yaml")):
         r = CliRunner().invoke(app, ["tune", str(ds), "--gnss-decimate", "5", "--imu-noise", "graph",
