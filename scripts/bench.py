@@ -2053,6 +2053,42 @@ def imu_faults() -> None:
             print(line + f"; {r.timing['wall_s']:.0f} s wall", flush=True)
 
 
+@case
+def before_start() -> None:
+    """The smoothed stretch before the start (graph.smooth_before_start): isam2 smoothed ATE without it and
+    with several graph.before_start_unaided_s, on the 60 s simulated loop and on KITTI 00 (1 fix in 10, the
+    oracle config's noise); the horizontal error before the start and after it, no alignment."""
+    from fusion.config import Config
+    from fusion.core.metrics import evaluate
+    from fusion.estimation.inputs import Ablation
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.pipeline import run_dataset
+
+    def row(name, ds, cfg, ab, settings):
+        gt = ds.recording.ground_truth
+        for label, over in settings:
+            c = cfg.model_copy(update={"graph": cfg.graph.model_copy(update=over)})
+            r = run_dataset(ds, "isam2", c, ablation=ab)
+            tr = r.trajectories["smoothed"]
+            m = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align="se3")
+            p = np.column_stack([np.interp(tr.t, gt.stamp_s, gt.ned_p_body[:, i]) for i in range(2)])
+            e = np.linalg.norm(tr.p_ned[:, :2] - p, axis=1)
+            b = tr.t < r.init_t - 1e-9
+            rms = lambda x: float(np.sqrt(np.mean(x ** 2))) if len(x) else float("nan")  # noqa: E731
+            print(f"  {name:24s} {label:22s} ATE {m['ate']['rmse']:7.3f} m, covered {m['duration_s']:6.1f} s, "
+                  f"{int(b.sum()):4d} estimates before the start; horizontal error (no alignment) before "
+                  f"{rms(e[b]):6.3f} m, after {rms(e[~b]):6.3f} m")
+
+    settings = [("off", {"smooth_before_start": False}), ("unaided 1 s (default)", {}),
+                ("unaided 2 s", {"before_start_unaided_s": 2.0}), ("unaided unlimited", {"before_start_unaided_s": 1e9})]
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0, "wheel": {"enabled": False}}), 2)
+    row("simulation 60 s, seed 2", ds, Config(), Ablation(), settings[:2])
+    with tempfile.TemporaryDirectory() as tmp:
+        kds, kcfg = _kitti(tmp)
+        row("KITTI 00 1 in 10, oracle", kds, kcfg, Ablation(gnss_decimate=10), settings)
+
+
 def main(argv: list[str]) -> int:
     selected = [n for n in CASES if not argv or any(a in n for a in argv)]
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {platform.python_implementation()} "

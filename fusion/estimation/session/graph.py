@@ -57,17 +57,25 @@ class GraphSession(SessionBase):
         self.smoother = GraphSmoother(self.models, self.cfg, init, "isam2" if self.mode == "batch" else self.mode,
                                       self._on_keyframe, keep_graph=self.mode == "batch")
 
-    def _predict_gnss(self, item: GnssReady) -> None:
-        """The fix's innovation against the newest filtered estimate predicted to it with its velocity (as the
-        gate forms it), ``S`` = the horizontal position covariance (full 2x2), the velocity's times dt^2 and
-        the fix's sigma: one entry of :attr:`gnss_predictions`."""
+    def _innovation(self, item: GnssReady):
+        """The fix's east/north innovation against the newest filtered estimate predicted to the fix with its
+        velocity, with that estimate's (doc) covariance, velocity covariance and the interval; ``None`` without
+        an estimate or for a late fix (the newest estimate is not its prediction)."""
         last = self._last_kf
         if last is None or item.t < last[0]:
-            return
+            return None
         t0, p, v, R, cov, cov_v = last
         dt = item.t - t0
         ant = p + v * dt + R @ self.models.lever_arm_m
-        y = np.array([item.ned[1] - ant[1], item.ned[0] - ant[0]])  # east, north
+        return np.array([item.ned[1] - ant[1], item.ned[0] - ant[0]]), cov, cov_v, dt  # east, north
+
+    def _predict_gnss(self, item: GnssReady) -> None:
+        """One entry of :attr:`gnss_predictions`: the innovation (:meth:`_innovation`) and ``S`` = the
+        horizontal position covariance (full 2x2), the velocity's times dt^2 and the fix's sigma."""
+        inn = self._innovation(item)
+        if inn is None:
+            return
+        y, cov, cov_v, dt = inn
         S = (np.asarray(cov, float)[:2, :2] + float(item.sigma_h) ** 2 * np.eye(2)
              + np.diag([cov_v[1, 1], cov_v[0, 0]]) * dt * dt)
         self.gnss_predictions.append((float(item.t), y, S))
@@ -76,15 +84,10 @@ class GraphSession(SessionBase):
         """``graph.gnss_gate``: whether the fix passes the NIS gate against the newest filtered estimate,
         predicted to the fix with its velocity (and the EKF's re-open rule after a lock-out). The refused ones
         become update records (reason ``nis``)."""
-        last = self._last_kf
-        if not self.cfg.graph.gnss_gate or last is None:
-            return True
-        t0, p, v, R, cov, cov_v = last
-        if item.t < t0:
-            return True  # a late fix: the newest estimate is not its prediction; the robust kernel weighs it
-        dt = item.t - t0
-        ant = p + v * dt + R @ self.models.lever_arm_m
-        y = np.array([item.ned[1] - ant[1], item.ned[0] - ant[0]])  # east, north
+        inn = self._innovation(item) if self.cfg.graph.gnss_gate else None
+        if inn is None:
+            return True  # (a late fix: the robust kernel weighs it)
+        y, cov, cov_v, dt = inn
         sig = float(item.sigma_h)
         var = np.array([cov[0, 0], cov[1, 1]]) + sig ** 2 + (np.array([cov_v[1, 1], cov_v[0, 0]]) + 1.0) * dt * dt
         nis = float(y[0] ** 2 / var[0] + y[1] ** 2 / var[1])
@@ -204,36 +207,33 @@ class GraphSession(SessionBase):
 
     # ------------------------------------------------------------------------------------------ result
     def _with_before_start(self, ests: list[KeyframeEstimate], covs: dict | None,
-                           notes: list[str]) -> tuple[list[KeyframeEstimate], dict | None]:
+                           notes: list[str]) -> tuple[list[KeyframeEstimate], dict | None, Before | None]:
         """``ests`` (smoothed, from the start on) preceded by the stretch before the start, smoothed back
-        from the first of them (:func:`fusion.estimation.graph.backfill.smooth_before`)."""
-        self._imu_before = None
+        from the first of them (:func:`fusion.estimation.graph.backfill.smooth_before`), their covariances,
+        and the IMU and fixes of that stretch (None when nothing was added)."""
         if not self.keeps_before_start or not ests or not self.before_start:
-            return ests, covs
+            return ests, covs, None
         items, self.before_start = self.before_start, []
         imu = [b for b in items if isinstance(b, ImuReady) and b.t < ests[0].t]
         fixes = [b for b in items if isinstance(b, GnssReady) and not b.reason and b.t < ests[0].t]
         if not imu:
-            return ests, covs
-        before = self._imu_before = Before(np.array([b.t for b in imu]), np.array([b.accel for b in imu]), np.array([b.gyro for b in imu]),
+            return ests, covs, None
+        before = Before(np.array([b.t for b in imu]), np.array([b.accel for b in imu]), np.array([b.gyro for b in imu]),
                         np.array([b.t for b in fixes]), np.array([b.ned for b in fixes]).reshape(-1, 3),
                         np.array([b.sigma_h for b in fixes]), np.array([b.sigma_v for b in fixes]))
         first = ests[0]
         cov = covs.get(first.key) if covs is not None else None
-        if cov is None and first.cov_pose is None:
-            try:
-                cov = self.smoother.smoothed_covariances([first.key]).get(first.key)
-            except RuntimeError:
-                cov = None
+        if cov is None and first.cov_pose is None:  # (smoothed_covariances skips a key it cannot give)
+            cov = self.smoother.smoothed_covariances([first.key]).get(first.key)
         elif cov is None:
             cov = (first.cov_pose, first.cov_vel, first.cov_pose_vel)
         back, back_covs, back_notes = smooth_before(self.models, self.cfg, self.smoother.params, first, cov, before)
         notes += back_notes
         if not back:
-            return ests, covs
+            return ests, covs, None
         if covs is not None:
             covs = {**back_covs, **covs}
-        return back + ests, covs
+        return back + ests, covs, before
 
     def _result(self) -> RunResult:
         sm, cfg, mode = self.smoother, self.cfg, self.mode
@@ -248,7 +248,7 @@ class GraphSession(SessionBase):
         if mode == "batch":
             ests, covs, batch_notes = optimize_batch(sm, cfg)
             notes += [f"batch: {n}" for n in batch_notes]
-            ests, covs = self._with_before_start(ests, covs, notes)
+            ests, covs, _ = self._with_before_start(ests, covs, notes)
             trajectories["smoothed"] = trajectory_of("batch", ests, False, covs)
         else:
             smoothed = sm.smoothed()
@@ -262,12 +262,10 @@ class GraphSession(SessionBase):
                             if e.cov_pose is not None}
                     covs.update(sm.smoothed_covariances([k for k in smoothed if k not in sm.left_window]))
             filt = first_per_keyframe(self.filtered)
-            n_after = len(ests)
-            ests, covs = self._with_before_start(ests, covs, notes)
+            ests, covs, before = self._with_before_start(ests, covs, notes)
             if self._imu_all is not None:  # covariances stay at keyframes: the propagated rows carry none
                 imu = self._imu_all.stream()
-                before = self._imu_before
-                if len(ests) > n_after and before is not None:  # the stretch before the start too
+                if before is not None:  # the stretch before the start too
                     imu = ImuStream(np.r_[before.imu_t, imu.stamp_s], np.r_[before.imu_a, imu.accel_mps2],
                                     np.r_[before.imu_w, imu.gyro_radps])
                 ests, filt, covs = at_imu_rate(ests, imu, sm.params), at_imu_rate(filt, imu, sm.params), None
