@@ -13,6 +13,7 @@ import numpy as np
 
 from fusion.errors import DataError
 from fusion.fileio.atomic import write_text_atomic
+from fusion.tools.readers.common import read_text_lines
 
 
 def format_tum(stamp_s: np.ndarray, ned_p_body: np.ndarray, ned_q_body_wxyz: np.ndarray) -> str:
@@ -30,15 +31,7 @@ def write_tum(path: str | Path, stamp_s, ned_p_body, ned_q_body_wxyz) -> Path:
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Return ``(stamp_s, positions (N,3), quat_wxyz (N,4))``. Lines starting with '#' are comments."""
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8-sig").splitlines()
-    except FileNotFoundError:
-        raise DataError.at(path, None, None, "file not found") from None
-    except IsADirectoryError:
-        raise DataError.at(path, None, None, "is a folder, expected a text file") from None
-    except UnicodeDecodeError as exc:
-        raise DataError.at(path, None, None, f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
-                           f"{exc.start}): binary file or another encoding?") from None
+    lines = read_text_lines(path)
     rows = []
     names = ("t", "x", "y", "z", "qx", "qy", "qz", "qw")
     for i, line in enumerate(lines, start=1):

@@ -9,6 +9,19 @@ import numpy as np
 from fusion.errors import DataError
 
 
+def read_text_lines(path: Path) -> list[str]:
+    """The lines of a UTF-8 text file (a BOM dropped); a missing file, a folder or binary data is a DataError."""
+    try:
+        return Path(path).read_text(encoding="utf-8-sig").splitlines()
+    except FileNotFoundError:
+        raise DataError.at(path, None, None, "file not found") from None
+    except IsADirectoryError:
+        raise DataError.at(path, None, None, "is a folder, expected a text file") from None
+    except UnicodeDecodeError as exc:
+        raise DataError.at(path, None, None, f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
+                           f"{exc.start}): binary file or another encoding?") from None
+
+
 def read_numeric_rows(path: Path, names: tuple[str, ...], *, sep: str | None, header: bool,
                       strictly_increasing: int | None = None, comment: str = "#") -> np.ndarray:
     """Parse a whitespace- or ``sep``-separated numeric text file into an (N, len(names)) array.
@@ -17,15 +30,7 @@ def read_numeric_rows(path: Path, names: tuple[str, ...], *, sep: str | None, he
     non-finite, and (for column ``strictly_increasing``) duplicate or decreasing values.
     """
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8-sig").splitlines()
-    except FileNotFoundError:
-        raise DataError.at(path, None, None, "file not found") from None
-    except IsADirectoryError:
-        raise DataError.at(path, None, None, "is a folder, expected a text file") from None
-    except UnicodeDecodeError as exc:
-        raise DataError.at(path, None, None, f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
-                           f"{exc.start}): binary file or another encoding?") from None
+    lines = read_text_lines(path)
     rows: list[list[float]] = []
     line_no: list[int] = []
     start = 1 if header else 0
