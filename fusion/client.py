@@ -34,6 +34,21 @@ def run_async(coro):
     return uvloop.run(coro)
 
 
+SPIN_S = 0.002
+"""The last stretch before a scheduled send is waited by yielding to the loop, not by a timer: uvloop's
+timers have a resolution of 1 ms (and the loop's clock is read once an iteration), which would make a frame
+up to a millisecond or two late and count that in every latency measured from the schedule."""
+
+
+async def _until(t: float) -> None:
+    """Return at ``t`` (``time.perf_counter``) or just after it, other tasks running meanwhile."""
+    wait = t - time.perf_counter()
+    if wait > SPIN_S:
+        await asyncio.sleep(wait - SPIN_S)
+    while time.perf_counter() < t:
+        await asyncio.sleep(0)
+
+
 class ServiceError(RuntimeError):
     """A one-line reason (auth refused, session unknown, records left unacked, ...)."""
 
@@ -229,9 +244,7 @@ class Client:
                             if next_i - acked_upto >= window:
                                 await asyncio.sleep(0.0005)
                                 continue
-                            wait = sched[next_i] - time.perf_counter()
-                            if wait > 0:
-                                await asyncio.sleep(wait)
+                            await _until(sched[next_i])
                             i = next_i
                             await ws.send(pack(i))
                             if math.isnan(sent_at[i]):
