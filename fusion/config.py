@@ -239,6 +239,16 @@ class NonholonomicConfig(_Model):
     sigma_lateral_mps: float = Field(0.3, gt=0, description="lateral body velocity 1-sigma (side-slip, lever arm) [m/s]")
     sigma_vertical_mps: float = Field(0.3, gt=0, description="vertical body velocity 1-sigma [m/s]")
     rate_hz: float = Field(10.0, gt=0, description="EKF: rate of the pseudo-measurement (the graph: every keyframe) [Hz]")
+    mount_pitch_deg: float = Field(0.0, ge=-45, le=45, description="graph: the vehicle's pitch in the body (IMU) "
+                                   "frame, the axes the rows hold in (an IMU mounted tilted in the car); the "
+                                   "estimate's prior mean [deg]")
+    mount_yaw_deg: float = Field(0.0, ge=-45, le=45, description="graph: the vehicle's yaw in the body frame (an IMU "
+                                 "mounted turned); the estimate's prior mean [deg]")
+    mount_sigma_deg: float = Field(5.0, ge=0, description="graph: prior 1-sigma of the estimated mount (pitch, yaw) "
+                                   "around mount_pitch_deg / mount_yaw_deg; 0 = the mount is taken as given [deg]")
+    mount_random_walk_deg: float = Field(0.005, gt=0, description="graph: the mount is a random walk, one value per "
+                                         "keyframe (a bracket does not move: this only keeps each variable local in "
+                                         "time, like the wheel-speed scale's) [deg/sqrt(s)]")
 
 
 class InitConfig(_Model):

@@ -125,9 +125,11 @@ def test_isam2_matches_batch_and_filtered_beats_ekf(urban60):
 
 
 def test_late_gnss_is_inserted_at_its_true_time(urban60):
-    """Every third fix arrives 300 ms late: the smoothed trajectory equals the in-order one within 3 cm from
+    """Every third fix arrives 300 ms late: the smoothed trajectory equals the in-order one within 4 cm from
     the start on; before it (smoothed back from the first keyframe, graph.smooth_before_start) within 6 cm,
-    the first keyframe's difference carried back over 9.5 s."""
+    the first keyframe's difference carried back over 9.5 s. (3 cm before the vehicle's mount was estimated:
+    its factors are linearised at the mount's estimate when each keyframe is added, which the late fixes
+    change; the largest difference, 3.5 cm, is 2 s after the start, when the mount is least known.)"""
     cfg = Config()
     ref = run_dataset(urban60, "isam2", cfg)
     records, _ = _late(urban60, 3, 0.3, cfg)
@@ -137,7 +139,7 @@ def test_late_gnss_is_inserted_at_its_true_time(urban60):
     assert len(a) == len(b)
     d = np.abs(a.p_ned[:, :2] - b.p_ned[:, :2]).max(axis=1)
     after = a.t >= ref.init_t - 1e-9
-    assert after.sum() < len(a) and d[after].max() < 0.03 and d[~after].max() < 0.06
+    assert after.sum() < len(a) and d[after].max() < 0.04 and d[~after].max() < 0.06
 
 
 def test_fixed_lag_takes_out_of_order_input_and_stays_bounded(urban60):
@@ -428,3 +430,31 @@ def test_smoothed_trajectory_covers_the_stretch_before_the_start(urban60, mode):
     np.testing.assert_allclose(sm.p_ned[after], sm_off.p_ned, atol=1e-9)
     if "filtered" in r.trajectories:
         assert r.trajectories["filtered"].t[0] >= r.init_t - 1e-9
+
+
+def test_the_vehicle_mount_is_estimated_from_the_data(urban60):
+    """The simulated IMU re-expressed in a frame pitched 3 deg and turned 1.5 deg in the car (an IMU mounted
+    tilted: its body frame is not the one the non-holonomic rows hold in). The graph estimates the mount
+    (``sensors.nonholonomic.mount_*``) to within 0.5 deg; its smoothed ATE comes within 15 % of the aligned
+    IMU's, where the rows taken in the IMU's frame (``mount_sigma_deg: 0``) are far worse."""
+    from dataclasses import replace
+
+    from fusion.estimation.graph.factors import vehicle_rotation
+
+    gt = urban60.recording.ground_truth
+    mount = np.radians([3.0, 1.5])
+    R = vehicle_rotation(mount)  # the vehicle's axes in the tilted IMU frame: u_imu = R u_vehicle
+    imu = urban60.recording.streams["imu0"]
+    tilted = replace(urban60, recording=replace(urban60.recording, streams={
+        **urban60.recording.streams,
+        "imu0": replace(imu, accel_mps2=imu.accel_mps2 @ R.T, gyro_radps=imu.gyro_radps @ R.T)}))
+    cfg = Config()
+    ref = run_dataset(urban60, "isam2", cfg)
+    est = run_dataset(tilted, "isam2", cfg)
+    fixed = run_dataset(tilted, "isam2", Config.model_validate({"sensors": {"nonholonomic": {"mount_sigma_deg": 0}}}))
+    cal = est.info["calibration"]
+    a_ref, a_est, a_fix = (_ate_h(r.trajectories["smoothed"], gt) for r in (ref, est, fixed))
+    print(f"mount pitch {cal['mount_pitch_deg']:.2f} yaw {cal['mount_yaw_deg']:.2f} deg (true 3, 1.5); smoothed "
+          f"ATE h: aligned IMU {a_ref:.3f}, tilted + estimated {a_est:.3f}, tilted taken as aligned {a_fix:.3f} m")
+    assert abs(cal["mount_pitch_deg"] - 3.0) < 0.5 and abs(cal["mount_yaw_deg"] - 1.5) < 0.5
+    assert a_est <= 1.15 * a_ref and a_fix > 1.5 * a_est

@@ -8,8 +8,9 @@ from gtsam.symbol_shorthand import V, X
 from fusion.config import Config
 from fusion.estimation.graph.smoother import Estimate, GraphSmoother, _estimate_in
 
-# the value type of each key family of the graph (factors.S: the wheel-speed scale, a 1-vector)
-_VALUE_TYPE = {"x": "Pose3", "v": "Vector", "b": "ConstantBias", "s": "Vector"}
+# the value type of each key family of the graph (factors.S: the wheel-speed scale, a 1-vector; factors.M: the
+# vehicle's mount, a 2-vector)
+_VALUE_TYPE = {"x": "Pose3", "v": "Vector", "b": "ConstantBias", "s": "Vector", "m": "Vector"}
 
 
 def merge_values(initial: gtsam.Values, est: gtsam.Values) -> gtsam.Values:

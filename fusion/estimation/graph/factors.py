@@ -1,7 +1,7 @@
 """Factors of the graph (GTSAM), built from the shared sensor models (no IO).
 
 Keys: ``X(k)`` Pose3 (body to NED), ``V(k)`` velocity in NED, ``B(k)`` IMU bias, ``S(k)`` the wheel-speed
-scale (a 1-vector) at keyframe ``k``.
+scale (a 1-vector) at keyframe ``k``, ``M(k)`` the vehicle's mount in the body frame (pitch, yaw; a 2-vector).
 """
 
 from __future__ import annotations
@@ -17,6 +17,22 @@ from fusion.estimation.models import SensorModels, body_displacement
 def S(k: int) -> int:
     """The wheel-speed scale at keyframe k (a random walk from keyframe to keyframe)."""
     return gtsam.symbol("s", k)
+
+
+def M(k: int) -> int:
+    """The vehicle's mount at keyframe k, (pitch, yaw) [rad] of :func:`vehicle_rotation` (a random walk)."""
+    return gtsam.symbol("m", k)
+
+
+def vehicle_rotation(mount) -> np.ndarray:
+    """``body_R_vehicle`` for ``mount = (pitch, yaw)`` [rad]: the vehicle's axes in the body (IMU) frame,
+    ``Rz(yaw) Ry(pitch)``. The vehicle frame is the one the non-holonomic rows hold in (x along the motion);
+    an IMU mounted tilted or turned in the car has a body frame that is not it (no roll: a turn about x
+    leaves "no lateral and no vertical velocity" as it is)."""
+    p, y = float(mount[0]), float(mount[1])
+    cp, sp, cy, sy = np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    return np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ np.array(
+        [[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
 
 
 DOWN_SIGMA_UNUSED_M = 1000.0  # "no altitude information" on the down axis of a 3-D position factor
@@ -67,35 +83,55 @@ def imu_params(models: SensorModels, integration_sigma: float, accel_nd: float |
 # ----------------------------------------------------------------------------------- custom factors
 def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, speed: float | None,
                          sig_speed: float, sig_lat: float, sig_vert: float, ks: int | None = None,
-                         scale: float = 1.0) -> gtsam.LinearContainerFactor:
-    """``R^T v = [s * speed, 0, 0]`` (wheel speed + non-holonomic), or rows y, z only without a speed. With
-    ``ks`` the speed scale ``s`` is a variable (a 1-vector, linearised at ``scale``), else ``s = 1``.
+                         scale: float = 1.0, km: int | None = None,
+                         mount=(0.0, 0.0)) -> list[gtsam.LinearContainerFactor]:
+    """``Rv^T R^T v = [s * speed, 0, 0]`` (wheel speed + non-holonomic), or rows y, z only without a speed.
+    ``Rv = vehicle_rotation(mount)``: the vehicle's axes in the body frame. With ``ks`` the speed scale ``s``
+    is a variable (a 1-vector, linearised at ``scale``), else ``s = 1``; with ``km`` the mount is a variable
+    (a 2-vector, linearised at ``mount``), else fixed at ``mount``. The speed row and the two non-holonomic
+    rows are separate factors when either is a variable (their noise is diagonal: the same information).
 
     Linearised once, at the keyframe's predicted state (``LinearContainerFactor``, evaluated in C++): a
     Python ``CustomFactor`` here is re-evaluated by iSAM2 at every update and makes each update O(n).
     The linearisation error is second order in the attitude error of the prediction.
     """
-    rows = [0, 1, 2] if speed is not None else [1, 2]
-    sig = np.array([sig_speed, sig_lat, sig_vert])[rows]
     use_scale = ks is not None and speed is not None
     s0 = scale if use_scale else 1.0
-    target = np.array([s0 * speed if speed is not None else 0.0, 0.0, 0.0])[rows]
+    target = np.array([s0 * speed if speed is not None else 0.0, 0.0, 0.0])
+    sig = np.array([sig_speed, sig_lat, sig_vert])
     R = pose.rotation().matrix()
+    Rvt = vehicle_rotation(mount).T
     vb = R.T @ np.asarray(vel, float)
+    vv = Rvt @ vb
     Hp = np.zeros((3, 6))
-    Hp[:, :3] = _skew(vb)  # right perturbation: d(R Exp(w))^T v / dw = [R^T v]x
-    r0 = vb[rows] - target
-    noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+    Hp[:, :3] = Rvt @ _skew(vb)  # right perturbation: d(R Exp(w))^T v / dw = [R^T v]x
+    Hv = Rvt @ R.T
+    r0 = vv - target
     point = gtsam.Values()
     point.insert(kx, pose)
     point.insert(kv, np.asarray(vel, float))
-    if use_scale:
-        Hs = np.array([[-speed], [0.0], [0.0]])[rows]
-        lin = gtsam.JacobianFactor(kx, Hp[rows], kv, R.T[rows], ks, Hs, -r0, noise)
-        point.insert(ks, np.array([s0]))
-    else:
-        lin = gtsam.JacobianFactor(kx, Hp[rows], kv, R.T[rows], -r0, noise)
-    return gtsam.LinearContainerFactor(lin, point)
+
+    def factor(rows, extra=None):
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sig[rows])
+        if extra is None:
+            return gtsam.LinearContainerFactor(gtsam.JacobianFactor(kx, Hp[rows], kv, Hv[rows], -r0[rows], noise),
+                                               point)
+        key, H, value = extra
+        pt = gtsam.Values(point)
+        pt.insert(key, np.asarray(value, float))
+        return gtsam.LinearContainerFactor(gtsam.JacobianFactor(kx, Hp[rows], kv, Hv[rows], key, H[rows], -r0[rows],
+                                                                noise), pt)
+
+    lateral = [1, 2]
+    scale = (ks, np.array([[-speed], [0.0], [0.0]]), [s0]) if use_scale else None
+    if km is None:
+        return [factor([0, 1, 2] if speed is not None else lateral, scale)]
+    out = [factor([0], scale)] if speed is not None else []
+    eps = 1e-6  # d(Rv(a)^T vb)/da by central differences (two 3x3 products a column)
+    Hm = np.column_stack([(vehicle_rotation(np.add(mount, d)).T @ vb - vehicle_rotation(np.subtract(mount, d)).T @ vb)
+                          / (2 * eps) for d in (np.array([eps, 0.0]), np.array([0.0, eps]))])
+    out.append(factor(lateral, (km, Hm, mount)))
+    return out
 
 
 def measured_body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, v_body: np.ndarray,

@@ -14,7 +14,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from fusion.config import Config
 from fusion.errors import EstimatorError
-from fusion.estimation.graph.factors import (DOWN_SIGMA_UNUSED_M, S, _robust, body_displacement_factor,
+from fusion.estimation.graph.factors import (DOWN_SIGMA_UNUSED_M, M, S, _robust, body_displacement_factor,
                                              body_velocity_factor,
                                              displacement_factor, imu_params, late_position_factor,
                                              measured_body_velocity_factor, position_measurement, vo_factors)
@@ -27,6 +27,17 @@ from fusion.estimation.models import (SensorModels, integrate_body_velocity, int
 def _estimate_in(values: gtsam.Values, k: int, t: float) -> "Estimate":
     return Estimate(t, k, values.atPose3(X(k)), np.asarray(values.atVector(V(k))), values.atConstantBias(B(k)))
 
+
+@dataclass
+class _Chain:
+    """A calibration state estimated as a random walk over the keyframes (:meth:`Smoother._chain_var`)."""
+
+    key: Callable[[int], int]  # keyframe -> gtsam key
+    est: np.ndarray  # the newest estimate (the prior's mean at the chain's start)
+    sigma: float  # the prior's 1-sigma at the chain's start (0: not estimated)
+    walk: float  # random walk [unit/sqrt(s)]
+    k: int | None = None  # keyframe of the newest variable in the solver
+    t: float = -np.inf
 
 
 @dataclass
@@ -126,12 +137,15 @@ class GraphSmoother:
         self.deferred: list[_Pending] = []  # GNSS without keyframes of its own (graph.keyframe_at_gnss false)
         self.wheel_t: list[float] = []
         self.wheel_v: list[float] = []
-        self.scale_est = 1.0  # wheel-speed scale, the newest estimate
         self.ori: tuple[list[float], list] = ([], [])  # orientation samples (t, (R, sigma_rpy))
         self.bvel: tuple[list[float], list] = ([], [])  # body-velocity samples (t, (v, sigma))
         self.opose: tuple[list[float], list, list] = ([], [], [])  # odometry poses (t, p, q) (use_pose)
-        self._scale_k: int | None = None  # keyframe of the newest scale variable in the solver
-        self._scale_t = -np.inf
+        nh = self.sc.nonholonomic
+        # slowly varying calibration states, one variable per keyframe tied by a random walk: the wheel-speed
+        # scale and the vehicle's mount (pitch, yaw) in the body frame
+        self.scale = _Chain(S, np.array([1.0]), self.sc.wheel.scale_sigma, self.sc.wheel.scale_random_walk)
+        self.mount = _Chain(M, np.radians([nh.mount_pitch_deg, nh.mount_yaw_deg]), np.radians(nh.mount_sigma_deg),
+                            np.radians(nh.mount_random_walk_deg))
         self.next_grid = init.t
         self.pim = gtsam.PreintegratedCombinedMeasurements(self.params, gtsam.imuBias.ConstantBias())
         self.t_last = init.t
@@ -151,6 +165,7 @@ class GraphSmoother:
         th.insert(("v", np.full(3, g.relinearize_velocity_mps)))
         th.insert(("b", np.array([g.relinearize_accel_bias_mps2] * 3 + [g.relinearize_gyro_bias_radps] * 3)))
         th.insert(("s", np.array([1e-2])))  # wheel-speed scale [-]: its factors are linear in it
+        th.insert(("m", np.full(2, g.relinearize_rotation_rad)))  # the vehicle's mount (pitch, yaw) [rad]
         p.setRelinearizeThreshold(th)
         gn = gtsam.ISAM2GaussNewtonParams()
         gn.setWildfireThreshold(g.wildfire_threshold)
@@ -281,8 +296,9 @@ class GraphSmoother:
             est = Estimate(t, k, self._estimate("X", k), np.asarray(self._estimate("V", k)), self._estimate("B", k))
             if not (np.all(np.isfinite(est.pose.translation())) and np.all(np.isfinite(est.velocity))):
                 raise RuntimeError("non-finite estimate")
-            if self._scale_k is not None:
-                self.scale_est = float(self.solver.calculateEstimateVector(S(self._scale_k))[0])
+            for chain in (self.scale, self.mount):
+                if chain.k is not None:
+                    chain.est = np.asarray(self.solver.calculateEstimateVector(chain.key(chain.k)), float)
             if self.gc.filtered_covariance:
                 est.cov_pose, est.cov_vel, est.cov_pose_vel = self._joint_covariance(k)
         except RuntimeError as exc:  # gtsam: IndeterminantLinearSystemException and friends
@@ -356,7 +372,7 @@ class GraphSmoother:
         self._solved_log = len(self.factor_log)
         for how, cov_pose, cov_vel, bias in ways:
             self._make_solver()
-            self._scale_k = None  # a new chain at the next wheel factor, around its last estimate
+            self.scale.k = self.mount.k = None  # new chains at the next wheel factor, around their last estimates
             self._recovering = True
             try:
                 self._start(init, bias, cov_pose, cov_vel, None, anchor=True)
@@ -503,33 +519,32 @@ class GraphSmoother:
             return
         pose, vel = self.new_values.atPose3(X(k)), self.new_values.atVector(V(k))
         lat, vert = (nh.sigma_lateral_mps, nh.sigma_vertical_mps) if nh.enabled else (1e3, 1e3)
-        ks = None
-        if speed is not None and self.sc.wheel.scale_sigma > 0:
-            ks = self._scale_var(k, t)
-        self._add(body_velocity_factor(X(k), V(k), pose, vel, speed, self.sc.wheel.sigma_mps, lat, vert, ks,
-                                       self.scale_est))
+        ks = self._chain_var(self.scale, k, t) if speed is not None and self.scale.sigma > 0 else None
+        km = self._chain_var(self.mount, k, t) if nh.enabled and self.mount.sigma > 0 else None
+        for f in body_velocity_factor(X(k), V(k), pose, vel, speed, self.sc.wheel.sigma_mps, lat, vert, ks,
+                                      float(self.scale.est[0]), km, self.mount.est):
+            self._add(f)
 
-    def _scale_var(self, k: int, t: float) -> int:
-        """The wheel-speed scale of keyframe k: tied to the previous one by a random walk
-        (``sensors.wheel.scale_random_walk``), or, at the first wheel factor, after a re-anchor or after a gap
-        the fixed-lag window has forgotten, a new chain with the prior ``1 +- scale_sigma`` around the newest
-        estimate. Every variable is local in time, so an iSAM2 update stays bounded and the fixed-lag window
-        marginalises the scale like any other state."""
-        w = self.sc.wheel
-        self.new_values.insert(S(k), np.array([self.scale_est]))
-        self.new_stamps[S(k)] = t
-        if self.keep_graph and not self.full_values.exists(S(k)):  # (a re-anchor re-makes keyframe k)
-            self.full_values.insert(S(k), np.array([self.scale_est]))
-        forgotten = self.mode in ("fixed-lag", "online") and t - self._scale_t > 0.5 * self.gc.lag_s
-        if self._scale_k is None or forgotten:
-            noise = gtsam.noiseModel.Isotropic.Sigma(1, w.scale_sigma)
-            self._add(gtsam.PriorFactorVector(S(k), np.array([self.scale_est]), noise))
+    def _chain_var(self, c: "_Chain", k: int, t: float) -> int:
+        """The variable of chain ``c`` (the wheel-speed scale, the mount) at keyframe k: tied to the previous
+        one by a random walk, or, at the chain's first factor, after a re-anchor or after a gap the fixed-lag
+        window has forgotten, a new chain with its prior (``sigma``) around the newest estimate. Every
+        variable is local in time, so an iSAM2 update stays bounded and the fixed-lag window marginalises
+        them like any other state (one variable for the whole drive would make every update grow with it)."""
+        key = c.key(k)
+        self.new_values.insert(key, c.est.copy())
+        self.new_stamps[key] = t
+        if self.keep_graph and not self.full_values.exists(key):  # (a re-anchor re-makes keyframe k)
+            self.full_values.insert(key, c.est.copy())
+        forgotten = self.mode in ("fixed-lag", "online") and t - c.t > 0.5 * self.gc.lag_s
+        n = len(c.est)
+        if c.k is None or forgotten:
+            self._add(gtsam.PriorFactorVector(key, c.est.copy(), gtsam.noiseModel.Isotropic.Sigma(n, c.sigma)))
         else:
-            sigma = max(w.scale_random_walk * np.sqrt(max(t - self._scale_t, 0.0)), 1e-9)
-            self._add(gtsam.BetweenFactorVector(S(self._scale_k), S(k), np.zeros(1),
-                                                gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
-        self._scale_k, self._scale_t = k, t
-        return S(k)
+            sigma = max(c.walk * np.sqrt(max(t - c.t, 0.0)), 1e-9)
+            self._add(gtsam.BetweenFactorVector(c.key(c.k), key, np.zeros(n), gtsam.noiseModel.Isotropic.Sigma(n, sigma)))
+        c.k, c.t = k, t
+        return key
 
     def _wheel_at(self, t: float) -> float | None:
         """Wheel speed at ``t`` interpolated between the two samples around it (None if none within 0.1 s)."""

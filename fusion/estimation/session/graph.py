@@ -240,9 +240,18 @@ class GraphSession(SessionBase):
         self._drain_factor_log()
         self.updates.sort(key=lambda u: u.t)  # (a late measurement is logged when it arrives)
         notes = list(sm.stats.notes) + list(sm.stats.recoveries)
-        if sm._scale_k is not None:
-            notes.append(f"wheel-speed scale estimated {sm.scale_est:.4f} (prior 1 +- {cfg.sensors.wheel.scale_sigma:g}"
+        calibration = {}  # the calibration states the graph estimated (run.json)
+        if sm.scale.k is not None:
+            calibration["wheel_scale"] = float(sm.scale.est[0])
+            notes.append(f"wheel-speed scale estimated {sm.scale.est[0]:.4f} (prior 1 +- {cfg.sensors.wheel.scale_sigma:g}"
                          " on top of sensors.wheel.scale)")
+        if sm.mount.k is not None:
+            nh = cfg.sensors.nonholonomic
+            pitch, yaw = np.degrees(sm.mount.est)
+            calibration.update(mount_pitch_deg=float(pitch), mount_yaw_deg=float(yaw))
+            notes.append(f"vehicle mount estimated: pitch {pitch:.2f} deg, yaw {yaw:.2f} deg in the body frame (prior "
+                         f"{nh.mount_pitch_deg:g}, {nh.mount_yaw_deg:g} +- {nh.mount_sigma_deg:g} deg; "
+                         "sensors.nonholonomic.mount_*)")
         t_sm = time.perf_counter()
         trajectories = {}
         if mode == "batch":
@@ -280,5 +289,6 @@ class GraphSession(SessionBase):
         if len(lat):  # from the IMU sample that closed a keyframe to its estimate
             timing.update({"latency_ms_p50": float(np.percentile(lat, 50)),
                            "latency_ms_p99": float(np.percentile(lat, 99))})
-        return RunResult(mode, trajectories, self.updates, timing, notes)
+        return RunResult(mode, trajectories, self.updates, timing, notes,
+                         info={"calibration": calibration} if calibration else {})
 
