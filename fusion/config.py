@@ -244,8 +244,11 @@ class NonholonomicConfig(_Model):
                                    "estimate's prior mean [deg]")
     mount_yaw_deg: float = Field(0.0, ge=-45, le=45, description="graph: the vehicle's yaw in the body frame (an IMU "
                                  "mounted turned); the estimate's prior mean [deg]")
-    mount_sigma_deg: float = Field(5.0, ge=0, description="graph: prior 1-sigma of the estimated mount (pitch, yaw) "
-                                   "around mount_pitch_deg / mount_yaw_deg; 0 = the mount is taken as given [deg]")
+    mount_sigma_deg: float = Field(5.0, ge=0, description="graph: prior 1-sigma of the estimated mount pitch around "
+                                   "mount_pitch_deg; 0 = taken as given [deg]")
+    mount_yaw_sigma_deg: float = Field(0.0, ge=0, description="graph: prior 1-sigma of the estimated mount yaw around "
+                                       "mount_yaw_deg; 0 = taken as given (the default: with GNSS the yaw is "
+                                       "hardly told from a heading error, docs/graph.md) [deg]")
     mount_random_walk_deg: float = Field(0.005, gt=0, description="graph: the mount is a random walk, one value per "
                                          "keyframe (a bracket does not move: this only keeps each variable local in "
                                          "time, like the wheel-speed scale's) [deg/sqrt(s)]")

@@ -435,8 +435,8 @@ def test_smoothed_trajectory_covers_the_stretch_before_the_start(urban60, mode):
 def test_the_vehicle_mount_is_estimated_from_the_data(urban60):
     """The simulated IMU re-expressed in a frame pitched 3 deg and turned 1.5 deg in the car (an IMU mounted
     tilted: its body frame is not the one the non-holonomic rows hold in). The graph estimates the mount
-    (``sensors.nonholonomic.mount_*``) to within 0.5 deg; its smoothed ATE comes within 15 % of the aligned
-    IMU's, where the rows taken in the IMU's frame (``mount_sigma_deg: 0``) are far worse."""
+    (``sensors.nonholonomic.mount_*``, the yaw too with ``mount_yaw_sigma_deg``) to within 0.5 deg; its smoothed
+    ATE comes within 15 % of the aligned IMU's, where the rows taken in the IMU's frame are far worse."""
     from dataclasses import replace
 
     from fusion.estimation.graph.factors import vehicle_rotation
@@ -448,9 +448,8 @@ def test_the_vehicle_mount_is_estimated_from_the_data(urban60):
     tilted = replace(urban60, recording=replace(urban60.recording, streams={
         **urban60.recording.streams,
         "imu0": replace(imu, accel_mps2=imu.accel_mps2 @ R.T, gyro_radps=imu.gyro_radps @ R.T)}))
-    cfg = Config()
-    ref = run_dataset(urban60, "isam2", cfg)
-    est = run_dataset(tilted, "isam2", cfg)
+    ref = run_dataset(urban60, "isam2", Config())
+    est = run_dataset(tilted, "isam2", Config.model_validate({"sensors": {"nonholonomic": {"mount_yaw_sigma_deg": 5}}}))
     fixed = run_dataset(tilted, "isam2", Config.model_validate({"sensors": {"nonholonomic": {"mount_sigma_deg": 0}}}))
     cal = est.info["calibration"]
     a_ref, a_est, a_fix = (_ate_h(r.trajectories["smoothed"], gt) for r in (ref, est, fixed))

@@ -83,12 +83,12 @@ def imu_params(models: SensorModels, integration_sigma: float, accel_nd: float |
 # ----------------------------------------------------------------------------------- custom factors
 def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, speed: float | None,
                          sig_speed: float, sig_lat: float, sig_vert: float, ks: int | None = None,
-                         scale: float = 1.0, km: int | None = None,
-                         mount=(0.0, 0.0)) -> list[gtsam.LinearContainerFactor]:
+                         scale: float = 1.0, km: int | None = None, mount=(0.0, 0.0),
+                         free: tuple[int, ...] = (0, 1)) -> list[gtsam.LinearContainerFactor]:
     """``Rv^T R^T v = [s * speed, 0, 0]`` (wheel speed + non-holonomic), or rows y, z only without a speed.
     ``Rv = vehicle_rotation(mount)``: the vehicle's axes in the body frame. With ``ks`` the speed scale ``s``
     is a variable (a 1-vector, linearised at ``scale``), else ``s = 1``; with ``km`` the mount is a variable
-    (a 2-vector, linearised at ``mount``), else fixed at ``mount``. The speed row and the two non-holonomic
+    (its components ``free`` of (pitch, yaw), linearised at ``mount``; the others fixed), else fixed at ``mount``. The speed row and the two non-holonomic
     rows are separate factors when either is a variable (their noise is diagonal: the same information).
 
     Linearised once, at the keyframe's predicted state (``LinearContainerFactor``, evaluated in C++): a
@@ -129,8 +129,8 @@ def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, s
     out = [factor([0], scale)] if speed is not None else []
     eps = 1e-6  # d(Rv(a)^T vb)/da by central differences (two 3x3 products a column)
     Hm = np.column_stack([(vehicle_rotation(np.add(mount, d)).T @ vb - vehicle_rotation(np.subtract(mount, d)).T @ vb)
-                          / (2 * eps) for d in (np.array([eps, 0.0]), np.array([0.0, eps]))])
-    out.append(factor(lateral, (km, Hm, mount)))
+                          / (2 * eps) for d in np.eye(2)[list(free)] * eps])
+    out.append(factor(lateral, (km, Hm, np.asarray(mount, float)[list(free)])))
     return out
 
 

@@ -34,7 +34,7 @@ class _Chain:
 
     key: Callable[[int], int]  # keyframe -> gtsam key
     est: np.ndarray  # the newest estimate (the prior's mean at the chain's start)
-    sigma: float  # the prior's 1-sigma at the chain's start (0: not estimated)
+    sigma: np.ndarray  # the prior's 1-sigma of each component at the chain's start
     walk: float  # random walk [unit/sqrt(s)]
     k: int | None = None  # keyframe of the newest variable in the solver
     t: float = -np.inf
@@ -120,6 +120,15 @@ class GraphSmoother:
         self.keep_graph = keep_graph
         self.full_graph = gtsam.NonlinearFactorGraph()
         self.full_values = gtsam.Values()
+        nh = self.sc.nonholonomic
+        # slowly varying calibration states, one variable per keyframe tied by a random walk: the wheel-speed
+        # scale and the vehicle's mount (pitch, yaw) in the body frame
+        self.scale = _Chain(S, np.array([1.0]), np.array([self.sc.wheel.scale_sigma]), self.sc.wheel.scale_random_walk)
+        self.mount0 = np.radians([nh.mount_pitch_deg, nh.mount_yaw_deg])  # (pitch, yaw) as configured
+        mount_sigma = np.radians([nh.mount_sigma_deg, nh.mount_yaw_sigma_deg])
+        self.mount_free = tuple(int(i) for i in np.flatnonzero(mount_sigma > 0))  # the estimated components
+        self.mount = _Chain(M, self.mount0[list(self.mount_free)], mount_sigma[list(self.mount_free)],
+                            np.radians(nh.mount_random_walk_deg))
         self._make_solver()
         # keyframe bookkeeping
         self.kf_t: list[float] = []
@@ -140,12 +149,6 @@ class GraphSmoother:
         self.ori: tuple[list[float], list] = ([], [])  # orientation samples (t, (R, sigma_rpy))
         self.bvel: tuple[list[float], list] = ([], [])  # body-velocity samples (t, (v, sigma))
         self.opose: tuple[list[float], list, list] = ([], [], [])  # odometry poses (t, p, q) (use_pose)
-        nh = self.sc.nonholonomic
-        # slowly varying calibration states, one variable per keyframe tied by a random walk: the wheel-speed
-        # scale and the vehicle's mount (pitch, yaw) in the body frame
-        self.scale = _Chain(S, np.array([1.0]), self.sc.wheel.scale_sigma, self.sc.wheel.scale_random_walk)
-        self.mount = _Chain(M, np.radians([nh.mount_pitch_deg, nh.mount_yaw_deg]), np.radians(nh.mount_sigma_deg),
-                            np.radians(nh.mount_random_walk_deg))
         self.next_grid = init.t
         self.pim = gtsam.PreintegratedCombinedMeasurements(self.params, gtsam.imuBias.ConstantBias())
         self.t_last = init.t
@@ -165,7 +168,8 @@ class GraphSmoother:
         th.insert(("v", np.full(3, g.relinearize_velocity_mps)))
         th.insert(("b", np.array([g.relinearize_accel_bias_mps2] * 3 + [g.relinearize_gyro_bias_radps] * 3)))
         th.insert(("s", np.array([1e-2])))  # wheel-speed scale [-]: its factors are linear in it
-        th.insert(("m", np.full(2, g.relinearize_rotation_rad)))  # the vehicle's mount (pitch, yaw) [rad]
+        if self.mount_free:  # the vehicle's mount (pitch, yaw or both) [rad]
+            th.insert(("m", np.full(len(self.mount_free), g.relinearize_rotation_rad)))
         p.setRelinearizeThreshold(th)
         gn = gtsam.ISAM2GaussNewtonParams()
         gn.setWildfireThreshold(g.wildfire_threshold)
@@ -519,11 +523,18 @@ class GraphSmoother:
             return
         pose, vel = self.new_values.atPose3(X(k)), self.new_values.atVector(V(k))
         lat, vert = (nh.sigma_lateral_mps, nh.sigma_vertical_mps) if nh.enabled else (1e3, 1e3)
-        ks = self._chain_var(self.scale, k, t) if speed is not None and self.scale.sigma > 0 else None
-        km = self._chain_var(self.mount, k, t) if nh.enabled and self.mount.sigma > 0 else None
+        ks = self._chain_var(self.scale, k, t) if speed is not None and self.scale.sigma[0] > 0 else None
+        km = self._chain_var(self.mount, k, t) if nh.enabled and self.mount_free else None
         for f in body_velocity_factor(X(k), V(k), pose, vel, speed, self.sc.wheel.sigma_mps, lat, vert, ks,
-                                      float(self.scale.est[0]), km, self.mount.est):
+                                      float(self.scale.est[0]), km, self.mount_now(), self.mount_free):
             self._add(f)
+
+    def mount_now(self) -> np.ndarray:
+        """The vehicle's mount (pitch, yaw) [rad]: the newest estimate of its free components, the rest as
+        configured."""
+        m = self.mount0.copy()
+        m[list(self.mount_free)] = self.mount.est
+        return m
 
     def _chain_var(self, c: "_Chain", k: int, t: float) -> int:
         """The variable of chain ``c`` (the wheel-speed scale, the mount) at keyframe k: tied to the previous
@@ -539,7 +550,7 @@ class GraphSmoother:
         forgotten = self.mode in ("fixed-lag", "online") and t - c.t > 0.5 * self.gc.lag_s
         n = len(c.est)
         if c.k is None or forgotten:
-            self._add(gtsam.PriorFactorVector(key, c.est.copy(), gtsam.noiseModel.Isotropic.Sigma(n, c.sigma)))
+            self._add(gtsam.PriorFactorVector(key, c.est.copy(), gtsam.noiseModel.Diagonal.Sigmas(c.sigma)))
         else:
             sigma = max(c.walk * np.sqrt(max(t - c.t, 0.0)), 1e-9)
             self._add(gtsam.BetweenFactorVector(c.key(c.k), key, np.zeros(n), gtsam.noiseModel.Isotropic.Sigma(n, sigma)))

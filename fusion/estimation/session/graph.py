@@ -247,11 +247,11 @@ class GraphSession(SessionBase):
                          " on top of sensors.wheel.scale)")
         if sm.mount.k is not None:
             nh = cfg.sensors.nonholonomic
-            pitch, yaw = np.degrees(sm.mount.est)
+            pitch, yaw = np.degrees(sm.mount_now())
             calibration.update(mount_pitch_deg=float(pitch), mount_yaw_deg=float(yaw))
-            notes.append(f"vehicle mount estimated: pitch {pitch:.2f} deg, yaw {yaw:.2f} deg in the body frame (prior "
-                         f"{nh.mount_pitch_deg:g}, {nh.mount_yaw_deg:g} +- {nh.mount_sigma_deg:g} deg; "
-                         "sensors.nonholonomic.mount_*)")
+            notes.append(f"vehicle mount in the body frame: pitch {pitch:.2f} deg (prior {nh.mount_pitch_deg:g} +- "
+                         f"{nh.mount_sigma_deg:g}), yaw {yaw:.2f} deg (prior {nh.mount_yaw_deg:g} +- "
+                         f"{nh.mount_yaw_sigma_deg:g}; 0: as given); sensors.nonholonomic.mount_*")
         t_sm = time.perf_counter()
         trajectories = {}
         if mode == "batch":
