@@ -394,7 +394,10 @@ class GraphSmoother:
 
     @property
     def _nominal_dt(self) -> float:
-        return 1.0 / self.gc.keyframe_rate_hz if self.gc.keyframe_rate_hz > 0 else 0.1
+        """The interval below half of which a keyframe counts as short (re-integrated with this interval's bias
+        random walk, a floor for Cholesky): the grid's, at most 0.1 s, so a sparse grid does not inflate the
+        random walk of the keyframes that dense measurements (10 Hz fixes) make between its points."""
+        return min(1.0 / self.gc.keyframe_rate_hz, 0.1) if self.gc.keyframe_rate_hz > 0 else 0.1
 
     def _short_params(self, dt: float) -> gtsam.PreintegrationCombinedParams:
         scale = self._nominal_dt / max(dt, 1e-6)

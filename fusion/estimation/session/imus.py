@@ -86,7 +86,6 @@ class SpikeScreen:
         self.flagged = 0  # samples replaced, in total
         self.last_flag_t = -math.inf
         self.reason = ""  # why the newest sample was flagged ("" = not flagged)
-        self.max_ratio = 0.0  # the largest jump seen, in robust sigmas (flagged or not)
 
     def check(self, t: float, x: np.ndarray) -> np.ndarray:
         """The sample to use at ``t``: ``x`` itself, or the last good sample when ``x`` is a spike."""
@@ -108,18 +107,21 @@ class SpikeScreen:
         while h and h[0][0] < t - c.window_s:
             h.popleft()
         if len(h) >= 10 and h[-1][0] - h[0][0] >= 0.5 * c.window_s:
-            ts = np.array([e[0] for e in h])
-            rate = (len(ts) - 1) / (ts[-1] - ts[0])
-            mad = 1.4826 * np.median(np.array([e[1] for e in h]), axis=0)
-            scale = np.sqrt(mad ** 2 + 2.0 * self.nd ** 2 * rate)
-            ratio = d / scale
-            self.max_ratio = max(self.max_ratio, float(ratio.max()))
-            over = ratio > c.k_sigma
-            if np.any(over):
+            rate = (len(h) - 1) / (h[-1][0] - h[0][0])
+            floor2 = 2.0 * self.nd ** 2 * rate  # the declared white noise's share of the scale
+            # scale >= sqrt(floor2): a jump within k_sigma of the floor on every axis is no spike whatever the
+            # median is (the margin covers the rounding), so the median (the cost of this test) is skipped
+            if np.any(d >= c.k_sigma * np.sqrt(floor2) * (1.0 - 1e-9)):
+                mad = 1.4826 * np.median(np.array([e[1] for e in h]), axis=0)
+                scale = np.sqrt(mad ** 2 + floor2)
+                over = d / scale > c.k_sigma
+            else:
+                over = None
+            if over is not None and np.any(over):
                 if not math.isfinite(self.run_t0):
                     self.run_t0 = t
                 if t - self.run_t0 <= c.max_spike_s:
-                    i = int(np.argmax(ratio))
+                    i = int(np.argmax(d / scale))
                     axis = ("accel x", "accel y", "accel z", "gyro x", "gyro y", "gyro z")[i]
                     unit = "m/s^2" if i < 3 else "rad/s"
                     self.reason = (f"spike: {axis} jumped {d[i]:.3g} {unit} = {d[i] / scale[i]:.0f} robust sigmas "
