@@ -99,8 +99,9 @@ class SpikeScreen:
             h.clear()  # after a gap the last good sample is stale: armed again from here
             self.good = None
             self.run_t0 = math.nan
-        if self.good is None or not np.all(np.isfinite(x)):
-            if np.all(np.isfinite(x)):
+        finite = bool(np.isfinite(x).all())
+        if self.good is None or not finite:
+            if finite:
                 self.good = x
             return x
         d = np.abs(x - self.good)
@@ -152,6 +153,8 @@ class _Unit:
         self.status = ImuStatus(spec.sensor_id)
         self.consistent_since = math.nan
         self.dt = math.nan  # median-ish sample interval [s]
+        self._rotate = not np.array_equal(spec.R, np.eye(3))  # (the identity: no product per sample)
+        self._offset = bool(np.any(spec.r_m))
 
     @property
     def usable(self) -> bool:
@@ -167,14 +170,15 @@ class _Unit:
             d = t - self.last_t
             self.dt = d if not math.isfinite(self.dt) else 0.95 * self.dt + 0.05 * d
         self.last_t = t
-        x6 = np.concatenate([np.asarray(acc, float), np.asarray(gyr, float)])
+        x6 = np.array(raw, float)
         y6 = self.screen.check(t, x6)
         if y6 is not x6:  # a spike: the last good sample instead
             acc, gyr = y6[:3], y6[3:]
         s = self.spec
-        a = s.R @ np.asarray(acc, float)
-        w = s.R @ np.asarray(gyr, float)
-        if np.any(s.r_m):
+        a, w = np.asarray(acc, float), np.asarray(gyr, float)
+        if self._rotate:
+            a, w = s.R @ a, s.R @ w
+        if self._offset:
             dw = np.zeros(3)
             for tk, _, wk in reversed(self.hist):  # the gyro about 0.1 s back: dw/dt with little noise
                 if t - tk >= 0.1 - 1e-9:
@@ -385,12 +389,14 @@ class ImuSet:
             out.append(self._fuse(t, vals))
 
     def _fuse(self, t: float, vals: dict):
+        if len(self.units) == 1 and self._fused(self.units[0]):
+            a, g = vals[self.units[0].spec.sensor_id]
+            return self._fused_out(t, a + 0.0, g + 0.0)  # (the weighted mean of one unit, its weight 1, d 0)
         acc, gyr = np.zeros(3), np.zeros(3)
         wa = wg = 0.0
         for k, u in enumerate(self.units):
             sid = u.spec.sensor_id
-            if sid not in vals or u.status.state != OK and not (u.status.state == SUSPECT and
-                                                                   u.status.reason.startswith("disagree")):
+            if sid not in vals or not self._fused(u):
                 continue
             a, g = vals[sid]
             # on the primary's bias: f_k - d_k
@@ -406,6 +412,14 @@ class ImuSet:
         # back onto the weighted mean bias: the fused stream is continuous whichever units are in it
         acc = acc + sum(self.wa[k] * self.d_acc[k] for k in range(len(self.units)))
         gyr = gyr + sum(self.wg[k] * self.d_gyr[k] for k in range(len(self.units)))
+        return self._fused_out(t, acc, gyr)
+
+    @staticmethod
+    def _fused(u: _Unit) -> bool:
+        """The unit enters the weighted mean (OK, or SUSPECT for a disagreement not yet attributed)."""
+        return u.status.state == OK or u.status.state == SUSPECT and u.status.reason.startswith("disagree")
+
+    def _fused_out(self, t: float, acc: np.ndarray, gyr: np.ndarray):
         self._learn_fallback(t, acc, gyr)
         self.first_out_t = min(self.first_out_t, t)
         self.last_out_t = t
