@@ -79,6 +79,9 @@ class SpikeScreen:
     def __init__(self, cfg: ImuScreenConfig, accel_nd: float, gyro_nd: float) -> None:
         self.cfg = cfg
         self.nd = np.array([accel_nd] * 3 + [gyro_nd] * 3, float)
+        # k_sigma x the white-noise floor of the scale per sqrt(rate), less a margin for the rounding: a jump
+        # below it on every axis is no spike whatever the median of the recent changes is
+        self._k_floor = cfg.k_sigma * (1.0 - 1e-9) * math.sqrt(2.0) * self.nd
         self.good: np.ndarray | None = None  # the last good sample (6,)
         self.last_t = -math.inf  # the newest sample's time (flagged or not)
         self.hist: deque = deque()  # (t, |change| (6,)) of the unflagged samples in the window
@@ -109,12 +112,12 @@ class SpikeScreen:
             h.popleft()
         if len(h) >= 10 and h[-1][0] - h[0][0] >= 0.5 * c.window_s:
             rate = (len(h) - 1) / (h[-1][0] - h[0][0])
-            floor2 = 2.0 * self.nd ** 2 * rate  # the declared white noise's share of the scale
-            # scale >= sqrt(floor2): a jump within k_sigma of the floor on every axis is no spike whatever the
-            # median is (the margin covers the rounding), so the median (the cost of this test) is skipped
-            if np.any(d >= c.k_sigma * np.sqrt(floor2) * (1.0 - 1e-9)):
+            # the scale is at least the declared white noise's share sqrt(2 nd^2 rate): a jump within k_sigma
+            # of that on every axis is no spike whatever the median is, so the median (this test's cost) is
+            # skipped
+            if (d >= self._k_floor * math.sqrt(rate)).any():
                 mad = 1.4826 * np.median(np.array([e[1] for e in h]), axis=0)
-                scale = np.sqrt(mad ** 2 + floor2)
+                scale = np.sqrt(mad ** 2 + 2.0 * self.nd ** 2 * rate)
                 over = d / scale > c.k_sigma
             else:
                 over = None
