@@ -379,6 +379,11 @@ class GraphConfig(_Model):
     keyframe_rate_hz: float = Field(10.0, ge=0, description="keyframes on a fixed grid (0 = only at measurements) [Hz]")
     keyframe_at_gnss: bool = Field(True, description="a keyframe at each GNSS fix (else attached by preintegration)")
     keyframe_merge_s: float = Field(0.02, ge=0, description="drop a grid keyframe this close to a measurement keyframe [s]")
+    keyframe_max_interval_s: float = Field(0.0, ge=0, description="skip a grid keyframe (no measurement at it) "
+                                           "while the vehicle has turned less since the last keyframe than the "
+                                           "non-holonomic constraint resolves (turn x speed < "
+                                           "sensors.nonholonomic.sigma_lateral_mps), up to this interval between "
+                                           "keyframes; 0 = every grid point (docs/graph.md) [s]")
     gnss_gate: bool = Field(True, description="gate each GNSS fix against the newest filtered estimate (predicted "
                             "to the fix, its covariance plus the fix's) at sensors.gnss.gate_probability, with the "
                             "EKF's re-open rule (ekf.max_consecutive_rejections, ekf.reopen_*): a jump is refused "

@@ -768,6 +768,8 @@ class GraphSmoother:
             self.next_grid += 1.0 / self.gc.keyframe_rate_hz if self.gc.keyframe_rate_hz > 0 else np.inf
             if cand - self.kf_t[-1] < self.gc.keyframe_merge_s:  # a grid keyframe right after another one
                 return self._next_keyframe_time(t)
+            if not (self.pending and self.pending[0].t <= cand + 1e-9) and self._grid_keyframe_skipped(cand):
+                return self._next_keyframe_time(t)
         due = []
         while self.pending and self.pending[0].t <= cand + 1e-9:
             due.append(self.pending.pop(0))
@@ -786,6 +788,26 @@ class GraphSmoother:
         if cand < self.t_last - SAME_TIME_S and not due:  # a grid time already integrated past
             return None, []
         return cand, due
+
+    def _grid_keyframe_skipped(self, t: float) -> bool:
+        """A grid keyframe at ``t`` with no measurement at it is skipped (``graph.keyframe_max_interval_s``)
+        while the rotation preintegrated since the last keyframe, times the newest speed estimate, is below the
+        lateral sigma of the non-holonomic constraint: the constraint is linearised at each keyframe, and
+        between two keyframes the velocity's direction in the body turns by that rotation, so the lateral
+        velocity left unconstrained stays within the constraint's own sigma (on a straight road the keyframes
+        every ``keyframe_max_interval_s`` carry the same information; through a turn every grid point is kept).
+        The IMU factor between the keyframes is exact whatever their interval (preintegration)."""
+        gc = self.gc
+        if gc.keyframe_max_interval_s <= 0 or t - self.kf_t[-1] >= gc.keyframe_max_interval_s - 1e-9:
+            return False
+        est = self.kf_est.get(self._newest_key)
+        if est is None:
+            return False
+        nh = self.sc.nonholonomic
+        sigma = nh.sigma_lateral_mps if nh.enabled else self.sc.wheel.sigma_mps
+        speed = float(np.linalg.norm(np.asarray(est.velocity)))
+        turn = float(np.linalg.norm(gtsam.Rot3.Logmap(self.pim.deltaRij())))  # [rad] since the last keyframe
+        return speed * turn < sigma
 
     def _close_keyframe(self, t: float, due: list[_Pending], wall_in: float) -> None:
         if t - self.kf_t[-1] < 1e-6:  # measurement at the newest keyframe's time
