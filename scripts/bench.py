@@ -1933,6 +1933,57 @@ def tune_real_graph() -> None:
                {"rover": ROOT / "data" / "configs" / "planetary-rover.yaml"})
 
 
+@case
+def tune_kitti_keyframes() -> None:
+    """KITTI 00, 1 fix in 10, default config + `fusion tune --imu-noise graph --graph-span 120` (issue 17), then
+    `fusion run --estimator isam2` with the tuned config at the keyframe grid of 10 Hz (the default), 2 Hz and
+    10 Hz with grid keyframes skipped on straights (`graph.keyframe_max_interval_s` 0.5 and 1 s): CPU of the
+    whole `fusion run` process (user + system, start-up included) and of the start-up alone (`fusion run
+    --help`), keyframes, update p99, ATE 3-D (horizontal). `BENCH_TUNE_ARGS` replaces the tune options
+    (e.g. "--imu-noise graph --graph-span 120")."""
+    import json
+    import shlex
+    import subprocess
+
+    import yaml
+
+    def fusion(*args) -> float:
+        c0 = _child_cpu_s()
+        subprocess.run([sys.executable, "-m", "fusion.cli", *map(str, args)], check=True, cwd=ROOT,
+                       stdout=subprocess.DEVNULL)
+        return _child_cpu_s() - c0
+
+    tune_args = shlex.split(os.environ.get("BENCH_TUNE_ARGS", "--imu-noise graph --graph-span 120"))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        _kitti(str(tmp))
+        tuned = tmp / "tuned.yaml"
+        cpu = fusion("tune", tmp / "k00", "--out", tuned, "--gnss-decimate", "10", *tune_args)
+        rep = json.loads((tmp / "tune_report.json").read_text())
+        print(f"  tune {' '.join(tune_args)}: {cpu:.0f} s CPU, {rep.get('graph_runs', 0)} graph runs")
+        for e in rep["estimates"]:
+            print(f"    {e['key']:40s} {e['before']:10.4g} -> {e['value']:10.4g} (+-{100 * e['rel_sigma']:.0f} %)")
+        start = fusion("run", "--help")
+        print(f"  start-up (fusion run --help): {start:.1f} s CPU")
+        for label, graph in (("10 Hz grid (default)", {}), ("2 Hz grid", {"keyframe_rate_hz": 2.0}),
+                             ("10 Hz, skipped on straights up to 0.5 s", {"keyframe_max_interval_s": 0.5}),
+                             ("10 Hz, skipped on straights up to 1 s", {"keyframe_max_interval_s": 1.0})):
+            d = yaml.safe_load(tuned.read_text())
+            d["graph"].update(graph)
+            cfg = tmp / "run.yaml"
+            cfg.write_text(yaml.safe_dump(d))
+            out = tmp / "run"
+            cpu = fusion("run", tmp / "k00", "--config", cfg, "--gnss-decimate", "10", "--out", out, "--force")
+            run = json.loads((out / "run.json").read_text())["timing"]
+            m = json.loads((out / "metrics.json").read_text())
+            sm, fi = m["isam2"], m["isam2-filtered"]
+            print(f"  {label:40s}: {cpu:5.1f} s CPU ({run['data_s'] / cpu:5.1f}x real time; without start-up "
+                  f"{run['data_s'] / max(cpu - start, 1e-9):5.1f}x), {run['keyframes']} keyframes, update p99 "
+                  f"{run['update_ms_p99']:.0f} ms (wall); smoothed {sm['ate']['rmse']:.3f} "
+                  f"({sm['ate']['horizontal']['rmse']:.3f}) m, filtered {fi['ate']['rmse']:.3f} "
+                  f"({fi['ate']['horizontal']['rmse']:.3f}) m")
+
+
 def _tune_real(tune_args: list, per_dataset: dict | None = None, base: dict | None = None) -> None:
     import json
     import subprocess

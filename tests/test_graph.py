@@ -428,3 +428,33 @@ def test_smoothed_trajectory_covers_the_stretch_before_the_start(urban60, mode):
     np.testing.assert_allclose(sm.p_ned[after], sm_off.p_ned, atol=1e-9)
     if "filtered" in r.trajectories:
         assert r.trajectories["filtered"].t[0] >= r.init_t - 1e-9
+
+
+def test_grid_keyframes_skipped_on_straights_kept_in_turns(urban60):
+    """graph.keyframe_max_interval_s 1 s, fixes at 1 Hz: a grid keyframe with no measurement is skipped while
+    the turn since the last keyframe times the speed stays below the non-holonomic lateral sigma. Fewer
+    keyframes; every interval longer than the grid's spans a turn (true heading change x speed) within twice
+    that sigma (the rule reads the estimate, not the truth); the smoothed error stays close to the full grid's."""
+    base = Config()
+    cfg = base.model_copy(update={"graph": base.graph.model_copy(update={"keyframe_max_interval_s": 1.0})})
+    ab = Ablation(gnss_decimate=10)
+    gt = urban60.recording.ground_truth
+    ref = run_dataset(urban60, "isam2", base, ablation=ab)
+    r = run_dataset(urban60, "isam2", cfg, ablation=ab)
+    sm = r.trajectories["smoothed"]
+    assert r.timing["keyframes"] < 0.7 * ref.timing["keyframes"]
+    dt = np.diff(sm.t)
+    assert dt.max() <= 1.0 + 1e-6
+    yaw = np.unwrap(np.array([gtsam.Rot3.Quaternion(*q).yaw() for q in gt.ned_q_body]))
+    speed = np.linalg.norm(np.gradient(gt.ned_p_body, gt.stamp_s, axis=0)[:, :2], axis=1)
+    sigma = base.sensors.nonholonomic.sigma_lateral_mps
+    long_ = np.flatnonzero(dt > 0.1 + base.graph.keyframe_merge_s + 1e-6)
+    assert len(long_) > 0
+    turn = np.abs(np.interp(sm.t[long_ + 1], gt.stamp_s, yaw) - np.interp(sm.t[long_], gt.stamp_s, yaw))
+    # (the rule's test runs one grid step before the keyframe it skips to: the turn of the last 0.1 s is added)
+    v = np.interp(sm.t[long_], gt.stamp_s, speed)
+    assert np.all(v * turn < 2 * sigma + v * np.abs(np.interp(sm.t[long_ + 1], gt.stamp_s, np.gradient(yaw, gt.stamp_s))) * 0.1)
+    a, b = _ate_h(ref.trajectories["smoothed"], gt), _ate_h(sm, gt)
+    print(f"1 Hz fixes: grid 10 Hz {ref.timing['keyframes']} keyframes {a:.3f} m, skipped on straights "
+          f"{r.timing['keyframes']} keyframes {b:.3f} m")
+    assert b < 1.25 * a + 0.02

@@ -178,6 +178,20 @@ def scale_imu(cfg: Config, k: float) -> Config:
     return _update(cfg, "sensors", "imu", noise_scale=cfg.sensors.imu.noise_scale * k)
 
 
+def scale_gyro(cfg: Config, k: float) -> Config:
+    """The gyroscope's density and random walk of ``cfg`` times ``k`` (the accelerometer's as they are)."""
+    imu = cfg.sensors.imu
+    return _update(cfg, "sensors", "imu", gyroscope_noise_density=imu.gyroscope_noise_density * k,
+                   gyroscope_random_walk=imu.gyroscope_random_walk * k)
+
+
+def scale_accel(cfg: Config, k: float) -> Config:
+    """The accelerometer's density and random walk of ``cfg`` times ``k`` (the gyroscope's as they are)."""
+    imu = cfg.sensors.imu
+    return _update(cfg, "sensors", "imu", accelerometer_noise_density=imu.accelerometer_noise_density * k,
+                   accelerometer_random_walk=imu.accelerometer_random_walk * k)
+
+
 def scale_gnss(cfg: Config, k: float) -> Config:
     """The GNSS sigmas of ``cfg``, horizontal (the configured one or the receiver's, ``sigma_scale``) and
     vertical, times ``k``."""
@@ -287,15 +301,19 @@ def graph_imu_scale(run_graph, cfg: Config, **kw) -> GraphScale:
     return graph_scale(run_graph, cfg, scale_imu, **kw)
 
 
-def _graph_stage(result: "TuneResult", run_graph, progress=None, gnss: bool = True) -> "TuneResult":
+def _graph_stage(result: "TuneResult", run_graph, progress=None, gnss: bool = True,
+                 separate: bool = True) -> "TuneResult":
     """Scale the IMU densities and random walks of ``result`` (the samples' values) by the graph's
-    maximum-likelihood scale, then (``gnss``) the GNSS sigmas (the EKF's maximum-likelihood values) by theirs
-    with the IMU noise found: one pass of coordinate descent."""
+    maximum-likelihood scale, then (``separate``) the gyroscope's and the accelerometer's each by its own
+    scale on top of it, then (``gnss``) the GNSS sigmas (the EKF's maximum-likelihood values) by theirs with
+    the IMU noise found: one pass of coordinate descent."""
     t0 = time.perf_counter()
     cfg = result.config
     imu_keys = ("accelerometer_noise_density", "gyroscope_noise_density", "accelerometer_random_walk",
                 "gyroscope_random_walk")
-    stages = [("IMU noise", scale_imu, False)] + ([("GNSS sigma", scale_gnss, True)] if gnss else [])
+    stages = [("IMU noise", scale_imu, False)] \
+        + ([("gyroscope noise", scale_gyro, False), ("accelerometer noise", scale_accel, False)] if separate else []) \
+        + ([("GNSS sigma", scale_gnss, True)] if gnss else [])
     found: dict[str, GraphScale] = {}
     notes = list(result.notes)
     for what, apply, one_sided in stages:
@@ -312,10 +330,15 @@ def _graph_stage(result: "TuneResult", run_graph, progress=None, gnss: bool = Tr
         field_ = e.key.split(".")[-1]
         if e.key.startswith("sensors.imu.") and field_ in imu_keys:
             gs = found["IMU noise"]
-            e = replace(e, value=getattr(cfg.sensors.imu, field_), rel_sigma=gs.rel_sigma,
-                        method=f"the IMU samples' value x {gs.scale:.3g}: the graph's maximum marginal likelihood of "
-                               f"its filtered GNSS predictions ({gs.evaluations} graph runs; one scale for the "
-                               "densities and random walks)")
+            own = found.get("gyroscope noise" if field_.startswith("gyroscope") else "accelerometer noise")
+            k_own = own.scale if own is not None else 1.0
+            rel = math.hypot(gs.rel_sigma, own.rel_sigma) if own is not None else gs.rel_sigma
+            e = replace(e, value=getattr(cfg.sensors.imu, field_), rel_sigma=rel,
+                        method=f"the IMU samples' value x {gs.scale * k_own:.3g}: the graph's maximum marginal "
+                               f"likelihood of its filtered GNSS predictions (x {gs.scale:.3g} for the IMU, "
+                               f"{gs.evaluations} graph runs" + (f"; then x {k_own:.3g} for this sensor, "
+                                                                 f"{own.evaluations} runs" if own else "")
+                               + "; the density and the random walk together)")
         elif e.key.startswith("sensors.gnss.") and "GNSS sigma" in found and found["GNSS sigma"].scale != 1.0:
             gs = found["GNSS sigma"]
             e = replace(e, value=float(getattr(cfg.sensors.gnss, field_)), rel_sigma=gs.rel_sigma,
