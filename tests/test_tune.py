@@ -225,6 +225,36 @@ def test_graph_scale_finds_the_optimum_of_a_known_likelihood():
     assert flat.scale == 1.0 and any("kept at 1" in n for n in flat.notes)
 
 
+def test_graph_stage_finds_separate_gyroscope_and_accelerometer_scales():
+    """The graph stage's coordinate descent (the joint IMU scale, then the gyroscope's and the accelerometer's
+    each on top of it): on a likelihood whose optimum is known per sensor (the innovations' variance grows with
+    the gyro's and the accelerometer's distance from x 3 and x 0.5 of the samples' values, independently) it
+    writes the gyro density and random walk x 3 and the accelerometer's x 0.5 within 10 %."""
+    from fusion.estimation.tune import Estimate, TuneResult, _graph_stage, _update
+
+    dens = {"accelerometer_noise_density": 2e-3, "gyroscope_noise_density": 1.7e-4,
+            "accelerometer_random_walk": 3e-4, "gyroscope_random_walk": 2e-5}
+    cfg = _update(Config(), "sensors", "imu", **dens)
+    y = np.random.default_rng(2).standard_normal((200, 2))
+
+    def run(c):
+        imu = c.sensors.imu
+        kg = imu.gyroscope_noise_density * imu.noise_scale / dens["gyroscope_noise_density"]
+        ka = imu.accelerometer_noise_density * imu.noise_scale / dens["accelerometer_noise_density"]
+        var = math.exp(0.5 * math.log(kg / 3.0) ** 2 + 0.5 * math.log(ka / 0.5) ** 2)  # smallest at x 3, x 0.5
+        return [(float(i), yi * math.sqrt(var), np.eye(2)) for i, yi in enumerate(y)]
+
+    ests = [Estimate(f"sensors.imu.{k}", v, v, 0.01, "samples") for k, v in dens.items()]
+    out = _graph_stage(TuneResult(cfg, ests, {}, {}, {}, 0, 0.0), run, gnss=False)
+    imu = out.config.sensors.imu
+    assert imu.noise_scale == 1.0
+    for k, want in (("gyroscope_noise_density", 3.0), ("gyroscope_random_walk", 3.0),
+                    ("accelerometer_noise_density", 0.5), ("accelerometer_random_walk", 0.5)):
+        assert getattr(imu, k) / dens[k] == pytest.approx(want, rel=0.1), k
+    assert {e.key.split(".")[-1]: e.value for e in out.estimates} == pytest.approx(
+        {k: getattr(imu, k) for k in dens})
+
+
 def test_graph_scale_of_a_sigma_the_predictions_do_not_resolve_is_bounded_above():
     """One-sided (a GNSS sigma r below the prediction's own spread P, S = P + r^2): -ln L falls to a plateau
     towards r = 0; the largest r within the 95 % likelihood-ratio bound of that plateau is taken (analytic:

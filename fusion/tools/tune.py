@@ -34,7 +34,8 @@ def graph_runner(p, span_s: float | None = None, mode: str = GRAPH_TUNE_MODE):
         session = open_session(mode, cfg, setup=q.setup(), datum=q.datum)
         try:
             replay((r for r in q.records() if float(r.stamp_s) <= t_end), session)
-        except EstimatorError:  # e.g. no start with these sigmas: this value is not a candidate
+        except (EstimatorError, RuntimeError):  # e.g. no start with these sigmas, or GTSAM failed past the
+            # smoother's recovery: this value is not a candidate
             return None
         return session.gnss_predictions
 
