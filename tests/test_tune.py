@@ -245,7 +245,7 @@ def test_graph_stage_finds_separate_gyroscope_and_accelerometer_scales():
         return [(float(i), yi * math.sqrt(var), np.eye(2)) for i, yi in enumerate(y)]
 
     ests = [Estimate(f"sensors.imu.{k}", v, v, 0.01, "samples") for k, v in dens.items()]
-    out = _graph_stage(TuneResult(cfg, ests, {}, {}, {}, 0, 0.0), run, gnss=False)
+    out = _graph_stage(TuneResult(cfg, ests, {}, {}, {}, 0, 0.0), run, gnss=False, separate=True)
     imu = out.config.sensors.imu
     assert imu.noise_scale == 1.0
     for k, want in (("gyroscope_noise_density", 3.0), ("gyroscope_random_walk", 3.0),

@@ -302,7 +302,7 @@ def graph_imu_scale(run_graph, cfg: Config, **kw) -> GraphScale:
 
 
 def _graph_stage(result: "TuneResult", run_graph, progress=None, gnss: bool = True,
-                 separate: bool = True) -> "TuneResult":
+                 separate: bool = False) -> "TuneResult":
     """Scale the IMU densities and random walks of ``result`` (the samples' values) by the graph's
     maximum-likelihood scale, then (``separate``) the gyroscope's and the accelerometer's each by its own
     scale on top of it, then (``gnss``) the GNSS sigmas (the EKF's maximum-likelihood values) by theirs with
@@ -517,7 +517,7 @@ def _with_imu(cfg: Config, inputs: Inputs, imu: dict) -> tuple[Config, Inputs, l
 
 
 def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluations: int = 300,
-         progress=None, run_graph=None) -> TuneResult:
+         progress=None, run_graph=None, graph_per_sensor: bool = False) -> TuneResult:
     """Estimate the noise parameters of ``cfg`` from ``inputs`` (prepared with ``cfg``); returns the tuned
     config (every other value as in ``cfg``), each estimate with its uncertainty and the NIS statistics.
 
@@ -526,7 +526,8 @@ def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluat
     folded into one density, which then also carries the model errors the EKF cannot represent; the EKF's
     residual-bias terms are set to 0, so the EKF runs as tuned and the graph reads the same densities) or
     ``graph`` (the samples' values scaled by the graph's maximum-likelihood scale, :func:`graph_imu_scale`;
-    ``run_graph(cfg)`` runs the graph and returns its GNSS predictions)."""
+    ``run_graph(cfg)`` runs the graph and returns its GNSS predictions; ``graph_per_sensor``: then the
+    gyroscope's and the accelerometer's scale each on top of it)."""
     if imu_noise not in ("samples", "likelihood", "graph"):
         raise ValueError(f"imu_noise: {imu_noise!r} (samples, likelihood or graph)")
     if imu_noise == "graph":
@@ -534,7 +535,7 @@ def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluat
             raise ValueError("imu_noise='graph' needs run_graph")
         res = tune(inputs, cfg, imu_noise="samples", max_evaluations=max_evaluations,
                    progress=None if progress is None else (lambda f: progress(0.3 * f)))
-        res = _graph_stage(res, run_graph)
+        res = _graph_stage(res, run_graph, separate=graph_per_sensor)
         if progress is not None:
             progress(1.0)
         return res

@@ -42,11 +42,14 @@ def graph_runner(p, span_s: float | None = None, mode: str = GRAPH_TUNE_MODE):
     return run
 
 
-def tune_prepared(p, progress=None, imu_noise: str = "samples", graph_span_s: float | None = None) -> TuneResult:
+def tune_prepared(p, progress=None, imu_noise: str = "samples", graph_span_s: float | None = None,
+                  per_sensor: bool = False) -> TuneResult:
     """Tune the noise of a :class:`fusion.tools.pipeline.Prepared` (its config, ablation and VO);
-    ``graph_span_s``: the graph's runs (``imu_noise="graph"``) over the first this many seconds only."""
+    ``graph_span_s``: the graph's runs (``imu_noise="graph"``) over the first this many seconds only;
+    ``per_sensor``: then a scale for the gyroscope and one for the accelerometer (``_graph_stage``)."""
     run_graph = graph_runner(p, graph_span_s) if imu_noise == "graph" else None
-    return tune(p.inputs(), p.cfg, imu_noise=imu_noise, progress=progress, run_graph=run_graph)
+    return tune(p.inputs(), p.cfg, imu_noise=imu_noise, progress=progress, run_graph=run_graph,
+                graph_per_sensor=per_sensor)
 
 
 def report_json(result: TuneResult) -> str:
