@@ -79,6 +79,9 @@ class SpikeScreen:
     def __init__(self, cfg: ImuScreenConfig, accel_nd: float, gyro_nd: float) -> None:
         self.cfg = cfg
         self.nd = np.array([accel_nd] * 3 + [gyro_nd] * 3, float)
+        # k_sigma x the white-noise floor of the scale per sqrt(rate), less a margin for the rounding: a jump
+        # below it on every axis is no spike whatever the median of the recent changes is
+        self._k_floor = cfg.k_sigma * (1.0 - 1e-9) * math.sqrt(2.0) * self.nd
         self.good: np.ndarray | None = None  # the last good sample (6,)
         self.last_t = -math.inf  # the newest sample's time (flagged or not)
         self.hist: deque = deque()  # (t, |change| (6,)) of the unflagged samples in the window
@@ -86,7 +89,6 @@ class SpikeScreen:
         self.flagged = 0  # samples replaced, in total
         self.last_flag_t = -math.inf
         self.reason = ""  # why the newest sample was flagged ("" = not flagged)
-        self.max_ratio = 0.0  # the largest jump seen, in robust sigmas (flagged or not)
 
     def check(self, t: float, x: np.ndarray) -> np.ndarray:
         """The sample to use at ``t``: ``x`` itself, or the last good sample when ``x`` is a spike."""
@@ -100,26 +102,30 @@ class SpikeScreen:
             h.clear()  # after a gap the last good sample is stale: armed again from here
             self.good = None
             self.run_t0 = math.nan
-        if self.good is None or not np.all(np.isfinite(x)):
-            if np.all(np.isfinite(x)):
+        finite = bool(np.isfinite(x).all())
+        if self.good is None or not finite:
+            if finite:
                 self.good = x
             return x
         d = np.abs(x - self.good)
         while h and h[0][0] < t - c.window_s:
             h.popleft()
         if len(h) >= 10 and h[-1][0] - h[0][0] >= 0.5 * c.window_s:
-            ts = np.array([e[0] for e in h])
-            rate = (len(ts) - 1) / (ts[-1] - ts[0])
-            mad = 1.4826 * np.median(np.array([e[1] for e in h]), axis=0)
-            scale = np.sqrt(mad ** 2 + 2.0 * self.nd ** 2 * rate)
-            ratio = d / scale
-            self.max_ratio = max(self.max_ratio, float(ratio.max()))
-            over = ratio > c.k_sigma
-            if np.any(over):
+            rate = (len(h) - 1) / (h[-1][0] - h[0][0])
+            # the scale is at least the declared white noise's share sqrt(2 nd^2 rate): a jump within k_sigma
+            # of that on every axis is no spike whatever the median is, so the median (this test's cost) is
+            # skipped
+            if (d >= self._k_floor * math.sqrt(rate)).any():
+                mad = 1.4826 * np.median(np.array([e[1] for e in h]), axis=0)
+                scale = np.sqrt(mad ** 2 + 2.0 * self.nd ** 2 * rate)
+                over = d / scale > c.k_sigma
+            else:
+                over = None
+            if over is not None and np.any(over):
                 if not math.isfinite(self.run_t0):
                     self.run_t0 = t
                 if t - self.run_t0 <= c.max_spike_s:
-                    i = int(np.argmax(ratio))
+                    i = int(np.argmax(d / scale))
                     axis = ("accel x", "accel y", "accel z", "gyro x", "gyro y", "gyro z")[i]
                     unit = "m/s^2" if i < 3 else "rad/s"
                     self.reason = (f"spike: {axis} jumped {d[i]:.3g} {unit} = {d[i] / scale[i]:.0f} robust sigmas "
@@ -150,6 +156,8 @@ class _Unit:
         self.status = ImuStatus(spec.sensor_id)
         self.consistent_since = math.nan
         self.dt = math.nan  # median-ish sample interval [s]
+        self._rotate = not np.array_equal(spec.R, np.eye(3))  # (the identity: no product per sample)
+        self._offset = bool(np.any(spec.r_m))
 
     @property
     def usable(self) -> bool:
@@ -165,14 +173,15 @@ class _Unit:
             d = t - self.last_t
             self.dt = d if not math.isfinite(self.dt) else 0.95 * self.dt + 0.05 * d
         self.last_t = t
-        x6 = np.concatenate([np.asarray(acc, float), np.asarray(gyr, float)])
+        x6 = np.array(raw, float)
         y6 = self.screen.check(t, x6)
         if y6 is not x6:  # a spike: the last good sample instead
             acc, gyr = y6[:3], y6[3:]
         s = self.spec
-        a = s.R @ np.asarray(acc, float)
-        w = s.R @ np.asarray(gyr, float)
-        if np.any(s.r_m):
+        a, w = np.asarray(acc, float), np.asarray(gyr, float)
+        if self._rotate:
+            a, w = s.R @ a, s.R @ w
+        if self._offset:
             dw = np.zeros(3)
             for tk, _, wk in reversed(self.hist):  # the gyro about 0.1 s back: dw/dt with little noise
                 if t - tk >= 0.1 - 1e-9:
@@ -383,12 +392,14 @@ class ImuSet:
             out.append(self._fuse(t, vals))
 
     def _fuse(self, t: float, vals: dict):
+        if len(self.units) == 1 and self._fused(self.units[0]):
+            a, g = vals[self.units[0].spec.sensor_id]
+            return self._fused_out(t, a + 0.0, g + 0.0)  # (the weighted mean of one unit, its weight 1, d 0)
         acc, gyr = np.zeros(3), np.zeros(3)
         wa = wg = 0.0
         for k, u in enumerate(self.units):
             sid = u.spec.sensor_id
-            if sid not in vals or u.status.state != OK and not (u.status.state == SUSPECT and
-                                                                   u.status.reason.startswith("disagree")):
+            if sid not in vals or not self._fused(u):
                 continue
             a, g = vals[sid]
             # on the primary's bias: f_k - d_k
@@ -404,6 +415,14 @@ class ImuSet:
         # back onto the weighted mean bias: the fused stream is continuous whichever units are in it
         acc = acc + sum(self.wa[k] * self.d_acc[k] for k in range(len(self.units)))
         gyr = gyr + sum(self.wg[k] * self.d_gyr[k] for k in range(len(self.units)))
+        return self._fused_out(t, acc, gyr)
+
+    @staticmethod
+    def _fused(u: _Unit) -> bool:
+        """The unit enters the weighted mean (OK, or SUSPECT for a disagreement not yet attributed)."""
+        return u.status.state == OK or u.status.state == SUSPECT and u.status.reason.startswith("disagree")
+
+    def _fused_out(self, t: float, acc: np.ndarray, gyr: np.ndarray):
         self._learn_fallback(t, acc, gyr)
         self.first_out_t = min(self.first_out_t, t)
         self.last_out_t = t
