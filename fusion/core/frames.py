@@ -12,6 +12,8 @@ Every function is vectorised: a leading batch dimension is allowed everywhere.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 # Standard gravity, pointing down (+z in NED). The estimators and the simulator share it.
@@ -90,6 +92,10 @@ def quat_wxyz_to_rot(q: np.ndarray) -> np.ndarray:
 def rot_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
     """Rotation matrix to Hamilton quaternion (w, x, y, z) with w >= 0 (Shepperd's method)."""
     R = np.asarray(R, dtype=float)
+    if R.shape == (3, 3):
+        q = _rot_to_quat_one(R.tolist())
+        if q is not None:
+            return np.array(q)
     batch = R.shape[:-2]
     R = R.reshape(-1, 3, 3)
     q = np.empty((R.shape[0], 4))
@@ -153,3 +159,33 @@ def rotation_angle(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, float)
     c = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.arccos(np.clip(c, -1.0, 1.0))
+
+
+def _rot_to_quat_one(M: list) -> list[float] | None:
+    """:func:`rot_to_quat_wxyz` of one finite matrix (nested lists) in Python floats, the same operations in
+    the same order (bit for bit what the array form gives; a per-estimate cost); None when not finite."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = M
+    tr = r00 + r11 + r22
+    if not math.isfinite(tr + r01 + r02 + r10 + r12 + r20 + r21):
+        return None
+    d = (r00, r11, r22)
+    dm = max(d)
+    if tr > dm:
+        s = 2.0 * math.sqrt(1.0 + tr)
+        q = [0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s]
+    else:
+        i = d.index(dm)
+        j, k = (i + 1) % 3, (i + 2) % 3
+        v = 1.0 + M[i][i] - M[j][j] - M[k][k]
+        if not v > 0.0:  # (not a rotation: the array form's NaN or division by zero)
+            return None
+        s = 2.0 * math.sqrt(v)
+        q = [0.0] * 4
+        q[0] = (M[k][j] - M[j][k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (M[j][i] + M[i][j]) / s
+        q[1 + k] = (M[k][i] + M[i][k]) / s
+    f = -1.0 if q[0] < 0 else 1.0
+    q = [v * f for v in q]
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return [v / n for v in q]

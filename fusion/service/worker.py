@@ -31,11 +31,15 @@ def context():
 
 def estimate_msg(e, seq: int) -> dict:
     h = e.health
-    return {"type": str(e.kind), "seq": seq, "t": e.t, "p_ned": [float(x) for x in e.ned_p_body],
-            "v_ned": [float(x) for x in e.ned_v_body], "q_wxyz": [float(x) for x in e.ned_q_body],
-            "doc_state": [float(x) for x in e.doc_state],
-            "doc_cov": None if e.doc_cov is None else [float(x) for x in np.asarray(e.doc_cov).ravel()],
+    # (tolist: the same floats as float() of each element, without a numpy scalar per number)
+    return {"type": str(e.kind), "seq": seq, "t": e.t, "p_ned": _floats(e.ned_p_body),
+            "v_ned": _floats(e.ned_v_body), "q_wxyz": _floats(e.ned_q_body), "doc_state": _floats(e.doc_state),
+            "doc_cov": None if e.doc_cov is None else _floats(np.asarray(e.doc_cov).ravel()),
             "health": health_msg(h)}
+
+
+def _floats(v) -> list[float]:
+    return np.asarray(v, dtype=float).ravel().tolist()
 
 
 def _f(x: float) -> float | None:

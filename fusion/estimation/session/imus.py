@@ -32,6 +32,7 @@ Design (``docs/faults.md``, "Redundant IMU"):
 from __future__ import annotations
 
 import math
+from bisect import bisect_left, insort
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -79,61 +80,93 @@ class SpikeScreen:
     def __init__(self, cfg: ImuScreenConfig, accel_nd: float, gyro_nd: float) -> None:
         self.cfg = cfg
         self.nd = np.array([accel_nd] * 3 + [gyro_nd] * 3, float)
-        self.good: np.ndarray | None = None  # the last good sample (6,)
+        self._floor2 = [2.0 * (float(v) * float(v)) for v in self.nd]  # 2 nd^2 per axis (times the rate)
+        self.good = None  # the last good sample (six numbers, as given)
+        self._good_f: tuple | None = None  # ... as floats
         self.last_t = -math.inf  # the newest sample's time (flagged or not)
-        self.hist: deque = deque()  # (t, |change| (6,)) of the unflagged samples in the window
+        self.hist: deque = deque()  # (t, |change| (six floats)) of the unflagged samples in the window
+        self._sorted: list[list[float]] = [[] for _ in range(6)]  # the window's |changes| per axis, sorted
         self.run_t0 = math.nan  # the first flagged sample of the current run
         self.flagged = 0  # samples replaced, in total
         self.last_flag_t = -math.inf
         self.reason = ""  # why the newest sample was flagged ("" = not flagged)
         self.max_ratio = 0.0  # the largest jump seen, in robust sigmas (flagged or not)
 
-    def check(self, t: float, x: np.ndarray) -> np.ndarray:
-        """The sample to use at ``t``: ``x`` itself, or the last good sample when ``x`` is a spike."""
+    def _clear(self) -> None:
+        self.hist.clear()
+        for s in self._sorted:
+            s.clear()
+
+    def _median(self) -> list[float]:
+        """Per axis, the median of the window's |changes| (what ``np.median(axis=0)`` gives, bit for bit: the
+        middle value, or the mean ``(a + b) / 2`` of the middle two), from the sorted lists kept as the window
+        moves instead of a sort of the whole window at every sample."""
+        n = len(self.hist)
+        m = n // 2
+        if n % 2:
+            return [s[m] for s in self._sorted]
+        return [(s[m - 1] + s[m]) / 2.0 for s in self._sorted]
+
+    def check(self, t: float, x):
+        """The sample to use at ``t`` (six numbers: accel, gyro): ``x`` itself, or the last good sample when
+        ``x`` is a spike. Per sample in Python floats, numerically what the numpy form of the test gives."""
         self.reason = ""
         c = self.cfg
         if not c.enabled:
             return x
         h = self.hist
         last_t, self.last_t = self.last_t, t
-        if h and len(h) >= 2 and t - last_t > 5.0 * (h[-1][0] - h[0][0]) / (len(h) - 1):
-            h.clear()  # after a gap the last good sample is stale: armed again from here
+        if len(h) >= 2 and t - last_t > 5.0 * (h[-1][0] - h[0][0]) / (len(h) - 1):
+            self._clear()  # after a gap the last good sample is stale: armed again from here
             self.good = None
             self.run_t0 = math.nan
-        if self.good is None or not np.all(np.isfinite(x)):
-            if np.all(np.isfinite(x)):
-                self.good = x
+        xf = tuple(map(float, x))
+        isf = math.isfinite
+        finite = isf(xf[0]) and isf(xf[1]) and isf(xf[2]) and isf(xf[3]) and isf(xf[4]) and isf(xf[5])
+        if self.good is None or not finite:
+            if finite:
+                self.good, self._good_f = x, xf
             return x
-        d = np.abs(x - self.good)
-        while h and h[0][0] < t - c.window_s:
-            h.popleft()
+        g = self._good_f
+        d = (abs(xf[0] - g[0]), abs(xf[1] - g[1]), abs(xf[2] - g[2]), abs(xf[3] - g[3]), abs(xf[4] - g[4]),
+             abs(xf[5] - g[5]))
+        srt = self._sorted
+        lo = t - c.window_s
+        while h and h[0][0] < lo:
+            _, old = h.popleft()
+            for s, v in zip(srt, old):
+                del s[bisect_left(s, v)]
         if len(h) >= 10 and h[-1][0] - h[0][0] >= 0.5 * c.window_s:
-            ts = np.array([e[0] for e in h])
-            rate = (len(ts) - 1) / (ts[-1] - ts[0])
-            mad = 1.4826 * np.median(np.array([e[1] for e in h]), axis=0)
-            scale = np.sqrt(mad ** 2 + 2.0 * self.nd ** 2 * rate)
-            ratio = d / scale
-            self.max_ratio = max(self.max_ratio, float(ratio.max()))
-            over = ratio > c.k_sigma
-            if np.any(over):
+            rate = (len(h) - 1) / (h[-1][0] - h[0][0])
+            scale = [math.sqrt((1.4826 * m) * (1.4826 * m) + f2 * rate) for m, f2 in zip(self._median(), self._floor2)]
+            ratio = [di / si if si else (math.nan if di == 0.0 else math.inf) for di, si in zip(d, scale)]
+            r_max = max(ratio)
+            if any(r != r for r in ratio):  # (numpy's max and argmax: the first NaN)
+                r_max = math.nan
+            else:
+                self.max_ratio = max(self.max_ratio, r_max)
+            k = c.k_sigma
+            if ratio[0] > k or ratio[1] > k or ratio[2] > k or ratio[3] > k or ratio[4] > k or ratio[5] > k:
                 if not math.isfinite(self.run_t0):
                     self.run_t0 = t
                 if t - self.run_t0 <= c.max_spike_s:
-                    i = int(np.argmax(ratio))
+                    i = next(j for j, r in enumerate(ratio) if r != r) if r_max != r_max else ratio.index(r_max)
                     axis = ("accel x", "accel y", "accel z", "gyro x", "gyro y", "gyro z")[i]
                     unit = "m/s^2" if i < 3 else "rad/s"
-                    self.reason = (f"spike: {axis} jumped {d[i]:.3g} {unit} = {d[i] / scale[i]:.0f} robust sigmas "
+                    self.reason = (f"spike: {axis} jumped {d[i]:.3g} {unit} = {ratio[i]:.0f} robust sigmas "
                                    f"(k_sigma {c.k_sigma:g}); held")
                     self.flagged += 1
                     self.last_flag_t = t
                     return self.good
-                h.clear()  # a level change, not a spike: taken, and the scale learnt again from here
+                self._clear()  # a level change, not a spike: taken, and the scale learnt again from here
                 self.run_t0 = math.nan
-                self.good = x
+                self.good, self._good_f = x, xf
                 return x
         self.run_t0 = math.nan
         h.append((t, d))
-        self.good = x
+        for s, v in zip(srt, d):
+            insort(s, v)
+        self.good, self._good_f = x, xf
         return x
 
 
@@ -150,6 +183,7 @@ class _Unit:
         self.status = ImuStatus(spec.sensor_id)
         self.consistent_since = math.nan
         self.dt = math.nan  # median-ish sample interval [s]
+        self._plain = bool(np.array_equal(spec.R, np.eye(3)) and not np.any(spec.r_m))  # the primary's own axes
 
     @property
     def usable(self) -> bool:
@@ -165,13 +199,18 @@ class _Unit:
             d = t - self.last_t
             self.dt = d if not math.isfinite(self.dt) else 0.95 * self.dt + 0.05 * d
         self.last_t = t
-        x6 = np.concatenate([np.asarray(acc, float), np.asarray(gyr, float)])
-        y6 = self.screen.check(t, x6)
-        if y6 is not x6:  # a spike: the last good sample instead
-            acc, gyr = y6[:3], y6[3:]
+        y = self.screen.check(t, tuple(map(float, raw)))  # (a spike: the last good sample instead)
         s = self.spec
-        a = s.R @ np.asarray(acc, float)
-        w = s.R @ np.asarray(gyr, float)
+        if self._plain and all(map(math.isfinite, y)):
+            # the primary itself (R = I, r = 0): R @ v is v, with -0.0 as +0.0 (the product's sum starts at
+            # +0.0); taken without the two matrix products (a non-finite value spreads through them: below)
+            a = np.array((y[0] + 0.0, y[1] + 0.0, y[2] + 0.0))
+            w = np.array((y[3] + 0.0, y[4] + 0.0, y[5] + 0.0))
+            x = (t, a, w)
+            self.hist.append(x)
+            return x
+        a = s.R @ np.array(y[:3], float)
+        w = s.R @ np.array(y[3:], float)
         if np.any(s.r_m):
             dw = np.zeros(3)
             for tk, _, wk in reversed(self.hist):  # the gyro about 0.1 s back: dw/dt with little noise
@@ -242,6 +281,7 @@ class ImuSet:
         w = np.array([1.0 / max(u.spec.accel_nd, 1e-12) ** 2 for u in self.units])
         wg = np.array([1.0 / max(u.spec.gyro_nd, 1e-12) ** 2 for u in self.units])
         self.wa, self.wg = w / w.sum(), wg / wg.sum()
+        self._one = len(self.units) == 1 and self.wa[0] == 1.0 and self.wg[0] == 1.0  # one unit, weight 1
         # learnt difference of unit k against unit 0 (primary): bias differences
         self.d_acc = [np.zeros(3) for _ in self.units]
         self.d_gyr = [np.zeros(3) for _ in self.units]
@@ -383,6 +423,10 @@ class ImuSet:
             out.append(self._fuse(t, vals))
 
     def _fuse(self, t: float, vals: dict):
+        if self._one and self.units[0].status.state == OK:
+            # one unit: the weighted sum below is 0 + 1 (a - 0), / 1, + 1 x 0, i.e. a with -0.0 as +0.0
+            a, g = vals[self.units[0].spec.sensor_id]
+            return self._fused(t, a + 0.0, g + 0.0)
         acc, gyr = np.zeros(3), np.zeros(3)
         wa = wg = 0.0
         for k, u in enumerate(self.units):
@@ -404,6 +448,9 @@ class ImuSet:
         # back onto the weighted mean bias: the fused stream is continuous whichever units are in it
         acc = acc + sum(self.wa[k] * self.d_acc[k] for k in range(len(self.units)))
         gyr = gyr + sum(self.wg[k] * self.d_gyr[k] for k in range(len(self.units)))
+        return self._fused(t, acc, gyr)
+
+    def _fused(self, t: float, acc: np.ndarray, gyr: np.ndarray):
         self._learn_fallback(t, acc, gyr)
         self.first_out_t = min(self.first_out_t, t)
         self.last_out_t = t

@@ -204,17 +204,18 @@ class Preprocessor:
     # ----------------------------------------------------------------------------------------------- IMU
     def imu(self, t: float, accel, gyro, synthetic: bool = False) -> ImuReady:
         """One sample of the virtual IMU (the primary's axes and position) through the LPF and the calibration."""
-        x = [*accel, *gyro]
         a = self._alpha
         if a > 0.0:
+            x = [*map(float, accel), *map(float, gyro)]
             if self._y is None:
                 self._y = [0.0] * 6 if self._zero_start else list(x)
             y = self._y
             b = 1.0 - a
             for i in range(6):  # y_k = a y_{k-1} + (1 - a) x_k (seed eq. LPF)
                 y[i] = a * y[i] + b * x[i]
-            x = y
-        acc, gyr = np.array(x[:3]), np.array(x[3:])
+            acc, gyr = np.array(y[:3]), np.array(y[3:])
+        else:
+            acc, gyr = np.array(accel, float), np.array(gyro, float)
         if self._calib is not None:
             c = self._calib
             tt = np.array([t])
