@@ -1519,17 +1519,24 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start_server(data_dir: Path, port: int, durability: str = "process", core: int | None = None):
-    """``fusion serve`` in its own process (pinned to ``core`` with taskset when given); waits for /healthz."""
+def _start_server(data_dir: Path, port: int, durability: str = "process", core: int | None = None,
+                  root: Path | None = None):
+    """``fusion serve`` in its own process (pinned to ``core`` with taskset when given); waits for /healthz.
+    ``root``: another tree's sources (a git worktree of an earlier commit), for a side-by-side."""
     import shutil
     import subprocess
     import urllib.request
 
-    cmd = [sys.executable, "-m", "fusion.cli", "serve", "--data-dir", str(data_dir), "--port", str(port),
-           "--durability", durability, "--max-queued-records", "5000"]
+    head = [sys.executable, "-m", "fusion.cli"] if root is None else [sys.executable, "-c", _RUN_FROM.format(root=str(root))]
+    cmd = head + ["serve", "--data-dir", str(data_dir), "--port", str(port), "--durability", durability,
+                  "--max-queued-records", "5000"]
     if core is not None and shutil.which("taskset"):
         cmd = ["taskset", "-c", str(core), *cmd]
-    proc = subprocess.Popen(cmd, env=os.environ | {"FUSION_TOKENS": _SERVE_TOKEN}, cwd=ROOT,
+    env = os.environ | {"FUSION_TOKENS": _SERVE_TOKEN}
+    if root is not None:  # the editable install's import redirection off, in the estimator processes too
+        skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
+        env["SKBUILD_EDITABLE_SKIP"] = os.pathsep.join([env.get("SKBUILD_EDITABLE_SKIP", ""), *skip])
+    proc = subprocess.Popen(cmd, env=env, cwd=root or ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < 60:
@@ -1704,41 +1711,59 @@ def serve_cpu() -> None:
     # ESTIMATOR:SESSIONS:ESTIMATES_HZ (0: every filtered estimate; "default": the server's, no option sent)
     points = os.environ.get("BENCH_SERVE_CPU_POINTS", "fixed-lag:1:0,fixed-lag:1:10,fixed-lag:4:0,fixed-lag:4:10,"
                                                       "ekf:1:0,ekf:1:10").split(",")
+    before = os.environ.get("BENCH_SERVE_CPU_BEFORE")  # a commit: its server and estimators side by side
+    repeat = int(os.environ.get("BENCH_SERVE_CPU_REPEAT", "1"))  # each point this many times (alternating trees)
     print(f"  data: comma2k19 Example_1 (IMU 104 Hz in 0.1 s frames + GNSS 10 Hz), {seconds:.0f} s per session at "
           f"1x, durability process; CPU = user + system time from /proc (meaningful on a loaded machine) between "
-          f"the load generator's first send and its last estimate")
+          f"the load generator's first send and its last estimate; the load generator is today's in every row")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
                        check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
-        print(f"  {'estimator':9s} {'sessions':>8s} {'estimates_hz':>12s} {'server cpu-s/s':>14s} {'worker cpu-s/s':>14s} "
-              f"{'total':>7s} {'msgs/s':>7s} {'est p99 ms':>10s}  (per session-second of data)")
-        for point in points:
-            est, n, hz = point.split(":")
-            n = int(n)
-            port = _free_port()
-            proc, _ = _start_server(tmp / f"srv-{est}-{n}-{hz}", port)
-            try:
-                cmd = [sys.executable, "-m", "fusion.service.loadgen", "--url", f"ws://127.0.0.1:{port}",
-                       "--token", _SERVE_TOKEN, "--dataset", str(tmp / "comma"), "--sessions", str(n),
-                       "--seconds", str(seconds), "--estimator", est, "--json", str(tmp / "load.json")]
-                if hz != "default":
-                    cmd += ["--estimates-hz", hz]
-                gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
-                snaps = []
-                for line in gen.stdout:
-                    if line.startswith("loadgen: stream"):
-                        snaps.append(_cpu_tree_s(proc.pid))
-                gen.wait(600)
-            finally:
-                _stop_server(proc)
-            res = json.loads((tmp / "load.json").read_text())
-            a, b = snaps[0], snaps[-1]
-            server = b[proc.pid] - a[proc.pid]
-            workers = sum(v - a.get(p, 0.0) for p, v in b.items() if p != proc.pid)
-            sess_s = n * res["data_wall_s"]
-            print(f"  {est:9s} {n:8d} {hz:>12s} {server / sess_s:14.4f} {workers / sess_s:14.4f} "
-                  f"{(server + workers) / sess_s:7.4f} {res['estimates'] / sess_s:7.1f} {res['est_ms_p99']:10.1f}")
+        trees: list[tuple[str, Path | None]] = [("now", None)]
+        if before:
+            old = tmp / "before"
+            if subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), before],
+                              capture_output=True).returncode == 0:
+                trees.append((before[:10], old))
+            else:
+                print(f"  (no git worktree of {before}: only today's tree is measured)")
+        print(f"  {'tree':10s} {'estimator':9s} {'sessions':>8s} {'estimates_hz':>12s} {'server cpu-s/s':>14s} "
+              f"{'worker cpu-s/s':>14s} {'total':>7s} {'msgs/s':>7s} {'est p99 ms':>10s}  (per session-second of data)")
+        try:
+            for point in points:
+                est, n, hz = point.split(":")
+                n = int(n)
+                for _ in range(repeat):
+                    for label, root in trees:
+                        port = _free_port()
+                        proc, _ = _start_server(tmp / f"srv-{label}-{est}-{n}-{hz}-{port}", port, root=root)
+                        try:
+                            cmd = [sys.executable, "-m", "fusion.service.loadgen", "--url", f"ws://127.0.0.1:{port}",
+                                   "--token", _SERVE_TOKEN, "--dataset", str(tmp / "comma"), "--sessions", str(n),
+                                   "--seconds", str(seconds), "--estimator", est, "--json", str(tmp / "load.json")]
+                            if hz != "default":
+                                cmd += ["--estimates-hz", hz]
+                            gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                            snaps = []
+                            for line in gen.stdout:
+                                if line.startswith("loadgen: stream"):
+                                    snaps.append(_cpu_tree_s(proc.pid))
+                            gen.wait(600)
+                        finally:
+                            _stop_server(proc)
+                        res = json.loads((tmp / "load.json").read_text())
+                        a, b = snaps[0], snaps[-1]
+                        server = b[proc.pid] - a[proc.pid]
+                        workers = sum(v - a.get(p, 0.0) for p, v in b.items() if p != proc.pid)
+                        sess_s = n * res["data_wall_s"]
+                        print(f"  {label:10s} {est:9s} {n:8d} {hz:>12s} {server / sess_s:14.4f} {workers / sess_s:14.4f} "
+                              f"{(server + workers) / sess_s:7.4f} {res['estimates'] / sess_s:7.1f} "
+                              f"{res['est_ms_p99']:10.1f}", flush=True)
+        finally:
+            if len(trees) > 1:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(trees[1][1])],
+                               capture_output=True)
 
 
 @case

@@ -11,17 +11,17 @@ from fusion.estimation.result import Trajectory
 
 
 def doc_covariances(R: np.ndarray, cov_pose: np.ndarray, cov_vel: np.ndarray,
-                    cov_cross: np.ndarray | None = None) -> np.ndarray:
+                    cov_cross: np.ndarray | None = None, euler: np.ndarray | None = None) -> np.ndarray:
     """Covariances of ``[P_E, P_N, psi, theta, phi, V_E, V_N]`` (N, 7, 7) from the joint marginals of a Pose3
     ([rot, trans] in body axes) and a velocity (NED), for N estimates at once (``R`` (N, 3, 3)).
 
     ``C = J S J^T`` with ``J`` mapping the tangent to the document's state: position ``R`` (E, N rows);
     Euler angles ``E`` the body-rate to Euler-rate map (a right perturbation acts like a body rate); velocity
     the E, N rows. ``cov_cross`` (N, 6, 3) carries the pose-velocity terms (zero when absent, as from batch
-    ``Marginals``)."""
+    ``Marginals``); ``euler`` (N, 3): ``rot_to_euler_zyx(R)`` when the caller has it already."""
     R = np.asarray(R, float).reshape(-1, 3, 3)
     n = len(R)
-    _, th, ph = rot_to_euler_zyx(R).T
+    _, th, ph = (rot_to_euler_zyx(R) if euler is None else np.asarray(euler, float).reshape(-1, 3)).T
     ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
     J = np.zeros((n, 7, 9))
     J[:, 0:2, 3:6] = R[:, [1, 0], :]  # E, N rows
@@ -39,11 +39,12 @@ def doc_covariances(R: np.ndarray, cov_pose: np.ndarray, cov_vel: np.ndarray,
 
 
 def doc_covariance(R: np.ndarray, cov_pose: np.ndarray | None, cov_vel: np.ndarray | None,
-                   cov_cross: np.ndarray | None = None) -> np.ndarray | None:
+                   cov_cross: np.ndarray | None = None, euler: np.ndarray | None = None) -> np.ndarray | None:
     """:func:`doc_covariances` of one estimate (None when a marginal is missing)."""
     if cov_pose is None or cov_vel is None:
         return None
-    return doc_covariances(R[None], cov_pose[None], cov_vel[None], None if cov_cross is None else cov_cross[None])[0]
+    return doc_covariances(R[None], cov_pose[None], cov_vel[None], None if cov_cross is None else cov_cross[None],
+                           None if euler is None else euler[None])[0]
 
 
 def trajectory_of(name: str, ests: list[Estimate], causal: bool, covs: dict | None = None) -> Trajectory:

@@ -178,6 +178,27 @@ def _numeric_jacobians(fn, values: gtsam.Values, keys, eps: float = 1e-6):
     return out
 
 
+def _central_differences(fn, args: list, eps: float = 1e-6) -> list[np.ndarray]:
+    """:func:`_numeric_jacobians` of ``fn(*args)`` over each argument (a ``Pose3`` by retract, a vector by
+    addition): the same perturbations and quotients, without copying a ``gtsam.Values`` per evaluation."""
+    out = []
+    for a, base in enumerate(args):
+        is_pose = isinstance(base, gtsam.Pose3)
+        dim = 6 if is_pose else len(base)
+        cols = []
+        for i in range(dim):
+            d = np.zeros(dim)
+            d[i] = eps
+            plus, minus = list(args), list(args)
+            if is_pose:
+                plus[a], minus[a] = base.retract(d), base.retract(-d)
+            else:
+                plus[a], minus[a] = base + d, base - d
+            cols.append((fn(*plus) - fn(*minus)) / (2 * eps))
+        out.append(np.column_stack(cols))
+    return out
+
+
 def vo_factors(ki: int, kj: int, vo: BodyVo, pose_i: gtsam.Pose3, pose_j: gtsam.Pose3, sigma_rot: float,
                sigma_dir: float, use_direction: bool, robust: tuple[str, float] = ("none", 1.0)) -> list:
     """Scale-free monocular VO between two keyframe poses.
@@ -200,8 +221,7 @@ def vo_factors(ki: int, kj: int, vo: BodyVo, pose_i: gtsam.Pose3, pose_j: gtsam.
     b1 /= np.linalg.norm(b1)
     b2 = np.cross(u, b1)
 
-    def residual(values: gtsam.Values) -> np.ndarray:
-        pi, pj = values.atPose3(ki), values.atPose3(kj)
+    def residual(pi: gtsam.Pose3, pj: gtsam.Pose3) -> np.ndarray:
         d = pi.rotation().unrotate(pj.translation() - pi.translation())
         dd = d / max(np.linalg.norm(d), 1e-9)
         return np.array([b1 @ dd, b2 @ dd])
@@ -209,9 +229,10 @@ def vo_factors(ki: int, kj: int, vo: BodyVo, pose_i: gtsam.Pose3, pose_j: gtsam.
     point = gtsam.Values()
     point.insert(ki, pose_i)
     point.insert(kj, pose_j)
-    Ji, Jj = _numeric_jacobians(residual, point, [ki, kj])
+    pi0, pj0 = point.atPose3(ki), point.atPose3(kj)
+    Ji, Jj = _central_differences(residual, [pi0, pj0])
     w = 1.0 / sigma_dir
-    lin = gtsam.JacobianFactor(ki, w * Ji, kj, w * Jj, -w * residual(point), gtsam.noiseModel.Unit.Create(2))
+    lin = gtsam.JacobianFactor(ki, w * Ji, kj, w * Jj, -w * residual(pi0, pj0), gtsam.noiseModel.Unit.Create(2))
     out.append(gtsam.LinearContainerFactor(lin, point))
     return out
 
@@ -226,16 +247,17 @@ def late_position_factor(kx: int, kv: int, pim: gtsam.PreintegratedCombinedMeasu
     factor would be re-evaluated at every iSAM2 update). No robust kernel: the measurement is weighted as a
     Gaussian at the linearisation point."""
 
-    def residual(values: gtsam.Values) -> np.ndarray:
-        nav = pim.predict(gtsam.NavState(values.atPose3(kx), values.atVector(kv)), bias)
+    def residual(x: gtsam.Pose3, v: np.ndarray) -> np.ndarray:
+        nav = pim.predict(gtsam.NavState(x, v), bias)
         p = nav.pose()
         return p.translation() + p.rotation().rotate(lever) - z
 
     point = gtsam.Values()
     point.insert(kx, pose)
     point.insert(kv, np.asarray(vel, float))
-    r0 = residual(point)
-    Jx, Jv = _numeric_jacobians(residual, point, [kx, kv])
+    x0, v0 = point.atPose3(kx), point.atVector(kv)
+    r0 = residual(x0, v0)
+    Jx, Jv = _central_differences(residual, [x0, v0])
     w = 1.0 / np.asarray(sigmas, float)
     lin = gtsam.JacobianFactor(kx, w[:, None] * Jx, kv, w[:, None] * Jv, -w * r0, gtsam.noiseModel.Unit.Create(3))
     return gtsam.LinearContainerFactor(lin, point)

@@ -57,11 +57,12 @@ class _Growing:
 
 
 def estimate_of(t: float, kind: EstimateKind, ned_R_body: np.ndarray, ned_p: np.ndarray, ned_v: np.ndarray,
-                doc_cov: np.ndarray | None, health: Health) -> Estimate:
-    """An :class:`Estimate` from a pose and velocity."""
+                doc_cov: np.ndarray | None, health: Health, euler: np.ndarray | None = None) -> Estimate:
+    """An :class:`Estimate` from a pose and velocity (``euler``: ``rot_to_euler_zyx(ned_R_body)``, when the
+    caller has it)."""
     from fusion.core.frames import rot_to_euler_zyx
 
-    e = rot_to_euler_zyx(ned_R_body)
+    e = rot_to_euler_zyx(ned_R_body) if euler is None else euler
     doc = np.array([ned_p[1], ned_p[0], e[0], e[1], e[2], ned_v[1], ned_v[0]])
     return Estimate(t, kind, np.asarray(ned_p, float), np.asarray(ned_v, float), doc, doc_cov, health, ned_R_body)
 

@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from fusion.config import Config
+from fusion.core.frames import rot_to_euler_zyx
 from fusion.core.geodesy import Datum
 from fusion.core.measurements import ImuStream
 from fusion.estimation.graph.backfill import Before, smooth_before
@@ -49,6 +50,7 @@ class GraphSession(SessionBase):
         self._left_seen = 0
         self._logged = 0  # entries of the smoother's factor_log already in self.updates
         self._last_kf = None  # (t, p, v, R, doc covariance, velocity covariance) of the newest filtered estimate
+        self._inn_memo = None  # (fix, _last_kf, _innovation's answer) of the newest fix asked about
         # every usable fix's causal prediction by the graph (t, innovation east/north, its covariance S): the
         # graph's own likelihood of its noise (fusion tune --imu-noise graph, docs/tuning.md)
         self.gnss_predictions: list[tuple[float, np.ndarray, np.ndarray]] = []
@@ -64,10 +66,15 @@ class GraphSession(SessionBase):
         last = self._last_kf
         if last is None or item.t < last[0]:
             return None
+        memo = self._inn_memo  # (the tuning prediction and the gate ask for the same fix in a row)
+        if memo is not None and memo[0] is item and memo[1] is last:
+            return memo[2]
         t0, p, v, R, cov, cov_v = last
         dt = item.t - t0
         ant = p + v * dt + R @ self.models.lever_arm_m
-        return np.array([item.ned[1] - ant[1], item.ned[0] - ant[0]]), cov, cov_v, dt  # east, north
+        out = np.array([item.ned[1] - ant[1], item.ned[0] - ant[0]]), cov, cov_v, dt  # east, north
+        self._inn_memo = (item, last, out)
+        return out
 
     def _predict_gnss(self, item: GnssReady) -> None:
         """One entry of :attr:`gnss_predictions`: the innovation (:meth:`_innovation`) and ``S`` = the
@@ -198,12 +205,13 @@ class GraphSession(SessionBase):
 
     def _public(self, e: KeyframeEstimate, kind: EstimateKind, assess: bool = True) -> Estimate:
         R = e.pose.rotation().matrix()
-        cov = doc_covariance(R, e.cov_pose, e.cov_vel, e.cov_pose_vel)
+        euler = rot_to_euler_zyx(R)  # (once: the document's state and its covariance both need it)
+        cov = doc_covariance(R, e.cov_pose, e.cov_vel, e.cov_pose_vel, euler)
         h = self._assess(e.t, doc_sigma_h(cov)) if assess else self._health
         if kind == EstimateKind.FILTERED and cov is not None and e.cov_vel is not None:
             self._last_kf = (e.t, np.asarray(e.pose.translation(), float), np.asarray(e.velocity, float), R, cov,
                              np.asarray(e.cov_vel, float))
-        return estimate_of(e.t, kind, R, np.asarray(e.pose.translation()), np.asarray(e.velocity), cov, h)
+        return estimate_of(e.t, kind, R, np.asarray(e.pose.translation()), np.asarray(e.velocity), cov, h, euler)
 
     # ------------------------------------------------------------------------------------------ result
     def _with_before_start(self, ests: list[KeyframeEstimate], covs: dict | None,
