@@ -147,6 +147,9 @@ class PoseIn(_In):
 
 
 # ------------------------------------------------------------------------------------------------ session
+_LOOP_PUSH_RECORDS = 300  # pushes up to this many records are sent from the event loop (well inside a pipe buffer)
+
+
 @dataclass
 class Frame:
     seq: int
@@ -171,6 +174,7 @@ class Session:
         self.folder = server.cfg.data_dir / "sessions" / sid
         self.worker, self.log = worker, log_
         self.thread = ThreadPoolExecutor(1, thread_name_prefix=f"session-{sid[:8]}")
+        self.lock = asyncio.Lock()  # one command to the estimator process at a time
         self.inbox: list = []  # Frames and Controls, not yet logged
         self.pending: list = []  # logged, not yet estimated
         self.queued = 0  # records received, not yet estimated
@@ -198,7 +202,45 @@ class Session:
         return self.meta["owner"]
 
     async def call(self, cmd: str, args=None):
-        return await asyncio.get_running_loop().run_in_executor(self.thread, self.worker.call, cmd, args)
+        """One command to the estimator process and its reply. Commands run one at a time (``self.lock``,
+        held until the reply is read, even when the caller is cancelled: a reply is never left for the next
+        command). A ``push`` of a few frames is sent and its reply read on the event loop (the pipe watched
+        with ``add_reader``: no thread hand-over and future chaining per frame); other commands and large
+        pushes (a catch-up after a backlog, more than a pipe buffer) run in the session's thread."""
+        loop = asyncio.get_running_loop()
+        await self.lock.acquire()
+        if cmd == "push" and sum(len(r) for _, r in args) <= _LOOP_PUSH_RECORDS:
+            w = self.worker
+            fut = loop.create_future()
+            try:
+                w.send(cmd, args)
+                fd = w.conn.fileno()
+            except BaseException:
+                self.lock.release()
+                raise
+
+            def readable() -> None:
+                loop.remove_reader(fd)
+                os.set_blocking(fd, True)  # (the loop's poller made it non-blocking; the reply is read whole)
+                try:
+                    fut.set_result(w.call_reply())
+                except Exception as exc:  # noqa: BLE001 - the worker died: the caller's exception
+                    fut.set_exception(exc)
+
+            loop.add_reader(fd, readable)
+        else:
+            try:
+                fut = loop.run_in_executor(self.thread, self.worker.call, cmd, args)
+            except BaseException:
+                self.lock.release()
+                raise
+        fut.add_done_callback(self._call_done)
+        return await asyncio.shield(fut)
+
+    def _call_done(self, fut) -> None:
+        self.lock.release()
+        if not fut.cancelled():
+            fut.exception()  # (retrieved: a caller cancelled meanwhile does not leave it unlogged-noisy)
 
     # ------------------------------------------------------------------------------------------ input
     def enqueue(self, item) -> None:
@@ -392,8 +434,9 @@ class Connection:
 
     async def _watch(self) -> None:
         """A client that does not read: messages wait and no send completes for ``stall_close_s``."""
+        tick = min(1.0, max(self.limits.stall_close_s / 10.0, 0.05))  # (a wake-up a second, not four)
         while not self.closed.is_set():
-            await asyncio.sleep(0.25)
+            await asyncio.sleep(tick)
             if self.outbox.qsize() and time.monotonic() - self.last_sent > self.limits.stall_close_s:
                 self.metrics.closed_1013.inc()
                 log.warning("a client did not read for %.0f s: closing with 1013", self.limits.stall_close_s)

@@ -267,11 +267,14 @@ class Worker:
             raise RuntimeError(val.splitlines()[0] if isinstance(val, str) else str(val))
         return val
 
-    def call(self, cmd: str, args=None):
+    def send(self, cmd: str, args=None) -> None:
         try:
             self.conn.send((cmd, args))
         except (BrokenPipeError, OSError):
             raise RuntimeError(f"the estimator process ended (exit code {self.proc.exitcode})") from None
+
+    def call(self, cmd: str, args=None):
+        self.send(cmd, args)
         return self.call_reply()
 
     def stop(self) -> None:
