@@ -67,3 +67,21 @@ def test_geodetic_ned_round_trip_and_independent_formula(lat0, lon0, h0, dn, de,
     # independent: ECEF difference rotated into NED at the datum
     ned_ind = ecef_to_ned_rotation(datum) @ (_geodetic_to_ecef(lat, lon, h) - _geodetic_to_ecef(lat0, lon0, h0))
     assert np.allclose(ned_ind, ned, atol=1e-6)
+
+
+def test_rot_to_quat_of_one_matrix_equals_the_batch_form_bit_for_bit():
+    """``rot_to_quat_wxyz`` of one matrix takes a path in Python floats (a per-estimate cost in the service);
+    it must give what the array form gives for a batch, bit for bit: random rotations, rotations near the
+    identity and near 180 degrees (every branch of Shepperd's method), the axis permutations; a non-finite
+    matrix falls back to the array form."""
+    rng = np.random.default_rng(7)
+    q = rng.normal(size=(6000, 4))
+    q[:2000, 1:] *= 1e-6  # near the identity (the trace branch)
+    q[2000:4000, 0] *= 1e-7  # near 180 degrees (the diagonal branches)
+    Rs = list(fr.quat_wxyz_to_rot(q)) + [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]),
+                                          np.diag([-1.0, -1.0, 1.0]), np.array([[0.0, 1, 0], [0, 0, 1], [1, 0, 0]])]
+    batch = fr.rot_to_quat_wxyz(np.array(Rs))
+    one = np.array([fr.rot_to_quat_wxyz(R) for R in Rs])
+    assert np.array_equal(one, batch)
+    bad = np.full((3, 3), np.nan)
+    assert np.all(np.isnan(fr.rot_to_quat_wxyz(bad))) and np.all(np.isnan(fr.rot_to_quat_wxyz(bad[None])[0]))

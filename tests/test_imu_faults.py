@@ -228,3 +228,68 @@ def test_graph_keyframe_grid_is_kept_when_the_stamps_are_float_sums(t0):
     dt = np.diff(np.array(sm.kf_t) - t0)
     # 31 grid times in [t0, t0 + 3 s]; the last may wait for the next sample (it lies 1e-12 s after this one)
     assert len(sm.kf_t) >= 30 and np.allclose(dt, 0.1, atol=2e-6), (len(sm.kf_t), dt.max())
+
+
+def _screen_by_numpy(cfg: ImuScreenConfig, nd_a: float, nd_g: float, t: np.ndarray, x: np.ndarray):
+    """The spike screen's test as the numpy formulation (the window's changes as an array, ``np.median`` at
+    every sample): an independent implementation of the same rule, for the one that keeps sorted lists."""
+    import math
+    nd = np.array([nd_a] * 3 + [nd_g] * 3)
+    good, last_t, hist, run_t0, out, flagged = None, -math.inf, [], math.nan, [], 0
+    for ti, xi in zip(t, x):
+        prev_t, last_t = last_t, ti
+        if len(hist) >= 2 and ti - prev_t > 5.0 * (hist[-1][0] - hist[0][0]) / (len(hist) - 1):
+            hist, good, run_t0 = [], None, math.nan
+        if good is None or not np.all(np.isfinite(xi)):
+            if np.all(np.isfinite(xi)):
+                good = xi
+            out.append(xi)
+            continue
+        d = np.abs(xi - good)
+        hist = [h for h in hist if h[0] >= ti - cfg.window_s]
+        if len(hist) >= 10 and hist[-1][0] - hist[0][0] >= 0.5 * cfg.window_s:
+            rate = (len(hist) - 1) / (hist[-1][0] - hist[0][0])
+            mad = 1.4826 * np.median(np.array([h[1] for h in hist]), axis=0)
+            if np.any(d / np.sqrt(mad ** 2 + 2.0 * nd ** 2 * rate) > cfg.k_sigma):
+                if not math.isfinite(run_t0):
+                    run_t0 = ti
+                if ti - run_t0 <= cfg.max_spike_s:
+                    flagged += 1
+                    out.append(good)
+                    continue
+                hist, run_t0, good = [], math.nan, xi
+                out.append(xi)
+                continue
+        run_t0 = math.nan
+        hist.append((ti, d))
+        good = xi
+        out.append(xi)
+    return np.array(out), flagged
+
+
+def test_spike_screen_equals_the_numpy_formulation_bit_for_bit():
+    """The screen keeps the window's changes sorted per axis (no median of the whole window per sample): on
+    streams with spikes, level changes, a gap, quantised values (ties, zeros) and non-finite samples it
+    returns the same samples, bit for bit, and flags the same number as the numpy formulation."""
+    rng = np.random.default_rng(11)
+    total = 0
+    for trial in range(12):
+        cfg = ImuScreenConfig(k_sigma=[6.0, 60.0][trial % 2], window_s=[0.2, 0.5][trial // 2 % 2])
+        n, rate = 400, 100.0
+        t = np.arange(n) / rate + 1.0e5
+        t[250:] += 0.5 * (trial % 3 == 0)  # a gap: the screen is armed again
+        x = rng.normal(0.0, [0.02, 0.02, 0.02, 0.002, 0.002, 0.002], (n, 6))
+        if trial % 4 == 1:
+            x = np.round(x, 2)  # quantised: equal changes and zeros
+        for _ in range(4):
+            i = int(rng.integers(20, n - 30))
+            x[i:i + int(rng.integers(1, 30)), int(rng.integers(0, 6))] += rng.normal(0.0, 5.0)
+        if trial % 4 == 2:
+            x[rng.random((n, 6)) < 0.01] = np.nan
+        ref, flagged = _screen_by_numpy(cfg, 2e-3, 1.7e-4, t, x)
+        sc = SpikeScreen(cfg, 2e-3, 1.7e-4)
+        out = np.array([sc.check(ti, xi) for ti, xi in zip(t, x)])
+        assert np.array_equal(out, ref, equal_nan=True), trial
+        assert sc.flagged == flagged
+        total += flagged
+    assert total > 20  # (the spikes were there to flag)
