@@ -1766,6 +1766,91 @@ def serve_cpu() -> None:
                                capture_output=True)
 
 
+# the estimator process's code path (fusion.service.worker._State.push) driven in-process over the records as
+# the server hands them over (decoded, quantised, in the log's list form, in 0.1 s frames); run in a child
+# process from a given tree's sources. Prints CPU per second of data and a hash of every message.
+_WORKER_CPU = r"""
+import hashlib, json, os, sys, time
+from dataclasses import replace
+sys.path.insert(0, os.getcwd())
+sys.meta_path = [f for f in sys.meta_path if 'Redirecting' not in type(f).__name__]
+import fusion
+assert fusion.__file__.startswith(os.getcwd()), fusion.__file__
+from fusion.client import frames_of, setup_json
+from fusion.config import Config
+from fusion.service.log import pack_record
+from fusion.service.records import decode
+from fusion.service.worker import _State
+from fusion.tools.dataset import read_dataset
+from fusion.tools.pipeline import Prepared, dataset_datum
+
+ds = read_dataset(sys.argv[1])
+seconds, wheel = float(sys.argv[2]), sys.argv[3] == "1"
+p = Prepared(Config(), ds, (), None, datum=dataset_datum(ds, Config()))
+setup = p.setup() if wheel else replace(p.setup(), wheel_id=None, vo_position_id=None, camera_id=None)
+kinds = ("ImuSample", "GnssFix") + (("WheelSpeed",) if wheel else ())
+recs = [r for r in p.records() if type(r).__name__ in kinds and r.stamp_s - p.t_start <= seconds]
+frames = frames_of(recs, 0.1)
+su = setup_json(setup)
+sensors = {"imu": su.get("imu_id") or "imu0", "gnss": su.get("gnss_id"), "wheel_speed": su.get("wheel_id"),
+           "vo_position": None, "camera": None, "orientation": None, "body_velocity": None}
+packed = [(i + 1, [pack_record(decode(r, Config().validation, sensors)) for r in f[1]]) for i, f in enumerate(frames)]
+st = _State("fixed-lag", Config().model_dump_json(), su, 10.0)
+msgs = []
+c0 = time.process_time()
+for fr in packed:
+    msgs.extend(st.push([fr])["messages"])
+cpu = time.process_time() - c0
+print(json.dumps({"cpu_s": cpu, "data_s": frames[-1][0] - frames[0][0], "records": len(recs), "messages": len(msgs),
+                  "hash": hashlib.sha256(json.dumps(msgs, default=str).encode()).hexdigest()[:16]}))
+"""
+
+
+@case
+def serve_worker_cpu() -> None:
+    """The estimator process of a fixed-lag service session in-process (its push path, comma2k19): CPU per second of data, today's tree against BENCH_WORKER_BEFORE side by side."""
+    import json
+    import statistics
+    import subprocess
+
+    src = _shared() / "comma2k19_example1"
+    if not src.exists():
+        print(f"  skipped: {src} not found")
+        return
+    before = os.environ.get("BENCH_WORKER_BEFORE", "24e41cd")  # main before the per-sample cuts (issue 15)
+    runs = int(os.environ.get("BENCH_WORKER_RUNS", "4"))
+    seconds = os.environ.get("BENCH_WORKER_SECONDS", "60")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
+                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        old = tmp / "before"
+        trees = [("now", ROOT)]
+        if subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), before],
+                          capture_output=True).returncode == 0:
+            trees.append((before[:10], old))
+        skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
+        env = os.environ | {"SKBUILD_EDITABLE_SKIP": os.pathsep.join(skip)}
+        print(f"  comma2k19 Example_1, first {seconds} s, IMU 104 Hz + GNSS 10 Hz (as the load generator sends), then "
+              f"with wheel speed; {runs} runs per tree, alternating; CPU = process time of the push loop")
+        try:
+            for wheel in ("0", "1"):
+                res: dict[str, list] = {label: [] for label, _ in trees}
+                for _ in range(runs):
+                    for label, root in trees:
+                        out = subprocess.run([sys.executable, "-c", _WORKER_CPU, str(tmp / "comma"), seconds, wheel],
+                                             capture_output=True, text=True, cwd=root, env=env, check=True)
+                        res[label].append(json.loads(out.stdout.strip().splitlines()[-1]))
+                for label, rs in res.items():
+                    per = [r["cpu_s"] / r["data_s"] for r in rs]
+                    print(f"  {'imu+gnss+wheel' if wheel == '1' else 'imu+gnss':15s} {label:10s}: cpu-s per data-s min "
+                          f"{min(per):.4f} median {statistics.median(per):.4f}; {rs[0]['messages']} messages, hash "
+                          f"{', '.join(sorted(set(r['hash'] for r in rs)))}", flush=True)
+        finally:
+            if len(trees) > 1:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
+
+
 @case
 def serve_kill9() -> None:
     """fusion serve: kill -9 mid-stream and restart, 20 trials: acked records lost, result equal to an uninterrupted run, recovery time."""
