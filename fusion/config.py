@@ -267,6 +267,10 @@ class InitConfig(_Model):
                                            "an axis is a turn on the spot, not a bias [deg/s]")
     standstill_wait_s: float = Field(10.0, ge=0, description="without GNSS, wait up to this long for a standstill at "
                                      "the start to end before starting, so its whole length gives the bias [s]")
+    standstill_bias_in_run: bool = Field(True, description="graph: each standstill after the start (wheel speed or "
+                                         "odometry at rest for at least standstill_min_s; a long one every "
+                                         "standstill_wait_s) adds a gyro bias prior from its mean rate, a zero "
+                                         "angular rate update")
 
 
 class OrientationModelConfig(_Model):

@@ -42,6 +42,7 @@ class InitialState:
     how: str
     gyro_bias: np.ndarray | None = None  # (3,) [rad/s] from a standstill before the start, else None
     sigma_gyro_bias: np.ndarray | None = None  # (3,) its 1-sigma [rad/s]
+    gyro_bias_t1: float = -math.inf  # the end of that standstill [s] (the later ones are the graph's, in the run)
 
     @property
     def euler(self) -> np.ndarray:
@@ -124,14 +125,82 @@ def standstill_gyro_bias(imu_t: np.ndarray, gyro: np.ndarray, speed_t: np.ndarra
         if n < 10:
             continue
         g = gyro[w]
-        mean = g.mean(0)
-        if np.any(np.abs(mean) > np.radians(c.standstill_max_rate_dps)):
-            continue
-        span = t1 - t0
-        sigma = 2.0 * np.maximum(gyro_density / np.sqrt(span), g.std(0) / np.sqrt(n))
-        sigma = np.sqrt(sigma**2 + gyro_random_walk**2 * max(t_end - 0.5 * (t0 + t1), 0.0))
-        return GyroBias(mean, sigma, t0, t1)
+        b = gyro_bias_of(g.mean(0), g.std(0), n, t0, t1, t_end, gyro_density, gyro_random_walk, c)
+        if b is not None:
+            return b
     return None
+
+
+def gyro_bias_of(mean: np.ndarray, std: np.ndarray, n: int, t0: float, t1: float, t_end: float,
+                 gyro_density: float, gyro_random_walk: float, c) -> GyroBias | None:
+    """The gyro bias of a standstill ``t0..t1`` whose ``n`` gyro samples have this mean and standard deviation
+    (per axis), held to ``t_end`` (:func:`standstill_gyro_bias`), or None for a turn on the spot (a mean rate
+    above ``c.standstill_max_rate_dps``)."""
+    if np.any(np.abs(mean) > np.radians(c.standstill_max_rate_dps)):
+        return None
+    span = t1 - t0
+    sigma = 2.0 * np.maximum(gyro_density / np.sqrt(span), np.asarray(std, float) / np.sqrt(n))
+    sigma = np.sqrt(sigma**2 + gyro_random_walk**2 * max(t_end - 0.5 * (t0 + t1), 0.0))
+    return GyroBias(np.asarray(mean, float), sigma, t0, t1)
+
+
+class StandstillGyro:
+    """The standstills during a run, as they end (a zero angular rate update, ZARU: Groves 2013, *Principles of
+    GNSS, inertial, and multisensor integrated navigation systems*, 2nd ed., sec. 15.3.3): fed the speed samples
+    (wheel speed, odometry) and the gyro samples in time order, it returns through :meth:`speed` each run of
+    speed samples at most ``c.standstill_speed_mps`` lasting at least ``c.standstill_min_s`` as a
+    :class:`GyroBias` (the mean rate of the gyro samples between its first and last speed samples), once the
+    next moving sample ends it, or each ``c.standstill_wait_s`` of a long one. Running sums: O(1) memory."""
+
+    def __init__(self, gyro_density: float, gyro_random_walk: float, c) -> None:
+        self.density, self.rw, self.c = gyro_density, gyro_random_walk, c
+        self.t0 = self.t1 = math.nan  # the open run's first and last still speed samples
+        self._run = self._new()  # gyro sums over [t0, t1]
+        self._tail = self._new()  # gyro sums after t1 (kept once the next speed sample is still too)
+
+    @staticmethod
+    def _new() -> list:
+        return [0, np.zeros(3), np.zeros(3)]  # n, sum, sum of squares
+
+    def gyro(self, t: float, w: np.ndarray) -> None:
+        if math.isfinite(self.t0) and t > self.t0:
+            s = self._tail if t > self.t1 else self._run
+            s[0] += 1
+            s[1] += w
+            s[2] += w * w
+
+    def speed(self, t: float, v: float, t_end: float) -> GyroBias | None:
+        """A speed sample [m/s] at ``t``; the ended standstill's bias, held to ``t_end``, or None."""
+        c = self.c
+        if abs(v) > c.standstill_speed_mps:
+            out = self._close(t_end)
+            self.t0 = self.t1 = math.nan
+            self._run, self._tail = self._new(), self._new()
+            return out
+        if not math.isfinite(self.t0):
+            self.t0 = self.t1 = t
+            self._run, self._tail = self._new(), self._new()
+            return None
+        r, q = self._run, self._tail
+        r[0] += q[0]
+        r[1] += q[1]
+        r[2] += q[2]
+        self._tail = self._new()
+        self.t1 = t
+        if t - self.t0 >= c.standstill_wait_s:  # a long standstill: one bias per standstill_wait_s
+            out = self._close(t_end)
+            self.t0 = self.t1 = t
+            self._run = self._new()
+            return out
+        return None
+
+    def _close(self, t_end: float) -> GyroBias | None:
+        n, s, ss = self._run
+        if not math.isfinite(self.t0) or self.t1 - self.t0 < self.c.standstill_min_s or n < 10:
+            return None
+        mean = s / n
+        std = np.sqrt(np.maximum(ss / n - mean * mean, 0.0))
+        return gyro_bias_of(mean, std, n, self.t0, self.t1, t_end, self.density, self.rw, self.c)
 
 
 def initial_state(inputs: Inputs) -> InitialState:

@@ -18,7 +18,7 @@ from fusion.estimation.graph.factors import (DOWN_SIGMA_UNUSED_M, S, _robust, bo
                                              body_velocity_factor,
                                              displacement_factor, imu_params, late_position_factor,
                                              measured_body_velocity_factor, position_measurement, vo_factors)
-from fusion.estimation.init import InitialState
+from fusion.estimation.init import GyroBias, InitialState, StandstillGyro
 from fusion.estimation.inputs import BodyVo, VoDisplacement
 from fusion.estimation.models import (SensorModels, integrate_body_velocity, interpolate_pose,
                                      odometry_pose_displacement)
@@ -88,6 +88,8 @@ class SmootherStats:
     recoveries: list[str] = field(default_factory=list)
     late: int = 0
     gnss_used: int = 0
+    standstills: int = 0  # gyro bias priors from standstills after the start
+    standstill_s: float = 0.0  # their total length [s]
     notes: list[str] = field(default_factory=list)
 
 
@@ -132,6 +134,12 @@ class GraphSmoother:
         self.opose: tuple[list[float], list, list] = ([], [], [])  # odometry poses (t, p, q) (use_pose)
         self._scale_k: int | None = None  # keyframe of the newest scale variable in the solver
         self._scale_t = -np.inf
+        # the standstills after the start, each a gyro bias prior at the next keyframe (a zero angular rate update)
+        ic = self.sc.init
+        self.zaru = StandstillGyro(models.imu.gyro_noise_density, models.imu.gyro_random_walk, ic) \
+            if ic.standstill_bias and ic.standstill_bias_in_run else None
+        self._zaru_due: list[GyroBias] = []
+        self._zaru_after = max(init.t, init.gyro_bias_t1)  # the start's standstill is the start prior's
         self.next_grid = init.t
         self.pim = gtsam.PreintegratedCombinedMeasurements(self.params, gtsam.imuBias.ConstantBias())
         self.t_last = init.t
@@ -619,10 +627,31 @@ class GraphSmoother:
             return
         self.bvel[0].append(t)
         self.bvel[1].append((np.asarray(v, float), np.asarray(sigma, float)))
+        self._speed_sample(t, float(np.linalg.norm(v)))
 
     def add_wheel(self, t: float, speed: float) -> None:
         self.wheel_t.append(t)
         self.wheel_v.append(speed)
+        self._speed_sample(t, float(speed))
+
+    def _speed_sample(self, t: float, speed: float) -> None:
+        if self.zaru is not None and np.isfinite(speed) and t > self._zaru_after:
+            b = self.zaru.speed(t, speed, t)
+            if b is not None:
+                self._zaru_due.append(b)
+
+    def _standstill_factors(self, k: int, t: float) -> None:
+        """The gyro bias of each standstill that has ended (:class:`StandstillGyro`) as a prior on keyframe k's
+        bias (its accelerometer part free)."""
+        due = [b for b in self._zaru_due if b.t1 <= t + 1e-9]
+        if not due:
+            return
+        self._zaru_due = [b for b in self._zaru_due if b.t1 > t + 1e-9]
+        for b in due:
+            noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 1e3), b.sigma])
+            self._add(gtsam.PriorFactorConstantBias(B(k), gtsam.imuBias.ConstantBias(np.zeros(3), b.mean), noise))
+            self.stats.standstills += 1
+            self.stats.standstill_s += b.t1 - b.t0
 
     def add_gnss(self, t: float, ned: np.ndarray, sigma_h: float, sigma_v: float, wall_in: float | None = None) -> None:
         self._add_measurement(_Pending(t, "gnss", (np.asarray(ned, float), sigma_h, sigma_v)), wall_in)
@@ -737,6 +766,8 @@ class GraphSmoother:
         self.imu_t.append(t)
         self.imu_a.append(np.asarray(accel, float))
         self.imu_w.append(np.asarray(gyro, float))
+        if self.zaru is not None:
+            self.zaru.gyro(t, self.imu_w[-1])
         cut = bisect_right(self.imu_t, t - self.gc.imu_history_s)
         if cut > 1000:
             del self.imu_t[:cut], self.imu_a[:cut], self.imu_w[:cut]
@@ -793,6 +824,7 @@ class GraphSmoother:
             return
         k = self._make_keyframe(t, wall_in)
         self._vehicle_factors(k, t)
+        self._standstill_factors(k, t)
         for p in due:
             self._attach(k, p)
         self._update(k, t, wall_in)

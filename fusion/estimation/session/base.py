@@ -341,7 +341,7 @@ class SessionBase:
                                  self.models.imu.gyro_random_walk, c)
         if b is None:
             return init
-        return replace(init, gyro_bias=b.mean, sigma_gyro_bias=b.sigma, how=f"{init.how}; {b.how}")
+        return replace(init, gyro_bias=b.mean, sigma_gyro_bias=b.sigma, gyro_bias_t1=b.t1, how=f"{init.how}; {b.how}")
 
     def _gnss_obs(self) -> GnssObs | None:
         if self.setup.gnss_id is None:

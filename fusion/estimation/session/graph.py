@@ -240,6 +240,9 @@ class GraphSession(SessionBase):
         self._drain_factor_log()
         self.updates.sort(key=lambda u: u.t)  # (a late measurement is logged when it arrives)
         notes = list(sm.stats.notes) + list(sm.stats.recoveries)
+        if sm.stats.standstills:
+            notes.append(f"{sm.stats.standstills} standstills after the start ({sm.stats.standstill_s:.1f} s) gave gyro "
+                         "bias priors (sensors.init.standstill_bias_in_run)")
         if sm._scale_k is not None:
             notes.append(f"wheel-speed scale estimated {sm.scale_est:.4f} (prior 1 +- {cfg.sensors.wheel.scale_sigma:g}"
                          " on top of sensors.wheel.scale)")
