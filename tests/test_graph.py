@@ -400,6 +400,74 @@ def test_gnss_free_graph_takes_its_gyro_bias_from_the_start_standstill():
     assert errs[True] < 0.005 * dist and errs[True] < 0.7 * errs[False], errs
 
 
+def test_standstill_gyro_streams_each_standstill_as_the_batch_estimate_does():
+    """StandstillGyro (running sums, fed in time order) returns for each standstill the bias that
+    standstill_gyro_bias computes over the same samples (to 1e-12), once the next moving sample ends it; a long
+    one every standstill_wait_s; none for a turn on the spot or a stop shorter than standstill_min_s."""
+    from fusion.config import InitConfig
+    from fusion.estimation.init import StandstillGyro, standstill_gyro_bias
+
+    rng = np.random.default_rng(7)
+    d, rate, b = 1e-4, 100.0, np.array([3e-4, -2e-4, 5e-5])
+    t = np.arange(0.0, 60.0, 1.0 / rate)
+    gyro = b + rng.normal(0.0, d * np.sqrt(rate), (len(t), 3))
+    turn = (t >= 20.0) & (t < 24.0)
+    gyro[turn, 2] += np.radians(2.0)  # 2 deg/s on the spot: its odometry speed is 0, yet it is no bias
+    st = np.arange(0.0, 60.0, 0.05)
+    # at rest 5-8 s (3 s), 12-12.5 s (too short), 20-24 s (the turn), 30-55 s (long: chunks of 10 s)
+    still = ((st >= 5.0) & (st < 8.0)) | ((st >= 12.0) & (st < 12.5)) | ((st >= 20.0) & (st < 24.0)) \
+        | ((st >= 30.0) & (st < 55.0))
+    sp = np.where(still, 0.0, 0.6)
+    c = InitConfig(standstill_wait_s=10.0)
+    z = StandstillGyro(d, 1e-6, c)
+    got, i = [], 0
+    for ts, v in zip(st, sp):
+        while i < len(t) and t[i] <= ts + 1e-12:  # the gyro samples up to the speed sample come first
+            z.gyro(t[i], gyro[i])
+            i += 1
+        r = z.speed(ts, v, ts)
+        if r is not None:
+            got.append((ts, r))
+    assert [round(r.t0, 6) for _, r in got] == [5.0, 30.0, 40.0, 50.0]
+    assert [round(r.t1, 6) for _, r in got] == [7.95, 40.0, 50.0, 54.95]
+    for ts, r in got:
+        w = (t > r.t0) & (t <= r.t1)  # the speed samples bound the window; the gyro after the first one counts
+        ref = standstill_gyro_bias(t[w], gyro[w], st[(st >= r.t0) & (st <= r.t1)], np.zeros(int(np.sum((st >= r.t0) & (st <= r.t1)))),
+                                   ts, d, 1e-6, c)
+        np.testing.assert_allclose(r.mean, gyro[w].mean(0), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(r.sigma, ref.sigma, rtol=1e-9)
+
+
+def test_gnss_free_graph_takes_a_gyro_bias_prior_from_each_standstill_in_the_run():
+    """sensors.init.standstill_bias_in_run: the skid-steer robot (IMU + odometry, no GNSS) stands 5.7 s at the
+    start and 3.9 s at 84.6 s. The smoother's gyro z bias at the end is then the information-weighted mean of
+    the two standstills' mean rates (the IMU between them says nothing about it), within 10 % of its sigma;
+    without it, the start standstill's alone. The start standstill is not counted twice."""
+    from fusion.estimation.init import standstill_gyro_bias
+    from fusion.tools.pipeline import dataset_datum, dataset_records
+
+    ds, _ = simulate(load_scenario("skid-steer", {"duration_s": 95.0}), seed=2)
+    imu, od = ds.recording.streams["imu0"], ds.recording.streams["odom0"]
+    sp = np.linalg.norm(od.body_v_mps, axis=1)
+    means = []
+    for t_end in (10.0, 95.0):  # the last standstill before each: the start's, the one in the run
+        b = standstill_gyro_bias(imu.stamp_s, imu.gyro_radps, od.stamp_s, sp, t_end, 1e-4, 0.0, Config().sensors.init)
+        means.append((b.mean[2], b.sigma[2], b.t0, b.t1))
+    (m0, s0, *_), (m1, s1, t0, t1) = means
+    assert 84.0 < t0 < 85.0 and 88.0 < t1 < 89.0
+    pooled = (m0 / s0**2 + m1 / s1**2) / (1 / s0**2 + 1 / s1**2)
+    pooled_sigma = (1 / s0**2 + 1 / s1**2) ** -0.5
+    assert abs(m0 - pooled) > 0.3 * pooled_sigma  # (the two differ enough to tell them apart)
+    for on, want in ((True, pooled), (False, m0)):
+        cfg = Config.model_validate({"sensors": {"orientation": {"enabled": False},
+                                                 "init": {"heading_deg": 60.0, "standstill_bias_in_run": on}}})
+        session = open_session("isam2", cfg, ds, datum=dataset_datum(ds, cfg))
+        res = replay(dataset_records(ds, ablation=Ablation(no_gnss=True)), session)
+        bz = float(list(session.smoother.smoothed().values())[-1].bias.gyroscope()[2])
+        assert any("1 standstills after the start" in n for n in res.notes) == on, res.notes
+        assert abs(bz - want) < 0.1 * pooled_sigma, (on, bz, want, pooled_sigma)
+
+
 @pytest.mark.parametrize("mode", ["isam2", "batch"])
 def test_smoothed_trajectory_covers_the_stretch_before_the_start(urban60, mode):
     """graph.smooth_before_start: the offline modes smooth back from the first keyframe over the IMU and the

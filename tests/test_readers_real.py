@@ -100,7 +100,22 @@ def test_planetary_rover(tmp_path):
     gt = ds.recording.ground_truth
     assert (len(imu), len(gnss), len(vo), len(gt)) == (73453, 7238, 1774, 800)
     assert imu.rate_hz == pytest.approx(200, rel=0.01) and gnss.rate_hz == pytest.approx(20, rel=0.01)
-    assert ds.sensor("gnss0").lever_arm_m == pytest.approx((-0.156, 0.511, 0.004))
+    # the fixes are NaveGo's reference track plus white noise (gnss_structure.m): no lever arm. The truth, used
+    # only here, confirms it: the arm that best maps the truth onto the fixes (least squares, body axes) is
+    # within 0.15 m of zero, against the file's 0.54 m `larm`
+    assert ds.sensor("gnss0").lever_arm_m == pytest.approx((0.0, 0.0, 0.0))
+    assert "-0.156" in ds.meta.notes["gnss_lever_arm"]
+    from fusion.core.geodesy import Datum as _D
+    from fusion.core.geodesy import geodetic_to_ned as _g2n
+
+    dd = _D(ds.meta.datum.lat_deg, ds.meta.datum.lon_deg, ds.meta.datum.alt_m)
+    g_ned = _g2n(gnss.lat_deg, gnss.lon_deg, gnss.alt_m, dd)
+    inside = (gnss.stamp_s >= gt.stamp_s[0]) & (gnss.stamp_s <= gt.stamp_s[-1])
+    ref = np.column_stack([np.interp(gnss.stamp_s[inside], gt.stamp_s, gt.ned_p_body[:, k]) for k in range(3)])
+    j = np.minimum(np.searchsorted(gt.stamp_s, gnss.stamp_s[inside]), len(gt) - 1)
+    Rs = np.stack([quat_wxyz_to_rot(q) for q in gt.ned_q_body[j]])
+    arm = np.linalg.lstsq(Rs.reshape(-1, 3), (g_ned[inside] - ref).reshape(-1), rcond=None)[0]
+    assert np.linalg.norm(arm) < 0.15, arm
     # the first VO position coincides with the first ground-truth pose (2 cm)
     from fusion.core.geodesy import Datum, geodetic_to_ned
 

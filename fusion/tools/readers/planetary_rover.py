@@ -3,7 +3,9 @@
 - ``imu_planetary.mat``: ``t`` [s from start], ``fb`` specific force [m/s^2] and ``wb`` rate [rad/s] in the
   body frame (NaveGo's body is FRD), 200 Hz; noise figures ``arw``/``vrw`` and static biases.
 - ``gnss_planetary.mat`` (or a degraded variant, ``--gnss-file``): ``lat``/``lon`` [rad], ``h`` [m],
-  ``vel`` NED [m/s], ``std`` = 1-sigma of (lat [rad], lon [rad], h [m]), ``larm`` antenna lever arm [m].
+  ``vel`` NED [m/s], ``std`` = 1-sigma of (lat [rad], lon [rad], h [m]), ``larm`` antenna lever arm [m]:
+  not used, the lever arm is zero (NaveGo's ``gnss_structure.m`` made these fixes from the reference track
+  itself, so they carry none; the note ``gnss_lever_arm`` in ``dataset.yaml`` says so).
 - ``visual_planetary.mat``: VO positions ``lat``/``lon``/``h``, NED velocities, and ``covvm`` (6x6 per row).
   The position sigmas are taken from the lower-right 3x3 block of ``covvm`` (its upper-left block equals the
   velocity covariance ``covv``), in N, E, D order.
@@ -98,6 +100,13 @@ def convert(src: str | Path, gnss_file: str = "gnss_planetary.mat") -> Dataset:
                       sigma_ned_m=sigma, speed_mps=np.hypot(vel[:, 0], vel[:, 1]),
                       course_rad=np.arctan2(vel[:, 1], vel[:, 0]) % (2 * np.pi), sensor_id="gnss0")
     larm = tuple(float(x) for x in _field(p_gnss, sg, "larm"))
+    # NaveGo made these fixes from the reference track itself: gnss_structure.m interpolates UTIAS's
+    # global-pose-utm.txt (the ground truth's base_link positions) to 20 Hz and adds 5 m of white noise
+    # (gnss_gen); the `larm` it sets is its filter's setting, not where these positions are. They carry no
+    # lever arm: applied, the 0.54 m arm moves every estimate 0.54 m off the track the fixes measure, turning
+    # with the heading (an error no covariance holds).
+    lever_note = (f"the fixes are NaveGo's reference track plus 5 m white noise (gnss_structure.m): no lever arm "
+                  f"(the file's larm {list(larm)} m is NaveGo's filter setting, not used)")
 
     sv = _load_struct(p_vo)
     tv = _field(p_vo, sv, "t")
@@ -115,7 +124,8 @@ def convert(src: str | Path, gnss_file: str = "gnss_planetary.mat") -> Dataset:
     sensors = [
         Sensor(id="imu0", kind="imu", file="imu.csv", noise=noise, clock_offset_s=offsets["imu0"],
                description="rover IMU, 200 Hz (NaveGo imu_planetary)"),
-        Sensor(id="gnss0", kind="gnss", file="gnss.csv", lever_arm_m=larm, description=f"GNSS 20 Hz (NaveGo {gnss_file})"),
+        Sensor(id="gnss0", kind="gnss", file="gnss.csv", lever_arm_m=(0.0, 0.0, 0.0),
+               description=f"GNSS 20 Hz (NaveGo {gnss_file})"),
         Sensor(id="vo0", kind="vo_position", file="vo_position.csv", clock_offset_s=offsets["vo0"],
                description="visual odometry positions, 5 Hz"),
     ]
@@ -126,7 +136,8 @@ def convert(src: str | Path, gnss_file: str = "gnss_planetary.mat") -> Dataset:
         sensors=sensors,
         ground_truth=GroundTruthMeta(description="UTIAS ground truth (UTM 18N) converted to NED/FRD") if gt else None,
         notes={"clock": "NaveGo time; ground truth shifted so that its first pose is t = 0", "clock_offsets": clock_note,
-               "vo_sigma": "VO position sigmas from the lower-right 3x3 block of covvm (assumed N, E, D)"})
+               "vo_sigma": "VO position sigmas from the lower-right 3x3 block of covvm (assumed N, E, D)",
+               "gnss_lever_arm": lever_note})
     return Dataset(meta, Recording({"imu0": imu, "gnss0": gnss, "vo0": vo}, gt))
 
 
