@@ -1059,9 +1059,10 @@ def rosbag_convert() -> None:
 
 @case
 def skid_steer() -> None:
-    """GNSS-free drift of the simulated skid-steer robot (180 s, 3 seeds): IMU + odometry (twist; the graph with
-    every sample as displacements, and with the sample nearest each keyframe), the odometry pose as
-    displacements, + orientation; and what the start standstill's gyro bias implies for the heading."""
+    """GNSS-free drift of the simulated skid-steer robot (180 s, seeds 0-7): IMU + odometry twist (EKF; the graph
+    with and without the gyro bias prior of the standstill in the run); on seeds 1-3 also the graph with the
+    sample nearest each keyframe, the odometry pose as displacements, + orientation; and what the standstills'
+    gyro bias implies for the heading."""
     from dataclasses import replace
 
     from fusion.config import Config
@@ -1085,19 +1086,29 @@ def skid_steer() -> None:
                                    odom_q_wxyz=np.stack([rot_to_quat_wxyz(M @ r) for r in R]))
         return replace(ds, recording=Recording(streams, gt))
 
-    for seed in (1, 2, 3):
+    from fusion.estimation.init import standstill_gyro_bias
+
+    for seed in range(8):
         ds0, _ = simulate(load_scenario("skid-steer"), seed=seed)
         gt = ds0.recording.ground_truth
-        # the heading's floor: the start standstill's mean yaw rate against the simulated bias (2e-5 rad/s), and
+        # the heading's floor: the standstills' mean yaw rate against the simulated bias (2e-5 rad/s), and
         # the position error a yaw-rate error e makes over this drive: |int e (t - t0) (v rotated 90 deg) dt|
         imu, od = ds0.recording.streams["imu0"], ds0.recording.streams["odom0"]
-        moving = od.stamp_s[np.abs(od.body_v_mps[:, 0]) > 0.05]
-        t_still = float(moving[0] - od.stamp_s[0]) if len(moving) else 0.0
-        b_err = float(imu.gyro_radps[imu.stamp_s < od.stamp_s[0] + t_still, 2].mean() - 2e-5)
+        sp = np.linalg.norm(od.body_v_mps, axis=1)
+        ic = Config().sensors.init
+        stills = [standstill_gyro_bias(imu.stamp_s, imu.gyro_radps, od.stamp_s, sp, t_end, 1e-4, 0.0, ic)
+                  for t_end in (10.0, 180.0)]  # the start's, and the one in the run (at 85 s)
+        t_still = stills[0].t1 - stills[0].t0
+        b_err = float(stills[0].mean[2] - 2e-5)
+        w = np.array([s.sigma[2] ** -2 for s in stills])
+        b_pool = float(np.sum(w * [s.mean[2] for s in stills]) / w.sum() - 2e-5)  # (both: the graph's default)
         t, vv = gt.stamp_s, gt.ned_v_body[:, :2]
         lever = float(np.linalg.norm(np.sum((t[1:, None] - t[0]) * np.c_[-vv[1:, 1], vv[1:, 0]] * np.diff(t)[:, None],
                                             axis=0)))
         cases = [("IMU + odometry twist", ds0, {}, ("ekf", "isam2")),
+                 ("IMU + odometry twist, graph without the standstill in the run", ds0,
+                  {"init": {"heading_deg": 60.0, "standstill_bias_in_run": False}}, ("isam2",))]
+        cases += [] if seed not in (1, 2, 3) else [
                  ("IMU + odometry twist, graph nearest sample per keyframe", ds0, {"body_velocity": {"graph_mode": "keyframe"}},
                   ("isam2",)),
                  ("IMU + odometry pose (displacements)", with_pose(ds0), {"body_velocity": {"use_pose": True}},
@@ -1107,7 +1118,8 @@ def skid_steer() -> None:
             ori = extra is None
             # without the orientation stream the start heading is given (the true 60 deg)
             cfg = Config.model_validate({"sensors": {"orientation": {"enabled": ori},
-                                                     "init": {"heading_deg": None if ori else 60.0}, **(extra or {})}})
+                                                     "init": {"heading_deg": None if ori else 60.0},
+                                                     **(extra or {})}})
             line = []
             for est in ests:
                 res = run_dataset(ds, est, cfg, ablation=Ablation(no_gnss=True))
@@ -1119,7 +1131,9 @@ def skid_steer() -> None:
             print(f"  seed {seed}, {title} over {dist:.0f} m: " + ", ".join(line))
         print(f"  seed {seed}: start standstill {t_still:.1f} s, its mean yaw rate - true bias = {b_err:+.1e} rad/s "
               f"(1-sigma {1e-4 / np.sqrt(max(t_still, 1e-9)):.1e}): {lever * abs(b_err):.2f} m = "
-              f"{100 * lever * abs(b_err) / dist:.2f} % from the heading alone", flush=True)
+              f"{100 * lever * abs(b_err) / dist:.2f} % from the heading alone; with the standstill in the run "
+              f"({stills[1].t1 - stills[1].t0:.1f} s) weighted in: {b_pool:+.1e} rad/s -> "
+              f"{100 * lever * abs(b_pool) / dist:.2f} %", flush=True)
 
 
 @case

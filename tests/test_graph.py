@@ -444,7 +444,7 @@ def test_gnss_free_graph_takes_a_gyro_bias_prior_from_each_standstill_in_the_run
     the two standstills' mean rates (the IMU between them says nothing about it), within 10 % of its sigma;
     without it, the start standstill's alone. The start standstill is not counted twice."""
     from fusion.estimation.init import standstill_gyro_bias
-    from fusion.tools.pipeline import dataset_datum, dataset_records
+    from fusion.estimation.session.setup import SensorSetup
 
     ds, _ = simulate(load_scenario("skid-steer", {"duration_s": 95.0}), seed=2)
     imu, od = ds.recording.streams["imu0"], ds.recording.streams["odom0"]
@@ -461,8 +461,9 @@ def test_gnss_free_graph_takes_a_gyro_bias_prior_from_each_standstill_in_the_run
     for on, want in ((True, pooled), (False, m0)):
         cfg = Config.model_validate({"sensors": {"orientation": {"enabled": False},
                                                  "init": {"heading_deg": 60.0, "standstill_bias_in_run": on}}})
-        session = open_session("isam2", cfg, ds, datum=dataset_datum(ds, cfg))
+        session = open_session("isam2", cfg, setup=SensorSetup.from_dataset(ds, no_gnss=True))
         res = replay(dataset_records(ds, ablation=Ablation(no_gnss=True)), session)
+        assert "gyro bias from the standstill" in res.init_how
         bz = float(list(session.smoother.smoothed().values())[-1].bias.gyroscope()[2])
         assert any("1 standstills after the start" in n for n in res.notes) == on, res.notes
         assert abs(bz - want) < 0.1 * pooled_sigma, (on, bz, want, pooled_sigma)
