@@ -281,3 +281,39 @@ def test_graph_tuning_reads_no_ground_truth(short_sim, tmp_path):
     assert outs[0] == outs[1]
     report = yaml.safe_load((tmp_path / "tune_report.json").read_text())
     assert report["graph_runs"] >= 5 and len(report["graph_curve"]) == report["graph_runs"]
+
+
+def test_vo_scale_from_gnss_sees_the_correlated_error_of_the_vo_chain():
+    """vo_scale_from_gnss (variance components of the VO chain against the GNSS over baselines): a 0.5 m/s
+    track with 2 m white GNSS at 10 Hz, VO displacements 1 s apart with white error 0.04 m per axis declared as
+    0.02 m (k = 2 on every baseline, within 25 %); then the same VO with a 3 % scale error and a 2 deg heading
+    error, as real VO drifts: invisible to 1 s innovations (0.02 m per step), it needs k >> 2 on the longest
+    baseline, and k grows with the baseline."""
+    from types import SimpleNamespace
+
+    from fusion.estimation.inputs import VoDisplacement
+    from fusion.estimation.tune import vo_scale_from_gnss
+
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 600.0, 0.1)
+    heading = 0.3 * np.sin(2 * np.pi * t / 120.0) + t / 60.0
+    p = np.cumsum(np.c_[np.cos(heading), np.sin(heading)] * 0.5 * 0.1, axis=0)
+    gnss = SimpleNamespace(t=t, ned=np.c_[p + rng.normal(0, 2.0, p.shape), np.zeros(len(t))],
+                           sigma_h=np.full(len(t), 2.0), reason=np.array([""] * len(t), dtype=object))
+    idx = np.arange(0, len(t), 10)
+
+    def chain(scale, rot_deg):
+        c, s = math.cos(math.radians(rot_deg)), math.sin(math.radians(rot_deg))
+        R = np.array([[c, -s], [s, c]])
+        out = []
+        for i, j in zip(idx[:-1], idx[1:]):
+            d = scale * R @ (p[j] - p[i]) + rng.normal(0, 0.04, 2)
+            out.append(VoDisplacement(float(t[i]), float(t[j]), d, np.array([0.02, 0.02])))
+        return tuple(out)
+
+    k, rel, T, per_t = vo_scale_from_gnss(SimpleNamespace(gnss=gnss, vo_displacement=chain(1.0, 0.0)))
+    assert all(abs(v / 2.0 - 1) < 0.25 for v in per_t.values()), per_t
+    assert 0 < rel < 1.0  # (the GNSS noise dominates r: the estimate is uncertain, and says so)
+    k, rel, T, per_t = vo_scale_from_gnss(SimpleNamespace(gnss=gnss, vo_displacement=chain(1.03, 2.0)))
+    assert T == 40.0 and k > 4.0 and per_t[40.0] > per_t[20.0] > per_t[10.0], per_t
+    assert vo_scale_from_gnss(SimpleNamespace(gnss=None, vo_displacement=chain(1.0, 0.0))) is None

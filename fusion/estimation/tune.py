@@ -432,6 +432,78 @@ class _Problem:
         return self.cache[key]
 
 
+VO_GNSS_WINDOW_S = 5.0  # GNSS fixes averaged per window of the VO-against-GNSS comparison [s]
+VO_GNSS_BASELINES_S = (10.0, 20.0, 40.0)  # the time scales the smoother bridges with the VO chain [s]
+
+
+def vo_scale_from_gnss(inputs: Inputs, window_s: float = VO_GNSS_WINDOW_S,
+                       baselines_s: tuple[float, ...] = VO_GNSS_BASELINES_S) -> tuple[float, float, float, dict] | None:
+    """The factor on the VO displacements' sigmas that makes their chain's error over a baseline what the GNSS
+    shows, or None without GNSS or VO displacements.
+
+    The innovations' likelihood sees only the white part of the VO's error: an error correlated over seconds
+    (a scale or heading error of the VO) moves the filter's velocity along with it, and consecutive innovations
+    stay small. Over a baseline ``T`` the chain's error is instead compared with the GNSS: for windows
+    ``window_s`` long ``T`` apart (one every ``window_s``, within a chain), ``r = (VO displacement between
+    the windows) - (difference of the windows' mean fixes)``, the VO track interpolated at the fixes' times;
+    ``E[r^2] = k^2 sum(sigma^2 of the chain's displacements between them) + sum(sigma_fix^2) / n^2 per window``
+    (per axis), so ``k^2 = (sum r^2 - GNSS part) / (chain model part)`` (a variance component estimate,
+    method of moments). Returns ``(k, rel_sigma, T, {T: k})`` for the baseline whose ``k`` is largest (the
+    white model must cover the VO's error on every time scale it bridges); ``rel_sigma`` from the
+    chi-square spread of ``sum r^2`` over about ``2 span / T`` independent terms."""
+    g, vod = inputs.gnss, inputs.vo_displacement
+    if g is None or len(vod) < 10:
+        return None
+    ok = g.reason == ""
+    gt, gp, gs = g.t[ok], g.ned[ok, :2], g.sigma_h[ok]
+    # the chain as segments of a cumulative track (position and model variance per axis at each node)
+    segs, cur = [], None
+    for d in vod:
+        if cur is None or abs(d.t0 - cur[0][-1]) > 1e-9:
+            cur = ([d.t0], [np.zeros(2)], [np.zeros(2)])
+            segs.append(cur)
+        cur[0].append(d.t1)
+        cur[1].append(cur[1][-1] + d.d_ne)
+        cur[2].append(cur[2][-1] + np.asarray(d.sigma_ne, float) ** 2)
+    per_t = {}
+    for T in baselines_s:
+        res2 = gnss = model = 0.0
+        n_pairs, span = 0, 0.0
+        for ts, ps, vs in segs:
+            ts, ps, vs = np.array(ts), np.array(ps), np.array(vs)
+            if ts[-1] - ts[0] < T + window_s:
+                continue
+            span += ts[-1] - ts[0]
+
+            def window(c):
+                k = (gt >= c - 0.5 * window_s) & (gt < c + 0.5 * window_s)
+                if k.sum() < 5:
+                    return None
+                vo = np.column_stack([np.interp(gt[k], ts, ps[:, i]) for i in range(2)])
+                var = np.array([np.interp(c, ts, vs[:, i]) for i in range(2)])
+                return gp[k].mean(0), vo.mean(0), float(np.sum(gs[k] ** 2)) / k.sum() ** 2, var
+
+            for a in np.arange(ts[0] + 0.5 * window_s, ts[-1] - T - 0.5 * window_s, window_s):
+                wa, wb = window(a), window(a + T)
+                if wa is None or wb is None:
+                    continue
+                r = (wb[1] - wa[1]) - (wb[0] - wa[0])
+                res2 += float(r @ r)
+                gnss += 2.0 * (wa[2] + wb[2])
+                model += float(np.sum(wb[3] - wa[3]))
+                n_pairs += 1
+        n_eff = 2.0 * span / T
+        if n_pairs < 8 or model <= 0 or n_eff < 4:
+            continue
+        k2 = max(res2 - gnss, 0.0) / model
+        rel = 0.5 * math.sqrt(2.0 / n_eff) * res2 / max(res2 - gnss, 1e-12 * res2)
+        per_t[T] = (math.sqrt(k2), rel)
+    if not per_t:
+        return None
+    T = max(per_t, key=lambda x: per_t[x][0])
+    return per_t[T][0], per_t[T][1], T, {t: v[0] for t, v in per_t.items()}
+
+
 def _hessian(f, x: np.ndarray, h: float = 0.1) -> np.ndarray:
     n = len(x)
     H = np.zeros((n, n))
@@ -574,8 +646,27 @@ def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluat
                 bounded.add(p.kind)
                 notes.append(f"{p.key}: the likelihood is flat about its optimum (a one-sided bound: the "
                              "data say only that it is this small or large); the optimum is used")
+    vo_gnss = None
+    for i, p in enumerate(params):  # the VO's error over the baselines the smoother bridges (vo_scale_from_gnss)
+        if p.kind == "vo_position" and (est := vo_scale_from_gnss(inputs)) is not None:
+            k, rel_k, T, per_t = est
+            curve = ", ".join(f"{t:g} s: x {v:.2f}" for t, v in per_t.items())
+            if k > math.exp(theta[i]):
+                notes.append(f"{p.key}: the VO chain's error against the GNSS over {T:g} s needs x {k:.3g} the "
+                             f"sigmas (the innovations' likelihood, x {math.exp(theta[i]):.3g}, sees only its white "
+                             f"part): x {k:.3g} used ({curve})")
+                theta[i] = math.log(k)
+                rel[p.kind] = rel_k
+                vo_gnss = T
+            else:
+                notes.append(f"{p.key}: the VO chain against the GNSS ({curve}) needs no more than the likelihood's "
+                             f"x {math.exp(theta[i]):.3g}")
     values = prob.values(theta)
     cfg, more = _write_values(cfg, base_cfg, inputs, values, {k: (0.0 if k in bounded else r) for k, r in rel.items()})
+    if vo_gnss is not None:
+        more = [replace(e, method=f"the VO chain's error against the GNSS over {vo_gnss:g} s (variance components; "
+                        "larger than the innovations' maximum likelihood)") if e.key == "sensors.vo_position.sigma_scale"
+                else e for e in more]
     more = [replace(e, rel_sigma=math.inf) if any(e.key == p.key for p in params if p.kind in bounded) else e
             for e in more]
     estimates += more
