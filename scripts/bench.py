@@ -1060,9 +1060,9 @@ def rosbag_convert() -> None:
 @case
 def skid_steer() -> None:
     """GNSS-free drift of the simulated skid-steer robot (180 s, seeds 0-7): IMU + odometry twist (EKF; the graph
-    with and without the gyro bias prior of the standstill in the run); on seeds 1-3 also the graph with the
-    sample nearest each keyframe, the odometry pose as displacements, + orientation; and what the standstills'
-    gyro bias implies for the heading."""
+    with and without the gyro bias prior of the standstill in the run); with SKID_STEER_ALL=1, on seeds 1-3 also
+    the graph with the sample nearest each keyframe, the odometry pose as displacements, + orientation; and what
+    the standstills' gyro bias implies for the heading."""
     from dataclasses import replace
 
     from fusion.config import Config
@@ -1108,7 +1108,7 @@ def skid_steer() -> None:
         cases = [("IMU + odometry twist", ds0, {}, ("ekf", "isam2")),
                  ("IMU + odometry twist, graph without the standstill in the run", ds0,
                   {"init": {"heading_deg": 60.0, "standstill_bias_in_run": False}}, ("isam2",))]
-        cases += [] if seed not in (1, 2, 3) else [
+        cases += [] if seed not in (1, 2, 3) or not os.environ.get("SKID_STEER_ALL") else [
                  ("IMU + odometry twist, graph nearest sample per keyframe", ds0, {"body_velocity": {"graph_mode": "keyframe"}},
                   ("isam2",)),
                  ("IMU + odometry pose (displacements)", with_pose(ds0), {"body_velocity": {"use_pose": True}},
