@@ -248,6 +248,9 @@ class GraphSession(SessionBase):
         self._drain_factor_log()
         self.updates.sort(key=lambda u: u.t)  # (a late measurement is logged when it arrives)
         notes = list(sm.stats.notes) + list(sm.stats.recoveries)
+        if sm.stats.standstills:
+            notes.append(f"{sm.stats.standstills} standstills after the start ({sm.stats.standstill_s:.1f} s) gave gyro "
+                         "bias priors (sensors.init.standstill_bias_in_run)")
         calibration = {}  # the calibration states the graph estimated (run.json)
         if sm.scale.k is not None:
             calibration["wheel_scale"] = float(sm.scale.est[0])
