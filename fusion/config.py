@@ -444,6 +444,12 @@ class HealthConfig(_Model):
                                     "(GNSS speed, else the estimate's) [m/s]")
     gnss_frozen_s: float = Field(1.0, gt=0, description="EXCLUDE the GNSS after repeating the same position this "
                                  "long while moving (the repeats are never applied) [s]")
+    gnss_hold_distance_m: float = Field(0.2, gt=0, description="a repeated GNSS position is frozen (as at "
+                                        "moving_speed_mps) once the wheel speeds integrate more than this since "
+                                        "it was first reported: a receiver's static hold repeats a position at a "
+                                        "standstill, not after the wheels have turned [m]")
+    gnss_hold_sigmas: float = Field(5.0, gt=0, description="... and more than this many 1-sigma of that distance's "
+                                    "noise (the wheel's white noise from the data, integrated) [-]")
     wheel_stuck_mps: float = Field(0.05, ge=0, description="a wheel speed at most this counts as zero [m/s]")
     wheel_inconsistent_mps: float = Field(1.5, gt=0, description="a wheel speed differing from the reference speed by "
                                           "more than this (and 20 % of it) is inconsistent [m/s]")

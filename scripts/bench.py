@@ -1861,15 +1861,17 @@ def faults() -> None:
 
     dur = float(os.environ.get("FAULTS_DURATION_S", "600"))
     t0 = 0.5 * dur
-    only = os.environ.get("FAULTS_ONLY", "")
+    only = [x for x in os.environ.get("FAULTS_ONLY", "").split(",") if x]  # substrings of the rows' names
     estimators = os.environ.get("FAULTS_ESTIMATORS", "ekf,isam2").split(",")  # e.g. ekf: the EKF rows only
     cfg = Config()
     ref: dict[str, float] = {}
     print(f"  urban loop {dur:g} s, seed 3, faults at {t0:g} s; ATE = SE(3)-aligned RMSE; max z = largest horizontal "
           f"error / 1-sigma (larger axis) from {t0 - 5:g} s on")
     for name, (faults, sensor, ab) in _fault_cases(t0, dur).items():
-        if only and name not in ("clean", "no wheel") and only not in name:
+        if only and name not in ("clean", "no wheel") and not any(o in name for o in only):
             continue
+        if name == "no wheel" and only and not any(o in "wheel_stuck" for o in only):
+            continue  # the wheel-stuck row's reference only
         ds, _ = simulate(load_scenario("urban-loop", {"duration_s": dur, "faults": faults}), 3)
         gt = ds.recording.ground_truth
         for est in estimators:
@@ -1893,8 +1895,18 @@ def faults() -> None:
             if sensor is not None:
                 ev = [h.t for h in r.health if any(x.startswith(f"{sensor} EXCLUDED") for x in h.events) and h.t >= t0]
                 det = f"; {sensor} EXCLUDED after {ev[0] - t0:.2f} s" if ev else f"; {sensor} never EXCLUDED"
+                if name.startswith("gnss_freeze"):  # detectable once the truth has left where the position froze
+                    k0 = int(np.searchsorted(gt.stamp_s, t0))
+                    moved = np.hypot(*(gt.ned_p_body[k0:, :2] - gt.ned_p_body[k0, :2]).T) > 0.1
+                    t_mv = float(gt.stamp_s[k0 + int(np.argmax(moved))]) if moved.any() else float("nan")
+                    ref_ = [u.t for u in r.updates if u.sensor == "gnss" and u.reason == "frozen" and u.t >= t0]
+                    det += (f" (detectable, the truth 0.1 m from where it froze, at +{t_mv - t0:.2f} s: EXCLUDED "
+                            f"{ev[0] - t_mv if ev else float('nan'):.2f} s after that, the first repeat refused "
+                            f"{ref_[0] - t_mv if ref_ else float('nan'):.2f} s after it)")
             print(f"  {name:28s} {est:5s}: " + "; ".join(parts) + det, flush=True)
     comma = _shared() / "comma2k19_example1"
+    if os.environ.get("FAULTS_COMMA", "1") == "0":
+        return  # FAULTS_COMMA=0: the simulated rows only
     if not comma.is_dir():
         print("  comma2k19: not found")
         return

@@ -87,6 +87,55 @@ def test_gnss_freeze_is_excluded_within_3_s_and_readmitted():
         assert a1[k] <= 2.5 * a0[k], (k, a1[k], a0[k])
 
 
+def test_gnss_static_hold_is_applied_at_rest_and_frozen_once_the_wheel_has_moved():
+    """A receiver's static hold repeats its position at a standstill: applied. Once the wheel speeds integrate
+    more than ``health.gnss_hold_distance_m`` (0.2 m) since that position was first reported, a repeat is
+    frozen though the speed (1 m/s here) is far below ``health.moving_speed_mps`` (2 m/s)."""
+    cfg = Config().health
+    rng = np.random.default_rng(0)
+    mon = HealthMonitor(cfg, True, ("wheel0",))
+    ne = (12.5, -3.25)
+    refused, t_go = [], 20.0
+    for k in range(int(23.0 / 0.02)):
+        t = 0.02 * k
+        v = max(t - t_go, 0.0) * 1.0  # at rest, then 1 m/s^2
+        mon.wheel_odometer(t, round((v + 0.02 * rng.standard_normal()) / 0.01) * 0.01)  # noise and CAN steps
+        if k % 5 == 0 and t > 0:  # 10 Hz: the same position from t = 0.1 s on
+            if mon.check_gnss(t, ne, math.nan, v):
+                refused.append(t)
+    moved_at = t_go + math.sqrt(2 * cfg.gnss_hold_distance_m / 1.0)  # 0.2 m at 1 m/s^2: 0.63 s after the start
+    assert refused and moved_at - 0.05 <= refused[0] <= moved_at + 0.15, (refused[:1], moved_at)
+    assert np.allclose(refused, np.arange(refused[0], 22.95, 0.1))  # every repeat from then
+    ex = [t for t, name, state, _ in mon.event_log if name == "gnss0" and state == SensorState.EXCLUDED]
+    assert len(ex) == 1 and abs(ex[0] - (refused[0] + cfg.gnss_frozen_s)) <= 0.11, (ex, refused[0])
+    assert "after the wheel moved" in mon.sensor_status("gnss0").reason
+    assert mon.check_gnss(23.0, (14.0, -3.0), math.nan, 3.0) == "" and not mon.excluded("gnss0")  # a new position
+    # without a current wheel speed only the speed counts: the same repeats at 1 m/s are applied
+    mon = HealthMonitor(cfg, True, ())
+    assert all(mon.check_gnss(0.1 * k, ne, math.nan, 1.0) == "" for k in range(1, 50))
+
+
+def test_gnss_freeze_from_a_standstill_refuses_the_repeats_once_the_car_moves():
+    """The freeze begins at a traffic-light stop (urban loop, seed 1: standing 65.8-79.5 s): the repeats at rest
+    are applied, none after the car has moved 0.3 m (the speed is then about 1 m/s, below
+    ``health.moving_speed_mps``); EXCLUDED within 3 s of the car moving 0.1 m (detectable: a freeze at rest
+    is a static hold until the car moves). EKF session (the screening is the sessions' shared base)."""
+    t_f0, t_f1 = 70.0, 92.0
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 95.0, "faults": [
+        {"kind": "gnss_freeze", "t0_s": t_f0, "t1_s": t_f1}]}), 1)
+    gt = ds.recording.ground_truth
+    r = run_dataset(ds, "ekf", Config())
+    k0 = int(np.searchsorted(gt.stamp_s, t_f0))
+    moved = np.hypot(*(gt.ned_p_body[k0:, :2] - gt.ned_p_body[k0, :2]).T)
+    t_01, t_03 = (float(gt.stamp_s[k0 + int(np.argmax(moved > d))]) for d in (0.1, 0.3))
+    assert 78.0 < t_01 < t_03 < 82.0, (t_01, t_03)  # the car leaves the stop
+    fixes = [u for u in r.updates if u.sensor == "gnss" and t_f0 <= u.t < t_f1]
+    assert sum(u.accepted for u in fixes if u.t < t_01 - 0.5) >= 50  # the static hold at rest: applied
+    assert not [u.t for u in fixes if u.accepted and u.t >= t_03]
+    t_ex = _excluded_at(r, "gnss0", t_f0)
+    assert t_ex - t_01 <= 3.0, (t_ex, t_01)
+
+
 def test_wheel_stuck_at_zero_is_excluded_within_2_s():
     _, nowheel = _drive("no wheel", [], Ablation(no_wheel=True))
     ds, runs = _drive("stuck", [{"kind": "wheel_stuck", "t0_s": T0, "t1_s": T0 + 20}])

@@ -185,6 +185,8 @@ class SessionBase:
             self.monitor.set_sensor(sid, state, why, t)
             self._imu_events += 1
         for item in items:
+            if isinstance(item, WheelReady) and not self.monitor.excluded(self.setup.wheel_id):
+                self.monitor.wheel_odometer(item.t, item.speed_mps)  # every sample (the EKF uses 2 Hz of them)
             item = self._arrive(item)
             if item is None:
                 continue

@@ -76,6 +76,50 @@ class _Rate:
 
 
 @dataclass
+class _Odometer:
+    """The signed distance the applied wheel speeds integrate (trapezoids; an interval over 1 s is a gap and
+    adds nothing), and the wheel's white noise at low speed from the data: ``1.4826 x`` the median absolute
+    second difference of consecutive samples (a steady acceleration cancels in it) over ``sqrt(6)``, from the
+    last 200 triples all below ``slow_mps`` (the speeds the frozen-GNSS check needs it at; in driving, the
+    dynamics would dominate it); the distance's noise over ``n`` samples is that times the median interval
+    times ``sqrt(n)``. Unknown (infinite) before 10 such triples."""
+
+    distance_m: float = 0.0
+    n: int = 0
+    last_t: float = -math.inf
+    last_v: float = math.nan
+    prev_v: float = math.nan
+    d2: deque = field(default_factory=lambda: deque(maxlen=200))
+    dts: deque = field(default_factory=lambda: deque(maxlen=200))
+
+    def add(self, t: float, speed_mps: float, slow_mps: float) -> None:
+        if not (math.isfinite(speed_mps) and t > self.last_t):
+            return
+        dt = t - self.last_t
+        if dt <= 1.0:
+            self.distance_m += 0.5 * (speed_mps + self.last_v) * dt
+            self.n += 1
+            self.dts.append(dt)
+            if math.isfinite(self.prev_v) and max(abs(speed_mps), abs(self.last_v), abs(self.prev_v)) < slow_mps:
+                self.d2.append(abs(speed_mps - 2.0 * self.last_v + self.prev_v))
+            self.prev_v = self.last_v
+        else:
+            self.prev_v = math.nan
+        self.last_t, self.last_v = t, float(speed_mps)
+
+    def at(self, t: float) -> float:
+        """The distance at ``t`` (after the last sample: carried on at its speed) [m]."""
+        return self.distance_m + self.last_v * max(t - self.last_t, 0.0)
+
+    def noise_m(self, n: int) -> float:
+        """The 1-sigma of a distance over ``n`` samples from the wheel's white noise [m]."""
+        if len(self.d2) < 10:
+            return math.inf
+        sigma = 1.4826 * float(np.median(self.d2)) / math.sqrt(6.0)
+        return sigma * float(np.median(self.dts)) * math.sqrt(max(n, 1))
+
+
+@dataclass
 class _Track:
     """One sensor's explicit state, its recent update verdicts and NIS, and its checks' counters."""
 
@@ -85,6 +129,7 @@ class _Track:
     bad_since: float = math.nan  # the first of the current run of failing samples (frozen, stuck, inconsistent)
     good_since: float = math.nan  # the first of the current run of consistent samples while excluded
     last_value: tuple | None = None  # the last sample's value (GNSS position)
+    odo_at: tuple | None = None  # the odometer (distance, samples) when that value was first reported
     clip: dict = field(default_factory=dict)  # (axis) -> (value, repeats) (IMU clipping)
     saturated_t: float = -math.inf  # last saturated sample [s]
     saturated_why: str = ""
@@ -108,6 +153,7 @@ class HealthMonitor:
         self.gnss_speed: tuple[float, float] = (-math.inf, math.nan)  # (t, speed) of the last fix reporting one
         self.imus = None  # the pre-processor's IMU set (session.imus.ImuSet): its units' states and mode
         self.drift_note = ""  # the expected drift of the aiding left when GNSS is lost (set by the session)
+        self.odo = _Odometer()  # the applied wheel speeds integrated: the frozen-GNSS check's moving evidence
 
     # ------------------------------------------------------------------------------------- per sensor
     def _track(self, name: str) -> _Track:
@@ -190,29 +236,51 @@ class HealthMonitor:
             return estimate_mps
         return math.nan  # no independent reference: the wheel is not checked
 
+    def wheel_odometer(self, t: float, speed_mps: float) -> None:
+        """A wheel speed as it arrives (every sample, while the wheel is not EXCLUDED): the odometer of the
+        frozen-GNSS check."""
+        self.odo.add(t, speed_mps, self.cfg.moving_speed_mps)
+
+    def wheel_moved_m(self, t: float, since: tuple | None) -> tuple[float, float]:
+        """(|distance| the odometer moved since ``since`` (distance, samples), the threshold it must pass to
+        show motion: ``health.gnss_hold_distance_m`` or ``health.gnss_hold_sigmas`` of its noise, the larger);
+        (NaN, NaN) when the wheel is not current (no sample in the last second)."""
+        o = self.odo
+        if since is None or not t - o.last_t <= 1.0:
+            return math.nan, math.nan
+        n = o.n - since[1]
+        return abs(o.at(t) - since[0]), max(self.cfg.gnss_hold_distance_m, self.cfg.gnss_hold_sigmas * o.noise_m(n))
+
     def check_gnss(self, t: float, ne: tuple[float, float], speed_mps: float, moving_mps: float) -> str:
         """A fix arrived (position north/east [m], its reported speed, NaN when none; ``moving_mps``: the
         estimate's or the wheel's speed). Returns ``""`` to apply it, else why it must not be: a position
         repeated while moving is never applied, and after ``health.gnss_frozen_s`` the GNSS is EXCLUDED;
-        the first different position re-admits it."""
+        the first different position re-admits it. Moving: ``moving_mps`` above ``health.moving_speed_mps``,
+        or the wheel odometer moved more than its threshold (:meth:`wheel_moved_m`) since the position was
+        first reported (a receiver's static hold repeats its position at a standstill, not after the wheels
+        have turned that far)."""
         c, name = self.cfg, self.gnss_id
         tr = self._track(name)
         same = tr.last_value is not None and abs(ne[0] - tr.last_value[0]) < 1e-4 and abs(ne[1] - tr.last_value[1]) < 1e-4
         tr.last_value = ne
         if not same:
+            tr.odo_at = (self.odo.at(t), self.odo.n) if t - self.odo.last_t <= 1.0 else None
             if math.isfinite(speed_mps):
                 self.gnss_speed = (t, float(speed_mps))
             tr.bad_since = math.nan
             if tr.status.state == SensorState.EXCLUDED and tr.status.reason.startswith("position frozen"):
                 self.set_sensor(name, SensorState.OK, "position changes again", t)
             return ""
-        if not moving_mps > c.moving_speed_mps:
+        moved, limit = self.wheel_moved_m(t, tr.odo_at)
+        if not (moving_mps > c.moving_speed_mps or moved > limit):
             return ""  # a standstill can repeat a position
         if not math.isfinite(tr.bad_since):
             tr.bad_since = t
         held = t - tr.bad_since
         if held >= c.gnss_frozen_s and tr.status.state != SensorState.EXCLUDED:
-            self.set_sensor(name, SensorState.EXCLUDED, f"position frozen {held:.2g} s while moving {moving_mps:.3g} m/s", t)
+            why = (f"while moving {moving_mps:.3g} m/s" if moving_mps > c.moving_speed_mps else
+                   f"after the wheel moved {moved:.2g} m")
+            self.set_sensor(name, SensorState.EXCLUDED, f"position frozen {held:.2g} s {why}", t)
         return "frozen"
 
     def check_wheel(self, name: str, t: float, speed_mps: float, ref_mps: float) -> str:
