@@ -451,6 +451,10 @@ class HealthConfig(_Model):
     gnss_hold_sigmas: float = Field(5.0, gt=0, description="... and more than this many 1-sigma of that distance's "
                                     "noise (the wheel's white noise from the data, integrated) [-]")
     wheel_stuck_mps: float = Field(0.05, ge=0, description="a wheel speed at most this counts as zero [m/s]")
+    wheel_stuck_gnss_mps: float = Field(0.5, gt=0, description="... or while the GNSS's own reported speed "
+                                        "(Doppler, within 1 s) is above this: 10 x a Doppler speed's noise "
+                                        "(about 0.05 m/s), so a wheel stuck at a stop is seen as the car pulls "
+                                        "away [m/s]")
     wheel_inconsistent_mps: float = Field(1.5, gt=0, description="a wheel speed differing from the reference speed by "
                                           "more than this (and 20 % of it) is inconsistent [m/s]")
     wheel_exclude_s: float = Field(1.0, gt=0, description="EXCLUDE the wheel speed after being stuck at zero or "

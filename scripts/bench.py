@@ -1872,6 +1872,8 @@ def faults() -> None:
             continue
         if name == "no wheel" and only and not any(o in "wheel_stuck" for o in only):
             continue  # the wheel-stuck row's reference only
+        if name == "clean" and os.environ.get("FAULTS_NO_CLEAN"):
+            continue  # FAULTS_NO_CLEAN=1: e.g. the wheel-stuck row alone (its reference is the run without wheel)
         ds, _ = simulate(load_scenario("urban-loop", {"duration_s": dur, "faults": faults}), 3)
         gt = ds.recording.ground_truth
         for est in estimators:

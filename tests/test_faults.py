@@ -136,6 +136,28 @@ def test_gnss_freeze_from_a_standstill_refuses_the_repeats_once_the_car_moves():
     assert t_ex - t_01 <= 3.0, (t_ex, t_01)
 
 
+def test_wheel_stuck_at_a_stop_is_excluded_as_the_gnss_speed_rises_above_half_a_metre_per_second():
+    """A wheel speed stuck at zero through a stop: applied at rest (the GNSS's Doppler speed is its noise,
+    0.05 m/s), refused once the Doppler speed exceeds ``health.wheel_stuck_gnss_mps`` (0.5 m/s: the car at
+    1 m/s^2 pulls away, far below ``health.moving_speed_mps``) and EXCLUDED ``health.wheel_exclude_s`` later."""
+    cfg = Config().health
+    rng = np.random.default_rng(1)
+    mon = HealthMonitor(cfg, True, ("wheel0",))
+    refused, t_go = [], 10.0
+    for k in range(1, int(13.0 / 0.02)):
+        t = 0.02 * k
+        v = max(t - t_go, 0.0)
+        if k % 5 == 0:  # 10 Hz fixes, their Doppler speed, a changing position
+            mon.gnss_verdict(t, True)
+            mon.check_gnss(t, (v * v / 2 + 0.3 * rng.standard_normal(), 0.0), abs(v + 0.05 * rng.standard_normal()), v)
+        if mon.check_wheel("wheel0", t, 0.0, mon.reference_speed(t, v)):
+            refused.append(t)
+    assert refused and t_go + 0.35 <= refused[0] <= t_go + 0.75, refused[:1]  # 0.5 m/s +- 3 x its noise, + 0.1 s
+    ex = [t for t, name, state, _ in mon.event_log if name == "wheel0" and state == SensorState.EXCLUDED]
+    assert len(ex) == 1 and abs(ex[0] - refused[0] - cfg.wheel_exclude_s) <= 0.03, (ex, refused[0])
+    assert "stuck at 0" in mon.sensor_status("wheel0").reason
+
+
 def test_wheel_stuck_at_zero_is_excluded_within_2_s():
     _, nowheel = _drive("no wheel", [], Ablation(no_wheel=True))
     ds, runs = _drive("stuck", [{"kind": "wheel_stuck", "t0_s": T0, "t1_s": T0 + 20}])

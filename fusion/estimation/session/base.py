@@ -239,7 +239,8 @@ class SessionBase:
             moving = self._speed_mps()
             if math.isfinite(self._wheel_mps) and not m.excluded(su.wheel_id):
                 moving = max(moving, abs(self._wheel_mps)) if math.isfinite(moving) else abs(self._wheel_mps)
-            why = m.check_gnss(item.t, (float(item.ned[0]), float(item.ned[1])), item.speed_mps, moving)
+            why = m.check_gnss(item.t, (float(item.ned[0]), float(item.ned[1])), item.speed_mps, moving,
+                               not item.course_is_chord)
             if why or m.excluded(su.gnss_id):
                 self.updates.append(UpdateRecord(item.t, "gnss", (), math.nan, 2, False, why or "excluded"))
                 m.gnss_verdict(item.t, False)

@@ -151,6 +151,7 @@ class HealthMonitor:
         self.event_log: list[tuple[float, str, SensorState, str]] = []  # every change of state: (t, name, state, why)
         self.warnings: dict[str, str] = {}  # observability warnings by topic
         self.gnss_speed: tuple[float, float] = (-math.inf, math.nan)  # (t, speed) of the last fix reporting one
+        self.gnss_doppler: tuple[float, float] = (-math.inf, math.nan)  # ... the receiver's own (not a chord)
         self.imus = None  # the pre-processor's IMU set (session.imus.ImuSet): its units' states and mode
         self.drift_note = ""  # the expected drift of the aiding left when GNSS is lost (set by the session)
         self.odo = _Odometer()  # the applied wheel speeds integrated: the frozen-GNSS check's moving evidence
@@ -229,8 +230,8 @@ class HealthMonitor:
     def reference_speed(self, t: float, estimate_mps: float) -> float:
         """The speed the checks compare against: the GNSS's reported speed when current (within 1 s and the
         GNSS not excluded), else the estimate's while a fix was accepted in the last 2 s, else NaN [m/s]."""
-        tg, vg = self.gnss_speed
-        if t - tg <= 1.0 and math.isfinite(vg) and not self.excluded(self.gnss_id):
+        vg = self.gnss_speed_now(t)
+        if math.isfinite(vg):
             return vg
         if t - self.last_gnss_ok <= 2.0:  # the estimate's speed only while GNSS holds it
             return estimate_mps
@@ -251,9 +252,11 @@ class HealthMonitor:
         n = o.n - since[1]
         return abs(o.at(t) - since[0]), max(self.cfg.gnss_hold_distance_m, self.cfg.gnss_hold_sigmas * o.noise_m(n))
 
-    def check_gnss(self, t: float, ne: tuple[float, float], speed_mps: float, moving_mps: float) -> str:
+    def check_gnss(self, t: float, ne: tuple[float, float], speed_mps: float, moving_mps: float,
+                   measured_speed: bool = True) -> str:
         """A fix arrived (position north/east [m], its reported speed, NaN when none; ``moving_mps``: the
-        estimate's or the wheel's speed). Returns ``""`` to apply it, else why it must not be: a position
+        estimate's or the wheel's speed; ``measured_speed``: the speed is the receiver's, not a chord between
+        fixes). Returns ``""`` to apply it, else why it must not be: a position
         repeated while moving is never applied, and after ``health.gnss_frozen_s`` the GNSS is EXCLUDED;
         the first different position re-admits it. Moving: ``moving_mps`` above ``health.moving_speed_mps``,
         or the wheel odometer moved more than its threshold (:meth:`wheel_moved_m`) since the position was
@@ -267,6 +270,8 @@ class HealthMonitor:
             tr.odo_at = (self.odo.at(t), self.odo.n) if t - self.odo.last_t <= 1.0 else None
             if math.isfinite(speed_mps):
                 self.gnss_speed = (t, float(speed_mps))
+                if measured_speed:
+                    self.gnss_doppler = (t, float(speed_mps))
             tr.bad_since = math.nan
             if tr.status.state == SensorState.EXCLUDED and tr.status.reason.startswith("position frozen"):
                 self.set_sensor(name, SensorState.OK, "position changes again", t)
@@ -283,15 +288,25 @@ class HealthMonitor:
             self.set_sensor(name, SensorState.EXCLUDED, f"position frozen {held:.2g} s {why}", t)
         return "frozen"
 
+    def gnss_speed_now(self, t: float, measured: bool = False) -> float:
+        """The GNSS's reported speed when current (within 1 s, the GNSS not excluded), else NaN [m/s];
+        ``measured``: the receiver's own speed only (not a chord between fixes)."""
+        tg, vg = self.gnss_doppler if measured else self.gnss_speed
+        return vg if t - tg <= 1.0 and math.isfinite(vg) and not self.excluded(self.gnss_id) else math.nan
+
     def check_wheel(self, name: str, t: float, speed_mps: float, ref_mps: float) -> str:
         """A wheel speed arrived; ``ref_mps``: :meth:`reference_speed`. Returns ``""`` to apply it, else why
         not: stuck at zero or inconsistent with the reference while moving; EXCLUDED after
-        ``health.wheel_exclude_s`` of that, re-admitted after ``health.readmit_s`` consistent."""
+        ``health.wheel_exclude_s`` of that, re-admitted after ``health.readmit_s`` consistent. Stuck: at most
+        ``health.wheel_stuck_mps`` while the reference is above ``health.moving_speed_mps``, or while the
+        GNSS's own reported speed is above ``health.wheel_stuck_gnss_mps`` (a measured speed: a car pulling
+        away from a stop is seen well below 2 m/s)."""
         c = self.cfg
         tr = self._track(name)
         if not math.isfinite(ref_mps):
             return "excluded" if tr.status.state == SensorState.EXCLUDED else ""
-        stuck = abs(speed_mps) <= c.wheel_stuck_mps and ref_mps > c.moving_speed_mps
+        gnss_v = self.gnss_speed_now(t, measured=True)
+        stuck = abs(speed_mps) <= c.wheel_stuck_mps and (ref_mps > c.moving_speed_mps or gnss_v > c.wheel_stuck_gnss_mps)
         off = abs(abs(speed_mps) - ref_mps) > max(c.wheel_inconsistent_mps, 0.2 * ref_mps)
         if stuck or off:
             tr.good_since = math.nan
