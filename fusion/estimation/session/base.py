@@ -186,6 +186,8 @@ class SessionBase:
             self.monitor.set_sensor(sid, state, why, t)
             self._imu_events += 1
         for item in items:
+            if isinstance(item, WheelReady) and not self.monitor.excluded(self.setup.wheel_id):
+                self.monitor.wheel_odometer(item.t, item.speed_mps)  # every sample (the EKF uses 2 Hz of them)
             item = self._arrive(item)
             if item is None:
                 continue
@@ -238,7 +240,8 @@ class SessionBase:
             moving = self._speed_mps()
             if math.isfinite(self._wheel_mps) and not m.excluded(su.wheel_id):
                 moving = max(moving, abs(self._wheel_mps)) if math.isfinite(moving) else abs(self._wheel_mps)
-            why = m.check_gnss(item.t, (float(item.ned[0]), float(item.ned[1])), item.speed_mps, moving)
+            why = m.check_gnss(item.t, (float(item.ned[0]), float(item.ned[1])), item.speed_mps, moving,
+                               not item.course_is_chord)
             if why or m.excluded(su.gnss_id):
                 self.updates.append(UpdateRecord(item.t, "gnss", (), math.nan, 2, False, why or "excluded"))
                 m.gnss_verdict(item.t, False)
