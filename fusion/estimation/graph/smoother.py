@@ -882,8 +882,15 @@ class GraphSmoother:
 
     # ----------------------------------------------------------------------------------- results
     def smoothed(self) -> dict[int, Estimate]:
-        """Final estimate of every keyframe (fixed-lag: the window's, else the last before it left)."""
-        est = self.solver.calculateBestEstimate() if self.mode == "isam2" else self.solver.calculateEstimate()
+        """Final estimate of every keyframe (fixed-lag: the window's, else the last before it left). When the
+        solver cannot give it (a smoother stopped by repeated numerical failures), each keyframe's estimate as
+        it was added, with a note."""
+        try:
+            est = self.solver.calculateBestEstimate() if self.mode == "isam2" else self.solver.calculateEstimate()
+        except RuntimeError as exc:  # gtsam: IndeterminantLinearSystemException and friends
+            self.stats.notes.append("the final smoothing failed (" + _key_names(" ".join(str(exc).split())[:160])
+                                    + "): the smoothed trajectory is each keyframe's filtered estimate")
+            return dict(sorted({**self.kf_est, **self.left_window}.items()))
         out = dict(self.left_window)
         for k, e in self.kf_est.items():
             if est.exists(X(k)):

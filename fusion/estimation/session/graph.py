@@ -271,7 +271,9 @@ class GraphSession(SessionBase):
             ests, covs, _ = self._with_before_start(ests, covs, notes)
             trajectories["smoothed"] = trajectory_of("batch", ests, False, covs)
         else:
+            n_notes = len(sm.stats.notes)
             smoothed = sm.smoothed()
+            notes += sm.stats.notes[n_notes:]  # (a failed final smoothing says so)
             ests = list(smoothed.values())
             covs = None
             if cfg.graph.smoothed_covariance:
