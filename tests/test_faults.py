@@ -199,6 +199,27 @@ def test_wheel_slip_and_a_gnss_clock_jump_stay_bounded():
             assert err <= e0[k] + 0.2 * vmax + 1.0, (e, k, err, e0[k])
 
 
+def test_a_wheel_clock_offset_of_0_1_s_stays_bounded():
+    """The wheel speed 0.1 s late for the whole drive (a CAN latency no check sees: the speed stays consistent
+    with the GNSS within its tolerance): no estimate's horizontal ATE above 2x the clean run's, none further
+    from the truth than the clean run's largest error plus 0.1 s at the largest acceleration over the drive
+    (the along-track error the offset makes) plus 1 m."""
+    ds0, clean = _drive("clean", [])
+    ds, runs = _drive("wheel clock", [{"kind": "clock_offset", "t0_s": 0, "t1_s": DUR, "sensor": "wheel0",
+                                       "clock_s": 0.1}])
+    gt = ds.recording.ground_truth
+    dv = np.diff(np.hypot(gt.ned_v_body[:, 0], gt.ned_v_body[:, 1])) / np.diff(gt.stamp_s)
+    amax = float(np.max(np.abs(dv)))
+    a0, a1 = _ate(clean), _ate(runs)
+    print("wheel clock offset 0.1 s, ATE:", {k: f"{a1[k]:.3f} ({a1[k] / a0[k]:.2f}x)" for k in a1})
+    for e, r in runs.items():
+        e0 = _max_err(clean[e], gt, T0)
+        for k, err in _max_err(r, gt, T0).items():
+            assert err <= e0[k] + 0.1 * amax + 1.0, (e, k, err, e0[k])
+    for k in a1:
+        assert a1[k] <= 2.0 * a0[k], (k, a1[k], a0[k])
+
+
 def test_vo_loss_leaves_no_frames_and_the_vo_gap_shows_in_the_health():
     """vo_loss: the simulated camera has no frame inside the fault (before and after it, the usual rate); the
     health monitor shows the VO SUSPECT with the gap for health.gap_hold_s after it."""
