@@ -88,8 +88,9 @@ def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, s
     """``Rv^T R^T v = [s * speed, 0, 0]`` (wheel speed + non-holonomic), or rows y, z only without a speed.
     ``Rv = vehicle_rotation(mount)``: the vehicle's axes in the body frame. With ``ks`` the speed scale ``s``
     is a variable (a 1-vector, linearised at ``scale``), else ``s = 1``; with ``km`` the mount is a variable
-    (its components ``free`` of (pitch, yaw), linearised at ``mount``; the others fixed), else fixed at ``mount``. The speed row and the two non-holonomic
-    rows are separate factors when either is a variable (their noise is diagonal: the same information).
+    (its components ``free`` of (pitch, yaw), linearised at ``mount``; the others fixed), else fixed at
+    ``mount``. The speed row and the two non-holonomic rows are separate factors when the mount is a variable
+    (a JacobianFactor takes at most three keys; their noise is diagonal: the same information).
 
     Linearised once, at the keyframe's predicted state (``LinearContainerFactor``, evaluated in C++): a
     Python ``CustomFactor`` here is re-evaluated by iSAM2 at every update and makes each update O(n).
@@ -123,10 +124,10 @@ def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, s
                                                                 noise), pt)
 
     lateral = [1, 2]
-    scale = (ks, np.array([[-speed], [0.0], [0.0]]), [s0]) if use_scale else None
+    speed_scale = (ks, np.array([[-speed], [0.0], [0.0]]), [s0]) if use_scale else None
     if km is None:
-        return [factor([0, 1, 2] if speed is not None else lateral, scale)]
-    out = [factor([0], scale)] if speed is not None else []
+        return [factor([0, 1, 2] if speed is not None else lateral, speed_scale)]
+    out = [factor([0], speed_scale)] if speed is not None else []
     eps = 1e-6  # d(Rv(a)^T vb)/da by central differences (two 3x3 products a column)
     Hm = np.column_stack([(vehicle_rotation(np.add(mount, d)).T @ vb - vehicle_rotation(np.subtract(mount, d)).T @ vb)
                           / (2 * eps) for d in np.eye(2)[list(free)] * eps])
