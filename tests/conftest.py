@@ -7,6 +7,13 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# Property tests run the same examples on every run (CI must not pass or fail by chance); set
+# FUSION_FUZZ_RANDOM=1 to draw new ones (`pytest --hypothesis-seed=N`), as an offline sweep does.
+settings.register_profile("fixed", derandomize=True, print_blob=True)
+settings.register_profile("random", derandomize=False, print_blob=True)
+settings.load_profile("random" if os.environ.get("FUSION_FUZZ_RANDOM") else "fixed")
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FUSION_SHARED_DATA", ROOT.parent / "shared" / "data"))

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
@@ -247,7 +247,12 @@ def short_drive():
     return ds
 
 
+# (the explicit examples are failures a sweep over random seeds found, conftest.py: a stiff wheel factor
+# diverged the wheel-speed scale to 4e153 and left NaN in the last keyframe; batch then raised from
+# calculateEstimate)
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@example(estimator="fixed-lag", gnss_sigma=0.125, wheel_sigma=1e-6, imu_scale=0.125, keep="all")
+@example(estimator="batch", gnss_sigma=0.125, wheel_sigma=1e-6, imu_scale=0.125, keep="all")
 @given(estimator=st.sampled_from(["ekf", "isam2", "fixed-lag", "batch"]),
        gnss_sigma=st.floats(1e-6, 1e12), wheel_sigma=st.floats(1e-6, 1e12), imu_scale=st.floats(1e-3, 1e3),
        keep=st.sampled_from(["all", "empty", "one", "two", "gap"]))

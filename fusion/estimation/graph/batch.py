@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 from gtsam.symbol_shorthand import V, X
 
 from fusion.config import Config
-from fusion.estimation.graph.smoother import Estimate, GraphSmoother, _estimate_in
+from fusion.estimation.graph.smoother import Estimate, GraphSmoother, _estimate_in, _finite
 
 # the value type of each key family of the graph (factors.S: the wheel-speed scale, a 1-vector; factors.M: the
 # vehicle's mount, a 2-vector)
@@ -33,18 +35,30 @@ def optimize_batch(smoother: GraphSmoother, cfg: Config) -> tuple[list[Estimate]
     covariances (``graph.smoothed_covariance``) and notes. A failure of LM returns the iSAM2 estimate, a
     failure of the marginals no covariances; both say why."""
     notes = []
-    values = merge_values(smoother.full_values, smoother.solver.calculateEstimate())
+    try:
+        values = merge_values(smoother.full_values, smoother.solver.calculateEstimate())
+    except RuntimeError as exc:  # a solver stopped by numerical failures: LM starts from the values as added
+        notes.append(f"the iSAM2 estimate failed ({' '.join(str(exc).split())[:160]}); LM starts from the "
+                     "keyframes' initial values")
+        values = smoother.full_values
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.graph.batch_max_iterations)
     try:
         optimizer = gtsam.LevenbergMarquardtOptimizer(smoother.full_graph, values, params)
         result = optimizer.optimize()
+        if not math.isfinite(smoother.full_graph.error(result)):
+            raise RuntimeError("non-finite LM result")
         notes.append(f"{optimizer.iterations()} LM iterations, error {smoother.full_graph.error(values):.1f}"
                      f" -> {smoother.full_graph.error(result):.1f}")
     except RuntimeError as exc:
-        notes.append(f"LM failed ({' '.join(str(exc).split())[:160]}); the iSAM2 estimate is returned")
+        notes.append(f"LM failed ({' '.join(str(exc).split())[:160]}); its starting estimate is returned")
         result = values
     ests = [_estimate_in(result, k, smoother.kf_t[k]) for k in sorted(smoother.kf_est) if result.exists(X(k))]
+    bad = [i for i, e in enumerate(ests) if not _finite(e)]
+    for i in bad:  # (a diverged solve): the keyframe's filtered estimate
+        ests[i] = smoother.kf_est[ests[i].key]
+    if bad:
+        notes.append(f"non-finite values at {len(bad)} keyframe(s): their estimate is the filtered one")
     covs = None
     if cfg.graph.smoothed_covariance:
         try:

@@ -28,6 +28,12 @@ def _estimate_in(values: gtsam.Values, k: int, t: float) -> "Estimate":
     return Estimate(t, k, values.atPose3(X(k)), np.asarray(values.atVector(V(k))), values.atConstantBias(B(k)))
 
 
+def _finite(e: "Estimate") -> bool:
+    """Every number of the estimate's pose, velocity and bias is finite (a diverged solve gives NaN/inf)."""
+    return bool(np.all(np.isfinite(e.pose.matrix())) and np.all(np.isfinite(e.velocity))
+                and np.all(np.isfinite(e.bias.vector())))
+
+
 @dataclass
 class _Chain:
     """A calibration state estimated as a random walk over the keyframes (:meth:`Smoother._chain_var`)."""
@@ -36,8 +42,13 @@ class _Chain:
     est: np.ndarray  # the newest estimate (the prior's mean at the chain's start)
     sigma: np.ndarray  # the prior's 1-sigma of each component at the chain's start
     walk: float  # random walk [unit/sqrt(s)]
+    lo: np.ndarray  # the plausible range of each component: an estimate outside it is a diverged solve
+    hi: np.ndarray
     k: int | None = None  # keyframe of the newest variable in the solver
     t: float = -np.inf
+
+    def plausible(self, v: np.ndarray) -> bool:
+        return bool(np.all(np.isfinite(v)) and np.all(v >= self.lo) and np.all(v <= self.hi))
 
 
 @dataclass
@@ -125,12 +136,15 @@ class GraphSmoother:
         nh = self.sc.nonholonomic
         # slowly varying calibration states, one variable per keyframe tied by a random walk: the wheel-speed
         # scale and the vehicle's mount (pitch, yaw) in the body frame
-        self.scale = _Chain(S, np.array([1.0]), np.array([self.sc.wheel.scale_sigma]), self.sc.wheel.scale_random_walk)
+        # (the plausible ranges: a wheel-speed scale of 1/4 to 4; the mount within 60 deg of the configured one)
+        self.scale = _Chain(S, np.array([1.0]), np.array([self.sc.wheel.scale_sigma]), self.sc.wheel.scale_random_walk,
+                            np.array([0.25]), np.array([4.0]))
         self.mount0 = np.radians([nh.mount_pitch_deg, nh.mount_yaw_deg])  # (pitch, yaw) as configured
         mount_sigma = np.radians([nh.mount_sigma_deg, nh.mount_yaw_sigma_deg])
         self.mount_free = tuple(int(i) for i in np.flatnonzero(mount_sigma > 0))  # the estimated components
-        self.mount = _Chain(M, self.mount0[list(self.mount_free)], mount_sigma[list(self.mount_free)],
-                            np.radians(nh.mount_random_walk_deg))
+        m0 = self.mount0[list(self.mount_free)]
+        self.mount = _Chain(M, m0, mount_sigma[list(self.mount_free)], np.radians(nh.mount_random_walk_deg),
+                            m0 - np.pi / 3, m0 + np.pi / 3)
         self._make_solver()
         # keyframe bookkeeping
         self.kf_t: list[float] = []
@@ -279,6 +293,8 @@ class GraphSmoother:
         """Keyframe k's smoothed estimate as it leaves the window (and its marginal, see above)."""
         e = Estimate(self.kf_t[k], k, self._estimate("X", k), np.asarray(self._estimate("V", k)),
                      self._estimate("B", k))
+        if not _finite(e):  # a diverged window: the keyframe's filtered estimate stands
+            return self.kf_est[k]
         if self.gc.smoothed_covariance and self.mode == "fixed-lag" \
                 and self.kf_t[k] - self._cov_t >= self.gc.fixed_lag_covariance_interval_s:  # (online: none)
             try:
@@ -306,11 +322,16 @@ class GraphSmoother:
         try:
             self._solve()
             est = Estimate(t, k, self._estimate("X", k), np.asarray(self._estimate("V", k)), self._estimate("B", k))
-            if not (np.all(np.isfinite(est.pose.translation())) and np.all(np.isfinite(est.velocity))):
+            if not _finite(est):
                 raise RuntimeError("non-finite estimate")
-            for chain in (self.scale, self.mount):
-                if chain.k is not None:
-                    chain.est = np.asarray(self.solver.calculateEstimateVector(chain.key(chain.k)), float)
+            chains = [(c, np.asarray(self.solver.calculateEstimateVector(c.key(c.k)), float))
+                      for c in (self.scale, self.mount) if c.k is not None]
+            for chain, v in chains:
+                if not chain.plausible(v):
+                    raise RuntimeError(f"implausible estimate {np.round(v, 4).tolist()} of "
+                                       f"{gtsam.DefaultKeyFormatter(chain.key(chain.k))}")
+            for chain, v in chains:
+                chain.est = v
             if self.gc.filtered_covariance:
                 est.cov_pose, est.cov_vel, est.cov_pose_vel = self._joint_covariance(k)
         except RuntimeError as exc:  # gtsam: IndeterminantLinearSystemException and friends
@@ -892,9 +913,15 @@ class GraphSmoother:
                                     + "): the smoothed trajectory is each keyframe's filtered estimate")
             return dict(sorted({**self.kf_est, **self.left_window}.items()))
         out = dict(self.left_window)
+        bad = 0
         for k, e in self.kf_est.items():
             if est.exists(X(k)):
-                out[k] = _estimate_in(est, k, e.t)
+                s = _estimate_in(est, k, e.t)
+                out[k] = s if _finite(s) else e
+                bad += not _finite(s)
+        if bad:
+            self.stats.notes.append(f"the final smoothing gave non-finite values at {bad} keyframe(s): their "
+                                    "smoothed estimate is the filtered one")
         return dict(sorted(out.items()))
 
     def _joint_covariance(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -97,7 +97,8 @@ class GraphSession(SessionBase):
         y, cov, cov_v, dt = inn
         sig = float(item.sigma_h)
         var = np.array([cov[0, 0], cov[1, 1]]) + sig ** 2 + (np.array([cov_v[1, 1], cov_v[0, 0]]) + 1.0) * dt * dt
-        nis = float(y[0] ** 2 / var[0] + y[1] ** 2 / var[1])
+        with np.errstate(over="ignore", invalid="ignore"):  # (a diverged state: inf, which the gate refuses)
+            nis = float(y[0] ** 2 / var[0] + y[1] ** 2 / var[1])
         ro = self.reopen
         ok = nis <= self._gate
         if not ok and ro.locked_out() and ro.decide(item.t, float(y[0]), float(y[1]), sig, float(cov[0, 0]),
