@@ -1,7 +1,8 @@
 """The main job on embedded data: accuracy comparison reports.
 
-1. KITTI 00 (real IMU + GPS from the gtsam wheel, ground truth in data/): converted, validated, then every
-   estimator compared with 1 GNSS fix in 10 kept, so that they differ.
+1. KITTI 00 (real IMU + GPS from the gtsam wheel, ground truth in data/): converted, validated, its noise
+   estimated from the data (`fusion tune`), then every estimator compared with 1 GNSS fix in 10 kept, so that
+   they differ.
 2. A simulated urban drive with rendered camera images (urban-loop + data/scenarios/demo-drive.yaml): the whole chain,
    images -> monocular VO -> fusion, compared against exact ground truth, with a GNSS outage.
 
@@ -52,8 +53,16 @@ def main(argv: list[str]) -> int:
     run("convert", "kitti-gtsam", "default", str(kitti), "--ground-truth", str(ROOT / "data" / "kitti00_groundtruth"),
         "--force")
     run("validate", str(kitti))
-    # the default config: the dataset's metadata IMU noise, the NMEA default GNSS sigma (nothing tuned on the truth)
-    run("compare", str(kitti), "--gnss-decimate", "10",
+    # The dataset's metadata IMU noise is ~60x too small for this IMU (the default config alone: EKF 4.7 m, the
+    # graph 19 m; docs/accuracy.md), so the full demo first has `fusion tune` find the noise from the data
+    # alone (the graph's likelihood of its own GNSS predictions over the first 120 s; the ground truth is not
+    # read: docs/tuning.md) and compares on the tuned config. The reduced demo keeps the default config.
+    tuned = []
+    if not a.quick:
+        run("tune", str(kitti), "--out", str(out / "kitti00-tuned.yaml"), "--gnss-decimate", "10",
+            "--imu-noise", "graph", "--graph-span", "120", "--force")
+        tuned = ["--config", str(out / "kitti00-tuned.yaml")]
+    run("compare", str(kitti), "--gnss-decimate", "10", *tuned,
         "--estimators", kitti_estimators, "--out", str(out / "kitti00-compare"), "--rerun", str(out / "kitti00.rrd"),
         "--force")
 
@@ -64,7 +73,8 @@ def main(argv: list[str]) -> int:
     run("compare", str(sim), "--vo", str(out / "sim-drive-vo"), "--estimators", estimators,
         "--out", str(out / "sim-drive-compare"), "--rerun", str(out / "sim-drive.rrd"), "--force")
 
-    table("KITTI 00, 1 GNSS fix in 10, SE(3)-aligned against the ground truth:", out / "kitti00-compare" / "metrics.json")
+    table("KITTI 00, 1 GNSS fix in 10, " + ("the default config" if a.quick else "noise from `fusion tune`")
+          + ", SE(3)-aligned against the ground truth:", out / "kitti00-compare" / "metrics.json")
     table("Simulated drive with camera (VO in the fusion), 15 s GNSS outage:", out / "sim-drive-compare" / "metrics.json")
     print(f"\nreports:\n  {out / 'kitti00-compare' / 'report.html'}\n  {out / 'sim-drive-compare' / 'report.html'}")
     print(f"Rerun recordings: {out / 'kitti00.rrd'}, {out / 'sim-drive.rrd'} (open with `rerun FILE.rrd`)")
