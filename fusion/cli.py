@@ -900,6 +900,8 @@ def evaluate(
     align: Annotated[Align, typer.Option(help="none, se3, posyaw (translation + yaw) or sim3")] = Align.SE3,
     max_gap: Annotated[Optional[float], typer.Option(help="largest reference gap to interpolate over [s]")] = None,
     rpe_delta: Annotated[float, typer.Option(help="RPE segment length [m]")] = 100.0,
+    window: Annotated[float, typer.Option(help="also print the ATE per window of this many seconds from the "
+                                          "estimate's first pose, under the one alignment (0: no table) [s]")] = 0.0,
     free_frame: Annotated[bool, typer.Option(
         "--free-frame", help="the estimate's world frame is not level (e.g. a VO trajectory, in its first camera's "
         "frame): fit the full rotation even on a straight path, as evo does")] = False,
@@ -919,11 +921,13 @@ def evaluate(
         raise ConfigError(f"--rpe-delta {rpe_delta:g}: must be a positive length [m]")
     if max_gap is not None and not (math.isfinite(max_gap) and max_gap > 0):
         raise ConfigError(f"--max-gap {max_gap:g}: must be a positive time [s]")
+    if not (math.isfinite(window) and window >= 0):
+        raise ConfigError(f"--window {window:g}: must be 0 (none) or a positive time [s]")
     te, pe, qe = read_tum(estimate)
     tr, pr, qr = read_tum(reference)
     try:
         m = run_metrics(te, pe, qe, tr, pr, qr, align=align, max_gap_s=max_gap, rpe_delta_m=rpe_delta,
-                        level=not free_frame)
+                        level=not free_frame, window_s=window or 60.0)
     except ValueError as exc:
         raise EstimatorError(f"{estimate} vs {reference}: {exc}") from None
     a = m["ate"]
@@ -936,6 +940,13 @@ def evaluate(
     typer.echo(f"RPE  per {r['delta']:g} {r['unit']}: translation rmse {r['translation']['rmse']:.4f} m, "
                f"rotation rmse {r['rotation_deg']['rmse']:.3f} deg ({r['n']} pairs)")
     typer.echo(f"KITTI drift: t_rel {m['t_rel_percent']:.3f} %, r_rel {m['r_rel_deg_per_100m']:.4f} deg/100 m")
+    if window:
+        t_first = float(te[0]) if len(te) else 0.0
+        typer.echo(f"ATE per {window:g} s (s from the estimate's first pose; the whole trajectory's alignment):")
+        typer.echo("   from     to      n    3-D rmse  horizontal  vertical [m]")
+        for w in m["ate_windows"]:
+            typer.echo(f"  {w['t0_s'] - t_first:5.0f}  {w['t1_s'] - t_first:5.0f}  {w['n']:5d}  {w['rmse']:10.3f}  "
+                       f"{w['horizontal']:10.3f}  {w['vertical']:8.3f}")
     if json_out is not None:
         from fusion.tools.outputs import write_json
 

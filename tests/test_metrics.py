@@ -90,3 +90,20 @@ def test_a_tilted_frame_on_a_straight_path_needs_level_false():
     assert free["ate"]["rmse"] < 0.012
     assert free["ate"]["rmse"] == pytest.approx(evo_ape(t, p, q, pe, qe)[0]["rmse"], abs=1e-9)
     assert free["rotation_from_start_deg"]["max"] < 1e-4 and level["rotation_from_start_deg"]["max"] < 1e-4
+
+
+def test_ate_per_window_splits_the_error_under_the_one_alignment():
+    """An error confined to one 10 s window shows there only, split into horizontal and vertical; the windows'
+    mean squares, weighted by their counts, give the whole trajectory's ATE."""
+    t, p, q = _traj()  # 40 s at 10 Hz
+    pe = p.copy()
+    bad = (t >= 10.0) & (t < 20.0)
+    pe[bad] += np.array([0.3, 0.4, 1.2])
+    out = M.evaluate(t, pe, q, t, p, q, align="none", window_s=10.0)
+    w = out["ate_windows"]
+    assert [x["n"] for x in w] == [100] * 4 and w[1]["t0_s"] == pytest.approx(10.0)
+    assert w[1]["rmse"] == pytest.approx(1.3) and w[1]["horizontal"] == pytest.approx(0.5)
+    assert w[1]["vertical"] == pytest.approx(1.2)
+    assert max(w[k]["rmse"] for k in (0, 2, 3)) < 1e-12
+    total = np.sqrt(sum(x["n"] * x["rmse"] ** 2 for x in w) / sum(x["n"] for x in w))
+    assert total == pytest.approx(out["ate"]["rmse"])

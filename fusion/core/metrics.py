@@ -82,6 +82,28 @@ def ate(a: Associated, S: Similarity) -> dict:
             "vertical": _stats(np.abs(d[:, 2])), "rotation_deg": _stats(ang), "n": int(len(d))}
 
 
+def ate_windows(a: Associated, S: Similarity, window_s: float, t0: float | None = None) -> list[dict]:
+    """The ATE of :func:`ate` per window of ``window_s`` seconds from ``t0`` (default: the first associated
+    time), under the one alignment of the whole trajectory: where along the drive the error is. Each window:
+    ``t0_s``, ``t1_s`` (the trajectory's times), ``n``, and the 3-D, horizontal and vertical RMSE [m]."""
+    if not (window_s > 0) or not len(a.t):
+        return []
+    d = a.ref_p - S.apply(a.est_p)
+    start = float(a.t[0]) if t0 is None else float(t0)
+    k = np.floor((a.t - start) / window_s).astype(int)
+
+    def rms(x: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(x**2)))
+
+    out = []
+    for w in np.unique(k[k >= 0]):
+        e = d[k == w]
+        out.append({"t0_s": start + w * window_s, "t1_s": start + (w + 1) * window_s, "n": int(len(e)),
+                    "rmse": rms(np.linalg.norm(e, axis=1)), "horizontal": rms(np.linalg.norm(e[:, :2], axis=1)),
+                    "vertical": rms(e[:, 2])})
+    return out
+
+
 def rotation_from_start(a: Associated) -> dict:
     """Orientation error relative to the first pose (``(R_ref0^T R_refk)^T R_est0^T R_estk``) [deg]: free of any
     alignment, so meaningful also where the alignment's rotation is loosely determined (a straight path)."""
@@ -165,10 +187,12 @@ def kitti_drift(a: Associated, S: Similarity, lengths=(100, 200, 300, 400, 500, 
 
 
 def evaluate(t_est, p_est, q_est, t_ref, p_ref, q_ref, *, align: Align | str = Align.SE3, max_gap_s: float | None = None,
-             rpe_delta_m: float = 100.0, rpe_delta_s: float = 1.0, level: bool = True) -> dict:
+             rpe_delta_m: float = 100.0, rpe_delta_s: float = 1.0, level: bool = True,
+             window_s: float = 60.0) -> dict:
     """The metrics dictionary written to ``metrics.json`` (metres, degrees). ``max_gap_s`` defaults to 1.5
     reference intervals (at least 0.1 s), so a sparse reference is interpolated between neighbours only.
-    ``level``: see :func:`alignment` (False for an estimate whose world frame is not level, e.g. VO)."""
+    ``level``: see :func:`alignment` (False for an estimate whose world frame is not level, e.g. VO).
+    ``ate_windows``: the ATE per ``window_s`` seconds under the same alignment (:func:`ate_windows`)."""
     if max_gap_s is None:
         max_gap_s = max(0.1, 1.5 * float(np.median(np.diff(t_ref)))) if len(t_ref) > 1 else 0.1
     a = associate(t_est, p_est, q_est, t_ref, p_ref, q_ref, max_gap_s)
@@ -178,7 +202,8 @@ def evaluate(t_est, p_est, q_est, t_ref, p_ref, q_ref, *, align: Align | str = A
     used = Align(align)
     if level and used in (Align.SE3, Align.SIM3) and degenerate_for_3d(a.ref_p):
         used = Align.POSYAW if used == Align.SE3 else "sim3-yaw"  # a straight drive: rotation about it is free
-    return {"align": str(used), "align_requested": str(Align(align)), "ate": ate(a, S), "rpe": rpe(a, S, rpe_delta_m, "m"),
+    return {"align": str(used), "align_requested": str(Align(align)), "ate": ate(a, S),
+            "ate_windows": ate_windows(a, S, window_s), "rpe": rpe(a, S, rpe_delta_m, "m"),
             "rpe_time": rpe(a, S, rpe_delta_s, "s"), "rotation_from_start_deg": rotation_from_start(a),
             **kitti_drift(a, S),
             "alignment": {"R": S.R.tolist(), "t": S.t.tolist(), "scale": S.scale},
