@@ -56,6 +56,20 @@ def test_chord_course_with_a_speed_change_in_the_turn_errs_by_less_than_its_stat
     assert 0 < err < CHORD_TURN_SIGMA_SHARE * abs(turn)
 
 
+@pytest.mark.parametrize("accel", [0.8, -0.5])
+def test_chord_speed_at_the_fix_follows_the_forward_specific_force(accel):
+    """Speed changing at ``accel`` during a 45 deg turn, and the IMU's forward specific force saying so (a level
+    road): the speed at the second fix and its heading are exact, not the interval's mean speed."""
+    omega = math.radians(45.0) / 10.0
+    speed = lambda t: 8.0 + accel * (t - 5.0)  # noqa: E731
+    imu, course, chord_speed = _arc(speed, omega, psi_b=0.7)
+    imu = ImuStream(imu.stamp_s, np.column_stack([np.full(len(imu.stamp_s), accel), np.zeros((len(imu.stamp_s), 2))]),
+                    imu.gyro_radps)
+    psi, s_b, _ = chord_heading(imu, 0.0, 10.0, course, chord_speed)
+    assert s_b == pytest.approx(speed(10.0), rel=1e-4)
+    assert math.degrees(abs(math.remainder(psi - 0.7, 2 * math.pi))) < 1e-3
+
+
 def test_chord_heading_needs_a_course_and_imu_samples():
     imu, course, sp = _arc(lambda t: np.full_like(t, 5.0), 0.0, 0.0)
     assert chord_heading(imu, 0.0, 10.0, math.nan, sp) is None
@@ -134,3 +148,36 @@ def test_sparse_fixes_start_within_one_fix_interval_of_motion():
     tr = r.trajectories["ekf"]
     m = evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body, align="none")
     assert m["ate"]["rotation_deg"]["rmse"] < 10.0  # the heading it started from holds
+
+
+def test_sparse_fix_start_state_lies_within_its_stated_sigmas():
+    """The chord start (0.1 Hz fixes, no receiver course): the speed at the fix from the forward specific force
+    over the chord, the roll corrected by the gyro's centripetal acceleration; each initial error within 3 of
+    its stated 1-sigma (a prior the smoother can trust: on KITTI 00 the start in a turn had been 13 deg off
+    in roll against a 1 deg sigma, the speed 3.8 m/s against 0.5)."""
+    import dataclasses
+
+    from fusion.core.frames import rot_to_euler_zyx
+    from fusion.estimation.init import initial_state
+    from fusion.tools.pipeline import prepare
+
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 90.0, "wheel": {"enabled": False}}), 1)
+    streams = ds.recording.streams
+    for k, s in list(streams.items()):
+        if s.kind == "gnss":
+            nan = np.full(len(s), np.nan)
+            streams[k] = dataclasses.replace(s, speed_mps=nan, course_rad=nan)
+    gt = ds.recording.ground_truth
+    init = initial_state(prepare(ds, Config(), Ablation(gnss_decimate=100)).inputs())
+    assert "chord course" in init.how, init.how
+    j = int(np.argmin(np.abs(gt.stamp_s - init.t)))
+    dv = init.v_ned[:2] - gt.ned_v_body[j, :2]
+    assert np.all(np.abs(dv) <= 3 * init.sigma_v[:2]), (dv, init.sigma_v)
+    from fusion.core.frames import quat_wxyz_to_rot
+
+    e_est = rot_to_euler_zyx(init.ned_R_body)
+    e_true = rot_to_euler_zyx(quat_wxyz_to_rot(gt.ned_q_body[j:j + 1])[0])
+    d_roll, d_pitch = (np.remainder(e_est - e_true + np.pi, 2 * np.pi) - np.pi)[[2, 1]]
+    print(f"chord start: dv {dv}, sigma {init.sigma_v[:2]}; roll {np.degrees(d_roll):.2f}, pitch "
+          f"{np.degrees(d_pitch):.2f} deg, sigma {np.degrees(init.sigma_att[:2])} ({init.how})")
+    assert abs(d_roll) <= 3 * init.sigma_att[0] and abs(d_pitch) <= 3 * init.sigma_att[1]

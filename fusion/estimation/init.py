@@ -60,14 +60,17 @@ CHORD_TURN_SIGMA_SHARE = 0.1  # yaw 1-sigma added per radian of turn a chord cou
 
 def chord_heading(imu, t_a: float, t_b: float, chord_course: float, chord_speed: float
                   ) -> tuple[float, float, float] | None:
-    """Heading and speed at ``t_b`` from the chord between two fixes (``t_a``, ``t_b``) and the gyro between them.
+    """Heading and speed at ``t_b`` from the chord between two fixes (``t_a``, ``t_b``) and the IMU between them.
 
-    The vehicle moves along its heading (no side-slip) at a speed taken as constant over the interval; the gyro
-    gives the heading relative to the one at ``t_b``, ``dpsi(t)``. The chord is then
-    ``d = s T exp(i psi_b) m`` with ``m`` the mean of ``exp(i dpsi(t))`` over the interval, so
-    ``psi_b = arg d - arg m`` and ``s = |d| / (T |m|)``. Exact on a circular arc at constant speed; a speed that
-    changes during a turn leaves an error of a fraction of the turn. Returns (heading [rad], speed [m/s],
-    turn over the interval [rad]), or None without the course or the IMU samples to do it.
+    The vehicle moves along its heading (no side-slip); the gyro gives the heading relative to the one at
+    ``t_b``, ``dpsi(t)``, and the forward specific force the speed relative to the one at ``t_b``,
+    ``ds(t) = -int_t^t_b f_x`` (the road's pitch neglected: 1 deg is 0.17 m/s^2). The chord is then
+    ``d = exp(i psi_b) int (s_b + ds(t)) exp(i dpsi(t)) dt = exp(i psi_b) (s_b A + B)``, so ``s_b`` solves
+    ``|s_b A + B| = |d|`` and ``psi_b = arg d - arg(s_b A + B)``. Exact on a circular arc whatever the speed
+    profile; with ``B = 0`` (no accelerometer, or a profile that would reverse) the speed is taken as constant,
+    ``s = |d| / |A|``: the mean speed over the interval, not the speed at ``t_b`` (on KITTI 00 the start's
+    chord said 7.6 m/s where the car, braking into a turn, drove 3.8). Returns (heading [rad], speed at
+    ``t_b`` [m/s], turn over the interval [rad]), or None without the course or the IMU samples to do it.
     """
     if not (math.isfinite(chord_course) and math.isfinite(chord_speed)) or t_b <= t_a:
         return None
@@ -78,10 +81,28 @@ def chord_heading(imu, t_a: float, t_b: float, chord_course: float, chord_speed:
     dpsi = np.concatenate([[0.0], np.cumsum(0.5 * (gz[1:] + gz[:-1]) * np.diff(ts))])
     dpsi -= dpsi[-1]  # relative to the heading at t_b (the last sample; the rest of the window is < 1 IMU step)
     e = np.exp(1j * dpsi)
-    m = np.sum(0.5 * (e[1:] + e[:-1]) * np.diff(ts)) / (ts[-1] - ts[0])
-    if abs(m) < 0.2:  # turned most of a circle: the chord says little
+    dt = np.diff(ts)
+    span = ts[-1] - ts[0]
+    A = np.sum(0.5 * (e[1:] + e[:-1]) * dt)
+    if abs(A) < 0.2 * span:  # turned most of a circle: the chord says little
         return None
-    return (float(np.angle(np.exp(1j * (chord_course - np.angle(m))))), float(chord_speed / abs(m)),
+    fx = imu.accel_mps2[w, 0]
+    ds = np.concatenate([[0.0], np.cumsum(0.5 * (fx[1:] + fx[:-1]) * dt)])
+    ds -= ds[-1]  # s(t) - s(t_b)
+    B = np.sum(0.5 * (ds[1:] * e[1:] + ds[:-1] * e[:-1]) * dt) if np.isfinite(ds).all() else 0.0
+    D = chord_speed * span  # the chord over the samples' span (the fixes' interval when the IMU covers it)
+    speed = D / abs(A)  # constant speed
+    ab = float(np.real(A * np.conj(B)))
+    disc = ab * ab - abs(A) ** 2 * (abs(B) ** 2 - D * D)
+    if disc >= 0.0:
+        s_b = (-ab + math.sqrt(disc)) / abs(A) ** 2
+        if s_b > 0.0 and s_b + float(np.min(ds)) >= 0.0:  # a profile that never drives backwards
+            speed = s_b
+        else:
+            B = 0.0
+    else:
+        B = 0.0
+    return (float(np.angle(np.exp(1j * (chord_course - np.angle(speed * A + B))))), float(speed),
             float(-dpsi[0]))
 
 
@@ -286,7 +307,12 @@ def initial_state_from(imu, gnss, models, first_candidate: int = 0, heading_rad:
         yaw = course = float(gnss.course_rad[i])
         speed = float(gnss.speed_mps[i])
         how = f"GNSS course at {speed:.1f} m/s"
-    roll, pitch, tilt_how = _tilt(imu, gnss, c, i, t_init, yaw)
+    sv = np.full(3, c.sigma_velocity_mps)
+    if i in chord_fix:  # the speed at the fix from the forward specific force over the chord: the road's
+        # unknown pitch (sigma_tilt_deg) integrates to g sin(tilt) T / 2 on average over the interval T
+        sv[:2] = math.hypot(c.sigma_velocity_mps, GRAVITY_MPS2 * math.sin(math.radians(c.sigma_tilt_deg)) * 0.5
+                            * float(gnss.t[i] - gnss.t[i - 1]))
+    roll, pitch, tilt_how, tilt_sigma = _tilt(imu, gnss, c, i, t_init, yaw, speed, float(sv[0]))
     R = euler_zyx_to_rot(yaw, pitch, roll)
     p = gnss.ned[i].copy()
     if not np.isfinite(p[2]):
@@ -294,19 +320,25 @@ def initial_state_from(imu, gnss, models, first_candidate: int = 0, heading_rad:
     p = p - R @ lever
     v = np.array([speed * np.cos(course), speed * np.sin(course), 0.0])
     sp = max(float(gnss.sigma_h[i]), c.sigma_position_m)
-    return InitialState(t_init, p, v, R, np.array([sp, sp, max(sp, float(gnss.sigma_v[i]))]),
-                        np.full(3, c.sigma_velocity_mps),
-                        np.array([math.radians(c.sigma_tilt_deg), math.radians(c.sigma_tilt_deg), sigma_yaw]),
+    return InitialState(t_init, p, v, R, np.array([sp, sp, max(sp, float(gnss.sigma_v[i]))]), sv,
+                        np.array([tilt_sigma[0], tilt_sigma[1], sigma_yaw]),
                         f"{how}; {tilt_how}; start t={t_init:.3f}")
 
 
-def _tilt(imu, gnss, c, i: int, t_init: float, yaw: float) -> tuple[float, float, str]:
+def _tilt(imu, gnss, c, i: int, t_init: float, yaw: float, speed: float = math.nan, speed_sigma: float = math.nan
+          ) -> tuple[float, float, str, tuple[float, float]]:
     """Roll and pitch at ``t_init`` from the specific force over the window before it, corrected by the
     kinematic acceleration the GNSS velocity shows over the same window (the vehicle may be accelerating).
 
     Over ``[t_a, t_init]`` the mean kinematic acceleration is ``(v(t_init) - v(t_a)) / (t_init - t_a)``; the
     specific forces are rotated into the body axes at ``t_init`` with the gyro. Then ``R(yaw, pitch, roll)
     f = a - g`` is solved for pitch and roll by least squares.
+
+    Without two GNSS velocities close enough (sparse fixes) the acceleration is the centripetal one of the
+    gyro's yaw rate at ``speed`` (no side-slip: ``w_z s`` along the body's y axis), and the forward one is not
+    known: the forward specific force left over bounds the pitch's error, the speed's own uncertainty
+    (``speed_sigma``) the roll's. Returns roll, pitch, how, and their 1-sigma [rad] (at least
+    ``sigma_tilt_deg``).
     """
     vel = np.column_stack([gnss.speed_mps * np.cos(gnss.course_rad), gnss.speed_mps * np.sin(gnss.course_rad)])
     # a chord velocity (from the previous fix) is the mean over its interval: it belongs to the midpoint
@@ -322,7 +354,7 @@ def _tilt(imu, gnss, c, i: int, t_init: float, yaw: float) -> tuple[float, float
         how = f"tilt from gravity minus the GNSS acceleration over {t_b - t_a:.1f} s"
     else:
         t_a, t_b = max(t_init - c.gravity_window_s, float(imu.stamp_s[0])), t_init
-        a_kin = np.zeros(3)
+        a_kin = None
         how = f"tilt from gravity over {t_b - t_a:.1f} s"
     k = np.flatnonzero((imu.stamp_s >= t_a) & (imu.stamp_s <= t_b))
     if len(k) < 2:
@@ -339,10 +371,36 @@ def _tilt(imu, gnss, c, i: int, t_init: float, yaw: float) -> tuple[float, float
         fs[n] = R.T @ imu.accel_mps2[a]
     f = fs.mean(0)
     roll0, pitch0 = tilt_from_accel(f)
+    sigma_tilt = math.radians(c.sigma_tilt_deg)
+    sig = (sigma_tilt, sigma_tilt)
+    if a_kin is None:
+        a_kin = np.zeros(3)
+        if math.isfinite(speed) and speed > 0 and len(k) >= 2:
+            # the centripetal acceleration w_z s along each sample's body y, rotated into the window's last axes
+            # like the specific forces; into NED with the yaw (the tilt's part of the rotation is second order)
+            R = np.eye(3)
+            acc = np.zeros((len(k), 3))
+            acc[-1] = [0.0, imu.gyro_radps[k[-1], 2] * speed, 0.0]
+            for n in range(len(k) - 2, -1, -1):
+                a, b = k[n], k[n + 1]
+                dt = imu.stamp_s[b] - imu.stamp_s[a]
+                R = Rotation.from_rotvec(0.5 * (imu.gyro_radps[a] + imu.gyro_radps[b]) * dt).as_matrix() @ R
+                acc[n] = R.T @ np.array([0.0, imu.gyro_radps[a, 2] * speed, 0.0])
+            a_body = acc.mean(0)
+            cy, sy = math.cos(yaw), math.sin(yaw)
+            a_kin = np.array([cy * a_body[0] - sy * a_body[1], sy * a_body[0] + cy * a_body[1], 0.0])
+            if abs(a_body[1]) > 0.05:
+                how += f" minus the gyro's centripetal {a_body[1]:+.2f} m/s^2 at {speed:.1f} m/s"
+            w_z = float(np.mean(imu.gyro_radps[k, 2]))
+            sig = (math.hypot(sigma_tilt, abs(w_z) * speed_sigma / GRAVITY_MPS2),
+                   math.hypot(sigma_tilt, math.atan2(abs(float(f[0])), GRAVITY_MPS2)))
+        else:
+            sig = (math.hypot(sigma_tilt, math.atan2(abs(float(f[1])), GRAVITY_MPS2)),
+                   math.hypot(sigma_tilt, math.atan2(abs(float(f[0])), GRAVITY_MPS2)))
     target = a_kin - np.array([0.0, 0.0, GRAVITY_MPS2])
 
     def resid(x):
         return euler_zyx_to_rot(yaw, x[0], x[1]) @ f - target
 
     sol = least_squares(resid, [pitch0, roll0])
-    return float(sol.x[1]), float(sol.x[0]), how
+    return float(sol.x[1]), float(sol.x[0]), how, sig
