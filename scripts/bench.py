@@ -2122,6 +2122,67 @@ def tune_kitti_keyframes() -> None:
                   f"({fi['ate']['horizontal']['rmse']:.3f}) m")
 
 
+@case
+def kitti_segments() -> None:
+    """KITTI 00, 1 fix in 10 (issue 17): where along the drive the smoothed (isam2) error is, for the default
+    config + `fusion tune --imu-noise graph --graph-span 120` and for the ORACLE config (upper bound): the ATE
+    (3-D, horizontal, vertical) over the whole drive, its first 92 s (from the first IMU sample: what a start
+    92 s in left out) and the rest, the rest aligned on its own, and per 60 s window, all under the whole
+    trajectory's SE(3) alignment. `BENCH_TUNE_ARGS` replaces the tune options; `BENCH_TUNED=FILE` uses a tuned
+    config already written (its `fusion tune` is then skipped)."""
+    import shlex
+    import subprocess
+
+    from fusion.core import metrics as M
+    from fusion.tools.tum import read_tum
+
+    def fusion(*args) -> float:
+        c0 = _child_cpu_s()
+        subprocess.run([sys.executable, "-m", "fusion.cli", *map(str, args)], check=True, cwd=ROOT,
+                       stdout=subprocess.DEVNULL)
+        return _child_cpu_s() - c0
+
+    def rms(e):
+        return (float(np.sqrt(np.mean(np.sum(e**2, 1)))), float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, 1)))),
+                float(np.sqrt(np.mean(e[:, 2] ** 2))))
+
+    tune_args = shlex.split(os.environ.get("BENCH_TUNE_ARGS", "--imu-noise graph --graph-span 120"))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        _kitti(str(tmp))
+        ds = tmp / "k00"
+        tuned = Path(os.environ["BENCH_TUNED"]) if os.environ.get("BENCH_TUNED") else tmp / "tuned.yaml"
+        if not os.environ.get("BENCH_TUNED"):
+            cpu = fusion("tune", ds, "--out", tuned, "--gnss-decimate", "10", *tune_args)
+            print(f"  fusion tune {' '.join(tune_args)}: {cpu:.0f} s CPU")
+        imu_t0 = float(np.loadtxt(ds / "imu.csv", delimiter=",", skiprows=1, max_rows=1, usecols=0))
+        tr, pr, qr = read_tum(ds / "ground_truth.tum")
+        for label, cfg in (("default + fusion tune", tuned), ("ORACLE (upper bound)", ORACLE_KITTI00)):
+            out = tmp / "run"
+            cpu = fusion("run", ds, "--config", cfg, "--gnss-decimate", "10", "--estimator", "isam2", "--out", out,
+                         "--force")
+            for stem in ("trajectory", "filtered"):
+                te, pe, qe = read_tum(out / f"{stem}.tum")
+                a = M.associate(te, pe, qe, tr, pr, qr, 0.15)
+                e = a.ref_p - M.alignment(a, "se3").apply(a.est_p)
+                rel = a.t - imu_t0
+                late = te - imu_t0 >= 92.0
+                b = M.associate(te[late], pe[late], qe[late], tr, pr, qr, 0.15)
+                own = M.ate(b, M.alignment(b, "se3"))
+                name = "smoothed" if stem == "trajectory" else "filtered"
+                print(f"  {label}, {name} ({cpu:.0f} s CPU; first pose {rel[0]:.1f} s after the first IMU sample): "
+                      "ATE 3-D / horizontal / vertical [m]")
+                print("    whole drive      %6.3f %6.3f %6.3f" % rms(e))
+                print("    first 92 s       %6.3f %6.3f %6.3f" % rms(e[rel < 92.0]))
+                print("    after 92 s       %6.3f %6.3f %6.3f" % rms(e[rel >= 92.0]))
+                print(f"    after 92 s, aligned on its own: {own['rmse']:.3f} {own['horizontal']['rmse']:.3f} "
+                      f"{own['vertical']['rmse']:.3f}")
+                for w0 in range(0, int(rel[-1]) + 1, 60):
+                    m = (rel >= w0) & (rel < w0 + 60)
+                    if m.any():
+                        print(f"    {w0:3d}-{w0 + 60:3d} s       %6.3f %6.3f %6.3f" % rms(e[m]))
+
+
 def _tune_real(tune_args: list, per_dataset: dict | None = None, base: dict | None = None) -> None:
     import json
     import subprocess
