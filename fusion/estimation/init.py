@@ -392,7 +392,8 @@ def _tilt(imu, gnss, c, i: int, t_init: float, yaw: float, speed: float = math.n
             if abs(a_body[1]) > 0.05:
                 how += f" minus the gyro's centripetal {a_body[1]:+.2f} m/s^2 at {speed:.1f} m/s"
             w_z = float(np.mean(imu.gyro_radps[k, 2]))
-            sig = (math.hypot(sigma_tilt, abs(w_z) * speed_sigma / GRAVITY_MPS2),
+            s_sigma = speed_sigma if math.isfinite(speed_sigma) else c.sigma_velocity_mps
+            sig = (math.hypot(sigma_tilt, abs(w_z) * s_sigma / GRAVITY_MPS2),
                    math.hypot(sigma_tilt, math.atan2(abs(float(f[0])), GRAVITY_MPS2)))
         else:
             sig = (math.hypot(sigma_tilt, math.atan2(abs(float(f[1])), GRAVITY_MPS2)),
