@@ -2183,6 +2183,54 @@ def kitti_segments() -> None:
                         print(f"    {w0:3d}-{w0 + 60:3d} s       %6.3f %6.3f %6.3f" % rms(e[m]))
 
 
+@case
+def kitti_graph_likelihood() -> None:
+    """KITTI 00, 1 fix in 10: the graph's -ln L of its filtered GNSS predictions (the `--imu-noise graph`
+    likelihood, no ground truth) over the WHOLE drive, for the IMU noise of a tuned config (`BENCH_TUNED`,
+    required: e.g. the `fusion tune --imu-noise graph --graph-span 120` output) times each scale of
+    `BENCH_SCALES` (default 1,2.73,5,10,20,40); then `fusion run --estimator isam2` at the most likely scale
+    and its ATE (the truth read only there, to measure)."""
+    import json
+    import subprocess
+
+    import yaml
+
+    from fusion.config import load_config
+    from fusion.estimation.inputs import Ablation
+    from fusion.estimation.tune import graph_nll, scale_imu
+    from fusion.tools.pipeline import prepare
+    from fusion.tools.tune import graph_runner
+
+    tuned = Path(os.environ["BENCH_TUNED"])
+    scales = [float(x) for x in os.environ.get("BENCH_SCALES", "1,2.73,5,10,20,40").split(",")]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        _kitti(str(tmp))
+        p = prepare(tmp / "k00", load_config(tuned), Ablation(gnss_decimate=10))
+        run = graph_runner(p, None)
+        best = (math.inf, 1.0)
+        for k in scales:
+            t0 = time.process_time()
+            pred = run(scale_imu(p.cfg, k))
+            v, n = graph_nll(pred) if pred is not None else (math.inf, 0)
+            print(f"  IMU noise x {k:g} the tuned config's: -ln L {v:.1f} over {n} fixes ({time.process_time() - t0:.0f} s CPU)")
+            best = min(best, (v, k))
+        d = yaml.safe_load(tuned.read_text())
+        for key in ("accelerometer_noise_density", "accelerometer_random_walk", "gyroscope_noise_density",
+                    "gyroscope_random_walk"):
+            d["sensors"]["imu"][key] *= best[1]
+        cfg = tmp / "best.yaml"
+        cfg.write_text(yaml.safe_dump(d))
+        out = tmp / "run"
+        subprocess.run([sys.executable, "-m", "fusion.cli", "run", tmp / "k00", "--config", cfg, "--gnss-decimate",
+                        "10", "--estimator", "isam2", "--out", out], check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        m = json.loads((out / "metrics.json").read_text())
+        for name in ("isam2", "isam2-filtered"):
+            a = m[name]["ate"]
+            print(f"  x {best[1]:g}: {name} ATE {a['rmse']:.3f} ({a['horizontal']['rmse']:.3f}) m, vertical "
+                  f"{a['vertical']['rmse']:.3f} m")
+
+
 def _tune_real(tune_args: list, per_dataset: dict | None = None, base: dict | None = None) -> None:
     import json
     import subprocess
