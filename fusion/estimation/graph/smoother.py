@@ -14,6 +14,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from fusion.config import Config
 from fusion.errors import EstimatorError
+from fusion.estimation.graph.fixedlag import fixed_lag_solver
 from fusion.estimation.graph.factors import (DOWN_SIGMA_UNUSED_M, M, S, _robust, body_displacement_factor,
                                              body_velocity_factor,
                                              displacement_factor, imu_params, late_position_factor,
@@ -188,7 +189,7 @@ class GraphSmoother:
 
     def _make_solver(self) -> None:
         if self.mode in ("fixed-lag", "online"):
-            self.solver = gtsam.IncrementalFixedLagSmoother(self.gc.lag_s, self._isam_params())
+            self.solver = fixed_lag_solver(self.gc, self._isam_params())
         else:
             self.solver = gtsam.ISAM2(self._isam_params())
         self.new_factors = gtsam.NonlinearFactorGraph()

@@ -1,0 +1,129 @@
+"""A fixed-lag smoother on iSAM2 whose elimination follows time (``graph.fixed_lag_solver: ordered``; no IO).
+
+GTSAM's ``IncrementalFixedLagSmoother`` constrains iSAM2's ordering to two groups (the keys about to leave
+first, every other key after them) and re-eliminates the subtrees under the leaving keys at each update. The
+newest keyframe is then not kept at the root of the Bayes tree: each update re-eliminates a larger part of
+the window than unbounded iSAM2 does, and the marginal covariance of the newest state (the filtered
+estimate's) needs the shortcuts from its clique to the root, rebuilt after every update. Measured on
+comma2k19 (fixed-lag, 5 s window): update plus filtered marginal 4.4 s of CPU against 0.8 s for isam2 over
+the same 59 s.
+
+:class:`OrderedFixedLag` keeps the same window (a key leaves when its timestamp is older than the newest one
+minus the lag, as GTSAM's) and the same marginalisation (``ISAM2.marginalizeLeaves``: a linear marginal factor
+on the keys the leaving ones touched), but passes iSAM2 a constrained ordering by time: every key of the
+window in the group of its timestamp's rank, oldest first. The Bayes tree is then the time-ordered
+elimination of the window: the leaving (oldest) keys are its leaves, nothing has to be re-eliminated to
+marginalise them, and the newest keys are at the root (a marginal of the newest state is a root marginal, as
+in unbounded iSAM2). For the chain the IMU factors make, elimination in time order gives no fill beyond the
+chain's own band. It offers the subset of GTSAM's smoother interface that :class:`GraphSmoother` uses.
+"""
+
+from __future__ import annotations
+
+import gtsam
+
+
+class OrderedFixedLag:
+    """Fixed-lag smoothing on one :class:`gtsam.ISAM2` with a time-ordered elimination (module docstring)."""
+
+    def __init__(self, lag_s: float, params: gtsam.ISAM2Params) -> None:
+        self.lag_s = float(lag_s)
+        self.isam = gtsam.ISAM2(params)
+        self.stamps: dict[int, float] = {}  # every key in the window -> its timestamp (insertion order = time)
+        # the oldest timestamp of a key re-eliminated out of time order since the last ordered pass (keys older
+        # than it are still where the ordered pass put them: leaves once every older key has left)
+        self.t_dirty = float("inf")
+        self.ordered_passes = 0
+
+    def getISAM2(self) -> gtsam.ISAM2:  # noqa: N802 (GTSAM's interface)
+        return self.isam
+
+    def update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+               stamps: gtsam.FixedLagSmootherKeyTimestampMap | dict) -> None:
+        new = dict(stamps.items()) if not isinstance(stamps, dict) else stamps
+        self.stamps.update(new)
+        now = max(self.stamps.values(), default=float("-inf"))
+        cut = now - self.lag_s
+        leaving = [k for k, t in self.stamps.items() if t < cut]
+        if leaving and max(self.stamps[k] for k in leaving) >= self.t_dirty:
+            # a leaving key may have been re-eliminated out of time order since the last ordered pass: the
+            # whole window again, in time order (every key affected, so the ranks are a valid constraint)
+            window = list(self.stamps.items())
+            factors = self._with_orphans_held(factors, new)
+            rank = {t: i for i, t in enumerate(sorted(set(t for _, t in window)))}
+            groups, extra = gtsam.KeyGroupMap(), gtsam.KeyList()
+            for k, t in window:
+                groups.insert2(k, rank[t])
+                if k not in new:
+                    extra.push_back(k)
+            self.isam.update(factors, values, [], groups, None, extra)
+            self.t_dirty = float("inf")
+            self.ordered_passes += 1
+        else:
+            res = self.isam.update(factors, values)
+            if res.getBatchReorderTriggered():
+                self.t_dirty = float("-inf")
+            else:
+                for k in list(res.getMarkedKeys()) + list(res.getObservedKeys()):
+                    t = self.stamps.get(k)
+                    if t is None:  # (a key the window does not hold: be safe)
+                        self.t_dirty = float("-inf")
+                    elif t < self.t_dirty:
+                        self.t_dirty = t
+        if leaving:  # (as GTSAM's smoother: every key older than the window, marginalised as leaves)
+            keys = gtsam.KeyList()
+            for k in leaving:
+                keys.push_back(k)
+                del self.stamps[k]
+            self.isam.marginalizeLeaves(keys)
+
+    def _with_orphans_held(self, factors: gtsam.NonlinearFactorGraph, new: dict) -> gtsam.NonlinearFactorGraph:
+        """``factors`` plus a vacuous prior (1e6 sigma) on each window variable no factor involves any more (a
+        marginalisation can leave one in the Bayes tree with none; it cannot be re-eliminated without one)."""
+        lp = self.isam.getLinearizationPoint()
+        out = None
+        for k in self.stamps:
+            if k in new or self._in_factors(k) or not lp.exists(k):
+                continue
+            try:
+                value = lp.atVector(k)  # (the calibration chains' variables: the only ones seen orphaned)
+            except RuntimeError:
+                continue
+            if out is None:
+                out = gtsam.NonlinearFactorGraph()
+                out.push_back(factors)
+            out.add(gtsam.PriorFactorVector(k, value, gtsam.noiseModel.Isotropic.Sigma(len(value), 1e6)))
+        return factors if out is None else out
+
+    def _in_factors(self, k: int) -> bool:
+        """Whether a factor of the solver still involves key k."""
+        try:
+            return len(self.isam.getVariableIndex().at(k)) > 0
+        except (IndexError, RuntimeError, KeyError):
+            return False
+
+    # the estimates and marginals, as GTSAM's smoother gives them
+    def calculateEstimate(self, *key):  # noqa: N802
+        return self.isam.calculateEstimate(*key)
+
+    def calculateEstimatePose3(self, key):  # noqa: N802
+        return self.isam.calculateEstimatePose3(key)
+
+    def calculateEstimateVector(self, key):  # noqa: N802
+        return self.isam.calculateEstimateVector(key)
+
+    def calculateEstimateConstantBias(self, key):  # noqa: N802
+        return self.isam.calculateEstimateConstantBias(key)
+
+    def marginalCovariance(self, key):  # noqa: N802
+        return self.isam.marginalCovariance(key)
+
+    def getLinearizationPoint(self) -> gtsam.Values:  # noqa: N802
+        return self.isam.getLinearizationPoint()
+
+
+def fixed_lag_solver(gc, params: gtsam.ISAM2Params):
+    """The fixed-lag solver ``graph.fixed_lag_solver`` names: GTSAM's smoother or :class:`OrderedFixedLag`."""
+    if getattr(gc, "fixed_lag_solver", "gtsam") == "ordered":
+        return OrderedFixedLag(gc.lag_s, params)
+    return gtsam.IncrementalFixedLagSmoother(gc.lag_s, params)

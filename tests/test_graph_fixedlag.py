@@ -1,0 +1,101 @@
+"""The time-ordered fixed-lag solver (``graph.fixed_lag_solver: ordered``, fusion/estimation/graph/fixedlag.py)
+against GTSAM's IncrementalFixedLagSmoother: the same estimates on a linear chain, the same accuracy on a
+simulated drive (wheel speed and its calibration chains, late fixes)."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import X
+
+from fusion.config import Config
+from fusion.estimation.graph.fixedlag import OrderedFixedLag
+from fusion.sim.config import load_scenario
+from fusion.sim.simulate import simulate
+from fusion.tools.pipeline import dataset_datum, dataset_records, replay
+from fusion.estimation.session import open_session
+from fusion.core.metrics import evaluate
+
+
+def _ordered(cfg: Config) -> Config:
+    return cfg.model_copy(update={"graph": cfg.graph.model_copy(update={"fixed_lag_solver": "ordered"})})
+
+
+def test_ordered_fixed_lag_equals_gtsam_smoother_on_a_linear_chain():
+    """A constant-velocity chain (position, velocity per step) with noisy positions, a 2 s window at 10 Hz:
+    linear and Gaussian, so both marginalise exactly and the newest state's estimate and marginal covariance
+    after every update agree to 1e-9 (the window's other states too), with keys leaving at every step."""
+    rng = np.random.default_rng(3)
+    dt, lag = 0.1, 2.0
+    params = gtsam.ISAM2Params()
+    a, b = OrderedFixedLag(lag, params), gtsam.IncrementalFixedLagSmoother(lag, gtsam.ISAM2Params())
+    prior = gtsam.noiseModel.Isotropic.Sigma(2, 10.0)
+    meas = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.5, 1e3]))
+    proc = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.05, 0.3]))
+    F = np.array([[1.0, dt], [0.0, 1.0]])
+    x = np.zeros(2)
+    for k in range(80):
+        x = F @ x + rng.normal(0.0, [0.05, 0.3])
+        g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        if k == 0:
+            g.add(gtsam.PriorFactorVector(X(0), np.zeros(2), prior))
+        else:  # x_k - F x_{k-1} = 0, as a linear factor (exact whatever the linearisation point)
+            g.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(X(k - 1), -F / [[0.05], [0.3]], X(k),
+                                                                   np.diag([1 / 0.05, 1 / 0.3]), np.zeros(2),
+                                                                   gtsam.noiseModel.Unit.Create(2)),
+                                              _zeros(k)))
+        g.add(gtsam.PriorFactorVector(X(k), np.array([x[0] + rng.normal(0.0, 0.5), 0.0]), meas))
+        v.insert(X(k), np.zeros(2))
+        stamps = {X(k): k * dt}
+        a.update(g, v, stamps)
+        ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        ts.insert((X(k), k * dt))
+        b.update(g, v, ts)
+        assert np.allclose(a.calculateEstimateVector(X(k)), b.calculateEstimateVector(X(k)), atol=1e-9)
+        assert np.allclose(a.marginalCovariance(X(k)), b.marginalCovariance(X(k)), atol=1e-9)
+        if k >= 25:  # the window's oldest state (about to leave) too
+            j = k - 19
+            assert np.allclose(a.calculateEstimateVector(X(j)), b.calculateEstimateVector(X(j)), atol=1e-9)
+    assert len(a.stamps) <= round(lag / dt) + 1  # bounded: the older keys have left
+
+
+def _zeros(k: int) -> gtsam.Values:
+    v = gtsam.Values()
+    v.insert(X(k - 1), np.zeros(2))
+    v.insert(X(k), np.zeros(2))
+    return v
+
+
+def _ate(tr, gt) -> float:
+    return evaluate(tr.t, tr.p_ned, tr.q_wxyz, gt.stamp_s, gt.ned_p_body, gt.ned_q_body,
+                    align="se3")["ate"]["horizontal"]["rmse"]
+
+
+@pytest.mark.parametrize("late", [False, True])
+def test_ordered_fixed_lag_is_as_accurate_as_gtsam_smoother_on_a_drive(late):
+    """60 s urban loop with wheel speed (its scale and the mount: calibration chains whose variables the
+    window marginalises too) and, in one case, every second fix 300 ms late: no recovery, every keyframe
+    smoothed, and the smoothed and filtered ATE within 3 % of GTSAM's smoother."""
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0}), 4)
+    gt = ds.recording.ground_truth
+    recs = list(dataset_records(ds))
+    if late:
+        n, keyed = 0, []
+        for i, r in enumerate(recs):
+            t = r.stamp_s
+            if type(r).__name__ == "GnssFix":
+                t += 0.3 if n % 2 == 0 else 0.0
+                n += 1
+            keyed.append((t, i, r))
+        recs = [r for _, _, r in sorted(keyed)]
+    out = {}
+    for name, cfg in (("gtsam", Config()), ("ordered", _ordered(Config()))):
+        r = replay(recs, open_session("fixed-lag", cfg, ds, datum=dataset_datum(ds, cfg)))
+        assert r.timing["recoveries"] == 0, r.notes
+        out[name] = r
+    a, b = out["ordered"], out["gtsam"]
+    assert len(a.trajectories["smoothed"].t) == len(b.trajectories["smoothed"].t)
+    for key in ("smoothed", "filtered"):
+        ea, eb = _ate(a.trajectories[key], gt), _ate(b.trajectories[key], gt)
+        assert ea <= 1.03 * eb, (key, ea, eb)
