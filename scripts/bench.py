@@ -1809,7 +1809,13 @@ su = setup_json(setup)
 sensors = {"imu": su.get("imu_id") or "imu0", "gnss": su.get("gnss_id"), "wheel_speed": su.get("wheel_id"),
            "vo_position": None, "camera": None, "orientation": None, "body_velocity": None}
 packed = [(i + 1, [pack_record(decode(r, Config().validation, sensors)) for r in f[1]]) for i, f in enumerate(frames)]
-st = _State("fixed-lag", Config().model_dump_json(), su, 10.0)
+cfg_json = Config().model_dump_json()
+if len(sys.argv) > 4:  # a config overlay (JSON), e.g. {"graph": {"fixed_lag_solver": "ordered"}}
+    base = Config().model_dump()
+    for sec, vals in json.loads(sys.argv[4]).items():
+        base[sec].update(vals)
+    cfg_json = Config.model_validate(base).model_dump_json()
+st = _State("fixed-lag", cfg_json, su, 10.0)
 msgs = []
 c0 = time.process_time()
 for fr in packed:
@@ -1863,6 +1869,73 @@ def serve_worker_cpu() -> None:
         finally:
             if len(trees) > 1:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
+
+
+@case
+def fixed_lag_solver() -> None:
+    """graph.fixed_lag_solver (fusion/estimation/graph/fixedlag.py): GTSAM's IncrementalFixedLagSmoother against
+    iSAM2 with the window eliminated in time order, side by side in one run: the worker's push path on comma2k19
+    (as serve_worker_cpu, CPU per data second, runs alternating), then `fusion run --estimator fixed-lag` (CPU of
+    the whole process, start-up included) with ATE on comma2k19, the simulator (120 s) and KITTI 00 (1 fix in 10,
+    oracle and default config). BENCH_FLS_RUNS (worker runs per solver, 3), BENCH_FLS_POINTS (run labels)."""
+    import json
+    import statistics
+    import subprocess
+
+    import yaml
+
+    runs = int(os.environ.get("BENCH_FLS_RUNS", "3"))
+    pick = os.environ.get("BENCH_FLS_POINTS")
+    solvers = ("gtsam", "ordered")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        src = _shared() / "comma2k19_example1"
+        data = {}
+        if src.exists():
+            subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
+                           check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+            data["comma"] = tmp / "comma"
+            skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
+            env = os.environ | {"SKBUILD_EDITABLE_SKIP": os.pathsep.join(skip)}
+            res: dict[str, list] = {s_: [] for s_ in solvers}
+            for _ in range(runs):
+                for s_ in solvers:
+                    out = subprocess.run([sys.executable, "-c", _WORKER_CPU, str(tmp / "comma"), "60", "0",
+                                          json.dumps({"graph": {"fixed_lag_solver": s_}})],
+                                         capture_output=True, text=True, cwd=ROOT, env=env, check=True)
+                    res[s_].append(json.loads(out.stdout.strip().splitlines()[-1]))
+            for s_, rs in res.items():
+                per = [r["cpu_s"] / r["data_s"] for r in rs]
+                print(f"  worker push, comma2k19 60 s IMU+GNSS, {s_:8s}: cpu-s per data-s min {min(per):.4f} median "
+                      f"{statistics.median(per):.4f}; {rs[0]['messages']} messages", flush=True)
+        subprocess.run([sys.executable, "-m", "fusion.cli", "simulate", "urban-loop", str(tmp / "sim"), "--duration", "120"],
+                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        data["sim"] = tmp / "sim"
+        _kitti(str(tmp))
+        data["k00"] = tmp / "k00"
+        oracle = yaml.safe_load(ORACLE_KITTI00.read_text())
+        points = [("comma", "comma", {}, 1), ("sim", "sim", {}, 1), ("kitti-oracle", "k00", oracle, 10),
+                  ("kitti-default", "k00", {}, 10)]
+        for label, ds, base, dec in points:
+            if pick and label not in pick.split(",") or ds not in data:
+                continue
+            for s_ in solvers:
+                d = json.loads(json.dumps(base))
+                d.setdefault("graph", {})["fixed_lag_solver"] = s_
+                cfg_path = tmp / f"{label}-{s_}.yaml"
+                cfg_path.write_text(yaml.safe_dump(d))
+                out = tmp / f"{label}-{s_}"
+                c0 = _child_cpu_s()
+                subprocess.run([sys.executable, "-m", "fusion.cli", "run", str(data[ds]), "--estimator", "fixed-lag",
+                                "--gnss-decimate", str(dec), "--config", str(cfg_path), "--out", str(out)],
+                               check=True, capture_output=True, cwd=ROOT)
+                cpu = _child_cpu_s() - c0
+                t = json.loads((out / "run.json").read_text())["timing"]
+                met = json.loads((out / "metrics.json").read_text())
+                ate = {k: v["ate"]["rmse"] for k, v in met.items() if isinstance(v, dict) and "ate" in v}
+                print(f"  fusion run {label:14s} {s_:8s}: CPU {cpu:6.1f} s for {t['data_s']:5.0f} s of data, update p50 "
+                      f"{t['update_ms_p50']:6.2f} / p99 {t['update_ms_p99']:7.1f} ms, {t['keyframes']} keyframes, "
+                      f"{t['recoveries']} recoveries, ATE " + ", ".join(f"{k} {v:.4f}" for k, v in ate.items()), flush=True)
 
 
 @case

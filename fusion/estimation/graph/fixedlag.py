@@ -70,12 +70,17 @@ class OrderedFixedLag:
                         self.t_dirty = float("-inf")
                     elif t < self.t_dirty:
                         self.t_dirty = t
+        if leaving and max(self.stamps[k] for k in leaving) >= self.t_dirty:
+            return  # (this update re-eliminated them out of time order: they leave at the next, ordered, one)
         if leaving:  # (as GTSAM's smoother: every key older than the window, marginalised as leaves)
             keys = gtsam.KeyList()
             for k in leaving:
                 keys.push_back(k)
                 del self.stamps[k]
-            self.isam.marginalizeLeaves(keys)
+            try:
+                self.isam.marginalizeLeaves(keys)
+            except (ValueError, IndexError) as exc:  # (not expected: the smoother re-anchors on a RuntimeError)
+                raise RuntimeError(f"fixed-lag marginalisation failed: {exc}") from None
 
     def _with_orphans_held(self, factors: gtsam.NonlinearFactorGraph, new: dict) -> gtsam.NonlinearFactorGraph:
         """``factors`` plus a vacuous prior (1e6 sigma) on each window variable no factor involves any more (a
