@@ -57,7 +57,7 @@ def test_ordered_fixed_lag_equals_gtsam_smoother_on_a_linear_chain():
         if k >= 25:  # the window's oldest state (about to leave) too
             j = k - 19
             assert np.allclose(a.calculateEstimateVector(X(j)), b.calculateEstimateVector(X(j)), atol=1e-9)
-    assert len(a.stamps) <= round(lag / dt) + 1  # bounded: the older keys have left
+    assert len(a.stamps) <= round(lag / dt) + 2  # bounded: the older keys have left (one may wait an update)
 
 
 def _zeros(k: int) -> gtsam.Values:
