@@ -1897,17 +1897,19 @@ def fixed_lag_solver() -> None:
             data["comma"] = tmp / "comma"
             skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
             env = os.environ | {"SKBUILD_EDITABLE_SKIP": os.pathsep.join(skip)}
-            res: dict[str, list] = {s_: [] for s_ in solvers}
-            for _ in range(runs):
-                for s_ in solvers:
-                    out = subprocess.run([sys.executable, "-c", _WORKER_CPU, str(tmp / "comma"), "60", "0",
-                                          json.dumps({"graph": {"fixed_lag_solver": s_}})],
-                                         capture_output=True, text=True, cwd=ROOT, env=env, check=True)
-                    res[s_].append(json.loads(out.stdout.strip().splitlines()[-1]))
-            for s_, rs in res.items():
-                per = [r["cpu_s"] / r["data_s"] for r in rs]
-                print(f"  worker push, comma2k19 60 s IMU+GNSS, {s_:8s}: cpu-s per data-s min {min(per):.4f} median "
-                      f"{statistics.median(per):.4f}; {rs[0]['messages']} messages", flush=True)
+            for wheel in ("0", "1"):
+                res: dict[str, list] = {s_: [] for s_ in solvers}
+                for _ in range(runs):
+                    for s_ in solvers:
+                        out = subprocess.run([sys.executable, "-c", _WORKER_CPU, str(tmp / "comma"), "60", wheel,
+                                              json.dumps({"graph": {"fixed_lag_solver": s_}})],
+                                             capture_output=True, text=True, cwd=ROOT, env=env, check=True)
+                        res[s_].append(json.loads(out.stdout.strip().splitlines()[-1]))
+                for s_, rs in res.items():
+                    per = [r["cpu_s"] / r["data_s"] for r in rs]
+                    print(f"  worker push, comma2k19 60 s {'IMU+GNSS+wheel' if wheel == '1' else 'IMU+GNSS':14s} {s_:8s}: "
+                          f"cpu-s per data-s min {min(per):.4f} median {statistics.median(per):.4f}; "
+                          f"{rs[0]['messages']} messages", flush=True)
         subprocess.run([sys.executable, "-m", "fusion.cli", "simulate", "urban-loop", str(tmp / "sim"), "--duration", "120"],
                        check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
         data["sim"] = tmp / "sim"

@@ -5,7 +5,8 @@ session (:mod:`fusion.estimation.session.graph`):
 
 - ``isam2``: incremental smoothing (iSAM2), unbounded graph; after each keyframe the newest state is the
   causal **filtered** estimate; at the end every keyframe has its **smoothed** estimate.
-- ``fixed-lag``: the same factors in GTSAM's ``IncrementalFixedLagSmoother`` (bounded window ``lag_s``); a
+- ``fixed-lag``: the same factors in GTSAM's ``IncrementalFixedLagSmoother`` (bounded window ``lag_s``), or
+  (``graph.fixed_lag_solver: ordered``) iSAM2 with the window eliminated in time order (:mod:`.fixedlag`); a
   keyframe's smoothed estimate is the one it had when it left the window.
 - ``batch``: Levenberg-Marquardt on the whole graph, started from the iSAM2 estimate.
 - ``online``: a fixed-lag session fed by the replay driver at real time or faster
