@@ -85,10 +85,10 @@ class OrderedFixedLag:
     def _with_orphans_held(self, factors: gtsam.NonlinearFactorGraph, new: dict) -> gtsam.NonlinearFactorGraph:
         """``factors`` plus a vacuous prior (1e6 sigma) on each window variable no factor involves any more (a
         marginalisation can leave one in the Bayes tree with none; it cannot be re-eliminated without one)."""
-        lp = self.isam.getLinearizationPoint()
+        lp, vi = self.isam.getLinearizationPoint(), self.isam.getVariableIndex()  # (copies: once per pass)
         out = None
         for k in self.stamps:
-            if k in new or self._in_factors(k) or not lp.exists(k):
+            if k in new or _in_factors(vi, k) or not lp.exists(k):
                 continue
             try:
                 value = lp.atVector(k)  # (the calibration chains' variables: the only ones seen orphaned)
@@ -99,13 +99,6 @@ class OrderedFixedLag:
                 out.push_back(factors)
             out.add(gtsam.PriorFactorVector(k, value, gtsam.noiseModel.Isotropic.Sigma(len(value), 1e6)))
         return factors if out is None else out
-
-    def _in_factors(self, k: int) -> bool:
-        """Whether a factor of the solver still involves key k."""
-        try:
-            return len(self.isam.getVariableIndex().at(k)) > 0
-        except (IndexError, RuntimeError, KeyError):
-            return False
 
     # the estimates and marginals, as GTSAM's smoother gives them
     def calculateEstimate(self, *key):  # noqa: N802
@@ -125,6 +118,14 @@ class OrderedFixedLag:
 
     def getLinearizationPoint(self) -> gtsam.Values:  # noqa: N802
         return self.isam.getLinearizationPoint()
+
+
+def _in_factors(vi: gtsam.VariableIndex, k: int) -> bool:
+    """Whether a factor of the solver (its variable index ``vi``) still involves key k."""
+    try:
+        return len(vi.at(k)) > 0
+    except (IndexError, RuntimeError, KeyError):
+        return False
 
 
 def fixed_lag_solver(gc, params: gtsam.ISAM2Params):
