@@ -10,12 +10,17 @@ the same 59 s.
 
 :class:`OrderedFixedLag` keeps the same window (a key leaves when its timestamp is older than the newest one
 minus the lag, as GTSAM's) and the same marginalisation (``ISAM2.marginalizeLeaves``: a linear marginal factor
-on the keys the leaving ones touched), but passes iSAM2 a constrained ordering by time: every key of the
-window in the group of its timestamp's rank, oldest first. The Bayes tree is then the time-ordered
-elimination of the window: the leaving (oldest) keys are its leaves, nothing has to be re-eliminated to
-marginalise them, and the newest keys are at the root (a marginal of the newest state is a root marginal, as
-in unbounded iSAM2). For the chain the IMU factors make, elimination in time order gives no fill beyond the
-chain's own band. It offers the subset of GTSAM's smoother interface that :class:`GraphSmoother` uses.
+on the keys the leaving ones touched), but leaves iSAM2 its own ordering (the keys of the new factors last, so
+the newest keyframe is at the root and its marginal is a root marginal, as in unbounded iSAM2). The keys to
+marginalise must be leaves of the Bayes tree. After an *ordered pass* (the whole window re-eliminated with a
+constrained ordering by time: each key in the group of its timestamp's rank, every key affected, so the ranks
+are a valid constraint) the oldest keys are the leaves, and they stay so while no update re-eliminates them:
+an update re-eliminates the cliques of its marked keys (new factors, relinearised variables) up to the root,
+so the oldest marked key since the last ordered pass (``t_dirty``) bounds what may have moved. A leaving key
+at or after it triggers the next ordered pass (one update in 40-50 on comma2k19, docs/benchmarks.md). A
+marginalisation can leave a calibration chain's variable in the tree with no factor; the ordered pass gives
+it a vacuous prior so that it can be re-eliminated. It offers the subset of GTSAM's smoother interface that
+:class:`GraphSmoother` uses.
 """
 
 from __future__ import annotations
