@@ -58,6 +58,7 @@ def test_ordered_fixed_lag_equals_gtsam_smoother_on_a_linear_chain():
             j = k - 19
             assert np.allclose(a.calculateEstimateVector(X(j)), b.calculateEstimateVector(X(j)), atol=1e-9)
     assert len(a.stamps) <= round(lag / dt) + 2  # bounded: the older keys have left (one may wait an update)
+    assert a.ordered_passes > 0  # (the path that re-orders the window ran too)
 
 
 def _zeros(k: int) -> gtsam.Values:
