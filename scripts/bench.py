@@ -1918,6 +1918,13 @@ def fixed_lag_solver() -> None:
         oracle = yaml.safe_load(ORACLE_KITTI00.read_text())
         points = [("comma", "comma", {}, 1), ("sim", "sim", {}, 1), ("kitti-oracle", "k00", oracle, 10),
                   ("kitti-default", "k00", {}, 10)]
+        rover = _shared() / "planetary_rover"
+        if rover.exists() and (not pick or "rover" in pick.split(",")):  # (VO displacements; long: ~5 min)
+            subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "planetary-rover", str(rover), str(tmp / "rover")],
+                           check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+            data["rover"] = tmp / "rover"
+            points.append(("rover", "rover", yaml.safe_load((ROOT / "data" / "configs" / "planetary-rover.yaml")
+                                                            .read_text()), 1))
         for label, ds, base, dec in points:
             if pick and label not in pick.split(",") or ds not in data:
                 continue
