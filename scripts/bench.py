@@ -1646,6 +1646,10 @@ def serve_load() -> None:
              [("power", 1.0, n, fl) for n in (1, 4)] + [("process", 1.0, n, ekf) for n in (16, 32)] + \
              [("power", 1.0, 16, ekf)]
     only = os.environ.get("BENCH_SERVE_POINTS")  # e.g. "process:1:8:fixed-lag,power:1:16:ekf"
+    # every session's config overlay, e.g. '{"graph": {"fixed_lag_solver": "ordered"}}'
+    overlay = os.environ.get("BENCH_SERVE_OVERLAY", "")
+    if overlay:
+        print(f"  sessions' config overlay: {overlay}")
     if only:
         points = [(d, float(r), int(n), e) for d, r, n, e in (x.split(":") for x in only.split(","))]
     with tempfile.TemporaryDirectory() as tmp:
@@ -1664,6 +1668,8 @@ def serve_load() -> None:
                 cmd = [sys.executable, "-m", "fusion.service.loadgen", "--url", f"ws://127.0.0.1:{port}", "--token",
                        _SERVE_TOKEN, "--dataset", str(tmp / "comma"), "--sessions", str(n), "--speed", str(speed),
                        "--seconds", str(seconds), "--estimator", est, "--json", str(tmp / "load.json")]
+                if overlay:
+                    cmd += ["--overlay", overlay]
                 if gen_core is not None:
                     cmd = ["taskset", "-c", str(gen_core), *cmd]
                 gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)

@@ -40,7 +40,8 @@ async def _run(a) -> dict:
     c = Client(a.url, a.token)
     loop = asyncio.get_running_loop()
     extra = {} if a.estimates_hz is None else {"estimates_hz": a.estimates_hz}
-    sids = [await loop.run_in_executor(None, c.create_session, a.estimator, {}, setup_json(setup), *([extra] if extra else []))
+    overlay = json.loads(a.overlay) if a.overlay else {}
+    sids = [await loop.run_in_executor(None, c.create_session, a.estimator, overlay, setup_json(setup), *([extra] if extra else []))
             for _ in range(a.sessions)]
     await asyncio.sleep(0.5)
     print("loadgen: streaming", flush=True)  # (scripts/bench.py serve_cpu takes its CPU snapshots at these lines)
@@ -81,6 +82,8 @@ def main(argv=None) -> int:
     ap.add_argument("--estimator", default="fixed-lag")
     ap.add_argument("--estimates-hz", type=float, default=None,
                     help="the sessions' estimates_hz (default: the server's default; 0: every filtered estimate)")
+    ap.add_argument("--overlay", default=None,
+                    help='the sessions\' config overlay, JSON (e.g. \'{"graph": {"fixed_lag_solver": "ordered"}}\')')
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     from fusion.client import run_async
