@@ -9,12 +9,14 @@ process and streams its estimates back. Protocol, promises and limits: ``docs/se
 from __future__ import annotations
 
 import asyncio
+import collections
 import hashlib
 import hmac
 import json
 import logging
 import math
 import os
+import struct
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
@@ -31,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from fusion.choices import Durability, Estimator
 from fusion.service import log as slog
 from fusion.tools.dataset import DatumMeta, HeadingReference, ImuNoise
-from fusion.service.records import RecordError, decode
+from fusion.service.records import RecordError, decode_packed
 
 log = logging.getLogger("fusion.serve")
 
@@ -80,6 +82,7 @@ class Metrics:
         self.queue_max = Gauge("fusion_queue_records_max", "records queued in the fullest session", registry=r)
         self.estimates = Counter("fusion_estimates", "estimates sent", ["kind"], registry=r)
         self.estimates_of = {k: self.estimates.labels(k) for k in ("filtered", "smoothed")}
+        self.frames_ok = self.frames.labels("ok")
         self.errors = Counter("fusion_record_errors", "records refused", registry=r)
         self.closed_1013 = Counter("fusion_closed_overload", "sockets closed with 1013", registry=r)
         self._hist: list[tuple[float, float]] = []
@@ -147,16 +150,12 @@ class PoseIn(_In):
 
 
 # ------------------------------------------------------------------------------------------------ session
-_LOOP_PUSH_RECORDS = 300  # pushes up to this many records are sent from the event loop (well inside a pipe buffer)
-
-
 @dataclass
 class Frame:
     seq: int
-    records: list
+    packed: list  # the good records, decoded and checked, in the log's list form (what the estimator gets)
     received: float
     errors: list
-    packed: list | None = None  # the records in the log's list form (what the estimator process gets)
 
 
 @dataclass
@@ -173,8 +172,7 @@ class Session:
         self.server, self.id, self.meta = server, sid, meta
         self.folder = server.cfg.data_dir / "sessions" / sid
         self.worker, self.log = worker, log_
-        self.thread = ThreadPoolExecutor(1, thread_name_prefix=f"session-{sid[:8]}")
-        self.lock = asyncio.Lock()  # one command to the estimator process at a time
+        worker.attach(asyncio.get_running_loop())
         self.inbox: list = []  # Frames and Controls, not yet logged
         self.pending: list = []  # logged, not yet estimated
         self.queued = 0  # records received, not yet estimated
@@ -202,55 +200,20 @@ class Session:
         return self.meta["owner"]
 
     async def call(self, cmd: str, args=None):
-        """One command to the estimator process and its reply. Commands run one at a time (``self.lock``,
-        held until the reply is read, even when the caller is cancelled: a reply is never left for the next
-        command). A ``push`` of a few frames is sent and its reply read on the event loop (the pipe watched
-        with ``add_reader``: no thread hand-over and future chaining per frame); other commands and large
-        pushes (a catch-up after a backlog, more than a pipe buffer) run in the session's thread."""
-        loop = asyncio.get_running_loop()
-        await self.lock.acquire()
-        if cmd == "push" and sum(len(r) for _, r in args) <= _LOOP_PUSH_RECORDS:
-            w = self.worker
-            fut = loop.create_future()
-            try:
-                w.send(cmd, args)
-                fd = w.conn.fileno()
-            except BaseException:
-                self.lock.release()
-                raise
-
-            def readable() -> None:
-                loop.remove_reader(fd)
-                os.set_blocking(fd, True)  # (the loop's poller made it non-blocking; the reply is read whole)
-                try:
-                    fut.set_result(w.call_reply())
-                except Exception as exc:  # noqa: BLE001 - the worker died: the caller's exception
-                    fut.set_exception(exc)
-
-            loop.add_reader(fd, readable)
-        else:
-            try:
-                fut = loop.run_in_executor(self.thread, self.worker.call, cmd, args)
-            except BaseException:
-                self.lock.release()
-                raise
-        fut.add_done_callback(self._call_done)
-        return await asyncio.shield(fut)
-
-    def _call_done(self, fut) -> None:
-        self.lock.release()
-        if not fut.cancelled():
-            fut.exception()  # (retrieved: a caller cancelled meanwhile does not leave it unlogged-noisy)
+        """One command to the estimator process and its reply. The command is written to the pipe at once
+        and its reply read by the event loop (``Worker.request``: a reader registered once on the pipe, no
+        thread hand-over); the process runs commands in order, so replies come in order, and a caller
+        cancelled meanwhile leaves no reply behind for the next command."""
+        return await asyncio.shield(self.worker.request(cmd, args))
 
     # ------------------------------------------------------------------------------------------ input
     def enqueue(self, item) -> None:
         self.inbox.append(item)
         if isinstance(item, Frame):
-            self.queued += len(item.records)
+            self.queued += len(item.packed)
             self.last_seq = item.seq
             if self.queued >= self.server.cfg.limits.max_queued_records:
                 self.space.clear()
-        self.server.update_queue()
         self.wake_commit.set()
 
     async def _committer(self) -> None:
@@ -264,9 +227,8 @@ class Session:
             chunks, n = [], 0
             for item in batch:
                 if isinstance(item, Frame):
-                    item.packed = [slog.pack_record(r) for r in item.records]
                     chunks.append(slog.entry({"k": "f", "seq": item.seq, "r": item.packed}))
-                    n += len(item.records)
+                    n += len(item.packed)
                 else:
                     chunks.append(slog.entry({"k": item.kind, "pose": item.pose}))
             if self.log.power:
@@ -310,7 +272,6 @@ class Session:
                             item.done.set_result(st)
                         except Exception as exc:  # noqa: BLE001
                             item.done.set_exception(exc)
-            self.server.update_queue()
 
     async def _push(self, frames, m) -> None:
         n = sum(len(r) for _, r in frames)
@@ -343,7 +304,6 @@ class Session:
         self.queued -= n
         if self.queued < self.server.cfg.limits.max_queued_records:
             self.space.set()
-        self.server.update_queue()
 
     async def drain(self) -> None:
         """Until everything received is logged and estimated."""
@@ -365,7 +325,7 @@ class Session:
         return {"session_id": self.id, "state": self.state, "estimator": self.meta["estimator"],
                 "created": self.meta["created"], "durable_seq": self.durable_seq, "received_seq": self.last_seq,
                 "connected": self.conn is not None, "queued_records": self.queued,
-                "outbox": self.conn.outbox.qsize() if self.conn is not None else 0, "segment": self.segment,
+                "outbox": len(self.conn.outbox) if self.conn is not None else 0, "segment": self.segment,
                 "records": st.get("records"), "filtered": st.get("filtered"), "smoothed": st.get("smoothed"),
                 "health": st.get("health"), "failed": self.failed or st.get("failed") or "",
                 "record_errors": self.errors, "log_writes": self.log.writes, "fsyncs": self.log.fsyncs,
@@ -392,7 +352,6 @@ class Session:
             t.cancel()
         self.log.close()
         self.worker.stop()
-        self.thread.shutdown(wait=False)
         self.meta.update({"closed_reason": reason, "result": out["result"], "final": out["final"],
                           "notes": out["notes"]})
         self.server.write_meta(self, state="closed")
@@ -420,15 +379,25 @@ def _current_segment(folder: Path) -> list[dict]:
 
 # ---------------------------------------------------------------------------------------------- connection
 class Connection:
-    """One attached WebSocket: an outbox drained by a sender task (a client that does not read fills the
-    outbox, and past ``max_outbox`` its socket is closed with 1013; the session is not held up)."""
+    """One attached WebSocket: messages are encoded when queued and written out once per turn of the event
+    loop, every queued message in one socket write (``_flush``). On uvicorn's websockets-sansio protocol
+    (found by :class:`RawSend`) the frames are built here and written to its transport (an unmasked,
+    unfragmented data frame is a 2-10 byte header and the payload; no extension is negotiated: no
+    permessage-deflate), not through Starlette's and uvicorn's send per message; on any other server the
+    sender task sends them one by one. A client that does not read fills the transport's buffer, the
+    messages wait in the outbox, and past ``max_outbox`` or ``stall_close_s`` its socket is closed with 1013;
+    the session is not held up."""
 
-    def __init__(self, ws: WebSocket, binary: bool, limits: Limits, metrics: Metrics) -> None:
+    def __init__(self, ws: WebSocket, binary: bool, limits: Limits, metrics: Metrics, proto=None) -> None:
         self.ws, self.binary, self.limits, self.metrics = ws, binary, limits, metrics
-        self.outbox: asyncio.Queue = asyncio.Queue()
+        self.proto = proto  # uvicorn's WebSocketsSansIOProtocol (the raw path), or None
+        self.outbox: collections.deque = collections.deque()  # (encoded message, receive times it acks)
         self.closed = asyncio.Event()
         self.close_code: int | None = None
         self.last_sent = time.monotonic()
+        self.loop = asyncio.get_running_loop()
+        self._flushing = None  # the scheduled _flush
+        self._wake = asyncio.Event()  # the sender task: the raw path is paused, or there is no raw path
         self.sender = asyncio.create_task(self._send_loop())
         self.watchdog = asyncio.create_task(self._watch())
 
@@ -437,7 +406,7 @@ class Connection:
         tick = min(1.0, max(self.limits.stall_close_s / 10.0, 0.05))  # (a wake-up a second, not four)
         while not self.closed.is_set():
             await asyncio.sleep(tick)
-            if self.outbox.qsize() and time.monotonic() - self.last_sent > self.limits.stall_close_s:
+            if self.outbox and time.monotonic() - self.last_sent > self.limits.stall_close_s:
                 self.metrics.closed_1013.inc()
                 log.warning("a client did not read for %.0f s: closing with 1013", self.limits.stall_close_s)
                 await self.close(1013, "client is not reading; reconnect")
@@ -446,30 +415,70 @@ class Connection:
         """Queue ``msg``; ``received``: the receive times of the frames it acknowledges (the ack histogram)."""
         if self.closed.is_set():
             return
-        if self.outbox.empty():
+        q = len(self.outbox)
+        if not q:
             self.last_sent = time.monotonic()  # the stall clock runs from the first waiting message
-        q = self.outbox.qsize()
-        if q >= self.limits.max_outbox and (time.monotonic() - self.last_sent > 1.0 or q >= 20 * self.limits.max_outbox):
+        elif q >= self.limits.max_outbox and (time.monotonic() - self.last_sent > 1.0 or q >= 20 * self.limits.max_outbox):
             # a burst (the start replays the buffered data) is fine while the client reads; a full outbox with
             # no send completed for a second is a client that does not read
             self.metrics.closed_1013.inc()
-            asyncio.get_running_loop().create_task(self.close(1013, "client is not reading; reconnect"))
+            self.loop.create_task(self.close(1013, "client is not reading; reconnect"))
             return
-        self.outbox.put_nowait((msg, received))
+        self.outbox.append((msgpack.packb(msg, use_bin_type=True) if self.binary else json.dumps(msg, allow_nan=True),
+                            received))
+        if self._flushing is None:
+            self._flushing = self.loop.call_soon(self._flush)
+
+    def _flush(self) -> None:
+        """Every queued message in one write to the transport (the raw path, while it is not paused)."""
+        self._flushing = None
+        p = self.proto
+        if not self.outbox or self.closed.is_set():
+            return
+        if p is None or not p.writable.is_set():  # no raw path, or the client is not reading: the sender waits
+            self._wake.set()
+            return
+        if p.disconnected or p.close_sent or p.transport.is_closing() or p.conn.state is not _WS_OPEN:
+            self.closed.set()  # the peer went away (or the socket is closing): nothing more is sent
+            return
+        out, acked, op = [], [], 0x82 if self.binary else 0x81  # FIN + binary / text
+        for data, received in self.outbox:
+            if not self.binary:
+                data = data.encode()
+            n = len(data)
+            out.append(_HEAD1.pack(op, n) if n < 126 else _HEAD2.pack(op, 126, n) if n < 65536
+                       else _HEAD8.pack(op, 127, n))
+            out.append(data)
+            if received:
+                acked += received
+        self.outbox.clear()
+        p.transport.write(b"".join(out))
+        self.last_sent = time.monotonic()
+        if acked:
+            now, ack = time.perf_counter(), self.metrics.ack
+            for r in acked:
+                ack.observe(now - r)
 
     async def _send_loop(self) -> None:
         try:
             while True:
-                msg, received = await self.outbox.get()
-                if self.binary:
-                    await self.ws.send_bytes(msgpack.packb(msg, use_bin_type=True))
-                else:
-                    await self.ws.send_text(json.dumps(msg, allow_nan=True))
-                self.last_sent = time.monotonic()
-                if received:
-                    now = time.perf_counter()
-                    for r in received:
-                        self.metrics.ack.observe(now - r)
+                await self._wake.wait()
+                self._wake.clear()
+                while self.outbox and not self.closed.is_set():
+                    if self.proto is not None:  # paused: until the client has read enough
+                        await self.proto.writable.wait()
+                        self._flush()
+                        continue
+                    data, received = self.outbox.popleft()
+                    if self.binary:
+                        await self.ws.send_bytes(data)
+                    else:
+                        await self.ws.send_text(data)
+                    self.last_sent = time.monotonic()
+                    if received:
+                        now = time.perf_counter()
+                        for r in received:
+                            self.metrics.ack.observe(now - r)
         except asyncio.CancelledError:
             raise
         except Exception:  # noqa: BLE001 - the peer went away
@@ -481,12 +490,52 @@ class Connection:
         self.closed.set()
         self.close_code = code
         self.sender.cancel()
+        if self._flushing is not None:
+            self._flushing.cancel()
+            self._flushing = None
         if asyncio.current_task() is not self.watchdog:
             self.watchdog.cancel()
         try:
             await asyncio.wait_for(self.ws.close(code, reason), 2.0)
         except Exception:  # noqa: BLE001
             pass
+
+
+_HEAD1 = struct.Struct("!BB")  # a server's WebSocket frame header: FIN + opcode, the length (unmasked)
+_HEAD2 = struct.Struct("!BBH")
+_HEAD8 = struct.Struct("!BBQ")
+try:
+    from websockets.protocol import State as _WsState
+
+    _WS_OPEN = _WsState.OPEN
+except ImportError:  # pragma: no cover
+    _WS_OPEN = None
+
+
+def raw_protocol(ws: WebSocket):
+    """uvicorn's websockets-sansio protocol of this connection, when the raw write path can be used (the
+    protocol is the one this code knows, the connection is open, no extension was negotiated)."""
+    send = ws.scope.get("fusion.asgi_send")
+    p = getattr(send, "__self__", None)
+    if type(p).__name__ != "WebSocketsSansIOProtocol" or _WS_OPEN is None:
+        return None
+    conn = getattr(p, "conn", None)
+    if not all(hasattr(p, a) for a in ("transport", "writable", "disconnected", "close_sent")) or conn is None \
+            or getattr(conn, "extensions", None) or getattr(conn, "state", None) is not _WS_OPEN:
+        return None
+    return p
+
+
+class RawSend:
+    """ASGI middleware: a WebSocket's ``send`` as the server gave it, in its scope (``raw_protocol``)."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "websocket":
+            scope["fusion.asgi_send"] = send
+        await self.app(scope, receive, send)
 
 
 def clean(o):
@@ -510,6 +559,10 @@ class Server:
         self.lock = asyncio.Lock()
         (cfg.data_dir / "sessions").mkdir(parents=True, exist_ok=True)
         self._token_ids = {token_id(t): t for t in cfg.tokens}
+        m, ss = self.metrics, self.sessions
+        m.queue.set_function(lambda: sum(s.queued for s in ss.values()))
+        m.queue_max.set_function(lambda: max((s.queued for s in ss.values()), default=0))
+        m.sessions.set_function(lambda: sum(1 for s in ss.values() if s.state == "open"))
 
     # ------------------------------------------------------------------------------------------- auth
     def authenticate(self, header: str | None) -> str | None:
@@ -539,10 +592,7 @@ class Server:
         write_text_atomic(s.folder / "session.json", json.dumps(s.meta, indent=1) + "\n")
 
     def update_queue(self) -> None:
-        q = [s.queued for s in self.sessions.values()]
-        self.metrics.queue.set(sum(q))
-        self.metrics.queue_max.set(max(q, default=0))
-        self.metrics.sessions.set(sum(1 for s in self.sessions.values() if s.state == "open"))
+        """(The queue and session gauges are computed when /metrics is read: nothing per frame.)"""
 
     async def create(self, req: CreateIn, owner: str) -> Session:
         from fusion.config import Config, dump_config
@@ -675,6 +725,7 @@ def create_app(cfg: ServerConfig) -> FastAPI:
         await server.shutdown()
 
     app = FastAPI(title="fusion serve", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
+    app.add_middleware(RawSend)
 
     def server() -> Server:
         return server_box["s"]
@@ -769,7 +820,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
     binary = ws.query_params.get("encoding", "msgpack") != "json"
     if s.conn is not None:  # the newest connection wins (the old one is a half-open leftover)
         await s.conn.close(1000, "replaced by a new connection")
-    conn = s.conn = Connection(ws, binary, lim, m)
+    conn = s.conn = Connection(ws, binary, lim, m, raw_protocol(ws))
     m.connections.inc()
     conn.send({"type": "hello", "session_id": s.id, "durable_seq": s.durable_seq, "estimated_seq": s.estimated_seq,
                "max_records_per_frame": lim.max_records_per_frame, "max_frame_bytes": lim.max_frame_bytes})
@@ -839,7 +890,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
             good, errors = [], []
             for i, r in enumerate(recs):
                 try:
-                    good.append(decode(r, limits_v, sensors, vo_R))
+                    good.append(decode_packed(r, limits_v, sensors, vo_R))
                 except RecordError as exc:
                     errors.append((i, exc))
             for i, exc in errors[:20]:
@@ -850,8 +901,8 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
                 s.errors += len(errors)
                 m.errors.inc(len(errors))
             if good:
-                s.t_newest = max(s.t_newest, max(r.stamp_s for r in good))
-            m.frames.labels("ok").inc()
+                s.t_newest = max(s.t_newest, max(a[2] if a[0] == "vo" else a[1] for a in good))  # (stamp_s)
+            m.frames_ok.inc()
             s.enqueue(Frame(seq, good, t_recv, errors))
     except Exception as exc:  # noqa: BLE001 - a broken connection ends this connection only
         log.info("session %s: connection ended: %s", s.id, exc)

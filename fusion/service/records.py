@@ -15,6 +15,7 @@ import numpy as np
 from fusion.config import ValidationConfig
 from fusion.core.measurements import (BodyVelocity, FixQuality, GnssFix, ImuSample, OrientationSample, VoMeasurement,
                                       VoPosition, VoStart, VoStatus, WheelSpeed, vo_covariance)
+from fusion.service.log import pack_record
 
 TYPES = {"imu": ImuSample, "gnss": GnssFix, "wheel": WheelSpeed, "vo_position": VoPosition, "vo": VoMeasurement,
          "vo_start": VoStart, "orientation": OrientationSample, "body_velocity": BodyVelocity}
@@ -234,6 +235,28 @@ def decode(rec, limits: ValidationConfig, sensors: dict[str, str | None], vo_R: 
     vel = _vec(rec, "ned_velocity_mps", 3, lo=-limits.max_abs_speed_mps, hi=limits.max_abs_speed_mps)
     return VoPosition(t, _q(lat, ".10f"), _q(lon, ".10f"), _q(alt, ".4f"), tuple(_q(x, ".9g") for x in sig),
                       tuple(_q(x, ".9g") for x in vel), sid)
+
+
+def decode_packed(rec, limits: ValidationConfig, sensors: dict[str, str | None], vo_R: np.ndarray | None = None) -> list:
+    """:func:`decode` and the log's list form (:func:`fusion.service.log.pack_record`) in one: what the server
+    keeps of a record. A plain IMU record (floats in range, the session's IMU, no temperature) is built as
+    its list directly (no record object); anything else goes through :func:`decode`, which names the error."""
+    if rec.__class__ is dict and rec.get("type") == "imu":
+        want = sensors.get("imu")
+        if want is not None and rec.get("sensor_id", want) == want:
+            t, a, g = rec.get("stamp_s"), rec.get("accel_mps2"), rec.get("gyro_radps")
+            am, gm = limits.max_abs_accel_mps2, limits.max_abs_gyro_radps
+            if t.__class__ is float and -1e12 <= t <= 1e12 and a.__class__ is list and g.__class__ is list \
+                    and len(a) == 3 and len(g) == 3 and rec.get("temperature_c") is None:
+                a0, a1, a2 = a
+                g0, g1, g2 = g
+                if (a0.__class__ is a1.__class__ is a2.__class__ is g0.__class__ is g1.__class__ is g2.__class__
+                        is float and -am <= a0 <= am and -am <= a1 <= am and -am <= a2 <= am
+                        and -gm <= g0 <= gm and -gm <= g1 <= gm and -gm <= g2 <= gm):
+                    return ["imu", float(format(t, ".9f")), float(format(a0, ".9g")), float(format(a1, ".9g")),
+                            float(format(a2, ".9g")), float(format(g0, ".9g")), float(format(g1, ".9g")),
+                            float(format(g2, ".9g")), _NAN, want]
+    return pack_record(decode(rec, limits, sensors, vo_R))
 
 
 def encode(record) -> dict:

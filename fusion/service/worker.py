@@ -8,8 +8,12 @@ their code pages.
 
 from __future__ import annotations
 
+import collections
 import math
 import multiprocessing as mp
+import os
+import pickle
+import struct
 import traceback
 from pathlib import Path
 
@@ -248,7 +252,11 @@ def serve(conn, estimator: str, cfg_json: str, setup: dict, estimates_hz: float 
 
 
 class Worker:
-    """The parent's handle on one worker process (blocking calls: run them in the session's thread)."""
+    """The parent's handle on one worker process. Until :meth:`attach` the calls block (start-up, in a
+    thread); after it the event loop owns the pipe: :meth:`request` writes a command at once and returns a
+    future of its reply, read by a reader registered once on the pipe (no thread, no per-call registration).
+    The pipe's framing is :class:`multiprocessing.connection.Connection`'s (a 4-byte length, a pickle), so
+    the worker's side is a plain ``conn.recv`` / ``conn.send``; replies come in the order of the commands."""
 
     def __init__(self, estimator: str, cfg_json: str, setup: dict, estimates_hz: float = 0.0) -> None:
         ctx = context()
@@ -256,29 +264,142 @@ class Worker:
         self.proc = ctx.Process(target=serve, args=(child, estimator, cfg_json, setup, estimates_hz), daemon=True)
         self.proc.start()
         child.close()
+        self.loop = None
         self.call_reply()
+
+    def _ended(self) -> RuntimeError:
+        return RuntimeError(f"the estimator process ended (exit code {self.proc.exitcode})")
 
     def call_reply(self):
         try:
             status, val = self.conn.recv()
         except (EOFError, OSError):
-            raise RuntimeError(f"the estimator process ended (exit code {self.proc.exitcode})") from None
-        if status != "ok":
-            raise RuntimeError(val.splitlines()[0] if isinstance(val, str) else str(val))
-        return val
+            raise self._ended() from None
+        return _reply(status, val)
 
     def send(self, cmd: str, args=None) -> None:
         try:
             self.conn.send((cmd, args))
         except (BrokenPipeError, OSError):
-            raise RuntimeError(f"the estimator process ended (exit code {self.proc.exitcode})") from None
+            raise self._ended() from None
 
     def call(self, cmd: str, args=None):
+        """A blocking call (before :meth:`attach` only)."""
         self.send(cmd, args)
         return self.call_reply()
 
+    # ---------------------------------------------------------------------------------- on the event loop
+    def attach(self, loop) -> None:
+        self.loop = loop
+        self.fd = self.conn.fileno()
+        os.set_blocking(self.fd, False)
+        self._in = bytearray()  # a reply read in part
+        self._out = bytearray()  # command bytes the pipe did not take yet
+        self._waiters: collections.deque = collections.deque()
+        self._dead = False
+        loop.add_reader(self.fd, self._readable)
+
+    def request(self, cmd: str, args=None):
+        """Send a command now; a future of its reply (``RuntimeError`` when the process failed or ended)."""
+        fut = self.loop.create_future()
+        fut.add_done_callback(_retrieved)
+        if self._dead:
+            fut.set_exception(self._ended())
+            return fut
+        body = pickle.dumps((cmd, args), protocol=pickle.HIGHEST_PROTOCOL)
+        n = len(body)
+        self._waiters.append(fut)
+        self._write((_LEN.pack(n) if n <= 0x7FFFFFFF else _LEN.pack(-1) + _BIG.pack(n)) + body)
+        return fut
+
+    def _write(self, data: bytes) -> None:
+        if self._out:
+            self._out += data
+            return
+        try:
+            k = os.write(self.fd, data)
+        except BlockingIOError:
+            k = 0
+        except OSError:  # the process is gone
+            self._die()
+            return
+        if k < len(data):
+            self._out += data[k:]
+            self.loop.add_writer(self.fd, self._writable)
+
+    def _writable(self) -> None:
+        try:
+            k = os.write(self.fd, self._out)
+        except BlockingIOError:
+            return
+        except OSError:
+            self._die()
+            return
+        del self._out[:k]
+        if not self._out:
+            self.loop.remove_writer(self.fd)
+
+    def _readable(self) -> None:
+        try:
+            data = os.read(self.fd, 65536)  # (a larger buffer costs a page-mapped allocation per read)
+        except BlockingIOError:
+            return
+        except OSError:
+            data = b""
+        if not data:
+            self._die()
+            return
+        buf = self._in
+        if not buf and len(data) >= 4:  # the common case: one whole reply in one read
+            n = _LEN.unpack_from(data)[0]
+            if n >= 0 and len(data) == 4 + n:
+                self._deliver(pickle.loads(memoryview(data)[4:]))
+                return
+        buf += data
+        while len(buf) >= 4:
+            n, h = _LEN.unpack_from(buf)[0], 4
+            if n == -1:
+                if len(buf) < 12:
+                    return
+                n, h = _BIG.unpack_from(buf, 4)[0], 12
+            if len(buf) < h + n:
+                return
+            obj = pickle.loads(bytes(buf[h:h + n]))
+            del buf[:h + n]
+            self._deliver(obj)
+
+    def _deliver(self, reply) -> None:
+        if not self._waiters:  # (nothing asked: a protocol error; the reply is dropped)
+            return
+        fut = self._waiters.popleft()
+        if fut.done():
+            return
+        try:
+            fut.set_result(_reply(*reply))
+        except RuntimeError as exc:
+            fut.set_exception(exc)
+
+    def _die(self) -> None:
+        if self._dead:
+            return
+        self._dead = True
+        self.detach()
+        while self._waiters:
+            fut = self._waiters.popleft()
+            if not fut.done():
+                fut.set_exception(self._ended())
+
+    def detach(self) -> None:
+        if self.loop is not None and not self.loop.is_closed() and not self.conn.closed:
+            self.loop.remove_reader(self.fd)
+            self.loop.remove_writer(self.fd)
+            os.set_blocking(self.fd, True)
+        self.loop = None
+
     def stop(self) -> None:
         try:
+            if not self.conn.closed:
+                self.detach()
             if self.proc.is_alive():
                 self.conn.send(("stop", None))
                 self.proc.join(2.0)
@@ -288,3 +409,18 @@ class Worker:
             self.proc.kill()
             self.proc.join(1.0)
         self.conn.close()
+
+
+_LEN = struct.Struct("!i")
+_BIG = struct.Struct("!Q")
+
+
+def _retrieved(fut) -> None:
+    if not fut.cancelled():
+        fut.exception()  # (a caller cancelled meanwhile does not leave it unlogged-noisy)
+
+
+def _reply(status: str, val):
+    if status != "ok":
+        raise RuntimeError(val.splitlines()[0] if isinstance(val, str) else str(val))
+    return val
