@@ -150,6 +150,9 @@ class PoseIn(_In):
 
 
 # ------------------------------------------------------------------------------------------------ session
+_ESTIMATED_S = 0.25  # a standalone `estimated` message waits this long for an ack to carry its news
+
+
 @dataclass
 class Frame:
     seq: int
@@ -193,6 +196,7 @@ class Session:
         self.estimates_sent = 0
         self.errors = 0
         self.closing = False
+        self._estimated_timer = None
         self.tasks = [asyncio.create_task(self._committer()), asyncio.create_task(self._estimator())]
 
     @property
@@ -203,8 +207,8 @@ class Session:
         """One command to the estimator process and its reply. The command is written to the pipe at once
         and its reply read by the event loop (``Worker.request``: a reader registered once on the pipe, no
         thread hand-over); the process runs commands in order, so replies come in order, and a caller
-        cancelled meanwhile leaves no reply behind for the next command."""
-        return await asyncio.shield(self.worker.request(cmd, args))
+        cancelled meanwhile leaves no reply behind for the next command (its reply is read and dropped)."""
+        return await self.worker.request(cmd, args)
 
     # ------------------------------------------------------------------------------------------ input
     def enqueue(self, item) -> None:
@@ -242,9 +246,11 @@ class Session:
             seqs = [i.seq for i in batch if isinstance(i, Frame)]
             if seqs:
                 self.durable_seq = max(self.durable_seq, max(seqs))
-                if self.conn is not None:  # the ack latency is observed once the ack is on the socket
-                    self.conn.send({"type": "ack", "durable_seq": self.durable_seq},
-                                   received=[i.received for i in batch if isinstance(i, Frame)])
+                c = self.conn
+                if c is not None:  # the ack latency is observed once the ack is on the socket
+                    c.send({"type": "ack", "durable_seq": self.durable_seq, "estimated_seq": self.estimated_seq},
+                           received=[i.received for i in batch if isinstance(i, Frame)])
+                    c.told_estimated, c.last_ack = self.estimated_seq, time.monotonic()
             self.pending += batch
             self.wake_estimate.set()
 
@@ -275,35 +281,49 @@ class Session:
 
     async def _push(self, frames, m) -> None:
         n = sum(len(r) for _, r in frames)
+        seq = frames[-1][0]
+        wire: list = []
         if not self.failed:
-            try:
-                res = await self.call("push", frames)
+            try:  # the messages come encoded from the estimator process (Worker: push_wire)
+                res = await self.call("push_wire", frames)
             except Exception as exc:  # noqa: BLE001 - the worker process died: this session only
                 self.failed = str(exc)
-                res = {"messages": [{"type": "health", "state": "LOST", "reasons": [f"estimator failed: {exc}"]}],
-                       "failed": self.failed}
+                res = {"wire": [msgpack.packb({"type": "health", "state": "LOST", "reasons": [f"estimator failed: {exc}"],
+                                               "estimated_seq": max(self.estimated_seq, seq)}, use_bin_type=True)],
+                       "failed": self.failed, "filtered": 0, "smoothed": 0}
                 log.warning("session %s: %s", self.id, exc)
             if res["failed"]:
                 self.failed = res["failed"]
-            msgs = res["messages"]
-            for msg in msgs:
-                if msg["type"] in ("filtered", "smoothed"):
-                    m.estimates_of[msg["type"]].inc()
-                    self.estimates_sent += 1
-                    msg["type"] = "estimate" if msg["type"] == "filtered" else "smoothed"
-        else:
-            msgs = []
-        self.estimated_seq = max(self.estimated_seq, frames[-1][0])
-        if self.conn is not None:
-            if msgs:  # the last message carries estimated_seq (one WebSocket message less per batch)
-                msgs[-1]["estimated_seq"] = self.estimated_seq
-            else:
-                msgs = [{"type": "estimated", "estimated_seq": self.estimated_seq}]
-            for msg in msgs:
-                self.conn.send(msg)
+            wire = res["wire"]
+            for kind in ("filtered", "smoothed"):
+                if res[kind]:
+                    m.estimates_of[kind].inc(res[kind])
+                    self.estimates_sent += res[kind]
+        self.estimated_seq = max(self.estimated_seq, seq)
+        c = self.conn
+        if c is not None:
+            if wire:  # the last message carries estimated_seq
+                c.send_encoded(wire)
+                c.told_estimated = self.estimated_seq
+            elif self._estimated_timer is None and c.told_estimated < self.estimated_seq:
+                self._estimated_timer = asyncio.get_running_loop().call_later(_ESTIMATED_S, self._estimated_due)
         self.queued -= n
         if self.queued < self.server.cfg.limits.max_queued_records:
             self.space.set()
+
+    def _estimated_due(self) -> None:
+        """An ``estimated`` message for frames the estimator finished without a message, unless an ack told
+        the client meanwhile (acks carry ``estimated_seq``): sent once no ack went out for _ESTIMATED_S."""
+        self._estimated_timer = None
+        c = self.conn
+        if c is None or c.closed.is_set() or c.told_estimated >= self.estimated_seq:
+            return
+        wait = c.last_ack + _ESTIMATED_S - time.monotonic()
+        if wait > 0.002:  # acks are flowing: the next one tells it
+            self._estimated_timer = asyncio.get_running_loop().call_later(wait, self._estimated_due)
+            return
+        c.send({"type": "estimated", "estimated_seq": self.estimated_seq})
+        c.told_estimated = self.estimated_seq
 
     async def drain(self) -> None:
         """Until everything received is logged and estimated."""
@@ -395,6 +415,8 @@ class Connection:
         self.closed = asyncio.Event()
         self.close_code: int | None = None
         self.last_sent = time.monotonic()
+        self.told_estimated = 0  # the newest estimated_seq this client was sent
+        self.last_ack = 0.0
         self.loop = asyncio.get_running_loop()
         self._flushing = None  # the scheduled _flush
         self._wake = asyncio.Event()  # the sender task: the raw path is paused, or there is no raw path
@@ -413,8 +435,21 @@ class Connection:
 
     def send(self, msg: dict, received: list[float] | None = None) -> None:
         """Queue ``msg``; ``received``: the receive times of the frames it acknowledges (the ack histogram)."""
+        if self._room():
+            self._queue(msgpack.packb(msg, use_bin_type=True) if self.binary else json.dumps(msg, allow_nan=True),
+                        received)
+
+    def send_encoded(self, wire: list[bytes]) -> None:
+        """Queue messages already msgpack-encoded (the estimator process's), as they are or, on a JSON
+        connection, as JSON."""
+        for data in wire:
+            if not self._room():
+                return
+            self._queue(data if self.binary else json.dumps(msgpack.unpackb(data, raw=False), allow_nan=True), None)
+
+    def _room(self) -> bool:
         if self.closed.is_set():
-            return
+            return False
         q = len(self.outbox)
         if not q:
             self.last_sent = time.monotonic()  # the stall clock runs from the first waiting message
@@ -423,9 +458,11 @@ class Connection:
             # no send completed for a second is a client that does not read
             self.metrics.closed_1013.inc()
             self.loop.create_task(self.close(1013, "client is not reading; reconnect"))
-            return
-        self.outbox.append((msgpack.packb(msg, use_bin_type=True) if self.binary else json.dumps(msg, allow_nan=True),
-                            received))
+            return False
+        return True
+
+    def _queue(self, data, received) -> None:
+        self.outbox.append((data, received))
         if self._flushing is None:
             self._flushing = self.loop.call_soon(self._flush)
 
@@ -821,6 +858,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
     if s.conn is not None:  # the newest connection wins (the old one is a half-open leftover)
         await s.conn.close(1000, "replaced by a new connection")
     conn = s.conn = Connection(ws, binary, lim, m, raw_protocol(ws))
+    conn.told_estimated = s.estimated_seq
     m.connections.inc()
     conn.send({"type": "hello", "session_id": s.id, "durable_seq": s.durable_seq, "estimated_seq": s.estimated_seq,
                "max_records_per_frame": lim.max_records_per_frame, "max_frame_bytes": lim.max_frame_bytes})

@@ -157,6 +157,26 @@ class _State:
                         out.append({"type": "health", "seq": seq, **health_msg(e.health)})
         return {"messages": out, "failed": self.failed}
 
+    def push_wire(self, frames: list[tuple[int, list]]) -> dict:
+        """:meth:`push`, its messages as the server sends them: each msgpack-encoded here (the server writes
+        the bytes as they are), ``filtered`` named ``estimate``, the last carrying ``estimated_seq`` (the
+        last frame's); with the counts the server's metrics need."""
+        import msgpack
+
+        res = self.push(frames)
+        msgs, nf, ns = res["messages"], 0, 0
+        for msg in msgs:
+            t = msg["type"]
+            if t == "filtered":
+                msg["type"] = "estimate"
+                nf += 1
+            elif t == "smoothed":
+                ns += 1
+        if msgs:
+            msgs[-1]["estimated_seq"] = frames[-1][0]
+        return {"wire": [msgpack.packb(m, use_bin_type=True) for m in msgs], "failed": res["failed"],
+                "filtered": nf, "smoothed": ns}
+
     def trajectory(self, kind: str, fmt: str) -> str:
         from fusion.estimation.result import Trajectory
         from fusion.tools.outputs import trajectory_table
@@ -229,7 +249,9 @@ def serve(conn, estimator: str, cfg_json: str, setup: dict, estimates_hz: float 
         except (EOFError, OSError):
             return
         try:
-            if cmd == "push":
+            if cmd == "push_wire":
+                val = state.push_wire(args)
+            elif cmd == "push":
                 val = state.push(args)
             elif cmd == "reset":
                 state.segment += 1
