@@ -159,6 +159,7 @@ class Frame:
     packed: list  # the good records, decoded and checked, in the log's list form (what the estimator gets)
     received: float
     errors: list
+    body: bytes = b""  # its log entry's msgpack payload, once committed
 
 
 @dataclass
@@ -218,41 +219,56 @@ class Session:
             self.last_seq = item.seq
             if self.queued >= self.server.cfg.limits.max_queued_records:
                 self.space.clear()
-        self.wake_commit.set()
+        if self.log.power:
+            self.wake_commit.set()
+        else:  # process durability: the write is synchronous, so the inbox is committed here (no task hand-over)
+            batch, self.inbox = self.inbox, []
+            chunks, n = self._chunks(batch)
+            self.log.append(chunks)
+            self._committed(batch, n)
 
     async def _committer(self) -> None:
-        m = self.server.metrics
+        """Power durability: the write and its fdatasync run in a thread; what arrives meanwhile is the next
+        batch (group commit)."""
         while True:
             await self.wake_commit.wait()
             self.wake_commit.clear()
             if not self.inbox:
                 continue
             batch, self.inbox = self.inbox, []
-            chunks, n = [], 0
-            for item in batch:
-                if isinstance(item, Frame):
-                    chunks.append(slog.entry({"k": "f", "seq": item.seq, "r": item.packed}))
-                    n += len(item.packed)
-                else:
-                    chunks.append(slog.entry({"k": item.kind, "pose": item.pose}))
-            if self.log.power:
-                await asyncio.get_running_loop().run_in_executor(self.server.io, self.log.append, chunks)
-                m.fsyncs.inc()
+            chunks, n = self._chunks(batch)
+            await asyncio.get_running_loop().run_in_executor(self.server.io, self.log.append, chunks)
+            self.server.metrics.fsyncs.inc()
+            self._committed(batch, n)
+
+    @staticmethod
+    def _chunks(batch: list) -> tuple[list[bytes], int]:
+        chunks, n = [], 0
+        for item in batch:
+            if isinstance(item, Frame):  # (the estimator process gets the same msgpack payload)
+                item.body = msgpack.packb({"k": "f", "seq": item.seq, "r": item.packed}, use_bin_type=True)
+                chunks.append(slog.entry_of(item.body))
+                n += len(item.packed)
             else:
-                self.log.append(chunks)
-            m.writes.inc()
-            m.commit_records.observe(n)
-            m.records.inc(n)
-            seqs = [i.seq for i in batch if isinstance(i, Frame)]
-            if seqs:
-                self.durable_seq = max(self.durable_seq, max(seqs))
-                c = self.conn
-                if c is not None:  # the ack latency is observed once the ack is on the socket
-                    c.send({"type": "ack", "durable_seq": self.durable_seq, "estimated_seq": self.estimated_seq},
-                           received=[i.received for i in batch if isinstance(i, Frame)])
-                    c.told_estimated, c.last_ack = self.estimated_seq, time.monotonic()
-            self.pending += batch
-            self.wake_estimate.set()
+                chunks.append(slog.entry({"k": item.kind, "pose": item.pose}))
+        return chunks, n
+
+    def _committed(self, batch: list, n: int) -> None:
+        """``batch`` is durable: the metrics, the ack, and the batch on to the estimator."""
+        m = self.server.metrics
+        m.writes.inc()
+        m.commit_records.observe(n)
+        m.records.inc(n)
+        seqs = [i.seq for i in batch if isinstance(i, Frame)]
+        if seqs:
+            self.durable_seq = max(self.durable_seq, max(seqs))
+            c = self.conn
+            if c is not None:  # the ack latency is observed once the ack is on the socket
+                c.send({"type": "ack", "durable_seq": self.durable_seq, "estimated_seq": self.estimated_seq},
+                       received=[i.received for i in batch if isinstance(i, Frame)])
+                c.told_estimated, c.last_ack = self.estimated_seq, time.monotonic()
+        self.pending += batch
+        self.wake_estimate.set()
 
     async def _estimator(self) -> None:
         m = self.server.metrics
@@ -263,8 +279,8 @@ class Session:
                 batch, self.pending = self.pending, []
                 frames: list[tuple[int, list]] = []
                 for item in batch + [None]:
-                    if isinstance(item, Frame):  # lists of numbers pickle far cheaper than record objects
-                        frames.append((item.seq, item.packed))
+                    if isinstance(item, Frame):
+                        frames.append(item)
                         continue
                     if frames:
                         await self._push(frames, m)
@@ -279,13 +295,13 @@ class Session:
                         except Exception as exc:  # noqa: BLE001
                             item.done.set_exception(exc)
 
-    async def _push(self, frames, m) -> None:
-        n = sum(len(r) for _, r in frames)
-        seq = frames[-1][0]
+    async def _push(self, frames: list[Frame], m) -> None:
+        n = sum(len(f.packed) for f in frames)
+        seq = frames[-1].seq
         wire: list = []
         if not self.failed:
-            try:  # the messages come encoded from the estimator process (Worker: push_wire)
-                res = await self.call("push_wire", frames)
+            try:  # the frames as their log payloads; the messages come back encoded (worker.py: push_wire)
+                res = await self.call("push_wire", [f.body for f in frames])
             except Exception as exc:  # noqa: BLE001 - the worker process died: this session only
                 self.failed = str(exc)
                 res = {"wire": [msgpack.packb({"type": "health", "state": "LOST", "reasons": [f"estimator failed: {exc}"],
@@ -536,6 +552,8 @@ class Connection:
             await asyncio.wait_for(self.ws.close(code, reason), 2.0)
         except Exception:  # noqa: BLE001
             pass
+        if self.proto is not None:  # the reader's receive returns even when the close could not be sent (a
+            self.proto.queue.put_nowait({"type": "websocket.disconnect", "code": code})  # client not reading)
 
 
 _HEAD1 = struct.Struct("!BB")  # a server's WebSocket frame header: FIN + opcode, the length (unmasked)
@@ -557,7 +575,7 @@ def raw_protocol(ws: WebSocket):
     if type(p).__name__ != "WebSocketsSansIOProtocol" or _WS_OPEN is None:
         return None
     conn = getattr(p, "conn", None)
-    if not all(hasattr(p, a) for a in ("transport", "writable", "disconnected", "close_sent")) or conn is None \
+    if not all(hasattr(p, a) for a in ("transport", "writable", "disconnected", "close_sent", "queue")) or conn is None \
             or getattr(conn, "extensions", None) or getattr(conn, "state", None) is not _WS_OPEN:
         return None
     return p
@@ -870,6 +888,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
     from fusion.config import Config
 
     limits_v = Config.model_validate_json(s.meta["config_json"]).validation
+    direct = conn.proto is not None  # (no task and race per frame: see Connection.close)
     closed = asyncio.ensure_future(conn.closed.wait())
     try:
         while not conn.closed.is_set():
@@ -881,12 +900,15 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
                     log.warning("session %s: queue full for %.0f s: closing with 1013", s.id, lim.stall_close_s)
                     await conn.close(1013, "session overloaded; retry later")
                     break
-            recv = asyncio.ensure_future(ws.receive())
-            done, _ = await asyncio.wait({recv, closed}, return_when=asyncio.FIRST_COMPLETED)
-            if recv not in done:
-                recv.cancel()
-                break
-            msg = recv.result()
+            if direct:  # uvicorn's queue gets a disconnect when the connection ends or is closed (Connection.close)
+                msg = await ws.receive()
+            else:
+                recv = asyncio.ensure_future(ws.receive())
+                done, _ = await asyncio.wait({recv, closed}, return_when=asyncio.FIRST_COMPLETED)
+                if recv not in done:
+                    recv.cancel()
+                    break
+                msg = recv.result()
             if msg["type"] == "websocket.disconnect":
                 break
             raw = msg.get("bytes")

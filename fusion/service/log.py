@@ -80,7 +80,11 @@ def unpack_record(a: list):
 
 
 def entry(payload: dict) -> bytes:
-    body = msgpack.packb(payload, use_bin_type=True)
+    return entry_of(msgpack.packb(payload, use_bin_type=True))
+
+
+def entry_of(body: bytes) -> bytes:
+    """The log entry of a msgpack payload already encoded: its length, its CRC-32, the payload."""
     return _HEAD.pack(len(body), zlib.crc32(body)) + body
 
 

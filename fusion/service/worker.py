@@ -157,12 +157,17 @@ class _State:
                         out.append({"type": "health", "seq": seq, **health_msg(e.health)})
         return {"messages": out, "failed": self.failed}
 
-    def push_wire(self, frames: list[tuple[int, list]]) -> dict:
-        """:meth:`push`, its messages as the server sends them: each msgpack-encoded here (the server writes
-        the bytes as they are), ``filtered`` named ``estimate``, the last carrying ``estimated_seq`` (the
-        last frame's); with the counts the server's metrics need."""
+    def push_wire(self, bodies: list[bytes]) -> dict:
+        """:meth:`push` of frames given as their log entries' msgpack payloads (``{k: f, seq, r}``, what the
+        server wrote to the log), its messages as the server sends them: each msgpack-encoded here (the
+        server writes the bytes as they are), ``filtered`` named ``estimate``, the last carrying
+        ``estimated_seq`` (the last frame's); with the counts the server's metrics need."""
         import msgpack
 
+        frames = []
+        for b in bodies:
+            e = msgpack.unpackb(b, raw=False)
+            frames.append((e["seq"], e["r"]))
         res = self.push(frames)
         msgs, nf, ns = res["messages"], 0, 0
         for msg in msgs:
