@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import functools
 import hashlib
 import hmac
 import json
@@ -186,7 +187,7 @@ class Session:
         self.segment = 0
         self.t_newest = -math.inf
         self.wake_commit = asyncio.Event()
-        self.wake_estimate = asyncio.Event()
+        self._busy = False  # a command of _pump's is in flight
         self.space = asyncio.Event()
         self.space.set()
         self.conn: Connection | None = None
@@ -198,7 +199,7 @@ class Session:
         self.errors = 0
         self.closing = False
         self._estimated_timer = None
-        self.tasks = [asyncio.create_task(self._committer()), asyncio.create_task(self._estimator())]
+        self.tasks = [asyncio.create_task(self._committer())]
 
     @property
     def owner(self) -> str:
@@ -268,46 +269,63 @@ class Session:
                        received=[i.received for i in batch if isinstance(i, Frame)])
                 c.told_estimated, c.last_ack = self.estimated_seq, time.monotonic()
         self.pending += batch
-        self.wake_estimate.set()
+        self._pump()
 
-    async def _estimator(self) -> None:
+    def _pump(self) -> None:
+        """Hand what is pending (durable, not yet estimated) to the estimator process in order: a run of frames
+        as one push, a reset or set_pose as its own command; one command in flight, so what arrives meanwhile
+        goes as one push after it. Driven by callbacks (commit, reply), no task."""
+        while self.pending and not self._busy:
+            item = self.pending[0]
+            if isinstance(item, Control):
+                del self.pending[0]
+                self._busy = True
+                self.worker.request("reset", item.pose).add_done_callback(functools.partial(self._reset_done, item))
+                return
+            k = 1
+            while k < len(self.pending) and isinstance(self.pending[k], Frame):
+                k += 1
+            frames, self.pending = self.pending[:k], self.pending[k:]
+            if self.failed:  # the estimator failed: the frames are logged and acked, not estimated
+                self._pushed(frames, None)
+                continue
+            self._busy = True
+            self.worker.request("push_wire", [f.body for f in frames]).add_done_callback(
+                functools.partial(self._push_done, frames))
+
+    def _reset_done(self, item: Control, fut) -> None:
+        self._busy = False
+        try:
+            st = fut.result()
+            self.segment += 1
+            st["segment"] = self.segment
+            self.status_cache = st
+            if not item.done.done():
+                item.done.set_result(st)
+        except Exception as exc:  # noqa: BLE001
+            if not item.done.done():
+                item.done.set_exception(exc)
+        self._pump()
+
+    def _push_done(self, frames: list[Frame], fut) -> None:
+        self._busy = False
+        try:  # the frames went as their log payloads; the messages come back encoded (worker.py: push_wire)
+            res = fut.result()
+        except Exception as exc:  # noqa: BLE001 - the worker process died: this session only
+            self.failed = str(exc)
+            res = {"wire": [msgpack.packb({"type": "health", "state": "LOST", "reasons": [f"estimator failed: {exc}"],
+                                           "estimated_seq": max(self.estimated_seq, frames[-1].seq)},
+                                          use_bin_type=True)],
+                   "failed": self.failed, "filtered": 0, "smoothed": 0}
+            log.warning("session %s: %s", self.id, exc)
+        self._pushed(frames, res)
+        self._pump()
+
+    def _pushed(self, frames: list[Frame], res: dict | None) -> None:
+        """``frames`` are estimated (``res``: the estimator's reply; None: not estimated, the session failed)."""
         m = self.server.metrics
-        while True:
-            await self.wake_estimate.wait()
-            self.wake_estimate.clear()
-            while self.pending:
-                batch, self.pending = self.pending, []
-                frames: list[tuple[int, list]] = []
-                for item in batch + [None]:
-                    if isinstance(item, Frame):
-                        frames.append(item)
-                        continue
-                    if frames:
-                        await self._push(frames, m)
-                        frames = []
-                    if isinstance(item, Control):
-                        try:
-                            st = await self.call("reset", item.pose)
-                            self.segment += 1
-                            st["segment"] = self.segment
-                            self.status_cache = st
-                            item.done.set_result(st)
-                        except Exception as exc:  # noqa: BLE001
-                            item.done.set_exception(exc)
-
-    async def _push(self, frames: list[Frame], m) -> None:
-        n = sum(len(f.packed) for f in frames)
-        seq = frames[-1].seq
         wire: list = []
-        if not self.failed:
-            try:  # the frames as their log payloads; the messages come back encoded (worker.py: push_wire)
-                res = await self.call("push_wire", [f.body for f in frames])
-            except Exception as exc:  # noqa: BLE001 - the worker process died: this session only
-                self.failed = str(exc)
-                res = {"wire": [msgpack.packb({"type": "health", "state": "LOST", "reasons": [f"estimator failed: {exc}"],
-                                               "estimated_seq": max(self.estimated_seq, seq)}, use_bin_type=True)],
-                       "failed": self.failed, "filtered": 0, "smoothed": 0}
-                log.warning("session %s: %s", self.id, exc)
+        if res is not None:
             if res["failed"]:
                 self.failed = res["failed"]
             wire = res["wire"]
@@ -315,7 +333,7 @@ class Session:
                 if res[kind]:
                     m.estimates_of[kind].inc(res[kind])
                     self.estimates_sent += res[kind]
-        self.estimated_seq = max(self.estimated_seq, seq)
+        self.estimated_seq = max(self.estimated_seq, frames[-1].seq)
         c = self.conn
         if c is not None:
             if wire:  # the last message carries estimated_seq
@@ -323,7 +341,7 @@ class Session:
                 c.told_estimated = self.estimated_seq
             elif self._estimated_timer is None and c.told_estimated < self.estimated_seq:
                 self._estimated_timer = asyncio.get_running_loop().call_later(_ESTIMATED_S, self._estimated_due)
-        self.queued -= n
+        self.queued -= sum(len(f.packed) for f in frames)
         if self.queued < self.server.cfg.limits.max_queued_records:
             self.space.set()
 
