@@ -593,81 +593,10 @@ def raw_protocol(ws: WebSocket):
     if type(p).__name__ != "WebSocketsSansIOProtocol" or _WS_OPEN is None:
         return None
     conn = getattr(p, "conn", None)
-    if not all(hasattr(p, a) for a in ("transport", "writable", "disconnected", "close_sent", "queue", "frames",
-                                       "read_paused", "data_received")) or conn is None \
-            or not all(hasattr(conn, a) for a in ("current_size", "max_message_size")) \
+    if not all(hasattr(p, a) for a in ("transport", "writable", "disconnected", "close_sent", "queue")) or conn is None \
             or getattr(conn, "extensions", None) or getattr(conn, "state", None) is not _WS_OPEN:
         return None
     return p
-
-
-def _whole_frames(data: bytes) -> list | None:
-    """``data`` as whole masked WebSocket frames ``(first byte, mask, masked payload)``, or None (a frame cut
-    at the end, or an unmasked one: what websockets' parser has to see)."""
-    out, i, n = [], 0, len(data)
-    while i < n:
-        if n - i < 2:
-            return None
-        b1 = data[i + 1]
-        if not b1 & 0x80:
-            return None
-        ln, h = b1 & 0x7F, i + 2
-        if ln == 126:
-            ln, h = int.from_bytes(data[h:h + 2], "big"), h + 2
-        elif ln == 127:
-            ln, h = int.from_bytes(data[h:h + 8], "big"), h + 8
-        if n - h < 4 + ln:
-            return None
-        out.append((data[i], data[h:h + 4], data[h + 4:h + 4 + ln]))
-        i = h + 4 + ln
-    return out
-
-
-def fast_receive(p) -> None:
-    """Data frames read without websockets' frame parser (uvicorn's websockets-sansio protocol ``p``, open):
-    a chunk of bytes that is whole, final, masked binary or text frames within the size limit becomes
-    messages in uvicorn's queue directly (``data_received`` unmasks them, as websockets would; reading is
-    paused, for TCP backpressure, once a message waits behind another, where uvicorn pauses at every
-    message). Anything else (a control frame, a fragment, a frame cut between two reads, bad UTF-8, an
-    oversized frame) goes to uvicorn's own ``data_received``; after a cut frame this connection stays on it
-    (the parser may hold part of a frame)."""
-    from websockets.frames import apply_mask
-
-    orig, conn, queue = p.data_received, p.conn, p.queue
-    limit = conn.max_message_size
-    clean = True
-
-    def data_received(data: bytes) -> None:
-        nonlocal clean
-        if clean and conn.state is _WS_OPEN and conn.current_size is None and not p.frames and not p.close_sent:
-            frames = _whole_frames(data)
-            if frames is None:
-                clean = False
-            elif all((b0 == 0x82 or b0 == 0x81) and (limit is None or len(pl) <= limit) for b0, _, pl in frames):
-                msgs = []
-                for b0, mask, pl in frames:
-                    pl = apply_mask(pl, mask)
-                    if b0 == 0x82:
-                        msgs.append({"type": "websocket.receive", "bytes": pl})
-                    else:
-                        try:
-                            msgs.append({"type": "websocket.receive", "text": pl.decode()})
-                        except UnicodeDecodeError:
-                            msgs = None
-                            break
-                if msgs is not None:
-                    for msg in msgs:
-                        queue.put_nowait(msg)
-                    if queue.qsize() > 1 and not p.read_paused:
-                        p.read_paused = True
-                        p.transport.pause_reading()
-                    return
-        else:
-            clean = clean and _whole_frames(data) is not None
-        orig(data)
-
-    p.data_received = data_received
-    p.transport.set_protocol(p)  # (the transport keeps the bound method: refresh it)
 
 
 class RawSend:
@@ -978,8 +907,6 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
 
     limits_v = Config.model_validate_json(s.meta["config_json"]).validation
     direct = conn.proto is not None  # (no task and race per frame: see Connection.close)
-    if direct:
-        fast_receive(conn.proto)
     closed = asyncio.ensure_future(conn.closed.wait())
     try:
         while not conn.closed.is_set():
