@@ -17,7 +17,6 @@ import json
 import logging
 import math
 import os
-import struct
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
@@ -433,18 +432,15 @@ def _current_segment(folder: Path) -> list[dict]:
 
 # ---------------------------------------------------------------------------------------------- connection
 class Connection:
-    """One attached WebSocket: messages are encoded when queued and written out once per turn of the event
-    loop, every queued message in one socket write (``_flush``). On uvicorn's websockets-sansio protocol
-    (found by :class:`RawSend`) the frames are built here and written to its transport (an unmasked,
-    unfragmented data frame is a 2-10 byte header and the payload; no extension is negotiated: no
-    permessage-deflate), not through Starlette's and uvicorn's send per message; on any other server the
-    sender task sends them one by one. A client that does not read fills the transport's buffer, the
-    messages wait in the outbox, and past ``max_outbox`` or ``stall_close_s`` its socket is closed with 1013;
-    the session is not held up."""
+    """One attached WebSocket: messages are encoded when queued (``send``, ``send_encoded``) and sent by one
+    sender task per connection that drains the outbox through Starlette's ``send_bytes``/``send_text``
+    (every message waiting goes out in one turn of that task: the sends complete without a suspension while
+    the transport takes them). A client that does not read fills the transport's buffer, the server's send
+    waits, the messages wait in the outbox, and past ``max_outbox`` or ``stall_close_s`` its socket is closed
+    with 1013; the session is not held up."""
 
-    def __init__(self, ws: WebSocket, binary: bool, limits: Limits, metrics: Metrics, proto=None) -> None:
+    def __init__(self, ws: WebSocket, binary: bool, limits: Limits, metrics: Metrics) -> None:
         self.ws, self.binary, self.limits, self.metrics = ws, binary, limits, metrics
-        self.proto = proto  # uvicorn's WebSocketsSansIOProtocol (the raw path), or None
         self.outbox: collections.deque = collections.deque()  # (encoded message, receive times it acks)
         self.closed = asyncio.Event()
         self.close_code: int | None = None
@@ -452,8 +448,9 @@ class Connection:
         self.told_estimated = 0  # the newest estimated_seq this client was sent
         self.last_ack = 0.0
         self.loop = asyncio.get_running_loop()
-        self._flushing = None  # the scheduled _flush
-        self._wake = asyncio.Event()  # the sender task: the raw path is paused, or there is no raw path
+        self.reader: asyncio.Task | None = None  # the task reading this socket (_stream), while it reads
+        self.interrupted = False  # close() cancelled the reader's receive
+        self._wake = asyncio.Event()  # the sender task: the outbox has messages
         self.sender = asyncio.create_task(self._send_loop())
         self.watchdog = asyncio.create_task(self._watch())
 
@@ -497,59 +494,26 @@ class Connection:
 
     def _queue(self, data, received) -> None:
         self.outbox.append((data, received))
-        if self._flushing is None:
-            self._flushing = self.loop.call_soon(self._flush)
-
-    def _flush(self) -> None:
-        """Every queued message in one write to the transport (the raw path, while it is not paused)."""
-        self._flushing = None
-        p = self.proto
-        if not self.outbox or self.closed.is_set():
-            return
-        if p is None or not p.writable.is_set():  # no raw path, or the client is not reading: the sender waits
-            self._wake.set()
-            return
-        if p.disconnected or p.close_sent or p.transport.is_closing() or p.conn.state is not _WS_OPEN:
-            self.closed.set()  # the peer went away (or the socket is closing): nothing more is sent
-            return
-        out, acked, op = [], [], 0x82 if self.binary else 0x81  # FIN + binary / text
-        for data, received in self.outbox:
-            if not self.binary:
-                data = data.encode()
-            n = len(data)
-            out.append(_HEAD1.pack(op, n) if n < 126 else _HEAD2.pack(op, 126, n) if n < 65536
-                       else _HEAD8.pack(op, 127, n))
-            out.append(data)
-            if received:
-                acked += received
-        self.outbox.clear()
-        p.transport.write(b"".join(out))
-        self.last_sent = time.monotonic()
-        if acked:
-            now, ack = time.perf_counter(), self.metrics.ack
-            for r in acked:
-                ack.observe(now - r)
+        self._wake.set()
 
     async def _send_loop(self) -> None:
+        """Drain the outbox, a message at a time, in order; the ack latency is observed once its send is done
+        (the ack is in the transport)."""
+        out, ws, ack = self.outbox, self.ws, self.metrics.ack
+        send = ws.send_bytes if self.binary else ws.send_text
         try:
             while True:
                 await self._wake.wait()
                 self._wake.clear()
-                while self.outbox and not self.closed.is_set():
-                    if self.proto is not None:  # paused: until the client has read enough
-                        await self.proto.writable.wait()
-                        self._flush()
-                        continue
-                    data, received = self.outbox.popleft()
-                    if self.binary:
-                        await self.ws.send_bytes(data)
-                    else:
-                        await self.ws.send_text(data)
+                while out and not self.closed.is_set():
+                    data, received = out[0]
+                    await send(data)
+                    out.popleft()
                     self.last_sent = time.monotonic()
                     if received:
                         now = time.perf_counter()
                         for r in received:
-                            self.metrics.ack.observe(now - r)
+                            ack.observe(now - r)
         except asyncio.CancelledError:
             raise
         except Exception:  # noqa: BLE001 - the peer went away
@@ -561,54 +525,20 @@ class Connection:
         self.closed.set()
         self.close_code = code
         self.sender.cancel()
-        if self._flushing is not None:
-            self._flushing.cancel()
-            self._flushing = None
         if asyncio.current_task() is not self.watchdog:
             self.watchdog.cancel()
+        sent = False
         try:
             await asyncio.wait_for(self.ws.close(code, reason), 2.0)
+            sent = True  # (the server's receive returns a disconnect now: the reader stops by itself)
         except Exception:  # noqa: BLE001
             pass
-        if self.proto is not None:  # the reader's receive returns even when the close could not be sent (a
-            self.proto.queue.put_nowait({"type": "websocket.disconnect", "code": code})  # client not reading)
-
-
-_HEAD1 = struct.Struct("!BB")  # a server's WebSocket frame header: FIN + opcode, the length (unmasked)
-_HEAD2 = struct.Struct("!BBH")
-_HEAD8 = struct.Struct("!BBQ")
-try:
-    from websockets.protocol import State as _WsState
-
-    _WS_OPEN = _WsState.OPEN
-except ImportError:  # pragma: no cover
-    _WS_OPEN = None
-
-
-def raw_protocol(ws: WebSocket):
-    """uvicorn's websockets-sansio protocol of this connection, when the raw write path can be used (the
-    protocol is the one this code knows, the connection is open, no extension was negotiated)."""
-    send = ws.scope.get("fusion.asgi_send")
-    p = getattr(send, "__self__", None)
-    if type(p).__name__ != "WebSocketsSansIOProtocol" or _WS_OPEN is None:
-        return None
-    conn = getattr(p, "conn", None)
-    if not all(hasattr(p, a) for a in ("transport", "writable", "disconnected", "close_sent", "queue")) or conn is None \
-            or getattr(conn, "extensions", None) or getattr(conn, "state", None) is not _WS_OPEN:
-        return None
-    return p
-
-
-class RawSend:
-    """ASGI middleware: a WebSocket's ``send`` as the server gave it, in its scope (``raw_protocol``)."""
-
-    def __init__(self, app) -> None:
-        self.app = app
-
-    async def __call__(self, scope, receive, send):
-        if scope["type"] == "websocket":
-            scope["fusion.asgi_send"] = send
-        await self.app(scope, receive, send)
+        r = self.reader
+        if not sent and r is not None and r is not asyncio.current_task() and not r.done():
+            # the close could not be sent (a client that does not read): the reader's receive may wait for a
+            # frame that never comes, so it is cancelled (_stream takes that cancellation as the end)
+            self.interrupted = True
+            r.cancel()
 
 
 def clean(o):
@@ -798,7 +728,6 @@ def create_app(cfg: ServerConfig) -> FastAPI:
         await server.shutdown()
 
     app = FastAPI(title="fusion serve", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
-    app.add_middleware(RawSend)
 
     def server() -> Server:
         return server_box["s"]
@@ -893,7 +822,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
     binary = ws.query_params.get("encoding", "msgpack") != "json"
     if s.conn is not None:  # the newest connection wins (the old one is a half-open leftover)
         await s.conn.close(1000, "replaced by a new connection")
-    conn = s.conn = Connection(ws, binary, lim, m, raw_protocol(ws))
+    conn = s.conn = Connection(ws, binary, lim, m)
     conn.told_estimated = s.estimated_seq
     m.connections.inc()
     conn.send({"type": "hello", "session_id": s.id, "durable_seq": s.durable_seq, "estimated_seq": s.estimated_seq,
@@ -906,8 +835,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
     from fusion.config import Config
 
     limits_v = Config.model_validate_json(s.meta["config_json"]).validation
-    direct = conn.proto is not None  # (no task and race per frame: see Connection.close)
-    closed = asyncio.ensure_future(conn.closed.wait())
+    conn.reader = asyncio.current_task()
     try:
         while not conn.closed.is_set():
             if not s.space.is_set():  # the queue is full: stop reading (TCP backpressure), then 1013
@@ -918,15 +846,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
                     log.warning("session %s: queue full for %.0f s: closing with 1013", s.id, lim.stall_close_s)
                     await conn.close(1013, "session overloaded; retry later")
                     break
-            if direct:  # uvicorn's queue gets a disconnect when the connection ends or is closed (Connection.close)
-                msg = await ws.receive()
-            else:
-                recv = asyncio.ensure_future(ws.receive())
-                done, _ = await asyncio.wait({recv, closed}, return_when=asyncio.FIRST_COMPLETED)
-                if recv not in done:
-                    recv.cancel()
-                    break
-                msg = recv.result()
+            msg = await ws.receive()  # (no task and race per frame: see Connection.close)
             if msg["type"] == "websocket.disconnect":
                 break
             raw = msg.get("bytes")
@@ -982,6 +902,9 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
                 s.t_newest = max(s.t_newest, max(a[2] if a[0] == "vo" else a[1] for a in good))  # (stamp_s)
             m.frames_ok.inc()
             s.enqueue(Frame(seq, good, t_recv, errors))
+    except asyncio.CancelledError:  # Connection.close ended a receive that its close could not end
+        if not conn.interrupted or asyncio.current_task().uncancel() > 0:
+            raise
     except Exception as exc:  # noqa: BLE001 - a broken connection ends this connection only
         log.info("session %s: connection ended: %s", s.id, exc)
     finally:
@@ -989,8 +912,8 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
         if s.conn is conn:
             s.conn = None
             s.meta["last_close_code"] = conn.close_code
+        conn.reader = None
         conn.closed.set()
-        closed.cancel()
         conn.sender.cancel()
         conn.watchdog.cancel()
         s.last_activity = time.monotonic()
