@@ -557,3 +557,46 @@ def test_reset_and_set_pose_are_logged_in_order(server, clip):
     c.close_session(sid, "none")
     imu = np.loadtxt(server.data_dir / "sessions" / sid / "imu.csv", delimiter=",", skiprows=1)
     assert len(imu) == sum(1 for f in frames[200:260] for r in f[1] if r["type"] == "imu")  # the last segment
+
+
+def test_a_close_that_cannot_be_sent_still_ends_the_reader():
+    """A client that reads nothing and sends nothing: the server's close cannot be sent (its send waits for
+    the socket to drain), so the connection's reader, waiting in receive, is ended by Connection.close (the
+    reader task cancelled and taking that as the end), not left waiting for a frame that never comes."""
+    import types
+
+    from fusion.config import Config
+    from fusion.service.app import Limits, Metrics, _stream
+
+    class StuckSocket:  # the Starlette WebSocket's surface _stream uses, on a peer that never reads
+        query_params: dict = {}
+
+        async def receive(self):
+            await asyncio.Event().wait()
+
+        async def send_bytes(self, data):
+            await asyncio.Event().wait()
+
+        async def close(self, code, reason):
+            await asyncio.Event().wait()
+
+    async def main():
+        srv = types.SimpleNamespace(cfg=types.SimpleNamespace(limits=Limits()), metrics=Metrics())
+        space = asyncio.Event()
+        space.set()
+        s = types.SimpleNamespace(conn=None, id="s", durable_seq=0, estimated_seq=0, last_seq=0, space=space,
+                                  meta={"setup": {}, "config_json": Config().model_dump_json()}, last_activity=0.0)
+        reader = asyncio.create_task(_stream(srv, s, StuckSocket()))
+        for _ in range(100):
+            await asyncio.sleep(0.01)
+            if s.conn is not None and s.conn.reader is not None:
+                break
+        conn = s.conn
+        t0 = time.monotonic()
+        await conn.close(1013, "client is not reading; reconnect")
+        await asyncio.wait_for(reader, 5.0)  # ends, and without an exception
+        assert not reader.cancelled() and reader.exception() is None
+        assert conn.interrupted and time.monotonic() - t0 < 4.0
+        assert s.conn is None and s.meta["last_close_code"] == 1013 and conn.sender.done()
+
+    asyncio.run(main())
