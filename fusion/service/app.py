@@ -9,6 +9,8 @@ process and streams its estimates back. Protocol, promises and limits: ``docs/se
 from __future__ import annotations
 
 import asyncio
+import collections
+import functools
 import hashlib
 import hmac
 import json
@@ -31,7 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from fusion.choices import Durability, Estimator
 from fusion.service import log as slog
 from fusion.tools.dataset import DatumMeta, HeadingReference, ImuNoise
-from fusion.service.records import RecordError, decode
+from fusion.service.records import RecordError, decode_packed
 
 log = logging.getLogger("fusion.serve")
 
@@ -80,6 +82,7 @@ class Metrics:
         self.queue_max = Gauge("fusion_queue_records_max", "records queued in the fullest session", registry=r)
         self.estimates = Counter("fusion_estimates", "estimates sent", ["kind"], registry=r)
         self.estimates_of = {k: self.estimates.labels(k) for k in ("filtered", "smoothed")}
+        self.frames_ok = self.frames.labels("ok")
         self.errors = Counter("fusion_record_errors", "records refused", registry=r)
         self.closed_1013 = Counter("fusion_closed_overload", "sockets closed with 1013", registry=r)
         self._hist: list[tuple[float, float]] = []
@@ -147,16 +150,16 @@ class PoseIn(_In):
 
 
 # ------------------------------------------------------------------------------------------------ session
-_LOOP_PUSH_RECORDS = 300  # pushes up to this many records are sent from the event loop (well inside a pipe buffer)
+_ESTIMATED_S = 0.25  # a standalone `estimated` message waits this long for an ack to carry its news
 
 
 @dataclass
 class Frame:
     seq: int
-    records: list
+    packed: list  # the good records, decoded and checked, in the log's list form (what the estimator gets)
     received: float
     errors: list
-    packed: list | None = None  # the records in the log's list form (what the estimator process gets)
+    body: bytes = b""  # its log entry's msgpack payload, once committed
 
 
 @dataclass
@@ -173,8 +176,7 @@ class Session:
         self.server, self.id, self.meta = server, sid, meta
         self.folder = server.cfg.data_dir / "sessions" / sid
         self.worker, self.log = worker, log_
-        self.thread = ThreadPoolExecutor(1, thread_name_prefix=f"session-{sid[:8]}")
-        self.lock = asyncio.Lock()  # one command to the estimator process at a time
+        worker.attach(asyncio.get_running_loop())
         self.inbox: list = []  # Frames and Controls, not yet logged
         self.pending: list = []  # logged, not yet estimated
         self.queued = 0  # records received, not yet estimated
@@ -184,7 +186,7 @@ class Session:
         self.segment = 0
         self.t_newest = -math.inf
         self.wake_commit = asyncio.Event()
-        self.wake_estimate = asyncio.Event()
+        self._busy = False  # a command of _pump's is in flight
         self.space = asyncio.Event()
         self.space.set()
         self.conn: Connection | None = None
@@ -195,155 +197,166 @@ class Session:
         self.estimates_sent = 0
         self.errors = 0
         self.closing = False
-        self.tasks = [asyncio.create_task(self._committer()), asyncio.create_task(self._estimator())]
+        self._estimated_timer = None
+        self.tasks = [asyncio.create_task(self._committer())]
 
     @property
     def owner(self) -> str:
         return self.meta["owner"]
 
     async def call(self, cmd: str, args=None):
-        """One command to the estimator process and its reply. Commands run one at a time (``self.lock``,
-        held until the reply is read, even when the caller is cancelled: a reply is never left for the next
-        command). A ``push`` of a few frames is sent and its reply read on the event loop (the pipe watched
-        with ``add_reader``: no thread hand-over and future chaining per frame); other commands and large
-        pushes (a catch-up after a backlog, more than a pipe buffer) run in the session's thread."""
-        loop = asyncio.get_running_loop()
-        await self.lock.acquire()
-        if cmd == "push" and sum(len(r) for _, r in args) <= _LOOP_PUSH_RECORDS:
-            w = self.worker
-            fut = loop.create_future()
-            try:
-                w.send(cmd, args)
-                fd = w.conn.fileno()
-            except BaseException:
-                self.lock.release()
-                raise
-
-            def readable() -> None:
-                loop.remove_reader(fd)
-                os.set_blocking(fd, True)  # (the loop's poller made it non-blocking; the reply is read whole)
-                try:
-                    fut.set_result(w.call_reply())
-                except Exception as exc:  # noqa: BLE001 - the worker died: the caller's exception
-                    fut.set_exception(exc)
-
-            loop.add_reader(fd, readable)
-        else:
-            try:
-                fut = loop.run_in_executor(self.thread, self.worker.call, cmd, args)
-            except BaseException:
-                self.lock.release()
-                raise
-        fut.add_done_callback(self._call_done)
-        return await asyncio.shield(fut)
-
-    def _call_done(self, fut) -> None:
-        self.lock.release()
-        if not fut.cancelled():
-            fut.exception()  # (retrieved: a caller cancelled meanwhile does not leave it unlogged-noisy)
+        """One command to the estimator process and its reply. The command is written to the pipe at once
+        and its reply read by the event loop (``Worker.request``: a reader registered once on the pipe, no
+        thread hand-over); the process runs commands in order, so replies come in order, and a caller
+        cancelled meanwhile leaves no reply behind for the next command (its reply is read and dropped)."""
+        return await self.worker.request(cmd, args)
 
     # ------------------------------------------------------------------------------------------ input
     def enqueue(self, item) -> None:
         self.inbox.append(item)
         if isinstance(item, Frame):
-            self.queued += len(item.records)
+            self.queued += len(item.packed)
             self.last_seq = item.seq
             if self.queued >= self.server.cfg.limits.max_queued_records:
                 self.space.clear()
-        self.server.update_queue()
-        self.wake_commit.set()
+        if self.log.power:
+            self.wake_commit.set()
+        else:  # process durability: the write is synchronous, so the inbox is committed here (no task hand-over)
+            batch, self.inbox = self.inbox, []
+            chunks, n = self._chunks(batch)
+            self.log.append(chunks)
+            self._committed(batch, n)
 
     async def _committer(self) -> None:
-        m = self.server.metrics
+        """Power durability: the write and its fdatasync run in a thread; what arrives meanwhile is the next
+        batch (group commit)."""
         while True:
             await self.wake_commit.wait()
             self.wake_commit.clear()
             if not self.inbox:
                 continue
             batch, self.inbox = self.inbox, []
-            chunks, n = [], 0
-            for item in batch:
-                if isinstance(item, Frame):
-                    item.packed = [slog.pack_record(r) for r in item.records]
-                    chunks.append(slog.entry({"k": "f", "seq": item.seq, "r": item.packed}))
-                    n += len(item.records)
-                else:
-                    chunks.append(slog.entry({"k": item.kind, "pose": item.pose}))
-            if self.log.power:
-                await asyncio.get_running_loop().run_in_executor(self.server.io, self.log.append, chunks)
-                m.fsyncs.inc()
+            chunks, n = self._chunks(batch)
+            await asyncio.get_running_loop().run_in_executor(self.server.io, self.log.append, chunks)
+            self.server.metrics.fsyncs.inc()
+            self._committed(batch, n)
+
+    @staticmethod
+    def _chunks(batch: list) -> tuple[list[bytes], int]:
+        chunks, n = [], 0
+        for item in batch:
+            if isinstance(item, Frame):  # (the estimator process gets the same msgpack payload)
+                item.body = msgpack.packb({"k": "f", "seq": item.seq, "r": item.packed}, use_bin_type=True)
+                chunks.append(slog.entry_of(item.body))
+                n += len(item.packed)
             else:
-                self.log.append(chunks)
-            m.writes.inc()
-            m.commit_records.observe(n)
-            m.records.inc(n)
-            seqs = [i.seq for i in batch if isinstance(i, Frame)]
-            if seqs:
-                self.durable_seq = max(self.durable_seq, max(seqs))
-                if self.conn is not None:  # the ack latency is observed once the ack is on the socket
-                    self.conn.send({"type": "ack", "durable_seq": self.durable_seq},
-                                   received=[i.received for i in batch if isinstance(i, Frame)])
-            self.pending += batch
-            self.wake_estimate.set()
+                chunks.append(slog.entry({"k": item.kind, "pose": item.pose}))
+        return chunks, n
 
-    async def _estimator(self) -> None:
+    def _committed(self, batch: list, n: int) -> None:
+        """``batch`` is durable: the metrics, the ack, and the batch on to the estimator."""
         m = self.server.metrics
-        while True:
-            await self.wake_estimate.wait()
-            self.wake_estimate.clear()
-            while self.pending:
-                batch, self.pending = self.pending, []
-                frames: list[tuple[int, list]] = []
-                for item in batch + [None]:
-                    if isinstance(item, Frame):  # lists of numbers pickle far cheaper than record objects
-                        frames.append((item.seq, item.packed))
-                        continue
-                    if frames:
-                        await self._push(frames, m)
-                        frames = []
-                    if isinstance(item, Control):
-                        try:
-                            st = await self.call("reset", item.pose)
-                            self.segment += 1
-                            st["segment"] = self.segment
-                            self.status_cache = st
-                            item.done.set_result(st)
-                        except Exception as exc:  # noqa: BLE001
-                            item.done.set_exception(exc)
-            self.server.update_queue()
+        m.writes.inc()
+        m.commit_records.observe(n)
+        m.records.inc(n)
+        seqs = [i.seq for i in batch if isinstance(i, Frame)]
+        if seqs:
+            self.durable_seq = max(self.durable_seq, max(seqs))
+            c = self.conn
+            if c is not None:  # the ack latency is observed once the ack is on the socket
+                c.send({"type": "ack", "durable_seq": self.durable_seq, "estimated_seq": self.estimated_seq},
+                       received=[i.received for i in batch if isinstance(i, Frame)])
+                c.told_estimated, c.last_ack = self.estimated_seq, time.monotonic()
+        self.pending += batch
+        self._pump()
 
-    async def _push(self, frames, m) -> None:
-        n = sum(len(r) for _, r in frames)
-        if not self.failed:
-            try:
-                res = await self.call("push", frames)
-            except Exception as exc:  # noqa: BLE001 - the worker process died: this session only
-                self.failed = str(exc)
-                res = {"messages": [{"type": "health", "state": "LOST", "reasons": [f"estimator failed: {exc}"]}],
-                       "failed": self.failed}
-                log.warning("session %s: %s", self.id, exc)
+    def _pump(self) -> None:
+        """Hand what is pending (durable, not yet estimated) to the estimator process in order: a run of frames
+        as one push, a reset or set_pose as its own command; one command in flight, so what arrives meanwhile
+        goes as one push after it. Driven by callbacks (commit, reply), no task."""
+        while self.pending and not self._busy:
+            item = self.pending[0]
+            if isinstance(item, Control):
+                del self.pending[0]
+                self._busy = True
+                self.worker.request("reset", item.pose).add_done_callback(functools.partial(self._reset_done, item))
+                return
+            k = 1
+            while k < len(self.pending) and isinstance(self.pending[k], Frame):
+                k += 1
+            frames, self.pending = self.pending[:k], self.pending[k:]
+            if self.failed:  # the estimator failed: the frames are logged and acked, not estimated
+                self._pushed(frames, None)
+                continue
+            self._busy = True
+            self.worker.request("push_wire", [f.body for f in frames]).add_done_callback(
+                functools.partial(self._push_done, frames))
+
+    def _reset_done(self, item: Control, fut) -> None:
+        self._busy = False
+        try:
+            st = fut.result()
+            self.segment += 1
+            st["segment"] = self.segment
+            self.status_cache = st
+            if not item.done.done():
+                item.done.set_result(st)
+        except Exception as exc:  # noqa: BLE001
+            if not item.done.done():
+                item.done.set_exception(exc)
+        self._pump()
+
+    def _push_done(self, frames: list[Frame], fut) -> None:
+        self._busy = False
+        try:  # the frames went as their log payloads; the messages come back encoded (worker.py: push_wire)
+            res = fut.result()
+        except Exception as exc:  # noqa: BLE001 - the worker process died: this session only
+            self.failed = str(exc)
+            res = {"wire": [msgpack.packb({"type": "health", "state": "LOST", "reasons": [f"estimator failed: {exc}"],
+                                           "estimated_seq": max(self.estimated_seq, frames[-1].seq)},
+                                          use_bin_type=True)],
+                   "failed": self.failed, "filtered": 0, "smoothed": 0}
+            log.warning("session %s: %s", self.id, exc)
+        self._pushed(frames, res)
+        self._pump()
+
+    def _pushed(self, frames: list[Frame], res: dict | None) -> None:
+        """``frames`` are estimated (``res``: the estimator's reply; None: not estimated, the session failed)."""
+        m = self.server.metrics
+        wire: list = []
+        if res is not None:
             if res["failed"]:
                 self.failed = res["failed"]
-            msgs = res["messages"]
-            for msg in msgs:
-                if msg["type"] in ("filtered", "smoothed"):
-                    m.estimates_of[msg["type"]].inc()
-                    self.estimates_sent += 1
-                    msg["type"] = "estimate" if msg["type"] == "filtered" else "smoothed"
-        else:
-            msgs = []
-        self.estimated_seq = max(self.estimated_seq, frames[-1][0])
-        if self.conn is not None:
-            if msgs:  # the last message carries estimated_seq (one WebSocket message less per batch)
-                msgs[-1]["estimated_seq"] = self.estimated_seq
-            else:
-                msgs = [{"type": "estimated", "estimated_seq": self.estimated_seq}]
-            for msg in msgs:
-                self.conn.send(msg)
-        self.queued -= n
+            wire = res["wire"]
+            for kind in ("filtered", "smoothed"):
+                if res[kind]:
+                    m.estimates_of[kind].inc(res[kind])
+                    self.estimates_sent += res[kind]
+        self.estimated_seq = max(self.estimated_seq, frames[-1].seq)
+        c = self.conn
+        if c is not None:
+            if wire:  # the last message carries estimated_seq
+                c.send_encoded(wire)
+                c.told_estimated = self.estimated_seq
+            elif self._estimated_timer is None and c.told_estimated < self.estimated_seq:
+                self._estimated_timer = asyncio.get_running_loop().call_later(_ESTIMATED_S, self._estimated_due)
+        self.queued -= sum(len(f.packed) for f in frames)
         if self.queued < self.server.cfg.limits.max_queued_records:
             self.space.set()
-        self.server.update_queue()
+
+    def _estimated_due(self) -> None:
+        """An ``estimated`` message for frames the estimator finished without a message, unless an ack told
+        the client meanwhile (acks carry ``estimated_seq``): sent once no ack went out for _ESTIMATED_S."""
+        self._estimated_timer = None
+        c = self.conn
+        if c is None or c.closed.is_set() or c.told_estimated >= self.estimated_seq:
+            return
+        wait = c.last_ack + _ESTIMATED_S - time.monotonic()
+        if wait > 0.002:  # acks are flowing: the next one tells it
+            self._estimated_timer = asyncio.get_running_loop().call_later(wait, self._estimated_due)
+            return
+        c.send({"type": "estimated", "estimated_seq": self.estimated_seq})
+        c.told_estimated = self.estimated_seq
 
     async def drain(self) -> None:
         """Until everything received is logged and estimated."""
@@ -365,7 +378,7 @@ class Session:
         return {"session_id": self.id, "state": self.state, "estimator": self.meta["estimator"],
                 "created": self.meta["created"], "durable_seq": self.durable_seq, "received_seq": self.last_seq,
                 "connected": self.conn is not None, "queued_records": self.queued,
-                "outbox": self.conn.outbox.qsize() if self.conn is not None else 0, "segment": self.segment,
+                "outbox": len(self.conn.outbox) if self.conn is not None else 0, "segment": self.segment,
                 "records": st.get("records"), "filtered": st.get("filtered"), "smoothed": st.get("smoothed"),
                 "health": st.get("health"), "failed": self.failed or st.get("failed") or "",
                 "record_errors": self.errors, "log_writes": self.log.writes, "fsyncs": self.log.fsyncs,
@@ -392,7 +405,6 @@ class Session:
             t.cancel()
         self.log.close()
         self.worker.stop()
-        self.thread.shutdown(wait=False)
         self.meta.update({"closed_reason": reason, "result": out["result"], "final": out["final"],
                           "notes": out["notes"]})
         self.server.write_meta(self, state="closed")
@@ -420,15 +432,25 @@ def _current_segment(folder: Path) -> list[dict]:
 
 # ---------------------------------------------------------------------------------------------- connection
 class Connection:
-    """One attached WebSocket: an outbox drained by a sender task (a client that does not read fills the
-    outbox, and past ``max_outbox`` its socket is closed with 1013; the session is not held up)."""
+    """One attached WebSocket: messages are encoded when queued (``send``, ``send_encoded``) and sent by one
+    sender task per connection that drains the outbox through Starlette's ``send_bytes``/``send_text``
+    (every message waiting goes out in one turn of that task: the sends complete without a suspension while
+    the transport takes them). A client that does not read fills the transport's buffer, the server's send
+    waits, the messages wait in the outbox, and past ``max_outbox`` or ``stall_close_s`` its socket is closed
+    with 1013; the session is not held up."""
 
     def __init__(self, ws: WebSocket, binary: bool, limits: Limits, metrics: Metrics) -> None:
         self.ws, self.binary, self.limits, self.metrics = ws, binary, limits, metrics
-        self.outbox: asyncio.Queue = asyncio.Queue()
+        self.outbox: collections.deque = collections.deque()  # (encoded message, receive times it acks)
         self.closed = asyncio.Event()
         self.close_code: int | None = None
         self.last_sent = time.monotonic()
+        self.told_estimated = 0  # the newest estimated_seq this client was sent
+        self.last_ack = 0.0
+        self.loop = asyncio.get_running_loop()
+        self.reader: asyncio.Task | None = None  # the task reading this socket (_stream), while it reads
+        self.interrupted = False  # close() cancelled the reader's receive
+        self._wake = asyncio.Event()  # the sender task: the outbox has messages
         self.sender = asyncio.create_task(self._send_loop())
         self.watchdog = asyncio.create_task(self._watch())
 
@@ -437,39 +459,61 @@ class Connection:
         tick = min(1.0, max(self.limits.stall_close_s / 10.0, 0.05))  # (a wake-up a second, not four)
         while not self.closed.is_set():
             await asyncio.sleep(tick)
-            if self.outbox.qsize() and time.monotonic() - self.last_sent > self.limits.stall_close_s:
+            if self.outbox and time.monotonic() - self.last_sent > self.limits.stall_close_s:
                 self.metrics.closed_1013.inc()
                 log.warning("a client did not read for %.0f s: closing with 1013", self.limits.stall_close_s)
                 await self.close(1013, "client is not reading; reconnect")
 
     def send(self, msg: dict, received: list[float] | None = None) -> None:
         """Queue ``msg``; ``received``: the receive times of the frames it acknowledges (the ack histogram)."""
+        if self._room():
+            self._queue(msgpack.packb(msg, use_bin_type=True) if self.binary else json.dumps(msg, allow_nan=True),
+                        received)
+
+    def send_encoded(self, wire: list[bytes]) -> None:
+        """Queue messages already msgpack-encoded (the estimator process's), as they are or, on a JSON
+        connection, as JSON."""
+        for data in wire:
+            if not self._room():
+                return
+            self._queue(data if self.binary else json.dumps(msgpack.unpackb(data, raw=False), allow_nan=True), None)
+
+    def _room(self) -> bool:
         if self.closed.is_set():
-            return
-        if self.outbox.empty():
+            return False
+        q = len(self.outbox)
+        if not q:
             self.last_sent = time.monotonic()  # the stall clock runs from the first waiting message
-        q = self.outbox.qsize()
-        if q >= self.limits.max_outbox and (time.monotonic() - self.last_sent > 1.0 or q >= 20 * self.limits.max_outbox):
+        elif q >= self.limits.max_outbox and (time.monotonic() - self.last_sent > 1.0 or q >= 20 * self.limits.max_outbox):
             # a burst (the start replays the buffered data) is fine while the client reads; a full outbox with
             # no send completed for a second is a client that does not read
             self.metrics.closed_1013.inc()
-            asyncio.get_running_loop().create_task(self.close(1013, "client is not reading; reconnect"))
-            return
-        self.outbox.put_nowait((msg, received))
+            self.loop.create_task(self.close(1013, "client is not reading; reconnect"))
+            return False
+        return True
+
+    def _queue(self, data, received) -> None:
+        self.outbox.append((data, received))
+        self._wake.set()
 
     async def _send_loop(self) -> None:
+        """Drain the outbox, a message at a time, in order; the ack latency is observed once its send is done
+        (the ack is in the transport)."""
+        out, ws, ack = self.outbox, self.ws, self.metrics.ack
+        send = ws.send_bytes if self.binary else ws.send_text
         try:
             while True:
-                msg, received = await self.outbox.get()
-                if self.binary:
-                    await self.ws.send_bytes(msgpack.packb(msg, use_bin_type=True))
-                else:
-                    await self.ws.send_text(json.dumps(msg, allow_nan=True))
-                self.last_sent = time.monotonic()
-                if received:
-                    now = time.perf_counter()
-                    for r in received:
-                        self.metrics.ack.observe(now - r)
+                await self._wake.wait()
+                self._wake.clear()
+                while out and not self.closed.is_set():
+                    data, received = out[0]
+                    await send(data)
+                    out.popleft()
+                    self.last_sent = time.monotonic()
+                    if received:
+                        now = time.perf_counter()
+                        for r in received:
+                            ack.observe(now - r)
         except asyncio.CancelledError:
             raise
         except Exception:  # noqa: BLE001 - the peer went away
@@ -483,10 +527,18 @@ class Connection:
         self.sender.cancel()
         if asyncio.current_task() is not self.watchdog:
             self.watchdog.cancel()
+        sent = False
         try:
             await asyncio.wait_for(self.ws.close(code, reason), 2.0)
+            sent = True  # (the server's receive returns a disconnect now: the reader stops by itself)
         except Exception:  # noqa: BLE001
             pass
+        r = self.reader
+        if not sent and r is not None and r is not asyncio.current_task() and not r.done():
+            # the close could not be sent (a client that does not read): the reader's receive may wait for a
+            # frame that never comes, so it is cancelled (_stream takes that cancellation as the end)
+            self.interrupted = True
+            r.cancel()
 
 
 def clean(o):
@@ -510,6 +562,10 @@ class Server:
         self.lock = asyncio.Lock()
         (cfg.data_dir / "sessions").mkdir(parents=True, exist_ok=True)
         self._token_ids = {token_id(t): t for t in cfg.tokens}
+        m, ss = self.metrics, self.sessions
+        m.queue.set_function(lambda: sum(s.queued for s in ss.values()))
+        m.queue_max.set_function(lambda: max((s.queued for s in ss.values()), default=0))
+        m.sessions.set_function(lambda: sum(1 for s in ss.values() if s.state == "open"))
 
     # ------------------------------------------------------------------------------------------- auth
     def authenticate(self, header: str | None) -> str | None:
@@ -539,10 +595,7 @@ class Server:
         write_text_atomic(s.folder / "session.json", json.dumps(s.meta, indent=1) + "\n")
 
     def update_queue(self) -> None:
-        q = [s.queued for s in self.sessions.values()]
-        self.metrics.queue.set(sum(q))
-        self.metrics.queue_max.set(max(q, default=0))
-        self.metrics.sessions.set(sum(1 for s in self.sessions.values() if s.state == "open"))
+        """(The queue and session gauges are computed when /metrics is read: nothing per frame.)"""
 
     async def create(self, req: CreateIn, owner: str) -> Session:
         from fusion.config import Config, dump_config
@@ -770,6 +823,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
     if s.conn is not None:  # the newest connection wins (the old one is a half-open leftover)
         await s.conn.close(1000, "replaced by a new connection")
     conn = s.conn = Connection(ws, binary, lim, m)
+    conn.told_estimated = s.estimated_seq
     m.connections.inc()
     conn.send({"type": "hello", "session_id": s.id, "durable_seq": s.durable_seq, "estimated_seq": s.estimated_seq,
                "max_records_per_frame": lim.max_records_per_frame, "max_frame_bytes": lim.max_frame_bytes})
@@ -781,7 +835,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
     from fusion.config import Config
 
     limits_v = Config.model_validate_json(s.meta["config_json"]).validation
-    closed = asyncio.ensure_future(conn.closed.wait())
+    conn.reader = asyncio.current_task()
     try:
         while not conn.closed.is_set():
             if not s.space.is_set():  # the queue is full: stop reading (TCP backpressure), then 1013
@@ -792,12 +846,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
                     log.warning("session %s: queue full for %.0f s: closing with 1013", s.id, lim.stall_close_s)
                     await conn.close(1013, "session overloaded; retry later")
                     break
-            recv = asyncio.ensure_future(ws.receive())
-            done, _ = await asyncio.wait({recv, closed}, return_when=asyncio.FIRST_COMPLETED)
-            if recv not in done:
-                recv.cancel()
-                break
-            msg = recv.result()
+            msg = await ws.receive()  # (no task and race per frame: see Connection.close)
             if msg["type"] == "websocket.disconnect":
                 break
             raw = msg.get("bytes")
@@ -839,7 +888,7 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
             good, errors = [], []
             for i, r in enumerate(recs):
                 try:
-                    good.append(decode(r, limits_v, sensors, vo_R))
+                    good.append(decode_packed(r, limits_v, sensors, vo_R))
                 except RecordError as exc:
                     errors.append((i, exc))
             for i, exc in errors[:20]:
@@ -850,9 +899,12 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
                 s.errors += len(errors)
                 m.errors.inc(len(errors))
             if good:
-                s.t_newest = max(s.t_newest, max(r.stamp_s for r in good))
-            m.frames.labels("ok").inc()
+                s.t_newest = max(s.t_newest, max(a[2] if a[0] == "vo" else a[1] for a in good))  # (stamp_s)
+            m.frames_ok.inc()
             s.enqueue(Frame(seq, good, t_recv, errors))
+    except asyncio.CancelledError:  # Connection.close ended a receive that its close could not end
+        if not conn.interrupted or asyncio.current_task().uncancel() > 0:
+            raise
     except Exception as exc:  # noqa: BLE001 - a broken connection ends this connection only
         log.info("session %s: connection ended: %s", s.id, exc)
     finally:
@@ -860,8 +912,8 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
         if s.conn is conn:
             s.conn = None
             s.meta["last_close_code"] = conn.close_code
+        conn.reader = None
         conn.closed.set()
-        closed.cancel()
         conn.sender.cancel()
         conn.watchdog.cancel()
         s.last_activity = time.monotonic()
