@@ -628,14 +628,14 @@ class ImuNoiseSource(StrEnum):
 
 
 def _tune_with_progress(p, imu_noise: str = "samples", graph_span_s: float | None = None,
-                        per_sensor: bool = False):
+                        per_sensor: bool = False, graph_refine: bool = True):
     from fusion.tools.term import progress as progress_display
     from fusion.tools.tune import tune_prepared
 
     with progress_display() as bar:
         task = bar.add_task("tune", total=1.0)
         return tune_prepared(p, progress=lambda f: bar.update(task, completed=f), imu_noise=imu_noise,
-                             graph_span_s=graph_span_s, per_sensor=per_sensor)
+                             graph_span_s=graph_span_s, per_sensor=per_sensor, graph_refine=graph_refine)
 
 
 @app.command(epilog=_examples('fusion tune out/kitti00 --gnss-decimate 10 --out out/kitti00-tuned.yaml',
@@ -664,6 +664,9 @@ def tune(
     per_sensor_imu: Annotated[bool, typer.Option(
         help="--imu-noise graph: after the one IMU scale, search the gyroscope's and the accelerometer's scale "
              "each on top of it (about twice the graph runs; docs/tuning.md)")] = False,
+    graph_refine: Annotated[bool, typer.Option(
+        help="--imu-noise graph --graph-span: then refine the IMU scale over the whole drive about the span's "
+             "optimum (3-10 graph runs of the whole drive; docs/tuning.md)")] = True,
     force: _FORCE = False,
 ) -> None:
     """Estimate the sensor noise from the data alone (no ground truth): IMU densities, GNSS, wheel, VO sigmas,
@@ -677,7 +680,7 @@ def tune(
         raise ConfigError(f"--out {out}: is a folder; give the YAML file to write")
     cfg, ablation, _ = _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss)
     p = _prepare_dataset(dataset, cfg, ablation, vo)
-    result = _tune_with_progress(p, imu_noise.value, graph_span, per_sensor_imu)
+    result = _tune_with_progress(p, imu_noise.value, graph_span, per_sensor_imu, graph_refine)
     typer.echo(table(result))
     written = write_tuned(out, result)
     typer.echo(f"wrote {', '.join(str(w) for w in written)}")

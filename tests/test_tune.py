@@ -255,6 +255,41 @@ def test_graph_stage_finds_separate_gyroscope_and_accelerometer_scales():
         {k: getattr(imu, k) for k in dens})
 
 
+def test_graph_refine_moves_the_span_scale_to_the_whole_drive_optimum():
+    """The whole-drive refinement (_graph_refine): on a likelihood whose optimum is x 5 the stage's IMU noise
+    it writes every density and random walk x 5 (within 10 %, from a few runs: the scan about x 1, then the
+    bounded search); it never runs below exp(-2) of the stage's value (the graph diverges there); on a flat
+    likelihood it keeps the stage's values after 2 runs (x 1 and x e: the scan stops when flat)."""
+    from fusion.estimation.tune import GRAPH_REFINE_BOUNDS, Estimate, TuneResult, _graph_refine, _update
+
+    dens = {"accelerometer_noise_density": 2e-3, "gyroscope_noise_density": 1.7e-4,
+            "accelerometer_random_walk": 3e-4, "gyroscope_random_walk": 2e-5}
+    cfg = _update(Config(), "sensors", "imu", **dens)
+    y = np.random.default_rng(4).standard_normal((100, 2))
+    scales = []
+
+    def run(c):
+        k = c.sensors.imu.noise_scale * c.sensors.imu.gyroscope_noise_density / dens["gyroscope_noise_density"]
+        scales.append(k)
+        var = math.exp(0.5 * math.log(k / 5.0) ** 2)  # smallest at x 5
+        return [(float(i), yi * math.sqrt(var), np.eye(2)) for i, yi in enumerate(y)]
+
+    ests = [Estimate(f"sensors.imu.{k}", v, v, 0.2, "span") for k, v in dens.items()]
+    res = TuneResult(cfg, ests, {}, {}, {}, 0, 0.0, graph_evaluations=7, graph_curve=[("IMU noise", 0.0, 1.0, 100)])
+    out = _graph_refine(res, run)
+    imu = out.config.sensors.imu
+    assert imu.noise_scale == 1.0
+    for k, v in dens.items():
+        assert getattr(imu, k) / v == pytest.approx(5.0, rel=0.1), k
+    assert {e.key.split(".")[-1]: e.value for e in out.estimates} == pytest.approx({k: getattr(imu, k) for k in dens})
+    assert all(0 < e.rel_sigma < 0.5 and "whole drive" in e.method for e in out.estimates)
+    assert 5 <= out.graph_evaluations - 7 <= 12 and len(out.graph_curve) == out.graph_evaluations - 6
+    assert scales[0] == 1.0 and min(scales) >= math.exp(GRAPH_REFINE_BOUNDS[0]) - 1e-9
+    flat = _graph_refine(res, lambda c: [(0.0, np.zeros(2), np.eye(2))])
+    assert flat.graph_evaluations - 7 == 2 and flat.config.sensors.imu.gyroscope_noise_density == dens[
+        "gyroscope_noise_density"]
+
+
 def test_graph_scale_of_a_sigma_the_predictions_do_not_resolve_is_bounded_above():
     """One-sided (a GNSS sigma r below the prediction's own spread P, S = P + r^2): -ln L falls to a plateau
     towards r = 0; the largest r within the 95 % likelihood-ratio bound of that plateau is taken (analytic:

@@ -145,6 +145,13 @@ def gnss_difference_sigmas(g: GnssObs) -> tuple[float, float, float]:
 GRAPH_SCALE_GRID = (-2.0, 0.0, 2.0, 4.0, 6.0)  # ln of a noise scale, the coarse scan (x 0.14 .. 400)
 GRAPH_SCALE_BOUND = 8.0  # the scan extends past its end (a step at a time) up to exp(+-8)
 GRAPH_SCALE_XTOL = 0.1  # the search stops at this width in ln(scale) (10 %; its 1-sigma is wider)
+# the whole-drive refinement of the span's IMU scale (_graph_refine): ln k = 0 (the span's optimum) and 1, extended
+# a step at a time towards the better end, to exp(-2) below it (smaller scales make the graph diverge, and
+# slowly) and exp(+4) above it, then the bounded search to 0.2 in ln k (each run is a whole drive)
+GRAPH_REFINE_GRID = (0.0, 1.0)
+GRAPH_REFINE_BOUNDS = (-2.0, 4.0)
+GRAPH_REFINE_XTOL = 0.2
+GRAPH_REFINE_FLAT = 0.5  # the scan extends only while its end improves -ln L by more than this (else flat: stop)
 
 
 def graph_nll(predictions) -> tuple[float, int]:
@@ -204,7 +211,9 @@ def scale_gnss(cfg: Config, k: float) -> Config:
 
 
 def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, xtol: float = GRAPH_SCALE_XTOL,
-                progress=None, what: str = "IMU noise", one_sided: bool = False) -> GraphScale:
+                progress=None, what: str = "IMU noise", one_sided: bool = False,
+                bounds: tuple[float, float] = (-GRAPH_SCALE_BOUND, GRAPH_SCALE_BOUND),
+                flat_tol: float | None = None) -> GraphScale:
     """The scale ``k`` (``apply(cfg, k)``: the IMU noise by default) of maximum marginal likelihood of the
     graph's filtered GNSS predictions. ``run_graph(cfg)`` runs the graph with a config and returns its
     predictions ``(t, y, S)`` (``GraphSession.gnss_predictions``). A coarse scan of ``ln k`` over ``grid``
@@ -213,7 +222,10 @@ def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, 
     another is more likely by the 95 % likelihood-ratio bound. The uncertainty from a parabola fitted to the
     runs within 1.5 of the optimum. ``one_sided`` (a measurement sigma): when ``-ln L`` falls all the way to
     the lower end of the scan, the largest ``k`` within the likelihood-ratio bound of the minimum (uncertainty
-    ``inf``). ``progress(runs, k, -ln L, fixes)`` after each run."""
+    ``inf``). ``bounds``: of the scan's extension in ``ln k``; ``flat_tol``: the scan extends only while its end
+    point is better than its neighbour by more than this (None: while it is the best), and a bracket whose ends
+    are within ``LR_KEEP`` of its best point gets one run at its parabola's vertex, no search. ``progress(runs, k, -ln L, fixes)`` after each
+    run. ``k`` = 1 is run first (a runner may cap the cost of the others by its cost)."""
     cache: dict[float, tuple[float, int]] = {}
     notes: list[str] = []
     walls: list[float] = []
@@ -237,14 +249,17 @@ def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, 
 
     n_max = [0]
     grid = list(grid)
+    if 0.0 in grid:
+        f(0.0)
     vals = [f(x) for x in grid]
     i = int(np.argmin(vals))
     step = grid[1] - grid[0]
-    while i == 0 and grid[0] - step >= -GRAPH_SCALE_BOUND - 1e-9:
+    while i == 0 and grid[0] - step >= bounds[0] - 1e-9 and (flat_tol is None or vals[0] < vals[1] - flat_tol):
         grid.insert(0, grid[0] - step)
         vals = [f(x) for x in grid]
         i = int(np.argmin(vals))
-    while i == len(grid) - 1 and grid[-1] + step <= GRAPH_SCALE_BOUND + 1e-9:
+    while i == len(grid) - 1 and grid[-1] + step <= bounds[1] + 1e-9 and (
+            flat_tol is None or vals[-1] < vals[-2] - flat_tol):
         grid.append(grid[-1] + step)
         vals = [f(x) for x in grid]
         i = int(np.argmin(vals))
@@ -275,6 +290,17 @@ def graph_scale(run_graph, cfg: Config, apply=scale_imu, grid=GRAPH_SCALE_GRID, 
     elif i in (0, len(grid) - 1):
         x_best = grid[i]
         notes.append(f"graph tune ({what}): the optimum is at the bound of the scan (x {math.exp(x_best):.3g})")
+    elif flat_tol is not None and max(vals[i - 1], vals[i + 1]) - vals[i] < LR_KEEP:
+        # a flat bracket (both neighbours within the 95 % bound of the best): a search gains less than 1/8 of
+        # that (< 0.25, below the 1-sigma 0.5 of -ln L); one run at the vertex of the parabola through the three
+        a, b, c = grid[i - 1], grid[i], grid[i + 1]
+        fa, fb, fc = vals[i - 1], vals[i], vals[i + 1]
+        den = (b - a) * (fb - fc) - (b - c) * (fb - fa)
+        xv = b - 0.5 * ((b - a) ** 2 * (fb - fc) - (b - c) ** 2 * (fb - fa)) / den if den != 0 else b
+        xv = min(max(xv, a), c)
+        x_best = xv if f(xv) <= vals[i] else b
+        notes.append(f"graph tune ({what}): the bracket is flat (its ends within {LR_KEEP} of the best): no search, "
+                     f"the parabola's vertex x {math.exp(xv):.3g}")
     else:
         res = minimize_scalar(f, bounds=(grid[i - 1], grid[i + 1]), method="bounded", options={"xatol": xtol})
         x_best = float(res.x) if f(res.x) <= vals[i] else grid[i]
@@ -349,6 +375,40 @@ def _graph_stage(result: "TuneResult", run_graph, progress=None, gnss: bool = Tr
     curve = [(what, x, v, n) for what, g in found.items() for x, v, n in g.curve]
     return replace(result, config=cfg, estimates=ests, notes=notes, graph_evaluations=runs,
                    graph_curve=curve, wall_s=result.wall_s + time.perf_counter() - t0)
+
+
+def _graph_refine(result: "TuneResult", run_graph, progress=None) -> "TuneResult":
+    """Refine the IMU scale of ``result`` (a graph stage's output, its IMU densities and random walks already
+    scaled) with ``run_graph`` over more of the drive (the whole drive, where the stage ran over a span): one
+    scale ``k`` of all four on top of them, ``k`` = 1 (the stage's optimum, run first) and ``e``, the scan
+    extended a step at a time towards the better end within ``GRAPH_REFINE_BOUNDS`` (not far below: the graph
+    diverges there, and slowly) until the best point is inside, then the bounded search to
+    ``GRAPH_REFINE_XTOL``; ``k`` = 1 kept unless another is more likely by ``LR_KEEP``; the scan stops when its
+    end improves by no more than ``GRAPH_REFINE_FLAT`` (flat: 2 runs when it is flat about ``k`` = 1), and a
+    bracket whose ends are within ``LR_KEEP`` of its best gets one run at the parabola's vertex, no search. The uncertainty (the parabola's) replaces the stage's."""
+    t0 = time.perf_counter()
+    what = "IMU noise, refined"
+    gs = graph_scale(run_graph, result.config, scale_imu, grid=GRAPH_REFINE_GRID, xtol=GRAPH_REFINE_XTOL,
+                     progress=progress, what=what, bounds=GRAPH_REFINE_BOUNDS, flat_tol=GRAPH_REFINE_FLAT)
+    imu_keys = ("accelerometer_noise_density", "gyroscope_noise_density", "accelerometer_random_walk",
+                "gyroscope_random_walk")
+    imu = result.config.sensors.imu
+    cfg = _update(result.config, "sensors", "imu", noise_scale=1.0,
+                  **{k: getattr(imu, k) * imu.noise_scale * gs.scale for k in imu_keys})
+    ests = []
+    for e in result.estimates:
+        if e.key.startswith("sensors.imu.") and e.key.split(".")[-1] in imu_keys:
+            e = replace(e, value=getattr(cfg.sensors.imu, e.key.split(".")[-1]), rel_sigma=gs.rel_sigma,
+                        method=e.method + f"; then x {gs.scale:.3g} by the same likelihood over the whole drive "
+                                          f"({gs.evaluations} graph runs)")
+        ests.append(e)
+    notes = list(result.notes) + gs.notes + [f"graph tune ({what}): -ln L by scale of the span's optimum: " + ", ".join(
+        f"{math.exp(x):.3g}: {v:.1f} ({n} fixes)" for x, v, n in gs.curve)
+        + f"; {gs.evaluations} graph runs, {gs.wall_s:.0f} s"]
+    curve = list(result.graph_curve) + [(what, x, v, n) for x, v, n in gs.curve]
+    return replace(result, config=cfg, estimates=ests, notes=notes,
+                   graph_evaluations=result.graph_evaluations + gs.evaluations, graph_curve=curve,
+                   wall_s=result.wall_s + time.perf_counter() - t0)
 
 
 # --------------------------------------------------------------------------------------- the likelihood
@@ -589,7 +649,7 @@ def _with_imu(cfg: Config, inputs: Inputs, imu: dict) -> tuple[Config, Inputs, l
 
 
 def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluations: int = 300,
-         progress=None, run_graph=None, graph_per_sensor: bool = False) -> TuneResult:
+         progress=None, run_graph=None, graph_per_sensor: bool = False, run_graph_refine=None) -> TuneResult:
     """Estimate the noise parameters of ``cfg`` from ``inputs`` (prepared with ``cfg``); returns the tuned
     config (every other value as in ``cfg``), each estimate with its uncertainty and the NIS statistics.
 
@@ -599,7 +659,9 @@ def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluat
     residual-bias terms are set to 0, so the EKF runs as tuned and the graph reads the same densities) or
     ``graph`` (the samples' values scaled by the graph's maximum-likelihood scale, :func:`graph_imu_scale`;
     ``run_graph(cfg)`` runs the graph and returns its GNSS predictions; ``graph_per_sensor``: then the
-    gyroscope's and the accelerometer's scale each on top of it)."""
+    gyroscope's and the accelerometer's scale each on top of it; ``run_graph_refine``: a runner over more of
+    the drive, e.g. all of it where ``run_graph`` runs over a span, with which the IMU scale is then refined
+    about the stage's optimum, :func:`_graph_refine`)."""
     if imu_noise not in ("samples", "likelihood", "graph"):
         raise ValueError(f"imu_noise: {imu_noise!r} (samples, likelihood or graph)")
     if imu_noise == "graph":
@@ -608,6 +670,8 @@ def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluat
         res = tune(inputs, cfg, imu_noise="samples", max_evaluations=max_evaluations,
                    progress=None if progress is None else (lambda f: progress(0.3 * f)))
         res = _graph_stage(res, run_graph, separate=graph_per_sensor)
+        if run_graph_refine is not None:
+            res = _graph_refine(res, run_graph_refine)
         if progress is not None:
             progress(1.0)
         return res

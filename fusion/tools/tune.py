@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 
 from fusion.config import dump_config
@@ -14,42 +15,74 @@ from fusion.fileio.atomic import write_text_atomic
 
 
 GRAPH_TUNE_MODE = "fixed-lag"  # the cheapest graph mode with the filtered (causal) estimate
+GRAPH_COST_CAP = 4.0  # a graph run of a search is stopped past this many times the CPU of its first run
 
 
-def graph_runner(p, span_s: float | None = None, mode: str = GRAPH_TUNE_MODE):
+class _CostCap(Exception):
+    pass
+
+
+def graph_runner(p, span_s: float | None = None, mode: str = GRAPH_TUNE_MODE, cost_cap: float | None = None):
     """``run_graph(cfg)`` for :func:`fusion.estimation.tune.graph_imu_scale`: one graph session over the
     records of ``p`` (the first ``span_s`` seconds after the first IMU sample, or all), without the smoothed
-    covariances (not used), returning its GNSS predictions. No ground truth is read (no metrics)."""
+    covariances (not used), returning its GNSS predictions. No ground truth is read (no metrics).
+    ``cost_cap``: a run that takes more than this many times the CPU time (user + sys of the process) of the
+    first run is stopped and returns None (no candidate: a diverging graph runs slowly)."""
     from dataclasses import replace as dc_replace
 
     from fusion.estimation.session import open_session
     from fusion.tools.pipeline import replay
 
     t_end = p.t_start + span_s if span_s else math.inf
+    first_cpu: list[float] = []
 
     def run(cfg):
         cfg = cfg.model_copy(update={"graph": cfg.graph.model_copy(update={
             "smoothed_covariance": False, "export_imu_rate": False})})
         q = dc_replace(p, cfg=cfg)
+        c0 = time.process_time()
+        limit = c0 + cost_cap * first_cpu[0] if cost_cap and first_cpu else math.inf
+
+        def records():
+            for n, r in enumerate(q.records()):
+                if float(r.stamp_s) > t_end:
+                    continue
+                if n % 1000 == 0 and time.process_time() > limit:
+                    raise _CostCap
+                yield r
+
         session = open_session(mode, cfg, setup=q.setup(), datum=q.datum)
         try:
-            replay((r for r in q.records() if float(r.stamp_s) <= t_end), session)
-        except (EstimatorError, RuntimeError):  # e.g. no start with these sigmas, or GTSAM failed past the
-            # smoother's recovery: this value is not a candidate
+            replay(records(), session)
+        except (EstimatorError, RuntimeError, _CostCap):  # e.g. no start with these sigmas, GTSAM failed past
+            # the smoother's recovery, or over the cost cap: this value is not a candidate
             return None
+        finally:
+            if not first_cpu:
+                first_cpu.append(time.process_time() - c0)
         return session.gnss_predictions
 
     return run
 
 
+def drive_end(p) -> float:
+    """The last stamp of any stream of ``p``'s recording [s]."""
+    return max((float(s.stamp_s[-1]) for s in p.ds.recording.streams.values() if len(s)), default=p.t_start)
+
+
 def tune_prepared(p, progress=None, imu_noise: str = "samples", graph_span_s: float | None = None,
-                  per_sensor: bool = False) -> TuneResult:
+                  per_sensor: bool = False, graph_refine: bool = True) -> TuneResult:
     """Tune the noise of a :class:`fusion.tools.pipeline.Prepared` (its config, ablation and VO);
     ``graph_span_s``: the graph's runs (``imu_noise="graph"``) over the first this many seconds only;
-    ``per_sensor``: then a scale for the gyroscope and one for the accelerometer (``_graph_stage``)."""
+    ``per_sensor``: then a scale for the gyroscope and one for the accelerometer (``_graph_stage``);
+    ``graph_refine`` (with a span shorter than the drive): then the IMU scale refined over the whole drive
+    (``_graph_refine``; its runs capped at ``GRAPH_COST_CAP`` times the first one's CPU)."""
     run_graph = graph_runner(p, graph_span_s) if imu_noise == "graph" else None
+    refine = None
+    if imu_noise == "graph" and graph_refine and graph_span_s and p.t_start + graph_span_s < drive_end(p):
+        refine = graph_runner(p, None, cost_cap=GRAPH_COST_CAP)
     return tune(p.inputs(), p.cfg, imu_noise=imu_noise, progress=progress, run_graph=run_graph,
-                graph_per_sensor=per_sensor)
+                graph_per_sensor=per_sensor, run_graph_refine=refine)
 
 
 def report_json(result: TuneResult) -> str:
