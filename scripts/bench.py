@@ -2231,6 +2231,55 @@ def kitti_graph_likelihood() -> None:
                   f"{a['vertical']['rmse']:.3f} m")
 
 
+@case
+def kitti_tune_refine() -> None:
+    """KITTI 00, 1 fix in 10, default config: the documented `fusion tune --imu-noise graph --graph-span 120`
+    (`BENCH_TUNE_ARGS` appended, e.g. `--no-graph-refine`), its wall and CPU (user+sys of the child), the tuned
+    IMU scale and GNSS sigma and the graph's -ln L curve; then `fusion compare --estimators ekf,isam2` (the
+    truth read only there)."""
+    import json
+    import resource
+    import subprocess
+
+    def fusion(*args) -> tuple[float, float]:
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "fusion.cli", *map(str, args)], check=True, cwd=ROOT,
+                       stdout=subprocess.DEVNULL)
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return time.perf_counter() - t0, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+
+    extra = os.environ.get("BENCH_TUNE_ARGS", "").split()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        fusion("convert", "kitti-gtsam", "default", tmp / "k00", "--ground-truth", ROOT / "data" / "kitti00_groundtruth")
+        tuned = tmp / "T.yaml"
+        wall, cpu = fusion("tune", tmp / "k00", "--out", tuned, "--gnss-decimate", "10", "--imu-noise", "graph",
+                           "--graph-span", "120", *extra)
+        rep = json.loads(tuned.with_name("tune_report.json").read_text())
+        print(f"  tune {wall:.0f} s wall, {cpu:.0f} s CPU ({rep.get('graph_runs', 0)} graph runs)")
+        for n in rep["notes"]:
+            if n.startswith("graph tune") and "-ln L by scale" in n:
+                print(f"    {n.split(':')[0]}: {n.rsplit(';', 1)[-1].strip()}")
+        for c in rep.get("graph_curve", []):
+            print(f"    graph -ln L, {c['parameter']} x {c['scale']:8.3g}: {c['neg_log_likelihood']:.1f} ({c['fixes']} fixes)")
+        for e in rep["estimates"]:
+            if e["key"].startswith(("sensors.imu.", "sensors.gnss.")):
+                print(f"    {e['key']:40s} {e['before']:10.4g} -> {e['value']:10.4g} (+-{100 * e['rel_sigma']:.0f} %)")
+        out = tmp / "cmp"
+        wall, cpu = fusion("compare", tmp / "k00", "--config", tuned, "--out", out, "--gnss-decimate", "10",
+                           "--estimators", "ekf,isam2")
+        print(f"  compare {wall:.0f} s wall, {cpu:.0f} s CPU")
+        metrics = json.loads((out / "metrics.json").read_text())
+        truth_s = metrics.get("summary", {}).get("truth_s", math.nan)
+        for name, m in metrics.items():
+            if name == "summary":
+                continue
+            c = m.get("consistency", {}).get("position_horizontal", {})
+            print(f"    {name:20s} ATE {m['ate']['rmse']:6.3f} ({m['ate']['horizontal']['rmse']:.3f}) m, NEES "
+                  f"{c.get('mean', float('nan')):.2f}, covered {m.get('duration_s', math.nan):.0f} s of {truth_s:.0f} s")
+
+
 def _tune_real(tune_args: list, per_dataset: dict | None = None, base: dict | None = None) -> None:
     import json
     import subprocess
