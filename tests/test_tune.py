@@ -348,6 +348,17 @@ def test_graph_tuning_reads_no_ground_truth(short_sim, tmp_path):
     assert report["graph_runs"] >= 5 and len(report["graph_curve"]) == report["graph_runs"]
 
 
+def test_graph_runner_stops_a_run_past_its_cost_cap(short_sim):
+    """graph_runner(cost_cap): the first run sets the reference; a later run over its cap (here any: a tiny
+    cap) is stopped and is no candidate (None), not an error."""
+    from fusion.tools.tune import graph_runner
+
+    p = prepare(short_sim, Config())
+    run = graph_runner(p, span_s=10.0, cost_cap=1e-9)
+    assert run(p.cfg)  # the first run: its predictions
+    assert run(p.cfg) is None
+
+
 def test_vo_scale_from_gnss_sees_the_correlated_error_of_the_vo_chain():
     """vo_scale_from_gnss (variance components of the VO chain against the GNSS over baselines): a 0.5 m/s
     track with 2 m white GNSS at 10 Hz, VO displacements 1 s apart with white error 0.04 m per axis declared as
