@@ -20,7 +20,9 @@ Three estimators, each on what identifies its parameters:
   together, by the graph's own maximum marginal likelihood: the same prediction-error decomposition over the
   graph's *filtered* (causal) prediction of each GNSS fix (its newest filtered estimate, predicted to the fix
   as its GNSS gate does: ``y = z - h(x_pred)``, ``S = H P_pred H' + R``), minimised over the log of the scale
-  by a coarse scan and a bounded Brent search, each evaluation one graph run (:func:`graph_imu_scale`).
+  by a coarse scan and a bounded Brent search, each evaluation one graph run (:func:`graph_imu_scale`);
+  where the runs covered a span of the drive, the scale is then refined over the whole drive about the
+  span's optimum (:func:`_graph_refine`).
 - **GNSS vertical sigma**: the EKF has no vertical channel. When the second differences of the fixes see
   their noise (their horizontal value agrees with the maximum-likelihood one within 25 %: the motion between
   fixes is negligible), the vertical is the horizontal ML value times their down/horizontal ratio; else the
