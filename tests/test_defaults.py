@@ -127,10 +127,8 @@ def test_the_gnss_altitude_is_used_by_default_and_off_stays_available():
     assert any("held at the start fix's altitude" in n for n in notes_off)
 
 
-def test_sparse_fixes_start_within_one_fix_interval_of_motion():
-    """GNSS at 0.1 Hz with the receiver's course removed, so the course is the chord of two fixes:
-    the start comes at the second usable fix, about 10 s in (before the gyro correction it waited for 10 s of
-    straight driving)."""
+def _drive_without_receiver_course():
+    """A 90 s urban loop without wheel speed whose fixes carry no receiver speed or course."""
     import dataclasses
 
     ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 90.0, "wheel": {"enabled": False}}), 1)
@@ -139,6 +137,14 @@ def test_sparse_fixes_start_within_one_fix_interval_of_motion():
         if s.kind == "gnss":
             nan = np.full(len(s), np.nan)
             streams[k] = dataclasses.replace(s, speed_mps=nan, course_rad=nan)
+    return ds
+
+
+def test_sparse_fixes_start_within_one_fix_interval_of_motion():
+    """GNSS at 0.1 Hz with the receiver's course removed, so the course is the chord of two fixes:
+    the start comes at the second usable fix, about 10 s in (before the gyro correction it waited for 10 s of
+    straight driving)."""
+    ds = _drive_without_receiver_course()
     gt = ds.recording.ground_truth
     t_move = float(gt.stamp_s[np.argmax(np.hypot(*gt.ned_v_body[:, :2].T) > Config().sensors.init.min_speed_mps)])
     r = run_dataset(ds, "ekf", Config(), ablation=Ablation(gnss_decimate=100))  # 10 Hz fixes: 1 in 100 = 0.1 Hz
@@ -155,18 +161,11 @@ def test_sparse_fix_start_state_lies_within_its_stated_sigmas():
     over the chord, the roll corrected by the gyro's centripetal acceleration; each initial error within 3 of
     its stated 1-sigma (a prior the smoother can trust: on KITTI 00 the start in a turn had been 13 deg off
     in roll against a 1 deg sigma, the speed 3.8 m/s against 0.5)."""
-    import dataclasses
-
     from fusion.core.frames import rot_to_euler_zyx
     from fusion.estimation.init import initial_state
     from fusion.tools.pipeline import prepare
 
-    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 90.0, "wheel": {"enabled": False}}), 1)
-    streams = ds.recording.streams
-    for k, s in list(streams.items()):
-        if s.kind == "gnss":
-            nan = np.full(len(s), np.nan)
-            streams[k] = dataclasses.replace(s, speed_mps=nan, course_rad=nan)
+    ds = _drive_without_receiver_course()
     gt = ds.recording.ground_truth
     init = initial_state(prepare(ds, Config(), Ablation(gnss_decimate=100)).inputs())
     assert "chord course" in init.how, init.how

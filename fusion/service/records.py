@@ -165,18 +165,9 @@ def decode(rec, limits: ValidationConfig, sensors: dict[str, str | None], vo_R: 
         raise RecordError("type", f"unknown record type {typ!r} (expected one of {', '.join(TYPES)})")
     sid = _sensor(rec, sensors, KIND_OF[typ])
     if typ == "imu":  # the bulk of the records: plain floats in range take a short path (the same result)
-        t, a, g = rec.get("stamp_s"), rec.get("accel_mps2"), rec.get("gyro_radps")
-        am, gm = limits.max_abs_accel_mps2, limits.max_abs_gyro_radps
-        if t.__class__ is float and -1e12 <= t <= 1e12 and a.__class__ is list and g.__class__ is list \
-                and len(a) == 3 and len(g) == 3 and rec.get("temperature_c") is None:
-            a0, a1, a2 = a
-            g0, g1, g2 = g
-            if (a0.__class__ is a1.__class__ is a2.__class__ is g0.__class__ is g1.__class__ is g2.__class__ is float
-                    and -am <= a0 <= am and -am <= a1 <= am and -am <= a2 <= am
-                    and -gm <= g0 <= gm and -gm <= g1 <= gm and -gm <= g2 <= gm):
-                return ImuSample(float(format(t, ".9f")), (float(format(a0, ".9g")), float(format(a1, ".9g")),
-                                 float(format(a2, ".9g"))), (float(format(g0, ".9g")), float(format(g1, ".9g")),
-                                 float(format(g2, ".9g"))), _NAN, sid)
+        q = _plain_imu(rec, limits)
+        if q is not None:
+            return ImuSample(q[0], q[1:4], q[4:7], _NAN, sid)
     t = _stamp(rec)
     if typ == "imu":
         a = _vec(rec, "accel_mps2", 3, required=True, lo=-limits.max_abs_accel_mps2, hi=limits.max_abs_accel_mps2)
@@ -244,19 +235,28 @@ def decode_packed(rec, limits: ValidationConfig, sensors: dict[str, str | None],
     if rec.__class__ is dict and rec.get("type") == "imu":
         want = sensors.get("imu")
         if want is not None and rec.get("sensor_id", want) == want:
-            t, a, g = rec.get("stamp_s"), rec.get("accel_mps2"), rec.get("gyro_radps")
-            am, gm = limits.max_abs_accel_mps2, limits.max_abs_gyro_radps
-            if t.__class__ is float and -1e12 <= t <= 1e12 and a.__class__ is list and g.__class__ is list \
-                    and len(a) == 3 and len(g) == 3 and rec.get("temperature_c") is None:
-                a0, a1, a2 = a
-                g0, g1, g2 = g
-                if (a0.__class__ is a1.__class__ is a2.__class__ is g0.__class__ is g1.__class__ is g2.__class__
-                        is float and -am <= a0 <= am and -am <= a1 <= am and -am <= a2 <= am
-                        and -gm <= g0 <= gm and -gm <= g1 <= gm and -gm <= g2 <= gm):
-                    return ["imu", float(format(t, ".9f")), float(format(a0, ".9g")), float(format(a1, ".9g")),
-                            float(format(a2, ".9g")), float(format(g0, ".9g")), float(format(g1, ".9g")),
-                            float(format(g2, ".9g")), _NAN, want]
+            q = _plain_imu(rec, limits)
+            if q is not None:
+                return ["imu", *q, _NAN, want]
     return pack_record(decode(rec, limits, sensors, vo_R))
+
+
+def _plain_imu(rec: dict, limits: ValidationConfig) -> tuple | None:
+    """A plain IMU record (float stamp and six float components in range, no temperature) as its quantised
+    numbers ``(t, ax, ay, az, gx, gy, gz)``; None for anything else (the full checks then name the error)."""
+    t, a, g = rec.get("stamp_s"), rec.get("accel_mps2"), rec.get("gyro_radps")
+    if not (t.__class__ is float and -1e12 <= t <= 1e12 and a.__class__ is list and g.__class__ is list
+            and len(a) == 3 and len(g) == 3 and rec.get("temperature_c") is None):
+        return None
+    am, gm = limits.max_abs_accel_mps2, limits.max_abs_gyro_radps
+    a0, a1, a2 = a
+    g0, g1, g2 = g
+    if not (a0.__class__ is a1.__class__ is a2.__class__ is g0.__class__ is g1.__class__ is g2.__class__ is float
+            and -am <= a0 <= am and -am <= a1 <= am and -am <= a2 <= am
+            and -gm <= g0 <= gm and -gm <= g1 <= gm and -gm <= g2 <= gm):
+        return None
+    return (float(format(t, ".9f")), float(format(a0, ".9g")), float(format(a1, ".9g")), float(format(a2, ".9g")),
+            float(format(g0, ".9g")), float(format(g1, ".9g")), float(format(g2, ".9g")))
 
 
 def encode(record) -> dict:
