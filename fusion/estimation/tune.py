@@ -390,8 +390,12 @@ def _graph_refine(result: "TuneResult", run_graph, progress=None) -> "TuneResult
     bracket whose ends are within ``LR_KEEP`` of its best gets one run at the parabola's vertex, no search. The uncertainty (the parabola's) replaces the stage's."""
     t0 = time.perf_counter()
     what = "IMU noise, refined"
-    gs = graph_scale(run_graph, result.config, scale_imu, grid=GRAPH_REFINE_GRID, xtol=GRAPH_REFINE_XTOL,
-                     progress=progress, what=what, bounds=GRAPH_REFINE_BOUNDS, flat_tol=GRAPH_REFINE_FLAT)
+    try:
+        gs = graph_scale(run_graph, result.config, scale_imu, grid=GRAPH_REFINE_GRID, xtol=GRAPH_REFINE_XTOL,
+                         progress=progress, what=what, bounds=GRAPH_REFINE_BOUNDS, flat_tol=GRAPH_REFINE_FLAT)
+    except ValueError as exc:  # no whole-drive run completed: the span's result stands
+        return replace(result, notes=list(result.notes) + [f"{exc}: not refined, the span's optimum is kept"],
+                       wall_s=result.wall_s + time.perf_counter() - t0)
     imu_keys = ("accelerometer_noise_density", "gyroscope_noise_density", "accelerometer_random_walk",
                 "gyroscope_random_walk")
     imu = result.config.sensors.imu

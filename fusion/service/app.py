@@ -594,9 +594,6 @@ class Server:
         s.meta.update(update)
         write_text_atomic(s.folder / "session.json", json.dumps(s.meta, indent=1) + "\n")
 
-    def update_queue(self) -> None:
-        """(The queue and session gauges are computed when /metrics is read: nothing per frame.)"""
-
     async def create(self, req: CreateIn, owner: str) -> Session:
         from fusion.config import Config, dump_config
         from fusion.service.worker import Worker
@@ -621,7 +618,6 @@ class Server:
         s = Session(self, sid, meta, worker, slog.Log(folder / "log.bin", self.cfg.durability == "power"))
         self.sessions[sid] = s
         self.write_meta(s)
-        self.update_queue()
         return s
 
     async def recover(self) -> None:
@@ -668,7 +664,6 @@ class Server:
                             f", cut {rec.truncated_bytes} bytes ({rec.reason})" if rec.truncated_bytes else "")
             except Exception as exc:  # noqa: BLE001 - one bad session folder must not stop the server
                 log.error("could not recover session %s: %s", folder.name, exc)
-        self.update_queue()
 
     async def housekeeping(self) -> None:
         while True:

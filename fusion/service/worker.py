@@ -8,6 +8,7 @@ their code pages.
 
 from __future__ import annotations
 
+import asyncio
 import collections
 import math
 import multiprocessing as mp
@@ -310,11 +311,6 @@ class Worker:
         except (BrokenPipeError, OSError):
             raise self._ended() from None
 
-    def call(self, cmd: str, args=None):
-        """A blocking call (before :meth:`attach` only)."""
-        self.send(cmd, args)
-        return self.call_reply()
-
     # ---------------------------------------------------------------------------------- on the event loop
     def attach(self, loop) -> None:
         self.loop = loop
@@ -328,9 +324,9 @@ class Worker:
 
     def request(self, cmd: str, args=None):
         """Send a command now; a future of its reply (``RuntimeError`` when the process failed or ended)."""
-        fut = self.loop.create_future()
+        fut = (self.loop or asyncio.get_running_loop()).create_future()  # (no loop: detached, dead or stopped)
         fut.add_done_callback(_retrieved)
-        if self._dead:
+        if self._dead or self.loop is None:
             fut.set_exception(self._ended())
             return fut
         body = pickle.dumps((cmd, args), protocol=pickle.HIGHEST_PROTOCOL)
@@ -411,17 +407,19 @@ class Worker:
             return
         self._dead = True
         self.detach()
-        while self._waiters:
-            fut = self._waiters.popleft()
-            if not fut.done():
-                fut.set_exception(self._ended())
 
     def detach(self) -> None:
+        """Off the event loop for good (the process ended, or :meth:`stop`): a waiting caller gets the error."""
         if self.loop is not None and not self.loop.is_closed() and not self.conn.closed:
             self.loop.remove_reader(self.fd)
             self.loop.remove_writer(self.fd)
             os.set_blocking(self.fd, True)
         self.loop = None
+        for fut in getattr(self, "_waiters", ()):
+            if not fut.done():
+                fut.set_exception(self._ended())
+        if hasattr(self, "_waiters"):
+            self._waiters.clear()
 
     def stop(self) -> None:
         try:

@@ -57,9 +57,8 @@ def graph_runner(p, span_s: float | None = None, mode: str = GRAPH_TUNE_MODE, co
         except (EstimatorError, RuntimeError, _CostCap):  # e.g. no start with these sigmas, GTSAM failed past
             # the smoother's recovery, or over the cost cap: this value is not a candidate
             return None
-        finally:
-            if not first_cpu:
-                first_cpu.append(time.process_time() - c0)
+        if not first_cpu:  # (the cap's reference: the first run that completed, not one that failed early)
+            first_cpu.append(time.process_time() - c0)
         return session.gnss_predictions
 
     return run

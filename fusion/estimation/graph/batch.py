@@ -32,15 +32,17 @@ def merge_values(initial: gtsam.Values, est: gtsam.Values) -> gtsam.Values:
 
 def optimize_batch(smoother: GraphSmoother, cfg: Config) -> tuple[list[Estimate], dict | None, list[str]]:
     """LM on the full graph from the smoother's estimate; returns the keyframe estimates, their marginal
-    covariances (``graph.smoothed_covariance``) and notes. A failure of LM returns the iSAM2 estimate, a
-    failure of the marginals no covariances; both say why."""
+    covariances (``graph.smoothed_covariance``) and notes. A failure of LM returns the iSAM2 estimate (or,
+    when that failed too, each keyframe's filtered estimate), a failure of the marginals no covariances;
+    each says why."""
     notes = []
+    fallback = False
     try:
         values = merge_values(smoother.full_values, smoother.solver.calculateEstimate())
     except RuntimeError as exc:  # a solver stopped by numerical failures: LM starts from the values as added
         notes.append(f"the iSAM2 estimate failed ({' '.join(str(exc).split())[:160]}); LM starts from the "
                      "keyframes' initial values")
-        values = smoother.full_values
+        values, fallback = smoother.full_values, True
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.graph.batch_max_iterations)
     try:
@@ -51,7 +53,11 @@ def optimize_batch(smoother: GraphSmoother, cfg: Config) -> tuple[list[Estimate]
         notes.append(f"{optimizer.iterations()} LM iterations, error {smoother.full_graph.error(values):.1f}"
                      f" -> {smoother.full_graph.error(result):.1f}")
     except RuntimeError as exc:
-        notes.append(f"LM failed ({' '.join(str(exc).split())[:160]}); its starting estimate is returned")
+        if fallback:
+            notes.append(f"LM failed ({' '.join(str(exc).split())[:160]}); each keyframe's filtered estimate is "
+                         "returned")
+            return [smoother.kf_est[k] for k in sorted(smoother.kf_est)], None, notes
+        notes.append(f"LM failed ({' '.join(str(exc).split())[:160]}); the iSAM2 estimate is returned")
         result = values
     ests = [_estimate_in(result, k, smoother.kf_t[k]) for k in sorted(smoother.kf_est) if result.exists(X(k))]
     bad = [i for i, e in enumerate(ests) if not _finite(e)]

@@ -294,8 +294,6 @@ class GraphSmoother:
         """Keyframe k's smoothed estimate as it leaves the window (and its marginal, see above)."""
         e = Estimate(self.kf_t[k], k, self._estimate("X", k), np.asarray(self._estimate("V", k)),
                      self._estimate("B", k))
-        if not _finite(e):  # a diverged window: the keyframe's filtered estimate stands
-            return self.kf_est[k]
         if self.gc.smoothed_covariance and self.mode == "fixed-lag" \
                 and self.kf_t[k] - self._cov_t >= self.gc.fixed_lag_covariance_interval_s:  # (online: none)
             try:
@@ -306,7 +304,10 @@ class GraphSmoother:
         return e
 
     def _leave(self, k: int, e: "Estimate") -> None:
-        """Keyframe k's final estimate: it left the window (fixed-lag) or the solver (a re-anchor)."""
+        """Keyframe k's final estimate: it left the window (fixed-lag) or the solver (a re-anchor); from a
+        diverged solve (non-finite), the keyframe's filtered estimate instead."""
+        if not _finite(e):
+            e = self.kf_est.get(k, e)
         if k not in self.left_window:
             self.left_order.append(k)
         self.left_window[k] = e
