@@ -904,7 +904,8 @@ def evaluate(
     max_gap: Annotated[Optional[float], typer.Option(help="largest reference gap to interpolate over [s]")] = None,
     rpe_delta: Annotated[float, typer.Option(help="RPE segment length [m]")] = 100.0,
     window: Annotated[float, typer.Option(help="also print the ATE per window of this many seconds from the "
-                                          "estimate's first pose, under the one alignment (0: no table) [s]")] = 0.0,
+                                          "first pose matched to the reference, under the one alignment "
+                                          "(0: no table) [s]")] = 0.0,
     free_frame: Annotated[bool, typer.Option(
         "--free-frame", help="the estimate's world frame is not level (e.g. a VO trajectory, in its first camera's "
         "frame): fit the full rotation even on a straight path, as evo does")] = False,
@@ -945,7 +946,8 @@ def evaluate(
     typer.echo(f"KITTI drift: t_rel {m['t_rel_percent']:.3f} %, r_rel {m['r_rel_deg_per_100m']:.4f} deg/100 m")
     if window:
         t_first = float(te[0]) if len(te) else 0.0
-        typer.echo(f"ATE per {window:g} s (s from the estimate's first pose; the whole trajectory's alignment):")
+        typer.echo(f"ATE per {window:g} s (s from the first pose matched to the reference; the whole "
+                   "trajectory's alignment):")
         typer.echo("   from     to      n    3-D rmse  horizontal  vertical [m]")
         for w in m["ate_windows"]:
             typer.echo(f"  {w['t0_s'] - t_first:5.0f}  {w['t1_s'] - t_first:5.0f}  {w['n']:5d}  {w['rmse']:10.3f}  "
