@@ -269,7 +269,7 @@ def initial_state_from(imu, gnss, models, first_candidate: int = 0, heading_rad:
             if gnss.course_is_chord and j > 0:
                 got = chord_heading(imu, float(gnss.t[j - 1]), float(gnss.t[j]), float(gnss.course_rad[j]),
                                     float(gnss.speed_mps[j]))
-                if got is not None and abs(got[2]) <= c.max_chord_turn_deg:
+                if got is not None and math.degrees(abs(got[2])) <= c.max_chord_turn_deg:
                     chord_fix[j] = got
                     break
                 usable[j] = False
