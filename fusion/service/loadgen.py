@@ -40,7 +40,7 @@ async def _run(a) -> dict:
     c = Client(a.url, a.token)
     loop = asyncio.get_running_loop()
     extra = {} if a.estimates_hz is None else {"estimates_hz": a.estimates_hz}
-    overlay = json.loads(a.overlay) if a.overlay else {}
+    overlay = a.overlay or {}
     sids = [await loop.run_in_executor(None, c.create_session, a.estimator, overlay, setup_json(setup), *([extra] if extra else []))
             for _ in range(a.sessions)]
     await asyncio.sleep(0.5)
@@ -70,6 +70,17 @@ async def _run(a) -> dict:
             "per_session": per}
 
 
+def _json_object(text: str) -> dict:
+    """--overlay: a JSON object (argparse turns the ValueError into a one-line usage error, exit 2)."""
+    try:
+        v = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise argparse.ArgumentTypeError(f"not JSON: {exc}") from None
+    if not isinstance(v, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object, got {type(v).__name__}")
+    return v
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--url", required=True)
@@ -82,13 +93,20 @@ def main(argv=None) -> int:
     ap.add_argument("--estimator", default="fixed-lag")
     ap.add_argument("--estimates-hz", type=float, default=None,
                     help="the sessions' estimates_hz (default: the server's default; 0: every filtered estimate)")
-    ap.add_argument("--overlay", default=None,
+    ap.add_argument("--overlay", default=None, type=_json_object,
                     help='the sessions\' config overlay, JSON (e.g. \'{"graph": {"fixed_lag_solver": "ordered"}}\')')
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     from fusion.client import run_async
 
-    res = run_async(_run(a))
+    from fusion.client import ServiceError
+    from fusion.errors import FusionError
+
+    try:
+        res = run_async(_run(a))
+    except (FusionError, ServiceError, OSError) as exc:  # a bad dataset, auth, the server unreachable: one line, exit 1
+        print(f"loadgen: {exc}", file=sys.stderr)
+        return 1
     text = json.dumps(res, indent=1)
     if a.json:
         with open(a.json, "w") as f:
