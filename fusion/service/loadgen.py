@@ -97,9 +97,8 @@ def main(argv=None) -> int:
                     help='the sessions\' config overlay, JSON (e.g. \'{"graph": {"fixed_lag_solver": "ordered"}}\')')
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
-    from fusion.client import run_async
+    from fusion.client import ServiceError, run_async
 
-    from fusion.client import ServiceError
     from fusion.errors import FusionError
 
     try:
