@@ -1832,10 +1832,27 @@ print(json.dumps({"cpu_s": cpu, "data_s": frames[-1][0] - frames[0][0], "records
 """
 
 
+def _worker_cpu_runs(dataset: Path, seconds: str, wheel: str, runs: int, variants) -> dict[str, list]:
+    """``_WORKER_CPU`` over ``dataset``, ``runs`` times for each variant ``(label, tree, overlay or None)``,
+    the variants alternating (so the machine's load falls on each alike); each run's result by label."""
+    import json
+    import subprocess
+
+    skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
+    env = os.environ | {"SKBUILD_EDITABLE_SKIP": os.pathsep.join(skip)}
+    res: dict[str, list] = {label: [] for label, _, _ in variants}
+    for _ in range(runs):
+        for label, tree, overlay in variants:
+            args = [str(dataset), seconds, wheel] + ([json.dumps(overlay)] if overlay is not None else [])
+            out = subprocess.run([sys.executable, "-c", _WORKER_CPU, *args], capture_output=True, text=True,
+                                 cwd=tree, env=env, check=True)
+            res[label].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    return res
+
+
 @case
 def serve_worker_cpu() -> None:
     """The estimator process of a fixed-lag service session in-process (its push path, comma2k19): CPU per second of data, today's tree against BENCH_WORKER_BEFORE side by side."""
-    import json
     import statistics
     import subprocess
 
@@ -1855,18 +1872,12 @@ def serve_worker_cpu() -> None:
         if subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), before],
                           capture_output=True).returncode == 0:
             trees.append((before[:10], old))
-        skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
-        env = os.environ | {"SKBUILD_EDITABLE_SKIP": os.pathsep.join(skip)}
         print(f"  comma2k19 Example_1, first {seconds} s, IMU 104 Hz + GNSS 10 Hz (as the load generator sends), then "
               f"with wheel speed; {runs} runs per tree, alternating; CPU = process time of the push loop")
         try:
             for wheel in ("0", "1"):
-                res: dict[str, list] = {label: [] for label, _ in trees}
-                for _ in range(runs):
-                    for label, root in trees:
-                        out = subprocess.run([sys.executable, "-c", _WORKER_CPU, str(tmp / "comma"), seconds, wheel],
-                                             capture_output=True, text=True, cwd=root, env=env, check=True)
-                        res[label].append(json.loads(out.stdout.strip().splitlines()[-1]))
+                res = _worker_cpu_runs(tmp / "comma", seconds, wheel, runs,
+                                       [(label, root, None) for label, root in trees])
                 for label, rs in res.items():
                     per = [r["cpu_s"] / r["data_s"] for r in rs]
                     print(f"  {'imu+gnss+wheel' if wheel == '1' else 'imu+gnss':15s} {label:10s}: cpu-s per data-s min "
@@ -1901,16 +1912,9 @@ def fixed_lag_solver() -> None:
             subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
                            check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
             data["comma"] = tmp / "comma"
-            skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
-            env = os.environ | {"SKBUILD_EDITABLE_SKIP": os.pathsep.join(skip)}
             for wheel in ("0", "1"):
-                res: dict[str, list] = {s_: [] for s_ in solvers}
-                for _ in range(runs):
-                    for s_ in solvers:
-                        out = subprocess.run([sys.executable, "-c", _WORKER_CPU, str(tmp / "comma"), "60", wheel,
-                                              json.dumps({"graph": {"fixed_lag_solver": s_}})],
-                                             capture_output=True, text=True, cwd=ROOT, env=env, check=True)
-                        res[s_].append(json.loads(out.stdout.strip().splitlines()[-1]))
+                res = _worker_cpu_runs(tmp / "comma", "60", wheel, runs,
+                                       [(s_, ROOT, {"graph": {"fixed_lag_solver": s_}}) for s_ in solvers])
                 for s_, rs in res.items():
                     per = [r["cpu_s"] / r["data_s"] for r in rs]
                     print(f"  worker push, comma2k19 60 s {'IMU+GNSS+wheel' if wheel == '1' else 'IMU+GNSS':14s} {s_:8s}: "
