@@ -8,7 +8,7 @@ import gtsam
 from gtsam.symbol_shorthand import V, X
 
 from fusion.config import Config
-from fusion.estimation.graph.smoother import Estimate, GraphSmoother, _estimate_in, _finite
+from fusion.estimation.graph.smoother import Estimate, GraphSmoother, _estimate_in
 
 # the value type of each key family of the graph (factors.S: the wheel-speed scale, a 1-vector; factors.M: the
 # vehicle's mount, a 2-vector)
@@ -60,11 +60,9 @@ def optimize_batch(smoother: GraphSmoother, cfg: Config) -> tuple[list[Estimate]
         notes.append(f"LM failed ({' '.join(str(exc).split())[:160]}); the iSAM2 estimate is returned")
         result = values
     ests = [_estimate_in(result, k, smoother.kf_t[k]) for k in sorted(smoother.kf_est) if result.exists(X(k))]
-    bad = [i for i, e in enumerate(ests) if not _finite(e)]
-    for i in bad:  # (a diverged solve): the keyframe's filtered estimate
-        ests[i] = smoother.kf_est[ests[i].key]
+    ests, bad = smoother.or_filtered(ests)
     if bad:
-        notes.append(f"non-finite values at {len(bad)} keyframe(s): their estimate is the filtered one")
+        notes.append(f"non-finite values at {bad} keyframe(s): their estimate is the filtered one")
     covs = None
     if cfg.graph.smoothed_covariance:
         try:

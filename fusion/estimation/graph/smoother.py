@@ -915,16 +915,18 @@ class GraphSmoother:
                                     + "): the smoothed trajectory is each keyframe's filtered estimate")
             return dict(sorted({**self.kf_est, **self.left_window}.items()))
         out = dict(self.left_window)
-        bad = 0
-        for k, e in self.kf_est.items():
-            if est.exists(X(k)):
-                s = _estimate_in(est, k, e.t)
-                out[k] = s if _finite(s) else e
-                bad += not _finite(s)
+        ests, bad = self.or_filtered([_estimate_in(est, k, e.t) for k, e in self.kf_est.items() if est.exists(X(k))])
+        out.update((e.key, e) for e in ests)
         if bad:
             self.stats.notes.append(f"the final smoothing gave non-finite values at {bad} keyframe(s): their "
                                     "smoothed estimate is the filtered one")
         return dict(sorted(out.items()))
+
+    def or_filtered(self, ests: list["Estimate"]) -> tuple[list["Estimate"], int]:
+        """``ests`` with each non-finite one (a diverged solve) replaced by its keyframe's filtered estimate,
+        and how many were."""
+        out = [e if _finite(e) else self.kf_est[e.key] for e in ests]
+        return out, sum(a is not b for a, b in zip(out, ests))
 
     def _joint_covariance(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Joint marginal of pose and velocity of keyframe k: pose (6x6), velocity (3x3), cross (6x3)."""
