@@ -1175,8 +1175,8 @@ def serve(
                                                     "past it the socket is not read")] = 2000,
     idle_timeout: Annotated[float, typer.Option(help="close a session with no connection and no frame for this "
                                                 "long [s]")] = 900.0,
-    stall_close: Annotated[float, typer.Option(help="a full queue, or a client not reading, for this long closes "
-                                               "the socket with 1013 [s]")] = 10.0,
+    stall_close: Annotated[float, typer.Option(help="a full queue with nothing estimated, or a client not "
+                                               "reading, for this long closes the socket with 1013 [s]")] = 10.0,
     max_outbox: Annotated[int, typer.Option(help="messages waiting for a client that does not read; past it the "
                                             "socket is closed with 1013")] = 2000,
     ssl_certfile: Annotated[Optional[Path], typer.Option(help="TLS certificate (PEM), passed to uvicorn")] = None,

@@ -217,9 +217,9 @@ def test_stream_logs_the_estimates_live_to_rerun(server, clip, tmp_path):
     keep = live_filter()
     t = np.loadtxt(out / "filtered.tum")[:, 0]
     expected = sum(keep(x) for x in t)
-    if json.loads((out / "stream.json").read_text())["reconnects"]:  # (a backpressure close on a busy machine:
-        assert 100 < rows["/world/fixed-lag/live"] <= expected     # estimates made while reconnecting are not sent)
-    else:
+    if json.loads((out / "stream.json").read_text())["reconnects"]:  # (a client that did not read for a second on
+        assert 0 < rows["/world/fixed-lag/live"] <= expected       # a busy machine, closed with 1013: estimates
+    else:                                                           # made while it reconnects are not sent)
         assert rows["/world/fixed-lag/live"] == expected and expected > 100
     assert rows["/world/fixed-lag-filtered/position"] == len(t) and rows["/world/ground_truth/position"] > 100
 
@@ -233,7 +233,7 @@ def test_streamed_filtered_equals_offline_run_of_its_log(server, clip, reference
     summary = stream_dataset(clip, server.url, TOKEN_A, tmp_path / "out", speed=None,
                              on_message=lambda m: live.append(m) if m["type"] == "estimate" else None)
     assert summary["acked"] == summary["frames"] and summary["errors"] == 0
-    if summary["reconnects"]:  # only the backpressure close (a queue full for --stall-close 2 s on a busy machine)
+    if summary["reconnects"]:  # only a backpressure close (a client not reading for a second on a busy machine)
         metrics = _http(f"http://127.0.0.1:{server.port}/metrics", TOKEN_A)[1]
         closed = [ln for ln in metrics.splitlines() if ln.startswith("fusion_closed_overload_total ")]
         assert closed and float(closed[0].split()[1]) >= summary["reconnects"], closed
@@ -598,5 +598,34 @@ def test_a_close_that_cannot_be_sent_still_ends_the_reader():
         assert not reader.cancelled() and reader.exception() is None
         assert conn.interrupted and time.monotonic() - t0 < 4.0
         assert s.conn is None and s.meta["last_close_code"] == 1013 and conn.sender.done()
+
+    asyncio.run(main())
+
+
+def test_a_full_queue_closes_only_when_nothing_is_estimated():
+    """Backpressure: with the session's queue full the socket is not read. A client faster than its
+    estimator waits as long as frames are being estimated (``_space_or_progress`` is True once space comes,
+    however long that takes); a queue full with nothing estimated for the stall time is refused (False)."""
+    import types
+
+    from fusion.service.app import _space_or_progress
+
+    async def main():
+        s = types.SimpleNamespace(space=asyncio.Event(), estimated_seq=0)
+
+        async def slow_estimator():  # a frame estimated every 0.03 s; space after 0.3 s (ten stall times)
+            for _ in range(10):
+                await asyncio.sleep(0.03)
+                s.estimated_seq += 1
+            s.space.set()
+
+        task = asyncio.create_task(slow_estimator())
+        t0 = time.monotonic()
+        assert await _space_or_progress(s, 0.05) and s.space.is_set() and time.monotonic() - t0 >= 0.25
+        await task
+        stuck = types.SimpleNamespace(space=asyncio.Event(), estimated_seq=7)
+        t0 = time.monotonic()
+        assert not await _space_or_progress(stuck, 0.05)
+        assert 0.05 <= time.monotonic() - t0 < 2.0
 
     asyncio.run(main())

@@ -44,7 +44,7 @@ class Limits:
     max_records_per_frame: int = 1000
     max_sessions_per_token: int = 64
     max_queued_records: int = 2000  # received, not yet estimated (a few seconds of 100 Hz IMU + GNSS)
-    stall_close_s: float = 10.0  # a full queue for this long closes the socket with 1013
+    stall_close_s: float = 10.0  # a full queue with nothing estimated for this long closes the socket with 1013
     max_outbox: int = 2000  # messages waiting for a client that does not read; past it: 1013
     idle_timeout_s: float = 900.0  # no frame and no connection for this long: the session is closed
 
@@ -281,8 +281,10 @@ class Session:
                 self._busy = True
                 self.worker.request("reset", item.pose).add_done_callback(functools.partial(self._reset_done, item))
                 return
-            k = 1
-            while k < len(self.pending) and isinstance(self.pending[k], Frame):
+            k, n = 1, len(item.packed)  # a push is at most an eighth of the queue bound: the estimator's progress
+            cap = max(1, self.server.cfg.limits.max_queued_records // 8)  # shows (and frees space) as it goes
+            while k < len(self.pending) and isinstance(self.pending[k], Frame) and n < cap:
+                n += len(self.pending[k].packed)
                 k += 1
             frames, self.pending = self.pending[:k], self.pending[k:]
             if self.failed:  # the estimator failed: the frames are logged and acked, not estimated
@@ -812,6 +814,20 @@ def create_app(cfg: ServerConfig) -> FastAPI:
     return app
 
 
+async def _space_or_progress(s: Session, stall_s: float) -> bool:
+    """The queue is full: stop reading (TCP backpressure) until it has space. False when the estimator
+    estimated nothing for ``stall_s`` meanwhile (a stuck session, closed with 1013); a client merely faster
+    than its estimator waits as long as frames are being estimated."""
+    while not s.space.is_set():
+        seen = s.estimated_seq
+        try:
+            await asyncio.wait_for(s.space.wait(), stall_s)
+        except asyncio.TimeoutError:
+            if s.estimated_seq == seen:
+                return False
+    return True
+
+
 async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
     lim, m = srv.cfg.limits, srv.metrics
     binary = ws.query_params.get("encoding", "msgpack") != "json"
@@ -833,14 +849,12 @@ async def _stream(srv: Server, s: Session, ws: WebSocket) -> None:
     conn.reader = asyncio.current_task()
     try:
         while not conn.closed.is_set():
-            if not s.space.is_set():  # the queue is full: stop reading (TCP backpressure), then 1013
-                try:
-                    await asyncio.wait_for(s.space.wait(), lim.stall_close_s)
-                except asyncio.TimeoutError:
-                    m.closed_1013.inc()
-                    log.warning("session %s: queue full for %.0f s: closing with 1013", s.id, lim.stall_close_s)
-                    await conn.close(1013, "session overloaded; retry later")
-                    break
+            if not s.space.is_set() and not await _space_or_progress(s, lim.stall_close_s):
+                m.closed_1013.inc()  # the queue is full and the estimator made no progress
+                log.warning("session %s: queue full, nothing estimated for %.0f s: closing with 1013", s.id,
+                            lim.stall_close_s)
+                await conn.close(1013, "session overloaded; retry later")
+                break
             msg = await ws.receive()  # (no task and race per frame: see Connection.close)
             if msg["type"] == "websocket.disconnect":
                 break
