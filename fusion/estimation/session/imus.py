@@ -90,7 +90,6 @@ class SpikeScreen:
         self.flagged = 0  # samples replaced, in total
         self.last_flag_t = -math.inf
         self.reason = ""  # why the newest sample was flagged ("" = not flagged)
-        self.max_ratio = 0.0  # the largest jump seen, in robust sigmas (flagged or not)
 
     def _clear(self) -> None:
         self.hist.clear()
@@ -136,21 +135,23 @@ class SpikeScreen:
             _, old = h.popleft()
             for s, v in zip(srt, old):
                 del s[bisect_left(s, v)]
+        k = c.k_sigma
         if len(h) >= 10 and h[-1][0] - h[0][0] >= 0.5 * c.window_s:
             rate = (len(h) - 1) / (h[-1][0] - h[0][0])
-            scale = [math.sqrt((1.4826 * m) * (1.4826 * m) + f2 * rate) for m, f2 in zip(self._median(), self._floor2)]
+            # the scale is never below the declared white noise's share sqrt(f2 x rate): a jump within k_sigma of
+            # that on every axis is no spike whatever the median is (the margin covers the rounding), so the
+            # median and the ratios are skipped for it (the same decisions as without the shortcut)
+            quiet = all(di < k * math.sqrt(f2 * rate) * (1.0 - 1e-9) for di, f2 in zip(d, self._floor2))
+            scale = () if quiet else [math.sqrt((1.4826 * m) * (1.4826 * m) + f2 * rate)
+                                      for m, f2 in zip(self._median(), self._floor2)]
             ratio = [di / si if si else (math.nan if di == 0.0 else math.inf) for di, si in zip(d, scale)]
-            r_max = max(ratio)
-            if any(r != r for r in ratio):  # (numpy's max and argmax: the first NaN)
-                r_max = math.nan
-            else:
-                self.max_ratio = max(self.max_ratio, r_max)
-            k = c.k_sigma
-            if ratio[0] > k or ratio[1] > k or ratio[2] > k or ratio[3] > k or ratio[4] > k or ratio[5] > k:
+            if ratio and (ratio[0] > k or ratio[1] > k or ratio[2] > k or ratio[3] > k or ratio[4] > k
+                          or ratio[5] > k):
                 if not math.isfinite(self.run_t0):
                     self.run_t0 = t
                 if t - self.run_t0 <= c.max_spike_s:
-                    i = next(j for j, r in enumerate(ratio) if r != r) if r_max != r_max else ratio.index(r_max)
+                    nan = [j for j, r in enumerate(ratio) if r != r]  # (numpy's argmax: the first NaN)
+                    i = nan[0] if nan else ratio.index(max(ratio))
                     axis = ("accel x", "accel y", "accel z", "gyro x", "gyro y", "gyro z")[i]
                     unit = "m/s^2" if i < 3 else "rad/s"
                     self.reason = (f"spike: {axis} jumped {d[i]:.3g} {unit} = {ratio[i]:.0f} robust sigmas "
