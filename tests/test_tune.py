@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import shutil
+import types
 
 import numpy as np
 import pytest
@@ -288,6 +289,21 @@ def test_graph_refine_moves_the_span_scale_to_the_whole_drive_optimum():
     flat = _graph_refine(res, lambda c: [(0.0, np.zeros(2), np.eye(2))])
     assert flat.graph_evaluations - 7 == 2 and flat.config.sensors.imu.gyroscope_noise_density == dens[
         "gyroscope_noise_density"]
+
+    # over its budget (projected: the span runs' median CPU x the drive over the span x GRAPH_REFINE_RUNS) the
+    # refinement runs nothing and the span's optimum is kept, with a note that names the projection
+    from fusion.tools.tune import GRAPH_REFINE_RUNS, budgeted_refine
+
+    whole = []
+    span = types.SimpleNamespace(cpu_s=[9.0, 10.0, 11.0])
+    over = _graph_refine(res, budgeted_refine(span, lambda c: whole.append(c) or run(c), 4.0,
+                                              budget_s=10.0 * 4.0 * GRAPH_REFINE_RUNS - 1.0))
+    assert whole == [] and over.config == cfg and over.graph_evaluations == 7
+    assert any("not refined" in n and f"{GRAPH_REFINE_RUNS} runs of about 40 s" in n for n in over.notes), over.notes
+    within = _graph_refine(res, budgeted_refine(span, lambda c: whole.append(c) or run(c), 4.0,
+                                                budget_s=10.0 * 4.0 * GRAPH_REFINE_RUNS + 1.0))
+    assert len(whole) == within.graph_evaluations - 7 >= 5
+    assert within.config.sensors.imu.gyroscope_noise_density == out.config.sensors.imu.gyroscope_noise_density
 
 
 def test_graph_scale_of_a_sigma_the_predictions_do_not_resolve_is_bounded_above():

@@ -16,6 +16,8 @@ from fusion.fileio.atomic import write_text_atomic
 
 GRAPH_TUNE_MODE = "fixed-lag"  # the cheapest graph mode with the filtered (causal) estimate
 GRAPH_COST_CAP = 4.0  # a graph run of a search is stopped past this many times the CPU of its first run
+GRAPH_REFINE_BUDGET_S = 1800.0  # the whole-drive refinement's projected CPU above which it is not run [s]
+GRAPH_REFINE_RUNS = 8  # the whole-drive runs the projection counts (a refinement takes 2 to about 10)
 
 
 class _CostCap(Exception):
@@ -35,6 +37,7 @@ def graph_runner(p, span_s: float | None = None, mode: str = GRAPH_TUNE_MODE, co
 
     t_end = p.t_start + span_s if span_s else math.inf
     first_cpu: list[float] = []
+    completed: list[float] = []  # the CPU of each completed run [s] (run.cpu_s)
 
     def run(cfg):
         cfg = cfg.model_copy(update={"graph": cfg.graph.model_copy(update={
@@ -59,7 +62,36 @@ def graph_runner(p, span_s: float | None = None, mode: str = GRAPH_TUNE_MODE, co
             return None
         if not first_cpu:  # (the cap's reference: the first run that completed, not one that failed early)
             first_cpu.append(time.process_time() - c0)
+        completed.append(time.process_time() - c0)
         return session.gnss_predictions
+
+    run.cpu_s = completed
+    return run
+
+
+class RefineOverBudget(ValueError):
+    """The whole-drive refinement would cost more than its budget (``_graph_refine`` keeps the span's result)."""
+
+
+def budgeted_refine(run_span, run_whole, ratio: float, budget_s: float):
+    """``run_whole`` once the projected CPU of the whole-drive refinement is within ``budget_s``: the median CPU
+    of ``run_span``'s completed runs x ``ratio`` (the drive's length over the span's) x ``GRAPH_REFINE_RUNS``,
+    checked before its first run; over it, :class:`RefineOverBudget` (the span's optimum is kept, with a note)."""
+    import statistics
+
+    checked: list[bool] = []
+
+    def run(cfg):
+        if not checked:
+            if run_span.cpu_s:
+                per_run = statistics.median(run_span.cpu_s) * ratio
+                if per_run * GRAPH_REFINE_RUNS > budget_s:
+                    raise RefineOverBudget(
+                        f"the whole-drive refinement would take about {per_run * GRAPH_REFINE_RUNS / 60:.0f} min of "
+                        f"CPU ({GRAPH_REFINE_RUNS} runs of about {per_run:.0f} s, projected from the span's runs), "
+                        f"over --graph-refine-budget {budget_s / 60:.0f} min")
+            checked.append(True)
+        return run_whole(cfg)
 
     return run
 
@@ -70,16 +102,20 @@ def drive_end(p) -> float:
 
 
 def tune_prepared(p, progress=None, imu_noise: str = "samples", graph_span_s: float | None = None,
-                  per_sensor: bool = False, graph_refine: bool = True) -> TuneResult:
+                  per_sensor: bool = False, graph_refine: bool = True,
+                  graph_refine_budget_s: float = GRAPH_REFINE_BUDGET_S) -> TuneResult:
     """Tune the noise of a :class:`fusion.tools.pipeline.Prepared` (its config, ablation and VO);
     ``graph_span_s``: the graph's runs (``imu_noise="graph"``) over the first this many seconds only;
     ``per_sensor``: then a scale for the gyroscope and one for the accelerometer (``_graph_stage``);
     ``graph_refine`` (with a span shorter than the drive): then the IMU scale refined over the whole drive
-    (``_graph_refine``; its runs capped at ``GRAPH_COST_CAP`` times the first one's CPU)."""
+    (``_graph_refine``; its runs capped at ``GRAPH_COST_CAP`` times the first one's CPU; not run when its
+    projected CPU is over ``graph_refine_budget_s``, :func:`budgeted_refine`)."""
     run_graph = graph_runner(p, graph_span_s) if imu_noise == "graph" else None
     refine = None
-    if imu_noise == "graph" and graph_refine and graph_span_s and p.t_start + graph_span_s < drive_end(p):
-        refine = graph_runner(p, None, cost_cap=GRAPH_COST_CAP)
+    end = drive_end(p)
+    if imu_noise == "graph" and graph_refine and graph_span_s and p.t_start + graph_span_s < end:
+        refine = budgeted_refine(run_graph, graph_runner(p, None, cost_cap=GRAPH_COST_CAP),
+                                 (end - p.t_start) / graph_span_s, graph_refine_budget_s)
     return tune(p.inputs(), p.cfg, imu_noise=imu_noise, progress=progress, run_graph=run_graph,
                 graph_per_sensor=per_sensor, run_graph_refine=refine)
 
