@@ -629,15 +629,16 @@ class ImuNoiseSource(StrEnum):
 
 def _tune_with_progress(p, imu_noise: str = "samples", graph_span_s: float | None = None,
                         per_sensor: bool = False, graph_refine: bool = True,
-                        graph_refine_budget_s: float | None = None):
+                        graph_refine_budget_s: float | None = None, graph_keyframes: bool = True):
     from fusion.tools.term import progress as progress_display
     from fusion.tools.tune import tune_prepared
 
+    budget = {} if graph_refine_budget_s is None else {"graph_refine_budget_s": graph_refine_budget_s}
     with progress_display() as bar:
         task = bar.add_task("tune", total=1.0)
         return tune_prepared(p, progress=lambda f: bar.update(task, completed=f), imu_noise=imu_noise,
                              graph_span_s=graph_span_s, per_sensor=per_sensor, graph_refine=graph_refine,
-                             **({} if graph_refine_budget_s is None else {"graph_refine_budget_s": graph_refine_budget_s}))
+                             graph_keyframes=graph_keyframes, **budget)
 
 
 @app.command(epilog=_examples('fusion tune out/kitti00 --gnss-decimate 10 --out out/kitti00-tuned.yaml',
@@ -672,6 +673,9 @@ def tune(
     graph_refine_budget: Annotated[float, typer.Option(
         help="--graph-refine: skip it (keeping the span's optimum, with a note) when its CPU, projected from the "
              "span's runs, is over this [min]", min=0.0)] = 30.0,
+    graph_keyframes: Annotated[bool, typer.Option(
+        help="--imu-noise graph: then choose the keyframe grid's rate (the configured, a half, a fifth) by the "
+             "same likelihood, the lowest the data cannot tell from the most likely (3 graph runs)")] = True,
     force: _FORCE = False,
 ) -> None:
     """Estimate the sensor noise from the data alone (no ground truth): IMU densities, GNSS, wheel, VO sigmas,
@@ -685,7 +689,8 @@ def tune(
         raise ConfigError(f"--out {out}: is a folder; give the YAML file to write")
     cfg, ablation, _ = _options(config, gnss_decimate, gnss_outage, no_vo, vo, no_wheel, no_gnss)
     p = _prepare_dataset(dataset, cfg, ablation, vo)
-    result = _tune_with_progress(p, imu_noise.value, graph_span, per_sensor_imu, graph_refine, 60.0 * graph_refine_budget)
+    result = _tune_with_progress(p, imu_noise.value, graph_span, per_sensor_imu, graph_refine, 60.0 * graph_refine_budget,
+                                 graph_keyframes)
     typer.echo(table(result))
     written = write_tuned(out, result)
     typer.echo(f"wrote {', '.join(str(w) for w in written)}")

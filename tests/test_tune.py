@@ -306,6 +306,41 @@ def test_graph_refine_moves_the_span_scale_to_the_whole_drive_optimum():
     assert within.config.sensors.imu.gyroscope_noise_density == out.config.sensors.imu.gyroscope_noise_density
 
 
+def test_graph_keyframe_rate_takes_the_lowest_rate_the_likelihood_cannot_tell_from_the_best():
+    """_graph_keyframe_rate: one run per candidate rate (10, 5, 2 Hz from the configured 10); the most likely
+    rate, or a lower one within LR_KEEP of it; a run that predicted fewer fixes is no candidate; a grid rate
+    of 0 is left alone (no run)."""
+    from fusion.estimation.tune import LR_KEEP, TuneResult, _graph_keyframe_rate
+
+    def runner(nll_by_rate, fewer=()):
+        seen = []
+
+        def run(c):
+            r = c.graph.keyframe_rate_hz
+            seen.append(r)
+            n = 30 if r in fewer else 50
+            # zero innovations, S = s I (2-D): -ln L = 1/2 sum ln det S = n ln s, so s = exp(target / n)
+            return [(float(i), np.zeros(2), np.eye(2) * math.exp(nll_by_rate[r] / n)) for i in range(n)]
+
+        return run, seen
+
+    res = TuneResult(Config(), [], {}, {}, {}, 0, 0.0)
+    run, seen = runner({10.0: 0.0, 5.0: -5.0, 2.0: -5.0 + LR_KEEP * 0.9})  # 2 Hz within the bound of 5 Hz's
+    out = _graph_keyframe_rate(res, run)
+    assert seen == [10.0, 5.0, 2.0] and out.config.graph.keyframe_rate_hz == 2.0 and out.graph_evaluations == 3
+    assert out.estimates[-1].key == "graph.keyframe_rate_hz" and out.estimates[-1].before == 10.0
+    run, _ = runner({10.0: 0.0, 5.0: -5.0, 2.0: -5.0 + LR_KEEP * 1.5})  # 2 Hz worse than the bound: 5 Hz
+    assert _graph_keyframe_rate(res, run).config.graph.keyframe_rate_hz == 5.0
+    run, _ = runner({10.0: 0.0, 5.0: 1.5, 2.0: -10.0}, fewer=(2.0,))  # 2 Hz predicted fewer fixes; 5 Hz within
+    assert _graph_keyframe_rate(res, run).config.graph.keyframe_rate_hz == 5.0
+    run, _ = runner({10.0: 0.0, 5.0: 3.0, 2.0: 3.0})  # the configured rate stays when the others are worse
+    assert _graph_keyframe_rate(res, run).config.graph.keyframe_rate_hz == 10.0
+    no_grid = TuneResult(Config().model_copy(update={"graph": Config().graph.model_copy(
+        update={"keyframe_rate_hz": 0.0})}), [], {}, {}, {}, 0, 0.0)
+    run, seen = runner({})
+    assert _graph_keyframe_rate(no_grid, run) is no_grid and seen == []
+
+
 def test_graph_scale_of_a_sigma_the_predictions_do_not_resolve_is_bounded_above():
     """One-sided (a GNSS sigma r below the prediction's own spread P, S = P + r^2): -ln L falls to a plateau
     towards r = 0; the largest r within the 95 % likelihood-ratio bound of that plateau is taken (analytic:

@@ -23,6 +23,9 @@ Three estimators, each on what identifies its parameters:
   by a coarse scan and a bounded Brent search, each evaluation one graph run (:func:`graph_imu_scale`);
   where the runs covered a span of the drive, the scale is then refined over the whole drive about the
   span's optimum (:func:`_graph_refine`).
+- **The keyframe grid's rate** (``imu_noise="graph"``): by the same likelihood among the configured rate and
+  a half and a fifth of it, the lowest within the likelihood-ratio bound of the most likely
+  (:func:`_graph_keyframe_rate`).
 - **GNSS vertical sigma**: the EKF has no vertical channel. When the second differences of the fixes see
   their noise (their horizontal value agrees with the maximum-likelihood one within 25 %: the motion between
   fixes is negligible), the vertical is the horizontal ML value times their down/horizontal ratio; else the
@@ -154,6 +157,9 @@ GRAPH_REFINE_GRID = (0.0, 1.0)
 GRAPH_REFINE_BOUNDS = (-2.0, 4.0)
 GRAPH_REFINE_XTOL = 0.2
 GRAPH_REFINE_FLAT = 0.5  # the scan extends only while its end improves -ln L by more than this (else flat: stop)
+# the keyframe rate (_graph_keyframe_rate): the configured grid rate times these, the most likely taken, the
+# cheapest (lowest) within LR_KEEP of it preferred
+GRAPH_KEYFRAME_FACTORS = (1.0, 0.5, 0.2)
 
 
 def graph_nll(predictions) -> tuple[float, int]:
@@ -417,6 +423,48 @@ def _graph_refine(result: "TuneResult", run_graph, progress=None) -> "TuneResult
                    wall_s=result.wall_s + time.perf_counter() - t0)
 
 
+def _graph_keyframe_rate(result: "TuneResult", run_graph, progress=None) -> "TuneResult":
+    """The keyframe grid's rate (``graph.keyframe_rate_hz``) by the graph's own likelihood: one run at the
+    configured rate times each of ``GRAPH_KEYFRAME_FACTORS`` (10, 5 and 2 Hz by default; the noise as tuned);
+    of those that predicted every fix the most likely's, except that a lower rate within ``LR_KEEP`` of it is
+    taken instead (the data cannot tell them apart, and fewer keyframes cost less). Keyframes at measurements
+    (``graph.keyframe_at_gnss``) are unchanged; a grid rate of 0 (no grid) is left as it is."""
+    t0 = time.perf_counter()
+    rate0 = result.config.graph.keyframe_rate_hz
+    if rate0 <= 0:
+        return result
+    rates = [rate0 * f for f in GRAPH_KEYFRAME_FACTORS]
+    runs = []
+    for i, r in enumerate(rates):
+        pred = run_graph(result.config.model_copy(update={
+            "graph": result.config.graph.model_copy(update={"keyframe_rate_hz": r})}))
+        v, n = graph_nll(pred) if pred is not None else (math.inf, 0)
+        runs.append((r, v, n))
+        if progress is not None:
+            progress(i + 1, r, v, n)
+    n_max = max(n for _, _, n in runs)
+    ok = [(r, v) for r, v, n in runs if n == n_max and n > 0 and math.isfinite(v)]
+    what = "keyframe rate"
+    curve = list(result.graph_curve) + [(what, math.log(r / rate0), v, n) for r, v, n in runs]
+    listing = ", ".join(f"{r:g} Hz: {v:.1f} ({n} fixes)" for r, v, n in runs)
+    if not ok:
+        return replace(result, notes=list(result.notes) + [f"graph tune ({what}): no run predicted the fixes "
+                                                           f"({listing}); {rate0:g} Hz kept"],
+                       graph_evaluations=result.graph_evaluations + len(runs), graph_curve=curve,
+                       wall_s=result.wall_s + time.perf_counter() - t0)
+    best = min(v for _, v in ok)
+    chosen = min(r for r, v in ok if v <= best + LR_KEEP)
+    cfg = result.config.model_copy(update={"graph": result.config.graph.model_copy(update={"keyframe_rate_hz": chosen})})
+    est = Estimate("graph.keyframe_rate_hz", rate0, chosen, math.inf,
+                   f"the graph's maximum marginal likelihood of its filtered GNSS predictions among "
+                   f"{', '.join(f'{r:g}' for r in rates)} Hz, the lowest within {LR_KEEP} of the most likely "
+                   f"({len(runs)} graph runs)")
+    notes = list(result.notes) + [f"graph tune ({what}): -ln L by grid rate: {listing}; {chosen:g} Hz taken"]
+    return replace(result, config=cfg, estimates=list(result.estimates) + [est], notes=notes,
+                   graph_evaluations=result.graph_evaluations + len(runs), graph_curve=curve,
+                   wall_s=result.wall_s + time.perf_counter() - t0)
+
+
 # --------------------------------------------------------------------------------------- the likelihood
 @dataclass(frozen=True)
 class _Param:
@@ -655,7 +703,8 @@ def _with_imu(cfg: Config, inputs: Inputs, imu: dict) -> tuple[Config, Inputs, l
 
 
 def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluations: int = 300,
-         progress=None, run_graph=None, graph_per_sensor: bool = False, run_graph_refine=None) -> TuneResult:
+         progress=None, run_graph=None, graph_per_sensor: bool = False, run_graph_refine=None,
+         graph_keyframes: bool = False) -> TuneResult:
     """Estimate the noise parameters of ``cfg`` from ``inputs`` (prepared with ``cfg``); returns the tuned
     config (every other value as in ``cfg``), each estimate with its uncertainty and the NIS statistics.
 
@@ -667,7 +716,8 @@ def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluat
     ``run_graph(cfg)`` runs the graph and returns its GNSS predictions; ``graph_per_sensor``: then the
     gyroscope's and the accelerometer's scale each on top of it; ``run_graph_refine``: a runner over more of
     the drive, e.g. all of it where ``run_graph`` runs over a span, with which the IMU scale is then refined
-    about the stage's optimum, :func:`_graph_refine`)."""
+    about the stage's optimum, :func:`_graph_refine`; ``graph_keyframes``: then the keyframe grid's rate by
+    the same likelihood, over the refinement's runner where there is one, :func:`_graph_keyframe_rate`)."""
     if imu_noise not in ("samples", "likelihood", "graph"):
         raise ValueError(f"imu_noise: {imu_noise!r} (samples, likelihood or graph)")
     if imu_noise == "graph":
@@ -678,6 +728,8 @@ def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluat
         res = _graph_stage(res, run_graph, separate=graph_per_sensor)
         if run_graph_refine is not None:
             res = _graph_refine(res, run_graph_refine)
+        if graph_keyframes:
+            res = _graph_keyframe_rate(res, run_graph_refine or run_graph)
         if progress is not None:
             progress(1.0)
         return res

@@ -103,13 +103,14 @@ def drive_end(p) -> float:
 
 def tune_prepared(p, progress=None, imu_noise: str = "samples", graph_span_s: float | None = None,
                   per_sensor: bool = False, graph_refine: bool = True,
-                  graph_refine_budget_s: float = GRAPH_REFINE_BUDGET_S) -> TuneResult:
+                  graph_refine_budget_s: float = GRAPH_REFINE_BUDGET_S, graph_keyframes: bool = True) -> TuneResult:
     """Tune the noise of a :class:`fusion.tools.pipeline.Prepared` (its config, ablation and VO);
     ``graph_span_s``: the graph's runs (``imu_noise="graph"``) over the first this many seconds only;
     ``per_sensor``: then a scale for the gyroscope and one for the accelerometer (``_graph_stage``);
     ``graph_refine`` (with a span shorter than the drive): then the IMU scale refined over the whole drive
     (``_graph_refine``; its runs capped at ``GRAPH_COST_CAP`` times the first one's CPU; not run when its
-    projected CPU is over ``graph_refine_budget_s``, :func:`budgeted_refine`)."""
+    projected CPU is over ``graph_refine_budget_s``, :func:`budgeted_refine`); ``graph_keyframes``: then the
+    keyframe grid's rate by the same likelihood (``_graph_keyframe_rate``)."""
     run_graph = graph_runner(p, graph_span_s) if imu_noise == "graph" else None
     refine = None
     end = drive_end(p)
@@ -117,7 +118,7 @@ def tune_prepared(p, progress=None, imu_noise: str = "samples", graph_span_s: fl
         refine = budgeted_refine(run_graph, graph_runner(p, None, cost_cap=GRAPH_COST_CAP),
                                  (end - p.t_start) / graph_span_s, graph_refine_budget_s)
     return tune(p.inputs(), p.cfg, imu_noise=imu_noise, progress=progress, run_graph=run_graph,
-                graph_per_sensor=per_sensor, run_graph_refine=refine)
+                graph_per_sensor=per_sensor, run_graph_refine=refine, graph_keyframes=graph_keyframes)
 
 
 def report_json(result: TuneResult) -> str:
