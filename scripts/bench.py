@@ -2325,8 +2325,8 @@ def kitti_graph_likelihood() -> None:
 
 @case
 def kitti_tune_refine() -> None:
-    """KITTI 00, 1 fix in 10, default config: the documented `fusion tune --imu-noise graph --graph-span 120`
-    (`BENCH_TUNE_ARGS` appended, e.g. `--no-graph-refine`), its wall and CPU (user+sys of the child), the tuned
+    """KITTI 00, 1 fix in 10 (`BENCH_TUNE_DECIMATE`, 1: every fix), default config: the documented `fusion tune
+    --imu-noise graph --graph-span 120` (`BENCH_TUNE_ARGS` appended, e.g. `--no-graph-refine`), its wall and CPU (user+sys of the child), the tuned
     IMU scale and GNSS sigma and the graph's -ln L curve; then `fusion compare --estimators ekf,isam2` (the
     truth read only there)."""
     import json
@@ -2342,11 +2342,13 @@ def kitti_tune_refine() -> None:
         return time.perf_counter() - t0, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
 
     extra = os.environ.get("BENCH_TUNE_ARGS", "").split()
+    decimate = os.environ.get("BENCH_TUNE_DECIMATE", "10")  # 1: every fix
+    print(f"  KITTI 00, 1 fix in {decimate}")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         fusion("convert", "kitti-gtsam", "default", tmp / "k00", "--ground-truth", ROOT / "data" / "kitti00_groundtruth")
         tuned = tmp / "T.yaml"
-        wall, cpu = fusion("tune", tmp / "k00", "--out", tuned, "--gnss-decimate", "10", "--imu-noise", "graph",
+        wall, cpu = fusion("tune", tmp / "k00", "--out", tuned, "--gnss-decimate", decimate, "--imu-noise", "graph",
                            "--graph-span", "120", *extra)
         rep = json.loads(tuned.with_name("tune_report.json").read_text())
         print(f"  tune {wall:.0f} s wall, {cpu:.0f} s CPU ({rep.get('graph_runs', 0)} graph runs)")
@@ -2356,10 +2358,10 @@ def kitti_tune_refine() -> None:
         for c in rep.get("graph_curve", []):
             print(f"    graph -ln L, {c['parameter']} x {c['scale']:8.3g}: {c['neg_log_likelihood']:.1f} ({c['fixes']} fixes)")
         for e in rep["estimates"]:
-            if e["key"].startswith(("sensors.imu.", "sensors.gnss.")):
+            if e["key"].startswith(("sensors.imu.", "sensors.gnss.", "graph.")):
                 print(f"    {e['key']:40s} {e['before']:10.4g} -> {e['value']:10.4g} (+-{100 * e['rel_sigma']:.0f} %)")
         out = tmp / "cmp"
-        wall, cpu = fusion("compare", tmp / "k00", "--config", tuned, "--out", out, "--gnss-decimate", "10",
+        wall, cpu = fusion("compare", tmp / "k00", "--config", tuned, "--out", out, "--gnss-decimate", decimate,
                            "--estimators", "ekf,isam2")
         print(f"  compare {wall:.0f} s wall, {cpu:.0f} s CPU")
         metrics = json.loads((out / "metrics.json").read_text())
