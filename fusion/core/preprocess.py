@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.signal import lfilter, lfilter_zi
 
 from calibration.imu_model import ImuCalibration
 from fusion.config import GnssPreprocessConfig, LowPassConfig
@@ -26,6 +25,8 @@ def iir_lowpass(x: np.ndarray, alpha: float, *, init_with_first_sample: bool = T
     With ``init_with_first_sample`` the state starts at ``y_{-1} = x_0`` (no start-up transient), otherwise
     at 0, which gives the textbook step response ``y_k = 1 - alpha^(k+1)``.
     """
+    from scipy.signal import lfilter, lfilter_zi  # (here: scipy.signal costs a second to import)
+
     if not 0.0 <= alpha < 1.0:
         raise ValueError("alpha must lie in [0, 1)")
     x = np.asarray(x, float)

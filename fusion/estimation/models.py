@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from fusion.config import SensorsConfig
 from fusion.core.measurements import VoMeasurement, VoStatus
@@ -191,8 +191,9 @@ def ekf_down(t_out: np.ndarray, fix_t: np.ndarray, fix_down: np.ndarray, down0: 
 
 @lru_cache(maxsize=64)
 def chi2_gate(probability: float, dof: int) -> float:
-    """NIS threshold: the ``probability`` quantile of chi-square with ``dof`` degrees of freedom."""
-    return float(chi2.ppf(probability, dof))
+    """NIS threshold: the ``probability`` quantile of chi-square with ``dof`` degrees of freedom
+    (``2 P^-1(dof/2, p)``, what ``scipy.stats.chi2.ppf`` computes, without importing ``scipy.stats``)."""
+    return float(2.0 * gammaincinv(0.5 * dof, probability))
 
 
 def modelling_differences(cfg: SensorsConfig, setup, ekf_wheel_rate_hz: float = 2.0,
