@@ -304,6 +304,15 @@ def test_graph_refine_moves_the_span_scale_to_the_whole_drive_optimum():
                                                 budget_s=10.0 * 4.0 * GRAPH_REFINE_RUNS + 1.0))
     assert len(whole) == within.graph_evaluations - 7 >= 5
     assert within.config.sensors.imu.gyroscope_noise_density == out.config.sensors.imu.gyroscope_noise_density
+    # the keyframe rate after a refinement over its budget runs on the span's runner (no whole-drive run)
+    from fusion.estimation.tune import _graph_after_stage
+
+    span_runs = []
+    after = _graph_after_stage(res, lambda c: span_runs.append(c.graph.keyframe_rate_hz) or run(c),
+                               budgeted_refine(span, lambda c: whole.append(c) or run(c), 4.0, budget_s=1.0),
+                               keyframes=True)
+    assert len(whole) == within.graph_evaluations - 7 and span_runs == [10.0, 5.0, 2.0]
+    assert after.graph_evaluations == 7 + 3 and any("not refined" in n for n in after.notes)
 
 
 def test_graph_keyframe_rate_takes_the_lowest_rate_the_likelihood_cannot_tell_from_the_best():

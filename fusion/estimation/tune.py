@@ -465,6 +465,19 @@ def _graph_keyframe_rate(result: "TuneResult", run_graph, progress=None) -> "Tun
                    wall_s=result.wall_s + time.perf_counter() - t0)
 
 
+def _graph_after_stage(result: "TuneResult", run_graph, run_graph_refine=None, keyframes: bool = False) -> "TuneResult":
+    """After the graph stage: the whole-drive refinement (with ``run_graph_refine``), then the keyframe rate
+    (``keyframes``) over the runner the last scale came from: the refinement's when it ran, else the stage's
+    (a refinement over its budget, or with no run completed, ran nothing)."""
+    runner = run_graph
+    if run_graph_refine is not None:
+        runs = result.graph_evaluations
+        result = _graph_refine(result, run_graph_refine)
+        if result.graph_evaluations > runs:
+            runner = run_graph_refine
+    return _graph_keyframe_rate(result, runner) if keyframes else result
+
+
 # --------------------------------------------------------------------------------------- the likelihood
 @dataclass(frozen=True)
 class _Param:
@@ -726,10 +739,7 @@ def tune(inputs: Inputs, cfg: Config, *, imu_noise: str = "samples", max_evaluat
         res = tune(inputs, cfg, imu_noise="samples", max_evaluations=max_evaluations,
                    progress=None if progress is None else (lambda f: progress(0.3 * f)))
         res = _graph_stage(res, run_graph, separate=graph_per_sensor)
-        if run_graph_refine is not None:
-            res = _graph_refine(res, run_graph_refine)
-        if graph_keyframes:
-            res = _graph_keyframe_rate(res, run_graph_refine or run_graph)
+        res = _graph_after_stage(res, run_graph, run_graph_refine, graph_keyframes)
         if progress is not None:
             progress(1.0)
         return res
