@@ -2325,10 +2325,11 @@ def kitti_graph_likelihood() -> None:
 
 @case
 def kitti_tune_refine() -> None:
-    """KITTI 00, 1 fix in 10 (`BENCH_TUNE_DECIMATE`, 1: every fix), default config: the documented `fusion tune
-    --imu-noise graph --graph-span 120` (`BENCH_TUNE_ARGS` appended, e.g. `--no-graph-refine`), its wall and CPU (user+sys of the child), the tuned
-    IMU scale and GNSS sigma and the graph's -ln L curve; then `fusion compare --estimators ekf,isam2` (the
-    truth read only there)."""
+    """KITTI 00, 1 fix in 10 (BENCH_TUNE_DECIMATE), default config: `fusion tune --imu-noise graph --graph-span 120`.
+
+    `BENCH_TUNE_DECIMATE` 1: every fix; `BENCH_TUNE_ARGS` appended to the tune, e.g. `--no-graph-refine`. It
+    prints the tune's wall and CPU (user+sys of the child), the tuned values and the graph's -ln L curve; then
+    `fusion compare --estimators ekf,isam2` (the truth read only there)."""
     import json
     import resource
     import subprocess
