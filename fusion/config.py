@@ -410,9 +410,9 @@ class GraphConfig(_Model):
                                            "fixes, an outage or a drift the prediction, not the fix, is in doubt (a "
                                            "GNSS jump lasting longer is indistinguishable from that drift) [s]")
     lag_s: float = Field(5.0, gt=0, description="fixed-lag: window length [s]")
-    fixed_lag_solver: str = Field("gtsam", pattern="^(gtsam|ordered)$", description="fixed-lag: GTSAM's "
-                                  "IncrementalFixedLagSmoother, or iSAM2 with the window eliminated in time order "
-                                  "(fusion/estimation/graph/fixedlag.py; docs/graph.md)")
+    fixed_lag_solver: str = Field("ordered", pattern="^(gtsam|ordered)$", description="fixed-lag: iSAM2 with the "
+                                  "window eliminated in time order (fusion/estimation/graph/fixedlag.py; docs/graph.md), "
+                                  "or GTSAM's IncrementalFixedLagSmoother")
     relinearize_rotation_rad: float = Field(0.1, gt=0, description="iSAM2: relinearise a pose whose rotation moved more [rad]")
     relinearize_position_m: float = Field(3.0, gt=0, description="... or whose position moved more [m]")
     relinearize_velocity_mps: float = Field(1.0, gt=0, description="... a velocity that moved more [m/s]")

@@ -18,8 +18,12 @@ from fusion.estimation.session import open_session
 from fusion.core.metrics import evaluate
 
 
+def _solver(cfg: Config, name: str) -> Config:
+    return cfg.model_copy(update={"graph": cfg.graph.model_copy(update={"fixed_lag_solver": name})})
+
+
 def _ordered(cfg: Config) -> Config:
-    return cfg.model_copy(update={"graph": cfg.graph.model_copy(update={"fixed_lag_solver": "ordered"})})
+    return _solver(cfg, "ordered")
 
 
 def test_ordered_fixed_lag_equals_gtsam_smoother_on_a_linear_chain():
@@ -91,7 +95,7 @@ def test_ordered_fixed_lag_is_as_accurate_as_gtsam_smoother_on_a_drive(late):
             keyed.append((t, i, r))
         recs = [r for _, _, r in sorted(keyed)]
     out = {}
-    for name, cfg in (("gtsam", Config()), ("ordered", _ordered(Config()))):
+    for name, cfg in (("gtsam", _solver(Config(), "gtsam")), ("ordered", _ordered(Config()))):
         r = replay(recs, open_session("fixed-lag", cfg, ds, datum=dataset_datum(ds, cfg)))
         assert r.timing["recoveries"] == 0, r.notes
         out[name] = r

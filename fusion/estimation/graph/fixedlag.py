@@ -135,6 +135,6 @@ def _in_factors(vi: gtsam.VariableIndex, k: int) -> bool:
 
 def fixed_lag_solver(gc, params: gtsam.ISAM2Params):
     """The fixed-lag solver ``graph.fixed_lag_solver`` names: GTSAM's smoother or :class:`OrderedFixedLag`."""
-    if getattr(gc, "fixed_lag_solver", "gtsam") == "ordered":
+    if getattr(gc, "fixed_lag_solver", "ordered") == "ordered":
         return OrderedFixedLag(gc.lag_s, params)
     return gtsam.IncrementalFixedLagSmoother(gc.lag_s, params)
