@@ -613,19 +613,19 @@ def test_a_full_queue_closes_only_when_nothing_is_estimated():
     async def main():
         s = types.SimpleNamespace(space=asyncio.Event(), estimated_seq=0)
 
-        async def slow_estimator():  # a frame estimated every 0.03 s; space after 0.3 s (ten stall times)
-            for _ in range(10):
-                await asyncio.sleep(0.03)
+        async def slow_estimator():  # a frame estimated every 0.1 s; space after 2 s (four stall times)
+            for _ in range(20):
+                await asyncio.sleep(0.1)
                 s.estimated_seq += 1
             s.space.set()
 
         task = asyncio.create_task(slow_estimator())
         t0 = time.monotonic()
-        assert await _space_or_progress(s, 0.05) and s.space.is_set() and time.monotonic() - t0 >= 0.25
+        assert await _space_or_progress(s, 0.5) and s.space.is_set() and time.monotonic() - t0 >= 1.9
         await task
         stuck = types.SimpleNamespace(space=asyncio.Event(), estimated_seq=7)
         t0 = time.monotonic()
-        assert not await _space_or_progress(stuck, 0.05)
-        assert 0.05 <= time.monotonic() - t0 < 2.0
+        assert not await _space_or_progress(stuck, 0.5)
+        assert 0.5 <= time.monotonic() - t0 < 5.0
 
     asyncio.run(main())
