@@ -36,15 +36,14 @@ def graph_runner(p, span_s: float | None = None, mode: str = GRAPH_TUNE_MODE, co
     from fusion.tools.pipeline import replay
 
     t_end = p.t_start + span_s if span_s else math.inf
-    first_cpu: list[float] = []
-    completed: list[float] = []  # the CPU of each completed run [s] (run.cpu_s)
+    completed: list[float] = []  # the CPU of each completed run [s] (run.cpu_s; the first: the cap's reference)
 
     def run(cfg):
         cfg = cfg.model_copy(update={"graph": cfg.graph.model_copy(update={
             "smoothed_covariance": False, "export_imu_rate": False})})
         q = dc_replace(p, cfg=cfg)
         c0 = time.process_time()
-        limit = c0 + cost_cap * first_cpu[0] if cost_cap and first_cpu else math.inf
+        limit = c0 + cost_cap * completed[0] if cost_cap and completed else math.inf
 
         def records():
             for n, r in enumerate(q.records()):
@@ -60,9 +59,7 @@ def graph_runner(p, span_s: float | None = None, mode: str = GRAPH_TUNE_MODE, co
         except (EstimatorError, RuntimeError, _CostCap):  # e.g. no start with these sigmas, GTSAM failed past
             # the smoother's recovery, or over the cost cap: this value is not a candidate
             return None
-        if not first_cpu:  # (the cap's reference: the first run that completed, not one that failed early)
-            first_cpu.append(time.process_time() - c0)
-        completed.append(time.process_time() - c0)
+        completed.append(time.process_time() - c0)  # (not a run that failed early: no reference for the cap)
         return session.gnss_predictions
 
     run.cpu_s = completed
