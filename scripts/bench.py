@@ -1419,6 +1419,20 @@ def _child_cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def _timed_run(cmd: list[str], out: Path, cwd: Path) -> tuple[float, dict, dict]:
+    """Run a `fusion run ... --out OUT` command: its CPU (user + system of the child, start-up included),
+    run.json's timing and each trajectory's ATE RMSE from metrics.json."""
+    import json
+    import subprocess
+
+    c0 = _child_cpu_s()
+    subprocess.run(cmd, check=True, capture_output=True, cwd=cwd)
+    cpu = _child_cpu_s() - c0
+    timing = json.loads((out / "run.json").read_text())["timing"]
+    met = json.loads((out / "metrics.json").read_text())
+    return cpu, timing, {k: v["ate"]["rmse"] for k, v in met.items() if isinstance(v, dict) and "ate" in v}
+
+
 @case
 def graph_speed() -> None:
     """The factor graph's cost per keyframe (issues 15, 17): `fusion run` of today's tree and of GRAPH_SPEED_BEFORE
@@ -1484,12 +1498,7 @@ def graph_speed() -> None:
                     out = tmp / f"{tree}-{label}"
                     cmd = [sys.executable, "-c", _RUN_FROM.format(root=str(root)), "run", str(data[ds]), "--estimator", est,
                            "--gnss-decimate", str(dec), "--out", str(out)] + (["--config", cfg_path] if cfg_path else [])
-                    c0 = _child_cpu_s()
-                    subprocess.run(cmd, check=True, capture_output=True, cwd=root)
-                    cpu = _child_cpu_s() - c0
-                    t = json.loads((out / "run.json").read_text())["timing"]
-                    met = json.loads((out / "metrics.json").read_text())
-                    ate = {k: v["ate"]["rmse"] for k, v in met.items() if isinstance(v, dict) and "ate" in v}
+                    cpu, t, ate = _timed_run(cmd, out, root)
                     print(f"  {label:24s} {tree:6s}: CPU {cpu:6.1f} s for {t['data_s']:5.0f} s of data "
                           f"({t['data_s'] / cpu:5.1f}x), {t['realtime_factor']:5.1f}x rt in process, update p50 "
                           f"{t['update_ms_p50']:6.2f} / p99 {t['update_ms_p99']:7.1f} ms, {t['keyframes']} keyframes, ATE "
@@ -1944,14 +1953,9 @@ def fixed_lag_solver() -> None:
                 cfg_path = tmp / f"{label}-{s_}.yaml"
                 cfg_path.write_text(yaml.safe_dump(d))
                 out = tmp / f"{label}-{s_}"
-                c0 = _child_cpu_s()
-                subprocess.run([sys.executable, "-m", "fusion.cli", "run", str(data[ds]), "--estimator", "fixed-lag",
-                                "--gnss-decimate", str(dec), "--config", str(cfg_path), "--out", str(out)],
-                               check=True, capture_output=True, cwd=ROOT)
-                cpu = _child_cpu_s() - c0
-                t = json.loads((out / "run.json").read_text())["timing"]
-                met = json.loads((out / "metrics.json").read_text())
-                ate = {k: v["ate"]["rmse"] for k, v in met.items() if isinstance(v, dict) and "ate" in v}
+                cpu, t, ate = _timed_run([sys.executable, "-m", "fusion.cli", "run", str(data[ds]), "--estimator",
+                                          "fixed-lag", "--gnss-decimate", str(dec), "--config", str(cfg_path), "--out",
+                                          str(out)], out, ROOT)
                 print(f"  fusion run {label:14s} {s_:8s}: CPU {cpu:6.1f} s for {t['data_s']:5.0f} s of data, update p50 "
                       f"{t['update_ms_p50']:6.2f} / p99 {t['update_ms_p99']:7.1f} ms, {t['keyframes']} keyframes, "
                       f"{t['recoveries']} recoveries, ATE " + ", ".join(f"{k} {v:.4f}" for k, v in ate.items()), flush=True)
