@@ -1189,6 +1189,9 @@ def serve(
                                                "reading, for this long closes the socket with 1013 [s]")] = 10.0,
     max_outbox: Annotated[int, typer.Option(help="messages waiting for a client that does not read; past it the "
                                             "socket is closed with 1013")] = 2000,
+    sessions_per_process: Annotated[int, typer.Option(min=1, help="sessions whose estimators share one process "
+                                                      "(1: a process each; a crash replays the others from their "
+                                                      "logs into processes of their own)")] = 1,
     ssl_certfile: Annotated[Optional[Path], typer.Option(help="TLS certificate (PEM), passed to uvicorn")] = None,
     ssl_keyfile: Annotated[Optional[Path], typer.Option(help="TLS private key (PEM), passed to uvicorn")] = None,
 ) -> None:
@@ -1203,7 +1206,7 @@ def serve(
     scheme = "wss" if tls else "ws"
     typer.echo(f"fusion serve: {scheme}://{host}:{port}, data in {data_dir}, durability {durability.value}, "
                f"{len(tokens)} token(s)" + ("" if tokens else " (no auth: loopback only)"))
-    run_server(data_dir, host, port, durability.value, tokens, limits, **tls)
+    run_server(data_dir, host, port, durability.value, tokens, limits, sessions_per_process, **tls)
 
 
 @app.command(epilog=_examples("fusion stream out/kitti00 --url ws://127.0.0.1:8765 --token $TOKEN --speed 10 --out out/live",

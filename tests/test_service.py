@@ -105,7 +105,9 @@ class Server:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    s = Server(tmp_path_factory.mktemp("srv") / "srv", "--max-outbox", "200", "--stall-close", "2")
+    # (sessions share estimator processes here, 4 a process; the other servers of this file run one each)
+    s = Server(tmp_path_factory.mktemp("srv") / "srv", "--max-outbox", "200", "--stall-close", "2",
+               "--sessions-per-process", "4")
     yield s
     s.stop()
 
@@ -506,8 +508,12 @@ def test_bad_clients_do_not_disturb_the_server(server, clip, tmp_path):
     assert 'fusion_frames_total{outcome="garbage"} 2.0' in text
 
 
-def test_a_dead_estimator_degrades_its_session_only(server, clip):
-    from fusion.client import Client, frames_of, setup_json
+def test_a_dead_estimator_process_loses_nothing_and_fails_only_the_session_that_dies_alone(clip, tmp_path):
+    """Three sessions share an estimator process (--sessions-per-process): killing it mid-stream replays each
+    from its log into a process of its own (the idle one when it is next asked), and the filtered output equals
+    that of the uninterrupted one (zero acknowledged records lost, nothing estimated twice); killing one of
+    those processes then fails that session alone, LOST, while its frames are still logged and acknowledged."""
+    from fusion.client import frames_of
     from fusion.config import Config
     from fusion.tools.dataset import read_dataset
     from fusion.tools.pipeline import Prepared, dataset_datum
@@ -515,16 +521,44 @@ def test_a_dead_estimator_degrades_its_session_only(server, clip):
     ds = read_dataset(clip)
     p = Prepared(Config(), ds, (), None, datum=dataset_datum(ds, Config()))
     frames = frames_of(p.records())[:150]
+    server = Server(tmp_path / "srv", "--sessions-per-process", "3")
+    try:
+        _dead_estimator_process(server, frames, p.setup())
+    finally:
+        server.stop()
+
+
+def _dead_estimator_process(server, frames, setup) -> None:
+    from fusion.client import Client, setup_json
+
     c = Client(server.url, TOKEN_A)
-    a = c.create_session("fixed-lag", {}, setup_json(p.setup()))
-    b = c.create_session("fixed-lag", {}, setup_json(p.setup()))
-    os.kill(c.status(a)["worker_pid"], signal.SIGKILL)  # as a crash inside GTSAM would
+    p_setup = setup_json(setup)
+    ref = c.create_session("fixed-lag", {}, p_setup)
+    assert asyncio.run(c.stream(ref, frames, speed=None)).acked == len(frames)
+    a = c.create_session("fixed-lag", {}, p_setup)
+    b = c.create_session("fixed-lag", {}, p_setup)
+    live = c.trajectory(ref, "filtered")
+    shared = c.status(a)["worker_pid"]
+    assert c.status(b)["worker_pid"] == c.status(ref)["worker_pid"] == shared  # one process hosts all three
+    for sid in (a, b):
+        asyncio.run(c.stream(sid, frames[:60], speed=None))
+    os.kill(shared, signal.SIGKILL)  # as a crash inside GTSAM would
+    for sid in (a, b):
+        st = asyncio.run(c.stream(sid, frames[:110], speed=None))
+        assert st.acked == 110 and st.estimates > 0  # the frames after the kill were estimated
+    pa, pb = c.status(a)["worker_pid"], c.status(b)["worker_pid"]
+    assert len({shared, pa, pb}) == 3  # each replayed into a process of its own
+    os.kill(pa, signal.SIGKILL)  # a's own process: a fails, b goes on
     sa = asyncio.run(c.stream(a, frames, speed=None))
     sb = asyncio.run(c.stream(b, frames, speed=None))
     assert sa.acked == sb.acked == len(frames)  # still durable and acknowledged
     assert c.status(a)["failed"] and not c.status(b)["failed"]
     assert sb.estimates > 0 and sa.estimates == 0
     assert any(h.get("state") == "LOST" for h in sa.health)
+    # bit for bit: nothing lost or repeated, mid-stream (b) or idle (ref)
+    assert c.trajectory(b, "filtered") == c.trajectory(ref, "filtered") == live
+    code, text = _http(f"http://127.0.0.1:{server.port}/metrics", TOKEN_A)
+    assert "fusion_session_replays_total 3.0" in text
 
 
 def test_reset_and_set_pose_are_logged_in_order(server, clip):
@@ -629,3 +663,11 @@ def test_a_full_queue_closes_only_when_nothing_is_estimated():
         assert 0.5 <= time.monotonic() - t0 < 5.0
 
     asyncio.run(main())
+
+
+def test_loadgen_stagger_spreads_the_sessions_over_the_drive():
+    from fusion.service.loadgen import replay_offsets
+
+    assert replay_offsets(60.0, 20.0, 4, False) == [0.0] * 4
+    assert replay_offsets(60.0, 20.0, 4, True) == [0.0, 10.0, 20.0, 30.0]  # each ends within the drive
+    assert replay_offsets(15.0, 20.0, 3, True) == [0.0] * 3  # a drive shorter than the replay: its start

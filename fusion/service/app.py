@@ -55,6 +55,10 @@ class ServerConfig:
     tokens: tuple[str, ...] = ()
     durability: Durability = Durability.PROCESS
     limits: Limits = field(default_factory=Limits)
+    # sessions whose estimators share one process (1: a process each, the default: the lowest latency under
+    # load; more: less memory a session). A process that dies has its sessions replayed from their logs into
+    # processes of their own (Session._rehome)
+    sessions_per_process: int = 1
 
 
 def token_id(token: str) -> str:
@@ -85,6 +89,9 @@ class Metrics:
         self.frames_ok = self.frames.labels("ok")
         self.errors = Counter("fusion_record_errors", "records refused", registry=r)
         self.closed_1013 = Counter("fusion_closed_overload", "sockets closed with 1013", registry=r)
+        self.processes = Gauge("fusion_estimator_processes", "estimator processes running", registry=r)
+        self.rehomes = Counter("fusion_session_replays", "sessions replayed from their log into a process of "
+                               "their own after their estimator process died", registry=r)
         self._hist: list[tuple[float, float]] = []
 
     def tick_rate(self) -> None:
@@ -198,6 +205,7 @@ class Session:
         self.errors = 0
         self.closing = False
         self._estimated_timer = None
+        self._rehoming: asyncio.Task | None = None  # the replay into a process of its own (_rehome), running
         self.tasks = [asyncio.create_task(self._committer())]
 
     @property
@@ -208,8 +216,83 @@ class Session:
         """One command to the estimator process and its reply. The command is written to the pipe at once
         and its reply read by the event loop (``Worker.request``: a reader registered once on the pipe, no
         thread hand-over); the process runs commands in order, so replies come in order, and a caller
-        cancelled meanwhile leaves no reply behind for the next command (its reply is read and dropped)."""
+        cancelled meanwhile leaves no reply behind for the next command (its reply is read and dropped). When
+        the process died, the session is replayed into one of its own first (:meth:`_lost_host`)."""
+        from fusion.service.worker import HostDied
+
+        try:
+            return await self.worker.request(cmd, args)
+        except HostDied as exc:
+            if not self._lost_host(exc):
+                raise
+        if self._rehoming is not None:  # (the session is replayed into a process of its own: then the command)
+            await asyncio.shield(self._rehoming)
+        if self.failed:
+            raise RuntimeError(self.failed)
         return await self.worker.request(cmd, args)
+
+    async def replay(self, worker, entries: list[dict], upto_seq: float = math.inf) -> int:
+        """Replay a log segment's ``entries`` (its first may be a reset or set_pose) into ``worker``, the
+        frames up to ``upto_seq``; their messages are dropped (they were sent when the frames were live).
+        Returns the number of frames replayed."""
+        frames = []
+        for e in entries:
+            if e.get("k") == "f":
+                if e["seq"] <= upto_seq:
+                    frames.append((e["seq"], e["r"]))
+            else:
+                await worker.request("reset", e.get("pose"))
+        for i in range(0, len(frames), 200):
+            await worker.request("push", frames[i: i + 200])
+        return len(frames)
+
+    def _lost_host(self, exc: Exception) -> bool:
+        """``exc`` says the estimator process died: unless it was this session's own process, the session is
+        replayed from its log into one of its own (:meth:`_rehome`) and True is returned; the caller keeps
+        what it was handing over for after the replay."""
+        from fusion.service.worker import HostDied
+
+        host = self.worker.host
+        if not isinstance(exc, HostDied) or host.stopped or self.state != "open" or self.failed:
+            return False
+        if host.dedicated and self._rehoming is None:
+            return False  # its own process died: this session fails
+        self._busy = True
+        if self._rehoming is None:
+            self._rehoming = asyncio.create_task(self._rehome(str(exc)))
+        return True
+
+    async def _rehome(self, why: str) -> None:
+        """The session's estimator process died (with other sessions in it, or killed): a process of its own,
+        the log's current segment replayed into it up to the last frame estimated (its messages were sent),
+        then what was pending goes on as before. If that process dies too, this session alone fails."""
+        m = self.server.metrics
+        m.rehomes.inc()
+        log.warning("session %s: %s; replaying its log into a process of its own", self.id, why)
+        old = self.worker
+        try:
+            rec = slog.read_log(self.folder / "log.bin")
+            worker = await self.server.open_worker(self.id, self.meta["estimator"], self.meta["config_json"],
+                                                   self.meta["setup"], self.meta.get("estimates_hz", 0.0),
+                                                   dedicated=True)
+            try:
+                n = await self.replay(worker, slog.segment(rec.entries, self.segment), self.estimated_seq)
+            except Exception:
+                worker.stop()
+                raise
+            self.worker = worker
+            old.host.sessions.discard(self.id)
+            log.warning("session %s: %d frames replayed; estimating again", self.id, n)
+        except Exception as exc:  # noqa: BLE001 - the replay died too: this session fails, the others go on
+            self.failed = f"{why}; its replay failed: {' '.join(str(exc).split())[:200]}"
+            log.warning("session %s: %s", self.id, self.failed)
+            c = self.conn
+            if c is not None:
+                c.send({"type": "health", "state": "LOST", "reasons": [f"estimator failed: {self.failed}"]})
+        finally:
+            self._rehoming = None
+            self._busy = False
+        self._pump()
 
     # ------------------------------------------------------------------------------------------ input
     def enqueue(self, item) -> None:
@@ -296,6 +379,9 @@ class Session:
 
     def _reset_done(self, item: Control, fut) -> None:
         self._busy = False
+        if not fut.cancelled() and fut.exception() is not None and self._lost_host(fut.exception()):
+            self.pending.insert(0, item)  # (logged: applied after the replay, its caller still waiting)
+            return
         try:
             st = fut.result()
             self.segment += 1
@@ -313,6 +399,9 @@ class Session:
         try:  # the frames went as their log payloads; the messages come back encoded (worker.py: push_wire)
             res = fut.result()
         except Exception as exc:  # noqa: BLE001 - the worker process died: this session only
+            if self._lost_host(exc):
+                self.pending[:0] = frames  # (estimated after the replay)
+                return
             self.failed = str(exc)
             res = {"wire": [msgpack.packb({"type": "health", "state": "LOST", "reasons": [f"estimator failed: {exc}"],
                                            "estimated_seq": max(self.estimated_seq, frames[-1].seq)},
@@ -371,11 +460,12 @@ class Session:
         return await fut
 
     async def status(self) -> dict:
-        if self.state == "open" and not self.failed:
+        if self.state == "open" and not self.failed and self._rehoming is None:
             try:
                 self.status_cache = await self.call("status")
             except Exception as exc:  # noqa: BLE001
-                self.failed = str(exc)
+                if not self._lost_host(exc):
+                    self.failed = str(exc)
         st = self.status_cache
         return {"session_id": self.id, "state": self.state, "estimator": self.meta["estimator"],
                 "created": self.meta["created"], "durable_seq": self.durable_seq, "received_seq": self.last_seq,
@@ -402,6 +492,9 @@ class Session:
                 {"notes": [f"the estimator failed: {self.failed}"], "result": None, "final": None}
         except Exception as exc:  # noqa: BLE001
             out = {"notes": [f"finish failed: {exc}"], "result": None, "final": None}
+        if final != "none" and out["final"] is None and not self.failed:
+            fin = await self.server.run_final(str(self.folder), final, self.meta["config_json"])
+            out["final"], out["notes"] = fin["final"], out["notes"] + fin["notes"]
         self.state = "closed"
         for t in self.tasks:
             t.cancel()
@@ -568,6 +661,44 @@ class Server:
         m.queue.set_function(lambda: sum(s.queued for s in ss.values()))
         m.queue_max.set_function(lambda: max((s.queued for s in ss.values()), default=0))
         m.sessions.set_function(lambda: sum(1 for s in ss.values() if s.state == "open"))
+        self.hosts: list = []  # the estimator processes (fusion.service.worker.Host)
+        m.processes.set_function(lambda: sum(1 for h in self.hosts if not (h.dead or h.stopped)))
+
+    # --------------------------------------------------------------------------------------- estimators
+    async def open_worker(self, sid: str, estimator: str, cfg_json: str, setup: dict, estimates_hz: float,
+                          dedicated: bool = False):
+        """Session ``sid``'s estimator: its state in the least-loaded process with room (up to
+        ``sessions_per_process``), or in a new one; ``dedicated``: in a process of its own."""
+        from fusion.service.worker import Host, SessionWorker
+
+        loop = asyncio.get_running_loop()
+        self.hosts = [h for h in self.hosts if not (h.dead or h.stopped)]
+        room = [h for h in self.hosts if not h.dedicated and len(h.sessions) < self.cfg.sessions_per_process]
+        if room and not dedicated:
+            host = min(room, key=lambda h: len(h.sessions))
+        else:
+            host = await loop.run_in_executor(self.io, Host, dedicated)
+            host.attach(loop)
+            self.hosts.append(host)
+        host.sessions.add(sid)
+        try:
+            await host.request(sid, "open", (estimator, cfg_json, setup, estimates_hz))
+        except Exception:
+            host.release(sid)
+            raise
+        return SessionWorker(host, sid)
+
+    async def run_final(self, folder: str, final: str, cfg_json: str) -> dict:
+        """The final smoothing of a closed session, in a process of its own (the hosts' sessions go on)."""
+        from fusion.service.worker import Host
+
+        loop = asyncio.get_running_loop()
+        host = await loop.run_in_executor(self.io, Host, True)
+        host.attach(loop)
+        try:
+            return await host.request(None, "final", (folder, final, cfg_json))
+        finally:
+            host.stop()
 
     # ------------------------------------------------------------------------------------------- auth
     def authenticate(self, header: str | None) -> str | None:
@@ -598,7 +729,6 @@ class Server:
 
     async def create(self, req: CreateIn, owner: str) -> Session:
         from fusion.config import Config, dump_config
-        from fusion.service.worker import Worker
 
         mine = sum(1 for s in self.sessions.values() if s.owner == owner and s.state == "open")
         if mine >= self.cfg.limits.max_sessions_per_token:
@@ -615,8 +745,7 @@ class Server:
         meta = {"session_id": sid, "owner": owner, "estimator": req.estimator, "created": time.time(),
                 "setup": req.setup.model_dump(mode="json"), "config_json": cfg.model_dump_json(),
                 "config_yaml": dump_config(cfg), "state": "open", "durable_seq": 0, "estimates_hz": req.estimates_hz}
-        worker = await asyncio.get_running_loop().run_in_executor(
-            self.io, Worker, req.estimator, meta["config_json"], meta["setup"], req.estimates_hz)
+        worker = await self.open_worker(sid, req.estimator, meta["config_json"], meta["setup"], req.estimates_hz)
         s = Session(self, sid, meta, worker, slog.Log(folder / "log.bin", self.cfg.durability == "power"))
         self.sessions[sid] = s
         self.write_meta(s)
@@ -624,8 +753,6 @@ class Server:
 
     async def recover(self) -> None:
         """Every session left open by a previous run: cut the torn tail, replay the log, accept frames."""
-        from fusion.service.worker import Worker
-
         for folder in sorted((self.cfg.data_dir / "sessions").iterdir()):
             meta_p = folder / "session.json"
             if not meta_p.is_file():
@@ -637,23 +764,14 @@ class Server:
                 continue
             try:
                 rec = slog.read_log(folder / "log.bin", repair=True)
-                worker = await asyncio.get_running_loop().run_in_executor(
-                    self.io, Worker, meta["estimator"], meta["config_json"], meta["setup"], meta.get("estimates_hz", 0.0))
+                worker = await self.open_worker(meta["session_id"], meta["estimator"], meta["config_json"],
+                                                meta["setup"], meta.get("estimates_hz", 0.0))
                 seg_i, seg = slog.current_segment(rec.entries)
                 durable = max((e["seq"] for e in rec.entries if e.get("k") == "f"), default=0)
                 meta["durable_seq"] = durable
                 s = Session(self, meta["session_id"], meta, worker,
                             slog.Log(folder / "log.bin", self.cfg.durability == "power"))
-                s.segment = seg_i
-                # replay the current segment (its first entry may be a reset / set_pose)
-                frames = []
-                for e in seg:
-                    if e.get("k") == "f":
-                        frames.append((e["seq"], e["r"]))
-                    else:
-                        await s.call("reset", e.get("pose"))
-                for i in range(0, len(frames), 200):
-                    await s.call("push", frames[i: i + 200])
+                frames = await s.replay(worker, seg)
                 s.status_cache = await s.call("status")
                 s.segment = seg_i
                 st = s.status_cache
@@ -662,7 +780,7 @@ class Server:
                 self.sessions[s.id] = s
                 self.write_meta(s, recovered=time.time(), truncated_bytes=rec.truncated_bytes,
                                 truncated_reason=rec.reason)
-                log.warning("recovered session %s: %d frames, durable_seq %d%s", s.id, len(frames), durable,
+                log.warning("recovered session %s: %d frames, durable_seq %d%s", s.id, frames, durable,
                             f", cut {rec.truncated_bytes} bytes ({rec.reason})" if rec.truncated_bytes else "")
             except Exception as exc:  # noqa: BLE001 - one bad session folder must not stop the server
                 log.error("could not recover session %s: %s", folder.name, exc)
@@ -685,6 +803,8 @@ class Server:
                     t.cancel()
                 s.log.close()
                 s.worker.stop()
+        for h in self.hosts:
+            h.stop()
 
 
 class _ClosedSession:
@@ -952,7 +1072,7 @@ def load_tokens(token_file: Path | None) -> tuple[str, ...]:
 
 
 def run_server(data_dir: Path, host: str, port: int, durability: str, tokens: tuple[str, ...],
-               limits: Limits = Limits(), **uvicorn_kw) -> None:
+               limits: Limits = Limits(), sessions_per_process: int = 1, **uvicorn_kw) -> None:
     import uvicorn
 
     from fusion.errors import ConfigError
@@ -960,7 +1080,7 @@ def run_server(data_dir: Path, host: str, port: int, durability: str, tokens: tu
     if host not in LOOPBACK and not tokens:
         raise ConfigError(f"--host {host} is not loopback: refusing to serve without tokens "
                           "(--token-file or FUSION_TOKENS)")
-    cfg = ServerConfig(Path(data_dir), tokens, durability, limits)
+    cfg = ServerConfig(Path(data_dir), tokens, durability, limits, sessions_per_process)
     app = create_app(cfg)
     uvicorn.run(app, host=host, port=port, ws_max_size=limits.max_frame_bytes, ws_per_message_deflate=False,
                 ws_ping_interval=20.0,

@@ -165,6 +165,17 @@ def read_log(path: Path, *, repair: bool = False) -> Recovered:
     return out
 
 
+def segment(entries: list[dict], i: int) -> list[dict]:
+    """The entries of segment ``i`` (0: from the start; resets and set_pose start the next one)."""
+    seg, start = 0, 0
+    for j, e in enumerate(entries):
+        if e.get("k") in ("reset", "set_pose"):
+            if seg == i:
+                return entries[start:j]
+            seg, start = seg + 1, j
+    return entries[start:] if seg == i else []
+
+
 def current_segment(entries: list[dict]) -> tuple[int, list[dict]]:
     """The index of the current segment (resets and set_pose start one) and its entries."""
     seg, start = 0, 0

@@ -1,9 +1,14 @@
-"""The estimator of one service session, in its own process (a numerical failure, even a crash in GTSAM,
-degrades that session only, and the event loop is never blocked by an estimator step).
+"""The estimators of the service's sessions, in processes of their own (the event loop is never blocked by an
+estimator step, and a crash, even inside GTSAM, never takes the server down).
 
-The parent sends commands over a pipe and gets one reply per command. Processes are forked from a
-forkserver that has already imported the estimators, so a new session starts in milliseconds and shares
-their code pages.
+A process hosts up to ``--sessions-per-process`` sessions (:class:`Host`; one by default). A session whose
+process dies is replayed from its log into a process of its own (the server's ``Session._rehome``), so a
+crash delays the sessions of that process and loses nothing; if the session's own process dies too, that
+session alone fails.
+
+The parent sends ``(session, command, args)`` over a pipe and gets one reply per command, in order. Processes
+are forked from a forkserver that has already imported the estimators, so a new one starts in milliseconds
+and shares their code pages.
 """
 
 from __future__ import annotations
@@ -203,10 +208,10 @@ class _State:
                 "failed": self.failed, "health": health_msg(h), "datum": self.datum_d, "segment": self.segment}
 
     def finish(self, folder: str, final: str) -> dict:
-        """The session's result into ``folder/result``; the final smoothing over the log's dataset into
-        ``folder/final`` (``final``: isam2, batch or none)."""
+        """The session's result into ``folder/result`` (``final`` names the final smoothing: when it is the
+        session's own estimator, the result is also the final one; otherwise the caller runs
+        :func:`final_smoothing`, in a process of its own, so the other sessions of this one wait for nothing)."""
         from fusion.errors import FusionError
-        from fusion.tools.pipeline import run_dataset
 
         folder_p = Path(folder)
         out = {"notes": [], "result": None, "final": None}
@@ -220,83 +225,116 @@ class _State:
             out["notes"].append(f"{self.estimator}: {exc}")
         except Exception as exc:  # noqa: BLE001
             out["notes"].append(f"{self.estimator}: failed at finish: {type(exc).__name__}: {exc}")
-        if final != "none":
-            if final == self.estimator and out["result"]:
-                out["final"] = "result"
-            else:
-                try:
-                    fin = run_dataset(folder_p, final, self.cfg)
-                    fin.write(folder_p / "final", force=True)
-                    out["final"] = "final"
-                    out["notes"] += [f"final {final}: {n}" for n in fin.notes]
-                except Exception as exc:  # noqa: BLE001
-                    out["notes"].append(f"final {final}: {type(exc).__name__}: {exc}")
+        if final == self.estimator and out["result"]:
+            out["final"] = "result"
         return out
 
 
-def serve(conn, estimator: str, cfg_json: str, setup: dict, estimates_hz: float = 0.0) -> None:
-    """The worker's loop: ``(command, args)`` in, ``("ok", value)`` or ``("error", text)`` out."""
+def final_smoothing(folder: str, final: str, cfg_json: str) -> dict:
+    """The final smoothing (``final``: isam2 or batch) over the session folder's dataset into ``folder/final``."""
+    from fusion.config import Config
+    from fusion.tools.pipeline import run_dataset
+
+    out = {"notes": [], "final": None}
+    try:
+        fin = run_dataset(Path(folder), final, Config.model_validate_json(cfg_json))
+        fin.write(Path(folder) / "final", force=True)
+        out["final"] = "final"
+        out["notes"] += [f"final {final}: {n}" for n in fin.notes]
+    except Exception as exc:  # noqa: BLE001
+        out["notes"].append(f"final {final}: {type(exc).__name__}: {exc}")
+    return out
+
+
+def serve(conn) -> None:
+    """The host process's loop: ``(session, command, args)`` in, ``("ok", value)`` or ``("error", text)`` out.
+    ``open`` makes a session's state, ``drop`` forgets it, ``final`` runs :func:`final_smoothing`; every other
+    command goes to the session's :class:`_State`. An exception answers its own command only."""
     import os
 
     try:  # estimation yields to the event loop: a durable ack never waits behind an estimator step
         os.nice(_NICE)
     except OSError:
         pass
-
-    try:
-        state = _State(estimator, cfg_json, setup, estimates_hz)
-    except Exception as exc:  # noqa: BLE001
-        conn.send(("error", f"{type(exc).__name__}: {exc}"))
-        return
+    states: dict[str, _State] = {}
     conn.send(("ok", None))
     while True:
         try:
-            cmd, args = conn.recv()
+            sid, cmd, args = conn.recv()
         except (EOFError, OSError):
             return
         try:
-            if cmd == "push_wire":
-                val = state.push_wire(args)
-            elif cmd == "push":
-                val = state.push(args)
-            elif cmd == "reset":
-                state.segment += 1
-                state.new_session(args)
-                val = state.status()
-            elif cmd == "status":
-                val = state.status()
-            elif cmd == "trajectory":
-                val = state.trajectory(*args)
-            elif cmd == "finish":
-                val = state.finish(*args)
-            elif cmd == "stop":
+            if cmd == "stop":
                 conn.send(("ok", None))
                 return
+            if cmd == "open":
+                states[sid] = _State(*args)
+                val = None
+            elif cmd == "drop":
+                val = states.pop(sid, None) is not None
+            elif cmd == "final":
+                val = final_smoothing(*args)
             else:
-                raise ValueError(f"unknown command {cmd}")
+                state = states.get(sid)
+                if state is None:
+                    raise KeyError(f"session {sid} is not in this estimator process")
+                if cmd == "push_wire":
+                    val = state.push_wire(args)
+                elif cmd == "push":
+                    val = state.push(args)
+                elif cmd == "reset":
+                    state.segment += 1
+                    state.new_session(args)
+                    val = state.status()
+                elif cmd == "status":
+                    val = state.status()
+                elif cmd == "trajectory":
+                    val = state.trajectory(*args)
+                elif cmd == "finish":
+                    val = state.finish(*args)
+                else:
+                    raise ValueError(f"unknown command {cmd}")
             conn.send(("ok", val))
         except Exception as exc:  # noqa: BLE001
             conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}"))
 
 
-class Worker:
-    """The parent's handle on one worker process. Until :meth:`attach` the calls block (start-up, in a
-    thread); after it the event loop owns the pipe: :meth:`request` writes a command at once and returns a
-    future of its reply, read by a reader registered once on the pipe (no thread, no per-call registration).
-    The pipe's framing is :class:`multiprocessing.connection.Connection`'s (a 4-byte length, a pickle), so
-    the worker's side is a plain ``conn.recv`` / ``conn.send``; replies come in the order of the commands."""
+class Host:
+    """The parent's handle on one estimator process and the sessions it hosts. The constructor blocks until
+    the process is up (run it in a thread); after :meth:`attach` the event loop owns the pipe: :meth:`request`
+    writes a command at once and returns a future of its reply, read by a reader registered once on the pipe
+    (no thread, no per-call registration). The pipe's framing is
+    :class:`multiprocessing.connection.Connection`'s (a 4-byte length, a pickle), so the process's side is a
+    plain ``conn.recv`` / ``conn.send``; replies come in the order of the commands."""
 
-    def __init__(self, estimator: str, cfg_json: str, setup: dict, estimates_hz: float = 0.0) -> None:
+    def __init__(self, dedicated: bool = False) -> None:
         ctx = context()
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=serve, args=(child, estimator, cfg_json, setup, estimates_hz), daemon=True)
+        self.proc = ctx.Process(target=serve, args=(child,), daemon=True)
         self.proc.start()
         child.close()
         self.loop = None
+        self._dead = False
+        self.dedicated = dedicated  # hosts one session only (a replayed one, or the final smoothing)
+        self.sessions: set[str] = set()
+        self.stopped = False  # by :meth:`stop` (a process that ended otherwise died)
         self.call_reply()
 
-    def _ended(self) -> RuntimeError:
-        return RuntimeError(f"the estimator process ended (exit code {self.proc.exitcode})")
+    @property
+    def dead(self) -> bool:
+        return self._dead
+
+    def release(self, sid: str) -> None:
+        """Session ``sid`` is done here: its state is dropped, and the process stops with its last session."""
+        self.sessions.discard(sid)
+        if self.sessions:
+            if not self._dead and self.loop is not None:
+                self.request(sid, "drop")
+            return
+        self.stop()
+
+    def _ended(self) -> "HostDied":
+        return HostDied(f"the estimator process ended (exit code {self.proc.exitcode})")
 
     def call_reply(self):
         try:
@@ -305,31 +343,27 @@ class Worker:
             raise self._ended() from None
         return _reply(status, val)
 
-    def send(self, cmd: str, args=None) -> None:
-        try:
-            self.conn.send((cmd, args))
-        except (BrokenPipeError, OSError):
-            raise self._ended() from None
-
     # ---------------------------------------------------------------------------------- on the event loop
     def attach(self, loop) -> None:
+        if self.loop is not None:
+            return
         self.loop = loop
         self.fd = self.conn.fileno()
         os.set_blocking(self.fd, False)
         self._in = bytearray()  # a reply read in part
         self._out = bytearray()  # command bytes the pipe did not take yet
         self._waiters: collections.deque = collections.deque()
-        self._dead = False
         loop.add_reader(self.fd, self._readable)
 
-    def request(self, cmd: str, args=None):
-        """Send a command now; a future of its reply (``RuntimeError`` when the process failed or ended)."""
+    def request(self, sid: str | None, cmd: str, args=None):
+        """Send session ``sid``'s command now; a future of its reply (``RuntimeError`` when the command failed,
+        :class:`HostDied` when the process ended)."""
         fut = (self.loop or asyncio.get_running_loop()).create_future()  # (no loop: detached, dead or stopped)
         fut.add_done_callback(_retrieved)
         if self._dead or self.loop is None:
             fut.set_exception(self._ended())
             return fut
-        body = pickle.dumps((cmd, args), protocol=pickle.HIGHEST_PROTOCOL)
+        body = pickle.dumps((sid, cmd, args), protocol=pickle.HIGHEST_PROTOCOL)
         n = len(body)
         self._waiters.append(fut)
         self._write((_LEN.pack(n) if n <= 0x7FFFFFFF else _LEN.pack(-1) + _BIG.pack(n)) + body)
@@ -422,11 +456,12 @@ class Worker:
             self._waiters.clear()
 
     def stop(self) -> None:
+        self.stopped = True
         try:
             if not self.conn.closed:
                 self.detach()
             if self.proc.is_alive():
-                self.conn.send(("stop", None))
+                self.conn.send((None, "stop", None))
                 self.proc.join(2.0)
         except Exception:  # noqa: BLE001
             pass
@@ -434,6 +469,30 @@ class Worker:
             self.proc.kill()
             self.proc.join(1.0)
         self.conn.close()
+
+
+class HostDied(RuntimeError):
+    """The estimator process of a command ended (killed, or a crash in native code)."""
+
+
+class SessionWorker:
+    """A session's handle on its estimator: its state in a :class:`Host` (the interface ``Session`` uses)."""
+
+    def __init__(self, host: Host, sid: str) -> None:
+        self.host, self.sid = host, sid
+
+    @property
+    def proc(self):
+        return self.host.proc
+
+    def attach(self, loop) -> None:
+        self.host.attach(loop)
+
+    def request(self, cmd: str, args=None):
+        return self.host.request(self.sid, cmd, args)
+
+    def stop(self) -> None:
+        self.host.release(self.sid)
 
 
 _LEN = struct.Struct("!i")
