@@ -1543,7 +1543,7 @@ def _free_port() -> int:
 
 
 def _start_server(data_dir: Path, port: int, durability: str = "process", core: int | None = None,
-                  root: Path | None = None):
+                  root: Path | None = None, sessions_per_process: int | None = None):
     """``fusion serve`` in its own process (pinned to ``core`` with taskset when given); waits for /healthz.
     ``root``: another tree's sources (a git worktree of an earlier commit), for a side-by-side."""
     import shutil
@@ -1553,6 +1553,8 @@ def _start_server(data_dir: Path, port: int, durability: str = "process", core: 
     head = [sys.executable, "-m", "fusion.cli"] if root is None else [sys.executable, "-c", _RUN_FROM.format(root=str(root))]
     cmd = head + ["serve", "--data-dir", str(data_dir), "--port", str(port), "--durability", durability,
                   "--max-queued-records", "5000"]
+    if sessions_per_process is not None:
+        cmd += ["--sessions-per-process", str(sessions_per_process)]
     if core is not None and shutil.which("taskset"):
         cmd = ["taskset", "-c", str(core), *cmd]
     env = os.environ | {"FUSION_TOKENS": _SERVE_TOKEN}
@@ -1651,27 +1653,32 @@ def serve_load() -> None:
           f"{seconds:.0f} s per session; fixed-lag; server pinned to core {server_core}, load generator on core "
           f"{gen_core} (its own process); machine: {ncpu} cores shared with other jobs")
     fl, ekf = "fixed-lag", "ekf"  # an EKF session sends an estimate at every IMU sample: 100 messages/s
-    points = [("process", 1.0, n, fl) for n in (1, 2, 4, 8, 16)] + [("process", 2.0, n, fl) for n in (1, 4)] + \
-             [("power", 1.0, n, fl) for n in (1, 4)] + [("process", 1.0, n, ekf) for n in (16, 32)] + \
-             [("power", 1.0, 16, ekf)]
-    only = os.environ.get("BENCH_SERVE_POINTS")  # e.g. "process:1:8:fixed-lag,power:1:16:ekf"
+    # (durability, speed, sessions, estimator, mode, sessions per estimator process); mode "sync": every session
+    # replays the drive's start and all start together (their costly updates coincide: the worst case);
+    # "stagger": each replays its own stretch of the drive and they start over 5 s (loadgen --stagger)
+    points = [("process", 1.0, n, fl, "sync", 1) for n in (1, 2, 4, 8, 12, 16)] + \
+             [("process", 1.0, n, fl, "stagger", spp) for n in (8, 12, 16) for spp in (1, 8)] + \
+             [("process", 2.0, n, fl, "sync", 1) for n in (1, 4)] + [("power", 1.0, n, fl, "sync", 1) for n in (1, 4)] + \
+             [("process", 1.0, n, ekf, "sync", 1) for n in (16, 32)] + [("power", 1.0, 16, ekf, "sync", 1)]
+    only = os.environ.get("BENCH_SERVE_POINTS")  # e.g. "process:1:8:fixed-lag:stagger:1,power:1:16:ekf:sync:1"
     # every session's config overlay, e.g. '{"graph": {"fixed_lag_solver": "ordered"}}'
     overlay = os.environ.get("BENCH_SERVE_OVERLAY", "")
     if overlay:
         print(f"  sessions' config overlay: {overlay}")
     if only:
-        points = [(d, float(r), int(n), e) for d, r, n, e in (x.split(":") for x in only.split(","))]
+        points = [(d, float(r), int(n), e, m, int(k)) for d, r, n, e, m, k in (x.split(":") for x in only.split(","))]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
                        check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
         rows = []
-        print(f"  {'estim.':9s} {'durab.':7s} {'rate':>4s} {'sess':>4s} {'ack p50':>8s} {'ack p99':>8s} {'est p50':>8s} "
+        print(f"  {'estim.':9s} {'durab.':7s} {'mode':7s} {'s/pr':>4s} {'rate':>4s} {'sess':>4s} {'ack p50':>8s} {'ack p99':>8s} {'est p50':>8s} "
               f"{'est p99':>8s} {'worst p99':>9s} {'rec/write':>9s} {'MB/sess':>7s} {'real time':>9s} "
               f"{'srv ack p50':>11s} {'srv ack p99':>11s}")
-        for durability, speed, n, est in points:
+        for durability, speed, n, est, mode, spp in points:
             port = _free_port()
-            proc, _ = _start_server(tmp / f"srv-{durability}-{speed}-{n}", port, durability, server_core)
+            proc, _ = _start_server(tmp / f"srv-{durability}-{speed}-{n}-{mode}-{spp}", port, durability, server_core,
+                                    sessions_per_process=spp)
             try:
                 idle = _pss_tree_mb(_server_pid(proc))
                 cmd = [sys.executable, "-m", "fusion.service.loadgen", "--url", f"ws://127.0.0.1:{port}", "--token",
@@ -1679,6 +1686,8 @@ def serve_load() -> None:
                        "--seconds", str(seconds), "--estimator", est, "--json", str(tmp / "load.json")]
                 if overlay:
                     cmd += ["--overlay", overlay]
+                if mode == "stagger":
+                    cmd += ["--stagger"]
                 if gen_core is not None:
                     cmd = ["taskset", "-c", str(gen_core), *cmd]
                 gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
@@ -1695,16 +1704,20 @@ def serve_load() -> None:
             per_write = recs / max(_metric(text, "fusion_log_writes_total"), 1)
             per_fsync = recs / _metric(text, "fusion_fsyncs_total") if durability == "power" else float("nan")
             rt = res["failed"] == 0 and (res["worst_session_est_p99_ms"] or 1e9) <= 50.0
-            rows.append((durability, speed, n, est, res, rt))
-            print(f"  {est:9s} {durability:7s} {speed:4.0f} {n:4d} {res['ack_ms_p50']:8.2f} {res['ack_ms_p99']:8.2f} "
+            rows.append((durability, speed, n, est, mode, spp, res, rt))
+            print(f"  {est:9s} {durability:7s} {mode:7s} {spp:4d} {speed:4.0f} {n:4d} {res['ack_ms_p50']:8.2f} {res['ack_ms_p99']:8.2f} "
                   f"{res['est_ms_p50']:8.1f} {res['est_ms_p99']:8.1f} {res['worst_session_est_p99_ms']:9.1f} "
                   f"{per_write:9.1f} {(mid - idle) / n:7.1f} {'yes' if rt else 'NO':>9s} "
                   f"{_hist_quantile(text, 'fusion_ack_seconds', 0.5) * 1e3:11.2f} "
                   f"{_hist_quantile(text, 'fusion_ack_seconds', 0.99) * 1e3:11.2f}"
                   + (f"  (records per fsync {per_fsync:.1f})" if durability == "power" else ""))
-        ok = [n for d, s, n, e, r, rt in rows if d == "process" and s == 1.0 and e == fl and rt]
-        ok_ekf = [n for d, s, n, e, r, rt in rows if d == "process" and s == 1.0 and e == ekf and rt]
-        print(f"  knee (process, 1x): fixed-lag {max(ok) if ok else 0}, ekf {max(ok_ekf) if ok_ekf else 0} sessions all real time with filtered-estimate p99 <= 50 ms"
+        def knee(e, mode, spp=None):
+            ok = [n for d, s, n, e_, m, k, r, rt in rows
+                  if d == "process" and s == 1.0 and e_ == e and m == mode and (spp is None or k == spp) and rt]
+            return max(ok) if ok else 0
+
+        print(f"  knee (process, 1x): fixed-lag {knee(fl, 'sync')} (sync), {knee(fl, 'stagger', 1)} (stagger, a process "
+              f"each), {knee(fl, 'stagger', 8)} (stagger, 8 a process); ekf {knee(ekf, 'sync')} sessions all real time with filtered-estimate p99 <= 50 ms"
               f" (goal >= 16); latencies from the scheduled send time [ms]; srv ack = the server's own part, frame "
               f"received to its ack written to the socket (its /metrics histogram, interpolated in the bucket); MB/sess = (PSS of server + workers "
               f"mid-run - idle) / sessions")
