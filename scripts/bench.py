@@ -1845,18 +1845,22 @@ if len(sys.argv) > 4:  # a config overlay (JSON), e.g. {"graph": {"fixed_lag_sol
     cfg_json = Config.model_validate(base).model_dump_json()
 st = _State("fixed-lag", cfg_json, su, 10.0)
 msgs = []
+pace = float(os.environ.get("WORKER_PACE_S", "0"))  # a sleep after each frame (0.1: as a live session's frames)
 c0 = time.process_time()
 for fr in packed:
     msgs.extend(st.push([fr])["messages"])
+    if pace:
+        time.sleep(pace)
 cpu = time.process_time() - c0
 print(json.dumps({"cpu_s": cpu, "data_s": frames[-1][0] - frames[0][0], "records": len(recs), "messages": len(msgs),
                   "hash": hashlib.sha256(json.dumps(msgs, default=str).encode()).hexdigest()[:16]}))
 """
 
 
-def _worker_cpu_runs(dataset: Path, seconds: str, wheel: str, runs: int, variants) -> dict[str, list]:
+def _worker_cpu_runs(dataset: Path, seconds: str, wheel: str, runs: int, variants, env_of=None) -> dict[str, list]:
     """``_WORKER_CPU`` over ``dataset``, ``runs`` times for each variant ``(label, tree, overlay or None)``,
-    the variants alternating (so the machine's load falls on each alike); each run's result by label."""
+    the variants alternating (so the machine's load falls on each alike); each run's result by label.
+    ``env_of``: label -> extra environment of that variant's runs."""
     import json
     import subprocess
 
@@ -1867,7 +1871,7 @@ def _worker_cpu_runs(dataset: Path, seconds: str, wheel: str, runs: int, variant
         for label, tree, overlay in variants:
             args = [str(dataset), seconds, wheel] + ([json.dumps(overlay)] if overlay is not None else [])
             out = subprocess.run([sys.executable, "-c", _WORKER_CPU, *args], capture_output=True, text=True,
-                                 cwd=tree, env=env, check=True)
+                                 cwd=tree, env=env | (env_of or {}).get(label, {}), check=True)
             res[label].append(json.loads(out.stdout.strip().splitlines()[-1]))
     return res
 
@@ -1908,6 +1912,85 @@ def serve_worker_cpu() -> None:
         finally:
             if len(trees) > 1:
                 subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
+
+
+@case
+def idle_penalty() -> None:
+    """CPU of the same work after an idle gap (this machine runs it slower): a pure-Python unit, then the service estimator's push path paced as live (0.1 s a frame) against back to back."""
+    import statistics
+    import subprocess
+
+    def unit(n: int = 20000) -> int:
+        acc = 0
+        for i in range(n):
+            acc += i * i % 7
+        return acc
+
+    print("  a pure-Python unit of work (~1 ms) 200 times, each after a sleep of the gap; CPU = process time")
+    for gap_ms in (0, 1, 5, 20, 100):
+        c0 = time.process_time()
+        for _ in range(200):
+            unit()
+            if gap_ms:
+                time.sleep(gap_ms / 1e3)
+        print(f"  gap {gap_ms:4d} ms: {(time.process_time() - c0) / 200 * 1e3:6.3f} ms CPU a unit", flush=True)
+    src = _shared() / "comma2k19_example1"
+    if not src.exists():
+        print(f"  (the push-path half skipped: {src} not found)")
+        return
+    runs = int(os.environ.get("BENCH_IDLE_RUNS", "3"))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
+                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        res = _worker_cpu_runs(tmp / "comma", "30", "0", runs, [("back to back", ROOT, None), ("paced 0.1 s", ROOT, None)],
+                               env_of={"paced 0.1 s": {"WORKER_PACE_S": "0.1"}})
+        print(f"  the fixed-lag estimator's push path (fusion.service.worker._State), comma2k19 first 30 s, IMU + GNSS, "
+              f"in 0.1 s frames, {runs} runs each, alternating:")
+        for label, rs in res.items():
+            per = [r["cpu_s"] / r["data_s"] for r in rs]
+            print(f"  {label:13s}: cpu-s per data-s median {statistics.median(per):.4f} (min {min(per):.4f}); hash "
+                  f"{', '.join(sorted(set(r['hash'] for r in rs)))}", flush=True)
+
+
+@case
+def isam2_growth() -> None:
+    """iSAM2's update cost against the graph's size on a synthetic chain (pose and velocity per keyframe, a position fix every 10): unbounded iSAM2 grows linearly, the time-ordered fixed-lag window stays flat."""
+    import gtsam
+    from gtsam.symbol_shorthand import V, X
+
+    from fusion.estimation.graph.fixedlag import OrderedFixedLag
+
+    n = int(os.environ.get("BENCH_ISAM2_KEYFRAMES", "6000"))
+    nm6, nm3 = gtsam.noiseModel.Isotropic.Sigma(6, 0.1), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
+    step = gtsam.Pose3(gtsam.Rot3.Yaw(0.01), np.array([1.0, 0.0, 0.0]))
+    from importlib.metadata import version
+
+    print(f"  {n} keyframes at 10 Hz; gtsam {version('gtsam')}; mean update time [ms] by block of {n // 6} keyframes")
+    for label in ("isam2", "fixed-lag 5 s"):
+        solver = gtsam.ISAM2(gtsam.ISAM2Params()) if label == "isam2" else OrderedFixedLag(5.0, gtsam.ISAM2Params())
+        pose, times = gtsam.Pose3(), []
+        for k in range(n):
+            g, v, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {X(k): 0.1 * k, V(k): 0.1 * k}
+            if k == 0:
+                g.add(gtsam.PriorFactorPose3(X(0), pose, nm6))
+                g.add(gtsam.PriorFactorPoint3(V(0), np.zeros(3), nm3))
+            else:
+                pose = pose.compose(step)
+                g.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), step, nm6))
+                g.add(gtsam.BetweenFactorPoint3(V(k - 1), V(k), np.zeros(3), nm3))
+            if k % 10 == 0:
+                g.add(gtsam.GPSFactor(X(k), pose.translation(), nm3))
+            v.insert(X(k), pose)
+            v.insert(V(k), np.zeros(3))
+            t0 = time.perf_counter()
+            if label == "isam2":
+                solver.update(g, v)
+            else:
+                solver.update(g, v, stamps)
+            times.append(time.perf_counter() - t0)
+        blocks = [np.mean(times[i:i + n // 6]) * 1e3 for i in range(0, n, n // 6)]
+        print(f"  {label:14s}: " + " ".join(f"{b:6.3f}" for b in blocks), flush=True)
 
 
 @case
