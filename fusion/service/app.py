@@ -493,7 +493,10 @@ class Session:
         except Exception as exc:  # noqa: BLE001
             out = {"notes": [f"finish failed: {exc}"], "result": None, "final": None}
         if final != "none" and out["final"] is None and not self.failed:
-            fin = await self.server.run_final(str(self.folder), final, self.meta["config_json"])
+            try:
+                fin = await self.server.run_final(str(self.folder), final, self.meta["config_json"])
+            except Exception as exc:  # noqa: BLE001 - its process died: the session closes without it
+                fin = {"final": None, "notes": [f"final {final}: {exc}"]}
             out["final"], out["notes"] = fin["final"], out["notes"] + fin["notes"]
         self.state = "closed"
         for t in self.tasks:
