@@ -111,6 +111,7 @@ class SessionBase:
         self._health = Health(math.nan, HealthState.INITIALISING, ("waiting to start",))
         self._health_t = -math.inf
         self._buf: list[Ready] = []
+        self._speed_item: Ready | None = None  # the newest wheel or body-velocity item in _buf (_still_at)
         self._imu = _Growing()
         self._fixes: list[GnssReady] = []
         self._tried = 0  # fixes already tried as the start (none of them could be)
@@ -280,6 +281,8 @@ class SessionBase:
         """Before the start: keep the item; try to start when the IMU has passed a new fix (or, without
         GNSS, the gravity window)."""
         self._buf.append(item)
+        if isinstance(item, (WheelReady, BodyVelReady)):
+            self._speed_item = item
         if isinstance(item, OrientationReady) and self._heading is None:
             self._heading = float(item.euler[0])  # without GNSS: the first absolute heading starts the run
             return []
@@ -324,12 +327,13 @@ class SessionBase:
         return np.array(ts, float), np.array(vs, float)
 
     def _still_at(self, t: float) -> bool:
-        """The newest speed sample shows a standstill."""
-        for b in reversed(self._buf):
-            if isinstance(b, WheelReady):
-                return abs(b.speed_mps) <= self.models.cfg.init.standstill_speed_mps
-            if isinstance(b, BodyVelReady):
-                return float(np.linalg.norm(b.v)) <= self.models.cfg.init.standstill_speed_mps
+        """The newest speed sample held shows a standstill (kept as it arrives: a scan of the buffer at every
+        IMU sample made a long wait without one quadratic, 3 minutes for EuRoC's 145 s)."""
+        b = self._speed_item
+        if isinstance(b, WheelReady):
+            return abs(b.speed_mps) <= self.models.cfg.init.standstill_speed_mps
+        if isinstance(b, BodyVelReady):
+            return float(np.linalg.norm(b.v)) <= self.models.cfg.init.standstill_speed_mps
         return False
 
     def _with_standstill_bias(self, init: InitialState) -> InitialState:
@@ -371,6 +375,8 @@ class SessionBase:
             if self.keeps_before_start:
                 self.before_start += [b for b in self._buf if ready_time(b) < horizon and isinstance(b, (ImuReady, GnssReady))]
             self._buf = [b for b in self._buf if ready_time(b) >= horizon]
+            if self._speed_item is not None and ready_time(self._speed_item) < horizon:
+                self._speed_item = None  # (pruned with the rest)
 
     def _start(self, init: InitialState) -> list[Estimate]:
         self.init = init
