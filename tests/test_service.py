@@ -671,3 +671,16 @@ def test_loadgen_stagger_spreads_the_sessions_over_the_drive():
     assert replay_offsets(60.0, 20.0, 4, False) == [0.0] * 4
     assert replay_offsets(60.0, 20.0, 4, True) == [0.0, 10.0, 20.0, 30.0]  # each ends within the drive
     assert replay_offsets(15.0, 20.0, 3, True) == [0.0] * 3  # a drive shorter than the replay: its start
+
+
+def test_log_segments_are_split_at_resets_and_set_pose():
+    from fusion.service import log as slog
+
+    entries = [{"k": "f", "seq": 1}, {"k": "f", "seq": 2}, {"k": "reset", "pose": None}, {"k": "f", "seq": 3},
+               {"k": "set_pose", "pose": {"t": 1.0}}, {"k": "f", "seq": 4}, {"k": "f", "seq": 5}]
+    assert slog.segment(entries, 0) == entries[:2]
+    assert slog.segment(entries, 1) == entries[2:4]  # (a segment starts with its reset)
+    assert slog.segment(entries, 2) == entries[4:]
+    assert slog.segment(entries, 3) == []
+    assert slog.current_segment(entries) == (2, slog.segment(entries, 2))
+    assert slog.segment([], 0) == [] and slog.current_segment([]) == (0, [])
