@@ -446,8 +446,8 @@ def test_bad_clients_do_not_disturb_the_server(server, clip, tmp_path):
     async def oversized(sid):
         async with connect(f"{server.url}/v1/sessions/{sid}/stream", additional_headers=hdr, max_size=None) as ws:
             await ws.recv()
-            await ws.send(b"\x00" * (2 << 20))
-            try:
+            try:  # (the server may close with 1009 while the client still writes: the send raises then)
+                await ws.send(b"\x00" * (2 << 20))
                 while True:
                     await asyncio.wait_for(ws.recv(), 10)
             except ConnectionClosed as exc:
