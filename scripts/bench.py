@@ -1666,7 +1666,9 @@ def serve_load() -> None:
     if overlay:
         print(f"  sessions' config overlay: {overlay}")
     if only:
-        points = [(d, float(r), int(n), e, m, int(k)) for d, r, n, e, m, k in (x.split(":") for x in only.split(","))]
+        fields = [x.split(":") for x in only.split(",")]  # (mode and sessions per process may be left off)
+        points = [(f[0], float(f[1]), int(f[2]), f[3], f[4] if len(f) > 4 else "sync", int(f[5]) if len(f) > 5 else 1)
+                  for f in fields]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
