@@ -436,8 +436,7 @@ def _graph_keyframe_rate(result: "TuneResult", run_graph, progress=None) -> "Tun
     rates = [rate0 * f for f in GRAPH_KEYFRAME_FACTORS]
     runs = []
     for i, r in enumerate(rates):
-        pred = run_graph(result.config.model_copy(update={
-            "graph": result.config.graph.model_copy(update={"keyframe_rate_hz": r})}))
+        pred = run_graph(_update(result.config, "graph", None, keyframe_rate_hz=r))
         v, n = graph_nll(pred) if pred is not None else (math.inf, 0)
         runs.append((r, v, n))
         if progress is not None:
@@ -454,7 +453,7 @@ def _graph_keyframe_rate(result: "TuneResult", run_graph, progress=None) -> "Tun
                        wall_s=result.wall_s + time.perf_counter() - t0)
     best = min(v for _, v in ok)
     chosen = min(r for r, v in ok if v <= best + LR_KEEP)
-    cfg = result.config.model_copy(update={"graph": result.config.graph.model_copy(update={"keyframe_rate_hz": chosen})})
+    cfg = _update(result.config, "graph", None, keyframe_rate_hz=chosen)
     est = Estimate("graph.keyframe_rate_hz", rate0, chosen, math.inf,
                    f"the graph's maximum marginal likelihood of its filtered GNSS predictions among "
                    f"{', '.join(f'{r:g}' for r in rates)} Hz, the lowest within {LR_KEEP} of the most likely "
@@ -707,8 +706,7 @@ def _with_imu(cfg: Config, inputs: Inputs, imu: dict) -> tuple[Config, Inputs, l
                              f"second differences of {n} IMU samples per axis (MAD)"))
         ests.append(Estimate(f"sensors.imu.{rw_key}", vals[rw_key], new[rw_key], rel,
                              "scaled with the density (not identifiable on a drive)"))
-    imu_cfg = cfg.sensors.imu.model_copy(update={**new, "noise_scale": 1.0})
-    cfg = cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={"imu": imu_cfg})})
+    cfg = _update(cfg, "sensors", "imu", **{**new, "noise_scale": 1.0})
     model = ImuNoiseModel(new["accelerometer_noise_density"], new["gyroscope_noise_density"],
                           new["accelerometer_random_walk"], new["gyroscope_random_walk"], "config")
     inputs = replace(inputs, models=SensorModels(cfg.sensors, model, inputs.models.lever_arm_m))
@@ -865,10 +863,11 @@ def _imu_from_likelihood(cfg: Config, base: Config, estimates: list[Estimate]) -
 
 
 def _update(cfg: Config, section: str, sub: str | None, **values) -> Config:
-    if section == "ekf":
-        return cfg.model_copy(update={"ekf": cfg.ekf.model_copy(update=values)})
-    s = getattr(cfg.sensors, sub)
-    return cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={sub: s.model_copy(update=values)})})
+    """``cfg`` with ``values`` set in ``cfg.<section>`` (``sub`` None) or in ``cfg.<section>.<sub>``."""
+    sec = getattr(cfg, section)
+    if sub is None:
+        return cfg.model_copy(update={section: sec.model_copy(update=values)})
+    return cfg.model_copy(update={section: sec.model_copy(update={sub: getattr(sec, sub).model_copy(update=values)})})
 
 
 def _write_values(cfg: Config, base: Config, inputs: Inputs, v: dict, rel: dict) -> tuple[Config, list[Estimate]]:
