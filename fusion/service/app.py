@@ -281,7 +281,7 @@ class Session:
                 worker.stop()
                 raise
             self.worker = worker
-            old.host.sessions.discard(self.id)
+            old.stop()  # (off the dead process: the last session to leave it closes its pipe)
             log.warning("session %s: %d frames replayed; estimating again", self.id, n)
         except Exception as exc:  # noqa: BLE001 - the replay died too: this session fails, the others go on
             self.failed = f"{why}; its replay failed: {' '.join(str(exc).split())[:200]}"
@@ -774,7 +774,7 @@ class Server:
                 meta["durable_seq"] = durable
                 s = Session(self, meta["session_id"], meta, worker,
                             slog.Log(folder / "log.bin", self.cfg.durability == "power"))
-                frames = await s.replay(worker, seg)
+                n = await s.replay(worker, seg)
                 s.status_cache = await s.call("status")
                 s.segment = seg_i
                 st = s.status_cache
@@ -783,7 +783,7 @@ class Server:
                 self.sessions[s.id] = s
                 self.write_meta(s, recovered=time.time(), truncated_bytes=rec.truncated_bytes,
                                 truncated_reason=rec.reason)
-                log.warning("recovered session %s: %d frames, durable_seq %d%s", s.id, frames, durable,
+                log.warning("recovered session %s: %d frames, durable_seq %d%s", s.id, n, durable,
                             f", cut {rec.truncated_bytes} bytes ({rec.reason})" if rec.truncated_bytes else "")
             except Exception as exc:  # noqa: BLE001 - one bad session folder must not stop the server
                 log.error("could not recover session %s: %s", folder.name, exc)
