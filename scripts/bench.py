@@ -1452,9 +1452,7 @@ def graph_speed() -> None:
         data = {"k00": tmp / "k00"}
         comma_src = _shared() / "comma2k19_example1"
         if comma_src.exists():
-            subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(comma_src), str(tmp / "comma")],
-                           check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
-            data["comma"] = tmp / "comma"
+            data["comma"] = _convert_comma(comma_src, tmp)
         subprocess.run([sys.executable, "-m", "fusion.cli", "simulate", "urban-loop", str(tmp / "sim"), "--duration", "120"],
                        check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
         data["sim"] = tmp / "sim"
@@ -1540,6 +1538,15 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _convert_comma(src: Path, tmp: Path) -> Path:
+    """``fusion convert comma2k19`` of ``src`` into ``tmp/comma`` (the dataset the service cases replay)."""
+    import subprocess
+
+    subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
+                   check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+    return tmp / "comma"
 
 
 def _start_server(data_dir: Path, port: int, durability: str = "process", core: int | None = None,
@@ -1671,8 +1678,7 @@ def serve_load() -> None:
                   for f in fields]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
-                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        _convert_comma(src, tmp)
         rows = []
         print(f"  {'estim.':9s} {'durab.':7s} {'mode':7s} {'s/pr':>4s} {'rate':>4s} {'sess':>4s} {'ack p50':>8s} {'ack p99':>8s} {'est p50':>8s} "
               f"{'est p99':>8s} {'worst p99':>9s} {'rec/write':>9s} {'MB/sess':>7s} {'real time':>9s} "
@@ -1762,8 +1768,7 @@ def serve_cpu() -> None:
           f"the load generator's first send and its last estimate; the load generator is today's in every row")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
-                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        _convert_comma(src, tmp)
         trees: list[tuple[str, Path | None]] = [("now", None)]
         if before:
             old = tmp / "before"
@@ -1893,8 +1898,7 @@ def serve_worker_cpu() -> None:
     seconds = os.environ.get("BENCH_WORKER_SECONDS", "60")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
-                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        _convert_comma(src, tmp)
         old = tmp / "before"
         trees = [("now", ROOT)]
         if subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), before],
@@ -1943,8 +1947,7 @@ def idle_penalty() -> None:
     runs = int(os.environ.get("BENCH_IDLE_RUNS", "3"))
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
-                       check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        _convert_comma(src, tmp)
         res = _worker_cpu_runs(tmp / "comma", "30", "0", runs, [("back to back", ROOT, None), ("paced 0.1 s", ROOT, None)],
                                env_of={"paced 0.1 s": {"WORKER_PACE_S": "0.1"}})
         print(f"  the fixed-lag estimator's push path (fusion.service.worker._State), comma2k19 first 30 s, IMU + GNSS, "
@@ -2016,9 +2019,7 @@ def fixed_lag_solver() -> None:
         src = _shared() / "comma2k19_example1"
         data = {}
         if src.exists():
-            subprocess.run([sys.executable, "-m", "fusion.cli", "convert", "comma2k19", str(src), str(tmp / "comma")],
-                           check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
-            data["comma"] = tmp / "comma"
+            data["comma"] = _convert_comma(src, tmp)
             for wheel in ("0", "1"):
                 res = _worker_cpu_runs(tmp / "comma", "60", wheel, runs,
                                        [(s_, ROOT, {"graph": {"fixed_lag_solver": s_}}) for s_ in solvers])
