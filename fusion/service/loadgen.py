@@ -48,10 +48,9 @@ async def _run(a) -> dict:
     t0 = p.t_start
     recs_all = [r for r in p.records() if type(r).__name__ in ("ImuSample", "GnssFix")]
     offsets = replay_offsets(recs_all[-1].stamp_s - t0 if recs_all else 0.0, a.seconds, a.sessions, a.stagger)
-    session_frames = []
-    for off in offsets:
-        recs = [r for r in recs_all if off <= r.stamp_s - t0 <= off + a.seconds]
-        session_frames.append(frames_of(recs, a.frame_s))
+    by_offset = {off: frames_of([r for r in recs_all if off <= r.stamp_s - t0 <= off + a.seconds], a.frame_s)
+                 for off in set(offsets)}  # (once per stretch: without --stagger one for every session)
+    session_frames = [by_offset[off] for off in offsets]
     frames = session_frames[0]
     c = Client(a.url, a.token)
     loop = asyncio.get_running_loop()

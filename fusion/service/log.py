@@ -165,11 +165,14 @@ def read_log(path: Path, *, repair: bool = False) -> Recovered:
     return out
 
 
+_STARTS_SEGMENT = ("reset", "set_pose")  # the control entries that start a segment
+
+
 def segment(entries: list[dict], i: int) -> list[dict]:
-    """The entries of segment ``i`` (0: from the start; resets and set_pose start the next one)."""
+    """The entries of segment ``i`` (0: from the start; a reset or set_pose starts the next one, as its first)."""
     seg, start = 0, 0
     for j, e in enumerate(entries):
-        if e.get("k") in ("reset", "set_pose"):
+        if e.get("k") in _STARTS_SEGMENT:
             if seg == i:
                 return entries[start:j]
             seg, start = seg + 1, j
@@ -177,12 +180,9 @@ def segment(entries: list[dict], i: int) -> list[dict]:
 
 
 def current_segment(entries: list[dict]) -> tuple[int, list[dict]]:
-    """The index of the current segment (resets and set_pose start one) and its entries."""
-    seg, start = 0, 0
-    for i, e in enumerate(entries):
-        if e.get("k") in ("reset", "set_pose"):
-            seg, start = seg + 1, i
-    return seg, entries[start:]
+    """The index of the current (last) segment and its entries."""
+    n = sum(1 for e in entries if e.get("k") in _STARTS_SEGMENT)
+    return n, segment(entries, n)
 
 
 # --------------------------------------------------------------------------------------------- dataset
