@@ -50,6 +50,10 @@ async def _run(a) -> dict:
     offsets = replay_offsets(recs_all[-1].stamp_s - t0 if recs_all else 0.0, a.seconds, a.sessions, a.stagger)
     by_offset = {off: frames_of([r for r in recs_all if off <= r.stamp_s - t0 <= off + a.seconds], a.frame_s)
                  for off in set(offsets)}  # (once per stretch: without --stagger one for every session)
+    if not all(by_offset.values()):
+        from fusion.errors import DataError
+
+        raise DataError.at(a.dataset, None, "imu", f"no IMU or GNSS record in {a.seconds:g} s of the drive to replay")
     session_frames = [by_offset[off] for off in offsets]
     frames = session_frames[0]
     c = Client(a.url, a.token)
@@ -99,15 +103,28 @@ def _json_object(text: str) -> dict:
     return v
 
 
+def _number(kind, low: float, strict: bool):
+    """An argparse type: ``kind`` (int or float) above ``low`` (``strict``) or at least ``low``."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (v > low if strict else v >= low) or v != v:
+            raise argparse.ArgumentTypeError(f"{text}: must be {'above' if strict else 'at least'} {low:g}")
+        return v
+    return parse
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--url", required=True)
     ap.add_argument("--token", default=None)
     ap.add_argument("--dataset", required=True)
-    ap.add_argument("--sessions", type=int, default=1)
-    ap.add_argument("--speed", type=float, default=1.0)
-    ap.add_argument("--seconds", type=float, default=20.0, help="sensor time replayed per session [s]")
-    ap.add_argument("--frame-s", type=float, default=0.1)
+    ap.add_argument("--sessions", type=_number(int, 1, False), default=1)
+    ap.add_argument("--speed", type=_number(float, 0.0, True), default=1.0)
+    ap.add_argument("--seconds", type=_number(float, 0.0, True), default=20.0, help="sensor time replayed per session [s]")
+    ap.add_argument("--frame-s", type=_number(float, 0.0, True), default=0.1)
     ap.add_argument("--estimator", default="fixed-lag")
     ap.add_argument("--estimates-hz", type=float, default=None,
                     help="the sessions' estimates_hz (default: the server's default; 0: every filtered estimate)")
@@ -116,7 +133,7 @@ def main(argv=None) -> int:
     ap.add_argument("--stagger", action="store_true",
                     help="each session replays a different stretch of the drive, and the sessions start over --ramp-s "
                          "(default: all replay the drive's start, starting together)")
-    ap.add_argument("--ramp-s", type=float, default=5.0, help="with --stagger: the sessions' starts spread over this [s]")
+    ap.add_argument("--ramp-s", type=_number(float, 0.0, False), default=5.0, help="with --stagger: the sessions' starts spread over this [s]")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     from fusion.client import ServiceError, run_async
