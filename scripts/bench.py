@@ -1175,6 +1175,17 @@ def euroc_gnss_free() -> None:
                 print(f"  {title}, {est}: ATE {m['ate']['rmse']:.3f} m ({m['align']}-aligned, scale "
                       f"{m['alignment']['scale']:.3g}) over {dist:.1f} m driven; unaligned end error {end:.1f} m "
                       f"= {100 * end / max(dist, 1e-9):.0f} % of distance")
+        # without a heading the run cannot start: how long it takes to say so (the wait before the start was
+        # quadratic in it, 42 s for these 145 s, before the session kept its newest speed sample as it came)
+        from fusion.errors import EstimatorError
+
+        t_wait = time.perf_counter()
+        try:
+            run_dataset(ds, "fixed-lag", Config(), ablation=Ablation(no_gnss=True))
+            why = "it started"
+        except EstimatorError as exc:
+            why = str(exc).split(": ", 2)[-1][:60]
+        print(f"  whole run, fixed-lag, no heading: {time.perf_counter() - t_wait:.1f} s to the end ({why})")
 _CHILD_CPU = [0.0]  # CPU time [s] of the last _fusion_cli command and every process it waited for
 
 
@@ -1853,13 +1864,18 @@ if len(sys.argv) > 4:  # a config overlay (JSON), e.g. {"graph": {"fixed_lag_sol
 st = _State("fixed-lag", cfg_json, su, 10.0)
 msgs = []
 pace = float(os.environ.get("WORKER_PACE_S", "0"))  # a sleep after each frame (0.1: as a live session's frames)
+walls = []  # each push's wall time [ms]
 c0 = time.process_time()
 for fr in packed:
+    w0 = time.perf_counter()
     msgs.extend(st.push([fr])["messages"])
+    walls.append((time.perf_counter() - w0) * 1e3)
     if pace:
         time.sleep(pace)
 cpu = time.process_time() - c0
 print(json.dumps({"cpu_s": cpu, "data_s": frames[-1][0] - frames[0][0], "records": len(recs), "messages": len(msgs),
+                  "frames": len(packed), "push_ms_median": sorted(walls)[len(walls) // 2],
+                  "costliest": sorted(((round(w, 1), i) for i, w in enumerate(walls)), reverse=True)[:8],
                   "hash": hashlib.sha256(json.dumps(msgs, default=str).encode()).hexdigest()[:16]}))
 """
 
@@ -1956,6 +1972,9 @@ def idle_penalty() -> None:
             per = [r["cpu_s"] / r["data_s"] for r in rs]
             print(f"  {label:13s}: cpu-s per data-s median {statistics.median(per):.4f} (min {min(per):.4f}); hash "
                   f"{', '.join(sorted(set(r['hash'] for r in rs)))}", flush=True)
+        r = res["back to back"][0]
+        print(f"  back to back, first run: median push {r['push_ms_median']:.2f} ms of {r['frames']} frames; the 8 "
+              f"costliest: " + ", ".join(f"#{i} {ms} ms" for ms, i in r["costliest"]), flush=True)
 
 
 @case
