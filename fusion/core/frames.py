@@ -68,6 +68,9 @@ def rot_to_euler_zyx(ned_R_body: np.ndarray) -> np.ndarray:
     Pitch is clipped to [-pi/2, pi/2]; at the gimbal-lock singularity yaw absorbs the whole rotation.
     """
     R = np.asarray(ned_R_body, dtype=float)
+    if R.shape == (3, 3):  # one rotation: math on its floats gives the same numbers as the array functions, cheaper
+        (r00, _, _), (r10, _, _), (r20, r21, r22) = R.tolist()
+        return np.array([math.atan2(r10, r00), -math.asin(min(max(r20, -1.0), 1.0)), math.atan2(r21, r22)])
     pitch = -np.arcsin(np.clip(R[..., 2, 0], -1.0, 1.0))
     yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
     roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])

@@ -40,7 +40,8 @@ def merge(recording: Recording | Iterable[Iterable[Any]]) -> Iterator[Any]:
         for j, r in enumerate(records):
             yield (float(r.stamp_s), record_rank(r), k, j, r)
 
-    for item in heapq.merge(*(keyed(k, s) for k, s in enumerate(sources)), key=lambda x: x[:4]):
+    # (the tuples compare by time, rank, stream and index, which are unique: the record itself never is)
+    for item in heapq.merge(*(keyed(k, s) for k, s in enumerate(sources))):
         yield item[4]
 
 
@@ -97,9 +98,14 @@ class ReorderBuffer:
             self._released_until = t
             self._newest = max(self._newest, t)
             return [record]
-        heapq.heappush(self._heap, (t, record_rank(record), next(self._seq), record))
-        self._newest = max(self._newest, t)
-        return self._release(self._newest - self.window_s)
+        heap = self._heap
+        heapq.heappush(heap, (t, record_rank(record), next(self._seq), record))
+        if t > self._newest:
+            self._newest = t
+        until = self._newest - self.window_s
+        if heap[0][0] > until:
+            return []  # (nothing to release: what _release finds, without the call)
+        return self._release(until)
 
     def _forget(self, before: float) -> None:
         """Bound the duplicate memory: a record older than this is late anyway, duplicate or not."""

@@ -6,6 +6,8 @@ scale (a 1-vector) at keyframe ``k``, ``M(k)`` the vehicle's mount in the body f
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
 
@@ -30,7 +32,7 @@ def vehicle_rotation(mount) -> np.ndarray:
     an IMU mounted tilted or turned in the car has a body frame that is not it (no roll: a turn about x
     leaves "no lateral and no vertical velocity" as it is)."""
     p, y = float(mount[0]), float(mount[1])
-    cp, sp, cy, sy = np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    cp, sp, cy, sy = math.cos(p), math.sin(p), math.cos(y), math.sin(y)
     return np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ np.array(
         [[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
 

@@ -31,8 +31,8 @@ def _estimate_in(values: gtsam.Values, k: int, t: float) -> "Estimate":
 
 def _finite(e: "Estimate") -> bool:
     """Every number of the estimate's pose, velocity and bias is finite (a diverged solve gives NaN/inf)."""
-    return bool(np.all(np.isfinite(e.pose.matrix())) and np.all(np.isfinite(e.velocity))
-                and np.all(np.isfinite(e.bias.vector())))
+    return bool(np.isfinite(e.pose.matrix()).all() and np.isfinite(e.velocity).all()
+                and np.isfinite(e.bias.vector()).all())  # (the array methods: np.all's dispatch costs more)
 
 
 @dataclass
@@ -49,7 +49,7 @@ class _Chain:
     t: float = -np.inf
 
     def plausible(self, v: np.ndarray) -> bool:
-        return bool(np.all(np.isfinite(v)) and np.all(v >= self.lo) and np.all(v <= self.hi))
+        return bool(np.isfinite(v).all() and (v >= self.lo).all() and (v <= self.hi).all())
 
 
 @dataclass
@@ -253,15 +253,15 @@ class GraphSmoother:
             self.full_graph.add(f)
 
     def _insert_values(self, k: int, t: float, pose, vel, bias) -> None:
-        self.new_values.insert(X(k), pose)
-        self.new_values.insert(V(k), np.asarray(vel, float))
-        self.new_values.insert(B(k), bias)
+        kf = gtsam.Values()  # (inserted whole below: a bias through Values.insert's overloads costs ~50 us)
+        kf.insert(X(k), pose)
+        kf.insert(V(k), np.asarray(vel, float))
+        kf.insert(B(k), bias)
+        self.new_values.insert(kf)
         for key in (X(k), V(k), B(k)):
             self.new_stamps[key] = t
         if self.keep_graph and not self.full_values.exists(X(k)):
-            self.full_values.insert(X(k), pose)
-            self.full_values.insert(V(k), np.asarray(vel, float))
-            self.full_values.insert(B(k), bias)
+            self.full_values.insert(kf)
 
     def _solve(self) -> None:
         if self.mode in ("fixed-lag", "online"):
@@ -800,7 +800,9 @@ class GraphSmoother:
             return
         if self.imu_t:
             a_prev, w_prev = self.imu_a[-1], self.imu_w[-1]
-            while True:
+            # (no keyframe due by t: what _next_keyframe_time finds at once, without the call)
+            quiet = self.next_grid > t + 1e-12 and (not self.pending or self.pending[0].t > t + 1e-12)
+            while not quiet:
                 t_kf, due = self._next_keyframe_time(t)
                 if t_kf is None:
                     break

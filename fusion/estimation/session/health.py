@@ -333,8 +333,11 @@ class HealthMonitor:
         repeating the same value ``health.clip_repeats`` samples in a row) make it SUSPECT for 1 s."""
         c = self.cfg
         tr = self._track(name)
-        a0, a1, a2, g0, g1, g2 = (float(accel[0]), float(accel[1]), float(accel[2]), float(gyro[0]), float(gyro[1]),
-                                  float(gyro[2]))
+        if type(accel) is np.ndarray and type(gyro) is np.ndarray:  # (the same floats as float(accel[i]), cheaper)
+            (a0, a1, a2), (g0, g1, g2) = accel.tolist(), gyro.tolist()
+        else:
+            a0, a1, a2, g0, g1, g2 = (float(accel[0]), float(accel[1]), float(accel[2]), float(gyro[0]),
+                                      float(gyro[1]), float(gyro[2]))
         if max(abs(a0), abs(a1), abs(a2)) <= 19.6 and max(abs(g0), abs(g1), abs(g2)) <= 3.0:
             if tr.clip:
                 tr.clip.clear()  # nothing near a range: the common case, cheap
@@ -509,9 +512,13 @@ class Observability:
         self._last_imu = t
         if not 0 < dt < 1.0:
             return
-        ax, ay, az = float(accel[0]), float(accel[1]), float(accel[2])
+        if type(accel) is np.ndarray and type(gyro) is np.ndarray:  # (the same floats as float(accel[i]), cheaper)
+            (ax, ay, az), (gx, gy, gz) = accel.tolist(), gyro.tolist()
+        else:
+            ax, ay, az, gx, gy, gz = (float(accel[0]), float(accel[1]), float(accel[2]), float(gyro[0]),
+                                      float(gyro[1]), float(gyro[2]))
         n = math.sqrt(ax * ax + ay * ay + az * az) or 1.0
-        self._yaw += (float(gyro[0]) * ax + float(gyro[1]) * ay + float(gyro[2]) * az) / n * dt  # about gravity
+        self._yaw += (gx * ax + gy * ay + gz * az) / n * dt  # about gravity
         if t - self._bin_t >= self._BIN_S:
             self.bins.append((self._bin_t, self._yaw))
             self._yaw = 0.0

@@ -86,6 +86,11 @@ class SpikeScreen:
         self.last_t = -math.inf  # the newest sample's time (flagged or not)
         self.hist: deque = deque()  # (t, |change| (six floats)) of the unflagged samples in the window
         self._sorted: list[list[float]] = [[] for _ in range(6)]  # the window's |changes| per axis, sorted
+        self._sorted_ok = True  # _sorted holds the window (kept only while the medians are in use: see check)
+        self._quiet_n = 0  # samples in a row the test passed without the medians
+        # k_sigma x sqrt(2 nd^2) per axis, less a margin for the rounding: times sqrt(rate), the change below
+        # which a jump is no spike whatever the medians are
+        self._quiet_k = [cfg.k_sigma * math.sqrt(f2) * (1.0 - 1e-9) for f2 in self._floor2]
         self.run_t0 = math.nan  # the first flagged sample of the current run
         self.flagged = 0  # samples replaced, in total
         self.last_flag_t = -math.inf
@@ -93,13 +98,19 @@ class SpikeScreen:
 
     def _clear(self) -> None:
         self.hist.clear()
-        for s in self._sorted:
-            s.clear()
+        self._sorted = [[] for _ in range(6)]
+        self._sorted_ok = True
+        self._quiet_n = 0
 
     def _median(self) -> list[float]:
         """Per axis, the median of the window's |changes| (what ``np.median(axis=0)`` gives, bit for bit: the
         middle value, or the mean ``(a + b) / 2`` of the middle two), from the sorted lists kept as the window
-        moves instead of a sort of the whole window at every sample."""
+        moves instead of a sort of the whole window at every sample. Most samples pass the test without the
+        medians: after a window of those the lists are dropped, and sorted again from the window when next
+        needed."""
+        if not self._sorted_ok:  # (built again from the window when the medians are needed after a quiet run)
+            self._sorted = [sorted(v[i] for _, v in self.hist) for i in range(6)]
+            self._sorted_ok = True
         n = len(self.hist)
         m = n // 2
         if n % 2:
@@ -119,7 +130,7 @@ class SpikeScreen:
             self._clear()  # after a gap the last good sample is stale: armed again from here
             self.good = None
             self.run_t0 = math.nan
-        xf = tuple(map(float, x))
+        xf = x if type(x) is tuple else tuple(map(float, x))  # (the IMU set's unit gives floats already)
         isf = math.isfinite
         finite = isf(xf[0]) and isf(xf[1]) and isf(xf[2]) and isf(xf[3]) and isf(xf[4]) and isf(xf[5])
         if self.good is None or not finite:
@@ -129,22 +140,36 @@ class SpikeScreen:
         g = self._good_f
         d = (abs(xf[0] - g[0]), abs(xf[1] - g[1]), abs(xf[2] - g[2]), abs(xf[3] - g[3]), abs(xf[4] - g[4]),
              abs(xf[5] - g[5]))
-        srt = self._sorted
         lo = t - c.window_s
-        while h and h[0][0] < lo:
-            _, old = h.popleft()
-            for s, v in zip(srt, old):
-                del s[bisect_left(s, v)]
+        if self._sorted_ok:
+            srt = self._sorted
+            while h and h[0][0] < lo:
+                _, old = h.popleft()
+                for s, v in zip(srt, old):
+                    del s[bisect_left(s, v)]
+        else:
+            while h and h[0][0] < lo:
+                h.popleft()
         k = c.k_sigma
         if len(h) >= 10 and h[-1][0] - h[0][0] >= 0.5 * c.window_s:
             rate = (len(h) - 1) / (h[-1][0] - h[0][0])
             # the scale is never below the declared white noise's share sqrt(f2 x rate): a jump within k_sigma of
             # that on every axis is no spike whatever the median is (the margin covers the rounding), so the
             # median and the ratios are skipped for it (the same decisions as without the shortcut)
-            quiet = all(di < k * math.sqrt(f2 * rate) * (1.0 - 1e-9) for di, f2 in zip(d, self._floor2))
-            scale = () if quiet else [math.sqrt((1.4826 * m) * (1.4826 * m) + f2 * rate)
-                                      for m, f2 in zip(self._median(), self._floor2)]
-            ratio = [di / si if si else (math.nan if di == 0.0 else math.inf) for di, si in zip(d, scale)]
+            sr = math.sqrt(rate)
+            q = self._quiet_k
+            if d[0] < q[0] * sr and d[1] < q[1] * sr and d[2] < q[2] * sr and d[3] < q[3] * sr \
+                    and d[4] < q[4] * sr and d[5] < q[5] * sr:
+                ratio = ()
+                self._quiet_n += 1
+                if self._quiet_n > len(h) and self._sorted_ok:  # the medians unused for a whole window: the
+                    self._sorted_ok = False  # sorted lists are no longer kept (built again when needed)
+                    self._sorted = []
+            else:
+                self._quiet_n = 0
+                ratio = [di / si if si else (math.nan if di == 0.0 else math.inf) for di, si in
+                         zip(d, [math.sqrt((1.4826 * m) * (1.4826 * m) + f2 * rate)
+                                 for m, f2 in zip(self._median(), self._floor2)])]
             if ratio and (ratio[0] > k or ratio[1] > k or ratio[2] > k or ratio[3] > k or ratio[4] > k
                           or ratio[5] > k):
                 if not math.isfinite(self.run_t0):
@@ -165,8 +190,9 @@ class SpikeScreen:
                 return x
         self.run_t0 = math.nan
         h.append((t, d))
-        for s, v in zip(srt, d):
-            insort(s, v)
+        if self._sorted_ok:
+            for s, v in zip(self._sorted, d):
+                insort(s, v)
         self.good, self._good_f = x, xf
         return x
 
@@ -205,8 +231,8 @@ class _Unit:
         if self._plain and all(map(math.isfinite, y)):
             # the primary itself (R = I, r = 0): R @ v is v, with -0.0 as +0.0 (the product's sum starts at
             # +0.0); taken without the two matrix products (a non-finite value spreads through them: below)
-            a = np.array((y[0] + 0.0, y[1] + 0.0, y[2] + 0.0))
-            w = np.array((y[3] + 0.0, y[4] + 0.0, y[5] + 0.0))
+            aw = np.array((y[0] + 0.0, y[1] + 0.0, y[2] + 0.0, y[3] + 0.0, y[4] + 0.0, y[5] + 0.0))
+            a, w = aw[:3], aw[3:]  # (views of one array: nothing downstream writes into a sample)
             x = (t, a, w)
             self.hist.append(x)
             return x
@@ -317,13 +343,13 @@ class ImuSet:
             self._set(u, EXCLUDED, f"stuck: {u.repeats + 1} identical samples", t)
         elif u.status.state == EXCLUDED and u.status.reason.startswith("no samples") and x is not None:
             self._set(u, OK, "samples again", t)  # a lost unit is back
-        if x is not None and u.usable:
+        if x is not None and u.status.state != EXCLUDED:
             u.queue.append(x)
         elif x is not None and u.status.reason.startswith("stuck") and u.repeats == 0:
             u.consistent_since = math.nan  # moving again: it must agree for readmit_s before it returns
             self._set(u, SUSPECT, "not stuck any more, on trial", t)
             u.queue.append(x)
-        return out + self._emit()
+        return out + self._emit() if out else self._emit()
 
     def wheel_speed(self, t: float, speed: float, wheels=None) -> list[tuple[float, np.ndarray, np.ndarray]]:
         dw = math.nan
@@ -378,9 +404,10 @@ class ImuSet:
             if u.status.state != EXCLUDED and math.isfinite(u.last_t) and self.now - u.last_t > lost:
                 self._set(u, EXCLUDED, f"no samples for more than {lost:g} s", self.now)
         out = self._emit()
-        if c.fallback and self._last_out is not None and not any(u.usable and u.queue for u in self.units) \
+        if c.fallback and self._last_out is not None \
+                and (self.dead_reckoning or self.now - self.last_out_t > c.fallback_after_s) \
                 and self.last_out_t - self.first_out_t >= c.fallback_after_s \
-                and (self.dead_reckoning or self.now - self.last_out_t > c.fallback_after_s):
+                and not any(u.usable and u.queue for u in self.units):
             out += self._synthesise(self.now)
         return out
 
@@ -394,6 +421,8 @@ class ImuSet:
         return None
 
     def _emit(self) -> list:
+        if len(self.units) == 1:
+            return self._emit_one()
         out = []
         c = self.cfg
         while True:
@@ -423,11 +452,27 @@ class ImuSet:
             self._consistency(t, vals)
             out.append(self._fuse(t, vals))
 
+    def _emit_one(self) -> list:
+        """:meth:`_emit` with one unit (nothing to wait for or compare): its queued samples, in order."""
+        u = self.units[0]
+        q = u.queue
+        if not q or u.status.state == EXCLUDED:
+            return []
+        out = []
+        while q:
+            t, a, g = q.popleft()
+            if t <= self.last_out_t + 1e-9:
+                continue
+            out.append(self._fuse(t, {u.spec.sensor_id: (a, g)}))
+        return out
+
     def _fuse(self, t: float, vals: dict):
         if self._one and self.units[0].status.state == OK:
-            # one unit: the weighted sum below is 0 + 1 (a - 0), / 1, + 1 x 0, i.e. a with -0.0 as +0.0
-            a, g = vals[self.units[0].spec.sensor_id]
-            return self._fused(t, a + 0.0, g + 0.0)
+            # one unit: the weighted sum below is 0 + 1 (a - 0), / 1, + 1 x 0, i.e. a with -0.0 as +0.0 (which
+            # the primary's own axes already are: _Unit.add)
+            u = self.units[0]
+            a, g = vals[u.spec.sensor_id]
+            return self._fused(t, a, g) if u._plain else self._fused(t, a + 0.0, g + 0.0)
         acc, gyr = np.zeros(3), np.zeros(3)
         wa = wg = 0.0
         for k, u in enumerate(self.units):

@@ -206,7 +206,8 @@ class Preprocessor:
         """One sample of the virtual IMU (the primary's axes and position) through the LPF and the calibration."""
         a = self._alpha
         if a > 0.0:
-            x = [*map(float, accel), *map(float, gyro)]
+            x = accel.tolist() + gyro.tolist() if type(accel) is np.ndarray and type(gyro) is np.ndarray \
+                else [*map(float, accel), *map(float, gyro)]  # (the same floats; tolist is the cheaper)
             if self._y is None:
                 self._y = [0.0] * 6 if self._zero_start else list(x)
             y = self._y
