@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import gtsam
 import numpy as np
 
@@ -22,7 +24,11 @@ def doc_covariances(R: np.ndarray, cov_pose: np.ndarray, cov_vel: np.ndarray,
     R = np.asarray(R, float).reshape(-1, 3, 3)
     n = len(R)
     _, th, ph = (rot_to_euler_zyx(R) if euler is None else np.asarray(euler, float).reshape(-1, 3)).T
-    ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
+    if n == 1:  # one estimate (the live path): math on its two angles, the same numbers as the array functions
+        t0, p0 = float(th[0]), float(ph[0])
+        ct, st, cp, sp = math.cos(t0), math.sin(t0), math.cos(p0), math.sin(p0)
+    else:
+        ct, st, cp, sp = np.cos(th), np.sin(th), np.cos(ph), np.sin(ph)
     J = np.zeros((n, 7, 9))
     J[:, 0:2, 3:6] = R[:, [1, 0], :]  # E, N rows
     J[:, 2, 1], J[:, 2, 2] = sp / ct, cp / ct  # psi_dot

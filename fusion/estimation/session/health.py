@@ -33,6 +33,7 @@ import math
 import re
 from collections import deque
 from dataclasses import dataclass, field
+from itertools import islice
 
 import numpy as np
 
@@ -532,7 +533,8 @@ class Observability:
         if len(self.bins) * self._BIN_S < seconds:
             return None
         k = int(seconds / self._BIN_S)
-        return abs(sum(y for _, y in list(self.bins)[-k:]))
+        n = len(self.bins)  # (the last k bins, in order, without a copy of the deque)
+        return abs(sum(y for _, y in islice(self.bins, max(n - k, 0) if k else 0, None)))
 
     def update(self, t: float, speed_mps: float) -> None:
         m = self.m
