@@ -311,38 +311,44 @@ def test_graph_refine_moves_the_span_scale_to_the_whole_drive_optimum():
     after = _graph_after_stage(res, lambda c: span_runs.append(c.graph.keyframe_rate_hz) or run(c),
                                budgeted_refine(span, lambda c: whole.append(c) or run(c), 4.0, budget_s=1.0),
                                keyframes=True)
-    assert len(whole) == within.graph_evaluations - 7 and span_runs == [10.0, 5.0, 2.0]
-    assert after.graph_evaluations == 7 + 3 and any("not refined" in n for n in after.notes)
+    assert len(whole) == within.graph_evaluations - 7
+    assert span_runs == pytest.approx([10.0, 5.0, 10.0 / 3.0, 2.5, 2.0], rel=1e-12)
+    assert after.graph_evaluations == 7 + 5 and any("not refined" in n for n in after.notes)
 
 
 def test_graph_keyframe_rate_takes_the_lowest_rate_the_likelihood_cannot_tell_from_the_best():
-    """_graph_keyframe_rate: one run per candidate rate (10, 5, 2 Hz from the configured 10); the most likely
-    rate, or a lower one within LR_KEEP of it; a run that predicted fewer fixes is no candidate; a grid rate
-    of 0 is left alone (no run)."""
+    """_graph_keyframe_rate: one run per candidate rate (10, 5, 3.3, 2.5 and 2 Hz from the configured 10: grid
+    periods 1 to 5 times the configured one); the most likely rate, or a lower one within LR_KEEP of it; a run
+    that predicted fewer fixes is no candidate; a grid rate of 0 is left alone (no run)."""
     from fusion.estimation.tune import LR_KEEP, TuneResult, _graph_keyframe_rate
 
-    def runner(nll_by_rate, fewer=()):
+    def runner(nll_by_period, fewer=()):  # -ln L by grid period in tenths of a second (1 = 10 Hz), 99 if absent
         seen = []
 
         def run(c):
             r = c.graph.keyframe_rate_hz
             seen.append(r)
-            n = 30 if r in fewer else 50
+            period = round(10.0 / r)
+            n = 30 if period in fewer else 50
             # zero innovations, S = s I (2-D): -ln L = 1/2 sum ln det S = n ln s, so s = exp(target / n)
-            return [(float(i), np.zeros(2), np.eye(2) * math.exp(nll_by_rate[r] / n)) for i in range(n)]
+            return [(float(i), np.zeros(2), np.eye(2) * math.exp(nll_by_period.get(period, 99.0) / n))
+                    for i in range(n)]
 
         return run, seen
 
     res = TuneResult(Config(), [], {}, {}, {}, 0, 0.0)
-    run, seen = runner({10.0: 0.0, 5.0: -5.0, 2.0: -5.0 + LR_KEEP * 0.9})  # 2 Hz within the bound of 5 Hz's
+    run, seen = runner({1: 0.0, 2: -5.0, 5: -5.0 + LR_KEEP * 0.9})  # 2 Hz within the bound of 5 Hz's
     out = _graph_keyframe_rate(res, run)
-    assert seen == [10.0, 5.0, 2.0] and out.config.graph.keyframe_rate_hz == 2.0 and out.graph_evaluations == 3
+    assert seen == pytest.approx([10.0, 5.0, 10.0 / 3.0, 2.5, 2.0], rel=1e-12)
+    assert out.config.graph.keyframe_rate_hz == 2.0 and out.graph_evaluations == 5
     assert out.estimates[-1].key == "graph.keyframe_rate_hz" and out.estimates[-1].before == 10.0
-    run, _ = runner({10.0: 0.0, 5.0: -5.0, 2.0: -5.0 + LR_KEEP * 1.5})  # 2 Hz worse than the bound: 5 Hz
+    run, _ = runner({1: 0.0, 2: -5.0, 5: -5.0 + LR_KEEP * 1.5})  # 2 Hz worse than the bound: 5 Hz
     assert _graph_keyframe_rate(res, run).config.graph.keyframe_rate_hz == 5.0
-    run, _ = runner({10.0: 0.0, 5.0: 1.5, 2.0: -10.0}, fewer=(2.0,))  # 2 Hz predicted fewer fixes; 5 Hz within
+    run, _ = runner({1: 0.0, 2: -5.0, 3: -5.0 + LR_KEEP * 0.8, 4: -5.0 + LR_KEEP * 1.1})  # 3.3 Hz within, 2.5 not
+    assert _graph_keyframe_rate(res, run).config.graph.keyframe_rate_hz == pytest.approx(10.0 / 3.0)
+    run, _ = runner({1: 0.0, 2: 1.5, 5: -10.0}, fewer=(5,))  # 2 Hz predicted fewer fixes; 5 Hz within
     assert _graph_keyframe_rate(res, run).config.graph.keyframe_rate_hz == 5.0
-    run, _ = runner({10.0: 0.0, 5.0: 3.0, 2.0: 3.0})  # the configured rate stays when the others are worse
+    run, _ = runner({1: 0.0, 2: 3.0, 5: 3.0})  # the configured rate stays when the others are worse
     assert _graph_keyframe_rate(res, run).config.graph.keyframe_rate_hz == 10.0
     no_grid = TuneResult(Config().model_copy(update={"graph": Config().graph.model_copy(
         update={"keyframe_rate_hz": 0.0})}), [], {}, {}, {}, 0, 0.0)

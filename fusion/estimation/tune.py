@@ -158,8 +158,8 @@ GRAPH_REFINE_BOUNDS = (-2.0, 4.0)
 GRAPH_REFINE_XTOL = 0.2
 GRAPH_REFINE_FLAT = 0.5  # the scan extends only while its end improves -ln L by more than this (else flat: stop)
 # the keyframe rate (_graph_keyframe_rate): the configured grid rate times these, the most likely taken, the
-# cheapest (lowest) within LR_KEEP of it preferred
-GRAPH_KEYFRAME_FACTORS = (1.0, 0.5, 0.2)
+# cheapest (lowest) within LR_KEEP of it preferred (grid periods 1, 2, 3, 4 and 5 times the configured one)
+GRAPH_KEYFRAME_FACTORS = (1.0, 1.0 / 2.0, 1.0 / 3.0, 1.0 / 4.0, 1.0 / 5.0)
 
 
 def graph_nll(predictions) -> tuple[float, int]:
@@ -425,7 +425,7 @@ def _graph_refine(result: "TuneResult", run_graph, progress=None) -> "TuneResult
 
 def _graph_keyframe_rate(result: "TuneResult", run_graph, progress=None) -> "TuneResult":
     """The keyframe grid's rate (``graph.keyframe_rate_hz``) by the graph's own likelihood: one run at the
-    configured rate times each of ``GRAPH_KEYFRAME_FACTORS`` (10, 5 and 2 Hz by default; the noise as tuned);
+    configured rate times each of ``GRAPH_KEYFRAME_FACTORS`` (10, 5, 3.3, 2.5 and 2 Hz by default; the noise as tuned);
     of those that predicted every fix the most likely's, except that a lower rate within ``LR_KEEP`` of it is
     taken instead (the data cannot tell them apart, and fewer keyframes cost less). Keyframes at measurements
     (``graph.keyframe_at_gnss``) are unchanged; a grid rate of 0 (no grid) is left as it is."""
