@@ -2337,6 +2337,74 @@ def tune_kitti_keyframes() -> None:
 
 
 @case
+def kitti_realtime() -> None:
+    """KITTI 00, 1 fix in 10 (issue 17's >= 100x real time): `fusion tune --imu-noise graph --graph-span 120` once
+    from the default config (or the config BENCH_TUNED names), then `fusion run --estimator isam2` with it,
+    today's tree and BENCH_REALTIME_BEFORE's (a commit, default the main before the per-sample and per-keyframe
+    cuts) side by side, interleaved BENCH_REPEAT times (default 5): the run's own real-time factor (data seconds
+    over the session's wall time, run.json: reading and start-up excluded), the process's CPU, keyframes and the
+    ATE. The minimum over the rounds is the least disturbed figure on a shared machine; the ratio is of those.
+    `BENCH_REALTIME_RATES` (Hz, comma-separated) also runs the tuned config at those grid rates."""
+    import json
+    import subprocess
+
+    import yaml
+
+    before = os.environ.get("BENCH_REALTIME_BEFORE", "2ac39c5")
+    repeat = int(os.environ.get("BENCH_REPEAT", "5"))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        _kitti(str(tmp))
+        tuned = Path(os.environ["BENCH_TUNED"]) if os.environ.get("BENCH_TUNED") else tmp / "tuned.yaml"
+        if not os.environ.get("BENCH_TUNED"):
+            c0 = _child_cpu_s()
+            subprocess.run([sys.executable, "-m", "fusion.cli", "tune", str(tmp / "k00"), "--out", str(tuned),
+                            "--gnss-decimate", "10", "--imu-noise", "graph", "--graph-span", "120"],
+                           check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+            print(f"  tune: {_child_cpu_s() - c0:.0f} s CPU")
+        rate = yaml.safe_load(tuned.read_text())["graph"]["keyframe_rate_hz"]
+        configs = [(f"tuned ({rate:.3g} Hz grid)", tuned)]
+        for r in filter(None, os.environ.get("BENCH_REALTIME_RATES", "").split(",")):
+            d = yaml.safe_load(tuned.read_text())
+            d["graph"]["keyframe_rate_hz"] = float(r)
+            path = tmp / f"rate-{r}.yaml"
+            path.write_text(yaml.safe_dump(d))
+            configs.append((f"tuned, {float(r):.3g} Hz grid", path))
+        old = tmp / "before"
+        have_old = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), before],
+                                  capture_output=True).returncode == 0
+        if not have_old:
+            print(f"  (no git worktree of {before}: only today's tree is measured)")
+        trees = [("now", ROOT)] + ([(before, old)] if have_old else [])
+        print(f"  {repeat} rounds, the trees interleaved; x rt = data seconds / session wall (run.json)")
+        try:
+            for label, cfg in configs:
+                res: dict[str, list] = {name: [] for name, _ in trees}
+                for _ in range(repeat):
+                    for name, root in trees:
+                        out = tmp / "run"
+                        cmd = [sys.executable, "-c", _RUN_FROM.format(root=str(root)), "run", str(tmp / "k00"),
+                               "--estimator", "isam2", "--gnss-decimate", "10", "--config", str(cfg), "--out",
+                               str(out), "--force"]
+                        cpu, t, ate = _timed_run(cmd, out, root)
+                        res[name].append((t["realtime_factor"], t["wall_s"], cpu, t["keyframes"], ate))
+                best = {}
+                for name, rows in res.items():
+                    rt = sorted(r[0] for r in rows)
+                    best[name] = rt[-1]
+                    kf, ate = rows[0][3], rows[0][4]
+                    print(f"  {label:24s} {name:8s}: {rt[-1]:6.1f}x real time at best (median {rt[len(rt) // 2]:5.1f}x; "
+                          f"session wall {min(r[1] for r in rows):.2f} s), process CPU {min(r[2] for r in rows):.1f} s, "
+                          f"{kf} keyframes, ATE isam2 {ate.get('isam2', float('nan')):.3f} m, filtered "
+                          f"{ate.get('isam2-filtered', float('nan')):.3f} m", flush=True)
+                if len(best) == 2:
+                    print(f"  {label:24s} now / {before}: {best['now'] / best[before]:.2f}x")
+        finally:
+            if have_old:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
+
+
+@case
 def kitti_segments() -> None:
     """KITTI 00, 1 fix in 10 (issue 17): where along the drive the smoothed (isam2) error is, for the default
     config + `fusion tune --imu-noise graph --graph-span 120` and for the ORACLE config (upper bound): the ATE

@@ -244,6 +244,12 @@ class Stream:
                 cols.append([tuple(r) for r in v.tolist()] if v.ndim == 2 else v.tolist())
             else:
                 cols.append([v] * len(self))
+        if type(self)._make_record is Stream._make_record \
+                and names == [f.name for f in fields(self.record)][:len(names)]:
+            make_row = self.record  # the columns in the record's own field order: built by position
+            for row in zip(*cols):
+                yield make_row(*row)
+            return
         make = self._make_record
         for row in zip(*cols):
             yield make(dict(zip(names, row)))

@@ -111,7 +111,7 @@ def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, s
     Hv = Rvt @ R.T
     r0 = vv - target
     point = gtsam.Values()
-    point.insert(kx, pose)
+    point.insert(kx, pose3=pose)  # (by keyword: Values.insert's overloads skipped by name)
     point.insert(kv, np.asarray(vel, float))
 
     def factor(rows, extra=None):
@@ -147,7 +147,7 @@ def measured_body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.n
     Hp[:, :3] = _skew(vb)
     r0 = vb - np.asarray(v_body, float)
     point = gtsam.Values()
-    point.insert(kx, pose)
+    point.insert(kx, pose3=pose)
     point.insert(kv, np.asarray(vel, float))
     lin = gtsam.JacobianFactor(kx, Hp, kv, R.T, -r0, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, float)))
     return gtsam.LinearContainerFactor(lin, point)
@@ -167,8 +167,8 @@ def body_displacement_factor(ki: int, kj: int, pose_i: gtsam.Pose3, pose_j: gtsa
     r0 = h - np.asarray(d_body, float)
     W = np.linalg.inv(np.linalg.cholesky(np.asarray(cov, float) + 1e-12 * np.eye(3)))  # whitened by hand
     point = gtsam.Values()
-    point.insert(ki, pose_i)
-    point.insert(kj, pose_j)
+    point.insert(ki, pose3=pose_i)
+    point.insert(kj, pose3=pose_j)
     return gtsam.LinearContainerFactor(gtsam.JacobianFactor(ki, W @ Hi, kj, W @ Hj, -W @ r0,
                                                             gtsam.noiseModel.Unit.Create(3)), point)
 
@@ -266,8 +266,8 @@ def vo_factors(ki: int, kj: int, vo: BodyVo, pose_i: gtsam.Pose3, pose_j: gtsam.
         return np.array([b1 @ dd, b2 @ dd])
 
     point = gtsam.Values()
-    point.insert(ki, pose_i)
-    point.insert(kj, pose_j)
+    point.insert(ki, pose3=pose_i)
+    point.insert(kj, pose3=pose_j)
     pi0, pj0 = point.atPose3(ki), point.atPose3(kj)
     Ji, Jj = _central_differences(residual, [pi0, pj0])
     w = 1.0 / sigma_dir
@@ -292,7 +292,7 @@ def late_position_factor(kx: int, kv: int, pim: gtsam.PreintegratedCombinedMeasu
         return p.translation() + p.rotation().rotate(lever) - z
 
     point = gtsam.Values()
-    point.insert(kx, pose)
+    point.insert(kx, pose3=pose)
     point.insert(kv, np.asarray(vel, float))
     x0, v0 = point.atPose3(kx), point.atVector(kv)
     r0 = residual(x0, v0)

@@ -253,10 +253,12 @@ class GraphSmoother:
             self.full_graph.add(f)
 
     def _insert_values(self, k: int, t: float, pose, vel, bias) -> None:
-        kf = gtsam.Values()  # (inserted whole below: a bias through Values.insert's overloads costs ~50 us)
-        kf.insert(X(k), pose)
+        # (the pose and the bias by keyword: Values.insert tries its 46 overloads in turn, and a ConstantBias
+        # passed by position costs ~50 us in the failed conversions before its own; by name, ~15)
+        kf = gtsam.Values()  # (inserted whole below, into the full graph's values too)
+        kf.insert(X(k), pose3=pose)
         kf.insert(V(k), np.asarray(vel, float))
-        kf.insert(B(k), bias)
+        kf.insert(B(k), constant_bias=bias)
         self.new_values.insert(kf)
         for key in (X(k), V(k), B(k)):
             self.new_stamps[key] = t

@@ -35,7 +35,7 @@ from fusion.estimation.session.setup import SensorSetup
 COURSE_MAX_INTERVAL_S = 15.0  # a course from two fixes further apart than this is not a course
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # (not frozen: one is made per IMU sample, and a frozen __init__ costs 3x; never changed)
 class ImuReady:
     t: float
     accel: np.ndarray  # specific force, body frame (FRD) [m/s^2]
@@ -215,6 +215,9 @@ class Preprocessor:
             for i in range(6):  # y_k = a y_{k-1} + (1 - a) x_k (seed eq. LPF)
                 y[i] = a * y[i] + b * x[i]
             acc, gyr = np.array(y[:3]), np.array(y[3:])
+        elif type(accel) is np.ndarray and type(gyro) is np.ndarray and accel.dtype == np.float64 \
+                and gyro.dtype == np.float64:
+            acc, gyr = accel, gyro  # the IMU set's own arrays (nothing downstream writes into a sample)
         else:
             acc, gyr = np.array(accel, float), np.array(gyro, float)
         if self._calib is not None:
