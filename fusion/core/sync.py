@@ -23,18 +23,22 @@ from typing import Any
 import numpy as np
 
 from fusion.core.frames import wrap_angle
-from fusion.core.measurements import Recording, record_rank
+from fusion.core.measurements import RECORD_RANK, Recording, Stream, record_rank
 
 
 def _sensor_of(record: Any) -> str:
     return getattr(record, "sensor_id", None) or getattr(record, "camera_id", "?")
 
 
-def merge(recording: Recording | Iterable[Iterable[Any]]) -> Iterator[Any]:
-    """All records of all streams (a recording's, or any record iterables each in time order) in
-    non-decreasing time. Equal times follow :data:`fusion.core.measurements.RECORD_RANK` (measurements
-    before the IMU sample), then the order of the streams."""
-    sources = [s.records() for s in recording.streams.values()] if isinstance(recording, Recording) else recording
+def merge(recording: Recording | Iterable[Iterable[Any] | Stream]) -> Iterator[Any]:
+    """All records of all streams (a recording's, or any record iterables each in time order, or columnar
+    streams) in non-decreasing time. Equal times follow :data:`fusion.core.measurements.RECORD_RANK`
+    (measurements before the IMU sample), then the order of the streams."""
+    sources = list(recording.streams.values()) if isinstance(recording, Recording) else list(recording)
+    if sources and all(isinstance(s, Stream) for s in sources):
+        yield from _merge_streams(sources)
+        return
+    sources = [s.records() if isinstance(s, Stream) else s for s in sources]
 
     def keyed(k: int, records: Iterable[Any]):
         for j, r in enumerate(records):
@@ -43,6 +47,19 @@ def merge(recording: Recording | Iterable[Iterable[Any]]) -> Iterator[Any]:
     # (the tuples compare by time, rank, stream and index, which are unique: the record itself never is)
     for item in heapq.merge(*(keyed(k, s) for k, s in enumerate(sources))):
         yield item[4]
+
+
+def _merge_streams(streams: list[Stream]) -> Iterator[Any]:
+    """:func:`merge` of columnar streams: the order sorted at once from their stamps (time, rank, stream,
+    index: what the heap merge of their records gives, each stream's stamps increasing and its records of one
+    kind), then each stream's records taken in it."""
+    t = np.concatenate([np.asarray(s.stamp_s, float) for s in streams])
+    rank = np.concatenate([np.full(len(s), RECORD_RANK.get(s.record, 8)) for s in streams])
+    src = np.concatenate([np.full(len(s), k) for k, s in enumerate(streams)])
+    idx = np.concatenate([np.arange(len(s)) for s in streams])
+    gens = [s.records() for s in streams]
+    for k in src[np.lexsort((idx, src, rank, t))].tolist():
+        yield next(gens[k])
 
 
 _SEEN_MAX = 200_000  # (sensor, stamp) keys remembered for duplicate detection before old ones are forgotten

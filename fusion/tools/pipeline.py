@@ -77,7 +77,7 @@ def dataset_records(ds, vo: Iterable[VoMeasurement] = (), ablation: Ablation = A
             continue
         elif kind == "vo_position" and ablation.no_vo:
             continue
-        sources.append(stream.records())
+        sources.append(stream)
     vo = tuple(vo)
     if vo and not ablation.no_vo:
         sources.append(vo_records(vo))

@@ -459,11 +459,12 @@ class ImuSet:
         if not q or u.status.state == EXCLUDED:
             return []
         out = []
+        direct = self._one and u._plain and u.status.state == OK  # (what _fuse gives then: the sample itself)
         while q:
             t, a, g = q.popleft()
             if t <= self.last_out_t + 1e-9:
                 continue
-            out.append(self._fuse(t, {u.spec.sensor_id: (a, g)}))
+            out.append(self._fused(t, a, g) if direct else self._fuse(t, {u.spec.sensor_id: (a, g)}))
         return out
 
     def _fuse(self, t: float, vals: dict):
