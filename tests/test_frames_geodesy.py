@@ -17,6 +17,18 @@ def test_euler_round_trip(ypr):
     assert np.allclose(fr.rot_to_euler_zyx(R), ypr, atol=1e-9)
 
 
+def test_euler_of_one_rotation_equals_the_array_form_bit_for_bit():
+    """One 3x3 rotation takes a scalar path (math on its floats); it gives what the batch form gives, bit for
+    bit, at the gimbal lock and with a non-finite entry too."""
+    rng = np.random.default_rng(3)
+    Rs = [fr.euler_zyx_to_rot(*a) for a in rng.uniform([-np.pi, -1.57, -np.pi], [np.pi, 1.57, np.pi], (500, 3))]
+    Rs += [fr.euler_zyx_to_rot(0.3, np.pi / 2, 0.1), fr.euler_zyx_to_rot(-2.0, -np.pi / 2, 1.0), np.eye(3) * 1.0000001,
+           np.where(np.eye(3) > 0, np.nan, 0.0)]
+    batch = fr.rot_to_euler_zyx(np.array(Rs))
+    one = np.array([fr.rot_to_euler_zyx(R) for R in Rs])
+    assert np.array_equal(one, batch, equal_nan=True)
+
+
 @given(angles)
 def test_quaternion_round_trip_and_product(ypr):
     R = fr.euler_zyx_to_rot(*ypr)

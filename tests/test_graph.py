@@ -350,6 +350,13 @@ def test_document_state_covariance_matches_the_numeric_jacobian():
     J = np.column_stack([(doc(d) - doc(-d)) / 2e-6 for d in np.eye(9) * 1e-6])
     got = G.doc_covariance(pose.rotation().matrix(), S[:6, :6], S[6:, 6:], S[:6, 6:])
     assert np.allclose(got, J @ S @ J.T, rtol=1e-6, atol=1e-8)
+    # one estimate (math on its angles) and the same estimate among others (the array functions): bit for bit
+    from fusion.estimation.graph.export import doc_covariances
+
+    R2 = gtsam.Rot3.Ypr(-2.5, 1.2, -0.7).matrix()
+    many = doc_covariances(np.array([R2, pose.rotation().matrix()]), np.array([S[:6, :6]] * 2),
+                           np.array([S[6:, 6:]] * 2), np.array([S[:6, 6:]] * 2))
+    assert np.array_equal(many[1], got)
 
 
 def test_standstill_gyro_bias_is_the_mean_rate_over_the_last_standstill():

@@ -268,11 +268,13 @@ def _screen_by_numpy(cfg: ImuScreenConfig, nd_a: float, nd_g: float, t: np.ndarr
 
 
 def test_spike_screen_equals_the_numpy_formulation_bit_for_bit():
-    """The screen keeps the window's changes sorted per axis (no median of the whole window per sample): on
-    streams with spikes, level changes, a gap, quantised values (ties, zeros) and non-finite samples it
-    returns the same samples, bit for bit, and flags the same number as the numpy formulation."""
+    """The screen keeps the window's changes sorted per axis (no median of the whole window per sample), and
+    only while the medians are in use (dropped after a window of samples that pass without them, sorted again
+    from the window when next needed): on streams with spikes, level changes, a gap, quantised values (ties,
+    zeros) and non-finite samples it returns the same samples, bit for bit, and flags the same number as the
+    numpy formulation."""
     rng = np.random.default_rng(11)
-    total = 0
+    total = rebuilt = 0
     for trial in range(12):
         cfg = ImuScreenConfig(k_sigma=[6.0, 60.0][trial % 2], window_s=[0.2, 0.5][trial // 2 % 2])
         n, rate = 400, 100.0
@@ -288,8 +290,17 @@ def test_spike_screen_equals_the_numpy_formulation_bit_for_bit():
             x[rng.random((n, 6)) < 0.01] = np.nan
         ref, flagged = _screen_by_numpy(cfg, 2e-3, 1.7e-4, t, x)
         sc = SpikeScreen(cfg, 2e-3, 1.7e-4)
+        median = sc._median
+
+        def counted(sc=sc, median=median):
+            nonlocal rebuilt
+            rebuilt += not sc._sorted_ok  # (the lists were dropped: sorted again from the window here)
+            return median()
+
+        sc._median = counted
         out = np.array([sc.check(ti, xi) for ti, xi in zip(t, x)])
         assert np.array_equal(out, ref, equal_nan=True), trial
         assert sc.flagged == flagged
         total += flagged
     assert total > 20  # (the spikes were there to flag)
+    assert rebuilt >= 10, rebuilt  # (and the medians were taken after quiet stretches)

@@ -24,6 +24,25 @@ def test_merge_is_time_ordered_and_complete():
     assert sum(type(r).__name__ == "GnssFix" for r in out) == 20
 
 
+def test_merge_of_streams_equals_the_heap_merge_of_their_records():
+    """Columnar streams are merged by one sort of their stamps; the order is the heap merge's of their records
+    (time, then the record kind's rank: the fix before the IMU sample at the same stamp, then the stream's
+    place), shared stamps and two streams of one kind included, and any record iterable among them takes the
+    heap merge itself."""
+    t_imu = np.round(np.arange(0, 1, 0.01), 9)
+    t_gnss = np.round(np.arange(0, 1, 0.1), 9)  # every fix at an IMU sample's stamp
+    imu0 = ImuStream(t_imu, np.zeros((len(t_imu), 3)), np.zeros((len(t_imu), 3)))
+    imu1 = ImuStream(t_imu[::3], np.ones((len(t_imu[::3]), 3)), np.ones((len(t_imu[::3]), 3)), sensor_id="imu1")
+    gnss = GnssStream(t_gnss, np.full(len(t_gnss), 48.0), np.full(len(t_gnss), 11.0), np.zeros(len(t_gnss)))
+    streams = [imu0, gnss, imu1]
+    key = lambda r: (type(r).__name__, r.stamp_s, r.sensor_id)
+    fast = [key(r) for r in merge(streams)]
+    heap = [key(r) for r in merge([s.records() for s in streams])]  # (iterables: the heap merge)
+    assert fast == heap and len(fast) == len(t_imu) + len(t_imu[::3]) + len(t_gnss)
+    at0 = [k for k in fast if k[1] == 0.0]
+    assert at0 == [("GnssFix", 0.0, "gnss0"), ("ImuSample", 0.0, "imu0"), ("ImuSample", 0.0, "imu1")]
+
+
 def test_reorder_buffer_releases_in_order_and_reports_late_and_duplicates():
     rec = _recording()
     records = list(merge(rec))
