@@ -7,6 +7,7 @@ ratio measured side by side in the same run. Record results in docs/benchmarks.m
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import platform
@@ -1354,25 +1355,19 @@ def session_core() -> None:
     import json
     import subprocess
 
-    from fusion.config import Config
     from fusion.estimation.session import open_session
     from fusion.tools.pipeline import prepare, replay
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         ds, cfg = _kitti(str(tmp))
-        old = tmp / "before"
-        have_old = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), BEFORE_SESSION_CORE],
-                                  capture_output=True).returncode == 0
-        if not have_old:
-            print(f"  (no git worktree of {BEFORE_SESSION_CORE}: the previous design is not measured)")
         conf = str(ORACLE_KITTI00)
-        try:
+        with _worktree(BEFORE_SESSION_CORE, tmp / "before", "the previous design is not measured") as old:
             for dec in (1, 10):
                 print(f"  KITTI 00 --gnss-decimate {dec}")
                 for est in ("ekf", "isam2", "fixed-lag"):
                     row = {}
-                    for label, root in (("now", ROOT), ("before", old if have_old else None)):
+                    for label, root in (("now", ROOT), ("before", old)):
                         if root is None:
                             continue
                         out = tmp / f"{label}-{est}-{dec}"
@@ -1393,9 +1388,6 @@ def session_core() -> None:
                         line += (f" | before: {b[0]:6.0f}x, {b[1]:5.0f}x, ATE {b[2]:.4f} m | ratio now/before:"
                                  f" {now[0] / b[0]:.2f} in process, {now[1] / b[1]:.2f} whole, ATE {now[2] / b[2]:.4f}")
                     print(line)
-        finally:
-            if have_old:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
         # the core's own cost per record: a session whose filter does nothing, and the real ones
         p = prepare(ds, cfg)
         records = list(p.records())
@@ -1430,6 +1422,23 @@ def _child_cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
+@contextlib.contextmanager
+def _worktree(rev: str | None, path: Path, missing: str = "only today's tree is measured"):
+    """A git worktree of commit ``rev`` at ``path`` for a side-by-side run, removed on exit; yields None (and
+    says so, with ``missing``) when ``rev`` is empty or the worktree cannot be made."""
+    import subprocess
+
+    made = bool(rev) and subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), rev],
+                                        capture_output=True).returncode == 0
+    if rev and not made:
+        print(f"  (no git worktree of {rev}: {missing})")
+    try:
+        yield path if made else None
+    finally:
+        if made:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], capture_output=True)
+
+
 def _timed_run(cmd: list[str], out: Path, cwd: Path) -> tuple[float, dict, dict]:
     """Run a `fusion run ... --out OUT` command: its CPU (user + system of the child, start-up included),
     run.json's timing and each trajectory's ATE RMSE from metrics.json."""
@@ -1449,7 +1458,6 @@ def graph_speed() -> None:
     """The factor graph's cost per keyframe (issues 15, 17): `fusion run` of today's tree and of GRAPH_SPEED_BEFORE
     side by side on KITTI 00 (1 fix in 10, oracle and default config, keyframe rates), comma2k19 and the simulator:
     CPU of the whole process, in-process real-time factor, update p50/p99, ATE."""
-    import json
     import subprocess
 
     import yaml
@@ -1490,18 +1498,13 @@ def graph_speed() -> None:
             ("kitti-default-isam2-kf2", "k00", "isam2", conf("d2", None, {"keyframe_rate_hz": 2.0}), 10),
             ("kitti-oracle-fixed-lag", "k00", "fixed-lag", conf("o", ORACLE_KITTI00, {}), 10),
         ]
-        old = tmp / "before"
-        have_old = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), before],
-                                  capture_output=True).returncode == 0
-        if not have_old:
-            print(f"  (no git worktree of {before}: only today's tree is measured)")
         print(f"  before = {before}; CPU = user + system of the whole `fusion run` process (start-up included, about"
               f" 3 s); x rt = data seconds / in-process wall (run.json)")
-        try:
+        with _worktree(before, tmp / "before") as old:
             for label, ds, est, cfg_path, dec in points:
                 if pick and label not in pick.split(",") or ds not in data:
                     continue
-                for tree, root in (("now", ROOT), ("before", old if have_old else None)):
+                for tree, root in (("now", ROOT), ("before", old)):
                     if root is None or tree == "before" and pick_before is not None and label not in pick_before.split(","):
                         continue
                     out = tmp / f"{tree}-{label}"
@@ -1512,9 +1515,6 @@ def graph_speed() -> None:
                           f"({t['data_s'] / cpu:5.1f}x), {t['realtime_factor']:5.1f}x rt in process, update p50 "
                           f"{t['update_ms_p50']:6.2f} / p99 {t['update_ms_p99']:7.1f} ms, {t['keyframes']} keyframes, ATE "
                           + ", ".join(f"{k} {v:.4f}" for k, v in ate.items()), flush=True)
-        finally:
-            if have_old:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
 
 
 @case
@@ -1780,17 +1780,10 @@ def serve_cpu() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         _convert_comma(src, tmp)
-        trees: list[tuple[str, Path | None]] = [("now", None)]
-        if before:
-            old = tmp / "before"
-            if subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), before],
-                              capture_output=True).returncode == 0:
-                trees.append((before[:10], old))
-            else:
-                print(f"  (no git worktree of {before}: only today's tree is measured)")
         print(f"  {'tree':10s} {'estimator':9s} {'sessions':>8s} {'estimates_hz':>12s} {'server cpu-s/s':>14s} "
               f"{'worker cpu-s/s':>14s} {'total':>7s} {'msgs/s':>7s} {'est p99 ms':>10s}  (per session-second of data)")
-        try:
+        with _worktree(before, tmp / "before") as old:
+            trees: list[tuple[str, Path | None]] = [("now", None)] + ([(before[:10], old)] if old is not None else [])
             for point in points:
                 est, n, hz = point.split(":")
                 n = int(n)
@@ -1820,10 +1813,6 @@ def serve_cpu() -> None:
                         print(f"  {label:10s} {est:9s} {n:8d} {hz:>12s} {server / sess_s:14.4f} {workers / sess_s:14.4f} "
                               f"{(server + workers) / sess_s:7.4f} {res['estimates'] / sess_s:7.1f} "
                               f"{res['est_ms_p99']:10.1f}", flush=True)
-        finally:
-            if len(trees) > 1:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(trees[1][1])],
-                               capture_output=True)
 
 
 # the estimator process's code path (fusion.service.worker._State.push) driven in-process over the records as
@@ -1903,7 +1892,6 @@ def _worker_cpu_runs(dataset: Path, seconds: str, wheel: str, runs: int, variant
 def serve_worker_cpu() -> None:
     """The estimator process of a fixed-lag service session in-process (its push path, comma2k19): CPU per second of data, today's tree against BENCH_WORKER_BEFORE side by side."""
     import statistics
-    import subprocess
 
     src = _shared() / "comma2k19_example1"
     if not src.exists():
@@ -1915,14 +1903,10 @@ def serve_worker_cpu() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         _convert_comma(src, tmp)
-        old = tmp / "before"
-        trees = [("now", ROOT)]
-        if subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), before],
-                          capture_output=True).returncode == 0:
-            trees.append((before[:10], old))
         print(f"  comma2k19 Example_1, first {seconds} s, IMU 104 Hz + GNSS 10 Hz (as the load generator sends), then "
               f"with wheel speed; {runs} runs per tree, alternating; CPU = process time of the push loop")
-        try:
+        with _worktree(before, tmp / "before") as old:
+            trees = [("now", ROOT)] + ([(before[:10], old)] if old is not None else [])
             for wheel in ("0", "1"):
                 res = _worker_cpu_runs(tmp / "comma", seconds, wheel, runs,
                                        [(label, root, None) for label, root in trees])
@@ -1931,16 +1915,12 @@ def serve_worker_cpu() -> None:
                     print(f"  {'imu+gnss+wheel' if wheel == '1' else 'imu+gnss':15s} {label:10s}: cpu-s per data-s min "
                           f"{min(per):.4f} median {statistics.median(per):.4f}; {rs[0]['messages']} messages, hash "
                           f"{', '.join(sorted(set(r['hash'] for r in rs)))}", flush=True)
-        finally:
-            if len(trees) > 1:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
 
 
 @case
 def idle_penalty() -> None:
     """CPU of the same work after an idle gap (this machine runs it slower): a pure-Python unit, then the service estimator's push path paced as live (0.1 s a frame) against back to back."""
     import statistics
-    import subprocess
 
     def unit(n: int = 20000) -> int:
         acc = 0
@@ -2343,9 +2323,8 @@ def kitti_realtime() -> None:
     today's tree and BENCH_REALTIME_BEFORE's (a commit, default the main before the per-sample and per-keyframe
     cuts) side by side, interleaved BENCH_REPEAT times (default 5): the run's own real-time factor (data seconds
     over the session's wall time, run.json: reading and start-up excluded), the process's CPU, keyframes and the
-    ATE. The minimum over the rounds is the least disturbed figure on a shared machine; the ratio is of those.
+    ATE. The best round (the shortest wall) is the least disturbed figure on a shared machine; the ratio is of those.
     `BENCH_REALTIME_RATES` (Hz, comma-separated) also runs the tuned config at those grid rates."""
-    import json
     import subprocess
 
     import yaml
@@ -2370,14 +2349,9 @@ def kitti_realtime() -> None:
             path = tmp / f"rate-{r}.yaml"
             path.write_text(yaml.safe_dump(d))
             configs.append((f"tuned, {float(r):.3g} Hz grid", path))
-        old = tmp / "before"
-        have_old = subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old), before],
-                                  capture_output=True).returncode == 0
-        if not have_old:
-            print(f"  (no git worktree of {before}: only today's tree is measured)")
-        trees = [("now", ROOT)] + ([(before, old)] if have_old else [])
         print(f"  {repeat} rounds, the trees interleaved; x rt = data seconds / session wall (run.json)")
-        try:
+        with _worktree(before, tmp / "before") as old:
+            trees = [("now", ROOT)] + ([(before, old)] if old is not None else [])
             for label, cfg in configs:
                 res: dict[str, list] = {name: [] for name, _ in trees}
                 for _ in range(repeat):
@@ -2399,9 +2373,6 @@ def kitti_realtime() -> None:
                           f"{ate.get('isam2-filtered', float('nan')):.3f} m", flush=True)
                 if len(best) == 2:
                     print(f"  {label:24s} now / {before}: {best['now'] / best[before]:.2f}x")
-        finally:
-            if have_old:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old)], capture_output=True)
 
 
 @case
