@@ -214,7 +214,7 @@ class Session:
 
     async def call(self, cmd: str, args=None):
         """One command to the estimator process and its reply. The command is written to the pipe at once
-        and its reply read by the event loop (``Worker.request``: a reader registered once on the pipe, no
+        and its reply read by the event loop (``Host.request``: a reader registered once on the pipe, no
         thread hand-over); the process runs commands in order, so replies come in order, and a caller
         cancelled meanwhile leaves no reply behind for the next command (its reply is read and dropped). When
         the process died, the session is replayed into one of its own first (:meth:`_lost_host`)."""

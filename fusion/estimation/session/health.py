@@ -39,6 +39,7 @@ import numpy as np
 
 from fusion.config import HealthConfig
 from fusion.estimation.result import Health, HealthState, SensorState, SensorStatus
+from fusion.estimation.session.imus import health_reasons, sample_floats
 
 
 @dataclass
@@ -334,11 +335,7 @@ class HealthMonitor:
         repeating the same value ``health.clip_repeats`` samples in a row) make it SUSPECT for 1 s."""
         c = self.cfg
         tr = self._track(name)
-        if type(accel) is np.ndarray and type(gyro) is np.ndarray:  # (the same floats as float(accel[i]), cheaper)
-            (a0, a1, a2), (g0, g1, g2) = accel.tolist(), gyro.tolist()
-        else:
-            a0, a1, a2, g0, g1, g2 = (float(accel[0]), float(accel[1]), float(accel[2]), float(gyro[0]),
-                                      float(gyro[1]), float(gyro[2]))
+        a0, a1, a2, g0, g1, g2 = sample_floats(accel, gyro)
         if max(abs(a0), abs(a1), abs(a2)) <= 19.6 and max(abs(g0), abs(g1), abs(g2)) <= 3.0:
             if tr.clip:
                 tr.clip.clear()  # nothing near a range: the common case, cheap
@@ -436,8 +433,6 @@ class HealthMonitor:
         if dead and self.drift_note:
             reasons.append(self.drift_note)
         if self.imus is not None:
-            from fusion.estimation.session.imus import health_reasons
-
             imu_r, imu_dead = health_reasons(self.imus)
             reasons += imu_r
             dead = dead or imu_dead
@@ -513,11 +508,7 @@ class Observability:
         self._last_imu = t
         if not 0 < dt < 1.0:
             return
-        if type(accel) is np.ndarray and type(gyro) is np.ndarray:  # (the same floats as float(accel[i]), cheaper)
-            (ax, ay, az), (gx, gy, gz) = accel.tolist(), gyro.tolist()
-        else:
-            ax, ay, az, gx, gy, gz = (float(accel[0]), float(accel[1]), float(accel[2]), float(gyro[0]),
-                                      float(gyro[1]), float(gyro[2]))
+        ax, ay, az, gx, gy, gz = sample_floats(accel, gyro)
         n = math.sqrt(ax * ax + ay * ay + az * az) or 1.0
         self._yaw += (gx * ax + gy * ay + gz * az) / n * dt  # about gravity
         if t - self._bin_t >= self._BIN_S:

@@ -44,6 +44,14 @@ from fusion.estimation.models import chi2_gate
 OK, SUSPECT, EXCLUDED = "OK", "SUSPECT", "EXCLUDED"
 
 
+def sample_floats(accel, gyro) -> list[float]:
+    """An IMU sample's six numbers (accel, gyro) as Python floats: ``tolist`` of numpy arrays (the same floats
+    as ``float(a[i])``, without a numpy scalar each), else ``float`` of each element."""
+    if type(accel) is np.ndarray and type(gyro) is np.ndarray:
+        return accel.tolist() + gyro.tolist()
+    return [*map(float, accel), *map(float, gyro)]
+
+
 @dataclass
 class ImuUnitSpec:
     """One IMU as the dataset declares it: its pose relative to the primary and its white-noise densities."""
@@ -343,7 +351,7 @@ class ImuSet:
             self._set(u, EXCLUDED, f"stuck: {u.repeats + 1} identical samples", t)
         elif u.status.state == EXCLUDED and u.status.reason.startswith("no samples") and x is not None:
             self._set(u, OK, "samples again", t)  # a lost unit is back
-        if x is not None and u.status.state != EXCLUDED:
+        if x is not None and u.usable:
             u.queue.append(x)
         elif x is not None and u.status.reason.startswith("stuck") and u.repeats == 0:
             u.consistent_since = math.nan  # moving again: it must agree for readmit_s before it returns
@@ -459,12 +467,11 @@ class ImuSet:
         if not q or u.status.state == EXCLUDED:
             return []
         out = []
-        direct = self._one and u._plain and u.status.state == OK  # (what _fuse gives then: the sample itself)
         while q:
             t, a, g = q.popleft()
             if t <= self.last_out_t + 1e-9:
                 continue
-            out.append(self._fused(t, a, g) if direct else self._fuse(t, {u.spec.sensor_id: (a, g)}))
+            out.append(self._fuse(t, {u.spec.sensor_id: (a, g)}))
         return out
 
     def _fuse(self, t: float, vals: dict):

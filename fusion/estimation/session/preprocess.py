@@ -29,7 +29,7 @@ from fusion.core.measurements import (BodyVelocity, CameraFrame, FixQuality, Gns
                                       VoMeasurement, VoPosition, VoStart, WheelSpeed)
 from fusion.estimation.inputs import BodyVo, VoDisplacement, vo_to_body
 from fusion.estimation.models import SPEED_FOR_SIGMA_SAMPLES, SensorModels
-from fusion.estimation.session.imus import ImuSet, ImuUnitSpec
+from fusion.estimation.session.imus import ImuSet, ImuUnitSpec, sample_floats
 from fusion.estimation.session.setup import SensorSetup
 
 COURSE_MAX_INTERVAL_S = 15.0  # a course from two fixes further apart than this is not a course
@@ -206,8 +206,7 @@ class Preprocessor:
         """One sample of the virtual IMU (the primary's axes and position) through the LPF and the calibration."""
         a = self._alpha
         if a > 0.0:
-            x = accel.tolist() + gyro.tolist() if type(accel) is np.ndarray and type(gyro) is np.ndarray \
-                else [*map(float, accel), *map(float, gyro)]  # (the same floats; tolist is the cheaper)
+            x = sample_floats(accel, gyro)
             if self._y is None:
                 self._y = [0.0] * 6 if self._zero_start else list(x)
             y = self._y
