@@ -2329,26 +2329,41 @@ def kitti_realtime() -> None:
 
     import yaml
 
+    from fusion.config import load_config
+    from fusion.errors import FusionError
+
     before = os.environ.get("BENCH_REALTIME_BEFORE", "2ac39c5")
-    repeat = int(os.environ.get("BENCH_REPEAT", "5"))
+    try:
+        repeat = int(os.environ.get("BENCH_REPEAT", "5"))
+        rates = [float(r) for r in filter(None, os.environ.get("BENCH_REALTIME_RATES", "").split(","))]
+    except ValueError as exc:
+        raise SystemExit(f"kitti_realtime: BENCH_REPEAT must be an integer, BENCH_REALTIME_RATES rates in Hz ({exc})")
+    if repeat < 1 or not all(math.isfinite(r) and r > 0 for r in rates):
+        raise SystemExit("kitti_realtime: BENCH_REPEAT must be at least 1, BENCH_REALTIME_RATES positive rates in Hz")
+    given = os.environ.get("BENCH_TUNED")
+    if given:
+        try:
+            load_config(given)
+        except FusionError as exc:
+            raise SystemExit(f"kitti_realtime: BENCH_TUNED: {exc}") from None
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         _kitti(str(tmp))
-        tuned = Path(os.environ["BENCH_TUNED"]) if os.environ.get("BENCH_TUNED") else tmp / "tuned.yaml"
-        if not os.environ.get("BENCH_TUNED"):
+        tuned = Path(given) if given else tmp / "tuned.yaml"
+        if not given:
             c0 = _child_cpu_s()
             subprocess.run([sys.executable, "-m", "fusion.cli", "tune", str(tmp / "k00"), "--out", str(tuned),
                             "--gnss-decimate", "10", "--imu-noise", "graph", "--graph-span", "120"],
                            check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
             print(f"  tune: {_child_cpu_s() - c0:.0f} s CPU")
-        rate = yaml.safe_load(tuned.read_text())["graph"]["keyframe_rate_hz"]
+        rate = load_config(tuned).graph.keyframe_rate_hz
         configs = [(f"tuned ({rate:.3g} Hz grid)", tuned)]
-        for r in filter(None, os.environ.get("BENCH_REALTIME_RATES", "").split(",")):
-            d = yaml.safe_load(tuned.read_text())
-            d["graph"]["keyframe_rate_hz"] = float(r)
-            path = tmp / f"rate-{r}.yaml"
+        for r in rates:
+            d = yaml.safe_load(tuned.read_text()) or {}
+            d.setdefault("graph", {})["keyframe_rate_hz"] = r
+            path = tmp / f"rate-{r:g}.yaml"
             path.write_text(yaml.safe_dump(d))
-            configs.append((f"tuned, {float(r):.3g} Hz grid", path))
+            configs.append((f"tuned, {r:.3g} Hz grid", path))
         print(f"  {repeat} rounds, the trees interleaved; x rt = data seconds / session wall (run.json)")
         with _worktree(before, tmp / "before") as old:
             trees = [("now", ROOT)] + ([(before, old)] if old is not None else [])
