@@ -329,6 +329,42 @@ def test_displacement_factor_jacobians_match_numeric_ones():
     assert np.allclose(A, num, atol=1e-7)
 
 
+def test_late_fix_and_mount_jacobians_match_numeric_ones():
+    """The late GNSS fix's factor (the lever arm's position predicted through GTSAM's ``predict`` of a
+    preintegration) and the non-holonomic rows' mount columns: their analytic Jacobians equal central
+    differences through the Pose3 retraction (``predict`` itself, the rotation products), at random rotated
+    states, biases and IMU runs."""
+    import gtsam
+
+    from fusion.estimation.graph.factors import (_central_differences, late_position_jacobians, vehicle_rotation,
+                                                 vehicle_rotation_jacobian)
+
+    rng = np.random.default_rng(3)
+    p = gtsam.PreintegrationCombinedParams.MakeSharedD(9.81)
+    for f in (p.setAccelerometerCovariance, p.setGyroscopeCovariance, p.setIntegrationCovariance,
+              p.setBiasAccCovariance, p.setBiasOmegaCovariance):
+        f(np.eye(3) * 1e-6)
+    for _ in range(20):
+        bias = gtsam.imuBias.ConstantBias(rng.normal(0, 0.05, 3), rng.normal(0, 0.01, 3))
+        pim = gtsam.PreintegratedCombinedMeasurements(p, bias)
+        for _ in range(rng.integers(1, 30)):
+            pim.integrateMeasurement(rng.normal(0, 2, 3) + [0, 0, -9.81], rng.normal(0, 0.3, 3), 0.01)
+        x = gtsam.Pose3(gtsam.Rot3.RzRyRx(*rng.uniform(-3, 3, 3)), rng.normal(0, 100, 3))
+        v, lever = rng.normal(0, 20, 3), rng.normal(0, 1, 3)
+
+        def lever_position(x, v):
+            q = pim.predict(gtsam.NavState(x, v), bias).pose()
+            return q.translation() + q.rotation().rotate(lever)
+
+        num = _central_differences(lever_position, [x, v])
+        ana = late_position_jacobians(pim, x, lever)
+        assert np.allclose(ana[0], num[0], atol=1e-6) and np.allclose(ana[1], num[1], atol=1e-6)
+        mount, vb, eps = rng.uniform(-0.3, 0.3, 2), rng.normal(0, 20, 3), 1e-6
+        num_m = np.column_stack([(vehicle_rotation(mount + d).T @ vb - vehicle_rotation(mount - d).T @ vb) / (2 * eps)
+                                 for d in np.eye(2) * eps])
+        assert np.allclose(vehicle_rotation_jacobian(mount, vb), num_m, atol=1e-6)
+
+
 def test_document_state_covariance_matches_the_numeric_jacobian():
     """doc_covariance maps a Pose3 + velocity marginal to [P_E, P_N, psi, theta, phi, V_E, V_N]: equal to
     J S J^T with J by central differences through the Pose3 retraction (rotated pose, random SPD S)."""

@@ -130,11 +130,22 @@ def body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, s
     if km is None:
         return [factor([0, 1, 2] if speed is not None else lateral, speed_scale)]
     out = [factor([0], speed_scale)] if speed is not None else []
-    eps = 1e-6  # d(Rv(a)^T vb)/da by central differences (two 3x3 products a column)
-    Hm = np.column_stack([(vehicle_rotation(np.add(mount, d)).T @ vb - vehicle_rotation(np.subtract(mount, d)).T @ vb)
-                          / (2 * eps) for d in np.eye(2)[list(free)] * eps])
+    Hm = vehicle_rotation_jacobian(mount, vb)[:, list(free)]
     out.append(factor(lateral, (km, Hm, np.asarray(mount, float)[list(free)])))
     return out
+
+
+def vehicle_rotation_jacobian(mount, vb: np.ndarray) -> np.ndarray:
+    """``d(Rv(mount)^T vb) / d(pitch, yaw)`` (3 x 2), analytic: ``Rv = Rz(yaw) Ry(pitch)``, so
+    ``Rv^T vb = Ry^T Rz^T vb`` and each angle's column is its rotation's derivative in that product."""
+    p, y = float(mount[0]), float(mount[1])
+    cp, sp, cy, sy = math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    ryt = np.array([[cp, 0.0, -sp], [0.0, 1.0, 0.0], [sp, 0.0, cp]])  # Ry(p)^T
+    rzt = np.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]])  # Rz(y)^T
+    d_ryt = np.array([[-sp, 0.0, -cp], [0.0, 0.0, 0.0], [cp, 0.0, -sp]])  # d Ry(p)^T / dp
+    d_rzt = np.array([[-sy, cy, 0.0], [-cy, -sy, 0.0], [0.0, 0.0, 0.0]])  # d Rz(y)^T / dy
+    u = rzt @ vb
+    return np.column_stack([d_ryt @ u, ryt @ (d_rzt @ vb)])
 
 
 def measured_body_velocity_factor(kx: int, kv: int, pose: gtsam.Pose3, vel: np.ndarray, v_body: np.ndarray,
@@ -276,6 +287,17 @@ def vo_factors(ki: int, kj: int, vo: BodyVo, pose_i: gtsam.Pose3, pose_j: gtsam.
     return out
 
 
+def late_position_jacobians(pim: gtsam.PreintegratedCombinedMeasurements, x: gtsam.Pose3,
+                            lever: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians (3 x 6, 3 x 3) of the lever arm's position predicted from state ``(x, v)`` through ``pim``
+    (GTSAM's ``predict`` with the preintegration's own bias and no Coriolis term):
+    ``p + R dP + v dt + g dt^2 / 2 + R dR lever``. With the pose's right perturbation
+    ``(R Exp(w), p + R rho)`` that is ``-R [dP + dR lever]x`` in ``w``, ``R`` in ``rho`` and ``dt I`` in ``v``."""
+    R = x.rotation().matrix()
+    u = pim.deltaPij() + pim.deltaRij().rotate(np.asarray(lever, float))
+    return np.hstack([-R @ _skew(u), R]), pim.deltaTij() * np.eye(3)
+
+
 def late_position_factor(kx: int, kv: int, pim: gtsam.PreintegratedCombinedMeasurements, bias,
                          z: np.ndarray, lever: np.ndarray, sigmas: np.ndarray, pose: gtsam.Pose3,
                          vel: np.ndarray) -> gtsam.LinearContainerFactor:
@@ -296,7 +318,7 @@ def late_position_factor(kx: int, kv: int, pim: gtsam.PreintegratedCombinedMeasu
     point.insert(kv, np.asarray(vel, float))
     x0, v0 = point.atPose3(kx), point.atVector(kv)
     r0 = residual(x0, v0)
-    Jx, Jv = _central_differences(residual, [x0, v0])
+    Jx, Jv = late_position_jacobians(pim, x0, lever)
     w = 1.0 / np.asarray(sigmas, float)
     lin = gtsam.JacobianFactor(kx, w[:, None] * Jx, kv, w[:, None] * Jv, -w * r0, gtsam.noiseModel.Unit.Create(3))
     return gtsam.LinearContainerFactor(lin, point)
