@@ -5,7 +5,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fusion.core import frames as fr
-from fusion.core.geodesy import Datum, ecef_to_ned_rotation, geodetic_to_ned, ned_to_geodetic
+from fusion.core.geodesy import Datum, ecef_to_ned_rotation, geodetic_point_to_ned, geodetic_to_ned, ned_to_geodetic
 
 angles = st.tuples(st.floats(-np.pi, np.pi), st.floats(-1.5, 1.5), st.floats(-np.pi, np.pi))
 
@@ -79,6 +79,9 @@ def test_geodetic_ned_round_trip_and_independent_formula(lat0, lon0, h0, dn, de,
     # independent: ECEF difference rotated into NED at the datum
     ned_ind = ecef_to_ned_rotation(datum) @ (_geodetic_to_ecef(lat, lon, h) - _geodetic_to_ecef(lat0, lon0, h0))
     assert np.allclose(ned_ind, ned, atol=1e-6)
+    # one point (the live GNSS fix's path): what the array form gives, bit for bit
+    assert np.array_equal(geodetic_point_to_ned(float(lat), float(lon), float(h), datum),
+                          geodetic_to_ned(np.array([lat]), np.array([lon]), np.array([h]), datum)[0])
 
 
 def test_rot_to_quat_of_one_matrix_equals_the_batch_form_bit_for_bit():

@@ -33,6 +33,13 @@ def geodetic_to_ned(lat_deg, lon_deg, alt_m, datum: Datum) -> np.ndarray:
     return np.stack([np.asarray(n), np.asarray(e), np.asarray(d)], axis=-1)
 
 
+def geodetic_point_to_ned(lat_deg: float, lon_deg: float, alt_m: float, datum: Datum) -> np.ndarray:
+    """:func:`geodetic_to_ned` of one point, ``(3,)``: pymap3d on floats (a third of the time of the
+    one-element arrays, the same numbers)."""
+    return np.array(pymap3d.geodetic2ned(float(lat_deg), float(lon_deg), float(alt_m),
+                                         datum.lat_deg, datum.lon_deg, datum.alt_m), float)
+
+
 def ned_to_geodetic(ned_p: np.ndarray, datum: Datum) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Inverse of :func:`geodetic_to_ned`: ``(lat_deg, lon_deg, alt_m)``."""
     ned_p = np.asarray(ned_p, float)

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fusion.config import Config
-from fusion.core.geodesy import Datum, geodetic_to_ned
+from fusion.core.geodesy import Datum, geodetic_point_to_ned
 from fusion.core.frames import quat_wxyz_to_rot, rot_to_euler_zyx, rot_z, wrap_angle
 from fusion.core.measurements import (BodyVelocity, CameraFrame, FixQuality, GnssFix, ImuSample, OrientationSample,
                                       VoMeasurement, VoPosition, VoStart, WheelSpeed)
@@ -244,7 +244,7 @@ class Preprocessor:
             if q < max(gcfg.min_fix_quality, 1):
                 return []  # nothing to place it against yet (and it would be refused anyway)
             self.datum = Datum(float(f.lat_deg), float(f.lon_deg), float(f.alt_m))
-        ned = geodetic_to_ned(np.array([f.lat_deg]), np.array([f.lon_deg]), np.array([f.alt_m]), self.datum)[0]
+        ned = geodetic_point_to_ned(f.lat_deg, f.lon_deg, f.alt_m, self.datum)
         sig = np.asarray(f.sigma_ned_m, float)
         sigma_h = float(m.gnss_sigma_h(sig[None, :2], np.array([q]))[0])
         sigma_v = float(m.gnss_sigma_v(sig[None, 2], np.array([sigma_h]))[0])
@@ -269,7 +269,7 @@ class Preprocessor:
         if self.datum is None:
             return []
         c = self.cfg.sensors.vo_position
-        ned = geodetic_to_ned(np.array([r.lat_deg]), np.array([r.lon_deg]), np.array([r.alt_m]), self.datum)[0]
+        ned = geodetic_point_to_ned(r.lat_deg, r.lon_deg, r.alt_m, self.datum)
         sig = self.models.vo_position_sigma(np.asarray(r.sigma_ned_m, float))
         t = float(r.stamp_s)
         if c.mode != "relative":
