@@ -1928,14 +1928,36 @@ def idle_penalty() -> None:
             acc += i * i % 7
         return acc
 
-    print("  a pure-Python unit of work (~1 ms) 200 times, each after a sleep of the gap; CPU = process time")
-    for gap_ms in (0, 1, 5, 20, 100):
-        c0 = time.process_time()
-        for _ in range(200):
-            unit()
-            if gap_ms:
-                time.sleep(gap_ms / 1e3)
-        print(f"  gap {gap_ms:4d} ms: {(time.process_time() - c0) / 200 * 1e3:6.3f} ms CPU a unit", flush=True)
+    import subprocess
+
+    def units(label: str) -> None:
+        for gap_ms in (0, 1, 5, 20, 100):
+            c0 = time.process_time()
+            for _ in range(200):
+                unit()
+                if gap_ms:
+                    time.sleep(gap_ms / 1e3)
+            print(f"  {label}, gap {gap_ms:4d} ms: {(time.process_time() - c0) / 200 * 1e3:6.3f} ms CPU a unit", flush=True)
+
+    print("  a pure-Python unit of work (~1 ms) 200 times, each after a sleep of the gap; CPU = process time; this "
+          "process pinned to one core")
+    core = min(os.sched_getaffinity(0))
+    mask = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {core})
+    try:
+        units("idle core")
+        # the same with the core kept from idling: a spinner at the lowest priority (nice 19) on it, which runs only
+        # while this process sleeps: the penalty, if it is the core's idle state (the VM's halted vCPU), goes
+        spin = subprocess.Popen(["nice", "-n", "19", "taskset", "-c", str(core), sys.executable, "-c",
+                                 "import time\nt = time.time()\nwhile time.time() - t < 120: pass"])
+        try:
+            time.sleep(0.2)
+            units("busy core (a nice-19 spinner on it)")
+        finally:
+            spin.kill()
+            spin.wait()
+    finally:
+        os.sched_setaffinity(0, mask)
     src = _shared() / "comma2k19_example1"
     if not src.exists():
         print(f"  (the push-path half skipped: {src} not found)")
