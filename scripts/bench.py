@@ -709,7 +709,6 @@ def _rover_ablation(ds, c) -> None:
     from fusion.tools.compare import run_comparison
     from fusion.tools.pipeline import prepare
 
-    gt = ds.recording.ground_truth
     fixes = c.model_copy(update={"sensors": c.sensors.model_copy(update={
         "vo_position": c.sensors.vo_position.model_copy(update={"mode": "absolute"})})})
     offsets = {s.id: s.clock_offset_s for s in ds.meta.sensors}
@@ -1948,8 +1947,8 @@ def idle_penalty() -> None:
         units("idle core")
         # the same with the core kept from idling: a spinner at the lowest priority (nice 19) on it, which runs only
         # while this process sleeps: the penalty, if it is the core's idle state (the VM's halted vCPU), goes
-        spin = subprocess.Popen(["nice", "-n", "19", "taskset", "-c", str(core), sys.executable, "-c",
-                                 "import time\nt = time.time()\nwhile time.time() - t < 120: pass"])
+        spin = subprocess.Popen([sys.executable, "-c", f"import os, time\nos.sched_setaffinity(0, {{{core}}})\n"
+                                 "os.nice(19)\nt = time.time()\nwhile time.time() - t < 120: pass"])
         try:
             time.sleep(0.2)
             units("busy core (a nice-19 spinner on it)")

@@ -305,8 +305,9 @@ def late_position_factor(kx: int, kv: int, pim: gtsam.PreintegratedCombinedMeasu
     preintegrated up to that time (bias held at its estimate when the measurement came).
 
     Linearised once at the keyframe's current estimate (``LinearContainerFactor``, evaluated in C++; a Python
-    factor would be re-evaluated at every iSAM2 update). No robust kernel: the measurement is weighted as a
-    Gaussian at the linearisation point."""
+    factor would be re-evaluated at every iSAM2 update), with :func:`late_position_jacobians` (so ``bias`` is
+    the one ``pim`` was integrated with). No robust kernel: the measurement is weighted as a Gaussian at the
+    linearisation point."""
 
     def residual(x: gtsam.Pose3, v: np.ndarray) -> np.ndarray:
         nav = pim.predict(gtsam.NavState(x, v), bias)
