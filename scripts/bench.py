@@ -1692,7 +1692,7 @@ def serve_load() -> None:
         rows = []
         print(f"  {'estim.':9s} {'durab.':7s} {'mode':7s} {'s/pr':>4s} {'rate':>4s} {'sess':>4s} {'ack p50':>8s} {'ack p99':>8s} {'est p50':>8s} "
               f"{'est p99':>8s} {'worst p99':>9s} {'rec/write':>9s} {'MB/sess':>7s} {'real time':>9s} "
-              f"{'srv ack p50':>11s} {'srv ack p99':>11s}")
+              f"{'srv ack p50':>11s} {'srv ack p99':>11s} {'srv cpu':>7s} {'est cpu':>7s}")
         for durability, speed, n, est, mode, spp in points:
             port = _free_port()
             proc, _ = _start_server(tmp / f"srv-{durability}-{speed}-{n}-{mode}-{spp}", port, durability, server_core,
@@ -1709,9 +1709,17 @@ def serve_load() -> None:
                 if gen_core is not None:
                     cmd = ["taskset", "-c", str(gen_core), *cmd]
                 gen = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
-                time.sleep(3.0 + seconds / speed / 2)
-                mid = _pss_tree_mb(_server_pid(proc))
+                spid, span = _server_pid(proc), seconds / speed
+                time.sleep(3.0 + span / 4)  # (about 3 s for the generator to read the dataset and connect)
+                cpu0, w0 = _cpu_tree_s(spid), time.perf_counter()
+                time.sleep(span / 4)
+                mid = _pss_tree_mb(spid)
+                time.sleep(span / 4)
+                cpu1, wall = _cpu_tree_s(spid), time.perf_counter() - w0
                 gen.wait(600)
+                # the core's share of the server (its event loop) and of its estimator processes, mid-run
+                srv_cpu = (cpu1.get(spid, 0.0) - cpu0.get(spid, 0.0)) / wall
+                est_cpu = sum(c - cpu0.get(p, 0.0) for p, c in cpu1.items() if p != spid) / wall
                 req = urllib.request.Request(f"http://127.0.0.1:{port}/metrics",
                                              headers={"Authorization": f"Bearer {_SERVE_TOKEN}"})
                 text = urllib.request.urlopen(req).read().decode()
@@ -1727,7 +1735,7 @@ def serve_load() -> None:
                   f"{res['est_ms_p50']:8.1f} {res['est_ms_p99']:8.1f} {res['worst_session_est_p99_ms']:9.1f} "
                   f"{per_write:9.1f} {(mid - idle) / n:7.1f} {'yes' if rt else 'NO':>9s} "
                   f"{_hist_quantile(text, 'fusion_ack_seconds', 0.5) * 1e3:11.2f} "
-                  f"{_hist_quantile(text, 'fusion_ack_seconds', 0.99) * 1e3:11.2f}"
+                  f"{_hist_quantile(text, 'fusion_ack_seconds', 0.99) * 1e3:11.2f} {srv_cpu:7.2f} {est_cpu:7.2f}"
                   + (f"  (records per fsync {per_fsync:.1f})" if durability == "power" else ""))
         def knee(e, mode, spp=None):
             ok = [n for d, s, n, e_, m, k, r, rt in rows
@@ -1738,7 +1746,8 @@ def serve_load() -> None:
               f"each), {knee(fl, 'stagger', 8)} (stagger, 8 a process); ekf {knee(ekf, 'sync')} sessions all real time with filtered-estimate p99 <= 50 ms"
               f" (goal >= 16); latencies from the scheduled send time [ms]; srv ack = the server's own part, frame "
               f"received to its ack written to the socket (its /metrics histogram, interpolated in the bucket); MB/sess = (PSS of server + workers "
-              f"mid-run - idle) / sessions")
+              f"mid-run - idle) / sessions; srv cpu / est cpu = the core's share of the server and of its estimator "
+              f"processes over the middle half of the stream")
 
 
 def _cpu_tree_s(pid: int) -> dict[int, float]:
@@ -1864,7 +1873,10 @@ cpu = time.process_time() - c0
 print(json.dumps({"cpu_s": cpu, "data_s": frames[-1][0] - frames[0][0], "records": len(recs), "messages": len(msgs),
                   "frames": len(packed), "push_ms_median": sorted(walls)[len(walls) // 2],
                   "costliest": sorted(((round(w, 1), i) for i, w in enumerate(walls)), reverse=True)[:8],
-                  "hash": hashlib.sha256(json.dumps(msgs, default=str).encode()).hexdigest()[:16]}))
+                  "hash": hashlib.sha256(json.dumps(msgs, default=str).encode()).hexdigest()[:16],
+                  "filtered_hash": hashlib.sha256(json.dumps([m for m in msgs if m["type"] == "filtered"],
+                                                             default=str).encode()).hexdigest()[:16],
+                  "smoothed_with_cov": sum(m["type"] == "smoothed" and m["doc_cov"] is not None for m in msgs)}))
 """
 
 
@@ -1889,31 +1901,55 @@ def _worker_cpu_runs(dataset: Path, seconds: str, wheel: str, runs: int, variant
 
 @case
 def serve_worker_cpu() -> None:
-    """The estimator process of a fixed-lag service session in-process (its push path, comma2k19): CPU per second of data, today's tree against BENCH_WORKER_BEFORE side by side."""
+    """The estimator process of a fixed-lag service session in-process (its push path, comma2k19): CPU per second of data, today's tree against BENCH_WORKER_BEFORE side by side (and with BENCH_WORKER_OVERLAY, a session config overlay)."""
     import statistics
 
     src = _shared() / "comma2k19_example1"
     if not src.exists():
         print(f"  skipped: {src} not found")
         return
+    import json
+
+    from fusion.config import Config
+
     before = os.environ.get("BENCH_WORKER_BEFORE", "24e41cd")  # main before the per-sample cuts (issue 15)
-    runs = int(os.environ.get("BENCH_WORKER_RUNS", "4"))
     seconds = os.environ.get("BENCH_WORKER_SECONDS", "60")
+    # BENCH_WORKER_OVERLAY: a session config overlay (JSON), today's tree run with it too, e.g.
+    # '{"graph": {"fixed_lag_covariance_interval_s": 5}}'
+    overlay_text = os.environ.get("BENCH_WORKER_OVERLAY")
+    name = "BENCH_WORKER_RUNS"
+    try:  # (json's and pydantic's errors are ValueErrors)
+        runs = int(os.environ.get(name, "4"))
+        if runs < 1:
+            raise ValueError("must be at least 1")
+        name = "BENCH_WORKER_SECONDS"
+        if not float(seconds) > 0:
+            raise ValueError("must be positive")
+        name = "BENCH_WORKER_OVERLAY"
+        overlay = json.loads(overlay_text) if overlay_text else None
+        if overlay is not None:
+            Config.model_validate(overlay)  # (a bad key or value named here, not in each child run)
+    except ValueError as exc:
+        raise SystemExit(f"serve_worker_cpu: {name}: {' '.join(str(exc).split())[:300]}") from None
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         _convert_comma(src, tmp)
         print(f"  comma2k19 Example_1, first {seconds} s, IMU 104 Hz + GNSS 10 Hz (as the load generator sends), then "
               f"with wheel speed; {runs} runs per tree, alternating; CPU = process time of the push loop")
         with _worktree(before, tmp / "before") as old:
-            trees = [("now", ROOT)] + ([(before[:10], old)] if old is not None else [])
+            variants = [("now", ROOT, None)] + ([("now+overlay", ROOT, overlay)] if overlay is not None else []) \
+                + ([(before[:10], old, None)] if old is not None else [])
+            if overlay is not None:
+                print(f"  now+overlay: today's tree with the sessions' overlay {overlay_text}")
             for wheel in ("0", "1"):
-                res = _worker_cpu_runs(tmp / "comma", seconds, wheel, runs,
-                                       [(label, root, None) for label, root in trees])
+                res = _worker_cpu_runs(tmp / "comma", seconds, wheel, runs, variants)
                 for label, rs in res.items():
                     per = [r["cpu_s"] / r["data_s"] for r in rs]
-                    print(f"  {'imu+gnss+wheel' if wheel == '1' else 'imu+gnss':15s} {label:10s}: cpu-s per data-s min "
+                    print(f"  {'imu+gnss+wheel' if wheel == '1' else 'imu+gnss':15s} {label:11s}: cpu-s per data-s min "
                           f"{min(per):.4f} median {statistics.median(per):.4f}; {rs[0]['messages']} messages, hash "
-                          f"{', '.join(sorted(set(r['hash'] for r in rs)))}", flush=True)
+                          f"{', '.join(sorted(set(r['hash'] for r in rs)))} (filtered only "
+                          f"{', '.join(sorted(set(r['filtered_hash'] for r in rs)))}), "
+                          f"{rs[0]['smoothed_with_cov']} smoothed with a covariance", flush=True)
 
 
 @case
