@@ -1880,6 +1880,18 @@ print(json.dumps({"cpu_s": cpu, "data_s": frames[-1][0] - frames[0][0], "records
 """
 
 
+def _positive(case: str, name: str, text: str, kind: type = float) -> float:
+    """``kind(text)``, ``text`` the value of the environment variable ``name`` (or one item of its comma-separated
+    list), which must be a finite positive number; else a one-line error naming the case and the variable, exit 1."""
+    try:
+        v = kind(text)
+    except ValueError:
+        raise SystemExit(f"{case}: {name}: not {'an integer' if kind is int else 'a number'}: {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise SystemExit(f"{case}: {name}: must be positive, not {text!r}")
+    return v
+
+
 def _worker_cpu_runs(dataset: Path, seconds: str, wheel: str, runs: int, variants, env_of=None) -> dict[str, list]:
     """``_WORKER_CPU`` over ``dataset``, ``runs`` times for each variant ``(label, tree, overlay or None)``,
     the variants alternating (so the machine's load falls on each alike); each run's result by label.
@@ -1916,21 +1928,15 @@ def serve_worker_cpu() -> None:
     seconds = os.environ.get("BENCH_WORKER_SECONDS", "60")
     # BENCH_WORKER_OVERLAY: a session config overlay (JSON), today's tree run with it too, e.g.
     # '{"graph": {"fixed_lag_covariance_interval_s": 5}}'
+    runs = _positive("serve_worker_cpu", "BENCH_WORKER_RUNS", os.environ.get("BENCH_WORKER_RUNS", "4"), int)
+    _positive("serve_worker_cpu", "BENCH_WORKER_SECONDS", seconds)
     overlay_text = os.environ.get("BENCH_WORKER_OVERLAY")
-    name = "BENCH_WORKER_RUNS"
     try:  # (json's and pydantic's errors are ValueErrors)
-        runs = int(os.environ.get(name, "4"))
-        if runs < 1:
-            raise ValueError("must be at least 1")
-        name = "BENCH_WORKER_SECONDS"
-        if not float(seconds) > 0:
-            raise ValueError("must be positive")
-        name = "BENCH_WORKER_OVERLAY"
         overlay = json.loads(overlay_text) if overlay_text else None
         if overlay is not None:
             Config.model_validate(overlay)  # (a bad key or value named here, not in each child run)
     except ValueError as exc:
-        raise SystemExit(f"serve_worker_cpu: {name}: {' '.join(str(exc).split())[:300]}") from None
+        raise SystemExit(f"serve_worker_cpu: BENCH_WORKER_OVERLAY: {' '.join(str(exc).split())[:300]}") from None
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         _convert_comma(src, tmp)
@@ -2390,13 +2396,9 @@ def kitti_realtime() -> None:
     from fusion.errors import FusionError
 
     before = os.environ.get("BENCH_REALTIME_BEFORE", "2ac39c5")
-    try:
-        repeat = int(os.environ.get("BENCH_REPEAT", "5"))
-        rates = [float(r) for r in filter(None, os.environ.get("BENCH_REALTIME_RATES", "").split(","))]
-    except ValueError as exc:
-        raise SystemExit(f"kitti_realtime: BENCH_REPEAT must be an integer, BENCH_REALTIME_RATES rates in Hz ({exc})")
-    if repeat < 1 or not all(math.isfinite(r) and r > 0 for r in rates):
-        raise SystemExit("kitti_realtime: BENCH_REPEAT must be at least 1, BENCH_REALTIME_RATES positive rates in Hz")
+    repeat = _positive("kitti_realtime", "BENCH_REPEAT", os.environ.get("BENCH_REPEAT", "5"), int)
+    rates = [_positive("kitti_realtime", "BENCH_REALTIME_RATES", r)
+             for r in filter(None, os.environ.get("BENCH_REALTIME_RATES", "").split(","))]
     given = os.environ.get("BENCH_TUNED")
     if given:
         try:
