@@ -464,7 +464,7 @@ class ImuSet:
         """:meth:`_emit` with one unit (nothing to wait for or compare): its queued samples, in order."""
         u = self.units[0]
         q = u.queue
-        if not q or u.status.state == EXCLUDED:
+        if not q or not u.usable:
             return []
         out = []
         while q:
