@@ -1853,11 +1853,8 @@ sensors = {"imu": su.get("imu_id") or "imu0", "gnss": su.get("gnss_id"), "wheel_
            "vo_position": None, "camera": None, "orientation": None, "body_velocity": None}
 packed = [(i + 1, [pack_record(decode(r, Config().validation, sensors)) for r in f[1]]) for i, f in enumerate(frames)]
 cfg_json = Config().model_dump_json()
-if len(sys.argv) > 4:  # a config overlay (JSON), e.g. {"graph": {"fixed_lag_solver": "ordered"}}
-    base = Config().model_dump()
-    for sec, vals in json.loads(sys.argv[4]).items():
-        base[sec].update(vals)
-    cfg_json = Config.model_validate(base).model_dump_json()
+if len(sys.argv) > 4:  # a config overlay (JSON), e.g. {"graph": {"fixed_lag_solver": "ordered"}}: as the service
+    cfg_json = Config.model_validate(json.loads(sys.argv[4])).model_dump_json()  # takes a session's config
 st = _State("fixed-lag", cfg_json, su, 10.0)
 msgs = []
 pace = float(os.environ.get("WORKER_PACE_S", "0"))  # a sleep after each frame (0.1: as a live session's frames)
