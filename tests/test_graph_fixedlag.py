@@ -104,3 +104,23 @@ def test_ordered_fixed_lag_is_as_accurate_as_gtsam_smoother_on_a_drive(late):
     for key in ("smoothed", "filtered"):
         ea, eb = _ate(a.trajectories[key], gt), _ate(b.trajectories[key], gt)
         assert ea <= 1.03 * eb, (key, ea, eb)
+
+
+def _with_graph(cfg: Config, **update) -> Config:
+    return cfg.model_copy(update={"graph": cfg.graph.model_copy(update=update)})
+
+
+def test_fixed_lag_smoothed_estimates_are_the_full_back_substitution():
+    """A keyframe's smoothed estimate as it leaves the window is the window's full back-substitution: the same
+    whatever ``graph.wildfire_threshold`` truncates iSAM2's own to (1 against 1e-9 on a 60 s simulated drive:
+    equal to 1e-9 m; they differed by up to 0.88 m when each keyframe's estimate was iSAM2's)."""
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 60.0}), 4)
+    recs = list(dataset_records(ds))
+    out = {}
+    for wf in (1.0, 1e-9):
+        cfg = _with_graph(Config(), wildfire_threshold=wf)
+        out[wf] = replay(recs, open_session("fixed-lag", cfg, ds, datum=dataset_datum(ds, cfg))).trajectories
+    for key in ("smoothed", "filtered"):
+        a, b = out[1.0][key], out[1e-9][key]
+        assert len(a.t) == len(b.t) > 500
+        assert np.abs(a.p_ned - b.p_ned).max() <= 1e-9, key

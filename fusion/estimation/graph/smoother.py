@@ -209,6 +209,9 @@ class GraphSmoother:
         self.new_factors = gtsam.NonlinearFactorGraph()
         self.new_values = gtsam.Values()
         self.new_stamps: dict[int, float] = {}
+        # fixed-lag: the window's full back-substitution after the last update (the estimates of its newest
+        # keyframe, and of the keyframes the next update marginalises; dropped when the Bayes tree changes)
+        self._best: gtsam.Values | None = None
 
     def _start(self, init: InitialState, bias: gtsam.imuBias.ConstantBias | None = None,
                cov_pose: np.ndarray | None = None, cov_vel: np.ndarray | None = None,
@@ -272,7 +275,9 @@ class GraphSmoother:
                 stamps.insert((key, t))
             if self.new_stamps:
                 self._record_leaving(max(self.new_stamps.values()) - self.gc.lag_s)
+            self._best = None  # (taken from the Bayes tree this update changes)
             self.solver.update(self.new_factors, self.new_values, stamps)
+            self._best = self._best_estimate()
         else:
             self.solver.update(self.new_factors, self.new_values)
         self.new_factors = gtsam.NonlinearFactorGraph()
@@ -282,20 +287,25 @@ class GraphSmoother:
     def _record_leaving(self, threshold: float) -> None:
         """Fixed-lag: keep the smoothed estimate of each keyframe about to be marginalised (older than the
         window), as it stands with all the data up to now, and (``graph.smoothed_covariance``) its marginal
-        covariance, which is gone once it has left."""
+        covariance, which is gone once it has left. The estimate is the window's full back-substitution
+        (``calculateBestEstimate``): iSAM2's own stops where the change is below ``graph.wildfire_threshold``,
+        and the oldest keyframe, the farthest from the Bayes tree's root, is the one it leaves the most behind."""
         keys = self._kf_keys  # kf_est's keys in insertion order: keyframe order, so their times increase
+        best = None
         while self._leave_i < len(keys):
             k = keys[self._leave_i]
             if k not in self.left_window:
                 if self.kf_t[k] >= threshold:
                     break  # (this one and every later one stay in the window)
-                self._leave(k, self._leaving_estimate(k))
+                if best is None:
+                    best = self._best if self._best is not None else self._best_estimate()
+                self._leave(k, self._leaving_estimate(k, best))
             self._leave_i += 1
 
-    def _leaving_estimate(self, k: int) -> "Estimate":
-        """Keyframe k's smoothed estimate as it leaves the window (and its marginal, see above)."""
-        e = Estimate(self.kf_t[k], k, self._estimate("X", k), np.asarray(self._estimate("V", k)),
-                     self._estimate("B", k))
+    def _leaving_estimate(self, k: int, best: gtsam.Values) -> "Estimate":
+        """Keyframe k's smoothed estimate as it leaves the window, from the full back-substitution ``best``
+        (and its marginal, see above)."""
+        e = Estimate(self.kf_t[k], k, best.atPose3(X(k)), np.asarray(best.atVector(V(k))), best.atConstantBias(B(k)))
         if self.gc.smoothed_covariance and self.mode == "fixed-lag" \
                 and self.kf_t[k] - self._cov_t >= self.gc.fixed_lag_covariance_interval_s:  # (online: none)
             try:
@@ -304,6 +314,12 @@ class GraphSmoother:
             except (RuntimeError, IndexError):  # a near-singular marginal: the estimate without one
                 pass
         return e
+
+    def _best_estimate(self) -> gtsam.Values:
+        """Every variable's estimate by a full back-substitution (iSAM2's own stops where the change is below
+        ``graph.wildfire_threshold``)."""
+        isam = self.solver if isinstance(self.solver, gtsam.ISAM2) else self.solver.getISAM2()
+        return isam.calculateBestEstimate()
 
     def _leave(self, k: int, e: "Estimate") -> None:
         """Keyframe k's final estimate: it left the window (fixed-lag) or the solver (a re-anchor); from a
@@ -315,11 +331,12 @@ class GraphSmoother:
         self.left_window[k] = e
 
     def _estimate(self, key: str, k: int):
+        b = self._best  # (fixed-lag: the full back-substitution after the update)
         if key == "X":
-            return self.solver.calculateEstimatePose3(X(k))
+            return b.atPose3(X(k)) if b is not None else self.solver.calculateEstimatePose3(X(k))
         if key == "V":
-            return self.solver.calculateEstimateVector(V(k))
-        return self.solver.calculateEstimateConstantBias(B(k))
+            return b.atVector(V(k)) if b is not None else self.solver.calculateEstimateVector(V(k))
+        return b.atConstantBias(B(k)) if b is not None else self.solver.calculateEstimateConstantBias(B(k))
 
     def _update(self, k: int, t: float, wall_in: float) -> None:
         t0 = time.perf_counter()
@@ -328,7 +345,8 @@ class GraphSmoother:
             est = Estimate(t, k, self._estimate("X", k), np.asarray(self._estimate("V", k)), self._estimate("B", k))
             if not _finite(est):
                 raise RuntimeError("non-finite estimate")
-            chains = [(c, np.asarray(self.solver.calculateEstimateVector(c.key(c.k)), float))
+            chains = [(c, np.asarray(self._best.atVector(c.key(c.k)) if self._best is not None
+                                     else self.solver.calculateEstimateVector(c.key(c.k)), float))
                       for c in (self.scale, self.mount) if c.k is not None]
             for chain, v in chains:
                 if not chain.plausible(v):
@@ -913,7 +931,7 @@ class GraphSmoother:
         solver cannot give it (a smoother stopped by repeated numerical failures), each keyframe's estimate as
         it was added, with a note."""
         try:
-            est = self.solver.calculateBestEstimate() if self.mode == "isam2" else self.solver.calculateEstimate()
+            est = self._best if self._best is not None else self._best_estimate()
         except RuntimeError as exc:  # gtsam: IndeterminantLinearSystemException and friends
             self.stats.notes.append("the final smoothing failed (" + _key_names(" ".join(str(exc).split())[:160])
                                     + "): the smoothed trajectory is each keyframe's filtered estimate")
