@@ -106,6 +106,60 @@ def test_ordered_fixed_lag_is_as_accurate_as_gtsam_smoother_on_a_drive(late):
         assert ea <= 1.03 * eb, (key, ea, eb)
 
 
+def test_ordered_fixed_lag_keeps_time_order_without_whole_window_passes():
+    """A linear chain with four variables a step (as a keyframe's pose, velocity, bias and mount), a 2 s window
+    at 10 Hz, nothing relinearised: each plain update orders the newest timestamps' keys by time, so the oldest
+    keys stay leaves and no ordered pass is needed after the start (2 in the 50 updates after it with GTSAM's
+    default order, the new keys last); the estimates and marginals equal GTSAM's smoother's to 1e-9."""
+    rng = np.random.default_rng(5)
+    dt, lag, n = 0.1, 2.0, 4
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(1e9)  # (linear: nothing older is ever relinearised)
+    a, b = OrderedFixedLag(lag, params), gtsam.IncrementalFixedLagSmoother(lag, params)
+    unit = gtsam.noiseModel.Unit.Create(1)
+    keys = [gtsam.symbol(c, 0) for c in "pvbm"]
+    passes_at_start = None
+    for k in range(80):
+        g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        now = [gtsam.symbol(c, k) for c in "pvbm"]
+        for i, key in enumerate(now):
+            v.insert(key, np.zeros(1))
+            # each variable: a random walk from the previous step's (and a weak tie to its neighbour), and a
+            # noisy observation: linear and Gaussian, so both smoothers marginalise exactly
+            if k == 0:
+                g.add(gtsam.PriorFactorVector(key, np.zeros(1), gtsam.noiseModel.Isotropic.Sigma(1, 10.0)))
+            else:
+                g.add(gtsam.LinearContainerFactor(
+                    gtsam.JacobianFactor(keys[i], -np.eye(1) / 0.1, key, np.eye(1) / 0.1, np.zeros(1), unit),
+                    _zeros_at([keys[i], key])))
+            if i:
+                g.add(gtsam.LinearContainerFactor(
+                    gtsam.JacobianFactor(now[i - 1], -np.eye(1), key, np.eye(1), np.zeros(1), unit),
+                    _zeros_at([now[i - 1], key])))
+            g.add(gtsam.PriorFactorVector(key, np.array([rng.normal(0.0, 0.5)]), gtsam.noiseModel.Isotropic.Sigma(1, 0.5)))
+        stamps = {key: k * dt for key in now}
+        a.update(g, v, stamps)
+        ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        for key in now:
+            ts.insert((key, k * dt))
+        b.update(g, v, ts)
+        for key in now:
+            assert np.allclose(a.calculateEstimateVector(key), b.calculateEstimateVector(key), atol=1e-9)
+            assert np.allclose(a.marginalCovariance(key), b.marginalCovariance(key), atol=1e-9)
+        keys = now
+        if k == 30:
+            passes_at_start = a.ordered_passes
+    assert len(a.stamps) <= n * (round(lag / dt) + 2)  # bounded: the older keys have left
+    assert a.ordered_passes == passes_at_start  # (none after the start: the tree stayed in time order)
+
+
+def _zeros_at(keys) -> gtsam.Values:
+    v = gtsam.Values()
+    for key in keys:
+        v.insert(key, np.zeros(1))
+    return v
+
+
 def _with_graph(cfg: Config, **update) -> Config:
     return cfg.model_copy(update={"graph": cfg.graph.model_copy(update=update)})
 

@@ -10,15 +10,21 @@ the same 59 s.
 
 :class:`OrderedFixedLag` keeps the same window (a key leaves when its timestamp is older than the newest one
 minus the lag, as GTSAM's) and the same marginalisation (``ISAM2.marginalizeLeaves``: a linear marginal factor
-on the keys the leaving ones touched), but leaves iSAM2 its own ordering (the keys of the new factors last, so
-the newest keyframe is at the root and its marginal is a root marginal, as in unbounded iSAM2). The keys to
-marginalise must be leaves of the Bayes tree. After an *ordered pass* (the whole window re-eliminated with a
-constrained ordering by time: each key in the group of its timestamp's rank, every key affected, so the ranks
-are a valid constraint) the oldest keys are the leaves, and they stay so while no update re-eliminates them:
-an update re-eliminates the cliques of its marked keys (new factors, relinearised variables) up to the root,
-so the oldest marked key since the last ordered pass (``t_dirty``) bounds what may have moved. A leaving key
-at or after it triggers the next ordered pass (one update in 40-50 on comma2k19, docs/benchmarks.md). A
-marginalisation can leave a calibration chain's variable in the tree with no factor; the ordered pass gives
+on the keys the leaving ones touched), but keeps the elimination in time order, so that the newest keyframe
+is at the root (its marginal is a root marginal, as in unbounded iSAM2) and the oldest keys are leaves, as
+marginalisation needs:
+- An update re-eliminates the cliques of its marked keys (new factors, relinearised variables) up to the
+  root. Each update orders the keys of the window's ``RECENT_STAMPS`` newest timestamps by time (a group per
+  timestamp), which covers what an update re-eliminates when nothing older is relinearised (4 timestamps on
+  comma2k19 and KITTI: the new keyframe, its predecessor's clique, the path to the root). The tree stays in
+  time order, and no whole-window pass is needed.
+- A key re-eliminated out of that order (a relinearised older key, an iSAM2 batch step, or more re-eliminated
+  variables than the ordered ones) may leave the keys after it out of time order: the oldest such timestamp
+  (``t_dirty``) bounds what may have moved. A leaving key at or after it triggers an *ordered pass*: the whole
+  window re-eliminated with a constrained ordering by time (each key in the group of its timestamp's rank,
+  every key affected, so the ranks are a valid constraint). On comma2k19 that is 2-3 in a minute, after the
+  start's batch steps, against one every lag (5 s) when only the new keys were constrained.
+A marginalisation can leave a calibration chain's variable in the tree with no factor; the ordered pass gives
 it a vacuous prior so that it can be re-eliminated. It offers the subset of GTSAM's smoother interface that
 :class:`GraphSmoother` uses.
 """
@@ -26,6 +32,11 @@ it a vacuous prior so that it can be re-eliminated. It offers the subset of GTSA
 from __future__ import annotations
 
 import gtsam
+
+# the newest timestamps whose keys every plain update eliminates in time order (module docstring): more than
+# the 4 that an update re-eliminates on comma2k19 and KITTI (the new keyframe, its predecessor's clique and the
+# path to the root)
+RECENT_STAMPS = 6
 
 
 class OrderedFixedLag:
@@ -35,6 +46,7 @@ class OrderedFixedLag:
         self.lag_s = float(lag_s)
         self.isam = gtsam.ISAM2(params)
         self.stamps: dict[int, float] = {}  # every key in the window -> its timestamp (insertion order = time)
+        self._by_stamp: dict[float, list[int]] = {}  # the same, by timestamp
         # the oldest timestamp of a key re-eliminated out of time order since the last ordered pass (keys older
         # than it are still where the ordered pass put them: leaves once every older key has left)
         self.t_dirty = float("inf")
@@ -47,6 +59,12 @@ class OrderedFixedLag:
                stamps: gtsam.FixedLagSmootherKeyTimestampMap | dict) -> None:
         new = dict(stamps.items()) if not isinstance(stamps, dict) else stamps
         self.stamps.update(new)
+        by = self._by_stamp
+        for k, t in new.items():
+            if t not in by and by and t < next(reversed(by)):  # (an older timestamp: kept in time order)
+                by[t] = []
+                self._by_stamp = by = dict(sorted(by.items()))
+            by.setdefault(t, []).append(k)
         now = max(self.stamps.values(), default=float("-inf"))
         cut = now - self.lag_s
         leaving = [k for k, t in self.stamps.items() if t < cut]
@@ -65,11 +83,15 @@ class OrderedFixedLag:
             self.t_dirty = float("inf")
             self.ordered_passes += 1
         else:
-            res = self.isam.update(factors, values)
-            if res.getBatchReorderTriggered():
+            groups, ordered = self._recent_groups(factors, values)
+            res = self.isam.update(factors, values, [], groups) if groups is not None else self.isam.update(factors, values)
+            if res.getBatchReorderTriggered() or (groups is not None and res.getVariablesReeliminated() > len(ordered)):
+                # (a batch, or keys older than the ordered ones re-eliminated too: in no known order)
                 self.t_dirty = float("-inf")
             else:
                 for k in list(res.getMarkedKeys()) + list(res.getObservedKeys()):
+                    if k in ordered:
+                        continue  # (re-eliminated in time order)
                     t = self.stamps.get(k)
                     if t is None:  # (a key the window does not hold: be safe)
                         self.t_dirty = float("-inf")
@@ -81,11 +103,33 @@ class OrderedFixedLag:
             keys = gtsam.KeyList()
             for k in leaving:
                 keys.push_back(k)
-                del self.stamps[k]
+                t = self.stamps.pop(k)
+                same = self._by_stamp[t]
+                same.remove(k)
+                if not same:
+                    del self._by_stamp[t]
             try:
                 self.isam.marginalizeLeaves(keys)
             except (ValueError, IndexError) as exc:  # (not expected: the smoother re-anchors on a RuntimeError)
                 raise RuntimeError(f"fixed-lag marginalisation failed: {exc}") from None
+
+    def _recent_groups(self, factors: gtsam.NonlinearFactorGraph,
+                       values: gtsam.Values) -> tuple[gtsam.KeyGroupMap | None, frozenset]:
+        """A plain update's ordering constraint: the keys of the window's ``RECENT_STAMPS`` newest timestamps,
+        each in the group of its timestamp's rank among them (1 = the oldest), every other key in group 0
+        (first), and the keys so ordered. None (GTSAM's default: the new factors' keys last) when the update
+        involves too few variables for that many groups (CCOLAMD takes a group number only below the number of
+        variables it orders)."""
+        by = self._by_stamp
+        recent = list(by)[-RECENT_STAMPS:]  # (insertion order is time order: checked in update)
+        if len(recent) >= max(values.size(), factors.keys().size()):  # (a lower bound of the variables ordered)
+            return None, frozenset()
+        groups, ordered = gtsam.KeyGroupMap(), []
+        for rank, t in enumerate(recent, 1):
+            for k in by[t]:
+                groups.insert2(k, rank)
+            ordered += by[t]
+        return groups, frozenset(ordered)
 
     def _with_orphans_held(self, factors: gtsam.NonlinearFactorGraph, new: dict) -> gtsam.NonlinearFactorGraph:
         """``factors`` plus a vacuous prior (1e6 sigma) on each window variable no factor involves any more (a
