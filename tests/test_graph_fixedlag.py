@@ -178,3 +178,25 @@ def test_fixed_lag_smoothed_estimates_are_the_full_back_substitution():
         a, b = out[1.0][key], out[1e-9][key]
         assert len(a.t) == len(b.t) > 500
         assert np.abs(a.p_ned - b.p_ned).max() <= 1e-9, key
+
+
+def test_work_ahead_leaves_every_output_as_it_is():
+    """A fixed-lag session asked to work ahead after every record (what the service does between frames)
+    gives the same estimates, covariances included, bit for bit; each smoothed covariance was taken ahead."""
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 30.0}), 4)
+    recs = list(dataset_records(ds))
+    cfg = Config()
+    runs, took = [], 0
+    for ahead in (False, True):
+        s = open_session("fixed-lag", cfg, ds, datum=dataset_datum(ds, cfg))
+        ests = []
+        for r in recs:
+            ests += s.push(r)
+            if ahead:
+                took += s.work_ahead()
+        runs.append([(e.t, str(e.kind), e.doc_state.tobytes(), None if e.doc_cov is None else e.doc_cov.tobytes())
+                      for e in ests])
+    assert runs[0] == runs[1]
+    smoothed_cov = sum(1 for e in runs[0] if e[1] != "filtered" and e[3] is not None)
+    assert smoothed_cov >= 10
+    assert took == smoothed_cov  # (pushed a record at a time, every one was taken ahead, and used)

@@ -163,6 +163,16 @@ class _State:
                         out.append({"type": "health", "seq": seq, **health_msg(e.health)})
         return {"messages": out, "failed": self.failed}
 
+    def work_ahead(self) -> bool:
+        """The session's work ahead (:meth:`SessionBase.work_ahead`), between commands: an exception here is
+        dropped, since the same work is done again in the next push, which reports it."""
+        if self.failed:
+            return False
+        try:
+            return self.session.work_ahead()
+        except Exception:  # noqa: BLE001
+            return False
+
     def push_wire(self, bodies: list[bytes]) -> dict:
         """:meth:`push` of frames given as their log entries' msgpack payloads (``{k: f, seq, r}``, what the
         server wrote to the log), its messages as the server sends them: each msgpack-encoded here (the
@@ -257,8 +267,14 @@ def serve(conn) -> None:
     except OSError:
         pass
     states: dict[str, _State] = {}
+    ahead: dict[str, None] = {}  # sessions that pushed since their last work_ahead, oldest first
     conn.send(("ok", None))
     while True:
+        while ahead and not conn.poll(0):  # (nothing waits: the next pushes' work, session by session)
+            first = next(iter(ahead))
+            del ahead[first]
+            if first in states:
+                states[first].work_ahead()
         try:
             sid, cmd, args = conn.recv()
         except (EOFError, OSError):
@@ -280,8 +296,10 @@ def serve(conn) -> None:
                     raise KeyError(f"session {sid} is not in this estimator process")
                 if cmd == "push_wire":
                     val = state.push_wire(args)
+                    ahead[sid] = None
                 elif cmd == "push":
                     val = state.push(args)
+                    ahead[sid] = None
                 elif cmd == "reset":
                     state.segment += 1
                     state.new_session(args)

@@ -210,8 +210,10 @@ class GraphSmoother:
         self.new_values = gtsam.Values()
         self.new_stamps: dict[int, float] = {}
         # fixed-lag: the window's full back-substitution after the last update (the estimates of its newest
-        # keyframe, and of the keyframes the next update marginalises; dropped when the Bayes tree changes)
+        # keyframe, and of the keyframes the next update marginalises), and (key, joint covariance) of one of
+        # those, taken by work_ahead; both from the Bayes tree as it stands (dropped when it changes)
         self._best: gtsam.Values | None = None
+        self._ahead_cov: tuple[int, tuple | None] | None = None
 
     def _start(self, init: InitialState, bias: gtsam.imuBias.ConstantBias | None = None,
                cov_pose: np.ndarray | None = None, cov_vel: np.ndarray | None = None,
@@ -275,7 +277,7 @@ class GraphSmoother:
                 stamps.insert((key, t))
             if self.new_stamps:
                 self._record_leaving(max(self.new_stamps.values()) - self.gc.lag_s)
-            self._best = None  # (taken from the Bayes tree this update changes)
+            self._best = self._ahead_cov = None  # (taken from the Bayes tree this update changes)
             self.solver.update(self.new_factors, self.new_values, stamps)
             self._best = self._best_estimate()
         else:
@@ -309,7 +311,10 @@ class GraphSmoother:
         if self.gc.smoothed_covariance and self.mode == "fixed-lag" \
                 and self.kf_t[k] - self._cov_t >= self.gc.fixed_lag_covariance_interval_s:  # (online: none)
             try:
-                e.cov_pose, e.cov_vel, e.cov_pose_vel = self._joint_covariance(k)
+                ahead = self._ahead_cov  # (taken ahead from this same Bayes tree, the same numbers: work_ahead)
+                cov = ahead[1] if ahead is not None and ahead[0] == k and ahead[1] is not None \
+                    else self._joint_covariance(k)
+                e.cov_pose, e.cov_vel, e.cov_pose_vel = cov
                 self._cov_t = self.kf_t[k]
             except (RuntimeError, IndexError):  # a near-singular marginal: the estimate without one
                 pass
@@ -320,6 +325,31 @@ class GraphSmoother:
         ``graph.wildfire_threshold``)."""
         isam = self.solver if isinstance(self.solver, gtsam.ISAM2) else self.solver.getISAM2()
         return isam.calculateBestEstimate()
+
+    def work_ahead(self) -> bool:
+        """Fixed-lag: the smoothed covariance that the next update will give a keyframe it marginalises, taken
+        now from the Bayes tree that update starts from (the one it would be taken from then; kept while no
+        update comes in between), so that a caller with nothing to do meanwhile takes it off the next update's
+        path. Only when the next keyframe surely puts that keyframe out of the window: the next keyframe comes
+        after the newest IMU sample (``t_last``), so a keyframe older than that minus the lag leaves at its
+        update. The outputs are the same with or without this call. True when a covariance was taken."""
+        if not (self.gc.smoothed_covariance and self.mode == "fixed-lag") or self._best is None \
+                or self._ahead_cov is not None:
+            return False
+        keys = self._kf_keys
+        for i in range(self._leave_i, len(keys)):
+            k = keys[i]
+            if k in self.left_window:
+                continue
+            if self.kf_t[k] >= self.t_last - self.gc.lag_s:
+                return False  # (it stays in the window at the next update, and every later one too)
+            if self.kf_t[k] - self._cov_t >= self.gc.fixed_lag_covariance_interval_s:
+                try:
+                    self._ahead_cov = (k, self._joint_covariance(k))
+                except (RuntimeError, IndexError):  # (taken again when it leaves, and refused there as well)
+                    self._ahead_cov = (k, None)
+                return self._ahead_cov[1] is not None
+        return False
 
     def _leave(self, k: int, e: "Estimate") -> None:
         """Keyframe k's final estimate: it left the window (fixed-lag) or the solver (a re-anchor); from a

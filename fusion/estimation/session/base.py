@@ -141,6 +141,11 @@ class SessionBase:
     def health(self) -> Health:
         return self._health
 
+    def work_ahead(self) -> bool:
+        """Work the next :meth:`push` would do, done now by a caller that has nothing else to do (a live
+        service between frames). The outputs are the same with or without it; True when it did some."""
+        return False
+
     def start_at(self, init: InitialState) -> list[Estimate]:
         """Start from a given state (the service's ``set_pose``) instead of initialising from the data.
         Only before the start: a running session is reset by opening a new one."""

@@ -59,6 +59,11 @@ class GraphSession(SessionBase):
         self.smoother = GraphSmoother(self.models, self.cfg, init, "isam2" if self.mode == "batch" else self.mode,
                                       self._on_keyframe, keep_graph=self.mode == "batch")
 
+    def work_ahead(self) -> bool:
+        """Fixed-lag: the smoothed covariance of the keyframe the next update marginalises
+        (:meth:`GraphSmoother.work_ahead`)."""
+        return self.init is not None and not self.stopped and self.smoother.work_ahead()
+
     def _innovation(self, item: GnssReady):
         """The fix's east/north innovation against the newest filtered estimate predicted to the fix with its
         velocity, with that estimate's (doc) covariance, velocity covariance and the interval; ``None`` without
