@@ -1859,11 +1859,14 @@ st = _State("fixed-lag", cfg_json, su, 10.0)
 msgs = []
 pace = float(os.environ.get("WORKER_PACE_S", "0"))  # a sleep after each frame (0.1: as a live session's frames)
 walls = []  # each push's wall time [ms]
+ahead = hasattr(st, "work_ahead")  # (as the service's estimator process between frames; a tree before it: none)
 c0 = time.process_time()
 for fr in packed:
     w0 = time.perf_counter()
     msgs.extend(st.push([fr])["messages"])
     walls.append((time.perf_counter() - w0) * 1e3)
+    if ahead:
+        st.work_ahead()
     if pace:
         time.sleep(pace)
 cpu = time.process_time() - c0
@@ -1910,7 +1913,7 @@ def _worker_cpu_runs(dataset: Path, seconds: str, wheel: str, runs: int, variant
 
 @case
 def serve_worker_cpu() -> None:
-    """The estimator process of a fixed-lag service session in-process (its push path, comma2k19): CPU per second of data, today's tree against BENCH_WORKER_BEFORE side by side (and with BENCH_WORKER_OVERLAY, a session config overlay)."""
+    """The estimator process of a fixed-lag service session in-process (its push path, comma2k19, work_ahead between frames as the service does): CPU per second of data and the costliest pushes, today's tree against BENCH_WORKER_BEFORE side by side (and with BENCH_WORKER_OVERLAY, a session config overlay)."""
     import statistics
 
     src = _shared() / "comma2k19_example1"
@@ -1953,6 +1956,11 @@ def serve_worker_cpu() -> None:
                           f"{', '.join(sorted(set(r['hash'] for r in rs)))} (filtered only "
                           f"{', '.join(sorted(set(r['filtered_hash'] for r in rs)))}), "
                           f"{rs[0]['smoothed_with_cov']} smoothed with a covariance", flush=True)
+                    # the j-th costliest push of a run, the median over the runs (a run's own outliers are the machine's)
+                    cost = [statistics.median(r["costliest"][j][0] for r in rs) for j in range(8)]
+                    print(f"  {'':15s} {label:11s}  push median {statistics.median(r['push_ms_median'] for r in rs):.2f} "
+                          f"ms; the 8 costliest (each the median of the runs') {', '.join(f'{w:.1f}' for w in cost)} ms",
+                          flush=True)
 
 
 @case
