@@ -16,14 +16,14 @@ marginalisation needs:
 - An update re-eliminates the cliques of its marked keys (new factors, relinearised variables) up to the
   root. Each update orders the keys of the window's ``RECENT_STAMPS`` newest timestamps by time (a group per
   timestamp), which covers what an update re-eliminates when nothing older is relinearised (4 timestamps on
-  comma2k19 and KITTI: the new keyframe, its predecessor's clique, the path to the root). The tree stays in
-  time order, and no whole-window pass is needed.
+  comma2k19: the new keyframe, its predecessor's clique, the path to the root). The tree stays in time order,
+  and no whole-window pass is needed.
 - A key re-eliminated out of that order (a relinearised older key, an iSAM2 batch step, or more re-eliminated
   variables than the ordered ones) may leave the keys after it out of time order: the oldest such timestamp
   (``t_dirty``) bounds what may have moved. A leaving key at or after it triggers an *ordered pass*: the whole
   window re-eliminated with a constrained ordering by time (each key in the group of its timestamp's rank,
-  every key affected, so the ranks are a valid constraint). On comma2k19 that is 2-3 in a minute, after the
-  start's batch steps, against one every lag (5 s) when only the new keys were constrained.
+  every key affected, so the ranks are a valid constraint). On comma2k19 that is 4 in a minute (the start's
+  batch steps, one relinearisation), against 13 (one every lag, 5 s) when only the new keys were ordered.
 A marginalisation can leave a calibration chain's variable in the tree with no factor; the ordered pass gives
 it a vacuous prior so that it can be re-eliminated. It offers the subset of GTSAM's smoother interface that
 :class:`GraphSmoother` uses.
@@ -34,8 +34,8 @@ from __future__ import annotations
 import gtsam
 
 # the newest timestamps whose keys every plain update eliminates in time order (module docstring): more than
-# the 4 that an update re-eliminates on comma2k19 and KITTI (the new keyframe, its predecessor's clique and the
-# path to the root)
+# the 4 that an update re-eliminates on comma2k19 (the new keyframe, its predecessor's clique and the path to
+# the root)
 RECENT_STAMPS = 6
 
 

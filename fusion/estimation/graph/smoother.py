@@ -290,8 +290,8 @@ class GraphSmoother:
         """Fixed-lag: keep the smoothed estimate of each keyframe about to be marginalised (older than the
         window), as it stands with all the data up to now, and (``graph.smoothed_covariance``) its marginal
         covariance, which is gone once it has left. The estimate is the window's full back-substitution
-        (``calculateBestEstimate``): iSAM2's own stops where the change is below ``graph.wildfire_threshold``,
-        and the oldest keyframe, the farthest from the Bayes tree's root, is the one it leaves the most behind."""
+        (:meth:`_best_estimate`): where iSAM2's own stops, the oldest keyframe, the farthest from the Bayes
+        tree's root, is the one it leaves the most behind."""
         keys = self._kf_keys  # kf_est's keys in insertion order: keyframe order, so their times increase
         best = None
         while self._leave_i < len(keys):
