@@ -18,8 +18,12 @@ from fusion.estimation.session import open_session
 from fusion.core.metrics import evaluate
 
 
+def _with_graph(cfg: Config, **update) -> Config:
+    return cfg.model_copy(update={"graph": cfg.graph.model_copy(update=update)})
+
+
 def _solver(cfg: Config, name: str) -> Config:
-    return cfg.model_copy(update={"graph": cfg.graph.model_copy(update={"fixed_lag_solver": name})})
+    return _with_graph(cfg, fixed_lag_solver=name)
 
 
 def _ordered(cfg: Config) -> Config:
@@ -158,10 +162,6 @@ def _zeros_at(keys) -> gtsam.Values:
     for key in keys:
         v.insert(key, np.zeros(1))
     return v
-
-
-def _with_graph(cfg: Config, **update) -> Config:
-    return cfg.model_copy(update={"graph": cfg.graph.model_copy(update=update)})
 
 
 def test_fixed_lag_smoothed_estimates_are_the_full_back_substitution():

@@ -365,8 +365,12 @@ class GraphSmoother:
         if key == "X":
             return b.atPose3(X(k)) if b is not None else self.solver.calculateEstimatePose3(X(k))
         if key == "V":
-            return b.atVector(V(k)) if b is not None else self.solver.calculateEstimateVector(V(k))
+            return self._vector(V(k))
         return b.atConstantBias(B(k)) if b is not None else self.solver.calculateEstimateConstantBias(B(k))
+
+    def _vector(self, key: int) -> np.ndarray:
+        """The estimate of a vector variable (a velocity, a calibration chain's), as :meth:`_estimate`."""
+        return self._best.atVector(key) if self._best is not None else self.solver.calculateEstimateVector(key)
 
     def _update(self, k: int, t: float, wall_in: float) -> None:
         t0 = time.perf_counter()
@@ -375,8 +379,7 @@ class GraphSmoother:
             est = Estimate(t, k, self._estimate("X", k), np.asarray(self._estimate("V", k)), self._estimate("B", k))
             if not _finite(est):
                 raise RuntimeError("non-finite estimate")
-            chains = [(c, np.asarray(self._best.atVector(c.key(c.k)) if self._best is not None
-                                     else self.solver.calculateEstimateVector(c.key(c.k)), float))
+            chains = [(c, np.asarray(self._vector(c.key(c.k)), float))
                       for c in (self.scale, self.mount) if c.k is not None]
             for chain, v in chains:
                 if not chain.plausible(v):
