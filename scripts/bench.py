@@ -1860,13 +1860,14 @@ msgs = []
 pace = float(os.environ.get("WORKER_PACE_S", "0"))  # a sleep after each frame (0.1: as a live session's frames)
 walls = []  # each push's wall time [ms]
 ahead = hasattr(st, "work_ahead")  # (as the service's estimator process between frames; a tree before it: none)
+taken = 0  # smoothed covariances work_ahead took
 c0 = time.process_time()
 for fr in packed:
     w0 = time.perf_counter()
     msgs.extend(st.push([fr])["messages"])
     walls.append((time.perf_counter() - w0) * 1e3)
     if ahead:
-        st.work_ahead()
+        taken += st.work_ahead()
     if pace:
         time.sleep(pace)
 cpu = time.process_time() - c0
@@ -1876,7 +1877,10 @@ print(json.dumps({"cpu_s": cpu, "data_s": frames[-1][0] - frames[0][0], "records
                   "hash": hashlib.sha256(json.dumps(msgs, default=str).encode()).hexdigest()[:16],
                   "filtered_hash": hashlib.sha256(json.dumps([m for m in msgs if m["type"] == "filtered"],
                                                              default=str).encode()).hexdigest()[:16],
-                  "smoothed_with_cov": sum(m["type"] == "smoothed" and m["doc_cov"] is not None for m in msgs)}))
+                  "smoothed_with_cov": sum(m["type"] == "smoothed" and m["doc_cov"] is not None for m in msgs),
+                  "taken_ahead": taken,
+                  # the ordered fixed-lag solver's whole-window passes (docs/graph.md)
+                  "ordered_passes": getattr(st.session.smoother.solver, "ordered_passes", None)}))
 """
 
 
@@ -1955,7 +1959,8 @@ def serve_worker_cpu() -> None:
                           f"{min(per):.4f} median {statistics.median(per):.4f}; {rs[0]['messages']} messages, hash "
                           f"{', '.join(sorted(set(r['hash'] for r in rs)))} (filtered only "
                           f"{', '.join(sorted(set(r['filtered_hash'] for r in rs)))}), "
-                          f"{rs[0]['smoothed_with_cov']} smoothed with a covariance", flush=True)
+                          f"{rs[0]['smoothed_with_cov']} smoothed with a covariance ({rs[0].get('taken_ahead', 0)} taken "
+                          f"ahead), {rs[0].get('ordered_passes')} ordered passes", flush=True)
                     # the j-th costliest push of a run, the median over the runs (a run's own outliers are the machine's)
                     cost = [statistics.median(r["costliest"][j][0] for r in rs) for j in range(8)]
                     print(f"  {'':15s} {label:11s}  push median {statistics.median(r['push_ms_median'] for r in rs):.2f} "
