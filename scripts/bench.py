@@ -2129,7 +2129,8 @@ def fixed_lag_solver() -> None:
                                           str(out)], out, ROOT)
                 print(f"  fusion run {label:14s} {s_:8s}: CPU {cpu:6.1f} s for {t['data_s']:5.0f} s of data, update p50 "
                       f"{t['update_ms_p50']:6.2f} / p99 {t['update_ms_p99']:7.1f} ms, {t['keyframes']} keyframes, "
-                      f"{t['recoveries']} recoveries, ATE " + ", ".join(f"{k} {v:.4f}" for k, v in ate.items()), flush=True)
+                      f"{t['recoveries']} recoveries, {t.get('ordered_passes', '-')} ordered passes, ATE "
+                      + ", ".join(f"{k} {v:.4f}" for k, v in ate.items()), flush=True)
 
 
 @case

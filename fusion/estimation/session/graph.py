@@ -304,6 +304,8 @@ class GraphSession(SessionBase):
                   "update_ms_p50": float(np.percentile(upd, 50)) if len(upd) else math.nan,
                   "update_ms_p99": float(np.percentile(upd, 99)) if len(upd) else math.nan,
                   "late_measurements": sm.stats.late, "recoveries": len(sm.stats.recoveries)}
+        if hasattr(sm.solver, "ordered_passes"):  # (the ordered fixed-lag solver: its whole-window passes, since
+            timing["ordered_passes"] = sm.solver.ordered_passes  # the last re-anchor; docs/graph.md)
         lat = np.array([e.latency_s for e in self.filtered if np.isfinite(e.latency_s)]) * 1e3
         if len(lat):  # from the IMU sample that closed a keyframe to its estimate
             timing.update({"latency_ms_p50": float(np.percentile(lat, 50)),
