@@ -209,10 +209,11 @@ class GraphSmoother:
         self.new_factors = gtsam.NonlinearFactorGraph()
         self.new_values = gtsam.Values()
         self.new_stamps: dict[int, float] = {}
-        # fixed-lag: the window's full back-substitution after the last update (the estimates of its newest
-        # keyframe, and of the keyframes the next update marginalises), and (key, joint covariance) of one of
-        # those, taken by work_ahead; both from the Bayes tree as it stands (dropped when it changes)
+        # fixed-lag: the window's full back-substitution, taken once between two updates (:meth:`_best_estimate`),
+        # and (key, joint covariance) of a keyframe the next update marginalises, taken by work_ahead; both
+        # from the Bayes tree as it stands (dropped when it changes)
         self._best: gtsam.Values | None = None
+        self._solved = False  # an update has been made (fixed-lag: the window has a Bayes tree)
         self._ahead_cov: tuple[int, tuple | None] | None = None
 
     def _start(self, init: InitialState, bias: gtsam.imuBias.ConstantBias | None = None,
@@ -275,11 +276,13 @@ class GraphSmoother:
             stamps = gtsam.FixedLagSmootherKeyTimestampMap()
             for key, t in self.new_stamps.items():
                 stamps.insert((key, t))
+            if self._solved:
+                self._best_estimate()  # (before the update, whether or not a keyframe leaves: see there)
             if self.new_stamps:
                 self._record_leaving(max(self.new_stamps.values()) - self.gc.lag_s)
             self._best = self._ahead_cov = None  # (taken from the Bayes tree this update changes)
             self.solver.update(self.new_factors, self.new_values, stamps)
-            self._best = self._best_estimate()
+            self._solved = True
         else:
             self.solver.update(self.new_factors, self.new_values)
         self.new_factors = gtsam.NonlinearFactorGraph()
@@ -300,7 +303,7 @@ class GraphSmoother:
                 if self.kf_t[k] >= threshold:
                     break  # (this one and every later one stay in the window)
                 if best is None:
-                    best = self._best if self._best is not None else self._best_estimate()
+                    best = self._best_estimate()
                 self._leave(k, self._leaving_estimate(k, best))
             self._leave_i += 1
 
@@ -322,19 +325,35 @@ class GraphSmoother:
 
     def _best_estimate(self) -> gtsam.Values:
         """Every variable's estimate by a full back-substitution (iSAM2's own stops where the change is below
-        ``graph.wildfire_threshold``)."""
-        isam = self.solver if isinstance(self.solver, gtsam.ISAM2) else self.solver.getISAM2()
-        return isam.calculateBestEstimate()
+        ``graph.wildfire_threshold``), taken once per Bayes tree (fixed-lag: kept until the next update).
+
+        Fixed-lag takes it before every update (:meth:`_solve`), after the last one's filtered estimate is out
+        (or ahead, :meth:`work_ahead`): the keyframes that leave at the update need it, and it also makes
+        iSAM2's delta the full solution (GTSAM's ``calculateBestEstimate`` updates it), so that the update's
+        relinearisation starts from it and the outputs do not depend on the threshold. The filtered estimate
+        does not wait for it: the newest keyframe's variables are in the root clique, which iSAM2's own
+        back-substitution always solves (the same numbers, bit for bit: the service's messages on comma2k19
+        with and without wheel speed)."""
+        if self._best is None:
+            isam = self.solver if isinstance(self.solver, gtsam.ISAM2) else self.solver.getISAM2()
+            best = isam.calculateBestEstimate()
+            if self.mode not in ("fixed-lag", "online"):
+                return best
+            self._best = best
+        return self._best
 
     def work_ahead(self) -> bool:
-        """Fixed-lag: the smoothed covariance that the next update will give a keyframe it marginalises, taken
-        now from the Bayes tree that update starts from (the one it would be taken from then; kept while no
-        update comes in between), so that a caller with nothing to do meanwhile takes it off the next update's
-        path. Only when the next keyframe surely puts that keyframe out of the window: the next keyframe comes
-        after the newest IMU sample (``t_last``), so a keyframe older than that minus the lag leaves at its
-        update. The outputs are the same with or without this call. True when a covariance was taken."""
-        if not (self.gc.smoothed_covariance and self.mode == "fixed-lag") or self._best is None \
-                or self._ahead_cov is not None:
+        """Fixed-lag: what the next update needs, taken now from the Bayes tree that update starts from (the one
+        it would be taken from then; kept while no update comes in between), so that a caller with nothing to
+        do meanwhile takes it off the next update's path: the full back-substitution (:meth:`_best_estimate`),
+        and the smoothed covariance of a keyframe the next update marginalises. The covariance only when the
+        next keyframe surely puts that keyframe out of the window: the next keyframe comes after the newest
+        IMU sample (``t_last``), so a keyframe older than that minus the lag leaves at its update. The outputs
+        are the same with or without this call. True when a covariance was taken."""
+        if self.mode not in ("fixed-lag", "online") or not self._solved:
+            return False
+        self._best_estimate()  # (the next update takes it first in any case)
+        if not (self.gc.smoothed_covariance and self.mode == "fixed-lag") or self._ahead_cov is not None:
             return False
         keys = self._kf_keys
         for i in range(self._leave_i, len(keys)):
@@ -361,16 +380,12 @@ class GraphSmoother:
         self.left_window[k] = e
 
     def _estimate(self, key: str, k: int):
-        b = self._best  # (fixed-lag: the full back-substitution after the update)
+        """The solver's estimate of the newest keyframe's variables (see :meth:`_best_estimate`)."""
         if key == "X":
-            return b.atPose3(X(k)) if b is not None else self.solver.calculateEstimatePose3(X(k))
+            return self.solver.calculateEstimatePose3(X(k))
         if key == "V":
-            return self._vector(V(k))
-        return b.atConstantBias(B(k)) if b is not None else self.solver.calculateEstimateConstantBias(B(k))
-
-    def _vector(self, key: int) -> np.ndarray:
-        """The estimate of a vector variable (a velocity, a calibration chain's), as :meth:`_estimate`."""
-        return self._best.atVector(key) if self._best is not None else self.solver.calculateEstimateVector(key)
+            return self.solver.calculateEstimateVector(V(k))
+        return self.solver.calculateEstimateConstantBias(B(k))
 
     def _update(self, k: int, t: float, wall_in: float) -> None:
         t0 = time.perf_counter()
@@ -379,7 +394,7 @@ class GraphSmoother:
             est = Estimate(t, k, self._estimate("X", k), np.asarray(self._estimate("V", k)), self._estimate("B", k))
             if not _finite(est):
                 raise RuntimeError("non-finite estimate")
-            chains = [(c, np.asarray(self._vector(c.key(c.k)), float))
+            chains = [(c, np.asarray(self.solver.calculateEstimateVector(c.key(c.k)), float))
                       for c in (self.scale, self.mount) if c.k is not None]
             for chain, v in chains:
                 if not chain.plausible(v):
@@ -964,7 +979,7 @@ class GraphSmoother:
         solver cannot give it (a smoother stopped by repeated numerical failures), each keyframe's estimate as
         it was added, with a note."""
         try:
-            est = self._best if self._best is not None else self._best_estimate()
+            est = self._best_estimate()
         except RuntimeError as exc:  # gtsam: IndeterminantLinearSystemException and friends
             self.stats.notes.append("the final smoothing failed (" + _key_names(" ".join(str(exc).split())[:160])
                                     + "): the smoothed trajectory is each keyframe's filtered estimate")
