@@ -45,8 +45,8 @@ class GraphSession(SessionBase):
         self.keeps_before_start = mode in ("isam2", "batch") and cfg.graph.smooth_before_start
 
     def _begin(self, init: InitialState) -> None:
-        self._new: list[KeyframeEstimate] = []
         self.filtered: list[KeyframeEstimate] = []
+        self._emitted = 0  # filtered estimates already returned by push
         self._left_seen = 0
         self._logged = 0  # entries of the smoother's factor_log already in self.updates
         self._last_kf = None  # (t, p, v, R, doc covariance, velocity covariance) of the newest filtered estimate
@@ -56,8 +56,11 @@ class GraphSession(SessionBase):
         self.gnss_predictions: list[tuple[float, np.ndarray, np.ndarray]] = []
         self.reopen = GnssReopen.from_config(self.cfg.ekf, init.t)
         self._gate = chi2_gate(self.cfg.sensors.gnss.gate_probability, 2)
+        # (the smoother appends each filtered estimate to the list: a callback that holds no reference back to
+        # the session, so that a session let go is freed by reference counting, without a cyclic collection;
+        # the service's estimator processes rely on that, docs/service.md)
         self.smoother = GraphSmoother(self.models, self.cfg, init, "isam2" if self.mode == "batch" else self.mode,
-                                      self._on_keyframe, keep_graph=self.mode == "batch")
+                                      self.filtered.append, keep_graph=self.mode == "batch")
 
     def work_ahead(self) -> bool:
         """Fixed-lag: the smoothed covariance of the keyframe the next update marginalises
@@ -127,10 +130,6 @@ class GraphSession(SessionBase):
         v = np.asarray(self.filtered[-1].velocity)
         return float(math.hypot(v[0], v[1]))
 
-    def _on_keyframe(self, e: KeyframeEstimate) -> None:
-        self._new.append(e)
-        self.filtered.append(e)
-
     # ------------------------------------------------------------------------------------------- input
     def _apply(self, item: Ready) -> list[Estimate]:
         sm, t_init = self.smoother, self.init.t
@@ -197,11 +196,11 @@ class GraphSession(SessionBase):
     def _estimates(self) -> list[Estimate]:
         self._drain_factor_log()
         out: list[Estimate] = []
-        if self._new:
-            new, self._new = self._new, []
+        if len(self.filtered) > self._emitted:
+            new = self.filtered[self._emitted:]
+            self._emitted = len(self.filtered)
             for e in new:
-                est = self._public(e, EstimateKind.FILTERED)
-                out.append(est)
+                out.append(self._public(e, EstimateKind.FILTERED))
         order = self.smoother.left_order
         if self.mode in ("fixed-lag", "online") and len(order) > self._left_seen:
             for k in order[self._left_seen:]:
