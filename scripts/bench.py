@@ -1968,6 +1968,103 @@ def serve_worker_cpu() -> None:
                           flush=True)
 
 
+_WORKER_GC = r"""
+import gc, json, os, sys, time
+sys.path.insert(0, os.getcwd())
+sys.meta_path = [f for f in sys.meta_path if 'Redirecting' not in type(f).__name__]
+from dataclasses import replace
+from fusion.client import frames_of, setup_json
+from fusion.config import Config
+from fusion.service.log import pack_record
+from fusion.service.records import decode
+from fusion.service.worker import _Collector, _State
+from fusion.tools.dataset import read_dataset
+from fusion.tools.pipeline import Prepared, dataset_datum
+
+ds = read_dataset(sys.argv[1])
+n, policy = int(sys.argv[2]), sys.argv[3]
+p = Prepared(Config(), ds, (), None, datum=dataset_datum(ds, Config()))
+setup = replace(p.setup(), wheel_id=None, vo_position_id=None, camera_id=None)
+recs = [r for r in p.records() if type(r).__name__ in ("ImuSample", "GnssFix")]
+frames = frames_of(recs, 0.1)
+su = setup_json(setup)
+sensors = {"imu": su.get("imu_id") or "imu0", "gnss": su.get("gnss_id"), "wheel_speed": None, "vo_position": None,
+           "camera": None, "orientation": None, "body_velocity": None}
+packed = [(i + 1, [pack_record(decode(r, Config().validation, sensors)) for r in f[1]]) for i, f in enumerate(frames)]
+del recs, frames, p
+cfg_json = Config().model_dump_json()
+col = None
+if policy == "collector":  # as the service's estimator process: its imports frozen, full collections between frames
+    gc.collect()
+    gc.freeze()
+    col = _Collector()
+    col.install()
+pauses = {0: [], 1: [], 2: []}
+t0 = [0.0]
+def cb(phase, info):
+    if phase == "start":
+        t0[0] = time.perf_counter()
+    else:
+        pauses[info["generation"]].append((time.perf_counter() - t0[0]) * 1e3)
+sts = [_State("fixed-lag", cfg_json, su, 10.0) for _ in range(n)]
+off = [k * len(packed) // (4 * n) for k in range(n)]  # (each session a little further into the drive)
+for k, st in enumerate(sts):
+    for fr in packed[:off[k]]:
+        st.push([fr])
+gc.callbacks.append(cb)
+rounds = len(packed) - max(off)
+c0 = time.process_time()
+for j in range(rounds):  # a frame of each session in turn, as one estimator process gets them
+    for k, st in enumerate(sts):
+        st.push([packed[off[k] + j]])
+        st.work_ahead()
+    if col is not None and col.due(idle=True):
+        col.run()
+cpu = time.process_time() - c0
+gc.callbacks.remove(cb)
+print(json.dumps({"cpu_per_session_s": cpu / n / (rounds * 0.1), "rounds": rounds, "pauses": pauses,
+                  "tracked": len(gc.get_objects()), "frozen": gc.get_freeze_count()}))
+"""
+
+
+@case
+def worker_gc() -> None:
+    """Garbage collection in a shared estimator process: N fixed-lag sessions' frames in turn (comma2k19), CPython's automatic collections against the service's (worker._Collector: imports frozen, full collections between frames of what is not frozen yet), side by side: pauses by generation, CPU."""
+    import json
+    import statistics
+    import subprocess
+
+    src = _shared() / "comma2k19_example1"
+    if not src.exists():
+        print(f"  skipped: {src} not found")
+        return
+    n = int(_positive("worker_gc", "BENCH_GC_SESSIONS", os.environ.get("BENCH_GC_SESSIONS", "16"), int))
+    runs = int(_positive("worker_gc", "BENCH_GC_RUNS", os.environ.get("BENCH_GC_RUNS", "2"), int))
+    skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
+    env = os.environ | {"SKBUILD_EDITABLE_SKIP": os.pathsep.join(skip)}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        _convert_comma(src, tmp)
+        print(f"  comma2k19 Example_1 (60 s, IMU + GNSS), {n} fixed-lag sessions in one process, a frame of each in "
+              f"turn with work_ahead (back to back, no idle); {runs} runs per policy, alternating; pauses = the "
+              f"collector's callbacks, wall ms")
+        res: dict[str, list] = {"automatic": [], "collector": []}
+        for _ in range(runs):
+            for policy in res:
+                out = subprocess.run([sys.executable, "-c", _WORKER_GC, str(tmp / "comma"), str(n), policy],
+                                     capture_output=True, text=True, cwd=ROOT, env=env, check=True)
+                res[policy].append(json.loads(out.stdout.strip().splitlines()[-1]))
+        for policy, rs in res.items():
+            full = [x for r in rs for x in r["pauses"]["2"]]
+            young = [x for r in rs for g in ("0", "1") for x in r["pauses"][g]]
+            total = [sum(sum(v) for v in r["pauses"].values()) for r in rs]
+            print(f"  {policy:9s}: full collections {len(full) / runs:.0f} a run, pause median "
+                  f"{statistics.median(full) if full else float('nan'):.1f} max {max(full, default=float('nan')):.1f} ms; "
+                  f"young ones max {max(young, default=float('nan')):.1f} ms; all collections {statistics.median(total):.0f} ms "
+                  f"a run; CPU {statistics.median(r['cpu_per_session_s'] for r in rs):.4f} cpu-s per session-second; "
+                  f"objects tracked at the end {rs[-1]['tracked']} (frozen {rs[-1]['frozen']})", flush=True)
+
+
 @case
 def idle_penalty() -> None:
     """CPU of the same work after an idle gap (this machine runs it slower): a pure-Python unit, then the service estimator's push path paced as live (0.1 s a frame) against back to back."""

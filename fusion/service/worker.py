@@ -9,18 +9,33 @@ session alone fails.
 The parent sends ``(session, command, args)`` over a pipe and gets one reply per command, in order. Processes
 are forked from a forkserver that has already imported the estimators, so a new one starts in milliseconds
 and shares their code pages.
+
+**Garbage collection.** CPython's full collection walks every object the process tracks, and a live
+session's grow with its length (about ten for each estimate it keeps for its trajectory): after an hour,
+16 sessions' would take seconds to walk, and every session of the process would wait for it. So the
+automatic full collection is off in these processes (the young generations are still collected as
+usual), and :class:`_Collector` runs it between frames, about once a second, then freezes what survived
+(``gc.freeze``): each run walks only what was made since the last one (a few milliseconds for 16 sessions,
+however long they run: ``scripts/bench.py worker_gc``). What is frozen is never collected again, so it must not become cyclic
+garbage later: a session let go is freed by reference counting (the session cores hold no reference cycle;
+``tests/test_service_gc.py``), and when one is not, its release unfreezes and collects everything once.
+The forkserver freezes its imports (``fusion.service._frozen``, preloaded last), so that the processes
+forked from it share those pages instead of copying them on the first collection.
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import gc
 import math
 import multiprocessing as mp
 import os
 import pickle
 import struct
+import time
 import traceback
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +50,7 @@ def context():
         _CTX = mp.get_context("forkserver")
         _CTX.set_forkserver_preload(["fusion.service.worker", "fusion.estimation.session",
                                      "fusion.estimation.session.graph", "fusion.estimation.session.ekf",
-                                     "fusion.tools.pipeline", "gtsam"])
+                                     "fusion.tools.pipeline", "gtsam", "fusion.service._frozen"])
     return _CTX
 
 
@@ -256,6 +271,47 @@ def final_smoothing(folder: str, final: str, cfg_json: str) -> dict:
     return out
 
 
+class _Collector:
+    """The estimator process's full garbage collections, between frames (module docstring)."""
+
+    INTERVAL_S = 1.0  # between two runs while the process has time between frames
+    BUSY_S = 5.0  # and at most this long between two when it has none (what one run walks stays bounded)
+
+    def __init__(self) -> None:
+        self.last = time.monotonic()
+        self.full = 0  # the fallbacks: everything unfrozen and collected, for a session not freed at release
+        self.released: list[weakref.ref] = []
+
+    def install(self) -> None:
+        """Automatic full collections off; the young generations as CPython sets them."""
+        g0, g1, _ = gc.get_threshold()
+        gc.set_threshold(g0, g1, 2**31 - 1)  # (a full collection after 2^31 young ones: never)
+
+    def due(self, idle: bool) -> bool:
+        return time.monotonic() - self.last >= (self.INTERVAL_S if idle else self.BUSY_S)
+
+    def run(self) -> None:
+        """A full collection of what is not frozen, then its survivors frozen."""
+        gc.collect()
+        gc.freeze()
+        self.last = time.monotonic()
+
+    def release(self, obj) -> None:
+        """``obj`` (a session core) is let go by its owner now: checked at the next :meth:`check`."""
+        self.released.append(weakref.ref(obj))
+
+    def check(self) -> None:
+        """The sessions let go since the last check must be gone by reference counting. One that is not (a
+        reference cycle in it, possibly frozen: never collected) is collected with everything else: the
+        frozen objects unfrozen, a full collection, frozen again."""
+        alive = [w for w in self.released if w() is not None]
+        self.released = []
+        if alive:
+            gc.unfreeze()
+            self.run()
+            self.full += 1
+
+
 def serve(conn) -> None:
     """The host process's loop: ``(session, command, args)`` in, ``("ok", value)`` or ``("error", text)`` out.
     ``open`` makes a session's state, ``drop`` forgets it, ``final`` runs :func:`final_smoothing`; every other
@@ -268,6 +324,8 @@ def serve(conn) -> None:
         pass
     states: dict[str, _State] = {}
     ahead: dict[str, None] = {}  # sessions that pushed since their last work_ahead, oldest first
+    collector = _Collector()
+    collector.install()
     conn.send(("ok", None))
     while True:
         while ahead and not conn.poll(0):  # (nothing waits: the next pushes' work, session by session)
@@ -275,6 +333,10 @@ def serve(conn) -> None:
             del ahead[first]
             if first in states:
                 states[first].work_ahead()
+        if collector.released:
+            collector.check()
+        if collector.due(idle=not conn.poll(0)):
+            collector.run()
         try:
             sid, cmd, args = conn.recv()
         except (EOFError, OSError):
@@ -287,7 +349,11 @@ def serve(conn) -> None:
                 states[sid] = _State(*args)
                 val = None
             elif cmd == "drop":
-                val = states.pop(sid, None) is not None
+                gone = states.pop(sid, None)
+                val = gone is not None
+                if gone is not None and gone.session is not None:
+                    collector.release(gone.session)
+                del gone
             elif cmd == "final":
                 val = final_smoothing(*args)
             else:
@@ -302,6 +368,8 @@ def serve(conn) -> None:
                     ahead[sid] = None
                 elif cmd == "reset":
                     state.segment += 1
+                    if state.session is not None:
+                        collector.release(state.session)
                     state.new_session(args)
                     val = state.status()
                 elif cmd == "status":
