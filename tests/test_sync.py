@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from fusion.core.measurements import GnssStream, ImuStream, Recording
-from fusion.core.sync import SyncEventKind, estimate_clock_offset, merge, reorder
+from fusion.core.sync import ReorderBuffer, SyncEventKind, estimate_clock_offset, merge, reorder
 
 
 def _recording():
@@ -66,6 +66,25 @@ def test_reorder_buffer_releases_in_order_and_reports_late_and_duplicates():
     late = next(e for e in buf.events if e.kind == SyncEventKind.LATE)
     assert late.lateness_s == pytest.approx(0.8 - 0.5, abs=0.02)
     assert len(out) + len(buf.late) == len(records)  # nothing silently lost
+
+
+def test_reorder_buffer_remembers_about_a_minute_of_keys_for_duplicates():
+    """A live session runs for hours: the keys kept for duplicate detection are those of the last minute
+    before the release time (forgotten oldest first as the stream moves on), so the memory stays bounded;
+    a duplicate within that minute is still reported as one, an older one is late."""
+    from types import SimpleNamespace
+
+    def rec(t):
+        return SimpleNamespace(stamp_s=t, sensor_id="imu0")
+
+    buf = ReorderBuffer(window_s=0.0)
+    for i in range(60_000):  # 10 minutes at 100 Hz
+        assert buf.push(rec(i * 0.01)) != []
+    assert len(buf._seen) == len(buf._seen_fifo) <= 60.0 / 0.01 + 2
+    buf.push(rec(599.0))  # 1 s old: a duplicate
+    assert buf.events[-1].kind == SyncEventKind.DUPLICATE
+    buf.push(rec(500.0))  # 100 s old: forgotten, so late (and late anyway)
+    assert buf.events[-1].kind == SyncEventKind.LATE
 
 
 def test_clock_offset_estimate_recovers_known_offset():

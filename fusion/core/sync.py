@@ -13,6 +13,7 @@ them in time order; what arrives later than the window, and exact duplicates, ar
 
 from __future__ import annotations
 
+import collections
 import heapq
 import itertools
 from collections.abc import Iterable, Iterator
@@ -62,8 +63,10 @@ def _merge_streams(streams: list[Stream]) -> Iterator[Any]:
         yield next(gens[k])
 
 
-_SEEN_MAX = 200_000  # (sensor, stamp) keys remembered for duplicate detection before old ones are forgotten
-_SEEN_KEEP_S = 60.0  # ... keeping those of the last minute before the release time
+# (sensor, stamp) keys are remembered for duplicate detection while they are at most this much older than the
+# release time; an older record is late anyway, a duplicate or not. Forgotten as the stream moves on, oldest
+# arrival first (so the memory is about a minute of records, and no pass over all of them ever runs)
+_SEEN_KEEP_S = 60.0
 
 
 class SyncEventKind(StrEnum):
@@ -94,6 +97,7 @@ class ReorderBuffer:
     late: list[Any] = field(default_factory=list)
     _heap: list = field(default_factory=list)
     _seen: set = field(default_factory=set)
+    _seen_fifo: collections.deque = field(default_factory=collections.deque)  # the same keys, in arrival order
     _released_until: float = -np.inf
     _newest: float = -np.inf
     _seq: Iterator[int] = field(default_factory=itertools.count)
@@ -105,8 +109,11 @@ class ReorderBuffer:
             self.events.append(SyncEvent(SyncEventKind.DUPLICATE, key[0], t, 0.0, record))
             return []
         self._seen.add(key)
-        if len(self._seen) > _SEEN_MAX:
-            self._forget(self._released_until - _SEEN_KEEP_S)
+        fifo = self._seen_fifo
+        fifo.append(key)
+        lo = self._released_until - _SEEN_KEEP_S
+        while fifo and fifo[0][1] < lo:
+            self._seen.discard(fifo.popleft())
         if t < self._released_until:
             self.events.append(SyncEvent(SyncEventKind.LATE, key[0], t, self._released_until - t, record))
             self.late.append(record)
@@ -123,10 +130,6 @@ class ReorderBuffer:
         if heap[0][0] > until:
             return []  # (nothing to release: what _release finds, without the call)
         return self._release(until)
-
-    def _forget(self, before: float) -> None:
-        """Bound the duplicate memory: a record older than this is late anyway, duplicate or not."""
-        self._seen = {k for k in self._seen if k[1] >= before}
 
     def flush(self) -> list[Any]:
         """Release everything still held (end of stream)."""
