@@ -2013,6 +2013,9 @@ for k, st in enumerate(sts):
         st.push([fr])
 gc.callbacks.append(cb)
 rounds = len(packed) - max(off)
+def rss_mb():
+    return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+kept0, rss0 = sum(len(st.filtered) + len(st.smoothed) for st in sts), rss_mb()
 c0 = time.process_time()
 for j in range(rounds):  # a frame of each session in turn, as one estimator process gets them
     for k, st in enumerate(sts):
@@ -2022,7 +2025,10 @@ for j in range(rounds):  # a frame of each session in turn, as one estimator pro
         col.run()
 cpu = time.process_time() - c0
 gc.callbacks.remove(cb)
+gc.collect()
+kept = sum(len(st.filtered) + len(st.smoothed) for st in sts) - kept0
 print(json.dumps({"cpu_per_session_s": cpu / n / (rounds * 0.1), "rounds": rounds, "pauses": pauses,
+                  "kb_per_estimate": (rss_mb() - rss0) * 1024 / max(kept, 1),
                   "tracked": len(gc.get_objects()), "frozen": gc.get_freeze_count()}))
 """
 
@@ -2062,7 +2068,9 @@ def worker_gc() -> None:
                   f"{statistics.median(full) if full else float('nan'):.1f} max {max(full, default=float('nan')):.1f} ms; "
                   f"young ones max {max(young, default=float('nan')):.1f} ms; all collections {statistics.median(total):.0f} ms "
                   f"a run; CPU {statistics.median(r['cpu_per_session_s'] for r in rs):.4f} cpu-s per session-second; "
-                  f"objects tracked at the end {rs[-1]['tracked']} (frozen {rs[-1]['frozen']})", flush=True)
+                  f"objects tracked at the end {rs[-1]['tracked']} (frozen {rs[-1]['frozen']}); the process's "
+                  f"memory grew {statistics.median(r['kb_per_estimate'] for r in rs):.1f} KB for each estimate its "
+                  f"sessions keep (filtered and smoothed)", flush=True)
 
 
 @case
