@@ -76,6 +76,32 @@ def health_msg(h) -> dict:
             "since_gnss_s": _f(h.since_gnss_s), "sigma_h_m": _f(h.sigma_h_m)}
 
 
+class _Track:
+    """A session's trajectory as the service keeps it for ``GET .../trajectory``: rows of (t, position,
+    quaternion w x y z, velocity) in one growing array (88 bytes an estimate instead of the estimate object)."""
+
+    def __init__(self) -> None:
+        self.a = np.empty((256, 11))
+        self.n = 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def append(self, e) -> None:
+        if self.n == len(self.a):
+            self.a = np.concatenate([self.a, np.empty_like(self.a)])
+        row = self.a[self.n]
+        row[0] = e.t
+        row[1:4] = e.ned_p_body
+        row[4:8] = e.ned_q_body
+        row[8:11] = e.ned_v_body
+        self.n += 1
+
+    def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        v = self.a[: self.n]
+        return v[:, 0].copy(), v[:, 1:4].copy(), v[:, 4:8].copy(), v[:, 8:11].copy()
+
+
 class _State:
     def __init__(self, estimator: str, cfg_json: str, setup: dict, estimates_hz: float = 0.0) -> None:
         from fusion.config import Config
@@ -108,8 +134,8 @@ class _State:
         from fusion.estimation.session import open_session
 
         self.session = open_session(self.estimator, self.cfg, setup=self.setup(), datum=self._datum())
-        self.filtered: list = []
-        self.smoothed: list = []
+        self.filtered = _Track()
+        self.smoothed = _Track()
         self.failed = ""
         self.health = None
         self.records = 0
@@ -218,13 +244,9 @@ class _State:
         from fusion.tools.outputs import trajectory_table
         from fusion.tools.tum import format_tum
 
-        ests = self.filtered if kind == "filtered" else self.smoothed
-        t = np.array([e.t for e in ests])
-        p = np.array([e.ned_p_body for e in ests]).reshape(-1, 3)
-        q = np.array([e.ned_q_body for e in ests]).reshape(-1, 4)
+        t, p, q, v = (self.filtered if kind == "filtered" else self.smoothed).columns()
         if fmt == "tum":
             return format_tum(t, p, q)
-        v = np.array([e.ned_v_body for e in ests]).reshape(-1, 3)
         return trajectory_table(Trajectory(kind, t, p, q, v, None, kind == "filtered"))
 
     def status(self) -> dict:
