@@ -1576,8 +1576,7 @@ def _start_server(data_dir: Path, port: int, durability: str = "process", core: 
         cmd = ["taskset", "-c", str(core), *cmd]
     env = os.environ | {"FUSION_TOKENS": _SERVE_TOKEN}
     if root is not None:  # the editable install's import redirection off, in the estimator processes too
-        skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
-        env["SKBUILD_EDITABLE_SKIP"] = os.pathsep.join([env.get("SKBUILD_EDITABLE_SKIP", ""), *skip])
+        env = _unredirected_env() | {"FUSION_TOKENS": _SERVE_TOKEN}
     proc = subprocess.Popen(cmd, env=env, cwd=root or ROOT,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     t0 = time.perf_counter()
@@ -1896,6 +1895,13 @@ def _positive(case: str, name: str, text: str, kind: type = float) -> float:
     return v
 
 
+def _unredirected_env() -> dict:
+    """This environment with the editable install's import redirection off, for a child that imports the
+    tree it runs in (its cwd) instead of the installed one."""
+    skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
+    return os.environ | {"SKBUILD_EDITABLE_SKIP": os.pathsep.join([os.environ.get("SKBUILD_EDITABLE_SKIP", ""), *skip])}
+
+
 def _worker_cpu_runs(dataset: Path, seconds: str, wheel: str, runs: int, variants, env_of=None) -> dict[str, list]:
     """``_WORKER_CPU`` over ``dataset``, ``runs`` times for each variant ``(label, tree, overlay or None)``,
     the variants alternating (so the machine's load falls on each alike); each run's result by label.
@@ -1903,8 +1909,7 @@ def _worker_cpu_runs(dataset: Path, seconds: str, wheel: str, runs: int, variant
     import json
     import subprocess
 
-    skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
-    env = os.environ | {"SKBUILD_EDITABLE_SKIP": os.pathsep.join(skip)}
+    env = _unredirected_env()
     res: dict[str, list] = {label: [] for label, _, _ in variants}
     for _ in range(runs):
         for label, tree, overlay in variants:
@@ -2046,8 +2051,7 @@ def worker_gc() -> None:
         return
     n = int(_positive("worker_gc", "BENCH_GC_SESSIONS", os.environ.get("BENCH_GC_SESSIONS", "16"), int))
     runs = int(_positive("worker_gc", "BENCH_GC_RUNS", os.environ.get("BENCH_GC_RUNS", "2"), int))
-    skip = [f.path for f in sys.meta_path if type(f).__name__ == "ScikitBuildRedirectingFinder" and f.path]
-    env = os.environ | {"SKBUILD_EDITABLE_SKIP": os.pathsep.join(skip)}
+    env = _unredirected_env()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         _convert_comma(src, tmp)
