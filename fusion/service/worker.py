@@ -11,8 +11,8 @@ are forked from a forkserver that has already imported the estimators, so a new 
 and shares their code pages.
 
 **Garbage collection.** CPython's full collection walks every object the process tracks, and a live
-session's grow with its length (about ten for each estimate it keeps for its trajectory): after an hour,
-16 sessions' would take seconds to walk, and every session of the process would wait for it. So the
+session's grow with its length (the session core's state for each keyframe, kept for its result): after an
+hour, 16 sessions' would take seconds to walk, and every session of the process would wait for it. So the
 automatic full collection is off in these processes (the young generations are still collected as
 usual), and :class:`_Collector` runs it between frames, about once a second, then freezes what survived
 (``gc.freeze``): each run walks only what was made since the last one (a few milliseconds for 16 sessions,
@@ -367,44 +367,54 @@ def serve(conn) -> None:
             if cmd == "stop":
                 conn.send(("ok", None))
                 return
-            if cmd == "open":
-                states[sid] = _State(*args)
-                val = None
-            elif cmd == "drop":
-                gone = states.pop(sid, None)
-                val = gone is not None
-                if gone is not None and gone.session is not None:
-                    collector.release(gone.session)
-                del gone
-            elif cmd == "final":
-                val = final_smoothing(*args)
-            else:
-                state = states.get(sid)
-                if state is None:
-                    raise KeyError(f"session {sid} is not in this estimator process")
-                if cmd == "push_wire":
-                    val = state.push_wire(args)
-                    ahead[sid] = None
-                elif cmd == "push":
-                    val = state.push(args)
-                    ahead[sid] = None
-                elif cmd == "reset":
-                    state.segment += 1
-                    if state.session is not None:
-                        collector.release(state.session)
-                    state.new_session(args)
-                    val = state.status()
-                elif cmd == "status":
-                    val = state.status()
-                elif cmd == "trajectory":
-                    val = state.trajectory(*args)
-                elif cmd == "finish":
-                    val = state.finish(*args)
-                else:
-                    raise ValueError(f"unknown command {cmd}")
+            val = _command(states, ahead, collector, sid, cmd, args)
             conn.send(("ok", val))
         except Exception as exc:  # noqa: BLE001
             conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=3)}"))
+        val = None
+
+
+def _command(states: dict, ahead: dict, collector: _Collector, sid: str | None, cmd: str, args):
+    """One command of :func:`serve`, its reply's value. (A function of its own: its locals are gone when it
+    returns, so nothing of the loop's keeps a session that ``drop`` or ``reset`` let go, and the collector's
+    check finds it freed.)"""
+    if cmd == "open":
+        old = states.get(sid)
+        states[sid] = _State(*args)
+        if old is not None:
+            collector.release(old.session)
+        return None
+    if cmd == "drop":
+        gone = states.pop(sid, None)
+        if gone is not None:
+            collector.release(gone.session)
+        return gone is not None
+    if cmd == "final":
+        return final_smoothing(*args)
+    if cmd == "stats":  # (the process's own figures: how often a released session was not freed)
+        return {"gc_full": collector.full}
+    state = states.get(sid)
+    if state is None:
+        raise KeyError(f"session {sid} is not in this estimator process")
+    if cmd == "push_wire":
+        ahead[sid] = None
+        return state.push_wire(args)
+    if cmd == "push":
+        ahead[sid] = None
+        return state.push(args)
+    if cmd == "reset":
+        old = state.session
+        state.segment += 1
+        state.new_session(args)
+        collector.release(old)  # (only once the new one is up: on a failure the old one goes on)
+        return state.status()
+    if cmd == "status":
+        return state.status()
+    if cmd == "trajectory":
+        return state.trajectory(*args)
+    if cmd == "finish":
+        return state.finish(*args)
+    raise ValueError(f"unknown command {cmd}")
 
 
 class Host:
