@@ -420,7 +420,7 @@ class GraphConfig(_Model):
     relinearize_gyro_bias_radps: float = Field(0.01, gt=0, description="... a gyroscope bias [rad/s]")
     wildfire_threshold: float = Field(0.01, gt=0, description="iSAM2: back-substitution stops where the update is "
                                       "smaller than this (larger = faster, less exact; fixed-lag: no effect on its "
-                                      "outputs, which come from a full back-substitution before every update) [-]")
+                                      "outputs: a full back-substitution runs before every update) [-]")
     relinearize_skip: int = Field(10, ge=1, description="iSAM2: check relinearisation every N updates [count]")
     factorization: str = Field("CHOLESKY", pattern="^(CHOLESKY|QR)$", description="iSAM2 factorisation")
     integration_sigma: float = Field(1e-2, gt=0, description="preintegration integration noise (decorrelates position "

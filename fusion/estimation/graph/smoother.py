@@ -331,9 +331,10 @@ class GraphSmoother:
         (or ahead, :meth:`work_ahead`): the keyframes that leave at the update need it, and it also makes
         iSAM2's delta the full solution (GTSAM's ``calculateBestEstimate`` updates it), so that the update's
         relinearisation starts from it and the outputs do not depend on the threshold. The filtered estimate
-        does not wait for it: the newest keyframe's variables are in the root clique, which iSAM2's own
-        back-substitution always solves (the same numbers, bit for bit: the service's messages on comma2k19
-        with and without wheel speed)."""
+        does not wait for it: the newest keyframe's variables are new, so they are in the part of the Bayes
+        tree the update re-eliminated, which iSAM2's own back-substitution always solves (the same numbers,
+        bit for bit: the service's messages on comma2k19 with and without wheel speed, and the reference runs
+        of KITTI 00 and the simulator)."""
         if self._best is None:
             isam = self.solver if isinstance(self.solver, gtsam.ISAM2) else self.solver.getISAM2()
             best = isam.calculateBestEstimate()
@@ -379,6 +380,14 @@ class GraphSmoother:
             self.left_order.append(k)
         self.left_window[k] = e
 
+    def _chain_estimate(self, c: "_Chain", k: int) -> np.ndarray:
+        """The newest variable of chain c after the update of keyframe k: the solver's own when it is keyframe
+        k's (new, so solved exactly, as :meth:`_estimate`); fixed-lag, an older one (keyframe k had no factor of
+        the chain) from the full back-substitution, since the update need not have re-eliminated it."""
+        if c.k == k or self.mode not in ("fixed-lag", "online"):
+            return self.solver.calculateEstimateVector(c.key(c.k))
+        return self._best_estimate().atVector(c.key(c.k))
+
     def _estimate(self, key: str, k: int):
         """The solver's estimate of the newest keyframe's variables (see :meth:`_best_estimate`)."""
         if key == "X":
@@ -394,7 +403,7 @@ class GraphSmoother:
             est = Estimate(t, k, self._estimate("X", k), np.asarray(self._estimate("V", k)), self._estimate("B", k))
             if not _finite(est):
                 raise RuntimeError("non-finite estimate")
-            chains = [(c, np.asarray(self.solver.calculateEstimateVector(c.key(c.k)), float))
+            chains = [(c, np.asarray(self._chain_estimate(c, k), float))
                       for c in (self.scale, self.mount) if c.k is not None]
             for chain, v in chains:
                 if not chain.plausible(v):
