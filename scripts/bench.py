@@ -1999,11 +1999,13 @@ packed = [(i + 1, [pack_record(decode(r, Config().validation, sensors)) for r in
 del recs, frames, p
 cfg_json = Config().model_dump_json()
 col = None
-if policy == "collector":  # as the service's estimator process: its imports frozen, full collections between frames
+if policy != "automatic":  # the imports frozen, as the service's forkserver does
     gc.collect()
     gc.freeze()
+if policy.startswith("collector"):  # as the service's estimator process: full collections between frames
     col = _Collector()
     col.install()
+idle = policy == "collector"  # (collector-busy: the interval of a process that never waits for a frame)
 pauses = {0: [], 1: [], 2: []}
 t0 = [0.0]
 def cb(phase, info):
@@ -2026,7 +2028,7 @@ for j in range(rounds):  # a frame of each session in turn, as one estimator pro
     for k, st in enumerate(sts):
         st.push([packed[off[k] + j]])
         st.work_ahead()
-    if col is not None and col.due(idle=True):
+    if col is not None and col.due(idle=idle):
         col.run()
 cpu = time.process_time() - c0
 gc.callbacks.remove(cb)
@@ -2040,7 +2042,7 @@ print(json.dumps({"cpu_per_session_s": cpu / n / (rounds * 0.1), "rounds": round
 
 @case
 def worker_gc() -> None:
-    """Garbage collection in a shared estimator process: N fixed-lag sessions' frames in turn (comma2k19), CPython's automatic collections against the service's (worker._Collector: imports frozen, full collections between frames of what is not frozen yet), side by side: pauses by generation, CPU."""
+    """Garbage collection in a shared estimator process: N fixed-lag sessions' frames in turn (comma2k19), CPython's automatic collections (with and without the imports frozen) against the service's (worker._Collector: full collections between frames of what is not frozen yet, at its idle and its busy interval), side by side: pauses by generation, CPU, memory per estimate."""
     import json
     import statistics
     import subprocess
@@ -2058,7 +2060,9 @@ def worker_gc() -> None:
         print(f"  comma2k19 Example_1 (60 s, IMU + GNSS), {n} fixed-lag sessions in one process, a frame of each in "
               f"turn with work_ahead (back to back, no idle); {runs} runs per policy, alternating; pauses = the "
               f"collector's callbacks, wall ms")
-        res: dict[str, list] = {"automatic": [], "collector": []}
+        # automatic: CPython's; frozen: the same after a gc.freeze of the imports; collector: the service's,
+        # a run every second (a process that has time between frames); collector-busy: every 5 s (one that has none)
+        res: dict[str, list] = {"automatic": [], "frozen": [], "collector": [], "collector-busy": []}
         for _ in range(runs):
             for policy in res:
                 out = subprocess.run([sys.executable, "-c", _WORKER_GC, str(tmp / "comma"), str(n), policy],
@@ -2068,7 +2072,7 @@ def worker_gc() -> None:
             full = [x for r in rs for x in r["pauses"]["2"]]
             young = [x for r in rs for g in ("0", "1") for x in r["pauses"][g]]
             total = [sum(sum(v) for v in r["pauses"].values()) for r in rs]
-            print(f"  {policy:9s}: full collections {len(full) / runs:.0f} a run, pause median "
+            print(f"  {policy:14s}: full collections {len(full) / runs:.0f} a run, pause median "
                   f"{statistics.median(full) if full else float('nan'):.1f} max {max(full, default=float('nan')):.1f} ms; "
                   f"young ones max {max(young, default=float('nan')):.1f} ms; all collections {statistics.median(total):.0f} ms "
                   f"a run; CPU {statistics.median(r['cpu_per_session_s'] for r in rs):.4f} cpu-s per session-second; "

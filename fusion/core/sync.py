@@ -64,8 +64,10 @@ def _merge_streams(streams: list[Stream]) -> Iterator[Any]:
 
 
 # (sensor, stamp) keys are remembered for duplicate detection while they are at most this much older than the
-# release time; an older record is late anyway, a duplicate or not. Forgotten as the stream moves on, oldest
-# arrival first (so the memory is about a minute of records, and no pass over all of them ever runs)
+# release time. An older record is late anyway, a duplicate or not, and handed on as late (an estimator that
+# inserts late measurements, the factor graph, may then weigh a duplicate that old again; the service drops
+# resent frames by sequence number before this). Forgotten as the stream moves on, oldest arrival first (so
+# the memory is about a minute of records, and no pass over all of them ever runs)
 _SEEN_KEEP_S = 60.0
 
 

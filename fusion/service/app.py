@@ -839,9 +839,10 @@ def create_app(cfg: ServerConfig) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app):
-        # the objects of the imports and the start live as long as the server: out of the collector's reach,
+        # the objects of the imports and of the app live as long as the server: out of the collector's reach,
         # so that a full collection in the event loop (every session's acks wait for it) walks only what the
-        # sessions made (the app's 94,000 objects took 47 ms to walk on this project's machine)
+        # server makes from here on (the app's 94,000 objects took 47 ms to walk on this project's machine).
+        # Before the sessions are recovered: theirs are collected as usual once they close.
         gc.collect()
         gc.freeze()
         server = Server(cfg)

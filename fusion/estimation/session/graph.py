@@ -63,8 +63,8 @@ class GraphSession(SessionBase):
                                       self.filtered.append, keep_graph=self.mode == "batch")
 
     def work_ahead(self) -> bool:
-        """Fixed-lag: the smoothed covariance of the keyframe the next update marginalises
-        (:meth:`GraphSmoother.work_ahead`)."""
+        """Fixed-lag and online: the next update's full back-substitution and (fixed-lag) the smoothed
+        covariance of a keyframe it marginalises (:meth:`GraphSmoother.work_ahead`)."""
         return self.init is not None and not self.stopped and self.smoother.work_ahead()
 
     def _innovation(self, item: GnssReady):
