@@ -40,7 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
+from fusion.core.rows import GrowingRows
+
 _CTX = None
+_TRACK = (1, 3, 4, 3)  # a trajectory row: t, position, quaternion w x y z, velocity
 _NICE = 15  # the workers' niceness above the server's (weight 36 against 1024: the event loop wins)
 
 
@@ -76,32 +79,6 @@ def health_msg(h) -> dict:
             "since_gnss_s": _f(h.since_gnss_s), "sigma_h_m": _f(h.sigma_h_m)}
 
 
-class _Track:
-    """A session's trajectory as the service keeps it for ``GET .../trajectory``: rows of (t, position,
-    quaternion w x y z, velocity) in one growing array (88 bytes an estimate instead of the estimate object)."""
-
-    def __init__(self) -> None:
-        self.a = np.empty((256, 11))
-        self.n = 0
-
-    def __len__(self) -> int:
-        return self.n
-
-    def append(self, e) -> None:
-        if self.n == len(self.a):
-            self.a = np.concatenate([self.a, np.empty_like(self.a)])
-        row = self.a[self.n]
-        row[0] = e.t
-        row[1:4] = e.ned_p_body
-        row[4:8] = e.ned_q_body
-        row[8:11] = e.ned_v_body
-        self.n += 1
-
-    def columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        v = self.a[: self.n]
-        return v[:, 0].copy(), v[:, 1:4].copy(), v[:, 4:8].copy(), v[:, 8:11].copy()
-
-
 class _State:
     def __init__(self, estimator: str, cfg_json: str, setup: dict, estimates_hz: float = 0.0) -> None:
         from fusion.config import Config
@@ -134,8 +111,9 @@ class _State:
         from fusion.estimation.session import open_session
 
         self.session = open_session(self.estimator, self.cfg, setup=self.setup(), datum=self._datum())
-        self.filtered = _Track()
-        self.smoothed = _Track()
+        # the trajectories GET .../trajectory serves, as rows (88 bytes an estimate, not the estimate object)
+        self.filtered = GrowingRows(_TRACK)
+        self.smoothed = GrowingRows(_TRACK)
         self.failed = ""
         self.health = None
         self.records = 0
@@ -191,10 +169,10 @@ class _State:
                     break
                 for e in est:
                     if str(e.kind) != "filtered":
-                        self.smoothed.append(e)
+                        self.smoothed.append(e.t, e.ned_p_body, e.ned_q_body, e.ned_v_body)
                         out.append(estimate_msg(e, seq))
                         continue
-                    self.filtered.append(e)
+                    self.filtered.append(e.t, e.ned_p_body, e.ned_q_body, e.ned_v_body)
                     if e.t >= self.next_msg_t:  # at most estimates_hz messages per second of sensor time
                         out.append(estimate_msg(e, seq))
                         self.next_msg_t = e.t + self.period_s - 1e-6 if self.period_s else -math.inf

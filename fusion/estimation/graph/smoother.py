@@ -296,15 +296,12 @@ class GraphSmoother:
         (:meth:`_best_estimate`): where iSAM2's own stops, the oldest keyframe, the farthest from the Bayes
         tree's root, is the one it leaves the most behind."""
         keys = self._kf_keys  # kf_est's keys in insertion order: keyframe order, so their times increase
-        best = None
         while self._leave_i < len(keys):
             k = keys[self._leave_i]
             if k not in self.left_window:
                 if self.kf_t[k] >= threshold:
                     break  # (this one and every later one stay in the window)
-                if best is None:
-                    best = self._best_estimate()
-                self._leave(k, self._leaving_estimate(k, best))
+                self._leave(k, self._leaving_estimate(k, self._best_estimate()))  # (taken once: kept)
             self._leave_i += 1
 
     def _leaving_estimate(self, k: int, best: gtsam.Values) -> "Estimate":

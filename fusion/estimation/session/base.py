@@ -16,6 +16,7 @@ import numpy as np
 from fusion.config import Config
 from fusion.core.geodesy import Datum
 from fusion.core.measurements import ImuStream
+from fusion.core.rows import GrowingRows
 from fusion.core.sync import ReorderBuffer
 from fusion.errors import EstimatorError
 from fusion.estimation.init import InitialState, initial_state_from, standstill_gyro_bias
@@ -30,30 +31,14 @@ from fusion.estimation.session.setup import SensorSetup
 _KEEP_BEFORE_CANDIDATE_S = 10.0  # data kept before the newest untried fix while waiting to start [s]
 
 
-class _Growing:
-    """A growing (N, 7) IMU buffer (t, accel, gyro) with amortised appends, for the initialisation."""
+class _Growing(GrowingRows):
+    """A growing (N, 7) IMU buffer (t, accel, gyro), for the initialisation."""
 
     def __init__(self) -> None:
-        self.a = np.empty((1024, 7))
-        self.n = 0
-
-    def append(self, t: float, acc: np.ndarray, gyr: np.ndarray) -> None:
-        if self.n == len(self.a):
-            self.a = np.concatenate([self.a, np.empty_like(self.a)])
-        self.a[self.n, 0] = t
-        self.a[self.n, 1:4] = acc
-        self.a[self.n, 4:7] = gyr
-        self.n += 1
-
-    def drop_before(self, t: float) -> None:
-        k = int(np.searchsorted(self.a[: self.n, 0], t))
-        if k > 0:
-            self.a[: self.n - k] = self.a[k: self.n]
-            self.n -= k
+        super().__init__((1, 3, 3), capacity=1024)
 
     def stream(self) -> ImuStream:
-        v = self.a[: self.n]
-        return ImuStream(v[:, 0].copy(), v[:, 1:4].copy(), v[:, 4:7].copy())
+        return ImuStream(*self.columns())
 
 
 def estimate_of(t: float, kind: EstimateKind, ned_R_body: np.ndarray, ned_p: np.ndarray, ned_v: np.ndarray,
