@@ -114,7 +114,7 @@ class ReorderBuffer:
         fifo = self._seen_fifo
         fifo.append(key)
         lo = self._released_until - _SEEN_KEEP_S
-        while fifo and fifo[0][1] < lo:
+        while fifo and not fifo[0][1] >= lo:  # (a NaN stamp too: never kept)
             self._seen.discard(fifo.popleft())
         if t < self._released_until:
             self.events.append(SyncEvent(SyncEventKind.LATE, key[0], t, self._released_until - t, record))
