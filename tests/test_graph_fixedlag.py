@@ -200,3 +200,30 @@ def test_work_ahead_leaves_every_output_as_it_is():
     smoothed_cov = sum(1 for e in runs[0] if e[1] != "filtered" and e[3] is not None)
     assert smoothed_cov >= 10
     assert took == smoothed_cov  # (pushed a record at a time, every one was taken ahead, and used)
+
+
+@pytest.mark.parametrize("mode", ["fixed-lag", "online"])
+def test_a_fix_older_than_the_window_is_refused_not_a_failure(mode):
+    """A fix that arrives when its keyframe has left the window (10 s late with a 5 s lag, beyond the reorder
+    window): refused as ``late_beyond_window``, one at a keyframe's time and one between keyframes. It used to
+    put a factor on a marginalised variable, fail the update and re-anchor the smoother (QR from then on)."""
+    from dataclasses import replace
+
+    ds, _ = simulate(load_scenario("urban-loop", {"duration_s": 30.0}), 4)
+    recs = list(dataset_records(ds))
+    cfg = Config()
+    s = open_session(mode, cfg, ds, datum=dataset_datum(ds, cfg))
+    for r in recs:
+        s.push(r)
+    sm = s.smoother
+    t_end = recs[-1].stamp_s
+    k = max(j for j, t in enumerate(sm.kf_t) if t < t_end - 10.0 and j in sm.kf_est)
+    fixes = [r for r in recs if type(r).__name__ == "GnssFix"]
+    # (at a keyframe within its 1 ms match, not at its own fix's time: the reorder buffer drops a duplicate;
+    # each a fix of about that time, and two different ones: a repeated position is refused as frozen)
+    for t, near in ((sm.kf_t[k] + 5e-4, sm.kf_t[k]), (0.5 * (sm.kf_t[k] + sm.kf_t[k + 1]), sm.kf_t[k + 1])):
+        s.push(replace(min(fixes, key=lambda f: abs(f.stamp_s - near)), stamp_s=t))
+    res = s.finish()
+    assert res.timing["recoveries"] == 0, res.notes
+    late = [u for u in res.updates if u.reason == "late_beyond_window"]
+    assert len(late) == 2 and sm.stats.late == 2

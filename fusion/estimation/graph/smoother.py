@@ -702,7 +702,7 @@ class GraphSmoother:
             if d is None:  # the start of the chain: the keyframe only
                 return
             i = self._keyframe_at(d.t0, self.gc.keyframe_merge_s)  # (its start may have been merged, above)
-            if i is None or i < self.first_kf:
+            if i is None or i < self.first_kf or (i in self.kf_est and not self._held(i)):
                 self.stats.notes.append(f"t={d.t1:.2f}: VO displacement without a keyframe at its start in this "
                                         "solver, skipped")
                 self._log(p.t, "vo_position", False, "no_keyframe_at_start")
@@ -716,7 +716,8 @@ class GraphSmoother:
         elif p.kind == "vo":
             vo: BodyVo = p.data
             i = self._keyframe_at(vo.t0)
-            if i is None or i < self.first_kf:  # its start is not in this solver (before a re-anchor)
+            # its start is not in this solver (before a re-anchor, or out of the fixed-lag window)
+            if i is None or i < self.first_kf or (i in self.kf_est and not self._held(i)):
                 self._log(p.t, "vo", False, "no_keyframe_at_start")
                 return
             self._log(p.t, "vo", True)
@@ -727,6 +728,12 @@ class GraphSmoother:
             for f in vo_factors(X(i), X(k), vo, pose_i, pose_k, np.radians(c.sigma_rotation_deg),
                                 np.radians(c.sigma_direction_deg), use_dir, (c.robust, c.robust_k)):
                 self._add(f)
+
+    def _held(self, k: int) -> bool:
+        """Whether keyframe k's variables are in the solver: estimated, and not gone from it (out of the
+        fixed-lag window, or into an earlier solver at a re-anchor). A factor on a keyframe that is not would
+        fail the next update."""
+        return k in self.kf_est and k not in self.left_window
 
     def _keyframe_at(self, t: float, tol: float = 1e-6) -> int | None:
         """The keyframe nearest to ``t`` within ``tol``, or None."""
@@ -808,7 +815,7 @@ class GraphSmoother:
         # late: it belongs before the newest keyframe
         self.stats.late += 1
         k = self._keyframe_at(p.t, 1e-3)
-        if k is not None and k in self.kf_est:
+        if k is not None and self._held(k):
             if p.kind == "gnss":
                 z, sh, sv = p.data
                 self._gnss_factor(k, z, sh, sv, p.t)
@@ -822,6 +829,9 @@ class GraphSmoother:
                 self._log(p.t, _SENSOR[p.kind], False, "late")
             return  # late VO is dropped (the clone interval has passed)
         i = bisect_right(self.kf_t, p.t) - 1
+        if i >= 0 and i in self.kf_est and not self._held(i):
+            self._log(p.t, "gnss", False, "late_beyond_window")
+            return
         if i < 0 or i not in self.kf_est or p.t - self.kf_t[i] > self.gc.imu_history_s:
             self._log(p.t, "gnss", False, "late_beyond_imu_history")
             return
@@ -904,7 +914,7 @@ class GraphSmoother:
             while self.deferred and self.deferred[0].t <= t:
                 p = self.deferred.pop(0)
                 i = bisect_right(self.kf_t, p.t) - 1
-                if i >= 0 and i in self.kf_est:
+                if i >= 0 and self._held(i):
                     self._attach_preintegrated(i, p)
                 else:
                     self._log(p.t, "gnss", False, "no_keyframe_before")
