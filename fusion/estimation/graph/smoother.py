@@ -298,7 +298,7 @@ class GraphSmoother:
         keys = self._kf_keys  # kf_est's keys in insertion order: keyframe order, so their times increase
         while self._leave_i < len(keys):
             k = keys[self._leave_i]
-            if k not in self.left_window:
+            if k not in self.left_window and k in self.kf_est:  # (else: gone at a re-anchor, or forgotten)
                 if self.kf_t[k] >= threshold:
                     break  # (this one and every later one stay in the window)
                 self._leave(k, self._leaving_estimate(k, self._best_estimate()))  # (taken once: kept)
@@ -356,7 +356,7 @@ class GraphSmoother:
         keys = self._kf_keys
         for i in range(self._leave_i, len(keys)):
             k = keys[i]
-            if k in self.left_window:
+            if k in self.left_window or k not in self.kf_est:
                 continue
             if self.kf_t[k] >= self.t_last - self.gc.lag_s:
                 return False  # (it stays in the window at the next update, and every later one too)
@@ -367,6 +367,27 @@ class GraphSmoother:
                     self._ahead_cov = (k, None)
                 return self._ahead_cov[1] is not None
         return False
+
+    def forget_left(self) -> None:
+        """Forget every keyframe that has left the solver (its smoothed estimate handed on, :attr:`left_order`),
+        so that the smoother holds the window's keyframes only: what a live session keeps (its memory does not
+        grow with the drive). :meth:`smoothed` then gives the window's estimates alone; the outputs are the
+        same (a keyframe that has left is not used again, :meth:`_held`)."""
+        for k in self.left_order:
+            self.left_window.pop(k, None)
+            self.kf_est.pop(k, None)
+        self.left_order.clear()
+        del self._kf_keys[:self._leave_i]  # (each has left the window: forgotten above)
+        self._leave_i = 0
+
+    def forget_factor_log(self, read: int) -> int:
+        """Drop the first ``read`` entries of :attr:`factor_log` (a live session has read them) as far as they
+        are in the solver (a recovery rewrites the later ones); how many were dropped."""
+        n = min(read, self._solved_log)
+        if n > 0:
+            del self.factor_log[:n]
+            self._solved_log -= n
+        return max(n, 0)
 
     def _leave(self, k: int, e: "Estimate") -> None:
         """Keyframe k's final estimate: it left the window (fixed-lag) or the solver (a re-anchor); from a
@@ -702,7 +723,7 @@ class GraphSmoother:
             if d is None:  # the start of the chain: the keyframe only
                 return
             i = self._keyframe_at(d.t0, self.gc.keyframe_merge_s)  # (its start may have been merged, above)
-            if i is None or i < self.first_kf or (i in self.kf_est and not self._held(i)):
+            if i is None or i < self.first_kf or not (self._held(i) or self.new_values.exists(X(i))):
                 self.stats.notes.append(f"t={d.t1:.2f}: VO displacement without a keyframe at its start in this "
                                         "solver, skipped")
                 self._log(p.t, "vo_position", False, "no_keyframe_at_start")
@@ -717,7 +738,7 @@ class GraphSmoother:
             vo: BodyVo = p.data
             i = self._keyframe_at(vo.t0)
             # its start is not in this solver (before a re-anchor, or out of the fixed-lag window)
-            if i is None or i < self.first_kf or (i in self.kf_est and not self._held(i)):
+            if i is None or i < self.first_kf or not (self._held(i) or self.new_values.exists(X(i))):
                 self._log(p.t, "vo", False, "no_keyframe_at_start")
                 return
             self._log(p.t, "vo", True)
@@ -731,8 +752,8 @@ class GraphSmoother:
 
     def _held(self, k: int) -> bool:
         """Whether keyframe k's variables are in the solver: estimated, and not gone from it (out of the
-        fixed-lag window, or into an earlier solver at a re-anchor). A factor on a keyframe that is not would
-        fail the next update."""
+        fixed-lag window, or into an earlier solver at a re-anchor; a live session forgets those,
+        :meth:`forget_left`). A factor on a keyframe that is not would fail the next update."""
         return k in self.kf_est and k not in self.left_window
 
     def _keyframe_at(self, t: float, tol: float = 1e-6) -> int | None:
@@ -829,10 +850,10 @@ class GraphSmoother:
                 self._log(p.t, _SENSOR[p.kind], False, "late")
             return  # late VO is dropped (the clone interval has passed)
         i = bisect_right(self.kf_t, p.t) - 1
-        if i >= 0 and i in self.kf_est and not self._held(i):
+        if i >= 0 and not self._held(i):
             self._log(p.t, "gnss", False, "late_beyond_window")
             return
-        if i < 0 or i not in self.kf_est or p.t - self.kf_t[i] > self.gc.imu_history_s:
+        if i < 0 or p.t - self.kf_t[i] > self.gc.imu_history_s:
             self._log(p.t, "gnss", False, "late_beyond_imu_history")
             return
         self._attach_preintegrated(i, p)

@@ -45,10 +45,18 @@ class Session(Protocol):
 
 
 def open_session(estimator: Estimator | str, config: Config | None = None, dataset=None, *,
-                 setup: SensorSetup | None = None, datum: Datum | None = None, backend=None) -> Session:
+                 setup: SensorSetup | None = None, datum: Datum | None = None, backend=None,
+                 live: bool = False) -> Session:
     """A new session of ``estimator`` (``ekf``, ``isam2``, ``fixed-lag``, ``batch``; ``online`` is a
     fixed-lag session). The sensor metadata comes from ``setup``, else from ``dataset`` (lever arms,
-    extrinsics, the IMU noise it declares, its datum). ``backend``: the EKF class (default the numpy one)."""
+    extrinsics, the IMU noise it declares, its datum). ``backend``: the EKF class (default the numpy one).
+
+    ``live`` (the service's sessions): the session's memory does not hold the drive's estimator state. The
+    EKF, fixed-lag and online sessions then keep what their result needs as rows of numbers (the
+    trajectories, with the document covariance's diagonal and its east-north term: what the result's files
+    and the comparison use) and forget each keyframe once it has left the window; the estimates and the
+    written result are the same. (isam2 and batch hold the whole graph by design; ``graph.export_imu_rate``
+    needs every IMU sample: those keep everything.)"""
     from fusion.estimation.session.ekf import EkfSession
     from fusion.estimation.session.graph import GraphSession
 
@@ -57,8 +65,8 @@ def open_session(estimator: Estimator | str, config: Config | None = None, datas
     if setup is None:
         setup = SensorSetup.from_dataset(dataset) if dataset is not None else SensorSetup()
     if est == Estimator.EKF:
-        return EkfSession(cfg, setup, datum, backend)
-    return GraphSession(cfg, setup, est.value, datum)
+        return EkfSession(cfg, setup, datum, backend, live=live)
+    return GraphSession(cfg, setup, est.value, datum, live=live)
 
 
 __all__ = ["ImuNoiseMeta", "SensorSetup", "Session", "open_session"]

@@ -52,6 +52,28 @@ def estimate_of(t: float, kind: EstimateKind, ned_R_body: np.ndarray, ned_p: np.
     return Estimate(t, kind, np.asarray(ned_p, float), np.asarray(ned_v, float), doc, doc_cov, health, ned_R_body)
 
 
+COV_ROW = 9  # the width of cov_row
+
+
+def cov_row(doc_cov: np.ndarray | None) -> np.ndarray:
+    """What a live session keeps of a document-state covariance (7, 7): its diagonal and the two east-north
+    terms (what the result's files and the comparison read), NaN without one (:func:`covs_of_rows`)."""
+    if doc_cov is None:
+        return np.full(COV_ROW, np.nan)
+    return np.r_[np.diagonal(doc_cov), doc_cov[0, 1], doc_cov[1, 0]]
+
+
+def covs_of_rows(rows: np.ndarray) -> np.ndarray:
+    """(N, 7, 7) covariances from :func:`cov_row` rows (N, 9): the diagonal and the east-north terms, zero
+    elsewhere; all NaN for a row without one."""
+    out = np.zeros((len(rows), 7, 7))
+    i = np.arange(7)
+    out[:, i, i] = rows[:, :7]
+    out[:, 0, 1], out[:, 1, 0] = rows[:, 7], rows[:, 8]
+    out[np.isnan(rows[:, 0])] = np.nan
+    return out
+
+
 def doc_sigma_h(doc_cov: np.ndarray | None) -> float:
     """Horizontal 1-sigma (the larger of east and north) of a document-state covariance [m]."""
     if doc_cov is None:
@@ -65,8 +87,9 @@ class SessionBase:
     gyro_bias_prior = False  # the estimator takes a gyro bias prior from a standstill before the start
     keeps_before_start = False  # the IMU samples and fixes before the start are kept (the offline graph modes)
 
-    def __init__(self, cfg: Config, setup: SensorSetup, datum: Datum | None = None) -> None:
+    def __init__(self, cfg: Config, setup: SensorSetup, datum: Datum | None = None, live: bool = False) -> None:
         self.cfg, self.setup = cfg, setup
+        self.live = live  # keep rows of what the result needs, not the estimator's state (open_session)
         self.models = SensorModels.resolve(cfg.sensors, setup.imu_noise, setup.gnss_lever_arm_m)
         self.pre = Preprocessor(cfg, setup, self.models, datum)
         self.reorder = ReorderBuffer(cfg.sync.reorder_window_s)

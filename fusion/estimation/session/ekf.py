@@ -23,6 +23,7 @@ import numpy as np
 from fusion.config import Config
 from fusion.core.frames import wrap_angle
 from fusion.core.geodesy import Datum
+from fusion.core.rows import GrowingRows
 from fusion.estimation.ekf import N_STATE
 from fusion.estimation.ekf_learn import EkfLearning
 from fusion.estimation.init import InitialState
@@ -31,7 +32,7 @@ from fusion.estimation.models import (EKF_DOWN_NOTE, EKF_DOWN_NOTE_OFF, DownFilt
                                      odometry_pose_displacement)
 from fusion.estimation.reopen import GnssReopen, update_gnss
 from fusion.estimation.result import Estimate, RunResult, Trajectory, UpdateRecord
-from fusion.estimation.session.base import SessionBase, doc_sigma_h, euler_estimate
+from fusion.estimation.session.base import COV_ROW, SessionBase, cov_row, covs_of_rows, doc_sigma_h, euler_estimate
 from fusion.estimation.session.preprocess import (BodyVelReady, ChainStart, GnssReady, ImuReady, OrientationReady,
                                                   Ready, VoFixReady, WheelReady, ready_time)
 from fusion.estimation.session.setup import SensorSetup
@@ -54,8 +55,9 @@ def _rank(item) -> int:
 class EkfSession(SessionBase):
     estimator = "ekf"
 
-    def __init__(self, cfg: Config, setup: SensorSetup, datum: Datum | None = None, backend=None) -> None:
-        super().__init__(cfg, setup, datum)
+    def __init__(self, cfg: Config, setup: SensorSetup, datum: Datum | None = None, backend=None,
+                 live: bool = False) -> None:
+        super().__init__(cfg, setup, datum, live)
         self.ec = cfg.ekf
         if backend is None:  # ekf.backend: the C++ core when built (auto), else numpy
             from fusion.estimation.ekf_cpp import filter_class, resolve_backend
@@ -129,6 +131,8 @@ class EkfSession(SessionBase):
         self.rec_t: list[float] = []
         self.rec_x: list[np.ndarray] = []
         self.rec_P: list[np.ndarray] = []
+        # live (open_session): the outputs as rows (t, state, cov_row) instead: a tenth of the memory
+        self._rows = GrowingRows((1, N_STATE, COV_ROW)) if self.live else None
         self.clone_t: float | None = None
         self.reopen = GnssReopen.from_config(ec, init.t)
         self.learn = EkfLearning(ec, sc.wheel)
@@ -185,9 +189,12 @@ class EkfSession(SessionBase):
         if self.t_now - self.last_out < self.out_dt - 1e-9:
             return []
         x, P = self.ekf.state(), self.ekf.covariance()
-        self.rec_t.append(self.t_now)
-        self.rec_x.append(x)
-        self.rec_P.append(P)
+        if self._rows is not None:
+            self._rows.append(self.t_now, x, cov_row(P))
+        else:
+            self.rec_t.append(self.t_now)
+            self.rec_x.append(x)
+            self.rec_P.append(P)
         self.last_out = self.t_now
         if self.t_now - self._health_t >= _HEALTH_EVERY_S:
             self._health_t = self.t_now
@@ -285,9 +292,13 @@ class EkfSession(SessionBase):
 
     # ------------------------------------------------------------------------------------------ result
     def _result(self) -> RunResult:
-        t = np.asarray(self.rec_t)
-        X = np.asarray(self.rec_x).reshape(-1, N_STATE)
-        P = np.asarray(self.rec_P).reshape(-1, N_STATE, N_STATE)
+        if self._rows is not None:
+            t, X, c = self._rows.columns()
+            P = covs_of_rows(c)
+        else:
+            t = np.asarray(self.rec_t)
+            X = np.asarray(self.rec_x).reshape(-1, N_STATE)
+            P = np.asarray(self.rec_P).reshape(-1, N_STATE, N_STATE)
         down = ekf_down(t, np.asarray(self.fix_t), np.asarray(self.fix_down), self.down0)
         traj = Trajectory.from_doc_state("ekf", t, X, down, P, causal=True)
         note = EKF_DOWN_NOTE if self.models.cfg.gnss.use_altitude else EKF_DOWN_NOTE_OFF

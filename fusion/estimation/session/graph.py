@@ -18,6 +18,7 @@ from fusion.config import Config
 from fusion.core.frames import rot_to_euler_zyx
 from fusion.core.geodesy import Datum
 from fusion.core.measurements import ImuStream
+from fusion.core.rows import GrowingRows
 from fusion.estimation.graph.backfill import Before, smooth_before
 from fusion.estimation.graph.batch import optimize_batch
 from fusion.estimation.graph.export import at_imu_rate, doc_covariance, first_per_keyframe, trajectory_of
@@ -27,8 +28,9 @@ from fusion.estimation.init import InitialState
 from fusion.estimation.inputs import BodyVo, VoDisplacement
 from fusion.estimation.models import chi2_gate
 from fusion.estimation.reopen import GnssReopen
-from fusion.estimation.result import Estimate, EstimateKind, RunResult, UpdateRecord
-from fusion.estimation.session.base import SessionBase, _Growing, doc_sigma_h, estimate_of
+from fusion.estimation.result import Estimate, EstimateKind, RunResult, Trajectory, UpdateRecord
+from fusion.estimation.session.base import (COV_ROW, SessionBase, _Growing, cov_row, covs_of_rows, doc_sigma_h,
+                                             estimate_of)
 from fusion.estimation.session.preprocess import (BodyVelReady, ChainStart, GnssReady, ImuReady, OrientationReady, Ready,
                                                   VoFixReady, WheelReady)
 from fusion.estimation.session.setup import SensorSetup
@@ -36,8 +38,9 @@ from fusion.estimation.session.setup import SensorSetup
 
 class GraphSession(SessionBase):
     gyro_bias_prior = True
-    def __init__(self, cfg: Config, setup: SensorSetup, mode: str = "isam2", datum: Datum | None = None) -> None:
-        super().__init__(cfg, setup, datum)
+    def __init__(self, cfg: Config, setup: SensorSetup, mode: str = "isam2", datum: Datum | None = None,
+                 live: bool = False) -> None:
+        super().__init__(cfg, setup, datum, live)
         self.mode = mode
         self.estimator = mode
         self._imu_all = _Growing() if cfg.graph.export_imu_rate else None  # the IMU-rate export needs them all
@@ -61,6 +64,15 @@ class GraphSession(SessionBase):
         # the service's estimator processes rely on that, docs/service.md)
         self.smoother = GraphSmoother(self.models, self.cfg, init, "isam2" if self.mode == "batch" else self.mode,
                                       self.filtered.append, keep_graph=self.mode == "batch")
+        # live fixed-lag and online (open_session): the result's trajectories as rows of what was handed on
+        # (t, position, quaternion, velocity, covariance row), the filtered one first per keyframe (as
+        # first_per_keyframe) with every filtered estimate's latency; the smoother forgets each keyframe that
+        # has left the window, and the session keeps only the newest filtered estimate
+        self._rows: dict[str, GrowingRows] | None = None
+        if self.live and self.mode in ("fixed-lag", "online") and self._imu_all is None:
+            self._rows = {"filtered": GrowingRows(_ROW), "smoothed": GrowingRows(_ROW)}
+            self._latency = GrowingRows((1,))
+            self._row_key = -1  # the newest keyframe with a filtered row
 
     def work_ahead(self) -> bool:
         """Fixed-lag and online: the next update's full back-substitution and (fixed-lag) the smoothed
@@ -157,7 +169,8 @@ class GraphSession(SessionBase):
                 self.updates.append(UpdateRecord(item.t, "gnss", (), math.nan, 2, False, item.reason))
                 self.monitor.gnss_verdict(item.t, False)
                 return []
-            self._predict_gnss(item)
+            if self._rows is None:  # (a live session does not keep them: only fusion tune needs them)
+                self._predict_gnss(item)
             if not self._gnss_gate(item):
                 return self._estimates()
             sm.add_gnss(item.t, item.ned, item.sigma_h, item.sigma_v, time.perf_counter())
@@ -192,20 +205,37 @@ class GraphSession(SessionBase):
             for t, sensor, ok, reason in log[self._logged:]:
                 self.updates.append(UpdateRecord(t, sensor, (), math.nan, dof.get(sensor, 0), ok, reason))
             self._logged = len(log)
+            if self._rows is not None:  # live: the entries read are not needed any more
+                self._logged -= self.smoother.forget_factor_log(self._logged)
 
     def _estimates(self) -> list[Estimate]:
         self._drain_factor_log()
         out: list[Estimate] = []
+        rows = self._rows
         if len(self.filtered) > self._emitted:
             new = self.filtered[self._emitted:]
             self._emitted = len(self.filtered)
             for e in new:
                 out.append(self._public(e, EstimateKind.FILTERED))
+                if rows is not None:
+                    self._latency.append(e.latency_s)
+                    if e.key > self._row_key:  # (keys only grow: the first of each keyframe)
+                        self._row_key = e.key
+                        _keep_row(rows["filtered"], e, out[-1])
+            if rows is not None:  # (the newest is kept: _speed_mps)
+                del self.filtered[:-1]
+                self._emitted = len(self.filtered)
         order = self.smoother.left_order
         if self.mode in ("fixed-lag", "online") and len(order) > self._left_seen:
             for k in order[self._left_seen:]:
-                out.append(self._public(self.smoother.left_window[k], EstimateKind.SMOOTHED, assess=False))
+                e = self.smoother.left_window[k]
+                out.append(self._public(e, EstimateKind.SMOOTHED, assess=False))
+                if rows is not None:
+                    _keep_row(rows["smoothed"], e, out[-1])
             self._left_seen = len(order)
+            if rows is not None:
+                self.smoother.forget_left()
+                self._left_seen = 0
         return out
 
     def _public(self, e: KeyframeEstimate, kind: EstimateKind, assess: bool = True) -> Estimate:
@@ -288,16 +318,23 @@ class GraphSession(SessionBase):
                     covs = {k: (e.cov_pose, e.cov_vel, e.cov_pose_vel) for k, e in sm.left_window.items()
                             if e.cov_pose is not None}
                     covs.update(sm.smoothed_covariances([k for k in smoothed if k not in sm.left_window]))
-            filt = first_per_keyframe(self.filtered)
-            ests, covs, before = self._with_before_start(ests, covs, notes)
-            if self._imu_all is not None:  # covariances stay at keyframes: the propagated rows carry none
-                imu = self._imu_all.stream()
-                if before is not None:  # the stretch before the start too
-                    imu = ImuStream(np.r_[before.imu_t, imu.stamp_s], np.r_[before.imu_a, imu.accel_mps2],
-                                    np.r_[before.imu_w, imu.gyro_radps])
-                ests, filt, covs = at_imu_rate(ests, imu, sm.params), at_imu_rate(filt, imu, sm.params), None
-            trajectories["smoothed"] = trajectory_of(f"{mode}-smoothed", ests, False, covs)
-            trajectories["filtered"] = trajectory_of(f"{mode}-filtered", filt, True)
+            if self._rows is not None:  # live: the rows handed on, then the window's estimates
+                rows = self._rows
+                trajectories["smoothed"] = _joined(f"{mode}-smoothed", rows["smoothed"], False,
+                                                   trajectory_of(f"{mode}-smoothed", ests, False, covs),
+                                                   covs is not None)
+                trajectories["filtered"] = _joined(f"{mode}-filtered", rows["filtered"], True)
+            else:
+                filt = first_per_keyframe(self.filtered)
+                ests, covs, before = self._with_before_start(ests, covs, notes)
+                if self._imu_all is not None:  # covariances stay at keyframes: the propagated rows carry none
+                    imu = self._imu_all.stream()
+                    if before is not None:  # the stretch before the start too
+                        imu = ImuStream(np.r_[before.imu_t, imu.stamp_s], np.r_[before.imu_a, imu.accel_mps2],
+                                        np.r_[before.imu_w, imu.gyro_radps])
+                    ests, filt, covs = at_imu_rate(ests, imu, sm.params), at_imu_rate(filt, imu, sm.params), None
+                trajectories["smoothed"] = trajectory_of(f"{mode}-smoothed", ests, False, covs)
+                trajectories["filtered"] = trajectory_of(f"{mode}-filtered", filt, True)
         upd = np.array(sm.stats.update_s) * 1e3
         timing = {"smoothing_wall_s": time.perf_counter() - t_sm, "keyframes": sm.stats.keyframes,
                   "update_ms_p50": float(np.percentile(upd, 50)) if len(upd) else math.nan,
@@ -305,10 +342,33 @@ class GraphSession(SessionBase):
                   "late_measurements": sm.stats.late, "recoveries": len(sm.stats.recoveries)}
         if hasattr(sm.solver, "ordered_passes"):  # (the ordered fixed-lag solver: its whole-window passes, since
             timing["ordered_passes"] = sm.solver.ordered_passes  # the last re-anchor; docs/graph.md)
-        lat = np.array([e.latency_s for e in self.filtered if np.isfinite(e.latency_s)]) * 1e3
+        lat = self._latency.columns()[0] if self._rows is not None else np.array([e.latency_s for e in self.filtered])
+        lat = lat[np.isfinite(lat)] * 1e3
         if len(lat):  # from the IMU sample that closed a keyframe to its estimate
             timing.update({"latency_ms_p50": float(np.percentile(lat, 50)),
                            "latency_ms_p99": float(np.percentile(lat, 99))})
         return RunResult(mode, trajectories, self.updates, timing, notes,
                          info={"calibration": calibration} if calibration else {})
 
+
+_ROW = (1, 3, 4, 3, COV_ROW)  # a live session's trajectory row: t, position, quaternion (wxyz), velocity, cov_row
+
+
+def _keep_row(rows: GrowingRows, e: KeyframeEstimate, public: Estimate) -> None:
+    """Keyframe estimate ``e`` (as handed on: ``public``) as a row of a live session's trajectory."""
+    rows.append(e.t, e.pose.translation(), public.ned_q_body, e.velocity, cov_row(public.doc_cov))
+
+
+def _joined(name: str, rows: GrowingRows, causal: bool, rest: Trajectory | None = None,
+            with_cov: bool | None = None) -> Trajectory:
+    """A live session's trajectory: its rows, then ``rest`` (the window's estimates at the end). It has a
+    covariance when :func:`trajectory_of` would give one: ``with_cov`` (the smoothed one's rule), or by
+    default when the first row has one (the filtered one's)."""
+    t, p, q, v, c = rows.columns()
+    cov = covs_of_rows(c)
+    if rest is not None and len(rest):
+        rest_cov = rest.doc_cov if rest.doc_cov is not None else np.full((len(rest), 7, 7), np.nan)
+        t, p, q, v = np.r_[t, rest.t], np.r_[p, rest.p_ned], np.r_[q, rest.q_wxyz], np.r_[v, rest.v_ned]
+        cov = np.concatenate([cov, rest_cov])
+    keep = (with_cov if with_cov is not None else len(c) > 0 and not np.isnan(c[0, 0])) and len(t) > 0
+    return Trajectory(name, t, p.reshape(-1, 3), q.reshape(-1, 4), v.reshape(-1, 3), cov if keep else None, causal)
