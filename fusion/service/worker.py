@@ -110,7 +110,7 @@ class _State:
     def new_session(self, pose: dict | None = None) -> None:
         from fusion.estimation.session import open_session
 
-        self.session = open_session(self.estimator, self.cfg, setup=self.setup(), datum=self._datum())
+        self.session = open_session(self.estimator, self.cfg, setup=self.setup(), datum=self._datum(), live=True)
         # the trajectories GET .../trajectory serves, as rows (88 bytes an estimate, not the estimate object)
         self.filtered = GrowingRows(_TRACK)
         self.smoothed = GrowingRows(_TRACK)
