@@ -98,6 +98,9 @@ def test_a_live_fixed_lag_session_holds_the_window_only(drive):
     assert 0 < len(sm.kf_est) <= lag * 10 + 5 and not sm.left_window and not sm.left_order
     assert len(sm._kf_keys) == len(sm.kf_est) and len(sm.factor_log) <= 5 and len(live.filtered) == 1
     assert not live.gnss_predictions and len(res.trajectories["smoothed"].t) == len(res.trajectories["filtered"].t)
+    # the wheel-speed samples (50 Hz) too, in every session: at most 1000 older than the last seconds
+    n_wheel = len([r for r in recs if type(r).__name__ == "WheelSpeed"])
+    assert len(sm.wheel_t) <= 1000 + 50 * (Config().graph.imu_history_s + 2) < n_wheel
 
 
 def test_a_live_ekf_session_keeps_rows(drive):

@@ -536,7 +536,23 @@ class GraphSmoother:
         self.kf_t.append(t)
         self.pim = gtsam.PreintegratedCombinedMeasurements(self.params, prev.bias)
         self.stats.keyframes += 1
+        self._forget_samples()
         return k
+
+    def _forget_samples(self) -> None:
+        """Forget the wheel, orientation and odometry samples no keyframe asks for any more, so that their
+        memory does not grow with the drive: those more than a second before the keyframe two back (the
+        odometry displacement's interval starts there; a keyframe's own factors take the samples at its time)
+        and before ``graph.imu_history_s``. Amortised: when over 1000 samples of a sensor are that old."""
+        if len(self.kf_t) < 3:
+            return
+        horizon = min(self.kf_t[-3], self.kf_t[-1] - self.gc.imu_history_s) - 1.0
+        for ts, *values in ((self.wheel_t, self.wheel_v), self.ori, self.bvel, self.opose):
+            if len(ts) > 1000 and ts[1000] < horizon:
+                cut = bisect_right(ts, horizon) - 2  # (two more before it: the interpolations' lower end)
+                del ts[:cut]
+                for v in values:
+                    del v[:cut]
 
     @property
     def _nominal_dt(self) -> float:
