@@ -2081,6 +2081,81 @@ def worker_gc() -> None:
                   f"sessions keep (filtered and smoothed)", flush=True)
 
 
+_SESSION_MEMORY = r"""
+import gc, json, os, sys
+sys.path.insert(0, os.getcwd())
+sys.meta_path = [f for f in sys.meta_path if 'Redirecting' not in type(f).__name__]
+from fusion.config import Config
+from fusion.estimation.session import open_session
+from fusion.tools.dataset import read_dataset
+from fusion.tools.pipeline import dataset_datum, dataset_records
+
+ds = read_dataset(sys.argv[1])
+estimator, how = sys.argv[2], sys.argv[3]
+cfg = Config()
+recs = list(dataset_records(ds))
+if how == "service":  # the service's estimator process: its _State (a live session, the trajectories it serves)
+    from fusion.client import frames_of, setup_json
+    from fusion.service.log import pack_record
+    from fusion.service.records import decode
+    from fusion.service.worker import _State
+    from fusion.tools.pipeline import Prepared
+    p = Prepared(cfg, ds, (), None, datum=dataset_datum(ds, cfg))
+    su = setup_json(p.setup())
+    sensors = {"imu": su.get("imu_id") or "imu0", "gnss": su.get("gnss_id"), "wheel_speed": su.get("wheel_id"),
+               "vo_position": None, "camera": None, "orientation": None, "body_velocity": None}
+    items = [[pack_record(decode(r, cfg.validation, sensors)) for r in f[1]] for f in frames_of(list(p.records()), 0.1)]
+    st = _State(estimator, cfg.model_dump_json(), su, 10.0)  # (frames of 0.1 s, as the service gets them)
+    push = lambda i, x: st.push([(i + 1, x)])
+else:
+    items = recs
+    s = open_session(estimator, cfg, ds, datum=dataset_datum(ds, cfg), live=how == "live")
+    push = lambda i, x: s.push(x)
+del recs
+def rss_mb():
+    return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+n = len(items)
+marks = {}
+for i, x in enumerate(items):
+    push(i, x)
+    if i + 1 in (n // 4, n):
+        gc.collect()
+        marks[i + 1] = rss_mb()
+print(json.dumps({"rss_quarter_mb": marks[n // 4], "rss_end_mb": marks[n]}))
+"""
+
+
+@case
+def session_memory() -> None:
+    """Memory a session holds as its drive goes on: a 600 s simulated highway drive (IMU 100 Hz, GNSS 10 Hz, wheel speed 50 Hz), fixed-lag and EKF, the offline session (the service's before live sessions) against the live one and the service's estimator (live session and the trajectories it serves), side by side: RSS growth over the last three quarters per estimate and per session-hour."""
+    import json
+    import subprocess
+
+    from fusion.sim.config import load_scenario
+    from fusion.sim.simulate import simulate
+    from fusion.tools.dataset import write_dataset
+
+    seconds = _positive("session_memory", "BENCH_MEMORY_SECONDS", os.environ.get("BENCH_MEMORY_SECONDS", "600"))
+    env = _unredirected_env()
+    with tempfile.TemporaryDirectory() as tmp:
+        ds, _ = simulate(load_scenario("highway", {"duration_s": seconds}), 3)
+        folder = write_dataset(ds, Path(tmp) / "highway")
+        span = 0.75 * seconds
+        print(f"  simulated highway, {seconds:.0f} s, seed 3 (IMU 100 Hz, GNSS 10 Hz, wheel 50 Hz); each run its own "
+              f"process; growth = RSS at the end minus at a quarter (after a full collection), over {span:.0f} s of data")
+        for est, rate in (("fixed-lag", 10.0), ("ekf", 100.0)):
+            base = None
+            for how in ("offline", "live", "service"):
+                out = subprocess.run([sys.executable, "-c", _SESSION_MEMORY, str(folder), est, how], capture_output=True,
+                                     text=True, cwd=ROOT, env=env, check=True)
+                r = json.loads(out.stdout.strip().splitlines()[-1])
+                mb = r["rss_end_mb"] - r["rss_quarter_mb"]
+                per_hour = mb * 3600.0 / span
+                base = per_hour if base is None else base
+                print(f"  {est:9s} {how:8s}: +{mb:6.1f} MB, {mb * 1024 / (span * rate):5.2f} KB an estimate "
+                      f"({rate:.0f} Hz), {per_hour:6.0f} MB a session-hour ({per_hour / base:.2f} x offline)", flush=True)
+
+
 @case
 def idle_penalty() -> None:
     """CPU of the same work after an idle gap (this machine runs it slower): a pure-Python unit, then the service estimator's push path paced as live (0.1 s a frame) against back to back."""
