@@ -131,7 +131,8 @@ class EkfSession(SessionBase):
         self.rec_t: list[float] = []
         self.rec_x: list[np.ndarray] = []
         self.rec_P: list[np.ndarray] = []
-        # live (open_session): the outputs as rows (t, state, cov_row) instead: a tenth of the memory
+        # live (open_session): the outputs as rows (t, state, cov_row) instead (136 bytes an output, against
+        # about 700 for the arrays)
         self._rows = GrowingRows((1, N_STATE, COV_ROW)) if self.live else None
         self.clone_t: float | None = None
         self.reopen = GnssReopen.from_config(ec, init.t)
