@@ -462,14 +462,16 @@ class GraphSmoother:
         last = max((j for j in self.kf_est), default=None)
         if last is None:
             raise EstimatorError(f"the smoother failed at its first state: {reason}")
-        try:  # keep the smoothed estimates of the old graph: the new one starts at the anchor
+        # keep the smoothed estimates of the old graph: the new one starts at the anchor, keyframe k (made again
+        # at t: when the failed update was of a keyframe already estimated, by a late fix, k does not leave)
+        try:
             old = self.solver.calculateEstimate()
             for j in self.kf_est:
-                if j not in self.left_window and old.exists(X(j)):
+                if j not in self.left_window and j != k and old.exists(X(j)):
                     self._leave(j, _estimate_in(old, j, self.kf_t[j]))
         except RuntimeError:
             for j, e in self.kf_est.items():
-                if j not in self.left_window:
+                if j not in self.left_window and j != k:
                     self._leave(j, e)
         e = self.kf_est[last]
         pose, vel = e.pose, e.velocity
@@ -587,8 +589,9 @@ class GraphSmoother:
             self._add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(gtsam.Rot3(R), pose.translation()), model))
 
     def _state_of(self, k: int):
-        """Pose, velocity and bias of keyframe k as last estimated (or as inserted, before its update)."""
-        if k in self.kf_est:
+        """Pose, velocity and bias of keyframe k as last estimated (or as inserted, before its update); None
+        when k is not in the solver (:meth:`_held`: a factor on it would fail the update)."""
+        if self._held(k):
             # the solver's linearisation point: a LinearContainerFactor linearised anywhere else is re-based by
             # iSAM2 with the Pose3 chart's first-order error, which the tight odometry factors do not forgive
             try:
@@ -714,7 +717,12 @@ class GraphSmoother:
         return None
 
     def _down_before(self, k: int) -> float:
-        return self.kf_est[k - 1].pose.translation()[2] if (k - 1) in self.kf_est else 0.0
+        """The down guess of a position factor at keyframe k without altitude: the previous keyframe's, else
+        (it has left the solver: a late fix at the window's oldest keyframe) k's own, else 0."""
+        for j in (k - 1, k):
+            if self._held(j):
+                return self.kf_est[j].pose.translation()[2]
+        return 0.0
 
     def _gnss_factor(self, k: int, z: np.ndarray, sigma_h: float, sigma_v: float, t: float | None = None) -> None:
         g = self.sc.gnss
