@@ -131,3 +131,82 @@ def test_a_live_session_after_a_re_anchor_gives_the_same_result(drive, monkeypat
         a, b = runs[False][2].trajectories[key], runs[True][2].trajectories[key]
         assert a.t.tobytes() == b.t.tobytes() and a.p_ned.tobytes() == b.p_ned.tobytes()
         assert a.q_wxyz.tobytes() == b.q_wxyz.tobytes()
+
+
+def _same(runs):
+    """Live and offline: the same estimates, recoveries, update records and trajectories (bit for bit)."""
+    (_, ea, ra), (_, eb, rb) = runs[False], runs[True]
+    assert ea == eb
+    assert ra.timing["recoveries"] == rb.timing["recoveries"] and ra.updates == rb.updates
+    for key, a in ra.trajectories.items():
+        b = rb.trajectories[key]
+        for f in ("t", "p_ned", "q_wxyz", "v_ned"):
+            assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (key, f)
+
+
+def test_a_re_anchor_at_a_keyframe_already_estimated(drive, monkeypatch):
+    """The update of a late fix (no new keyframe) fails: the smoother re-anchors at that keyframe, which the
+    new solver makes again. It stays in the solver (a later fix attaches to it; it used to leave with the old
+    window's, and a live session then forgot the new solver's first estimate: "no estimate for the previous
+    keyframe"); live and offline agree."""
+    ds, recs = drive
+    real = G.GraphSmoother._solve
+
+    def flaky(self):
+        self._calls = getattr(self, "_calls", 0) + 1
+        if self._calls > 150 and not self.new_stamps and not getattr(self, "_failed", False):
+            self._failed = True
+            self.new_factors = gtsam.NonlinearFactorGraph()
+            raise RuntimeError("Indeterminant linear system detected (the update of a late fix)")
+        return real(self)
+
+    monkeypatch.setattr(G.GraphSmoother, "_solve", flaky)
+    runs = {live: _run(ds, recs, "fixed-lag", live) for live in (False, True)}
+    assert runs[False][2].timing["recoveries"] == 1 and not runs[True][0].stopped
+    _same(runs)
+
+
+def test_a_session_stopped_in_a_push_keeps_what_the_smoother_made(drive, monkeypatch):
+    """An IMU gap makes one push close several keyframes, and from 20.15 s every update fails: the session
+    stops inside that push, after the smoother made a filtered estimate that no push handed on. The live
+    result has it, as the offline one does."""
+    ds, recs = drive
+    recs = [r for r in recs if not (type(r).__name__ == "ImuSample" and 20.0 < r.stamp_s < 20.35)]
+    real = G.GraphSmoother._solve
+
+    def failing(self):
+        if self.t_last > 20.15 and self.new_stamps:
+            self.new_factors = gtsam.NonlinearFactorGraph()
+            raise RuntimeError("Indeterminant linear system detected")
+        return real(self)
+
+    monkeypatch.setattr(G.GraphSmoother, "_solve", failing)
+    runs = {live: _run(ds, recs, "fixed-lag", live) for live in (False, True)}
+    assert runs[False][0].stopped and runs[True][0].stopped
+    _same(runs)
+    assert runs[True][2].trajectories["filtered"].t[-1] > 20.05
+
+
+def test_odometry_displacement_after_a_re_anchor_skips_the_old_solver(monkeypatch):
+    """Twist displacements between keyframes k-2 and k-1 (skid-steer, no orientation): after a re-anchor the
+    first ones would span the old solver's keyframes. They are skipped, so one failure makes one recovery (it
+    used to put a factor on the old solver's variable at every keyframe: 20 recoveries, then the session
+    stopped); live and offline agree."""
+    ds, _ = simulate(load_scenario("skid-steer", {"duration_s": 40.0}), 2)
+    recs = list(dataset_records(ds))
+    real = G.GraphSmoother._solve
+
+    def flaky(self):
+        self._calls = getattr(self, "_calls", 0) + 1
+        if self._calls == 150:
+            self.new_factors = gtsam.NonlinearFactorGraph()
+            raise RuntimeError("Indeterminant linear system detected while working near variable x149")
+        return real(self)
+
+    monkeypatch.setattr(G.GraphSmoother, "_solve", flaky)
+    cfg = Config.model_validate({"sensors": {"orientation": {"enabled": False}, "init": {"heading_deg": 60.0}}})
+    runs = {live: _run(ds, recs, "fixed-lag", live, cfg) for live in (False, True)}
+    assert runs[False][2].timing["recoveries"] == 1 and not runs[False][0].stopped
+    assert runs[False][2].timing["keyframes"] > 350
+    _same(runs)
+

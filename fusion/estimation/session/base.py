@@ -65,12 +65,12 @@ def cov_row(doc_cov: np.ndarray | None) -> np.ndarray:
 
 def covs_of_rows(rows: np.ndarray) -> np.ndarray:
     """(N, 7, 7) covariances from :func:`cov_row` rows (N, 9): the diagonal and the east-north terms, zero
-    elsewhere; all NaN for a row without one."""
+    elsewhere; all NaN for a row without one (all NaN)."""
     out = np.zeros((len(rows), 7, 7))
     i = np.arange(7)
     out[:, i, i] = rows[:, :7]
     out[:, 0, 1], out[:, 1, 0] = rows[:, 7], rows[:, 8]
-    out[np.isnan(rows[:, 0])] = np.nan
+    out[np.isnan(rows).all(axis=1)] = np.nan
     return out
 
 

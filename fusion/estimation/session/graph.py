@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from fusion.config import Config
-from fusion.core.frames import rot_to_euler_zyx
+from fusion.core.frames import rot_to_euler_zyx, rot_to_quat_wxyz
 from fusion.core.geodesy import Datum
 from fusion.core.measurements import ImuStream
 from fusion.core.rows import GrowingRows
@@ -218,10 +218,7 @@ class GraphSession(SessionBase):
             for e in new:
                 out.append(self._public(e, EstimateKind.FILTERED))
                 if rows is not None:
-                    self._latency.append(e.latency_s)
-                    if e.key > self._row_key:  # (keys only grow: the first of each keyframe)
-                        self._row_key = e.key
-                        _keep_row(rows["filtered"], e, out[-1])
+                    self._keep_filtered(e, out[-1])
             if rows is not None:  # (the newest is kept: _speed_mps)
                 del self.filtered[:-1]
                 self._emitted = len(self.filtered)
@@ -237,6 +234,21 @@ class GraphSession(SessionBase):
                 self.smoother.forget_left()
                 self._left_seen = 0
         return out
+
+    def _keep_filtered(self, e: KeyframeEstimate, public: Estimate | None = None) -> None:
+        """Live: filtered estimate ``e`` into the rows (the first of its keyframe: keys only grow) and its
+        latency."""
+        self._latency.append(e.latency_s)
+        if e.key > self._row_key:
+            self._row_key = e.key
+            _keep_row(self._rows["filtered"], e, public)
+
+    def _keep_unsent(self) -> None:
+        """Live, at the end: the filtered estimates the smoother made and no push handed on (the session
+        stopped in that push), as the offline result has them."""
+        for e in self.filtered[self._emitted:]:
+            self._keep_filtered(e)
+        self._emitted = len(self.filtered)
 
     def _public(self, e: KeyframeEstimate, kind: EstimateKind, assess: bool = True) -> Estimate:
         R = e.pose.rotation().matrix()
@@ -320,9 +332,14 @@ class GraphSession(SessionBase):
                     covs.update(sm.smoothed_covariances([k for k in smoothed if k not in sm.left_window]))
             if self._rows is not None:  # live: the rows handed on, then the window's estimates
                 rows = self._rows
+                self._keep_unsent()
+                # (a covariance as trajectory_of gives the whole list one: covs, or its first estimate's own)
+                c0 = rows["smoothed"].columns()[4]
+                first = not np.isnan(c0[0]).all() if len(c0) else bool(ests) and ests[0].cov_pose is not None
+                own = {e.key: (e.cov_pose, e.cov_vel, e.cov_pose_vel) for e in ests} if covs is None and first else covs
                 trajectories["smoothed"] = _joined(f"{mode}-smoothed", rows["smoothed"], False,
-                                                   trajectory_of(f"{mode}-smoothed", ests, False, covs),
-                                                   covs is not None)
+                                                   trajectory_of(f"{mode}-smoothed", ests, False, own),
+                                                   covs is not None or first)
                 trajectories["filtered"] = _joined(f"{mode}-filtered", rows["filtered"], True)
             else:
                 filt = first_per_keyframe(self.filtered)
@@ -354,9 +371,16 @@ class GraphSession(SessionBase):
 _ROW = (1, 3, 4, 3, COV_ROW)  # a live session's trajectory row: t, position, quaternion (wxyz), velocity, cov_row
 
 
-def _keep_row(rows: GrowingRows, e: KeyframeEstimate, public: Estimate) -> None:
-    """Keyframe estimate ``e`` (as handed on: ``public``) as a row of a live session's trajectory."""
-    rows.append(e.t, e.pose.translation(), public.ned_q_body, e.velocity, cov_row(public.doc_cov))
+def _keep_row(rows: GrowingRows, e: KeyframeEstimate, public: Estimate | None = None) -> None:
+    """Keyframe estimate ``e`` as a row of a live session's trajectory: its quaternion and document covariance
+    as :meth:`GraphSession._public` makes them (taken from ``public``, the estimate handed on, when there is
+    one)."""
+    if public is None:
+        R = e.pose.rotation().matrix()
+        q, cov = rot_to_quat_wxyz(R), doc_covariance(R, e.cov_pose, e.cov_vel, e.cov_pose_vel, rot_to_euler_zyx(R))
+    else:
+        q, cov = public.ned_q_body, public.doc_cov
+    rows.append(e.t, e.pose.translation(), q, e.velocity, cov_row(cov))
 
 
 def _joined(name: str, rows: GrowingRows, causal: bool, rest: Trajectory | None = None,
@@ -370,5 +394,5 @@ def _joined(name: str, rows: GrowingRows, causal: bool, rest: Trajectory | None 
         rest_cov = rest.doc_cov if rest.doc_cov is not None else np.full((len(rest), 7, 7), np.nan)
         t, p, q, v = np.r_[t, rest.t], np.r_[p, rest.p_ned], np.r_[q, rest.q_wxyz], np.r_[v, rest.v_ned]
         cov = np.concatenate([cov, rest_cov])
-    keep = (with_cov if with_cov is not None else len(c) > 0 and not np.isnan(c[0, 0])) and len(t) > 0
+    keep = (with_cov if with_cov is not None else len(c) > 0 and not np.isnan(c[0]).all()) and len(t) > 0
     return Trajectory(name, t, p.reshape(-1, 3), q.reshape(-1, 4), v.reshape(-1, 3), cov if keep else None, causal)
