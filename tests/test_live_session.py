@@ -109,11 +109,8 @@ def test_a_live_ekf_session_keeps_rows(drive):
     assert not s.rec_t and not s.rec_P and len(s._rows) == len(res.trajectories["ekf"].t) > 3000
 
 
-def test_a_live_session_after_a_re_anchor_gives_the_same_result(drive, monkeypatch):
-    """A numerical failure at the 150th update re-anchors the smoother: the keyframes of the old window leave
-    at once (the live session forgets them) and the new solver's leave later; the same estimates and
-    trajectories as offline."""
-    ds, recs = drive
+def _fail_the_150th_update(monkeypatch) -> None:
+    """Every smoother's 150th update raises GTSAM's error (a numerical failure: the smoother re-anchors)."""
     real = G.GraphSmoother._solve
 
     def flaky(self):
@@ -124,6 +121,14 @@ def test_a_live_session_after_a_re_anchor_gives_the_same_result(drive, monkeypat
         return real(self)
 
     monkeypatch.setattr(G.GraphSmoother, "_solve", flaky)
+
+
+def test_a_live_session_after_a_re_anchor_gives_the_same_result(drive, monkeypatch):
+    """A numerical failure at the 150th update re-anchors the smoother: the keyframes of the old window leave
+    at once (the live session forgets them) and the new solver's leave later; the same estimates and
+    trajectories as offline."""
+    ds, recs = drive
+    _fail_the_150th_update(monkeypatch)
     runs = {live: _run(ds, recs, "fixed-lag", live) for live in (False, True)}
     assert runs[True][2].timing["recoveries"] == runs[False][2].timing["recoveries"] == 1
     assert runs[True][1] == runs[False][1]
@@ -194,16 +199,7 @@ def test_odometry_displacement_after_a_re_anchor_skips_the_old_solver(monkeypatc
     stopped); live and offline agree."""
     ds, _ = simulate(load_scenario("skid-steer", {"duration_s": 40.0}), 2)
     recs = list(dataset_records(ds))
-    real = G.GraphSmoother._solve
-
-    def flaky(self):
-        self._calls = getattr(self, "_calls", 0) + 1
-        if self._calls == 150:
-            self.new_factors = gtsam.NonlinearFactorGraph()
-            raise RuntimeError("Indeterminant linear system detected while working near variable x149")
-        return real(self)
-
-    monkeypatch.setattr(G.GraphSmoother, "_solve", flaky)
+    _fail_the_150th_update(monkeypatch)
     cfg = Config.model_validate({"sensors": {"orientation": {"enabled": False}, "init": {"heading_deg": 60.0}}})
     runs = {live: _run(ds, recs, "fixed-lag", live, cfg) for live in (False, True)}
     assert runs[False][2].timing["recoveries"] == 1 and not runs[False][0].stopped
