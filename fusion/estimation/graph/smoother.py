@@ -384,10 +384,9 @@ class GraphSmoother:
         """Drop the first ``read`` entries of :attr:`factor_log` (a live session has read them) as far as they
         are in the solver (a recovery rewrites the later ones); how many were dropped."""
         n = min(read, self._solved_log)
-        if n > 0:
-            del self.factor_log[:n]
-            self._solved_log -= n
-        return max(n, 0)
+        del self.factor_log[:n]
+        self._solved_log -= n
+        return n
 
     def _leave(self, k: int, e: "Estimate") -> None:
         """Keyframe k's final estimate: it left the window (fixed-lag) or the solver (a re-anchor); from a
@@ -747,7 +746,7 @@ class GraphSmoother:
             if d is None:  # the start of the chain: the keyframe only
                 return
             i = self._keyframe_at(d.t0, self.gc.keyframe_merge_s)  # (its start may have been merged, above)
-            if i is None or i < self.first_kf or not (self._held(i) or self.new_values.exists(X(i))):
+            if i is None or not (self._held(i) or self.new_values.exists(X(i))):
                 self.stats.notes.append(f"t={d.t1:.2f}: VO displacement without a keyframe at its start in this "
                                         "solver, skipped")
                 self._log(p.t, "vo_position", False, "no_keyframe_at_start")
@@ -762,7 +761,7 @@ class GraphSmoother:
             vo: BodyVo = p.data
             i = self._keyframe_at(vo.t0)
             # its start is not in this solver (before a re-anchor, or out of the fixed-lag window)
-            if i is None or i < self.first_kf or not (self._held(i) or self.new_values.exists(X(i))):
+            if i is None or not (self._held(i) or self.new_values.exists(X(i))):
                 self._log(p.t, "vo", False, "no_keyframe_at_start")
                 return
             self._log(p.t, "vo", True)
@@ -775,10 +774,10 @@ class GraphSmoother:
                 self._add(f)
 
     def _held(self, k: int) -> bool:
-        """Whether keyframe k's variables are in the solver: estimated, and not gone from it (out of the
-        fixed-lag window, or into an earlier solver at a re-anchor; a live session forgets those,
-        :meth:`forget_left`). A factor on a keyframe that is not would fail the next update."""
-        return k in self.kf_est and k not in self.left_window
+        """Whether keyframe k's variables are in the solver: estimated, in this solver (not before a
+        re-anchor's), and not out of the fixed-lag window (a live session forgets those, :meth:`forget_left`).
+        A factor on a keyframe that is not would fail the next update."""
+        return k >= self.first_kf and k in self.kf_est and k not in self.left_window
 
     def _keyframe_at(self, t: float, tol: float = 1e-6) -> int | None:
         """The keyframe nearest to ``t`` within ``tol``, or None."""
