@@ -334,8 +334,8 @@ class GraphSession(SessionBase):
                 rows = self._rows
                 self._keep_unsent()
                 # (a covariance as trajectory_of gives the whole list one: covs, or its first estimate's own)
-                c0 = rows["smoothed"].columns()[4]
-                first = not np.isnan(c0[0]).all() if len(c0) else bool(ests) and ests[0].cov_pose is not None
+                first = _first_has_cov(rows["smoothed"])
+                first = bool(ests) and ests[0].cov_pose is not None if first is None else first
                 own = {e.key: (e.cov_pose, e.cov_vel, e.cov_pose_vel) for e in ests} if covs is None and first else covs
                 trajectories["smoothed"] = _joined(f"{mode}-smoothed", rows["smoothed"], False,
                                                    trajectory_of(f"{mode}-smoothed", ests, False, own),
@@ -383,6 +383,11 @@ def _keep_row(rows: GrowingRows, e: KeyframeEstimate, public: Estimate | None = 
     rows.append(e.t, e.pose.translation(), q, e.velocity, cov_row(cov))
 
 
+def _first_has_cov(rows: GrowingRows) -> bool | None:
+    """Whether the first row has a covariance (None without rows)."""
+    return not np.isnan(rows.a[0, -COV_ROW:]).all() if len(rows) else None
+
+
 def _joined(name: str, rows: GrowingRows, causal: bool, rest: Trajectory | None = None,
             with_cov: bool | None = None) -> Trajectory:
     """A live session's trajectory: its rows, then ``rest`` (the window's estimates at the end). It has a
@@ -394,5 +399,5 @@ def _joined(name: str, rows: GrowingRows, causal: bool, rest: Trajectory | None 
         rest_cov = rest.doc_cov if rest.doc_cov is not None else np.full((len(rest), 7, 7), np.nan)
         t, p, q, v = np.r_[t, rest.t], np.r_[p, rest.p_ned], np.r_[q, rest.q_wxyz], np.r_[v, rest.v_ned]
         cov = np.concatenate([cov, rest_cov])
-    keep = (with_cov if with_cov is not None else len(c) > 0 and not np.isnan(c[0]).all()) and len(t) > 0
+    keep = (with_cov if with_cov is not None else bool(_first_has_cov(rows))) and len(t) > 0
     return Trajectory(name, t, p.reshape(-1, 3), q.reshape(-1, 4), v.reshape(-1, 3), cov if keep else None, causal)
