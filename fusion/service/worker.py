@@ -10,9 +10,10 @@ The parent sends ``(session, command, args)`` over a pipe and gets one reply per
 are forked from a forkserver that has already imported the estimators, so a new one starts in milliseconds
 and shares their code pages.
 
-**Garbage collection.** CPython's full collection walks every object the process tracks, and a live
-session's grow with its length (the session core's state for each keyframe, kept for its result): after an
-hour, 16 sessions' would take seconds to walk, and every session of the process would wait for it. So the
+**Garbage collection.** CPython's full collection walks every object the process tracks, and a session's
+grow with its length (a live session's record of each measurement, for its result; before sessions were
+live, its state for each keyframe): 16 sessions' took 57-104 ms to walk after a minute, growing with their
+length, and every session of the process waits for it. So the
 automatic full collection is off in these processes (the young generations are still collected as
 usual), and :class:`_Collector` runs it between frames, about once a second, then freezes what survived
 (``gc.freeze``): each run walks only what was made since the last one (a few milliseconds for 16 sessions,
