@@ -1550,6 +1550,16 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _comma_source(skip: str = "skipped: {} not found") -> Path | None:
+    """comma2k19 Example_1 in the shared data (the drive the service cases replay), or None after printing
+    ``skip`` (its path in the braces) when it is not there."""
+    src = _shared() / "comma2k19_example1"
+    if not src.exists():
+        print("  " + skip.format(src))
+        return None
+    return src
+
+
 def _convert_comma(src: Path, tmp: Path) -> Path:
     """``fusion convert comma2k19`` of ``src`` into ``tmp/comma`` (the dataset the service cases replay)."""
     import subprocess
@@ -1658,9 +1668,8 @@ def serve_load() -> None:
     import subprocess
     import urllib.request
 
-    src = _shared() / "comma2k19_example1"
-    if not src.exists():
-        print(f"  skipped: {src} not found (real IMU 100 Hz + GNSS 10 Hz drive needed)")
+    src = _comma_source("skipped: {} not found (real IMU 100 Hz + GNSS 10 Hz drive needed)")
+    if src is None:
         return
     seconds = float(os.environ.get("BENCH_SERVE_SECONDS", "20"))
     ncpu = os.cpu_count() or 1
@@ -1771,9 +1780,8 @@ def serve_cpu() -> None:
     import json
     import subprocess
 
-    src = _shared() / "comma2k19_example1"
-    if not src.exists():
-        print(f"  skipped: {src} not found (real IMU 100 Hz + GNSS 10 Hz drive needed)")
+    src = _comma_source("skipped: {} not found (real IMU 100 Hz + GNSS 10 Hz drive needed)")
+    if src is None:
         return
     seconds = float(os.environ.get("BENCH_SERVE_SECONDS", "20"))
     # ESTIMATOR:SESSIONS:ESTIMATES_HZ (0: every filtered estimate; "default": the server's, no option sent)
@@ -1925,9 +1933,8 @@ def serve_worker_cpu() -> None:
     """The estimator process of a fixed-lag service session in-process (its push path, comma2k19, work_ahead between frames as the service does): CPU per second of data and the costliest pushes, today's tree against BENCH_WORKER_BEFORE side by side (and with BENCH_WORKER_OVERLAY, a session config overlay)."""
     import statistics
 
-    src = _shared() / "comma2k19_example1"
-    if not src.exists():
-        print(f"  skipped: {src} not found")
+    src = _comma_source()
+    if src is None:
         return
     import json
 
@@ -2047,9 +2054,8 @@ def worker_gc() -> None:
     import statistics
     import subprocess
 
-    src = _shared() / "comma2k19_example1"
-    if not src.exists():
-        print(f"  skipped: {src} not found")
+    src = _comma_source()
+    if src is None:
         return
     n = int(_positive("worker_gc", "BENCH_GC_SESSIONS", os.environ.get("BENCH_GC_SESSIONS", "16"), int))
     runs = int(_positive("worker_gc", "BENCH_GC_RUNS", os.environ.get("BENCH_GC_RUNS", "2"), int))
@@ -2198,9 +2204,8 @@ def idle_penalty() -> None:
             spin.wait()
     finally:
         os.sched_setaffinity(0, mask)
-    src = _shared() / "comma2k19_example1"
-    if not src.exists():
-        print(f"  (the push-path half skipped: {src} not found)")
+    src = _comma_source("(the push-path half skipped: {} not found)")
+    if src is None:
         return
     runs = int(os.environ.get("BENCH_IDLE_RUNS", "3"))
     with tempfile.TemporaryDirectory() as tmp:
