@@ -2158,9 +2158,11 @@ def session_memory() -> None:
                 mb = r["rss_end_mb"] - r["rss_quarter_mb"]
                 per_hour = mb * 3600.0 / span
                 base = per_hour if base is None else base
-                per = "keyframe (filtered and smoothed)" if est != "ekf" else "estimate"
-                print(f"  {est:9s} {how:8s}: +{mb:6.1f} MB, {mb * 1024 / (span * rate):5.2f} KB a {per} at "
-                      f"{rate:.0f} Hz, {per_hour:6.0f} MB a session-hour ({per_hour / base:.2f} x offline)", flush=True)
+                per = "a keyframe (filtered and smoothed)" if est != "ekf" else "an estimate"
+                print(f"  {est:9s} {how:8s}: +{mb:6.1f} MB, {mb * 1024 / (span * rate):5.2f} KB {per} at "
+                      f"{rate:.0f} Hz, {per_hour:6.0f} MB a session-hour ("
+                      + (f"{per_hour / base:.2f} x offline)" if base > 0 else "offline grew by nothing: no ratio)"),
+                      flush=True)
 
 
 @case
